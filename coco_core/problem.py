@@ -1,0 +1,270 @@
+"""The free-flyer MICP as data: a validated scene and the formulation derived from it.
+
+:class:`Formulation` is the single source of truth for the constraints. The SCIP model
+(:mod:`coco_core.micp`), the pinned Clarabel problem (:mod:`coco_core.online`) and the cvxpy
+view (:func:`Formulation.to_cvxpy`) all read its arrays; none of them types a constraint again.
+The verifier (:mod:`coco_core.verify`) deliberately does not use it.
+
+Variables are stacked as ``z = [x_0..x_N (4 each), u_0..u_{N-1} (2 each), epigraphs]``; the
+epigraph block exists only for the ``norm`` cost. Constraints follow Clarabel's convention
+``b - A z in K``; for each box j, step t = 1..N and face f the big-M row reads
+``G z <= h + m * y`` with y = 1 relaxing the face. Faces: 0 left of the box (p_x <= x_min),
+1 right (p_x >= x_max), 2 below (p_y <= y_min), 3 above (p_y >= y_max).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from coco_core.config import FreeFlyerConfig
+
+N_FACES = 4
+#: face f constrains ``SIGN[f] * p[AXIS[f]] <= SIGN[f] * box[f]``
+FACE_AXIS = np.array([0, 0, 1, 1])
+FACE_SIGN = np.array([1.0, -1.0, 1.0, -1.0])
+
+
+def _as_array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be numeric, got {value!r}") from exc
+    if arr.size == 0 and shape[0] is None and len(shape) == 2:
+        arr = arr.reshape(0, shape[1])
+    if arr.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, arr.shape)):
+        want = "x".join("n" if s is None else str(s) for s in shape)
+        raise ValueError(f"{name} must have shape ({want}), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf: {arr.tolist()}")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """Problem parameters θ: start state, goal state and boxes ``[x_min, x_max, y_min, y_max]``.
+
+    Validated on construction. Pass ``config`` to also check the scene against the table and
+    velocity bounds (the sampler and the solvers always do).
+    """
+
+    x0: np.ndarray
+    xg: np.ndarray
+    boxes: np.ndarray
+    config: FreeFlyerConfig | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "x0", _as_array("x0", self.x0, (4,)))
+        object.__setattr__(self, "xg", _as_array("xg", self.xg, (4,)))
+        object.__setattr__(self, "boxes", _as_array("boxes", self.boxes, (None, 4)))
+        for j, (x_lo, x_hi, y_lo, y_hi) in enumerate(self.boxes):
+            if not x_lo < x_hi:
+                raise ValueError(f"boxes[{j}]: x_min ({x_lo}) must be < x_max ({x_hi})")
+            if not y_lo < y_hi:
+                raise ValueError(f"boxes[{j}]: y_min ({y_lo}) must be < y_max ({y_hi})")
+        inside = self.boxes_containing(self.x0[:2])
+        if inside.size:
+            raise ValueError(f"x0 position {self.x0[:2].tolist()} is inside boxes {inside.tolist()}")
+        if self.config is not None:
+            self.check(self.config)
+
+    @property
+    def n_obstacles(self) -> int:
+        return len(self.boxes)
+
+    def boxes_containing(self, p: np.ndarray) -> np.ndarray:
+        """Indices of the boxes whose open interior holds the point p."""
+        b = self.boxes
+        hit = (b[:, 0] < p[0]) & (p[0] < b[:, 1]) & (b[:, 2] < p[1]) & (p[1] < b[:, 3])
+        return np.flatnonzero(hit)
+
+    def check(self, config: FreeFlyerConfig) -> None:
+        """Raise if the start or the goal lies off the table or beyond the velocity bounds."""
+        for name, state in (("x0", self.x0), ("xg", self.xg)):
+            low = state < config.x_min - 1e-12
+            high = state > config.x_max + 1e-12
+            if low.any() or high.any():
+                idx = int(np.flatnonzero(low | high)[0])
+                what = ("p_x", "p_y", "v_x", "v_y")[idx]
+                raise ValueError(
+                    f"{name}[{idx}] ({what} = {state[idx]}) is outside the bounds "
+                    f"[{config.x_min[idx]}, {config.x_max[idx]}]"
+                )
+
+    def with_boxes(self, boxes: np.ndarray) -> Scene:
+        return Scene(self.x0, self.xg, boxes, self.config)
+
+    def to_dict(self) -> dict:
+        return {"x0": self.x0.tolist(), "xg": self.xg.tolist(), "obstacles": self.boxes.tolist()}
+
+
+@dataclass(frozen=True)
+class Soc:
+    """One second-order cone ``F z + g in SOC``: the first row bounds the norm of the rest."""
+
+    F: sp.csc_matrix
+    g: np.ndarray
+
+
+def dynamics(config: FreeFlyerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold double integrator: A (4x4), B (4x2)."""
+    dt, eye = config.dt, np.eye(2)
+    A = np.block([[eye, dt * eye], [np.zeros((2, 2)), eye]])
+    B = np.vstack([0.5 * dt**2 * eye, dt * eye])
+    return A, B
+
+
+class Layout:
+    """Where each block of variables sits in z, for a config."""
+
+    def __init__(self, config: FreeFlyerConfig):
+        n, k = config.n_steps, config.n_knots
+        self.n_x = 4 * k
+        self.n_u = 2 * n
+        self.n_epi = (k + n) if config.cost == "norm" else 0
+        self.n_z = self.n_x + self.n_u + self.n_epi
+        self.x = np.arange(self.n_x).reshape(k, 4)
+        self.u = self.n_x + np.arange(self.n_u).reshape(n, 2)
+        self.s = self.n_x + self.n_u + np.arange(k) if self.n_epi else np.arange(0)
+        self.w = self.n_x + self.n_u + k + np.arange(n) if self.n_epi else np.arange(0)
+
+    def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return z[self.x], z[self.u]
+
+
+class Structure:
+    """The scene-independent part of the formulation for (config, number of boxes)."""
+
+    def __init__(self, config: FreeFlyerConfig, n_obstacles: int):
+        self.config = config
+        self.n_obstacles = n_obstacles
+        self.layout = lay = Layout(config)
+        n, nz = config.n_steps, lay.n_z
+        A, B = dynamics(config)
+
+        # Equalities: x_0 = x0, then x_{t+1} - A x_t - B u_t = 0.
+        rows = [sp.csr_matrix((np.ones(4), (np.arange(4), lay.x[0])), shape=(4, nz))]
+        for t in range(n):
+            blk = sp.lil_matrix((4, nz))
+            blk[:, lay.x[t + 1]] = np.eye(4)
+            blk[:, lay.x[t]] = -A
+            blk[:, lay.u[t]] = -B
+            rows.append(blk.tocsr())
+        self.A_eq = sp.vstack(rows).tocsc()
+
+        # Variable bounds: the state box on every knot; inputs and epigraphs are free.
+        self.lb = np.full(nz, -np.inf)
+        self.ub = np.full(nz, np.inf)
+        self.lb[lay.x] = config.x_min
+        self.ub[lay.x] = config.x_max
+
+        # Big-M rows, ordered (box j, step t = 1..N, face f): SIGN[f] * p_axis(t) <= h + m y.
+        n_rows = n_obstacles * n * N_FACES
+        j, t, f = np.unravel_index(np.arange(n_rows), (n_obstacles, n, N_FACES))
+        self.face_box, self.face_face = j, f
+        cols = lay.x[t + 1, FACE_AXIS[f]]
+        self.G = sp.csc_matrix((FACE_SIGN[f], (np.arange(n_rows), cols)), shape=(n_rows, nz))
+
+        # Cones: ||u_t|| <= umax, and for the norm cost the epigraphs of each term.
+        self.socs: list[Soc] = []
+        for t in range(n):
+            F = sp.csc_matrix((np.ones(2), ([1, 2], lay.u[t])), shape=(3, nz))
+            self.socs.append(Soc(F, np.array([config.umax, 0.0, 0.0])))
+        self.P = sp.csc_matrix((nz, nz))
+        self.q = np.zeros(nz)
+        if config.cost == "quadratic":
+            diag = np.zeros(nz)
+            diag[lay.x] = 2.0 * np.array(config.q_diag)
+            diag[lay.u] = 2.0 * np.array(config.r_diag)
+            self.P = sp.diags(diag).tocsc()
+        else:
+            qh, rh = np.sqrt(config.q_diag), np.sqrt(config.r_diag)
+            for k in range(config.n_knots):
+                F = sp.csc_matrix(
+                    (np.r_[1.0, qh], ([0, 1, 2, 3, 4], np.r_[lay.s[k], lay.x[k]])), shape=(5, nz)
+                )
+                self.socs.append(Soc(F, np.zeros(5)))  # offset -Q^1/2 xg set per scene
+            for t in range(n):
+                F = sp.csc_matrix((np.r_[1.0, rh], ([0, 1, 2], np.r_[lay.w[t], lay.u[t]])), shape=(3, nz))
+                self.socs.append(Soc(F, np.zeros(3)))
+            self.q[lay.s] = 1.0
+            self.q[lay.w] = 1.0
+
+    @property
+    def n_binaries(self) -> int:
+        return self.G.shape[0]
+
+
+class Formulation:
+    """The MICP of one scene: a :class:`Structure` plus the scene-dependent vectors."""
+
+    def __init__(self, config: FreeFlyerConfig, scene: Scene, structure: Structure | None = None):
+        scene.check(config)
+        self.config, self.scene = config, scene
+        if structure is None:
+            structure = Structure(config, scene.n_obstacles)
+        elif structure.config != config or structure.n_obstacles != scene.n_obstacles:
+            raise ValueError("structure was built for another config or number of boxes")
+        self.structure = s = structure
+        self.layout = s.layout
+        self.b_eq = np.r_[scene.x0, np.zeros(4 * config.n_steps)]
+        # Scene-dependent cost: quadratic linear term, or the norm cones' offsets.
+        self.q = s.q.copy()
+        self.c0 = 0.0
+        self.soc_g = [c.g.copy() for c in s.socs]
+        Qd = np.array(config.q_diag)
+        if config.cost == "quadratic":
+            self.q[s.layout.x] = -2.0 * Qd * scene.xg
+            self.c0 = config.n_knots * float(scene.xg @ (Qd * scene.xg))
+        else:
+            for k in range(config.n_knots):
+                self.soc_g[config.n_steps + k][1:] = -np.sqrt(Qd) * scene.xg
+        self.h, self.m = face_offsets(config, scene.boxes)
+
+    def cost(self, z: np.ndarray) -> float:
+        """Objective value at z (for the norm cost, at the epigraphs' values)."""
+        s = self.structure
+        return float(0.5 * z @ (s.P @ z) + self.q @ z + self.c0)
+
+    def to_cvxpy(self, y: np.ndarray | None = None):
+        """A readable cvxpy model of the same problem: the MICP, or with y pinned (for tests)."""
+        import cvxpy as cp
+
+        s, nz = self.structure, self.layout.n_z
+        z = cp.Variable(nz)
+        binary = y is None
+        yv = cp.Variable(s.n_binaries, boolean=True) if binary else np.asarray(y, float).ravel()
+        lo, hi = np.isfinite(s.lb), np.isfinite(s.ub)
+        cons = [
+            s.A_eq @ z == self.b_eq,
+            z[lo] >= s.lb[lo],
+            z[hi] <= s.ub[hi],
+            s.G @ z <= self.h + cp.multiply(self.m, yv),
+        ]
+        cons += [cp.SOC(c.F[0] @ z + g[0], c.F[1:] @ z + g[1:]) for c, g in zip(s.socs, self.soc_g)]
+        if binary:
+            cons.append(cp.sum(cp.reshape(yv, (-1, N_FACES), order="C"), axis=1) <= N_FACES - 1)
+        objective = self.q @ z + self.c0
+        if s.P.nnz:
+            objective = objective + 0.5 * cp.quad_form(z, s.P)
+        return cp.Problem(cp.Minimize(objective), cons), z, yv
+
+
+def face_offsets(config: FreeFlyerConfig, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Right-hand side h and big-M m of every face row, in (box, step, face) order."""
+    boxes = np.asarray(boxes, float).reshape(-1, 4)
+    h_face = FACE_SIGN * boxes  # (n_obs, 4): x_min, -x_max, y_min, -y_max
+    if config.big_m == "tight":
+        # Largest SIGN*p - h over the table: faces 0, 2 at p = pos_max, faces 1, 3 at p = 0.
+        p_far = np.array([config.pos_max[0], 0.0, config.pos_max[1], 0.0])
+        m_face = FACE_SIGN * p_far - h_face
+        m_face = np.maximum(m_face, 1e-3)
+    else:
+        m_face = np.full_like(h_face, float(config.big_m))
+    reps = (1, config.n_steps, 1)
+    h = np.tile(h_face[:, None, :], reps).ravel()
+    m = np.tile(m_face[:, None, :], reps).ravel()
+    return h, m

@@ -1,0 +1,117 @@
+"""Scene sampler after the reference data generation.
+
+Box sides are drawn in [0.25, 0.75] m and inflated by 0.025 m on every side (so 0.30-0.80 m);
+lower corners in [0.05, pos_max - 0.05 - 0.75]. Two generators are mixed: ``"random"`` spreads
+non-overlapping boxes over the table, ``"between"`` places them up-and-right of an anchor start
+(between the start and the goal). A box set is shared by ``group_size`` consecutive problems
+(the reference reuses ~7 sets per 15 problems). Start positions are uniform over the table,
+rejected while inside a box; start velocities uniform in [-vel_max, vel_max]^2.
+
+Determinism: problem i's scene depends only on (seed, i). The box set of group g = i //
+group_size is drawn from ``default_rng([seed, g, 0])``; problem i's start from
+``default_rng([seed, i, 1])``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from coco_core.config import FreeFlyerConfig
+from coco_core.problem import Scene
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    side_min: float = 0.25
+    side_max: float = 0.75
+    inflate: float = 0.025
+    margin: float = 0.05
+    p_between: float = 0.5  # share of box sets from the "between" generator
+    group_size: int = 2
+    random_goal: bool = False
+    max_tries: int = 1000
+
+    def __post_init__(self) -> None:
+        if not 0 < self.side_min <= self.side_max:
+            raise ValueError("need 0 < side_min <= side_max")
+        if not 0.0 <= self.p_between <= 1.0:
+            raise ValueError(f"p_between must be in [0, 1], got {self.p_between}")
+        if self.group_size < 1:
+            raise ValueError(f"group_size must be >= 1, got {self.group_size}")
+
+
+def _overlaps(box: np.ndarray, boxes: list[np.ndarray]) -> bool:
+    return any(box[0] < b[1] and b[0] < box[1] and box[2] < b[3] and b[2] < box[3] for b in boxes)
+
+
+def _draw_boxes(
+    rng: np.random.Generator, n: int, config: FreeFlyerConfig, sc: SamplerConfig, low: np.ndarray
+) -> np.ndarray:
+    """n non-overlapping inflated boxes with lower corners in [low, pos_max - margin - side_max]."""
+    hi_corner = np.array(config.pos_max) - sc.margin - sc.side_max
+    low = np.minimum(np.maximum(low, sc.margin), hi_corner)
+    for _ in range(sc.max_tries):
+        boxes: list[np.ndarray] = []
+        for _ in range(sc.max_tries):
+            if len(boxes) == n:
+                break
+            corner = rng.uniform(low, hi_corner)
+            side = rng.uniform(sc.side_min, sc.side_max, size=2)
+            box = np.array([corner[0], corner[0] + side[0], corner[1], corner[1] + side[1]])
+            box += np.array([-1.0, 1.0, -1.0, 1.0]) * sc.inflate
+            if not _overlaps(box, boxes):
+                boxes.append(box)
+        if len(boxes) == n:
+            return np.array(boxes).reshape(n, 4)
+        low = np.full(2, sc.margin)  # too crowded up-and-right: fall back to the whole table
+    raise RuntimeError(f"could not place {n} non-overlapping boxes")
+
+
+def _draw_start(rng: np.random.Generator, config: FreeFlyerConfig, boxes: np.ndarray, tries: int):
+    for _ in range(tries):
+        p = rng.uniform(0.0, config.pos_max)
+        b = boxes
+        if not np.any((b[:, 0] < p[0]) & (p[0] < b[:, 1]) & (b[:, 2] < p[1]) & (p[1] < b[:, 3])):
+            v = rng.uniform(-config.vel_max, config.vel_max, size=2)
+            return np.r_[p, v]
+    raise RuntimeError("could not place a start state outside the boxes")
+
+
+def sample_scene(
+    index: int,
+    seed: int,
+    config: FreeFlyerConfig = FreeFlyerConfig(),
+    sampler: SamplerConfig = SamplerConfig(),
+    n_obstacles: int | None = None,
+) -> Scene:
+    """The scene of problem ``index`` under ``seed``."""
+    if index < 0:
+        raise ValueError(f"index must be >= 0, got {index}")
+    n = config.n_obstacles if n_obstacles is None else n_obstacles
+    group = index // sampler.group_size
+    g_rng = np.random.default_rng([seed, group, 0])
+    anchor = g_rng.uniform(0.0, config.pos_max)
+    if g_rng.uniform() < sampler.p_between:
+        boxes = _draw_boxes(g_rng, n, config, sampler, low=anchor)
+    else:
+        boxes = _draw_boxes(g_rng, n, config, sampler, low=np.zeros(2))
+    xg = config.goal
+    if sampler.random_goal:
+        xg = np.r_[g_rng.uniform(0.0, config.pos_max), 0.0, 0.0]
+    i_rng = np.random.default_rng([seed, index, 1])
+    b = boxes
+    at_anchor = (b[:, 0] < anchor[0]) & (anchor[0] < b[:, 1]) & (b[:, 2] < anchor[1]) & (anchor[1] < b[:, 3])
+    if index % sampler.group_size == 0 and not at_anchor.any():
+        # The group's first problem starts at the anchor the "between" boxes were placed from.
+        x0 = np.r_[anchor, i_rng.uniform(-config.vel_max, config.vel_max, size=2)]
+    else:
+        x0 = _draw_start(i_rng, config, boxes, sampler.max_tries)
+    return Scene(x0, xg, boxes, config)
+
+
+def sample_scenes(
+    n: int, seed: int, config: FreeFlyerConfig = FreeFlyerConfig(), start: int = 0, **kw
+) -> list[Scene]:
+    return [sample_scene(i, seed, config, **kw) for i in range(start, start + n)]
