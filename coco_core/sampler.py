@@ -7,9 +7,9 @@ non-overlapping boxes over the table, ``"between"`` places them up-and-right of 
 (the reference reuses ~7 sets per 15 problems). Start positions are uniform over the table,
 rejected while inside a box; start velocities uniform in [-vel_max, vel_max]^2.
 
-Determinism: problem i's scene depends only on (seed, i). The box set of group g = i //
-group_size is drawn from ``default_rng([seed, g, 0])``; problem i's start from
-``default_rng([seed, i, 1])``.
+Determinism: problem i's scene depends only on (seed, i); ``seed`` is an int or a tuple of
+ints (datasets use (seed, split)). The box set of group g = i // group_size is drawn from
+``default_rng([*seed, g, 0])``; problem i's start from ``default_rng([*seed, i, 1])``.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def _draw_start(rng: np.random.Generator, config: FreeFlyerConfig, boxes: np.nda
 
 def sample_scene(
     index: int,
-    seed: int,
+    seed: int | tuple[int, ...],
     config: FreeFlyerConfig = FreeFlyerConfig(),
     sampler: SamplerConfig = SamplerConfig(),
     n_obstacles: int | None = None,
@@ -91,7 +91,8 @@ def sample_scene(
         raise ValueError(f"index must be >= 0, got {index}")
     n = config.n_obstacles if n_obstacles is None else n_obstacles
     group = index // sampler.group_size
-    g_rng = np.random.default_rng([seed, group, 0])
+    seeds = list(seed) if isinstance(seed, tuple) else [seed]
+    g_rng = np.random.default_rng([*seeds, group, 0])
     anchor = g_rng.uniform(0.0, config.pos_max)
     if g_rng.uniform() < sampler.p_between:
         boxes = _draw_boxes(g_rng, n, config, sampler, low=anchor)
@@ -100,7 +101,7 @@ def sample_scene(
     xg = config.goal
     if sampler.random_goal:
         xg = np.r_[g_rng.uniform(0.0, config.pos_max), 0.0, 0.0]
-    i_rng = np.random.default_rng([seed, index, 1])
+    i_rng = np.random.default_rng([*seeds, index, 1])
     b = boxes
     at_anchor = (b[:, 0] < anchor[0]) & (anchor[0] < b[:, 1]) & (b[:, 2] < anchor[1]) & (anchor[1] < b[:, 3])
     if index % sampler.group_size == 0 and not at_anchor.any():

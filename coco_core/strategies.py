@@ -1,0 +1,126 @@
+"""Logical strategies: which big-M faces an optimal trajectory must relax, per obstacle.
+
+The task-specific strategy of obstacle j is the set of faces (index ``4 t + f``, t = 0..N-1 for
+knots 1..N) that the optimal trajectory violates: those must be relaxed (y = 1); every other
+face could be enforced. It is stored as an integer bitmask over the ``4 N`` faces. A
+:class:`StrategyDictionary` maps masks to class ids shared by all obstacles, and keeps as each
+class's *pin* the MICP's own binary block of the first training (problem, obstacle) with that
+mask, as the reference does. Pinning a problem's own class reproduces its optimum: the pin
+relaxes every violated face and enforces only faces the optimum satisfies.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from coco_core.problem import FACE_AXIS, FACE_SIGN, N_FACES
+
+#: A face counts as violated when the knot is more than this far (m) on its wrong side.
+VIOLATION_TOL = 1e-5
+
+
+def violated_faces(x: np.ndarray, boxes: np.ndarray, tol: float = VIOLATION_TOL) -> np.ndarray:
+    """Boolean (..., n_obs, N, 4): face f of box j violated at knot t + 1.
+
+    ``x`` is (..., N + 1, 4) and ``boxes`` (..., n_obs, 4); leading batch axes broadcast.
+    """
+    p = x[..., 1:, :2]  # (..., N, 2)
+    coord = p[..., None, :, FACE_AXIS]  # (..., 1, N, 4)
+    offset = (FACE_SIGN * boxes)[..., :, None, :]  # (..., n_obs, 1, 4)
+    return FACE_SIGN * coord - offset > tol
+
+
+def masks_from_faces(faces: np.ndarray) -> np.ndarray:
+    """Bitmask int64 (..., n_obs) from a boolean (..., n_obs, N, 4) array; bit 4t+f."""
+    flat = faces.reshape(*faces.shape[:-2], -1).astype(np.int64)
+    weights = np.left_shift(np.int64(1), np.arange(flat.shape[-1], dtype=np.int64))
+    return flat @ weights
+
+
+def faces_from_mask(mask: int, n_steps: int) -> np.ndarray:
+    bits = (int(mask) >> np.arange(n_steps * N_FACES)) & 1
+    return bits.reshape(n_steps, N_FACES).astype(bool)
+
+
+def strategy_masks(x: np.ndarray, boxes: np.ndarray, tol: float = VIOLATION_TOL) -> np.ndarray:
+    """Per-obstacle strategy masks of optimal trajectories: (..., n_obs) int64."""
+    return masks_from_faces(violated_faces(x, boxes, tol))
+
+
+def global_keys(y: np.ndarray) -> list[bytes]:
+    """The full binary assignment of each problem as a hashable key (global strategy)."""
+    y = np.asarray(y, dtype=np.uint8).reshape(len(y), -1)
+    return [row.tobytes() for row in np.packbits(y, axis=1)]
+
+
+@dataclass
+class StrategyDictionary:
+    """Class ids for per-obstacle strategies, shared by all obstacles.
+
+    Ids are deterministic: classes sorted by training frequency (descending), ties by mask.
+    ``pins[c]`` is the (N, 4) binary block to pin for class c.
+    """
+
+    n_steps: int
+    masks: np.ndarray  # (n_classes,) int64
+    pins: np.ndarray  # (n_classes, N, 4) int8
+    counts: np.ndarray  # (n_classes,) training frequency
+
+    def __post_init__(self) -> None:
+        self._lookup = {int(m): c for c, m in enumerate(self.masks)}
+
+    def __len__(self) -> int:
+        return len(self.masks)
+
+    @classmethod
+    def fit(cls, masks: np.ndarray, y: np.ndarray) -> StrategyDictionary:
+        """From training masks (n, n_obs) and the MICP's binaries (n, n_obs, N, 4)."""
+        n, n_obs = masks.shape
+        flat_masks = masks.ravel()
+        flat_y = y.reshape(n * n_obs, *y.shape[2:])
+        counts = Counter(flat_masks.tolist())
+        order = sorted(counts, key=lambda m: (-counts[m], m))
+        uniq, first = np.unique(flat_masks, return_index=True)
+        first_of = dict(zip(uniq.tolist(), first.tolist()))
+        pins = np.stack([flat_y[first_of[m]] for m in order]).astype(np.int8)
+        return cls(y.shape[2], np.array(order, dtype=np.int64), pins, np.array([counts[m] for m in order]))
+
+    def labels(self, masks: np.ndarray) -> np.ndarray:
+        """Class ids for masks; -1 where the strategy was never seen in training."""
+        flat = np.asarray(masks).ravel().tolist()
+        return np.array([self._lookup.get(m, -1) for m in flat], dtype=np.int64).reshape(np.shape(masks))
+
+    def assignment(self, classes: np.ndarray) -> np.ndarray:
+        """The full pinned y (n_obs, N, 4) for one class per obstacle."""
+        return self.pins[np.asarray(classes)]
+
+    def good_turing_unseen(self) -> float:
+        """Good-Turing estimate of the probability mass of strategies absent from training."""
+        return float(np.sum(self.counts == 1) / max(1, np.sum(self.counts)))
+
+    def to_dict(self) -> dict:
+        return {
+            "n_steps": self.n_steps,
+            "masks": self.masks.tolist(),
+            "pins": self.pins.reshape(len(self), -1).tolist(),
+            "counts": self.counts.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> StrategyDictionary:
+        n = d["n_steps"]
+        pins = np.array(d["pins"], dtype=np.int8).reshape(-1, n, N_FACES)
+        return cls(n, np.array(d["masks"], dtype=np.int64), pins, np.array(d["counts"]))
+
+    def save(self, path) -> None:
+        with open(path, "w") as f:
+            json.dump(self.to_dict(), f)
+
+    @classmethod
+    def load(cls, path) -> StrategyDictionary:
+        with open(path) as f:
+            return cls.from_dict(json.load(f))

@@ -1,0 +1,159 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from coco_core.data import TIMING_COLUMNS, generate, load_dataset, load_rows, make_profile
+from coco_core.verify import is_feasible
+
+PROFILE = make_profile("ci", n=60, seed=3, shard_size=20)
+
+
+def comparable(root: Path) -> pd.DataFrame:
+    rows = load_rows(root).drop(columns=list(TIMING_COLUMNS))
+    return rows.sort_values(["split", "index"]).reset_index(drop=True)
+
+
+def manifest(root: Path) -> dict:
+    m = json.loads((root / "manifest.json").read_text())
+    return {k: m[k] for k in ("config", "seed", "targets", "counts")} | {
+        "files": sorted(e["file"] for e in m["shards"].values())
+    }
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("ref")
+    generate(PROFILE, root, workers=2, progress=False)
+    return root
+
+
+def test_dataset_contents(reference):
+    m = json.loads((reference / "manifest.json").read_text())
+    assert m["complete"] and m["solver"]["name"] == "SCIP" and m["package_version"]
+    rows = load_rows(reference)
+    assert {"index", "x0", "xg", "obstacles", "status", "cost", "x", "u", "y", "nodes"} <= set(rows.columns)
+    train = load_dataset(reference, "train")
+    assert len(train) == PROFILE.n_train and len(load_dataset(reference, "test")) == PROFILE.n_test
+    assert train.x.shape == (len(train), 6, 4) and train.y.shape == (len(train), 8, 5, 4)
+    for i in range(len(train)):
+        assert is_feasible(train.config, train.scene(i), train.x[i], train.u[i])
+    # infeasible rows are kept with their status, and counted in the manifest
+    assert m["counts"]["train"]["optimal"] >= PROFILE.n_train
+    assert (rows["status"] != "optimal").sum() == sum(
+        v for s in m["counts"].values() for k, v in s.items() if k != "optimal"
+    )
+
+
+def test_same_dataset_with_one_worker(reference, tmp_path):
+    generate(PROFILE, tmp_path, workers=1, progress=False)
+    pd.testing.assert_frame_equal(comparable(tmp_path), comparable(reference))
+    assert manifest(tmp_path) == manifest(reference)
+
+
+def test_resume_after_kill_equals_uninterrupted_run(reference, tmp_path):
+    cmd = [
+        sys.executable,
+        "-m",
+        "coco_core.data",
+        "generate",
+        "--profile",
+        "ci",
+        "--n",
+        "60",
+        "--seed",
+        "3",
+        "--shard-size",
+        "20",
+        "--out",
+        str(tmp_path),
+        "--workers",
+        "2",
+        "--no-progress",
+    ]
+    env = dict(os.environ)
+    for _kill_after in (25, 50):
+        proc = subprocess.Popen(
+            cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+        )
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            done = (
+                sum(len(p.read_text().splitlines()) for p in (tmp_path / ".journal").glob("*.jsonl"))
+                if (tmp_path / ".journal").exists()
+                else 0
+            )
+            shards = len(list(tmp_path.glob("*.parquet")))
+            if done + 20 * shards >= _kill_after:
+                break
+            time.sleep(0.02)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert (
+        not (tmp_path / "manifest.json").exists()
+        or not json.loads((tmp_path / "manifest.json").read_text())["complete"]
+    )
+    subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    pd.testing.assert_frame_equal(comparable(tmp_path), comparable(reference))
+    assert manifest(tmp_path) == manifest(reference)
+
+
+def test_dead_worker_is_retried_then_recorded(reference, tmp_path, monkeypatch):
+    monkeypatch.setenv("COCO_TEST_CRASH_AT", "train:2,train:5")
+    monkeypatch.setenv("COCO_TEST_CRASH_ONCE_DIR", str(tmp_path / "marks"))
+    (tmp_path / "marks").mkdir()
+    once = tmp_path / "once"
+    generate(PROFILE, once, workers=2, progress=False)
+    pd.testing.assert_frame_equal(comparable(once), comparable(reference))
+
+    monkeypatch.delenv("COCO_TEST_CRASH_ONCE_DIR")
+    always = tmp_path / "always"
+    generate(PROFILE, always, workers=2, progress=False)
+    rows = comparable(always).set_index(["split", "index"])
+    assert rows.loc[("train", 2), "status"] == "error" and rows.loc[("train", 5), "status"] == "error"
+    assert "died twice" in rows.loc[("train", 2), "error"]
+    ref = comparable(reference).set_index(["split", "index"])
+    same = [k for k in ref.index if k in rows.index and k not in {("train", 2), ("train", 5)}]
+    assert (rows.loc[same, "status"] == ref.loc[same, "status"]).all()
+
+
+def test_dask_local_cluster_gives_the_same_dataset(reference, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        generate(PROFILE, tmp_path, scheduler=cluster.scheduler_address, progress=False)
+    pd.testing.assert_frame_equal(comparable(tmp_path), comparable(reference))
+    assert manifest(tmp_path) == manifest(reference)
+
+
+def test_loader_refuses_corrupt_shard_and_other_config(reference, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(reference, copy)
+    with pytest.raises(ValueError, match="solved under config"):
+        load_dataset(copy, "train", PROFILE.config.replace(n_steps=7))
+    shard = sorted(copy.glob("train-*.parquet"))[0]
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="sha256 does not match"):
+        load_dataset(copy, "train")
+    with pytest.raises(ValueError, match="another 'seed'"):
+        generate(make_profile("ci", n=60, seed=4, shard_size=20), copy, workers=1, progress=False)
+
+
+def test_bad_profile_arguments():
+    with pytest.raises(ValueError, match="unknown profile"):
+        make_profile("huge")
+    with pytest.raises(ValueError, match="--n"):
+        make_profile("ci", n=1)
+    assert np.isclose(make_profile("ci", n=100).n_test, 10)

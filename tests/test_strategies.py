@@ -1,0 +1,75 @@
+import numpy as np
+import pytest
+
+from coco_core.data import generate, load_dataset, make_profile
+from coco_core.pinned import PinnedProblem
+from coco_core.strategies import StrategyDictionary, faces_from_mask, global_keys, strategy_masks
+from coco_core.verify import verify
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("strat")
+    generate(make_profile("ci", n=260, seed=21, shard_size=300), root, workers=2, progress=False)
+    train = load_dataset(root, "train")
+    masks = strategy_masks(train.x, train.obstacles)
+    return train, masks, StrategyDictionary.fit(masks, train.y)
+
+
+def test_dictionary_is_deterministic_and_consistent(data):
+    train, masks, sd = data
+    again = StrategyDictionary.fit(masks, train.y)
+    assert np.array_equal(again.masks, sd.masks) and np.array_equal(again.pins, sd.pins)
+    assert np.all(np.diff(sd.counts) <= 0) and sd.counts.sum() == masks.size
+    labels = sd.labels(masks)
+    assert labels.min() >= 0 and np.array_equal(sd.masks[labels], masks)
+    # a pin relaxes every face its strategy says the optimum violates, and keeps one face per step
+    for c in range(len(sd)):
+        relaxed = sd.pins[c].astype(bool)
+        assert np.all(relaxed[faces_from_mask(sd.masks[c], train.config.n_steps)])
+        assert np.all(relaxed.sum(axis=1) <= 3)
+    assert sd.labels(np.array([2**40])) == -1
+    assert 0 <= sd.good_turing_unseen() <= 1
+    restored = StrategyDictionary.from_dict(sd.to_dict())
+    assert np.array_equal(restored.pins, sd.pins)
+    assert len(set(global_keys(train.y))) <= len(train)
+
+
+def test_own_strategy_reproduces_the_optimum(data):
+    train, masks, sd = data
+    assert len(train) >= 200
+    pinned = PinnedProblem(train.config, train.obstacles.shape[1])
+    labels = sd.labels(masks)
+    for i in range(len(train)):
+        scene = train.scene(i)
+        sol = pinned.solve(sd.assignment(labels[i]), scene)
+        assert sol.optimal, i
+        assert abs(sol.cost - train.cost[i]) <= 1e-5 * max(1.0, train.cost[i]), (i, sol.cost, train.cost[i])
+        assert verify(train.config, scene, sol.x, sol.u) == []
+
+
+def test_other_strategies_are_infeasible_or_no_better(data):
+    train, masks, sd = data
+    pinned = PinnedProblem(train.config, train.obstacles.shape[1])
+    labels = sd.labels(masks)
+    rng = np.random.default_rng(0)
+    outcomes = set()
+    for i in range(len(train)):
+        j = int(rng.integers(len(train)))
+        sol = pinned.solve(sd.assignment(labels[j]), train.scene(i))
+        outcomes.add(sol.status)
+        if sol.optimal:
+            assert sol.cost >= train.cost[i] * (1 - 1e-5) - 1e-7
+            assert verify(train.config, train.scene(i), sol.x, sol.u) == []
+        else:
+            assert sol.status == "infeasible"
+    assert outcomes == {"optimal", "infeasible"}
+
+
+def test_impossible_strategy_is_infeasible(data):
+    train, _, _ = data
+    pinned = PinnedProblem(train.config, train.obstacles.shape[1])
+    y = np.ones((train.obstacles.shape[1], train.config.n_steps, 4))
+    y[0, 2, [0, 1]] = 0  # left of box 0 and right of it at once
+    sol = pinned.solve(y, train.scene(0))
+    assert sol.status == "infeasible" and sol.info["iterations"] < 30
