@@ -1,0 +1,180 @@
+"""Benchmarks behind the README's tables: ``python -m coco_core.bench {micp,online-solve}``.
+
+Timings are wall-clock, one thread, on whatever machine runs them; each CSV row carries the
+machine description so tables from different machines are never mixed silently.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from coco_core.config import FreeFlyerConfig
+from coco_core.micp import ScipSettings, solve_micp
+from coco_core.pinned import PinnedProblem
+from coco_core.problem import Formulation, Structure
+from coco_core.sampler import sample_scene
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def _quantiles(ms: np.ndarray, prefix: str) -> dict:
+    return {
+        f"{prefix}_median_ms": float(np.median(ms)),
+        f"{prefix}_p90_ms": float(np.percentile(ms, 90)),
+        f"{prefix}_p99_ms": float(np.percentile(ms, 99)),
+        f"{prefix}_max_ms": float(np.max(ms)),
+    }
+
+
+def bench_micp(n: int, seed: int, config: FreeFlyerConfig, progress: bool = True) -> pd.DataFrame:
+    """SCIP on n sampled scenes, tuned and default settings, with agreement between them."""
+    from tqdm import tqdm
+
+    structure = Structure(config, config.n_obstacles)
+    presets = {"tuned": ScipSettings(), "default": ScipSettings(preset="default", gap=1e-6)}
+    per = {name: [] for name in presets}
+    for i in tqdm(range(n), desc="bench-micp", disable=not progress):
+        scene = sample_scene(i, (seed, 99), config)
+        for name, settings in presets.items():
+            per[name].append(solve_micp(config, scene, settings, structure))
+    rows = []
+    for name, sols in per.items():
+        feas = [s for s in sols if s.optimal]
+        t = np.array([s.solve_time for s in sols]) * 1e3
+        tb = np.array([s.solve_time + s.build_time for s in sols]) * 1e3
+        nodes = np.array([s.nodes for s in feas])
+        diffs = [
+            abs(a.cost - b.cost) / max(1.0, abs(b.cost))
+            for a, b in zip(per["tuned"], per["default"])
+            if a.optimal and b.optimal
+        ]
+        rows.append(
+            {
+                "settings": name,
+                "n": n,
+                "infeasible_share": float(np.mean([s.status == "infeasible" for s in sols])),
+                "other_status": int(sum(s.status not in ("optimal", "infeasible") for s in sols)),
+                **_quantiles(t, "solve"),
+                **_quantiles(tb, "build_and_solve"),
+                "nodes_median": float(np.median(nodes)),
+                "nodes_p90": float(np.percentile(nodes, 90)),
+                "nodes_max": int(nodes.max()),
+                "max_rel_cost_diff_vs_default": float(max(diffs)),
+                "status_disagreements": int(sum(a.status != b.status for a, b in zip(*per.values()))),
+                "seed": seed,
+                "machine": machine(),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def _cvxpy_pinned(config: FreeFlyerConfig, n_obstacles: int):
+    """The pinned problem through cvxpy with Parameters (DPP), built once: the comparison."""
+    import cvxpy as cp
+
+    s = Structure(config, n_obstacles)
+    z = cp.Variable(s.layout.n_z)
+    b_eq = cp.Parameter(s.A_eq.shape[0])
+    rhs = cp.Parameter(s.n_binaries)  # h + M * y as one parameter keeps the problem DPP
+    q = cp.Parameter(s.layout.n_z)
+    lo, hi = np.isfinite(s.lb), np.isfinite(s.ub)
+    g = [cp.Parameter(c.F.shape[0]) for c in s.socs]
+    cons = [s.A_eq @ z == b_eq, z[lo] >= s.lb[lo], z[hi] <= s.ub[hi], s.G @ z <= rhs]
+    cons += [cp.SOC(c.F[0] @ z + gi[0], c.F[1:] @ z + gi[1:]) for c, gi in zip(s.socs, g)]
+    obj = q @ z + (0.5 * cp.quad_form(z, s.P) if s.P.nnz else 0)
+    prob = cp.Problem(cp.Minimize(obj), cons)
+
+    def solve(form: Formulation, y: np.ndarray) -> tuple[str, float]:
+        b_eq.value, q.value, rhs.value = form.b_eq, form.q, form.h + form.m * np.ravel(y)
+        for gi, val in zip(g, form.soc_g):
+            gi.value = val
+        prob.solve(solver="CLARABEL")
+        return prob.status, (prob.value if prob.value is not None else np.nan) + form.c0
+
+    return solve
+
+
+def bench_online_solve(data_root: Path, n: int, progress: bool = True) -> pd.DataFrame:
+    """Pinned solves of the problems' own strategies (feasible) and of other problems'
+    strategies that turn out infeasible, timed directly and through cvxpy."""
+    from tqdm import tqdm
+
+    from coco_core.data import load_dataset
+
+    test = load_dataset(data_root, "test")
+    cfg, n_obs = test.config, test.obstacles.shape[1]
+    n = min(n, len(test))
+    pinned = PinnedProblem(cfg, n_obs)
+    cvx = _cvxpy_pinned(cfg, n_obs)
+    rng = np.random.default_rng(0)
+    rec: dict[str, list] = {"direct_feasible": [], "direct_infeasible": [], "cvxpy_feasible": []}
+    worst = 0.0
+    for i in tqdm(range(n), desc="bench-online-solve", disable=not progress):
+        scene = test.scene(i)
+        form = pinned.load(scene)
+        t0 = time.perf_counter()
+        sol = pinned.solve(test.y[i])
+        rec["direct_feasible"].append(time.perf_counter() - t0)
+        worst = max(worst, abs(sol.cost - test.cost[i]) / max(1.0, test.cost[i]))
+        t0 = time.perf_counter()
+        cvx(form, test.y[i])
+        rec["cvxpy_feasible"].append(time.perf_counter() - t0)
+        for _ in range(20):  # another problem's assignment, until one is infeasible here
+            j = int(rng.integers(len(test)))
+            t0 = time.perf_counter()
+            other = pinned.solve(test.y[j])
+            dt = time.perf_counter() - t0
+            if other.status == "infeasible":
+                rec["direct_infeasible"].append(dt)
+                break
+    rows = []
+    for name, times in rec.items():
+        ms = np.array(times) * 1e3
+        rows.append(
+            {
+                "solver": name,
+                "n": len(ms),
+                **_quantiles(ms, "time"),
+                "max_rel_cost_diff_vs_micp": worst if name == "direct_feasible" else np.nan,
+                "machine": machine(),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m coco_core.bench")
+    ap.add_argument("which", choices=["micp", "online-solve"])
+    ap.add_argument("--n", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--data", type=Path, default=Path("data/paper"))
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    if args.which == "micp":
+        df = bench_micp(args.n, args.seed, FreeFlyerConfig())
+    else:
+        df = bench_online_solve(args.data, args.n)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    df.to_csv(args.out, index=False)
+    with pd.option_context("display.width", 200, "display.max_columns", 30):
+        print(df.T.to_string())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

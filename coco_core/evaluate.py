@@ -1,0 +1,195 @@
+"""The side-by-side comparison of the paper's Figure 2, on one harness.
+
+Every method maps a scene to an :class:`~coco_core.online.OnlineResult`; its trajectory counts
+as feasible only when the independent verifier accepts it. Times are wall-clock, end to end,
+from the scene in to the trajectory out (one thread); ``solver_time`` is the share the paper
+accounted (network forward pass + solver-reported times). Cost ratios are J / J* against the
+dataset's global optimum.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from coco_core.config import FreeFlyerConfig
+from coco_core.micp import ScipSettings, solve_micp
+from coco_core.online import OnlineResult, OnlineSettings, OnlineSolver
+from coco_core.problem import Scene, Structure
+from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT
+from coco_core.verify import verify
+
+#: A feasible solution counts as globally optimal within this relative cost.
+OPTIMAL_RTOL = 1e-3
+
+
+class ScipCapped:
+    """SCIP with a time limit; a timeout without an incumbent is a failure, never a crash."""
+
+    def __init__(self, config: FreeFlyerConfig, time_limit: float = 0.010):
+        self.config = config
+        self.settings = ScipSettings(time_limit=time_limit)
+        self._structures: dict[int, Structure] = {}
+
+    def solve(self, scene: Scene) -> OnlineResult:
+        t0 = time.perf_counter()
+        n = scene.n_obstacles
+        if n not in self._structures:
+            self._structures[n] = Structure(self.config, n)
+        sol = solve_micp(self.config, scene, self.settings, self._structures[n])
+        total = time.perf_counter() - t0
+        if sol.has_point and not verify(self.config, scene, sol.x, sol.u):
+            return OnlineResult(
+                OPTIMAL,
+                sol.cost,
+                sol.x,
+                sol.u,
+                1,
+                total,
+                0.0,
+                sol.solve_time,
+                0.0,
+                sol.solve_time,
+                {"scip": sol.status},
+            )
+        status = (
+            TIME_LIMIT if sol.status == TIME_LIMIT else (INFEASIBLE if sol.status == INFEASIBLE else ERROR)
+        )
+        return OnlineResult(
+            status,
+            n_solves=1,
+            time_total=total,
+            time_solves=sol.solve_time,
+            solver_time=sol.solve_time,
+            info={"scip": sol.status},
+        )
+
+
+def run_method(name: str, method, test, n: int | None = None, progress: bool = True) -> pd.DataFrame:
+    """Per-problem records of one method on the first n test problems."""
+    from tqdm import tqdm
+
+    n = len(test) if n is None else min(n, len(test))
+    if n:
+        method.solve(test.scene(0))  # warm-up: allocations and first-call costs stay out of timings
+    rows = []
+    for i in tqdm(range(n), desc=name, disable=not progress, mininterval=1.0):
+        scene = test.scene(i)
+        r = method.solve(scene)
+        rows.append(
+            {
+                "method": name,
+                "index": int(test.index[i]),
+                "n_obstacles": scene.n_obstacles,
+                "status": r.status,
+                "feasible": r.feasible,
+                "cost": r.cost,
+                "cost_opt": float(test.cost[i]),
+                "n_solves": r.n_solves,
+                "time_total": r.time_total,
+                "time_network": r.time_network,
+                "time_solves": r.time_solves,
+                "time_verify": r.time_verify,
+                "solver_time": r.solver_time + r.time_network,
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def summarize(df: pd.DataFrame, cap: float = 0.010) -> pd.DataFrame:
+    """One row per method: the paper's metrics, end-to-end and as the paper accounted time."""
+    out = []
+    for name, g in df.groupby("method", sort=False):
+        feas = g[g["feasible"]]
+        ratio = feas["cost"] / feas["cost_opt"]
+        ms = g["time_total"] * 1e3
+        out.append(
+            {
+                "method": name,
+                "n": len(g),
+                "feasible": g["feasible"].mean(),
+                "feasible_within_cap": (g["feasible"] & (g["time_total"] <= cap)).mean(),
+                "feasible_within_cap_solver_time": (g["feasible"] & (g["solver_time"] <= cap)).mean(),
+                "optimal_share_of_feasible": float((ratio <= 1 + OPTIMAL_RTOL).mean())
+                if len(feas)
+                else np.nan,
+                "cost_ratio_mean": float(ratio.mean()) if len(feas) else np.nan,
+                "cost_ratio_p90": float(ratio.quantile(0.9)) if len(feas) else np.nan,
+                "time_median_ms": float(ms.median()),
+                "time_p90_ms": float(ms.quantile(0.9)),
+                "time_p99_ms": float(ms.quantile(0.99)),
+                "solver_time_median_ms": float(g["solver_time"].median() * 1e3),
+                "network_median_ms": float(g["time_network"].median() * 1e3),
+                "solves_mean": float(g["n_solves"].mean()),
+                "cap_ms": cap * 1e3,
+            }
+        )
+    return pd.DataFrame(out)
+
+
+def build_methods(models_dir: Path, config: FreeFlyerConfig, settings: OnlineSettings, kinds=None) -> dict:
+    """The harness's methods: SCIP capped, and every predictor checkpoint found."""
+    from coco_core.models import load_predictor
+
+    names = {
+        "coco": "CoCo (CNN)",
+        "fixed": "CoCo (fixed-size)",
+        "regression": "Regression",
+        "knn": "KNN",
+        "global": "Global classifier",
+    }
+    methods: dict = {"SCIP (10 ms cap)": ScipCapped(config, settings.time_budget)}
+    for kind, label in names.items():
+        path = Path(models_dir) / f"{kind}.pt"
+        if (kinds is None or kind in kinds) and path.exists():
+            methods[label] = OnlineSolver(load_predictor(path, config), config, settings)
+    return methods
+
+
+def main(argv: list[str] | None = None) -> int:
+    from coco_core.data import load_dataset
+
+    ap = argparse.ArgumentParser(prog="python -m coco_core.evaluate", description="Figure 2 benchmark")
+    ap.add_argument("--data", type=Path, default=Path("data/paper"))
+    ap.add_argument("--models", type=Path, default=None, help="default: models/<data dir name>")
+    ap.add_argument("--n", type=int, default=None, help="test problems (default: all)")
+    ap.add_argument("--out", type=Path, default=Path("results"))
+    ap.add_argument("--tag", default="fig2")
+    ap.add_argument("--max-solves", type=int, default=OnlineSettings.max_solves)
+    ap.add_argument("--cap-ms", type=float, default=10.0)
+    ap.add_argument("--methods", nargs="*", default=None, help="predictor kinds (default: all found)")
+    args = ap.parse_args(argv)
+    test = load_dataset(args.data, "test")
+    models = args.models or Path("models") / args.data.name
+    settings = OnlineSettings(max_solves=args.max_solves, time_budget=args.cap_ms / 1e3)
+    methods = build_methods(models, test.config, settings, args.methods)
+    args.out.mkdir(parents=True, exist_ok=True)
+    frames = []
+    for name, method in methods.items():
+        frames.append(run_method(name, method, test, args.n))
+        df = pd.concat(frames, ignore_index=True)
+        df.to_parquet(args.out / f"{args.tag}_per_problem.parquet")  # partial results survive a kill
+    summary = summarize(df, settings.time_budget)
+    summary.to_csv(args.out / f"{args.tag}_summary.csv", index=False)
+    meta = {
+        "data": str(args.data),
+        "models": str(models),
+        "n": int(summary["n"].max()),
+        "settings": settings.__dict__,
+    }
+    from coco_core.bench import machine
+
+    meta["machine"] = machine()
+    (args.out / f"{args.tag}_meta.json").write_text(json.dumps(meta, indent=1) + "\n")
+    with pd.option_context("display.width", 200, "display.max_columns", 30):
+        print(summary.T.to_string())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

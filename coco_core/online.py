@@ -1,0 +1,188 @@
+"""The online CoCo solver: parameters in, verified trajectory out, within a control period.
+
+scene -> one batched forward pass over all obstacles -> combinations of per-obstacle strategies
+enumerated best-first by joint score -> pinned convex solves until the first feasible one that
+the independent verifier accepts, within a candidate budget and a wall-clock budget.
+
+Candidate rule. Each obstacle j gets log-probabilities ``l_j(c)`` over the shared classes. A
+combination (c_1..c_n) scores ``sum_j l_j(c_j)``, the log-probability of the joint strategy
+if the obstacles' strategies were independent given θ. Combinations are visited in exactly
+decreasing score (a heap over rank vectors, starting from all top-1 and stepping one
+obstacle's rank at a time), limited to each obstacle's ``top_k`` classes. The reference instead
+takes all top-1 first and then samples combinations of top-2 choices with weights
+1 / (1 + number of second choices), at most 3 solves: it never looks past second choices and
+ignores how close the second choice is. Best-first visits the same all-top-1 first, and then
+spends the next solves where the network is least sure.
+"""
+
+from __future__ import annotations
+
+import heapq
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from coco_core.config import FreeFlyerConfig
+from coco_core.pinned import PinnedProblem
+from coco_core.problem import Scene
+from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT
+from coco_core.verify import verify
+
+
+@dataclass(frozen=True)
+class OnlineSettings:
+    max_solves: int = 16
+    time_budget: float = 0.010  # seconds, the 100 Hz control period
+    top_k: int = 4  # classes kept per obstacle
+
+
+@dataclass
+class OnlineResult:
+    """What a control loop gets back. ``status``: optimal (a verified feasible trajectory: the
+    optimum of its pinned problem, not necessarily the global optimum), infeasible (every
+    candidate failed), time_limit (the budget ran out first) or error."""
+
+    status: str
+    cost: float = float("nan")
+    x: np.ndarray | None = None
+    u: np.ndarray | None = None
+    n_solves: int = 0
+    time_total: float = 0.0
+    time_network: float = 0.0
+    time_solves: float = 0.0
+    time_verify: float = 0.0
+    solver_time: float = 0.0  # solver-reported share, as the paper accounted time
+    info: dict = field(default_factory=dict)
+
+    @property
+    def feasible(self) -> bool:
+        return self.status == OPTIMAL
+
+    def to_json(self) -> dict:
+        return {
+            "status": self.status,
+            "cost": None if not self.feasible else self.cost,
+            "x": None if self.x is None else self.x.tolist(),
+            "u": None if self.u is None else self.u.tolist(),
+            "n_solves": self.n_solves,
+            "time_s": self.time_total,
+        }
+
+
+def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
+    """Class combinations in decreasing joint log-probability, each obstacle within its top_k."""
+    n_obs, n_cls = log_probs.shape
+    if n_obs == 0:
+        yield np.zeros(0, dtype=np.int64)
+        return
+    k = min(top_k, n_cls)
+    order = np.argsort(-log_probs, axis=1)[:, :k]  # (n_obs, k) class ids by rank
+    ranked = np.take_along_axis(log_probs, order, axis=1)
+    start = (0,) * n_obs
+    heap = [(-float(ranked[:, 0].sum()), start)]
+    seen = {start}
+    while heap:
+        neg, ranks = heapq.heappop(heap)
+        yield order[np.arange(n_obs), ranks]
+        for j in range(n_obs):
+            if ranks[j] + 1 < k:
+                nxt = ranks[:j] + (ranks[j] + 1,) + ranks[j + 1 :]
+                if nxt not in seen:
+                    seen.add(nxt)
+                    score = neg + float(ranked[j, ranks[j]] - ranked[j, ranks[j] + 1])
+                    heapq.heappush(heap, (score, nxt))
+
+
+class OnlineSolver:
+    """CoCo online, or any predictor on the same harness.
+
+    ``predictor`` either gives per-obstacle log-probabilities (``obstacle_log_probs(scene)`` and
+    a ``dictionary`` of pins: CoCo and the fixed-size CoCo), or full assignments in try order
+    (``candidates(scene, k)``: regression, KNN, global classifier).
+    """
+
+    def __init__(self, predictor, config: FreeFlyerConfig, settings: OnlineSettings = OnlineSettings()):
+        self.predictor, self.config, self.settings = predictor, config, settings
+        self._pinned: dict[int, PinnedProblem] = {}
+        self.per_obstacle = hasattr(predictor, "obstacle_log_probs")
+
+    def pinned(self, n_obstacles: int) -> PinnedProblem:
+        if n_obstacles not in self._pinned:
+            self._pinned[n_obstacles] = PinnedProblem(self.config, n_obstacles)
+        return self._pinned[n_obstacles]
+
+    def warm_up(self, scene: Scene) -> None:
+        """Build the per-size problem and run the network once, outside any timed call."""
+        self.solve(scene)
+
+    def _assignments(self, scene: Scene) -> Iterator[np.ndarray]:
+        s = self.settings
+        if self.per_obstacle:
+            lp = self.predictor.obstacle_log_probs(scene)
+            pins = self.predictor.dictionary.pins
+            seen: set[bytes] = set()
+            for classes in best_first(lp, s.top_k):
+                y = pins[classes]
+                key = y.tobytes()
+                if key not in seen:  # two classes can share a pin
+                    seen.add(key)
+                    yield y
+        else:
+            yield from self.predictor.candidates(scene, s.max_solves)
+
+    def solve(self, scene: Scene) -> OnlineResult:
+        s, t0 = self.settings, time.perf_counter()
+        pinned = self.pinned(scene.n_obstacles)
+        pinned.load(scene)
+        stream = self._assignments(scene)
+        t_net = t_solves = t_verify = solver = 0.0
+        n, status = 0, INFEASIBLE
+        t_mark = time.perf_counter()
+        try:
+            for y in stream:
+                t_now = time.perf_counter()
+                t_net += t_now - t_mark  # the forward pass runs lazily, before the first candidate
+                if n >= s.max_solves:
+                    break
+                if t_now - t0 > s.time_budget:
+                    status = TIME_LIMIT
+                    break
+                sol = pinned.solve(y)
+                n += 1
+                t_mark = time.perf_counter()
+                t_solves += t_mark - t_now
+                solver += sol.solve_time
+                if sol.optimal:
+                    ok = not verify(self.config, scene, sol.x, sol.u)
+                    t_verify += time.perf_counter() - t_mark
+                    t_mark = time.perf_counter()
+                    if ok:
+                        return OnlineResult(
+                            OPTIMAL,
+                            sol.cost,
+                            sol.x,
+                            sol.u,
+                            n,
+                            t_mark - t0,
+                            t_net,
+                            t_solves,
+                            t_verify,
+                            solver,
+                            {"y": y},
+                        )
+        except Exception as exc:  # noqa: BLE001 - a controller gets a status, not a traceback
+            return OnlineResult(
+                ERROR, n_solves=n, time_total=time.perf_counter() - t0, info={"error": repr(exc)}
+            )
+        total = time.perf_counter() - t0
+        return OnlineResult(
+            status,
+            n_solves=n,
+            time_total=total,
+            time_network=t_net,
+            time_solves=t_solves,
+            time_verify=t_verify,
+            solver_time=solver,
+        )

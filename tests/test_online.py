@@ -1,0 +1,113 @@
+import itertools
+import json
+
+import numpy as np
+import pytest
+
+from coco_core.__main__ import solve_lines
+from coco_core.config import FreeFlyerConfig
+from coco_core.data import generate, load_dataset, make_profile
+from coco_core.evaluate import ScipCapped, run_method, summarize
+from coco_core.online import OnlineSettings, OnlineSolver, best_first
+from coco_core.strategies import StrategyDictionary, strategy_masks
+from coco_core.verify import verify
+
+
+def test_best_first_is_exact_order():
+    rng = np.random.default_rng(0)
+    lp = np.log(rng.dirichlet(np.ones(5), size=3))
+    got = [tuple(c) for c in itertools.islice(best_first(lp, top_k=3), 27)]
+    top = np.argsort(-lp, axis=1)[:, :3]
+    combos = [
+        tuple(top[j, r] for j, r in enumerate(ranks)) for ranks in itertools.product(range(3), repeat=3)
+    ]
+    want = sorted(combos, key=lambda c: -sum(lp[j, k] for j, k in enumerate(c)))
+    assert len(got) == len(set(got)) == 27
+    scores = [sum(lp[j, k] for j, k in enumerate(c)) for c in got]
+    assert np.all(np.diff(scores) <= 1e-12) and set(got) == set(want)
+    assert list(best_first(np.zeros((0, 4)), 2))[0].size == 0
+
+
+class Oracle:
+    """Puts a problem's true class first and the classes of other problems after it."""
+
+    def __init__(self, data, dictionary, flip=False):
+        self.data, self.dictionary, self.flip = data, dictionary, flip
+        self.labels = dictionary.labels(strategy_masks(data.x, data.obstacles))
+
+    def obstacle_log_probs(self, scene):
+        i = int(np.flatnonzero((self.data.x0 == scene.x0).all(axis=1))[0])
+        lp = np.full((scene.n_obstacles, len(self.dictionary)), -10.0)
+        true = self.labels[i]
+        if self.flip:  # the truth is second choice for obstacle 0
+            lp[0, (true[0] + 1) % len(self.dictionary)] = -0.1
+            lp[np.arange(scene.n_obstacles), true] = -0.5
+        else:
+            lp[np.arange(scene.n_obstacles), true] = -0.1
+        return lp
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("online")
+    generate(make_profile("ci", n=80, seed=5, shard_size=100), root, workers=2, progress=False)
+    train = load_dataset(root, "train")
+    return train, StrategyDictionary.fit(strategy_masks(train.x, train.obstacles), train.y)
+
+
+def test_online_solver_with_oracle_finds_the_optimum(data):
+    train, sd = data
+    solver = OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0))
+    for i in range(30):
+        r = solver.solve(train.scene(i))
+        assert r.feasible and r.n_solves == 1
+        assert abs(r.cost - train.cost[i]) <= 1e-5 * max(1, train.cost[i])
+        assert verify(train.config, train.scene(i), r.x, r.u) == []
+        assert r.time_total >= r.time_solves + r.time_network
+    flipped = OnlineSolver(Oracle(train, sd, flip=True), train.config, OnlineSettings(time_budget=1.0))
+    solves = [flipped.solve(train.scene(i)).n_solves for i in range(30)]
+    assert max(solves) >= 2  # when the first guess fails, the next candidate is tried
+
+
+def test_budgets_are_respected(data):
+    train, sd = data
+    one = OnlineSolver(
+        Oracle(train, sd, flip=True), train.config, OnlineSettings(max_solves=1, time_budget=1.0)
+    )
+    results = [one.solve(train.scene(i)) for i in range(30)]
+    assert all(r.n_solves <= 1 for r in results)
+    zero = OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=0.0))
+    assert zero.solve(train.scene(0)).status == "time_limit"
+
+
+def test_scip_capped_and_summary(data):
+    train, sd = data
+    df = run_method("scip", ScipCapped(train.config, 1.0), train, n=10, progress=False)
+    df2 = run_method(
+        "oracle",
+        OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0)),
+        train,
+        n=10,
+        progress=False,
+    )
+    s = summarize(__import__("pandas").concat([df, df2]), cap=1.0).set_index("method")
+    assert s.loc["scip", "feasible"] == 1.0 and s.loc["oracle", "optimal_share_of_feasible"] == 1.0
+    tiny = run_method("scip", ScipCapped(train.config, 1e-5), train, n=5, progress=False)
+    assert set(tiny["status"]) <= {"time_limit", "optimal"}
+
+
+def test_cli_lines_report_bad_input_and_keep_going(data):
+    train, sd = data
+    solver = OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0))
+    good = json.dumps({"x0": train.x0[0].tolist(), "obstacles": train.obstacles[0].tolist()})
+    lines = [
+        good,
+        "{not json",
+        json.dumps({"x0": [1, 2, 3], "obstacles": []}),
+        json.dumps({"x0": [0.1, 0.1, 0, 0], "obstacles": [[0, 1, 0, 1]]}),
+        good,
+    ]
+    out = solve_lines(lines, solver, FreeFlyerConfig())
+    assert [o["status"] for o in out] == ["optimal", "error", "error", "error", "optimal"]
+    assert "line 3" in out[2]["error"] and "x0" in out[2]["error"] and "inside" in out[3]["error"]
+    assert len(out[0]["x"]) == 6 and len(out[0]["u"]) == 5
