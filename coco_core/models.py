@@ -1,0 +1,970 @@
+"""Strategy predictors: CoCo (the CNN and the fixed-size MLP) and three baselines, one interface.
+
+Every predictor is built from a :class:`FreeFlyerConfig`, learns from a training
+:class:`~coco_core.data.Dataset` with ``fit``, scores itself on held-out data with ``evaluate``
+and travels as one checkpoint file (``save`` / :func:`load_predictor`). Two kinds of output feed
+the online solver:
+
+* per-obstacle predictors (:class:`CocoCNN`, :class:`FixedSizeCoco`) give
+  ``obstacle_log_probs(scene) -> (n_obs, n_classes)`` over the classes of ``.dictionary``;
+* full-assignment predictors (:class:`RegressionBaseline`, :class:`KnnBaseline`,
+  :class:`GlobalClassifier`) give ``candidates(scene, k)``: binaries (n_obs, N, 4) in try order.
+
+Inputs are scaled so that all features are O(1): positions (box coordinates included) divided by
+the table size, velocities by ``vel_max``; images are the renderer's [0, 1] RGB. The goal is not
+an input: the datasets fix it at ``config.goal`` (``prepare`` warns when it varies).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+import time
+import warnings
+from collections import Counter
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from coco_core import __version__
+from coco_core.config import FreeFlyerConfig
+from coco_core.data import Dataset
+from coco_core.problem import N_FACES, Scene
+from coco_core.render import render_queries, render_samples
+from coco_core.strategies import StrategyDictionary, global_keys, strategy_masks
+
+FORMAT = "coco-predictor"
+FORMAT_VERSION = 1
+#: scenes per forward pass when scoring many scenes (bounds memory, not results)
+EVAL_SCENES = 512
+#: queries per distance matrix in the k-NN baseline (64 x 90k floats = 23 MB)
+KNN_CHUNK = 64
+
+
+# ---------------------------------------------------------------------------------------------
+# Features.
+
+
+def scaled_states(x0: np.ndarray, config: FreeFlyerConfig) -> np.ndarray:
+    """Start states (..., 4) with positions / table size and velocities / vel_max."""
+    px, py = config.pos_max
+    return (np.asarray(x0) / np.array([px, py, config.vel_max, config.vel_max])).astype(np.float32)
+
+
+def scaled_boxes(boxes: np.ndarray, config: FreeFlyerConfig) -> np.ndarray:
+    """Boxes (..., 4) as fractions of the table: ``[x_min, x_max] / px``, ``[y_min, y_max] / py``."""
+    px, py = config.pos_max
+    return (np.asarray(boxes) / np.array([px, px, py, py])).astype(np.float32)
+
+
+def problem_features(x0: np.ndarray, boxes: np.ndarray, config: FreeFlyerConfig) -> np.ndarray:
+    """The flat parameter vector [x0, all boxes] (B, 4 + 4 n_obs) of the fixed-size models."""
+    boxes = np.asarray(boxes)
+    flat = scaled_boxes(boxes, config).reshape(len(boxes), -1)
+    return np.concatenate([scaled_states(x0, config), flat], axis=1)
+
+
+def mlp(n_in: int, hidden: tuple[int, ...], n_out: int) -> nn.Sequential:
+    """ReLU feed-forward net: n_in -> hidden... -> n_out (logits)."""
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(n_in, width), nn.ReLU()]
+        n_in = width
+    layers.append(nn.Linear(n_in, n_out))
+    return nn.Sequential(*layers)
+
+
+def _scene_arrays(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    return scene.x0[None], scene.boxes[None]
+
+
+# ---------------------------------------------------------------------------------------------
+# Training settings and the base class.
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Optimiser (Adam with L2 weight decay, as the reference) and budget.
+
+    The learning rate warms up linearly, then follows a cosine to ``final_lr_ratio * lr``;
+    progress is whichever budget (epochs or ``max_seconds``) is more used up, so a wall-clock
+    cap still ends training at a low learning rate.
+    """
+
+    epochs: int = 20
+    batch_size: int = 512
+    lr: float = 2e-3
+    weight_decay: float = 1e-5
+    max_seconds: float | None = None
+    warmup_steps: int = 200
+    final_lr_ratio: float = 0.02
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class FitState:
+    """Everything needed to continue an interrupted ``fit``: stored in the "last" checkpoint."""
+
+    epoch: int = 0
+    step: int = 0
+    elapsed: float = 0.0
+    best_score: float = -math.inf
+    best_epoch: int = 0
+    best_state: dict | None = None
+    optimizer: dict | None = None
+    history: list | None = None
+    stopped_by: str = ""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+EpochHook = Callable[[dict, bool, "FitState"], None]
+BatchHook = Callable[[float], None]
+
+
+class Predictor:
+    """Shared interface: hyperparameters, config, seed, checkpointing, scoring."""
+
+    kind: ClassVar[str] = ""
+    defaults: ClassVar[dict] = {}
+    train_defaults: ClassVar[dict] = {}
+    metric_names: ClassVar[tuple[str, ...]] = ()
+    #: a predictor that takes any number of obstacles ignores n_obstacles when loaded
+    any_obstacle_count: ClassVar[bool] = False
+
+    def __init__(self, config: FreeFlyerConfig, seed: int = 0, **hparams):
+        unknown = sorted(set(hparams) - set(self.defaults))
+        if unknown:
+            raise ValueError(
+                f"{self.kind}: unknown hyperparameters {unknown}; known: {sorted(self.defaults)}"
+            )
+        self.config, self.seed = config, int(seed)
+        self.hparams = {**self.defaults, **hparams}
+        self.dictionary: StrategyDictionary | None = None
+        self.n_obstacles: int | None = None
+        self.info: dict = {}
+
+    @property
+    def primary_metric(self) -> str:
+        return self.metric_names[0]
+
+    def train_settings(self, **changes) -> TrainSettings:
+        """This kind's default settings, with ``changes`` (None values ignored)."""
+        given = {k: v for k, v in changes.items() if v is not None}
+        return replace(TrainSettings(**self.train_defaults), **given)
+
+    def prepare(self, train: Dataset) -> None:
+        """Derive what the model is a function of (classes, scalers) from training data only."""
+        if train.config != self.config:
+            raise ValueError(f"training data was solved under {train.config}, the model is for {self.config}")
+        if len(train) == 0:
+            raise ValueError("no training problems")
+        if np.ptp(train.xg, axis=0).max() > 0:
+            warnings.warn("goal states vary across training problems but are not a model input", stacklevel=2)
+        self.n_obstacles = train.obstacles.shape[1]
+        self.info["n_train"] = len(train)
+
+    def check_obstacles(self, n_obs: int) -> None:
+        if not self.any_obstacle_count and n_obs != self.n_obstacles:
+            raise ValueError(
+                f"{type(self).__name__} was trained for {self.n_obstacles} obstacles and cannot take a "
+                f"scene with {n_obs}; CocoCNN takes any number"
+            )
+
+    def n_parameters(self) -> int:
+        return 0
+
+    def n_samples(self, data: Dataset) -> int:
+        """Training samples a dataset makes (one per problem; per obstacle for CoCo)."""
+        return len(data)
+
+    def fit(self, train: Dataset, val: Dataset | None = None, settings: TrainSettings | None = None, **_):
+        raise NotImplementedError
+
+    def evaluate(self, data: Dataset) -> dict[str, float]:
+        raise NotImplementedError
+
+    # --- checkpoints
+
+    def _state(self) -> dict:
+        return {}
+
+    def _set_state(self, state: dict) -> None:
+        pass
+
+    def checkpoint(self, training: FitState | None = None) -> dict:
+        """The plain dict ``save`` writes (tensors, lists, numbers, strings only)."""
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "kind": self.kind,
+            "hparams": _plain(self.hparams),
+            "seed": self.seed,
+            "config": self.config.to_dict(),
+            "n_obstacles": self.n_obstacles,
+            "dictionary": None if self.dictionary is None else self.dictionary.to_dict(),
+            "state": self._state(),
+            "info": _plain(self.info),
+            "versions": {"coco_core": __version__, "torch": str(torch.__version__), "numpy": np.__version__},
+            "training": None if training is None else _plain(training.to_dict()),
+        }
+
+    def save(self, path: str | Path, training: FitState | None = None) -> None:
+        """Write the checkpoint atomically: a crash mid-write never clobbers the old file."""
+        save_atomic(self.checkpoint(training), path)
+
+
+def _plain(obj):
+    """numpy scalars/arrays -> Python numbers/tensors, recursively (for ``weights_only`` loads)."""
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_plain(v) for v in obj)
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(obj))
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def save_atomic(obj: dict, path: str | Path) -> None:
+    """torch.save to a temporary file, fsync, then rename over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Neural predictors: one training loop for all.
+
+
+def _lr_at(s: TrainSettings, step: int, total_steps: int, elapsed: float) -> float:
+    """Linear warm-up (at most 5 % of the steps), then cosine decay by the more advanced budget."""
+    warmup = min(s.warmup_steps, total_steps // 20)
+    if step < warmup:
+        return s.lr * (step + 1) / warmup
+    progress = (step - warmup) / max(1, total_steps - warmup)
+    if s.max_seconds:
+        progress = max(progress, elapsed / s.max_seconds)
+    cos = 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+    return s.lr * (s.final_lr_ratio + (1.0 - s.final_lr_ratio) * cos)
+
+
+class TorchPredictor(Predictor):
+    """A predictor backed by a torch module ``self.net``.
+
+    Subclasses define the samples (``_samples``: arrays built once per dataset), how a batch of
+    sample indices becomes tensors (``_batch``), the loss, and additive per-batch statistics
+    (``_stats``) from which ``_metrics`` computes the scores.
+    """
+
+    def __init__(self, config: FreeFlyerConfig, seed: int = 0, **hparams):
+        super().__init__(config, seed, **hparams)
+        self.net: nn.Module | None = None
+
+    def _build(self) -> nn.Module:
+        raise NotImplementedError
+
+    def _samples(self, data: Dataset) -> dict:
+        raise NotImplementedError
+
+    def _batch(self, samples: dict, idx: np.ndarray) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
+        raise NotImplementedError
+
+    def _loss(self, out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _stats(self, out: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+        raise NotImplementedError
+
+    def _metrics(self, sums: dict[str, float]) -> dict[str, float]:
+        raise NotImplementedError
+
+    def n_parameters(self) -> int:
+        return 0 if self.net is None else sum(p.numel() for p in self.net.parameters())
+
+    def ensure_built(self, train: Dataset) -> None:
+        """Prepare and build the network unless a loaded checkpoint already did."""
+        if self.net is None:
+            self.prepare(train)
+            torch.manual_seed(self.seed)
+            self.net = self._build()
+
+    def _state(self) -> dict:
+        return {"net": self.net.state_dict() if self.net is not None else None}
+
+    def _set_state(self, state: dict) -> None:
+        torch.manual_seed(self.seed)
+        self.net = self._build()
+        self.net.load_state_dict(state["net"])
+        self.net.eval()
+
+    @torch.inference_mode()
+    def evaluate(self, data: Dataset, batch_size: int = 1024) -> dict[str, float]:
+        """Scores on a dataset (loss and the kind's metrics)."""
+        if self.net is None:
+            raise RuntimeError("model is not trained")
+        self.net.eval()
+        samples = self._samples(data)
+        sums: Counter = Counter()
+        for start in range(0, samples["n"], batch_size):
+            idx = np.arange(start, min(start + batch_size, samples["n"]))
+            inputs, target = self._batch(samples, idx)
+            sums.update(self._stats(self.net(*inputs), target))
+        return self._metrics(dict(sums))
+
+    def fit(
+        self,
+        train: Dataset,
+        val: Dataset | None = None,
+        settings: TrainSettings | None = None,
+        on_batch: BatchHook | None = None,
+        on_epoch: EpochHook | None = None,
+        resume: FitState | None = None,
+    ) -> FitState:
+        """Train; keeps (and ends with) the weights of the best epoch by the primary val metric.
+
+        ``on_epoch(row, is_best, state)`` runs after every epoch with its learning-curve row,
+        while the model holds that epoch's weights; ``resume`` continues from a saved
+        :class:`FitState`. Batches are assembled (rendered) one ahead in a helper thread.
+        """
+        s = settings or self.train_settings()
+        self.ensure_built(train)
+        samples = self._train_samples(train)
+        state = resume or FitState(history=[])
+        state.stopped_by = ""
+        opt = torch.optim.Adam(self.net.parameters(), lr=s.lr, weight_decay=s.weight_decay)
+        if state.optimizer is not None:
+            opt.load_state_dict(state.optimizer)
+        total = s.epochs * math.ceil(samples["n"] / s.batch_size)
+        self.info["train_settings"] = s.to_dict()
+        eval_time = 0.0
+        while not self._stop(state, s, eval_time):
+            t0 = time.perf_counter() - state.elapsed
+            loss, n_batches = self._train_epoch(samples, opt, s, state, total, t0, eval_time, on_batch)
+            if n_batches == 0:
+                break
+            t_eval = time.perf_counter()
+            scores = self.evaluate(val if val is not None else train)
+            eval_time = time.perf_counter() - t_eval
+            state.epoch += 1
+            state.elapsed = time.perf_counter() - t0
+            self._end_epoch(state, loss, scores, opt, on_epoch)
+        if state.best_state is not None:
+            self.net.load_state_dict(state.best_state)
+        self.net.eval()
+        return state
+
+    @staticmethod
+    def _stop(state: FitState, s: TrainSettings, eval_time: float) -> bool:
+        """Before an epoch: out of epochs, or (after the first) out of wall-clock time."""
+        if state.epoch >= s.epochs:
+            state.stopped_by = "epochs"
+        elif state.epoch and s.max_seconds and state.elapsed + eval_time >= s.max_seconds:
+            state.stopped_by = "max_seconds"
+        return bool(state.stopped_by)
+
+    def _train_samples(self, data: Dataset) -> dict:
+        return self._samples(data)
+
+    def _train_epoch(self, samples, opt, s, state, total, t0, eval_time, on_batch) -> tuple[float, int]:
+        """One pass over a fresh permutation; stops early (after at least one step) when the
+        wall-clock budget, less the time the last evaluation took, is spent."""
+        self.net.train()
+        perm = np.random.default_rng([self.seed, state.epoch]).permutation(samples["n"])
+        total_loss, n_seen, n_batches = 0.0, 0, 0
+        for inputs, target in self._prefetch(samples, perm, s.batch_size):
+            elapsed = time.perf_counter() - t0
+            if s.max_seconds and n_batches and elapsed + eval_time >= s.max_seconds:
+                state.stopped_by = "max_seconds"
+                break
+            for group in opt.param_groups:
+                group["lr"] = _lr_at(s, state.step, total, elapsed)
+            loss = self._loss(self.net(*inputs), target)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            state.step += 1
+            value = float(loss.detach())
+            total_loss += value * len(target)
+            n_seen += len(target)
+            n_batches += 1
+            if on_batch is not None:
+                on_batch(value)
+        return total_loss / max(1, n_seen), n_batches
+
+    def _prefetch(self, samples: dict, perm: np.ndarray, batch_size: int):
+        """Yield the batches of ``perm`` in order, building the next one while this one trains."""
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            ahead = None
+            for start in range(0, len(perm), batch_size):
+                job = pool.submit(self._batch, samples, perm[start : start + batch_size])
+                if ahead is not None:
+                    yield ahead.result()
+                ahead = job
+            if ahead is not None:
+                yield ahead.result()
+
+    def _end_epoch(self, state: FitState, loss: float, scores: dict, opt, on_epoch) -> None:
+        row = {"epoch": state.epoch, "train_loss": loss, **{f"val_{k}": v for k, v in scores.items()}}
+        row["seconds"] = state.elapsed
+        state.history.append(row)
+        score = scores[self.primary_metric]
+        is_best = score > state.best_score
+        if is_best:
+            state.best_score, state.best_epoch = score, state.epoch
+            state.best_state = copy.deepcopy(self.net.state_dict())
+        state.optimizer = opt.state_dict()
+        if on_epoch is not None:
+            on_epoch(row, is_best, state)
+
+
+def _class_stats(logits: torch.Tensor, labels: torch.Tensor, ks: tuple[int, ...]) -> dict[str, float]:
+    """Additive sums: cross-entropy over labelled samples; top-k hits where -1 is always a miss."""
+    valid = labels >= 0
+    out = {"n": float(len(labels)), "n_valid": float(valid.sum())}
+    if valid.any():
+        out["loss_sum"] = float(F.cross_entropy(logits[valid], labels[valid], reduction="sum"))
+    top = logits.topk(min(max(ks), logits.shape[1]), dim=1).indices
+    for k in ks:
+        out[f"hits{k}"] = float((top[:, :k] == labels[:, None]).any(dim=1).sum())
+    return out
+
+
+def _class_metrics(sums: dict[str, float], ks: tuple[int, ...]) -> dict[str, float]:
+    n = max(sums.get("n", 0.0), 1.0)
+    out = {f"top{k}": sums.get(f"hits{k}", 0.0) / n for k in ks}
+    out["loss"] = sums.get("loss_sum", math.nan) / max(sums.get("n_valid", 0.0), 1.0)
+    out["unseen"] = 1.0 - sums.get("n_valid", 0.0) / n
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Per-obstacle predictors (CoCo).
+
+
+class PerObstaclePredictor(TorchPredictor):
+    """One sample per (problem, obstacle); one class per obstacle from a shared dictionary."""
+
+    metric_names = ("top1", "top2")
+    ks: ClassVar[tuple[int, ...]] = (1, 2)
+
+    def prepare(self, train: Dataset) -> None:
+        super().prepare(train)
+        self.dictionary = StrategyDictionary.fit(strategy_masks(train.x, train.obstacles), train.y)
+        self.info["n_classes"] = len(self.dictionary)
+
+    def n_samples(self, data: Dataset) -> int:
+        return len(data) * data.obstacles.shape[1]
+
+    def _labels(self, data: Dataset) -> np.ndarray:
+        return self.dictionary.labels(strategy_masks(data.x, data.obstacles)).ravel()
+
+    def _samples(self, data: Dataset) -> dict:
+        self.check_obstacles(data.obstacles.shape[1])
+        n, n_obs = data.obstacles.shape[:2]
+        return {
+            "n": n * n_obs,
+            "n_obs": n_obs,
+            "boxes": data.obstacles,
+            "states": scaled_states(data.x0, self.config),
+            "scaled": scaled_boxes(data.obstacles, self.config),
+            "labels": torch.from_numpy(self._labels(data)),
+        }
+
+    def _loss(self, out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return F.cross_entropy(out, target, ignore_index=-1)
+
+    def _stats(self, out: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+        return _class_stats(out, target, self.ks)
+
+    def _metrics(self, sums: dict[str, float]) -> dict[str, float]:
+        return _class_metrics(sums, self.ks)
+
+    def _scene_inputs(self, x0: np.ndarray, boxes: np.ndarray) -> tuple[torch.Tensor, ...]:
+        """Network inputs for every obstacle of every scene, obstacle-major within a scene."""
+        raise NotImplementedError
+
+    @torch.inference_mode()
+    def obstacle_log_probs_batch(self, x0: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """Log-probabilities (B, n_obs, n_classes) for B scenes with the same obstacle count."""
+        x0, boxes = np.asarray(x0, np.float64), np.asarray(boxes, np.float64)
+        self.check_obstacles(boxes.shape[1])
+        self.net.eval()
+        B, n_obs = boxes.shape[:2]
+        out = np.zeros((B, n_obs, len(self.dictionary)), np.float32)
+        if n_obs == 0:
+            return out
+        for a in range(0, B, EVAL_SCENES):
+            logits = self.net(*self._scene_inputs(x0[a : a + EVAL_SCENES], boxes[a : a + EVAL_SCENES]))
+            out[a : a + EVAL_SCENES] = F.log_softmax(logits, dim=1).reshape(-1, n_obs, out.shape[2]).numpy()
+        return out
+
+    def obstacle_log_probs(self, scene: Scene) -> np.ndarray:
+        """Log-probabilities (n_obs, n_classes) of every obstacle's strategy: one forward pass."""
+        return self.obstacle_log_probs_batch(*_scene_arrays(scene))[0]
+
+
+class _CocoNet(nn.Module):
+    """3 conv layers (kernel 2, stride 2) -> flattened features ++ extra inputs -> MLP."""
+
+    def __init__(self, image_size: int, channels: int, n_extra: int, hidden: tuple[int, ...], n_out: int):
+        super().__init__()
+        c = channels
+        self.conv = nn.Sequential(
+            nn.Conv2d(3, c, 2, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(c, c, 2, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(c, c, 2, stride=2),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        self.head = mlp(c * (image_size // 8) ** 2 + n_extra, hidden, n_out)
+
+    def forward(self, image: torch.Tensor, extra: torch.Tensor) -> torch.Tensor:
+        return self.head(torch.cat([self.conv(image), extra], dim=1))
+
+
+class CocoCNN(PerObstaclePredictor):
+    """The paper's task-specific classifier; takes scenes with any number of obstacles.
+
+    Input: the query image (3 x 32 x 32, :mod:`coco_core.render`) through 3 conv layers of 16
+    channels -> 256 features, concatenated with the scaled start state x0 (4) and, unlike the
+    reference (``box_features=False`` restores it), the queried box's scaled coordinates (4):
+    a 32-pixel image resolves the table only to ~10 cm, the coordinates give the exact geometry.
+    Then 3 ReLU layers of 128 and one logit per strategy class.
+    """
+
+    kind = "coco"
+    any_obstacle_count = True
+    defaults = {"image_size": 32, "channels": 16, "hidden": (128, 128, 128), "box_features": True}
+    train_defaults = {"epochs": 40, "batch_size": 256, "lr": 1e-3}
+
+    def __init__(self, config: FreeFlyerConfig, seed: int = 0, **hparams):
+        super().__init__(config, seed, **hparams)
+        if self.hparams["image_size"] % 8:
+            raise ValueError(f"image_size must be a multiple of 8, got {self.hparams['image_size']}")
+
+    def _build(self) -> nn.Module:
+        h = self.hparams
+        n_extra = 8 if h["box_features"] else 4
+        net = _CocoNet(h["image_size"], h["channels"], n_extra, tuple(h["hidden"]), len(self.dictionary))
+        return net.to(memory_format=torch.channels_last)  # ~30 % faster on CPU; see render._compose
+
+    def _extra(self, states: np.ndarray, query_boxes: np.ndarray) -> torch.Tensor:
+        parts = [states, query_boxes] if self.hparams["box_features"] else [states]
+        return torch.from_numpy(np.concatenate(parts, axis=1))
+
+    def _batch(self, samples: dict, idx: np.ndarray):
+        i, j = np.divmod(idx, samples["n_obs"])
+        image = render_samples(samples["boxes"][i], j, self.config.pos_max, self.hparams["image_size"])
+        extra = self._extra(samples["states"][i], samples["scaled"][i, j])
+        return (torch.from_numpy(image), extra), samples["labels"][idx]
+
+    def _scene_inputs(self, x0: np.ndarray, boxes: np.ndarray):
+        B, n_obs = boxes.shape[:2]
+        size = self.hparams["image_size"]
+        image = render_queries(boxes, self.config.pos_max, size).reshape(B * n_obs, 3, size, size)
+        states = np.repeat(scaled_states(x0, self.config), n_obs, axis=0)
+        extra = self._extra(states, scaled_boxes(boxes, self.config).reshape(B * n_obs, 4))
+        return torch.from_numpy(image), extra
+
+
+class _MlpNet(nn.Module):
+    """An :func:`mlp` on one flat feature tensor."""
+
+    def __init__(self, n_in: int, hidden: tuple[int, ...], n_out: int):
+        super().__init__()
+        self.body = mlp(n_in, hidden, n_out)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.body(features)
+
+
+class FixedSizeCoco(PerObstaclePredictor):
+    """The earlier CoCo classifier: MLP on [x0, all boxes, one-hot obstacle index].
+
+    44 inputs at 8 obstacles -> 3 x 128 -> classes. Its input size fixes the number of
+    obstacles: scenes with another count are refused.
+    """
+
+    kind = "fixed"
+    defaults = {"hidden": (128, 128, 128)}
+    train_defaults = {"epochs": 40, "batch_size": 256, "lr": 1e-3}
+
+    def _build(self) -> nn.Module:
+        n = self.n_obstacles
+        return _MlpNet(4 + 5 * n, tuple(self.hparams["hidden"]), len(self.dictionary))
+
+    def _inputs(self, states: np.ndarray, scaled: np.ndarray, j: np.ndarray) -> torch.Tensor:
+        n_obs = scaled.shape[1]
+        onehot = np.eye(n_obs, dtype=np.float32)[j]
+        return torch.from_numpy(np.concatenate([states, scaled.reshape(len(j), -1), onehot], axis=1))
+
+    def _batch(self, samples: dict, idx: np.ndarray):
+        i, j = np.divmod(idx, samples["n_obs"])
+        return (self._inputs(samples["states"][i], samples["scaled"][i], j),), samples["labels"][idx]
+
+    def _scene_inputs(self, x0: np.ndarray, boxes: np.ndarray):
+        B, n_obs = boxes.shape[:2]
+        i, j = np.divmod(np.arange(B * n_obs), n_obs)
+        return (self._inputs(scaled_states(x0, self.config)[i], scaled_boxes(boxes, self.config)[i], j),)
+
+
+# ---------------------------------------------------------------------------------------------
+# Full-assignment predictors (baselines).
+
+
+class AssignmentPredictor(Predictor):
+    """Predicts whole binary assignments (n_obs, N, 4); fixed number of obstacles."""
+
+    k_eval: ClassVar[int] = 3
+
+    def _assignment_shape(self) -> tuple[int, int, int]:
+        return (self.n_obstacles, self.config.n_steps, N_FACES)
+
+    def candidates_batch(self, x0: np.ndarray, boxes: np.ndarray, k: int) -> list[list[np.ndarray]]:
+        raise NotImplementedError
+
+    def candidates(self, scene: Scene, k: int = 1) -> list[np.ndarray]:
+        """Up to k distinct int8 assignments (n_obs, N, 4), best first."""
+        return self.candidates_batch(*_scene_arrays(scene), k)[0]
+
+    def hit_rates(self, data: Dataset, k: int) -> dict[str, float]:
+        """Share of problems whose exact MICP assignment is the first / among the first k."""
+        self.check_obstacles(data.obstacles.shape[1])
+        truth = global_keys(data.y)
+        hits1 = hitsk = 0
+        for start in range(0, len(data), EVAL_SCENES):
+            part = slice(start, start + EVAL_SCENES)
+            for cands, key in zip(self.candidates_batch(data.x0[part], data.obstacles[part], k), truth[part]):
+                keys = global_keys(np.stack(cands)) if cands else []
+                hits1 += bool(keys) and keys[0] == key
+                hitsk += key in keys
+        n = max(len(data), 1)
+        return {"top1": hits1 / n, f"top{k}": hitsk / n}
+
+
+class _ProblemTorchPredictor(TorchPredictor, AssignmentPredictor):
+    """Torch baselines with one sample per problem and the flat features [x0, boxes]."""
+
+    def _build(self) -> nn.Module:
+        n_in = 4 + 4 * self.n_obstacles
+        return _MlpNet(n_in, tuple(self.hparams["hidden"]), self._n_outputs())
+
+    def _n_outputs(self) -> int:
+        raise NotImplementedError
+
+    def _targets(self, data: Dataset) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _samples(self, data: Dataset) -> dict:
+        self.check_obstacles(data.obstacles.shape[1])
+        feats = problem_features(data.x0, data.obstacles, self.config)
+        return {"n": len(data), "features": torch.from_numpy(feats), "targets": self._targets(data)}
+
+    def _batch(self, samples: dict, idx: np.ndarray):
+        t = torch.from_numpy(idx)
+        return (samples["features"][t],), samples["targets"][t]
+
+    @torch.inference_mode()
+    def _logits(self, x0: np.ndarray, boxes: np.ndarray) -> torch.Tensor:
+        self.check_obstacles(np.shape(boxes)[1])
+        self.net.eval()
+        return self.net(torch.from_numpy(problem_features(x0, boxes, self.config)))
+
+
+class RegressionBaseline(_ProblemTorchPredictor):
+    """After Masti & Bemporad: an MLP regresses every binary (BCE), the output is rounded.
+
+    Defaults follow the reference (36 -> 32 x 32 x 32 -> 160 at 8 obstacles and 5 steps).
+    Candidate 0 is the rounding; candidate i > 0 flips the i-th least confident bit. A step
+    where rounding relaxes all four faces of a box (which the MICP forbids) gets its least
+    likely relaxed face enforced.
+    """
+
+    kind = "regression"
+    defaults = {"hidden": (32, 32, 32)}
+    train_defaults = {"epochs": 100, "batch_size": 256, "lr": 2e-3}
+    metric_names = ("bit_acc", "exact")
+
+    def _n_outputs(self) -> int:
+        return int(np.prod(self._assignment_shape()))
+
+    def _targets(self, data: Dataset) -> torch.Tensor:
+        return torch.from_numpy(data.y.reshape(len(data), -1).astype(np.float32))
+
+    def _loss(self, out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return F.binary_cross_entropy_with_logits(out, target)
+
+    def _stats(self, out: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+        right = (out > 0) == (target > 0.5)
+        return {
+            "n": float(len(target)),
+            "bits": float(target.numel()),
+            "right": float(right.sum()),
+            "exact": float(right.all(dim=1).sum()),
+            "loss_sum": float(F.binary_cross_entropy_with_logits(out, target, reduction="sum")),
+        }
+
+    def _metrics(self, sums: dict[str, float]) -> dict[str, float]:
+        bits, n = max(sums.get("bits", 0.0), 1.0), max(sums.get("n", 0.0), 1.0)
+        return {"bit_acc": sums["right"] / bits, "exact": sums["exact"] / n, "loss": sums["loss_sum"] / bits}
+
+    def _repair(self, y: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Enforce the least likely relaxed face wherever all four faces of a (box, step) are 1."""
+        y, p = y.reshape(-1, N_FACES), p.reshape(-1, N_FACES)
+        bad = np.flatnonzero(y.sum(axis=1) == N_FACES)
+        y[bad, p[bad].argmin(axis=1)] = 0
+        return y.reshape(self._assignment_shape())
+
+    def candidates_batch(self, x0: np.ndarray, boxes: np.ndarray, k: int) -> list[list[np.ndarray]]:
+        probs = torch.sigmoid(self._logits(x0, boxes)).numpy()
+        return [self._candidates_one(p, k) for p in probs]
+
+    def _candidates_one(self, p: np.ndarray, k: int) -> list[np.ndarray]:
+        base = (p > 0.5).astype(np.int8)
+        order = np.argsort(np.abs(p - 0.5), kind="stable")
+        out, seen = [], set()
+        for flip in [None, *order[: max(0, k - 1) * 2]]:
+            y = base.copy()
+            if flip is not None:
+                y[flip] ^= 1
+            y = self._repair(y, p)
+            key = y.tobytes()
+            if key not in seen:
+                seen.add(key)
+                out.append(y)
+            if len(out) == k:
+                break
+        return out
+
+
+class GlobalClassifier(_ProblemTorchPredictor):
+    """After Bertsimas & Stellato: one class per full binary assignment, an MLP ranks them.
+
+    Paper-scale data has tens of thousands of distinct assignments, most seen once; only the
+    ``max_classes`` most frequent training assignments (ties: first seen) become classes.
+    Problems of the others are left out of the loss and count as misses.
+    """
+
+    kind = "global"
+    defaults = {"hidden": (128, 128, 128), "max_classes": 10_000}
+    train_defaults = {"epochs": 60, "batch_size": 256, "lr": 1e-3}
+    metric_names = ("top1", "top3")
+    ks: ClassVar[tuple[int, ...]] = (1, 3)
+
+    def prepare(self, train: Dataset) -> None:
+        super().prepare(train)
+        keys = global_keys(train.y)
+        counts = Counter(keys)
+        first = {}
+        for i, key in enumerate(keys):
+            first.setdefault(key, i)
+        order = sorted(counts, key=lambda key: (-counts[key], first[key]))[: self.hparams["max_classes"]]
+        self.assignments = np.stack([train.y[first[key]] for key in order]).astype(np.int8)
+        self._lookup = {key: c for c, key in enumerate(order)}
+        self.info.update(n_classes=len(order), n_distinct=len(counts))
+        self.info["train_coverage"] = sum(counts[key] for key in order) / len(keys)
+
+    def _n_outputs(self) -> int:
+        return len(self.assignments)
+
+    def _train_samples(self, data: Dataset) -> dict:
+        """Training skips problems whose assignment is not a class: they carry no gradient."""
+        samples = self._samples(data)
+        keep = torch.from_numpy(np.flatnonzero(samples["targets"].numpy() >= 0))
+        return {"n": len(keep), "features": samples["features"][keep], "targets": samples["targets"][keep]}
+
+    def _targets(self, data: Dataset) -> torch.Tensor:
+        return torch.tensor([self._lookup.get(key, -1) for key in global_keys(data.y)], dtype=torch.int64)
+
+    def _loss(self, out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return F.cross_entropy(out, target, ignore_index=-1)
+
+    def _stats(self, out: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+        return _class_stats(out, target, self.ks)
+
+    def _metrics(self, sums: dict[str, float]) -> dict[str, float]:
+        return _class_metrics(sums, self.ks)
+
+    def candidates_batch(self, x0: np.ndarray, boxes: np.ndarray, k: int) -> list[list[np.ndarray]]:
+        logits = self._logits(x0, boxes)
+        top = logits.topk(min(k, logits.shape[1]), dim=1).indices.numpy()
+        return [list(self.assignments[row]) for row in top]
+
+    def _state(self) -> dict:
+        return {**super()._state(), "assignments": torch.from_numpy(self.assignments)}
+
+    def _set_state(self, state: dict) -> None:
+        self.assignments = state["assignments"].numpy().astype(np.int8)
+        self._lookup = {key: c for c, key in enumerate(global_keys(self.assignments))}
+        super()._set_state(state)
+
+
+class KnnBaseline(AssignmentPredictor):
+    """After Zhu & Martius: assignments of the nearest training problems, in order of distance.
+
+    ``mode="neighbors"`` (default) ranks training problems by Euclidean distance in the
+    standardised feature space [x0, boxes] and returns their distinct assignments.
+    ``mode="centroids"`` ranks one centroid per distinct assignment instead (the reference's
+    variant; with ``standardize=False`` on its raw features).
+    """
+
+    kind = "knn"
+    defaults = {"mode": "neighbors", "standardize": True}
+    metric_names = ("top1", "top3")
+
+    def __init__(self, config: FreeFlyerConfig, seed: int = 0, **hparams):
+        super().__init__(config, seed, **hparams)
+        if self.hparams["mode"] not in ("neighbors", "centroids"):
+            raise ValueError(f"mode must be 'neighbors' or 'centroids', got {self.hparams['mode']!r}")
+        self.points: np.ndarray | None = None
+
+    def _raw(self, x0: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """Unscaled [x0, boxes] (metres, m/s), as the reference's 36 features."""
+        boxes = np.asarray(boxes, np.float64)
+        return np.concatenate([np.asarray(x0, np.float64), boxes.reshape(len(boxes), -1)], axis=1)
+
+    def _features(self, x0: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        return ((self._raw(x0, boxes) - self.mean) / self.scale).astype(np.float32)
+
+    def fit(self, train: Dataset, val: Dataset | None = None, settings=None, on_epoch=None, **_) -> FitState:
+        """Store the training set (no optimisation); scores it on val as one "epoch"."""
+        t0 = time.perf_counter()
+        self.prepare(train)
+        raw = self._raw(train.x0, train.obstacles)
+        std = raw.std(axis=0)
+        self.mean = raw.mean(axis=0) if self.hparams["standardize"] else np.zeros(raw.shape[1])
+        self.scale = np.where(std > 0, std, 1.0) if self.hparams["standardize"] else np.ones(raw.shape[1])
+        ids: dict[bytes, int] = {}
+        inverse = np.array([ids.setdefault(key, len(ids)) for key in global_keys(train.y)], np.int64)
+        first = np.unique(inverse, return_index=True)[1]
+        self.assignments = train.y[first].astype(np.int8)
+        feats = self._features(train.x0, train.obstacles)
+        if self.hparams["mode"] == "centroids":
+            sums = np.zeros((len(ids), feats.shape[1]))
+            np.add.at(sums, inverse, feats)
+            feats = (sums / np.bincount(inverse)[:, None]).astype(np.float32)
+            inverse = np.arange(len(ids))
+        self.points, self.owner = feats, inverse
+        self.info.update(n_points=len(feats), n_distinct=len(ids))
+        scores = self.evaluate(val if val is not None else train)
+        row = {"epoch": 1, "train_loss": math.nan, **{f"val_{k}": v for k, v in scores.items()}}
+        row["seconds"] = time.perf_counter() - t0
+        state = FitState(1, 0, row["seconds"], scores["top1"], 1, history=[row], stopped_by="stored")
+        if on_epoch is not None:
+            on_epoch(row, True, state)
+        return state
+
+    def evaluate(self, data: Dataset) -> dict[str, float]:
+        return {**self.hit_rates(data, self.k_eval), "loss": math.nan}
+
+    def candidates_batch(self, x0: np.ndarray, boxes: np.ndarray, k: int) -> list[list[np.ndarray]]:
+        self.check_obstacles(np.shape(boxes)[1])
+        q = torch.from_numpy(self._features(x0, boxes))
+        points = torch.from_numpy(self.points)
+        if getattr(self, "_sq", None) is None or len(self._sq) != len(points):
+            self._sq = (points**2).sum(1)  # cached: the hot path queries one scene at a time
+        out = []
+        for a in range(0, len(q), KNN_CHUNK):  # bounds the (chunk, n_points) distance matrix
+            part = q[a : a + KNN_CHUNK]
+            # torch, not numpy: its BLAS obeys torch.set_num_threads
+            d2 = torch.addmm(self._sq[None], part, points.T, alpha=-2.0) + (part**2).sum(1, keepdim=True)
+            out += [self._nearest(row, k) for row in d2.numpy()]
+        return out
+
+    def _nearest(self, d2: np.ndarray, k: int) -> list[np.ndarray]:
+        """The first k distinct assignments by distance; widens the partial sort if needed."""
+        m = min(len(d2), 8 * k)
+        while True:
+            near = np.argpartition(d2, m - 1)[:m] if m < len(d2) else np.arange(len(d2))
+            near = near[np.argsort(d2[near], kind="stable")]
+            owners = list(dict.fromkeys(self.owner[near].tolist()))
+            if len(owners) >= k or m == len(d2):
+                return [self.assignments[o] for o in owners[:k]]
+            m = min(len(d2), 4 * m)
+
+    def _state(self) -> dict:
+        names = ("points", "owner", "assignments", "mean", "scale")
+        return {n: torch.from_numpy(np.ascontiguousarray(getattr(self, n))) for n in names}
+
+    def _set_state(self, state: dict) -> None:
+        for name, value in state.items():
+            setattr(self, name, value.numpy())
+
+    def n_parameters(self) -> int:
+        return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading.
+
+KINDS: dict[str, type[Predictor]] = {
+    c.kind: c for c in (CocoCNN, FixedSizeCoco, RegressionBaseline, KnnBaseline, GlobalClassifier)
+}
+
+
+def config_differences(a: FreeFlyerConfig, b: FreeFlyerConfig, ignore: tuple[str, ...] = ()) -> list[str]:
+    """Fields where two configs differ, as 'name: a != b'."""
+    da, db = a.to_dict(), b.to_dict()
+    return [f"{k}: {da[k]!r} != {db[k]!r}" for k in da if k not in ignore and da[k] != db[k]]
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The checkpoint dict, checked for format."""
+    ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a coco predictor checkpoint")
+    if ckpt.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: checkpoint format {ckpt.get('format_version')}, expected {FORMAT_VERSION}")
+    if ckpt.get("kind") not in KINDS:
+        raise ValueError(f"{path}: unknown predictor kind {ckpt.get('kind')!r}")
+    return ckpt
+
+
+def from_checkpoint(
+    ckpt: dict, config: FreeFlyerConfig | None = None, source: str = "checkpoint"
+) -> Predictor:
+    """Rebuild a predictor; refuses another problem config than ``config`` (when given).
+
+    Predictors that take any number of obstacles (CocoCNN) accept a config that differs only
+    in ``n_obstacles``.
+    """
+    cls = KINDS[ckpt["kind"]]
+    stored = FreeFlyerConfig.from_dict(ckpt["config"])
+    if config is not None:
+        diff = config_differences(stored, config, ("n_obstacles",) if cls.any_obstacle_count else ())
+        if diff:
+            raise ValueError(
+                f"{source}: the {ckpt['kind']} predictor was trained for another config: " + "; ".join(diff)
+            )
+    model = cls(stored, seed=ckpt["seed"], **ckpt["hparams"])
+    model.n_obstacles = ckpt["n_obstacles"]
+    model.info = dict(ckpt.get("info") or {})
+    if ckpt["dictionary"] is not None:
+        model.dictionary = StrategyDictionary.from_dict(ckpt["dictionary"])
+    model._set_state(ckpt["state"])
+    return model
+
+
+def load_predictor(path: str | Path, config: FreeFlyerConfig | None = None) -> Predictor:
+    """Any predictor from its checkpoint file (see :func:`from_checkpoint`)."""
+    return from_checkpoint(read_checkpoint(path), config, str(path))

@@ -1,0 +1,110 @@
+"""Synthetic scene images for the CoCo CNN: exact, anti-aliased, vectorised box rasterisation.
+
+An image covers the table ``[0, pos_max_x] x [0, pos_max_y]``. Column c spans
+``x in [c dx, (c + 1) dx]`` and row r spans ``y in [r dy, (r + 1) dy]``: row 0 is the edge
+y = 0, so the array is the table seen with the y axis pointing *down* (show it with
+``imshow(..., origin="lower")``). Channels are RGB in [0, 1]: white background, every other box
+blue, the queried box red, drawn last (on top).
+
+Each pixel holds the exact area average of that colouring (a box filter), so a box never
+shrinks or vanishes: a box smaller than a pixel still tints it, and the coverage of a box summed
+over the image equals its area on the table divided by the pixel area. Axis-aligned boxes make
+the coverage separable: the fraction of pixel (r, c) inside a box is the product of its 1-D
+overlaps with row r and column c, clipped to the table by construction.
+
+With per-pixel coverages ``a_q`` of the queried box and ``s`` of all boxes together, the blue
+share is ``a_b = min(s - a_q, 1 - a_q)`` and the pixel is ``(1 - a_b, 1 - a_b - a_q, 1 - a_q)``.
+That is exact whenever the boxes' interiors are pairwise disjoint, which the sampler guarantees.
+For overlapping boxes the blue share of a pixel can be overstated where they overlap inside it
+(never understated: no box shrinks); pixels fully inside a box are always exact.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+Size = int | tuple[int, int]
+
+
+def image_shape(size: Size) -> tuple[int, int]:
+    """(H, W) from an int (square) or an (H, W) pair."""
+    h, w = (size, size) if isinstance(size, int) else size
+    if h < 1 or w < 1:
+        raise ValueError(f"image size must be positive, got {size!r}")
+    return int(h), int(w)
+
+
+def axis_coverage(lo: np.ndarray, hi: np.ndarray, extent: float, n: int) -> np.ndarray:
+    """Fraction of each of n equal cells of [0, extent] inside [lo, hi]: shape (*lo.shape, n).
+
+    Intervals partly or wholly off [0, extent] are clipped; an empty overlap gives 0.
+    """
+    edges = np.linspace(0.0, extent, n + 1, dtype=np.float64)
+    lo = np.asarray(lo, np.float64)[..., None]
+    hi = np.asarray(hi, np.float64)[..., None]
+    overlap = np.minimum(hi, edges[1:]) - np.maximum(lo, edges[:-1])
+    return (np.maximum(overlap, 0.0) * (n / extent)).astype(np.float32)
+
+
+def box_coverage(boxes: np.ndarray, pos_max: tuple[float, float], size: Size = 32) -> tuple:
+    """Separable per-box coverage: rows (..., n_obs, H) and columns (..., n_obs, W).
+
+    The coverage of box k at pixel (r, c) is ``rows[..., k, r] * cols[..., k, c]``.
+    """
+    h, w = image_shape(size)
+    b = np.asarray(boxes, np.float64)
+    cols = axis_coverage(b[..., 0], b[..., 1], float(pos_max[0]), w)
+    rows = axis_coverage(b[..., 2], b[..., 3], float(pos_max[1]), h)
+    return rows, cols
+
+
+def _compose(query: np.ndarray, total: np.ndarray) -> np.ndarray:
+    """RGB (..., 3, H, W) from the queried box's coverage and the coverage of all boxes.
+
+    The channel axis is the fastest in memory (a transposed view of (..., H, W, 3)): torch
+    convolutions in ``channels_last`` format take it without a copy.
+    """
+    blue = np.minimum(total - query, 1.0 - query)
+    np.maximum(blue, 0.0, out=blue)
+    white = np.maximum(1.0 - blue - query, 0.0)
+    return np.moveaxis(np.stack([1.0 - blue, white, 1.0 - query], axis=-1), -1, -3)
+
+
+def render_queries(boxes: np.ndarray, pos_max: tuple[float, float], size: Size = 32) -> np.ndarray:
+    """Every query image of every scene: (B, n_obs, 3, H, W) float32 from boxes (B, n_obs, 4).
+
+    Image (b, j) shows scene b with obstacle j red. Boxes are ``[x_min, x_max, y_min, y_max]``.
+    """
+    boxes = np.asarray(boxes)
+    if boxes.ndim != 3 or boxes.shape[-1] != 4:
+        raise ValueError(f"boxes must have shape (B, n_obs, 4), got {boxes.shape}")
+    rows, cols = box_coverage(boxes, pos_max, size)
+    query = rows[..., :, None] * cols[..., None, :]  # (B, n_obs, H, W)
+    total = query.sum(axis=1, keepdims=True)
+    return _compose(query, total)
+
+
+def render_samples(
+    boxes: np.ndarray, query: np.ndarray, pos_max: tuple[float, float], size: Size = 32
+) -> np.ndarray:
+    """One image per sample: (B, 3, H, W) for scenes boxes (B, n_obs, 4), red box ``query[b]``.
+
+    The training loop's batches are (problem, obstacle) pairs; this renders them without
+    computing the other obstacles' images of the same scenes.
+    """
+    boxes = np.asarray(boxes)
+    if boxes.ndim != 3 or boxes.shape[-1] != 4:
+        raise ValueError(f"boxes must have shape (B, n_obs, 4), got {boxes.shape}")
+    query = np.asarray(query, np.int64)
+    if query.shape != boxes.shape[:1]:
+        raise ValueError(f"query must have shape ({len(boxes)},), got {query.shape}")
+    rows, cols = box_coverage(boxes, pos_max, size)
+    total = np.matmul(rows.transpose(0, 2, 1), cols)  # (B, H, W): sum over boxes
+    pick = np.arange(len(boxes))
+    mine = rows[pick, query][:, :, None] * cols[pick, query][:, None, :]
+    return _compose(mine, total)
+
+
+def render_scene(boxes: np.ndarray, pos_max: tuple[float, float], size: Size = 32) -> np.ndarray:
+    """The query images of one scene: (n_obs, 3, H, W), for the online hot path."""
+    return render_queries(np.asarray(boxes)[None], pos_max, size)[0]

@@ -1,0 +1,275 @@
+"""Train strategy predictors on a generated dataset; keep the best checkpoint by validation.
+
+``python -m coco_core.train --data data/<profile> --model coco --out models/<profile>``
+
+The validation split is carved from the training split only, by sampler group (problems that
+share a box set stay on one side, so validation never sees a training box set), seeded. Per
+model kind, ``--out`` receives:
+
+    <kind>.pt            best epoch by the primary validation metric (``models.load_predictor``)
+    <kind>.last.pt       latest epoch with optimiser state: ``--resume`` continues from it
+    <kind>.curve.csv     learning curve: epoch, train_loss, val_loss, val metrics, seconds
+    <kind>.metrics.json  validation metrics, parameter count, wall time, seeds, threads
+
+Every file is written atomically after each epoch, so an interrupted run keeps its best
+checkpoint. Defaults are sized for the paper profile (90k problems x 8 obstacles) on 2 cores:
+the CoCo CNN stops at ``--max-minutes`` (default 28) with its learning rate annealed by then.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from coco_core.data import Dataset, load_dataset, read_manifest
+from coco_core.models import (
+    KINDS,
+    AssignmentPredictor,
+    FitState,
+    PerObstaclePredictor,
+    Predictor,
+    TorchPredictor,
+    from_checkpoint,
+    read_checkpoint,
+)
+
+ORDER = ("coco", "fixed", "regression", "knn", "global")
+
+
+def split_validation(
+    data: Dataset, fraction: float, seed: int, group_size: int = 1
+) -> tuple[Dataset, Dataset]:
+    """(train, val): a seeded share ``fraction`` of the sampler groups goes to validation."""
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"--val-fraction must be in (0, 1), got {fraction}")
+    groups = np.asarray(data.index) // max(1, group_size)
+    uniq = np.unique(groups)
+    if len(uniq) < 2:
+        raise ValueError("need at least two problem groups to carve out a validation split")
+    n_val = min(len(uniq) - 1, max(1, round(fraction * len(uniq))))
+    val_groups = np.random.default_rng([seed, 1]).permutation(uniq)[:n_val]
+    is_val = np.isin(groups, val_groups)
+    return data.subset(np.flatnonzero(~is_val)), data.subset(np.flatnonzero(is_val))
+
+
+def write_text_atomic(text: str, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def curve_csv(history: list[dict]) -> str:
+    """The learning curve as CSV; columns in a fixed order (epoch, losses, metrics, seconds)."""
+    keys = list(dict.fromkeys(k for row in history for k in row))
+    first = [k for k in ("epoch", "train_loss", "val_loss") if k in keys]
+    cols = first + [k for k in keys if k not in first and k != "seconds"] + ["seconds"]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+    writer.writeheader()
+    for row in history:
+        writer.writerow({k: _fmt(row.get(k)) for k in cols})
+    return buf.getvalue()
+
+
+def _fmt(value):
+    return f"{value:.6g}" if isinstance(value, float) else value
+
+
+def _finite(obj):
+    """NaN -> None, so the metrics file is strict JSON."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def inference_ms(model: Predictor, data: Dataset, n: int = 100) -> float:
+    """Median wall time (ms) of one scene's prediction: the online hot path."""
+    times = []
+    for i in range(min(n, len(data))):
+        scene = data.scene(i)
+        t = time.perf_counter()
+        if isinstance(model, PerObstaclePredictor):
+            model.obstacle_log_probs(scene)
+        else:
+            model.candidates(scene, 3)
+        times.append(time.perf_counter() - t)
+    return float(np.median(times) * 1e3) if times else math.nan
+
+
+class Run:
+    """One kind's training: files, progress bar and the hooks that keep them current."""
+
+    def __init__(self, kind: str, out: Path, args: argparse.Namespace, n_steps: int):
+        self.kind, self.out, self.args = kind, out, args
+        self.best_path = out / f"{kind}.pt"
+        self.last_path = out / f"{kind}.last.pt"
+        self.curve_path = out / f"{kind}.curve.csv"
+        self.bar = tqdm(total=n_steps, desc=kind, unit="batch", disable=args.no_progress, dynamic_ncols=True)
+        self.loss_avg: float | None = None
+        self.model: Predictor | None = None
+
+    def on_batch(self, loss: float) -> None:
+        self.loss_avg = loss if self.loss_avg is None else 0.98 * self.loss_avg + 0.02 * loss
+        self.bar.update(1)
+        if self.bar.n % 20 == 0:
+            self.bar.set_postfix_str(f"loss {self.loss_avg:.4f}", refresh=False)
+
+    def on_epoch(self, row: dict, is_best: bool, state: FitState) -> None:
+        model = self.model
+        primary = f"val_{model.primary_metric}"
+        self.bar.set_postfix_str(f"loss {row['train_loss']:.4f} {primary} {row[primary]:.4f}")
+        if is_best:
+            model.info["best"] = dict(row)
+            model.save(self.best_path)
+        if isinstance(model, TorchPredictor):
+            model.save(self.last_path, training=state)
+        write_text_atomic(curve_csv(state.history), self.curve_path)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def build_model(kind: str, train: Dataset, run: Run, args) -> tuple[Predictor, FitState | None]:
+    """A fresh model, or the one in ``<kind>.last.pt`` with its fit state when resuming."""
+    if args.resume and run.last_path.exists():
+        ckpt = read_checkpoint(run.last_path)
+        model = from_checkpoint(ckpt, train.config, str(run.last_path))
+        if model.seed != args.seed:
+            raise ValueError(f"{run.last_path} was trained with seed {model.seed}, not --seed {args.seed}")
+        state = FitState(**ckpt["training"])
+        print(f"{kind}: resuming after epoch {state.epoch}", file=sys.stderr)
+        return model, state
+    hparams = json.loads(args.hparams).get(kind, {}) if args.hparams else {}
+    return KINDS[kind](train.config, seed=args.seed, **hparams), None
+
+
+def train_one(kind: str, train: Dataset, val: Dataset, args: argparse.Namespace) -> dict:
+    """Fit one kind, write its files, return its metrics."""
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    probe = KINDS[kind](train.config, seed=args.seed)
+    settings = probe.train_settings(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        max_seconds=None if args.max_minutes is None else 60.0 * args.max_minutes,
+    )
+    steps = settings.epochs * math.ceil(probe.n_samples(train) / settings.batch_size)
+    run = Run(kind, out, args, steps if isinstance(probe, TorchPredictor) else 1)
+    model, resume = build_model(kind, train, run, args)
+    run.model = model
+    if resume is not None:
+        run.bar.update(min(resume.step, steps))
+    try:
+        state = model.fit(train, val, settings, on_batch=run.on_batch, on_epoch=run.on_epoch, resume=resume)
+    finally:
+        run.close()
+    metrics = summarise(model, state, train, val, args, settings)
+    write_text_atomic(json.dumps(_finite(metrics), indent=1) + "\n", out / f"{kind}.metrics.json")
+    return metrics
+
+
+def summarise(model: Predictor, state: FitState, train: Dataset, val: Dataset, args, settings) -> dict:
+    """The metrics file: the best model's validation scores and what produced them."""
+    scores = model.evaluate(val)
+    metrics = {
+        "kind": model.kind,
+        "data": str(args.data),
+        "n_train": len(train),
+        "n_val": len(val),
+        "n_obstacles": model.n_obstacles,
+        "n_classes": model.info.get("n_classes"),
+        "primary_metric": model.primary_metric,
+        **{f"val_{k}": v for k, v in scores.items()},
+        "n_parameters": model.n_parameters(),
+        "train_seconds": state.elapsed,
+        "epochs": state.epoch,
+        "best_epoch": state.best_epoch,
+        "stopped_by": state.stopped_by,
+        "seed": args.seed,
+        "split": {"val_fraction": args.val_fraction, "seed": [args.seed, 1], "by": "sampler group"},
+        "threads": torch.get_num_threads(),
+        "train_settings": settings.to_dict(),
+        "hparams": model.hparams,
+        "info": {k: v for k, v in model.info.items() if k not in ("best", "train_settings")},
+        "inference_ms_per_scene": inference_ms(model, val),
+        "checkpoint": str(Path(args.out) / f"{model.kind}.pt"),
+    }
+    if isinstance(model, AssignmentPredictor):  # exact MICP assignment among the first candidates
+        metrics.update({f"val_candidates_{k}": v for k, v in model.hit_rates(val, 3).items()})
+    return metrics
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m coco_core.train", description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path, required=True, help="dataset directory (data/<profile>)")
+    ap.add_argument("--model", choices=[*ORDER, "all"], default="coco")
+    ap.add_argument("--out", type=Path, required=True, help="output directory (models/<profile>)")
+    ap.add_argument(
+        "--epochs", type=int, default=None, help="default: per kind (see models.*.train_defaults)"
+    )
+    ap.add_argument("--batch-size", type=int, default=None, help="default: per kind")
+    ap.add_argument("--lr", type=float, default=None, help="default: per kind")
+    ap.add_argument("--max-minutes", type=float, default=28.0, help="wall-clock cap per model (0: none)")
+    ap.add_argument("--seed", type=int, default=0, help="model init, shuffling and validation split")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (batches render in a 2nd)")
+    ap.add_argument("--val-fraction", type=float, default=0.1)
+    ap.add_argument("--limit", type=int, default=None, help="use only the first N training problems")
+    ap.add_argument(
+        "--hparams", default=None, help='JSON per kind, e.g. \'{"global": {"max_classes": 5000}}\''
+    )
+    ap.add_argument("--resume", action="store_true", help="continue from <kind>.last.pt where present")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    if args.max_minutes is not None and args.max_minutes <= 0:
+        args.max_minutes = None
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    data = load_dataset(args.data, "train")
+    if args.limit is not None:
+        data = data.subset(np.arange(min(args.limit, len(data))))
+    group_size = read_manifest(args.data).get("sampler", {}).get("group_size", 1)
+    train, val = split_validation(data, args.val_fraction, args.seed, group_size)
+    print(f"{args.data}: {len(train)} training / {len(val)} validation problems", file=sys.stderr)
+    kinds = ORDER if args.model == "all" else (args.model,)
+    try:
+        for kind in kinds:
+            m = train_one(kind, train, val, args)
+            scores = ", ".join(
+                f"{k} {m[k]:.4f}" for k in m if k.startswith("val_") and isinstance(m[k], float)
+            )
+            print(
+                f"{kind}: {scores}; {m['n_parameters']} parameters, {m['train_seconds']:.0f} s",
+                file=sys.stderr,
+            )
+    except KeyboardInterrupt:
+        print(f"interrupted; the best checkpoints so far are in {args.out}", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

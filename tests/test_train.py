@@ -1,0 +1,112 @@
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from coco_core import train as train_mod
+from coco_core.data import load_dataset
+from coco_core.models import load_predictor, read_checkpoint
+from tests.test_models import tiny_root
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return tiny_root(tmp_path_factory)
+
+
+def run(root, out, *extra) -> int:
+    args = ["--data", str(root), "--out", str(out), "--no-progress", "--threads", "1", *extra]
+    return train_mod.main(args)
+
+
+def read_curve(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_split_is_by_group_seeded_and_disjoint(root):
+    data = load_dataset(root, "train")
+    tr, va = train_mod.split_validation(data, 0.2, seed=3, group_size=2)
+    assert len(tr) + len(va) == len(data) and 0.1 < len(va) / len(data) < 0.3
+    assert not set(tr.index // 2) & set(va.index // 2)
+    again = train_mod.split_validation(data, 0.2, seed=3, group_size=2)[1]
+    np.testing.assert_array_equal(again.index, va.index)
+    assert not np.array_equal(train_mod.split_validation(data, 0.2, seed=4, group_size=2)[1].index, va.index)
+
+
+def test_coco_training_writes_files_and_reduces_loss(root, tmp_path):
+    assert run(root, tmp_path, "--model", "coco", "--epochs", "6", "--lr", "3e-3", "--batch-size", "64") == 0
+    curve = read_curve(tmp_path / "coco.curve.csv")
+    assert list(curve[0]) == [
+        "epoch",
+        "train_loss",
+        "val_loss",
+        "val_top1",
+        "val_top2",
+        "val_unseen",
+        "seconds",
+    ]
+    assert [int(r["epoch"]) for r in curve] == list(range(1, 7))
+    assert float(curve[-1]["train_loss"]) < 0.8 * float(curve[0]["train_loss"])
+    metrics = json.loads((tmp_path / "coco.metrics.json").read_text())
+    assert metrics["n_parameters"] > 0 and metrics["train_seconds"] > 0 and metrics["threads"] == 1
+    assert 0 <= metrics["val_top1"] <= metrics["val_top2"] <= 1
+    best = max(curve, key=lambda r: float(r["val_top1"]))
+    assert metrics["val_top1"] == pytest.approx(float(best["val_top1"]))
+    model = load_predictor(tmp_path / "coco.pt")
+    assert model.info["best"]["epoch"] == metrics["best_epoch"]
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_every_kind_reports_its_own_metric(root, tmp_path):
+    assert run(root, tmp_path, "--model", "all", "--epochs", "1") == 0
+    keys = {
+        "coco": "top2",
+        "fixed": "top2",
+        "regression": "bit_acc",
+        "knn": "top3",
+        "global": "candidates_top3",
+    }
+    for kind, key in keys.items():
+        metrics = json.loads((tmp_path / f"{kind}.metrics.json").read_text())
+        assert 0.0 <= metrics[f"val_{key}"] <= 1.0, kind
+        assert (tmp_path / f"{kind}.pt").exists() and (tmp_path / f"{kind}.curve.csv").exists()
+    assert json.loads((tmp_path / "knn.metrics.json").read_text())["n_parameters"] == 0
+
+
+def test_resume_continues_the_curve(root, tmp_path):
+    run(root, tmp_path, "--model", "fixed", "--epochs", "2")
+    first = read_checkpoint(tmp_path / "fixed.last.pt")["training"]
+    assert first["epoch"] == 2
+    run(root, tmp_path, "--model", "fixed", "--epochs", "4", "--resume")
+    curve = read_curve(tmp_path / "fixed.curve.csv")
+    assert [int(r["epoch"]) for r in curve] == [1, 2, 3, 4]
+    assert float(curve[2]["seconds"]) > float(curve[1]["seconds"])
+
+
+def test_time_cap_stops_training(root, tmp_path):
+    run(root, tmp_path, "--model", "coco", "--epochs", "50", "--max-minutes", "0.002", "--batch-size", "32")
+    metrics = json.loads((tmp_path / "coco.metrics.json").read_text())
+    assert metrics["stopped_by"] == "max_seconds" and metrics["epochs"] < 50
+    assert (tmp_path / "coco.pt").exists()
+
+
+def test_interruption_keeps_the_best_checkpoint(root, tmp_path, monkeypatch):
+    calls = {"n": 0}
+    original = train_mod.Run.on_batch
+
+    def interrupt_later(self, loss):
+        calls["n"] += 1
+        if calls["n"] > 40:
+            raise KeyboardInterrupt
+        original(self, loss)
+
+    monkeypatch.setattr(train_mod.Run, "on_batch", interrupt_later)
+    assert run(root, tmp_path, "--model", "fixed", "--epochs", "50", "--batch-size", "64") == 130
+    model = load_predictor(tmp_path / "fixed.pt")
+    assert model.info["best"]["epoch"] >= 1
+    assert len(read_curve(tmp_path / "fixed.curve.csv")) >= 2
