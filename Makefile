@@ -9,7 +9,15 @@ WORKERS ?= 2
 export OMP_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 
-.PHONY: env lock test lint format bench-micp bench-online-solve data audit clean-env
+# paper results sit at the top of results/ and figures/; other profiles in a subfolder
+RESULTS := $(if $(filter paper,$(PROFILE)),results,results/$(PROFILE))
+FIGURES := $(if $(filter paper,$(PROFILE)),figures,figures/$(PROFILE))
+MODELS := models/$(PROFILE)
+NOTEBOOKS := $(sort $(wildcard notebooks/0*.ipynb))
+TRAIN_MINUTES ?= $(if $(filter paper,$(PROFILE)),28,1)
+
+.PHONY: env lock test lint format bench-micp bench-online-solve data audit train evaluate notebooks \
+	figures strategies ci-artifacts clean-env
 
 # The venv is rebuilt only when the lock changes; the stamp makes `make env` idempotent.
 $(VENV)/.stamp: environment.lock pyproject.toml
@@ -35,8 +43,13 @@ format: env
 	$(VENV)/bin/ruff format coco_core tests
 	$(VENV)/bin/ruff check --fix coco_core tests
 
+# Unit tests, then the notebooks executed end to end on the ci profile (built first if absent).
 test: lint
 	$(PY) -m pytest -q tests
+	$(MAKE) --no-print-directory ci-artifacts PROFILE=ci
+	$(PY) -m pytest -q --nbval-lax -p no:cacheprovider notebooks
+
+ci-artifacts: evaluate
 
 bench-micp: env
 	$(PY) -m coco_core.bench micp --n 200 --out results/bench_micp.csv
@@ -45,7 +58,30 @@ bench-online-solve: env
 	$(PY) -m coco_core.bench online-solve --n 500 --out results/bench_online_solve.csv
 
 data: env
+	@echo "== data ($(PROFILE)): ci ~1 min, paper ~25-45 min on 2 cores; resumable, rerun to continue"
 	$(PY) -m coco_core.data generate --profile $(PROFILE) --workers $(WORKERS)
+
+strategies: data
+	$(PY) -m coco_core.report strategies data/$(PROFILE) --out $(RESULTS)/strategies.json
+
+train: data
+	@echo "== train ($(PROFILE)): ci ~3 min; paper ~1 h (CoCo CNN capped at $(TRAIN_MINUTES) min); skipped when trained"
+	$(PY) -m coco_core.train --data data/$(PROFILE) --model all --out $(MODELS) \
+		--max-minutes $(TRAIN_MINUTES) --skip-existing
+
+evaluate: train
+	@echo "== evaluate ($(PROFILE)): every method on the test split; ci ~1 min, paper ~15 min"
+	$(PY) -m coco_core.evaluate --data data/$(PROFILE) --models $(MODELS) --out $(RESULTS)
+
+notebooks: evaluate
+	@echo "== notebooks ($(PROFILE)): papermill, ~1 min"
+	mkdir -p build/notebooks/$(PROFILE)
+	for nb in $(NOTEBOOKS); do \
+		$(VENV)/bin/papermill --cwd . -p profile $(PROFILE) $$nb build/notebooks/$(PROFILE)/$$(basename $$nb) || exit 1; \
+	done
+
+figures: notebooks
+	@echo "figures in $(FIGURES)/, tables in $(RESULTS)/, executed notebooks in build/notebooks/$(PROFILE)/"
 
 audit: env
 	$(PY) -m coco_core.data audit data/$(PROFILE) --sample 200

@@ -658,6 +658,16 @@ def read_manifest(root: Path) -> dict:
     return json.loads(path.read_text())
 
 
+def fingerprint(root: Path, split: str = "train") -> str:
+    """A short hash of what one split of a dataset holds (its shards' checksums and target)."""
+    m = read_manifest(root)
+    items = sorted((e["file"], e["sha256"]) for e in m["shards"].values() if e["split"] == split)
+    payload = json.dumps(
+        {"shards": items, "target": m["targets"][split], "config": m["config"]}, sort_keys=True
+    )
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
 def load_rows(root: Path, split: str | None = None, verify: bool = True) -> pd.DataFrame:
     """Every attempted row of a dataset (or of one split), checksums verified."""
     root = Path(root)

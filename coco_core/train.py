@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from coco_core.data import Dataset, load_dataset, read_manifest
+from coco_core.data import Dataset, fingerprint, load_dataset, read_manifest
 from coco_core.models import (
     KINDS,
     AssignmentPredictor,
@@ -212,10 +212,19 @@ def summarise(model: Predictor, state: FitState, train: Dataset, val: Dataset, a
         "info": {k: v for k, v in model.info.items() if k not in ("best", "train_settings")},
         "inference_ms_per_scene": inference_ms(model, val),
         "checkpoint": str(Path(args.out) / f"{model.kind}.pt"),
+        "data_fingerprint": fingerprint(args.data),
     }
     if isinstance(model, AssignmentPredictor):  # exact MICP assignment among the first candidates
         metrics.update({f"val_candidates_{k}": v for k, v in model.hit_rates(val, 3).items()})
     return metrics
+
+
+def trained_on(out: Path, kind: str, data: Path) -> bool:
+    """Whether ``out`` holds a finished ``kind`` model trained on exactly this dataset."""
+    metrics, ckpt = Path(out) / f"{kind}.metrics.json", Path(out) / f"{kind}.pt"
+    if not (metrics.exists() and ckpt.exists()):
+        return False
+    return json.loads(metrics.read_text()).get("data_fingerprint") == fingerprint(data)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -237,6 +246,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--hparams", default=None, help='JSON per kind, e.g. \'{"global": {"max_classes": 5000}}\''
     )
     ap.add_argument("--resume", action="store_true", help="continue from <kind>.last.pt where present")
+    ap.add_argument(
+        "--skip-existing",
+        action="store_true",
+        help="skip a kind whose checkpoint and metrics were trained on this very dataset",
+    )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     if args.max_minutes is not None and args.max_minutes <= 0:
@@ -257,6 +271,9 @@ def main(argv: list[str] | None = None) -> int:
     kinds = ORDER if args.model == "all" else (args.model,)
     try:
         for kind in kinds:
+            if args.skip_existing and trained_on(args.out, kind, args.data):
+                print(f"{kind}: checkpoint for this dataset exists in {args.out}, skipped", file=sys.stderr)
+                continue
             m = train_one(kind, train, val, args)
             scores = ", ".join(
                 f"{k} {m[k]:.4f}" for k in m if k.startswith("val_") and isinstance(m[k], float)
