@@ -49,13 +49,11 @@ class ScipCapped:
                 sol.cost,
                 sol.x,
                 sol.u,
-                1,
-                total,
-                0.0,
-                sol.solve_time,
-                0.0,
-                sol.solve_time,
-                {"scip": sol.status},
+                n_solves=1,
+                time_total=total,
+                time_solves=sol.solve_time,
+                solver_time=sol.solve_time,
+                info={"scip": sol.status},
             )
         status = (
             TIME_LIMIT if sol.status == TIME_LIMIT else (INFEASIBLE if sol.status == INFEASIBLE else ERROR)
@@ -92,10 +90,11 @@ def run_method(name: str, method, test, n: int | None = None, progress: bool = T
                 "cost_opt": float(test.cost[i]),
                 "n_solves": r.n_solves,
                 "time_total": r.time_total,
+                "time_render": r.time_render,
                 "time_network": r.time_network,
                 "time_solves": r.time_solves,
                 "time_verify": r.time_verify,
-                "solver_time": r.solver_time + r.time_network,
+                "solver_time": r.solver_time + r.time_network + r.time_render,
             }
         )
     return pd.DataFrame(rows)
@@ -124,6 +123,7 @@ def summarize(df: pd.DataFrame, cap: float = 0.010) -> pd.DataFrame:
                 "time_p90_ms": float(ms.quantile(0.9)),
                 "time_p99_ms": float(ms.quantile(0.99)),
                 "solver_time_median_ms": float(g["solver_time"].median() * 1e3),
+                "render_median_ms": float(g["time_render"].median() * 1e3),
                 "network_median_ms": float(g["time_network"].median() * 1e3),
                 "solves_mean": float(g["n_solves"].mean()),
                 "cap_ms": cap * 1e3,

@@ -516,9 +516,74 @@ class PerObstaclePredictor(TorchPredictor):
             out[a : a + EVAL_SCENES] = F.log_softmax(logits, dim=1).reshape(-1, n_obs, out.shape[2]).numpy()
         return out
 
-    def obstacle_log_probs(self, scene: Scene) -> np.ndarray:
-        """Log-probabilities (n_obs, n_classes) of every obstacle's strategy: one forward pass."""
-        return self.obstacle_log_probs_batch(*_scene_arrays(scene))[0]
+    def obstacle_log_probs(self, scene: Scene, timings: dict | None = None) -> np.ndarray:
+        """Log-probabilities (n_obs, n_classes) of every obstacle's strategy: one forward pass.
+
+        The online hot path: the net runs as a few numpy matmuls (:class:`NumpyMirror`), which
+        for one scene is several times faster than torch's per-op dispatch; ``timings`` (if
+        given) receives the seconds spent building inputs (``render``) and in the net.
+        """
+        t0 = time.perf_counter()
+        x0, boxes = _scene_arrays(scene)
+        self.check_obstacles(boxes.shape[1])
+        if boxes.shape[1] == 0:
+            return np.zeros((0, len(self.dictionary)), np.float32)
+        inputs = [t.numpy() for t in self._scene_inputs(x0, boxes)]
+        t1 = time.perf_counter()
+        out = self.mirror()(*inputs)
+        if timings is not None:
+            timings["render"] = t1 - t0
+            timings["network"] = time.perf_counter() - t1
+        return out
+
+    def mirror(self) -> NumpyMirror:
+        """The numpy copy of the net, refreshed whenever its parameters change."""
+        version = (id(self.net), sum(p._version for p in self.net.parameters()))
+        if getattr(self, "_mirror", None) is None or self._mirror_version != version:
+            self._mirror, self._mirror_version = NumpyMirror(self.net), version
+        return self._mirror
+
+
+class NumpyMirror:
+    """A trained per-obstacle net as numpy: conv layers with kernel = stride as patch matmuls,
+    then the ReLU MLP, then log-softmax. Mirrors ``_CocoNet`` and ``_MlpNet`` exactly (tests
+    compare it with torch)."""
+
+    def __init__(self, net: nn.Module):
+        with torch.no_grad():
+            convs = [m for m in getattr(net, "conv", []) if isinstance(m, nn.Conv2d)]
+            for m in convs:
+                if m.kernel_size != m.stride or m.padding != (0, 0) or m.kernel_size != (2, 2):
+                    raise ValueError("NumpyMirror handles 2x2 stride-2 convolutions without padding only")
+            self.convs = [
+                (
+                    m.weight.permute(2, 3, 1, 0).reshape(-1, m.out_channels).numpy().copy(),
+                    m.bias.numpy().copy(),
+                )
+                for m in convs
+            ]
+            head = net.head if hasattr(net, "head") else net.body
+            self.linears = [
+                (m.weight.T.numpy().copy(), m.bias.numpy().copy()) for m in head if isinstance(m, nn.Linear)
+            ]
+
+    def __call__(self, *inputs: np.ndarray) -> np.ndarray:
+        if self.convs:
+            image, extra = inputs
+            x = image.transpose(0, 2, 3, 1)  # NHWC
+            for w, b in self.convs:
+                n, h, wd, c = x.shape
+                x = x.reshape(n, h // 2, 2, wd // 2, 2, c).transpose(0, 1, 3, 2, 4, 5)
+                x = np.maximum(x.reshape(n, h // 2, wd // 2, 4 * c) @ w + b, 0.0)
+            h = np.concatenate([x.transpose(0, 3, 1, 2).reshape(len(x), -1), extra], axis=1)
+        else:
+            (h,) = inputs
+        for i, (w, b) in enumerate(self.linears):
+            h = h @ w + b
+            if i + 1 < len(self.linears):
+                np.maximum(h, 0.0, out=h)
+        h = h - h.max(axis=1, keepdims=True)
+        return h - np.log(np.exp(h).sum(axis=1, keepdims=True))
 
 
 class _CocoNet(nn.Module):

@@ -18,6 +18,7 @@ spends the next solves where the network is least sure.
 from __future__ import annotations
 
 import heapq
+import inspect
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -50,7 +51,8 @@ class OnlineResult:
     u: np.ndarray | None = None
     n_solves: int = 0
     time_total: float = 0.0
-    time_network: float = 0.0
+    time_render: float = 0.0  # building the network's inputs (images)
+    time_network: float = 0.0  # forward pass and candidate enumeration
     time_solves: float = 0.0
     time_verify: float = 0.0
     solver_time: float = 0.0  # solver-reported share, as the paper accounted time
@@ -107,6 +109,10 @@ class OnlineSolver:
         self.predictor, self.config, self.settings = predictor, config, settings
         self._pinned: dict[int, PinnedProblem] = {}
         self.per_obstacle = hasattr(predictor, "obstacle_log_probs")
+        self._timed = (
+            self.per_obstacle and "timings" in inspect.signature(predictor.obstacle_log_probs).parameters
+        )
+        self._timings: dict = {}
 
     def pinned(self, n_obstacles: int) -> PinnedProblem:
         if n_obstacles not in self._pinned:
@@ -120,7 +126,11 @@ class OnlineSolver:
     def _assignments(self, scene: Scene) -> Iterator[np.ndarray]:
         s = self.settings
         if self.per_obstacle:
-            lp = self.predictor.obstacle_log_probs(scene)
+            self._timings.clear()
+            if self._timed:
+                lp = self.predictor.obstacle_log_probs(scene, self._timings)
+            else:
+                lp = self.predictor.obstacle_log_probs(scene)
             pins = self.predictor.dictionary.pins
             seen: set[bytes] = set()
             for classes in best_first(lp, s.top_k):
@@ -159,30 +169,24 @@ class OnlineSolver:
                     t_verify += time.perf_counter() - t_mark
                     t_mark = time.perf_counter()
                     if ok:
-                        return OnlineResult(
-                            OPTIMAL,
-                            sol.cost,
-                            sol.x,
-                            sol.u,
-                            n,
-                            t_mark - t0,
-                            t_net,
-                            t_solves,
-                            t_verify,
-                            solver,
-                            {"y": y},
-                        )
+                        return self._result(OPTIMAL, n, t0, t_net, t_solves, t_verify, solver, sol, y)
         except Exception as exc:  # noqa: BLE001 - a controller gets a status, not a traceback
             return OnlineResult(
                 ERROR, n_solves=n, time_total=time.perf_counter() - t0, info={"error": repr(exc)}
             )
-        total = time.perf_counter() - t0
+        return self._result(status, n, t0, t_net, t_solves, t_verify, solver)
+
+    def _result(self, status, n, t0, t_net, t_solves, t_verify, solver, sol=None, y=None) -> OnlineResult:
+        render = self._timings.get("render", 0.0)
+        point = {} if sol is None else {"cost": sol.cost, "x": sol.x, "u": sol.u, "info": {"y": y}}
         return OnlineResult(
             status,
             n_solves=n,
-            time_total=total,
-            time_network=t_net,
+            time_total=time.perf_counter() - t0,
+            time_render=render,
+            time_network=t_net - render,
             time_solves=t_solves,
             time_verify=t_verify,
             solver_time=solver,
+            **point,
         )

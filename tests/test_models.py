@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from coco_core.config import FreeFlyerConfig
 from coco_core.data import generate, load_dataset, make_profile
 from coco_core.models import (
     KINDS,
@@ -15,7 +16,7 @@ from coco_core.models import (
 )
 from coco_core.problem import N_FACES
 from coco_core.sampler import sample_scene
-from coco_core.strategies import strategy_masks
+from coco_core.strategies import StrategyDictionary, strategy_masks
 
 torch.set_num_threads(1)
 
@@ -152,3 +153,30 @@ def test_cnn_overfits_a_tiny_dataset(data):
     chance = np.bincount(labels.ravel()).max() / labels.size
     top1 = model.evaluate(train)["top1"]
     assert top1 > max(0.8, chance + 0.3), (top1, chance)
+
+
+def test_numpy_mirror_matches_torch_forward():
+    """The online hot path's numpy net gives torch's log-probabilities."""
+    from coco_core.models import CocoCNN, FixedSizeCoco
+    from coco_core.sampler import sample_scene
+
+    cfg = FreeFlyerConfig()
+    rng = np.random.default_rng(0)
+    for cls in (CocoCNN, FixedSizeCoco):
+        model = cls(cfg, seed=1)
+        n_cls = 7
+        model.dictionary = StrategyDictionary(
+            cfg.n_steps,
+            np.arange(n_cls, dtype=np.int64),
+            rng.integers(0, 2, (n_cls, cfg.n_steps, 4)).astype(np.int8),
+            np.ones(n_cls, dtype=np.int64),
+        )
+        model.n_obstacles = cfg.n_obstacles
+        model.net = model._build()
+        for i in range(3):
+            scene = sample_scene(i, 4, cfg)
+            timings = {}
+            fast = model.obstacle_log_probs(scene, timings)
+            slow = model.obstacle_log_probs_batch(scene.x0[None], scene.boxes[None])[0]
+            np.testing.assert_allclose(fast, slow, atol=2e-5)
+            assert set(timings) == {"render", "network"}
