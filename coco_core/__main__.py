@@ -32,15 +32,20 @@ def parse_scene(line: str, config):
 
 
 def solve_lines(lines, solver, config) -> list[dict]:
-    out = []
+    """One output per input line, in order (a blank line is an error line too, so that output
+    line n always answers input line n)."""
+    out, warmed = [], set()
     for n, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
         try:
+            if not line.strip():
+                raise ValueError("empty line")
             scene = parse_scene(line, config)
         except (ValueError, TypeError) as exc:  # JSONDecodeError is a ValueError
             out.append({"status": "error", "error": f"line {n}: {exc}"})
             continue
+        if scene.n_obstacles not in warmed:  # first-call costs stay out of time_s
+            solver.warm_up(scene)
+            warmed.add(scene.n_obstacles)
         out.append(solver.solve(scene).to_json())
     return out
 

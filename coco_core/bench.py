@@ -18,7 +18,7 @@ import pandas as pd
 from coco_core.config import FreeFlyerConfig
 from coco_core.micp import ScipSettings, solve_micp
 from coco_core.pinned import PinnedProblem
-from coco_core.problem import Formulation, Structure
+from coco_core.problem import Structure, cvxpy_pinned
 from coco_core.sampler import sample_scene
 
 
@@ -83,32 +83,6 @@ def bench_micp(n: int, seed: int, config: FreeFlyerConfig, progress: bool = True
     return pd.DataFrame(rows)
 
 
-def _cvxpy_pinned(config: FreeFlyerConfig, n_obstacles: int):
-    """The pinned problem through cvxpy with Parameters (DPP), built once: the comparison."""
-    import cvxpy as cp
-
-    s = Structure(config, n_obstacles)
-    z = cp.Variable(s.layout.n_z)
-    b_eq = cp.Parameter(s.A_eq.shape[0])
-    rhs = cp.Parameter(s.n_binaries)  # h + M * y as one parameter keeps the problem DPP
-    q = cp.Parameter(s.layout.n_z)
-    lo, hi = np.isfinite(s.lb), np.isfinite(s.ub)
-    g = [cp.Parameter(c.F.shape[0]) for c in s.socs]
-    cons = [s.A_eq @ z == b_eq, z[lo] >= s.lb[lo], z[hi] <= s.ub[hi], s.G @ z <= rhs]
-    cons += [cp.SOC(c.F[0] @ z + gi[0], c.F[1:] @ z + gi[1:]) for c, gi in zip(s.socs, g)]
-    obj = q @ z + (0.5 * cp.quad_form(z, s.P) if s.P.nnz else 0)
-    prob = cp.Problem(cp.Minimize(obj), cons)
-
-    def solve(form: Formulation, y: np.ndarray) -> tuple[str, float]:
-        b_eq.value, q.value, rhs.value = form.b_eq, form.q, form.h + form.m * np.ravel(y)
-        for gi, val in zip(g, form.soc_g):
-            gi.value = val
-        prob.solve(solver="CLARABEL")
-        return prob.status, (prob.value if prob.value is not None else np.nan) + form.c0
-
-    return solve
-
-
 def bench_online_solve(data_root: Path, n: int, progress: bool = True) -> pd.DataFrame:
     """Pinned solves of the problems' own strategies (feasible) and of other problems'
     strategies that turn out infeasible, timed directly and through cvxpy."""
@@ -120,7 +94,7 @@ def bench_online_solve(data_root: Path, n: int, progress: bool = True) -> pd.Dat
     cfg, n_obs = test.config, test.obstacles.shape[1]
     n = min(n, len(test))
     pinned = PinnedProblem(cfg, n_obs)
-    cvx = _cvxpy_pinned(cfg, n_obs)
+    cvx = cvxpy_pinned(pinned.structure)
     rng = np.random.default_rng(0)
     rec: dict[str, list] = {"direct_feasible": [], "direct_infeasible": [], "cvxpy_feasible": []}
     worst = 0.0

@@ -45,6 +45,14 @@ class FreeFlyerConfig:
     cost: Cost = "quadratic"
 
     def __post_init__(self) -> None:
+        for name, size in (("pos_max", 2), ("q_diag", 4), ("r_diag", 2)):
+            value = getattr(self, name)
+            try:
+                ok = len(value) == size and all(isinstance(v, (int, float)) for v in value)
+            except TypeError:
+                ok = False
+            if not ok:
+                raise ValueError(f"{name} must be {size} numbers, got {value!r}")
         if not isinstance(self.n_steps, int) or self.n_steps < 1:
             raise ValueError(f"n_steps must be a positive integer, got {self.n_steps!r}")
         if not isinstance(self.n_obstacles, int) or self.n_obstacles < 0:

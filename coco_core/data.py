@@ -42,7 +42,7 @@ from coco_core.config import FreeFlyerConfig
 from coco_core.micp import ScipSettings, solve_micp
 from coco_core.problem import Scene, Structure
 from coco_core.sampler import SamplerConfig, sample_scene
-from coco_core.solution import ERROR, OPTIMAL, STATUSES
+from coco_core.solution import ERROR, OPTIMAL, STATUSES, Solution
 
 SPLITS = {"train": 0, "test": 1}
 TIMING_COLUMNS = ("solve_time", "build_time")
@@ -102,49 +102,45 @@ def make_profile(
 _STRUCTURES: dict = {}
 
 
+def _scene_of(profile: Profile, split: str, index: int) -> Scene:
+    return sample_scene(index, (profile.seed, SPLITS[split]), profile.config, profile.sampler)
+
+
+def _row(index: int, scene: Scene, sol: Solution | None, error: str | None = None) -> dict:
+    """A dataset row: every SCHEMA column, from a scene and its solution (None: not solved)."""
+    point = sol is not None and sol.has_point
+    row = {
+        "index": index,
+        "x0": scene.x0.tolist(),
+        "xg": scene.xg.tolist(),
+        "obstacles": scene.boxes.tolist(),
+        "status": ERROR if sol is None else sol.status,
+        "cost": float(sol.cost) if point else None,
+        "x": sol.x.tolist() if point else None,
+        "u": sol.u.tolist() if point else None,
+        "y": sol.y.ravel().astype(int).tolist() if point else None,
+        "solve_time": float("nan") if sol is None else float(sol.solve_time),
+        "build_time": float("nan") if sol is None else float(sol.build_time),
+        "nodes": 0 if sol is None else int(sol.nodes),
+        "gap": float(sol.gap) if point else None,
+        "error": error,
+    }
+    assert list(row) == SCHEMA.names
+    return row
+
+
 def solve_problem(profile: Profile, split: str, index: int) -> dict:
     """Sample problem ``index`` of ``split`` and solve it; returns a dataset row."""
     cfg = profile.config
-    scene = sample_scene(index, (profile.seed, SPLITS[split]), cfg, profile.sampler)
+    scene = _scene_of(profile, split, index)
     key = (cfg, scene.n_obstacles)
     if key not in _STRUCTURES:
         _STRUCTURES[key] = Structure(cfg, scene.n_obstacles)
-    sol = solve_micp(cfg, scene, profile.scip, _STRUCTURES[key])
-    return {
-        "index": index,
-        "x0": scene.x0.tolist(),
-        "xg": scene.xg.tolist(),
-        "obstacles": scene.boxes.tolist(),
-        "status": sol.status,
-        "cost": float(sol.cost) if sol.has_point else None,
-        "x": sol.x.tolist() if sol.has_point else None,
-        "u": sol.u.tolist() if sol.has_point else None,
-        "y": sol.y.ravel().astype(int).tolist() if sol.has_point else None,
-        "solve_time": float(sol.solve_time),
-        "build_time": float(sol.build_time),
-        "nodes": int(sol.nodes),
-        "gap": float(sol.gap) if sol.has_point else None,
-    }
+    return _row(index, scene, solve_micp(cfg, scene, profile.scip, _STRUCTURES[key]))
 
 
 def error_row(profile: Profile, split: str, index: int, reason: str) -> dict:
-    scene = sample_scene(index, (profile.seed, SPLITS[split]), profile.config, profile.sampler)
-    return {
-        "index": index,
-        "x0": scene.x0.tolist(),
-        "xg": scene.xg.tolist(),
-        "obstacles": scene.boxes.tolist(),
-        "status": ERROR,
-        "cost": None,
-        "x": None,
-        "u": None,
-        "y": None,
-        "solve_time": float("nan"),
-        "build_time": float("nan"),
-        "nodes": 0,
-        "gap": None,
-        "error": reason,
-    }
+    return _row(index, _scene_of(profile, split, index), None, reason)
 
 
 SCHEMA = pa.schema(
@@ -537,7 +533,11 @@ class _Plan:
     def to_open(self, split: str) -> list[int]:
         """Unfinished shards, in order, enough to reach the target at the observed feasible rate."""
         size, done = self.store.profile.shard_size, self.feasible[split]
-        rate = sum(done.values()) / (len(done) * size) if done else 0.9
+        if len(done) >= 3 and not sum(done.values()):
+            raise RuntimeError(
+                f"{split}: no feasible problem in the first {len(done) * size}; check the config and sampler"
+            )
+        rate = max(sum(done.values()) / (len(done) * size), 0.01) if done else 0.9
         missing = self.store.profile.target(split) - sum(done.values())
         n_open = max(1, int(np.ceil(missing / max(rate * size, 1.0))))
         out, k = [], 0
@@ -577,6 +577,12 @@ def generate(
             while plan.needed(split) < 0:
                 shards = {k: store.journal_rows(split, k) for k in plan.to_open(split)}
                 left = {k: set(store.shard_indices(k)) - set(rows) for k, rows in shards.items()}
+                for k in [k for k, todo in left.items() if not todo]:  # journalled in full before a kill
+                    plan.feasible[split][k] = store.write_shard(split, k, list(shards[k].values()))["counts"][
+                        OPTIMAL
+                    ]
+                if plan.needed(split) >= 0:
+                    break
                 bar.update(sum(r["status"] == OPTIMAL for rows in shards.values() for r in rows.values()))
                 tasks = ((split, i) for k in sorted(left) for i in sorted(left[k]))
                 for _, row in executor.run(tasks):
@@ -596,8 +602,12 @@ def generate(
             for name, e in list(store.manifest["shards"].items()):
                 if e["split"] == split and int(name.rsplit("-", 1)[1]) >= n_needed:
                     store.drop_shard(split, int(name.rsplit("-", 1)[1]))
-            for path in store.journal_dir.glob(f"{split}-*.jsonl"):
-                store.drop_shard(split, int(path.stem.rsplit("-", 1)[1]))
+            for path in store.journal_dir.glob(f"{split}-*.jsonl"):  # unfinished, or stale after a kill
+                k = int(path.stem.rsplit("-", 1)[1])
+                if k >= n_needed:
+                    store.drop_shard(split, k)
+                else:
+                    path.unlink()
             bar.close()
         store.manifest["complete"] = True
         store.save_manifest()
@@ -668,15 +678,13 @@ def fingerprint(root: Path, split: str = "train") -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
-def load_rows(root: Path, split: str | None = None, verify: bool = True) -> pd.DataFrame:
-    """Every attempted row of a dataset (or of one split), checksums verified."""
-    root = Path(root)
-    manifest = read_manifest(root)
+def _shard_tables(root: Path, manifest: dict, split: str | None, verify: bool = True) -> list[pa.Table]:
+    """The shards of one split (None: all), each checked against its manifest checksum."""
     tables = []
     for e in manifest["shards"].values():
         if split is not None and e["split"] != split:
             continue
-        path = root / e["file"]
+        path = Path(root) / e["file"]
         if not path.exists():
             raise FileNotFoundError(f"{path}: shard listed in the manifest is missing")
         if verify and _sha256(path) != e["sha256"]:
@@ -685,7 +693,12 @@ def load_rows(root: Path, split: str | None = None, verify: bool = True) -> pd.D
         tables.append(t.append_column("split", pa.array([e["split"]] * len(t))))
     if not tables:
         raise ValueError(f"{root}: no shards for split {split!r}")
-    return pa.concat_tables(tables).to_pandas()
+    return tables
+
+
+def load_rows(root: Path, split: str | None = None, verify: bool = True) -> pd.DataFrame:
+    """Every attempted row of a dataset (or of one split), checksums verified."""
+    return pa.concat_tables(_shard_tables(root, read_manifest(root), split, verify)).to_pandas()
 
 
 def _stack(col: pa.ChunkedArray, shape: tuple[int, ...], dtype=float) -> np.ndarray:
@@ -708,17 +721,9 @@ def load_dataset(root: Path, split: str = "train", config: FreeFlyerConfig | Non
     stored = FreeFlyerConfig.from_dict(manifest["config"])
     if config is not None and stored != config:
         raise ValueError(f"{root} was solved under config {stored}, not {config}")
-    tables = []
-    for e in manifest["shards"].values():
-        if e["split"] != split:
-            continue
-        path = root / e["file"]
-        if _sha256(path) != e["sha256"]:
-            raise ValueError(f"{path}: sha256 does not match the manifest; the shard is corrupt or edited")
-        tables.append(pq.read_table(path))
-    if not tables:
-        raise ValueError(f"{root}: no shards for split {split!r}")
-    t = pa.concat_tables(tables)
+    if not manifest.get("complete"):
+        raise ValueError(f"{root}: generation has not finished; rerun `python -m coco_core.data generate`")
+    t = pa.concat_tables(_shard_tables(root, manifest, split))
     mask = pa.compute.equal(t["status"], OPTIMAL)
     t = t.filter(mask).sort_by("index").slice(0, manifest["targets"][split])
     n = len(t)

@@ -67,6 +67,7 @@ def _structure_rows(s: Structure) -> dict:
         _ROWS[s] = {
             "eq": _row_lists(s.A_eq),
             "face": _row_lists(s.G),
+            "card": _row_lists(s.C),
             "socs": [_row_lists(c.F) for c in s.socs],
         }
     return _ROWS[s]
@@ -96,8 +97,8 @@ def build_scip(form: Formulation, settings: ScipSettings = ScipSettings()):
     h, m = form.h.tolist(), form.m.tolist()
     for r, ((i, v),) in enumerate(rows["face"]):  # one entry per face row: SIGN * p
         model.addCons(v * z[i] - m[r] * y[r] <= h[r])
-    for k in range(0, s.n_binaries, N_FACES):
-        model.addCons(quicksum(y[k : k + N_FACES]) <= N_FACES - 1)
+    for row in rows["card"]:
+        model.addCons(quicksum(v * y[i] for i, v in row) <= s.c_max)
     for F, g in zip(rows["socs"], form.soc_g):
         tail = [_affine(z, F[i], g[i]) for i in range(1, len(F))]
         if F[0]:
@@ -109,14 +110,16 @@ def build_scip(form: Formulation, settings: ScipSettings = ScipSettings()):
 
     tau = model.addVar("tau", lb=None)
     obj = quicksum(form.q[i] * z[i] for i in np.flatnonzero(form.q))
+    # The constant c0 belongs in the objective: SCIP's relative gap is measured against it.
     if s.P.nnz:
         P = s.P.tocoo()
         obj = obj + quicksum(0.5 * v * z[i] * z[j] for i, j, v in zip(P.row, P.col, P.data))
-        model.addCons(obj <= tau)
+        model.addCons(obj + form.c0 <= tau)
         model.setObjective(tau, "minimize")
     else:
         model.delVar(tau)
         model.setObjective(obj, "minimize")
+        model.addObjoffset(form.c0)
     return model, z, y
 
 

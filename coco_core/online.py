@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import heapq
 import inspect
+import itertools
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -37,6 +38,14 @@ class OnlineSettings:
     max_solves: int = 16
     time_budget: float = 0.010  # seconds, the 100 Hz control period
     top_k: int = 4  # classes kept per obstacle
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.max_solves, int) and self.max_solves >= 1):
+            raise ValueError(f"max_solves must be an integer >= 1, got {self.max_solves!r}")
+        if not (isinstance(self.top_k, int) and self.top_k >= 1):
+            raise ValueError(f"top_k must be an integer >= 1, got {self.top_k!r}")
+        if not self.time_budget >= 0:
+            raise ValueError(f"time_budget must be >= 0 seconds, got {self.time_budget!r}")
 
 
 @dataclass
@@ -80,7 +89,13 @@ def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
         yield np.zeros(0, dtype=np.int64)
         return
     k = min(top_k, n_cls)
-    order = np.argsort(-log_probs, axis=1)[:, :k]  # (n_obs, k) class ids by rank
+    top = (
+        np.argpartition(-log_probs, k - 1, axis=1)[:, :k]
+        if k < n_cls
+        else np.tile(np.arange(n_cls), (n_obs, 1))
+    )
+    by_rank = np.argsort(-np.take_along_axis(log_probs, top, axis=1), axis=1, kind="stable")
+    order = np.take_along_axis(top, by_rank, axis=1)  # (n_obs, k) class ids by rank
     ranked = np.take_along_axis(log_probs, order, axis=1)
     start = (0,) * n_obs
     heap = [(-float(ranked[:, 0].sum()), start)]
@@ -143,24 +158,33 @@ class OnlineSolver:
             yield from self.predictor.candidates(scene, s.max_solves)
 
     def solve(self, scene: Scene) -> OnlineResult:
-        s, t0 = self.settings, time.perf_counter()
+        """The first verified feasible trajectory among the ranked candidates.
+
+        The per-size solver is built once, outside the timed region (call :meth:`warm_up` once
+        per obstacle count to keep first-call costs out as well); loading the scene, the
+        forward pass, the solves and the verification are all timed.
+        """
+        s = self.settings
         pinned = self.pinned(scene.n_obstacles)
-        pinned.load(scene)
-        stream = self._assignments(scene)
+        t0 = time.perf_counter()
+        try:
+            pinned.load(scene)
+        except Exception as exc:  # noqa: BLE001
+            return OnlineResult(ERROR, time_total=time.perf_counter() - t0, info={"error": repr(exc)})
+        stream = itertools.islice(self._assignments(scene), s.max_solves)
         t_net = t_solves = t_verify = solver = 0.0
-        n, status = 0, INFEASIBLE
+        n, status, verdicts = 0, INFEASIBLE, 0
         t_mark = time.perf_counter()
         try:
             for y in stream:
                 t_now = time.perf_counter()
                 t_net += t_now - t_mark  # the forward pass runs lazily, before the first candidate
-                if n >= s.max_solves:
-                    break
                 if t_now - t0 > s.time_budget:
                     status = TIME_LIMIT
                     break
                 sol = pinned.solve(y)
                 n += 1
+                verdicts += sol.status in (OPTIMAL, INFEASIBLE)
                 t_mark = time.perf_counter()
                 t_solves += t_mark - t_now
                 solver += sol.solve_time
@@ -174,6 +198,8 @@ class OnlineSolver:
             return OnlineResult(
                 ERROR, n_solves=n, time_total=time.perf_counter() - t0, info={"error": repr(exc)}
             )
+        if status == INFEASIBLE and n and not verdicts:
+            status = ERROR  # every candidate ended in a numerical failure: no verdict at all
         return self._result(status, n, t0, t_net, t_solves, t_verify, solver)
 
     def _result(self, status, n, t0, t_net, t_solves, t_verify, solver, sol=None, y=None) -> OnlineResult:

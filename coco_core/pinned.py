@@ -76,6 +76,7 @@ class PinnedProblem:
         self.b[self._soc] = np.concatenate([c.g for c in s.socs])
         self.q = s.q.copy()
         self.form: Formulation | None = None
+        self._q_pending = False
         self._settings = settings.make()
         # Any finite data builds the solver; load() sets the real scene.
         self.b[self._face] = 1.0
@@ -86,10 +87,12 @@ class PinnedProblem:
         return self.structure.n_obstacles
 
     def load(self, scene: Scene) -> Formulation:
+        """Set the scene: everything but the pinned faces is updated here, once."""
         self.form = f = Formulation(self.config, scene, self.structure)
         self.b[self._eq] = f.b_eq
         self.b[self._soc] = np.concatenate(f.soc_g)
         self.q = f.q
+        self._q_pending = True
         return f
 
     def solve(self, y, scene: Scene | None = None) -> Solution:
@@ -103,14 +106,20 @@ class PinnedProblem:
         if y.size != f.h.size:
             raise ValueError(f"y must have {f.h.size} entries, got {y.size}")
         t0 = time.perf_counter()
-        self.b[self._face] = f.h + f.m * y
-        self._solver.update(q=self.q, b=self.b)
+        np.multiply(f.m, y, out=self.b[self._face])
+        self.b[self._face] += f.h
+        if self._q_pending:
+            self._solver.update(q=self.q, b=self.b)
+            self._q_pending = False
+        else:
+            self._solver.update(b=self.b)
         sol = self._solver.solve()
         elapsed = time.perf_counter() - t0
         info = {"iterations": int(sol.iterations), "clarabel_status": str(sol.status)}
         if sol.status in _SOLVED:
             z = np.asarray(sol.x)
             x, u = f.layout.split(z)
-            return Solution(OPTIMAL, f.cost(z), x, u, y.reshape(self.n_obstacles, -1, 4), elapsed, info=info)
+            y = y.reshape(self.n_obstacles, self.config.n_steps, 4)
+            return Solution(OPTIMAL, f.cost(z), x, u, y, elapsed, info=info)
         status = INFEASIBLE if sol.status in _INFEASIBLE else ERROR
         return Solution(status, solve_time=elapsed, info=info)

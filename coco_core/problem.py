@@ -167,6 +167,12 @@ class Structure:
         self.face_box, self.face_face = j, f
         cols = lay.x[t + 1, FACE_AXIS[f]]
         self.G = sp.csc_matrix((FACE_SIGN[f], (np.arange(n_rows), cols)), shape=(n_rows, nz))
+        # At least one face holds per (box, step): C y <= N_FACES - 1, one row per (box, step).
+        self.C = sp.csr_matrix(
+            (np.ones(n_rows), (np.arange(n_rows) // N_FACES, np.arange(n_rows))),
+            shape=(n_rows // N_FACES, n_rows),
+        )
+        self.c_max = float(N_FACES - 1)
 
         # Cones: ||u_t|| <= umax, and for the norm cost the epigraphs of each term.
         self.socs: list[Soc] = []
@@ -196,6 +202,19 @@ class Structure:
     @property
     def n_binaries(self) -> int:
         return self.G.shape[0]
+
+    def cvxpy_model(self, b_eq, rhs, q, soc_g, c0, extra: list):
+        """The cvxpy model over these arrays (or Parameters); ``rhs`` is the faces' h + M y."""
+        import cvxpy as cp
+
+        z = cp.Variable(self.layout.n_z)
+        lo, hi = np.isfinite(self.lb), np.isfinite(self.ub)
+        cons = [self.A_eq @ z == b_eq, z[lo] >= self.lb[lo], z[hi] <= self.ub[hi], self.G @ z <= rhs]
+        cons += [cp.SOC(c.F[0] @ z + g[0], c.F[1:] @ z + g[1:]) for c, g in zip(self.socs, soc_g)]
+        objective = q @ z + c0
+        if self.P.nnz:
+            objective = objective + 0.5 * cp.quad_form(z, self.P)
+        return cp.Problem(cp.Minimize(objective), cons + extra), z
 
 
 class Formulation:
@@ -233,24 +252,34 @@ class Formulation:
         """A readable cvxpy model of the same problem: the MICP, or with y pinned (for tests)."""
         import cvxpy as cp
 
-        s, nz = self.structure, self.layout.n_z
-        z = cp.Variable(nz)
+        s = self.structure
         binary = y is None
         yv = cp.Variable(s.n_binaries, boolean=True) if binary else np.asarray(y, float).ravel()
-        lo, hi = np.isfinite(s.lb), np.isfinite(s.ub)
-        cons = [
-            s.A_eq @ z == self.b_eq,
-            z[lo] >= s.lb[lo],
-            z[hi] <= s.ub[hi],
-            s.G @ z <= self.h + cp.multiply(self.m, yv),
-        ]
-        cons += [cp.SOC(c.F[0] @ z + g[0], c.F[1:] @ z + g[1:]) for c, g in zip(s.socs, self.soc_g)]
-        if binary:
-            cons.append(cp.sum(cp.reshape(yv, (-1, N_FACES), order="C"), axis=1) <= N_FACES - 1)
-        objective = self.q @ z + self.c0
-        if s.P.nnz:
-            objective = objective + 0.5 * cp.quad_form(z, s.P)
-        return cp.Problem(cp.Minimize(objective), cons), z, yv
+        rhs = self.h + cp.multiply(self.m, yv) if binary else self.h + self.m * yv
+        prob, z = s.cvxpy_model(
+            self.b_eq, rhs, self.q, self.soc_g, self.c0, [s.C @ yv <= s.c_max] if binary else []
+        )
+        return prob, z, yv
+
+
+def cvxpy_pinned(structure: Structure):
+    """The pinned problem through cvxpy with Parameters (DPP: ``h + M y`` is one Parameter),
+    built once; ``solve(form, y) -> (status, cost)``. For comparisons, not the hot path."""
+    import cvxpy as cp
+
+    s = structure
+    b_eq, rhs, q = cp.Parameter(s.A_eq.shape[0]), cp.Parameter(s.n_binaries), cp.Parameter(s.layout.n_z)
+    g = [cp.Parameter(c.F.shape[0]) for c in s.socs]
+    prob, _ = s.cvxpy_model(b_eq, rhs, q, g, 0.0, [])
+
+    def solve(form: Formulation, y: np.ndarray) -> tuple[str, float]:
+        b_eq.value, q.value, rhs.value = form.b_eq, form.q, form.h + form.m * np.ravel(y)
+        for gi, val in zip(g, form.soc_g):
+            gi.value = val
+        prob.solve(solver="CLARABEL")
+        return prob.status, (np.nan if prob.value is None else prob.value + form.c0)
+
+    return solve
 
 
 def face_offsets(config: FreeFlyerConfig, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

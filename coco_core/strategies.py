@@ -37,6 +37,8 @@ def violated_faces(x: np.ndarray, boxes: np.ndarray, tol: float = VIOLATION_TOL)
 def masks_from_faces(faces: np.ndarray) -> np.ndarray:
     """Bitmask int64 (..., n_obs) from a boolean (..., n_obs, N, 4) array; bit 4t+f."""
     flat = faces.reshape(*faces.shape[:-2], -1).astype(np.int64)
+    if flat.shape[-1] > 63:
+        raise ValueError(f"{flat.shape[-1]} faces per obstacle do not fit an int64 mask (at most 15 steps)")
     weights = np.left_shift(np.int64(1), np.arange(flat.shape[-1], dtype=np.int64))
     return flat @ weights
 

@@ -213,18 +213,27 @@ def summarise(model: Predictor, state: FitState, train: Dataset, val: Dataset, a
         "inference_ms_per_scene": inference_ms(model, val),
         "checkpoint": str(Path(args.out) / f"{model.kind}.pt"),
         "data_fingerprint": fingerprint(args.data),
+        "train_args": train_args(args),
     }
     if isinstance(model, AssignmentPredictor):  # exact MICP assignment among the first candidates
         metrics.update({f"val_candidates_{k}": v for k, v in model.hit_rates(val, 3).items()})
     return metrics
 
 
-def trained_on(out: Path, kind: str, data: Path) -> bool:
-    """Whether ``out`` holds a finished ``kind`` model trained on exactly this dataset."""
+def train_args(args: argparse.Namespace) -> dict:
+    """The arguments that change what a training run produces."""
+    keys = ("epochs", "batch_size", "lr", "max_minutes", "seed", "val_fraction", "limit", "hparams")
+    return {k: getattr(args, k) for k in keys}
+
+
+def trained_on(out: Path, kind: str, args: argparse.Namespace) -> bool:
+    """Whether ``out`` holds a finished ``kind`` model trained on exactly this dataset with
+    these arguments."""
     metrics, ckpt = Path(out) / f"{kind}.metrics.json", Path(out) / f"{kind}.pt"
     if not (metrics.exists() and ckpt.exists()):
         return False
-    return json.loads(metrics.read_text()).get("data_fingerprint") == fingerprint(data)
+    m = json.loads(metrics.read_text())
+    return m.get("data_fingerprint") == fingerprint(args.data) and m.get("train_args") == train_args(args)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -271,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     kinds = ORDER if args.model == "all" else (args.model,)
     try:
         for kind in kinds:
-            if args.skip_existing and trained_on(args.out, kind, args.data):
+            if args.skip_existing and trained_on(args.out, kind, args):
                 print(f"{kind}: checkpoint for this dataset exists in {args.out}, skipped", file=sys.stderr)
                 continue
             m = train_one(kind, train, val, args)

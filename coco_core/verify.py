@@ -37,41 +37,32 @@ def verify(config: FreeFlyerConfig, scene: Scene, x, u, tol: float = TOL) -> lis
         return [Violation("shape", (x.shape, u.shape), float("inf"))]
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
         return [Violation("shape", ("non-finite",), float("inf"))]
-    out: list[Violation] = []
-
-    err = np.max(np.abs(x[0] - scene.x0))
-    if err > tol:
-        out.append(Violation("initial", (0,), float(err)))
-
     h = config.dt
-    for t in range(n):
-        p, v, a = x[t, :2], x[t, 2:], u[t]
-        p_next = p + h * v + 0.5 * h * h * a
-        v_next = v + h * a
-        err = np.max(np.abs(np.r_[p_next, v_next] - x[t + 1]))
-        if err > tol:
-            out.append(Violation("dynamics", (t,), float(err)))
+    # Each check is an array of "how far beyond the limit"; > tol is a violation.
+    initial = np.max(np.abs(x[0] - scene.x0), keepdims=True)  # (1,)
+    p_next = x[:-1, :2] + h * x[:-1, 2:] + 0.5 * h * h * u
+    v_next = x[:-1, 2:] + h * u
+    dynamics = np.max(np.abs(np.hstack([p_next, v_next]) - x[1:]), axis=1)  # (n,)
+    lo = np.array([0.0, 0.0, -config.vel_max, -config.vel_max])
+    hi = np.array([config.pos_max[0], config.pos_max[1], config.vel_max, config.vel_max])
+    bounds = np.maximum(lo - x, x - hi)  # (n + 1, 4)
+    inputs = np.hypot(u[:, 0], u[:, 1]) - config.umax  # (n,)
+    # A knot is clear of a box when it lies beyond at least one of its four faces: the depth
+    # inside the box is the smallest of its four distances to the faces.
+    px, py, b = x[1:, 0, None], x[1:, 1, None], scene.boxes
+    depth = np.minimum.reduce([px - b[:, 0], b[:, 1] - px, py - b[:, 2], b[:, 3] - py])  # (n, n_obs)
 
-    lo = (0.0, 0.0, -config.vel_max, -config.vel_max)
-    hi = (config.pos_max[0], config.pos_max[1], config.vel_max, config.vel_max)
-    for k in range(n + 1):
-        for i in range(4):
-            over = max(lo[i] - x[k, i], x[k, i] - hi[i])
-            if over > tol:
-                out.append(Violation("bounds", (k, i), float(over)))
-
-    for t in range(n):
-        over = float(np.hypot(u[t, 0], u[t, 1])) - config.umax
-        if over > tol:
-            out.append(Violation("input", (t,), over))
-
-    # A knot is clear of a box when it lies beyond at least one of its four faces.
-    for k in range(1, n + 1):
-        px, py = x[k, 0], x[k, 1]
-        for j, (x_lo, x_hi, y_lo, y_hi) in enumerate(scene.boxes):
-            depth = min(px - x_lo, x_hi - px, py - y_lo, y_hi - py)
-            if depth > tol:
-                out.append(Violation("collision", (k, j), float(depth)))
+    out: list[Violation] = []
+    for kind, amount, offset in (
+        ("initial", initial, 0),
+        ("dynamics", dynamics, 0),
+        ("bounds", bounds, 0),
+        ("input", inputs, 0),
+        ("collision", depth, 1),  # row t is knot t + 1
+    ):
+        for idx in zip(*np.nonzero(amount > tol)):
+            where = (int(idx[0]) + offset, *(int(i) for i in idx[1:]))
+            out.append(Violation(kind, where, float(amount[idx])))
     return out
 
 

@@ -42,3 +42,40 @@ def tiny_scene(rng: np.random.Generator, config: FreeFlyerConfig, n_boxes: int =
         if not inside.any():
             v0 = rng.uniform(-0.05, 0.05, size=2)
             return Scene(np.r_[p0, v0], np.r_[pg, 0.0, 0.0], boxes, config)
+
+
+def independent_pinned_cost(config: FreeFlyerConfig, scene: Scene, y: np.ndarray) -> float:
+    """The pinned problem typed from the config's constants alone, in cvxpy: no coco matrices.
+
+    y has shape (n_obs, n_steps, 4); y = 0 enforces a face. Returns inf when infeasible.
+    """
+    import cvxpy as cp
+
+    n, dt = config.n_steps, config.dt
+    x, u = cp.Variable((n + 1, 4)), cp.Variable((n, 2))
+    cons = [x[0] == scene.x0]
+    for t in range(n):
+        cons += [
+            x[t + 1, :2] == x[t, :2] + dt * x[t, 2:] + 0.5 * dt**2 * u[t],
+            x[t + 1, 2:] == x[t, 2:] + dt * u[t],
+            cp.norm(u[t]) <= config.umax,
+        ]
+    cons += [x[:, :2] >= 0, x[:, 0] <= config.pos_max[0], x[:, 1] <= config.pos_max[1]]
+    cons += [cp.abs(x[:, 2:]) <= config.vel_max]
+    y = np.asarray(y).reshape(scene.n_obstacles, n, N_FACES)
+    for j, (x_lo, x_hi, y_lo, y_hi) in enumerate(scene.boxes):
+        for t in range(n):
+            p = x[t + 1]
+            for f, con in enumerate((p[0] <= x_lo, p[0] >= x_hi, p[1] <= y_lo, p[1] >= y_hi)):
+                if y[j, t, f] == 0:
+                    cons.append(con)
+    q, r = np.array(config.q_diag), np.array(config.r_diag)
+    if config.cost == "quadratic":
+        cost = sum(cp.sum(cp.multiply(q, cp.square(x[k] - scene.xg))) for k in range(n + 1))
+        cost += sum(cp.sum(cp.multiply(r, cp.square(u[t]))) for t in range(n))
+    else:
+        cost = sum(cp.norm(cp.multiply(np.sqrt(q), x[k] - scene.xg)) for k in range(n + 1))
+        cost += sum(cp.norm(cp.multiply(np.sqrt(r), u[t])) for t in range(n))
+    prob = cp.Problem(cp.Minimize(cost), cons)
+    prob.solve(solver="CLARABEL")
+    return float(prob.value) if prob.status == "optimal" else float("inf")

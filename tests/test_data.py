@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 import pytest
 
 from coco_core.data import TIMING_COLUMNS, generate, load_dataset, load_rows, make_profile
@@ -157,3 +158,44 @@ def test_bad_profile_arguments():
     with pytest.raises(ValueError, match="--n"):
         make_profile("ci", n=1)
     assert np.isclose(make_profile("ci", n=100).n_test, 10)
+
+
+def _reopen(root: Path) -> dict:
+    m = json.loads((root / "manifest.json").read_text())
+    m["complete"] = False
+    (root / "manifest.json").write_text(json.dumps(m))
+    return m
+
+
+def test_resume_from_fully_journalled_shard_and_stale_journal(reference, tmp_path):
+    """Kills between a shard's last journal line and its parquet, or between its manifest entry
+    and the journal's removal, leave the dataset recoverable and identical."""
+    import shutil
+
+    root = tmp_path / "d"
+    shutil.copytree(reference, root)
+    m = _reopen(root)
+    name = "train-00001"
+    entry = m["shards"].pop(name)
+    rows = pq.read_table(root / entry["file"]).to_pylist()
+    (root / entry["file"]).unlink()
+    (root / "manifest.json").write_text(json.dumps(m))
+    journal = root / ".journal"
+    journal.mkdir(exist_ok=True)
+    (journal / f"{name}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    # and a stale journal of a shard that is already complete
+    (journal / "train-00000.jsonl").write_text("")
+    generate(PROFILE, root, workers=1, progress=False)
+    pd.testing.assert_frame_equal(comparable(root), comparable(reference))
+    assert manifest(root) == manifest(reference)
+    assert not list(journal.glob("*.jsonl"))
+
+
+def test_incomplete_dataset_is_refused(reference, tmp_path):
+    import shutil
+
+    root = tmp_path / "d"
+    shutil.copytree(reference, root)
+    _reopen(root)
+    with pytest.raises(ValueError, match="has not finished"):
+        load_dataset(root, "train")

@@ -38,7 +38,7 @@ class Oracle:
     def obstacle_log_probs(self, scene):
         i = int(np.flatnonzero((self.data.x0 == scene.x0).all(axis=1))[0])
         lp = np.full((scene.n_obstacles, len(self.dictionary)), -10.0)
-        true = self.labels[i]
+        true = self.labels[i][: scene.n_obstacles]
         if self.flip:  # the truth is second choice for obstacle 0
             lp[0, (true[0] + 1) % len(self.dictionary)] = -0.1
             lp[np.arange(scene.n_obstacles), true] = -0.5
@@ -65,8 +65,25 @@ def test_online_solver_with_oracle_finds_the_optimum(data):
         assert verify(train.config, train.scene(i), r.x, r.u) == []
         assert r.time_total >= r.time_solves + r.time_network
     flipped = OnlineSolver(Oracle(train, sd, flip=True), train.config, OnlineSettings(time_budget=1.0))
-    solves = [flipped.solve(train.scene(i)).n_solves for i in range(30)]
-    assert max(solves) >= 2  # when the first guess fails, the next candidate is tried
+    results = [flipped.solve(train.scene(i)) for i in range(30)]
+    assert max(r.n_solves for r in results) >= 2  # when the first guess fails, the next is tried
+    for i, r in enumerate(results):  # the truth is among the first two: always feasible, never better
+        assert r.feasible and r.cost >= train.cost[i] * (1 - 1e-5) - 1e-7
+        assert r.n_solves > 1 or abs(r.cost - train.cost[i]) > 1e-9 or r.n_solves == 1
+
+
+def test_scene_without_boxes(data):
+    train, sd = data
+    solver = OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0))
+    empty = train.scene(0).with_boxes(np.zeros((0, 4)))
+    r = solver.solve(empty)
+    assert r.feasible and r.n_solves == 1 and r.cost <= train.cost[0] * (1 + 1e-5)
+
+
+def test_bad_settings_raise():
+    for kw in ({"max_solves": 0}, {"top_k": 0}, {"time_budget": -1.0}):
+        with pytest.raises(ValueError, match=next(iter(kw))):
+            OnlineSettings(**kw)
 
 
 def test_budgets_are_respected(data):

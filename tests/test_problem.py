@@ -7,7 +7,7 @@ from coco_core.pinned import PinnedProblem
 from coco_core.problem import Formulation, Scene
 from coco_core.sampler import SamplerConfig, sample_scene
 from coco_core.verify import is_feasible, trajectory_cost, verify
-from tests.oracles import brute_force, tiny_scene
+from tests.oracles import brute_force, independent_pinned_cost, tiny_scene
 
 CFG = FreeFlyerConfig()
 
@@ -35,6 +35,34 @@ def test_scip_equals_brute_force(n_steps, count, seed):
         assert abs(trajectory_cost(cfg, scene, sol.x, sol.u) - sol.cost) <= 1e-6 * max(1.0, sol.cost)
         changed += free.cost < sol.cost * (1 - 1e-4)
     assert changed >= count // 3, f"boxes changed the optimum in only {changed} of {count} instances"
+
+
+@pytest.mark.parametrize("cost", ["quadratic", "norm"])
+def test_pinned_problem_equals_independent_model(cost):
+    """The formulation's pinned problem against one typed from the constants alone, on random
+    pins: a constraint the formulation adds or drops changes a cost or a verdict here."""
+    cfg = FreeFlyerConfig(n_steps=3, n_obstacles=2, cost=cost)
+    rng = np.random.default_rng(7)
+    pinned = PinnedProblem(cfg, 2)
+    verdicts = set()
+    for _ in range(40):
+        scene = tiny_scene(rng, cfg)
+        # enforce, per (box, step), a face the start satisfies, or now and then a random one
+        b, p = scene.boxes, scene.x0[:2]
+        ok = np.stack([p[0] <= b[:, 0], p[0] >= b[:, 1], p[1] <= b[:, 2], p[1] >= b[:, 3]], axis=1)
+        y = np.ones((2, 3, 4))
+        for j in range(2):
+            for t in range(3):
+                faces = np.flatnonzero(ok[j]) if rng.random() < 0.8 and ok[j].any() else np.arange(4)
+                y[j, t, rng.choice(faces)] = 0
+        ours = pinned.solve(y, scene)
+        ref = independent_pinned_cost(cfg, scene, y)
+        verdicts.add(np.isfinite(ref))
+        if np.isinf(ref):
+            assert ours.status == "infeasible"
+        else:
+            assert ours.optimal and abs(ours.cost - ref) <= 1e-5 * max(1.0, ref), (ours.cost, ref)
+    assert verdicts == {True, False}
 
 
 @pytest.mark.parametrize("cost", ["quadratic", "norm"])
