@@ -29,19 +29,24 @@ OPTIMAL_RTOL = 1e-3
 
 
 class ScipCapped:
-    """SCIP with a time limit; a timeout without an incumbent is a failure, never a crash."""
+    """SCIP with a time limit; a timeout without an incumbent is a failure, never a crash.
 
-    def __init__(self, config: FreeFlyerConfig, time_limit: float = 0.010):
-        self.config = config
+    ``end_to_end=True`` caps the whole call (model building included: SCIP gets what is left);
+    ``False`` caps SCIP's own clock only, as the paper capped its MICP solver.
+    """
+
+    def __init__(self, config: FreeFlyerConfig, time_limit: float = 0.010, end_to_end: bool = True):
+        self.config, self.cap, self.end_to_end = config, time_limit, end_to_end
         self.settings = ScipSettings(time_limit=time_limit)
         self._structures: dict[int, Structure] = {}
 
     def solve(self, scene: Scene) -> OnlineResult:
-        t0 = time.perf_counter()
         n = scene.n_obstacles
         if n not in self._structures:
             self._structures[n] = Structure(self.config, n)
-        sol = solve_micp(self.config, scene, self.settings, self._structures[n])
+        t0 = time.perf_counter()
+        deadline = t0 + self.cap if self.end_to_end else None
+        sol = solve_micp(self.config, scene, self.settings, self._structures[n], deadline)
         total = time.perf_counter() - t0
         if sol.has_point and not verify(self.config, scene, sol.x, sol.u):
             return OnlineResult(
@@ -143,7 +148,11 @@ def build_methods(models_dir: Path, config: FreeFlyerConfig, settings: OnlineSet
         "knn": "KNN",
         "global": "Global classifier",
     }
-    methods: dict = {"SCIP (10 ms cap)": ScipCapped(config, settings.time_budget)}
+    cap = f"{settings.time_budget * 1e3:g} ms"
+    methods: dict = {
+        f"SCIP ({cap} cap)": ScipCapped(config, settings.time_budget, end_to_end=True),
+        f"SCIP ({cap} solver-time cap)": ScipCapped(config, settings.time_budget, end_to_end=False),
+    }
     for kind, label in names.items():
         path = Path(models_dir) / f"{kind}.pt"
         if (kinds is None or kind in kinds) and path.exists():

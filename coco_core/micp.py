@@ -128,12 +128,20 @@ def solve_micp(
     scene: Scene,
     settings: ScipSettings = ScipSettings(),
     structure: Structure | None = None,
+    deadline: float | None = None,
 ) -> Solution:
-    """Solve the MICP of a scene to global optimality (within ``settings.gap``)."""
+    """Solve the MICP of a scene to global optimality (within ``settings.gap``).
+
+    ``deadline`` (a ``time.perf_counter()`` value) caps the whole call, model building
+    included: SCIP gets whatever time is left once the model is built.
+    """
     t0 = time.perf_counter()
     form = Formulation(config, scene, structure)
     try:
         model, z, y = build_scip(form, settings)
+        if deadline is not None:
+            left = min(settings.time_limit, deadline - time.perf_counter())
+            model.setParam("limits/time", max(left, 1e-6))
     except Exception as exc:  # noqa: BLE001 - reported as a status, never raised mid-dataset
         return Solution(ERROR, info={"error": repr(exc)})
     t1 = time.perf_counter()

@@ -32,6 +32,7 @@ PAPER = pd.DataFrame(
 #: Our method labels -> the paper's rows.
 PAPER_ROW = {
     "SCIP (10 ms cap)": "MICP solver (Mosek, 10 ms cap)",
+    "SCIP (10 ms solver-time cap)": "MICP solver (Mosek, 10 ms cap)",
     "CoCo (CNN)": "CoCo (CNN)",
     "Regression": "Regression",
     "KNN": "KNN",
