@@ -59,6 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--model", type=Path, default=DEFAULT_MODEL)
     s.add_argument("--max-solves", type=int, default=None)
     s.add_argument("--budget-ms", type=float, default=None)
+    s.add_argument(
+        "--extra-solves", type=int, default=0, help="after the first feasible, try more; keep the best"
+    )
     args = ap.parse_args(argv)
 
     from coco_core.models import load_predictor
@@ -68,11 +71,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"model {args.model} not found: train one with `make train` or pass --model", file=sys.stderr)
         return 2
     predictor = load_predictor(args.model)
-    settings = OnlineSettings()
+    changes = {"extra_solves": args.extra_solves}
     if args.max_solves is not None:
-        settings = OnlineSettings(args.max_solves, settings.time_budget, settings.top_k)
+        changes["max_solves"] = args.max_solves
     if args.budget_ms is not None:
-        settings = OnlineSettings(settings.max_solves, args.budget_ms / 1e3, settings.top_k)
+        changes["time_budget"] = args.budget_ms / 1e3
+    try:
+        settings = OnlineSettings(**changes)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     solver = OnlineSolver(predictor, predictor.config, settings)
     results = solve_lines(args.scenes.read_text().splitlines(), solver, predictor.config)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -10,7 +10,9 @@ dataset's global optimum.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -137,8 +139,11 @@ def summarize(df: pd.DataFrame, cap: float = 0.010) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
-def build_methods(models_dir: Path, config: FreeFlyerConfig, settings: OnlineSettings, kinds=None) -> dict:
-    """The harness's methods: SCIP capped, and every predictor checkpoint found."""
+def build_methods(
+    models_dir: Path, config: FreeFlyerConfig, settings: OnlineSettings, kinds=None, extra_solves: int = 3
+) -> dict:
+    """The harness's methods: SCIP capped two ways, every predictor checkpoint found (first
+    feasible candidate, the paper's rule), and CoCo keeping the best of ``extra_solves`` more."""
     from coco_core.models import load_predictor
 
     names = {
@@ -149,14 +154,18 @@ def build_methods(models_dir: Path, config: FreeFlyerConfig, settings: OnlineSet
         "global": "Global classifier",
     }
     cap = f"{settings.time_budget * 1e3:g} ms"
-    methods: dict = {
-        f"SCIP ({cap} cap)": ScipCapped(config, settings.time_budget, end_to_end=True),
-        f"SCIP ({cap} solver-time cap)": ScipCapped(config, settings.time_budget, end_to_end=False),
-    }
+    methods: dict = {}
+    if kinds is None or "scip" in kinds:
+        methods[f"SCIP ({cap} cap)"] = ScipCapped(config, settings.time_budget, end_to_end=True)
+        methods[f"SCIP ({cap} solver-time cap)"] = ScipCapped(config, settings.time_budget, end_to_end=False)
     for kind, label in names.items():
         path = Path(models_dir) / f"{kind}.pt"
         if (kinds is None or kind in kinds) and path.exists():
-            methods[label] = OnlineSolver(load_predictor(path, config), config, settings)
+            model = load_predictor(path, config)
+            methods[label] = OnlineSolver(model, config, settings)
+            if kind == "coco" and extra_solves:
+                more = dataclasses.replace(settings, extra_solves=extra_solves)
+                methods[f"{label} +{extra_solves} solves"] = OnlineSolver(model, config, more)
     return methods
 
 
@@ -171,18 +180,34 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tag", default="fig2")
     ap.add_argument("--max-solves", type=int, default=OnlineSettings.max_solves)
     ap.add_argument("--cap-ms", type=float, default=10.0)
-    ap.add_argument("--methods", nargs="*", default=None, help="predictor kinds (default: all found)")
+    ap.add_argument(
+        "--methods", nargs="*", default=None, help="scip and/or predictor kinds (default: scip and all found)"
+    )
+    ap.add_argument("--extra-solves", type=int, default=3, help="for the CoCo variant that keeps the best")
+    ap.add_argument(
+        "--resume", action="store_true", help="keep methods already complete in the per-problem file"
+    )
     args = ap.parse_args(argv)
     test = load_dataset(args.data, "test")
     models = args.models or Path("models") / args.data.name
     settings = OnlineSettings(max_solves=args.max_solves, time_budget=args.cap_ms / 1e3)
-    methods = build_methods(models, test.config, settings, args.methods)
+    methods = build_methods(models, test.config, settings, args.methods, args.extra_solves)
     args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / f"{args.tag}_per_problem.parquet"
+    n = len(test) if args.n is None else min(args.n, len(test))
     frames = []
+    if args.resume and path.exists():
+        old = pd.read_parquet(path)
+        done = old.groupby("method")["index"].count()
+        keep = [m for m in done.index if done[m] == n]
+        frames.append(old[old["method"].isin(keep)])
+        print(f"resuming: kept {keep}", file=sys.stderr)
+        methods = {k: v for k, v in methods.items() if k not in keep}
     for name, method in methods.items():
-        frames.append(run_method(name, method, test, args.n))
+        frames.append(run_method(name, method, test, n))
         df = pd.concat(frames, ignore_index=True)
-        df.to_parquet(args.out / f"{args.tag}_per_problem.parquet")  # partial results survive a kill
+        df.to_parquet(path)  # each finished method survives a kill
+    df = pd.concat(frames, ignore_index=True)
     summary = summarize(df, settings.time_budget)
     summary.to_csv(args.out / f"{args.tag}_summary.csv", index=False)
     meta = {

@@ -38,12 +38,17 @@ class OnlineSettings:
     max_solves: int = 16
     time_budget: float = 0.010  # seconds, the 100 Hz control period
     top_k: int = 4  # classes kept per obstacle
+    #: after the first verified feasible candidate, try this many more and keep the cheapest
+    #: (0: stop at the first feasible one, the paper's rule)
+    extra_solves: int = 0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_solves, int) and self.max_solves >= 1):
             raise ValueError(f"max_solves must be an integer >= 1, got {self.max_solves!r}")
         if not (isinstance(self.top_k, int) and self.top_k >= 1):
             raise ValueError(f"top_k must be an integer >= 1, got {self.top_k!r}")
+        if not (isinstance(self.extra_solves, int) and self.extra_solves >= 0):
+            raise ValueError(f"extra_solves must be an integer >= 0, got {self.extra_solves!r}")
         if not self.time_budget >= 0:
             raise ValueError(f"time_budget must be >= 0 seconds, got {self.time_budget!r}")
 
@@ -174,6 +179,7 @@ class OnlineSolver:
         stream = itertools.islice(self._assignments(scene), s.max_solves)
         t_net = t_solves = t_verify = solver = 0.0
         n, status, verdicts = 0, INFEASIBLE, 0
+        best, extra, slowest = None, s.extra_solves, 0.0
         t_mark = time.perf_counter()
         try:
             for y in stream:
@@ -182,22 +188,31 @@ class OnlineSolver:
                 if t_now - t0 > s.time_budget:
                     status = TIME_LIMIT
                     break
+                if best is not None:  # an extra solve must not push the answer past the budget
+                    if extra == 0 or t_now - t0 + 2 * slowest > s.time_budget:
+                        break
+                    extra -= 1
                 sol = pinned.solve(y)
                 n += 1
                 verdicts += sol.status in (OPTIMAL, INFEASIBLE)
                 t_mark = time.perf_counter()
                 t_solves += t_mark - t_now
+                slowest = max(slowest, t_mark - t_now)
                 solver += sol.solve_time
                 if sol.optimal:
                     ok = not verify(self.config, scene, sol.x, sol.u)
                     t_verify += time.perf_counter() - t_mark
                     t_mark = time.perf_counter()
-                    if ok:
-                        return self._result(OPTIMAL, n, t0, t_net, t_solves, t_verify, solver, sol, y)
+                    if ok and (best is None or sol.cost < best[0].cost):
+                        best = (sol, y)
+                    if best is not None and extra == 0:
+                        break
         except Exception as exc:  # noqa: BLE001 - a controller gets a status, not a traceback
             return OnlineResult(
                 ERROR, n_solves=n, time_total=time.perf_counter() - t0, info={"error": repr(exc)}
             )
+        if best is not None:
+            return self._result(OPTIMAL, n, t0, t_net, t_solves, t_verify, solver, *best)
         if status == INFEASIBLE and n and not verdicts:
             status = ERROR  # every candidate ended in a numerical failure: no verdict at all
         return self._result(status, n, t0, t_net, t_solves, t_verify, solver)

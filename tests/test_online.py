@@ -128,3 +128,19 @@ def test_cli_lines_report_bad_input_and_keep_going(data):
     assert [o["status"] for o in out] == ["optimal", "error", "error", "error", "optimal"]
     assert "line 3" in out[2]["error"] and "x0" in out[2]["error"] and "inside" in out[3]["error"]
     assert len(out[0]["x"]) == 6 and len(out[0]["u"]) == 5
+
+
+def test_extra_solves_never_worse_than_first_feasible(data):
+    train, sd = data
+    first = OnlineSolver(Oracle(train, sd, flip=True), train.config, OnlineSettings(time_budget=1.0))
+    more = OnlineSolver(
+        Oracle(train, sd, flip=True), train.config, OnlineSettings(time_budget=1.0, extra_solves=3)
+    )
+    extra_used = 0
+    for i in range(30):
+        a, b = first.solve(train.scene(i)), more.solve(train.scene(i))
+        assert a.feasible and b.feasible and b.cost <= a.cost * (1 + 1e-9)
+        assert b.n_solves <= a.n_solves + 3
+        assert b.cost >= train.cost[i] * (1 - 1e-5) - 1e-7
+        extra_used += b.n_solves > a.n_solves
+    assert extra_used >= 1
