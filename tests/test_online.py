@@ -144,3 +144,42 @@ def test_extra_solves_never_worse_than_first_feasible(data):
         assert b.cost >= train.cost[i] * (1 - 1e-5) - 1e-7
         extra_used += b.n_solves > a.n_solves
     assert extra_used >= 1
+
+
+def test_solve_command_with_the_committed_model(tmp_path):
+    """The user-facing command: JSON lines in, verified trajectories out, bad lines reported."""
+    import subprocess
+    import sys
+
+    from coco_core.__main__ import DEFAULT_MODEL
+    from coco_core.problem import Scene
+    from coco_core.sampler import sample_scene
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip("no committed paper model")
+    cfg = FreeFlyerConfig()
+    scenes = [sample_scene(i, 99, cfg, n_obstacles=n) for i, n in enumerate((8, 8, 6, 11, 0))]
+    lines = [
+        json.dumps({"x0": s.x0.tolist(), "xg": s.xg.tolist(), "obstacles": s.boxes.tolist()}) for s in scenes
+    ]
+    lines.insert(2, '{"x0": [1, 1, 0, 0], "obstacles": [[1, 0, 0, 1]]}')
+    (tmp_path / "in.jsonl").write_text("\n".join(lines) + "\n")
+    cmd = [
+        sys.executable,
+        "-m",
+        "coco_core",
+        "solve",
+        "--scenes",
+        str(tmp_path / "in.jsonl"),
+        "--out",
+        str(tmp_path / "out.jsonl"),
+    ]
+    subprocess.run(cmd, check=True, capture_output=True)
+    out = [json.loads(line) for line in (tmp_path / "out.jsonl").read_text().splitlines()]
+    assert len(out) == len(lines) and out[2]["status"] == "error" and "x_min" in out[2]["error"]
+    solved = [o for i, o in enumerate(out) if i != 2]
+    for scene, o in zip(scenes, solved):
+        if o["status"] == "optimal":
+            assert verify(cfg, Scene(scene.x0, scene.xg, scene.boxes), o["x"], o["u"]) == []
+            assert o["time_s"] > 0 and o["n_solves"] >= 1
+    assert sum(o["status"] == "optimal" for o in solved) >= 3
