@@ -140,7 +140,7 @@ def summarize(df: pd.DataFrame, cap: float = 0.010) -> pd.DataFrame:
 
 
 def build_methods(
-    models_dir: Path, config: FreeFlyerConfig, settings: OnlineSettings, kinds=None, extra_solves: int = 3
+    models_dir: Path, config: FreeFlyerConfig, settings: OnlineSettings, kinds=None, extra_solves: int = 2
 ) -> dict:
     """The harness's methods: SCIP capped two ways, every predictor checkpoint found (first
     feasible candidate, the paper's rule), and CoCo keeping the best of ``extra_solves`` more."""
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--methods", nargs="*", default=None, help="scip and/or predictor kinds (default: scip and all found)"
     )
-    ap.add_argument("--extra-solves", type=int, default=3, help="for the CoCo variant that keeps the best")
+    ap.add_argument("--extra-solves", type=int, default=2, help="for the CoCo variant that keeps the best")
     ap.add_argument(
         "--resume", action="store_true", help="keep methods already complete in the per-problem file"
     )

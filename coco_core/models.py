@@ -555,29 +555,34 @@ class NumpyMirror:
             for m in convs:
                 if m.kernel_size != m.stride or m.padding != (0, 0) or m.kernel_size != (2, 2):
                     raise ValueError("NumpyMirror handles 2x2 stride-2 convolutions without padding only")
+            # float64 on purpose: weight decay leaves float32 subnormals in the weights, and
+            # float32 matmuls over subnormals run ~20x slower; in float64 they are normal numbers.
             self.convs = [
                 (
-                    m.weight.permute(2, 3, 1, 0).reshape(-1, m.out_channels).numpy().copy(),
-                    m.bias.numpy().copy(),
+                    m.weight.permute(2, 3, 1, 0).reshape(-1, m.out_channels).double().numpy(),
+                    m.bias.double().numpy(),
                 )
                 for m in convs
             ]
             head = net.head if hasattr(net, "head") else net.body
             self.linears = [
-                (m.weight.T.numpy().copy(), m.bias.numpy().copy()) for m in head if isinstance(m, nn.Linear)
+                (m.weight.T.double().numpy().copy(), m.bias.double().numpy())
+                for m in head
+                if isinstance(m, nn.Linear)
             ]
 
     def __call__(self, *inputs: np.ndarray) -> np.ndarray:
         if self.convs:
             image, extra = inputs
-            x = image.transpose(0, 2, 3, 1)  # NHWC
+            x = image.transpose(0, 2, 3, 1).astype(np.float64)  # NHWC
             for w, b in self.convs:
                 n, h, wd, c = x.shape
                 x = x.reshape(n, h // 2, 2, wd // 2, 2, c).transpose(0, 1, 3, 2, 4, 5)
-                x = np.maximum(x.reshape(n, h // 2, wd // 2, 4 * c) @ w + b, 0.0)
+                # one 2-D GEMM over all patches (a 4-D matmul loops over small ones)
+                x = np.maximum(x.reshape(-1, 4 * c) @ w + b, 0.0).reshape(n, h // 2, wd // 2, -1)
             h = np.concatenate([x.transpose(0, 3, 1, 2).reshape(len(x), -1), extra], axis=1)
         else:
-            (h,) = inputs
+            h = inputs[0].astype(np.float64)
         for i, (w, b) in enumerate(self.linears):
             h = h @ w + b
             if i + 1 < len(self.linears):
