@@ -84,7 +84,7 @@ figures: notebooks
 	@echo "figures in $(FIGURES)/, tables in $(RESULTS)/, executed notebooks in build/notebooks/$(PROFILE)/"
 
 audit: env
-	$(PY) -m coco_core.data audit data/$(PROFILE) --sample 200
+	$(PY) -m coco_core.data audit data/$(PROFILE) --sample 200 --out $(RESULTS)/audit.json
 
 clean-env:
 	rm -rf $(VENV)
