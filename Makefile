@@ -15,8 +15,14 @@ FIGURES := $(if $(filter paper,$(PROFILE)),figures,figures/$(PROFILE))
 MODELS := models/$(PROFILE)
 NOTEBOOKS := $(sort $(wildcard notebooks/0*.ipynb))
 TRAIN_MINUTES ?= $(if $(filter paper,$(PROFILE)),28,1)
+# Figure 3 test cells: 5 steps (the trained horizon), 6-12 obstacles
+GEN_DIR := $(if $(filter paper,$(PROFILE)),data/gen,data/$(PROFILE)-gen)
+GEN_N := $(if $(filter paper,$(PROFILE)),1000,40)
+GEN_OBSTACLES := $(if $(filter paper,$(PROFILE)),6 7 8 9 10 11 12,6 8 12)
+GEN_STEPS ?= 5
+GEN_SHARD := $(if $(filter paper,$(PROFILE)),500,50)
 
-.PHONY: env lock test lint format bench-micp bench-online-solve data audit train evaluate notebooks \
+.PHONY: env lock test lint format bench-micp bench-online-solve data audit train evaluate generalization notebooks \
 	figures strategies ci-artifacts clean-env
 
 # The venv is rebuilt only when the lock changes; the stamp makes `make env` idempotent.
@@ -49,7 +55,7 @@ test: lint
 	$(MAKE) --no-print-directory ci-artifacts PROFILE=ci
 	$(PY) -m pytest -q --nbval-lax -p no:cacheprovider notebooks
 
-ci-artifacts: evaluate
+ci-artifacts: evaluate generalization
 
 bench-micp: env
 	$(PY) -m coco_core.bench micp --n 200 --out results/bench_micp.csv
@@ -73,7 +79,15 @@ evaluate: train
 	@echo "== evaluate ($(PROFILE)): every method on the test split; ci ~1 min, paper ~15 min"
 	$(PY) -m coco_core.evaluate --data data/$(PROFILE) --models $(MODELS) --out $(RESULTS)
 
-notebooks: evaluate
+generalization: train
+	@echo "== generalization ($(PROFILE)): test cells with $(GEN_OBSTACLES) obstacles; paper ~6 min"
+	for n in $(GEN_OBSTACLES); do \
+		$(PY) -m coco_core.data generate --profile gen --n $(GEN_N) --shard-size $(GEN_SHARD) --steps $(GEN_STEPS) --obstacles $$n \
+			--out $(GEN_DIR)/steps$(GEN_STEPS)_obs$$n --workers $(WORKERS) --no-progress || exit 1; \
+	done
+	$(PY) -m coco_core.evaluate --generalization $(GEN_DIR) --models $(MODELS) --out $(RESULTS)
+
+notebooks: evaluate generalization
 	@echo "== notebooks ($(PROFILE)): papermill, ~1 min"
 	mkdir -p build/notebooks/$(PROFILE)
 	for nb in $(NOTEBOOKS); do \

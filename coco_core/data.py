@@ -68,6 +68,8 @@ class Profile:
 PROFILES = {
     "ci": Profile("ci", n_train=1500, n_test=300, shard_size=250),
     "paper": Profile("paper", n_train=90_000, n_test=10_000, shard_size=2_000),
+    # test sets only, for generalization cells (other horizons or obstacle counts via the CLI)
+    "gen": Profile("gen", n_train=0, n_test=1_000, shard_size=500),
 }
 
 
@@ -82,8 +84,11 @@ def make_profile(
     if n is not None:
         if n < 2:
             raise ValueError(f"--n must be >= 2, got {n}")
-        n_test = max(1, n // 10)
-        changes.update(n_train=n - n_test, n_test=n_test)
+        if p.n_train == 0:  # a test-only profile
+            changes.update(n_test=n)
+        else:
+            n_test = max(1, n // 10)
+            changes.update(n_train=n - n_test, n_test=n_test)
     if seed is not None:
         changes["seed"] = seed
     if shard_size is not None:
@@ -522,6 +527,8 @@ class _Plan:
 
     def needed(self, split: str) -> int:
         """Length of the shortest prefix of completed shards reaching the target, or -1."""
+        if self.store.profile.target(split) <= 0:
+            return 0
         total, k = 0, 0
         while k in self.feasible[split]:
             total += self.feasible[split][k]

@@ -169,6 +169,55 @@ def build_methods(
     return methods
 
 
+def generalization(
+    gen_root: Path, model_paths: list[Path], settings: OnlineSettings, progress: bool = True
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The paper's Figure 3: each CoCo CNN on every test cell ``<gen_root>/steps<S>_obs<N>`` with
+    its horizon, and the fixed-size CoCo where its obstacle count applies.
+
+    Returns (one row per cell and method, per-problem records).
+    """
+    from coco_core.data import load_dataset
+    from coco_core.models import load_predictor
+    from coco_core.report import REFERENCE_GENERALIZATION
+
+    models = [load_predictor(p) for p in model_paths]
+    rows, frames = [], []
+    for cell in sorted(Path(gen_root).glob("steps*_obs*")):
+        test = load_dataset(cell, "test")
+        steps, n_obs = test.config.n_steps, test.obstacles.shape[1]
+        for model in models:
+            if model.config.replace(n_obstacles=test.config.n_obstacles) != test.config:
+                continue  # another horizon or problem
+            if not getattr(model, "any_obstacle_count", False) and model.n_obstacles != n_obs:
+                continue
+            label = {"coco": "CoCo (CNN)", "fixed": "CoCo (fixed-size)"}.get(model.kind, model.kind)
+            solver = OnlineSolver(model, test.config, settings)
+            df = run_method(f"{label} {cell.name}", solver, test, progress=progress)
+            df["steps"], df["obstacles"], df["method"] = steps, n_obs, label
+            frames.append(df)
+            summ = summarize(df, settings.time_budget).iloc[0]
+            ref = REFERENCE_GENERALIZATION.get(n_obs, {}).get(steps, np.nan)
+            rows.append(
+                {
+                    "steps": steps,
+                    "obstacles": n_obs,
+                    "method": label,
+                    "n": int(summ["n"]),
+                    "feasible_within_cap": summ["feasible_within_cap"],
+                    "optimal_share_of_feasible": summ["optimal_share_of_feasible"],
+                    "time_median_ms": summ["time_median_ms"],
+                    "time_p90_ms": summ["time_p90_ms"],
+                    "solves_mean": summ["solves_mean"],
+                    "reference_success": ref,
+                    "data": str(cell),
+                }
+            )
+    if not rows:
+        raise ValueError(f"no test cell under {gen_root} matched the models {model_paths}")
+    return pd.DataFrame(rows), pd.concat(frames, ignore_index=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     from coco_core.data import load_dataset
 
@@ -187,7 +236,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--resume", action="store_true", help="keep methods already complete in the per-problem file"
     )
+    ap.add_argument(
+        "--generalization", type=Path, default=None, help="Figure 3 instead: test cells under this folder"
+    )
     args = ap.parse_args(argv)
+    if args.generalization is not None:
+        settings = OnlineSettings(max_solves=args.max_solves, time_budget=args.cap_ms / 1e3)
+        models = args.models or Path("models") / "paper"
+        paths = sorted(p for p in Path(models).glob("*.pt") if p.stem in ("coco", "fixed"))
+        table, per = generalization(args.generalization, paths, settings)
+        args.out.mkdir(parents=True, exist_ok=True)
+        table.to_csv(args.out / "fig3_generalization.csv", index=False)
+        per.to_parquet(args.out / "fig3_per_problem.parquet")
+        print(table.to_string())
+        return 0
     test = load_dataset(args.data, "test")
     models = args.models or Path("models") / args.data.name
     settings = OnlineSettings(max_solves=args.max_solves, time_budget=args.cap_ms / 1e3)

@@ -157,6 +157,46 @@ def figure2(per_problem: pd.DataFrame, cap_ms: float = 10.0):
     return fig
 
 
+def figure3(table: pd.DataFrame):
+    """Share feasible within the cap against the number of obstacles, ours (solid) and the
+    reference (dashed), per horizon; and a heat map of ours."""
+    import matplotlib.pyplot as plt
+    import seaborn as sns
+
+    cnn = table[table["method"] == "CoCo (CNN)"]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    for i, (steps, g) in enumerate(cnn.groupby("steps")):
+        color = f"C{i}"
+        g = g.sort_values("obstacles")
+        axes[0].plot(g["obstacles"], g["feasible_within_cap"], "o-", color=color, label=f"ours, N = {steps}")
+        if steps in REFERENCE_GENERALIZATION.index:
+            ref = REFERENCE_GENERALIZATION.loc[steps]
+            axes[0].plot(
+                ref.index, ref.values, "s--", color=color, alpha=0.6, label=f"reference, N = {steps}"
+            )
+    fixed = table[table["method"] == "CoCo (fixed-size)"]
+    if len(fixed):
+        axes[0].plot(fixed["obstacles"], fixed["feasible_within_cap"], "k*", ms=12, label="fixed-size CoCo")
+    axes[0].set(
+        xlabel="obstacles", ylabel="feasible within the cap", ylim=(0, 1.02), title="trained on 8 obstacles"
+    )
+    axes[0].legend(fontsize=8)
+    grid = cnn.pivot(index="steps", columns="obstacles", values="feasible_within_cap")
+    sns.heatmap(grid, annot=True, fmt=".3f", vmin=0.5, vmax=1.0, cmap="viridis", ax=axes[1])
+    axes[1].set(title="CoCo (CNN): share feasible within 10 ms")
+    fig.tight_layout()
+    return fig
+
+
+def generalization_vs_reference(table: pd.DataFrame) -> pd.DataFrame:
+    """Ours and the reference side by side, one row per horizon, ``ours / reference`` columns."""
+    cnn = table[table["method"] == "CoCo (CNN)"].pivot(
+        index="steps", columns="obstacles", values="feasible_within_cap"
+    )
+    ref = REFERENCE_GENERALIZATION.reindex(index=cnn.index, columns=cnn.columns)
+    return cnn.round(3).astype(str) + " / " + ref.astype(str)
+
+
 def plot_scene(ax, scene, x=None, config=None, title: str | None = None):
     """A scene with its boxes, start, goal and (optionally) a trajectory."""
     from matplotlib.patches import Rectangle

@@ -199,3 +199,11 @@ def test_incomplete_dataset_is_refused(reference, tmp_path):
     _reopen(root)
     with pytest.raises(ValueError, match="has not finished"):
         load_dataset(root, "train")
+
+
+def test_test_only_profile_for_generalization_cells(tmp_path):
+    profile = make_profile("gen", n=20, shard_size=10, n_obstacles=11)
+    generate(profile, tmp_path, workers=1, progress=False)
+    test = load_dataset(tmp_path, "test")
+    assert len(test) == 20 and test.obstacles.shape[1] == 11
+    assert not list(tmp_path.glob("train-*.parquet"))
