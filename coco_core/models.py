@@ -459,7 +459,22 @@ def _class_metrics(sums: dict[str, float], ks: tuple[int, ...]) -> dict[str, flo
 # Per-obstacle predictors (CoCo).
 
 
-class PerObstaclePredictor(TorchPredictor):
+class _Classification:
+    """Cross-entropy over class ids (-1: no class) and top-k hit rates: shared by the classifiers."""
+
+    ks: ClassVar[tuple[int, ...]]
+
+    def _loss(self, out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return F.cross_entropy(out, target, ignore_index=-1)
+
+    def _stats(self, out: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+        return _class_stats(out, target, self.ks)
+
+    def _metrics(self, sums: dict[str, float]) -> dict[str, float]:
+        return _class_metrics(sums, self.ks)
+
+
+class PerObstaclePredictor(_Classification, TorchPredictor):
     """One sample per (problem, obstacle); one class per obstacle from a shared dictionary."""
 
     metric_names = ("top1", "top2")
@@ -487,15 +502,6 @@ class PerObstaclePredictor(TorchPredictor):
             "scaled": scaled_boxes(data.obstacles, self.config),
             "labels": torch.from_numpy(self._labels(data)),
         }
-
-    def _loss(self, out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return F.cross_entropy(out, target, ignore_index=-1)
-
-    def _stats(self, out: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
-        return _class_stats(out, target, self.ks)
-
-    def _metrics(self, sums: dict[str, float]) -> dict[str, float]:
-        return _class_metrics(sums, self.ks)
 
     def _scene_inputs(self, x0: np.ndarray, boxes: np.ndarray) -> tuple[torch.Tensor, ...]:
         """Network inputs for every obstacle of every scene, obstacle-major within a scene."""
@@ -827,7 +833,7 @@ class RegressionBaseline(_ProblemTorchPredictor):
         return out
 
 
-class GlobalClassifier(_ProblemTorchPredictor):
+class GlobalClassifier(_Classification, _ProblemTorchPredictor):
     """After Bertsimas & Stellato: one class per full binary assignment, an MLP ranks them.
 
     Paper-scale data has tens of thousands of distinct assignments, most seen once; only the
@@ -865,15 +871,6 @@ class GlobalClassifier(_ProblemTorchPredictor):
 
     def _targets(self, data: Dataset) -> torch.Tensor:
         return torch.tensor([self._lookup.get(key, -1) for key in global_keys(data.y)], dtype=torch.int64)
-
-    def _loss(self, out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return F.cross_entropy(out, target, ignore_index=-1)
-
-    def _stats(self, out: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
-        return _class_stats(out, target, self.ks)
-
-    def _metrics(self, sums: dict[str, float]) -> dict[str, float]:
-        return _class_metrics(sums, self.ks)
 
     def candidates_batch(self, x0: np.ndarray, boxes: np.ndarray, k: int) -> list[list[np.ndarray]]:
         logits = self._logits(x0, boxes)
