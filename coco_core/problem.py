@@ -27,6 +27,12 @@ FACE_AXIS = np.array([0, 0, 1, 1])
 FACE_SIGN = np.array([1.0, -1.0, 1.0, -1.0])
 
 
+def inside_boxes(boxes: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Boolean per box: the point p lies in the box's open interior (its boundary is outside)."""
+    b = boxes
+    return (b[:, 0] < p[0]) & (p[0] < b[:, 1]) & (b[:, 2] < p[1]) & (p[1] < b[:, 3])
+
+
 def _as_array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
     try:
         arr = np.array(value, dtype=float)
@@ -77,9 +83,7 @@ class Scene:
 
     def boxes_containing(self, p: np.ndarray) -> np.ndarray:
         """Indices of the boxes whose open interior holds the point p."""
-        b = self.boxes
-        hit = (b[:, 0] < p[0]) & (p[0] < b[:, 1]) & (b[:, 2] < p[1]) & (p[1] < b[:, 3])
-        return np.flatnonzero(hit)
+        return np.flatnonzero(inside_boxes(self.boxes, p))
 
     def check(self, config: FreeFlyerConfig) -> None:
         """Raise if the start or the goal lies off the table or beyond the velocity bounds."""

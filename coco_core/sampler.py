@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from coco_core.config import FreeFlyerConfig
-from coco_core.problem import Scene
+from coco_core.problem import Scene, inside_boxes
 
 
 @dataclass(frozen=True)
@@ -72,8 +72,7 @@ def _draw_boxes(
 def _draw_start(rng: np.random.Generator, config: FreeFlyerConfig, boxes: np.ndarray, tries: int):
     for _ in range(tries):
         p = rng.uniform(0.0, config.pos_max)
-        b = boxes
-        if not np.any((b[:, 0] < p[0]) & (p[0] < b[:, 1]) & (b[:, 2] < p[1]) & (p[1] < b[:, 3])):
+        if not inside_boxes(boxes, p).any():
             v = rng.uniform(-config.vel_max, config.vel_max, size=2)
             return np.r_[p, v]
     raise RuntimeError("could not place a start state outside the boxes")
@@ -102,8 +101,7 @@ def sample_scene(
     if sampler.random_goal:
         xg = np.r_[g_rng.uniform(0.0, config.pos_max), 0.0, 0.0]
     i_rng = np.random.default_rng([*seeds, index, 1])
-    b = boxes
-    at_anchor = (b[:, 0] < anchor[0]) & (anchor[0] < b[:, 1]) & (b[:, 2] < anchor[1]) & (anchor[1] < b[:, 3])
+    at_anchor = inside_boxes(boxes, anchor)
     if index % sampler.group_size == 0 and not at_anchor.any():
         # The group's first problem starts at the anchor the "between" boxes were placed from.
         x0 = np.r_[anchor, i_rng.uniform(-config.vel_max, config.vel_max, size=2)]
