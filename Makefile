@@ -20,9 +20,11 @@ GEN_DIR := $(if $(filter paper,$(PROFILE)),data/gen,data/$(PROFILE)-gen)
 GEN_N := $(if $(filter paper,$(PROFILE)),1000,40)
 GEN_OBSTACLES := $(if $(filter paper,$(PROFILE)),6 7 8 9 10 11 12,6 8 12)
 GEN_STEPS ?= 5
+# networks for other horizons, evaluated on their own cells (see the README's Figure 3)
+GEN_MODELS := $(if $(filter paper,$(PROFILE)),$(wildcard models/steps*),)
 GEN_SHARD := $(if $(filter paper,$(PROFILE)),500,50)
 
-.PHONY: env lock test lint format bench-micp bench-online-solve data audit train evaluate generalization notebooks \
+.PHONY: env lock test lint format bench-micp bench-online-solve data audit train evaluate generalization horizon notebooks \
 	figures strategies ci-artifacts clean-env
 
 # The venv is rebuilt only when the lock changes; the stamp makes `make env` idempotent.
@@ -85,7 +87,19 @@ generalization: train
 		$(PY) -m coco_core.data generate --profile gen --n $(GEN_N) --shard-size $(GEN_SHARD) --steps $(GEN_STEPS) --obstacles $$n \
 			--out $(GEN_DIR)/steps$(GEN_STEPS)_obs$$n --workers $(WORKERS) --no-progress || exit 1; \
 	done
-	$(PY) -m coco_core.evaluate --generalization $(GEN_DIR) --models $(MODELS) --out $(RESULTS)
+	$(PY) -m coco_core.evaluate --generalization $(GEN_DIR) --model-dirs $(MODELS) $(GEN_MODELS) --out $(RESULTS)
+
+# Another horizon for Figure 3 (e.g. STEPS=7): training data sized by throughput (33,000 problems,
+# ~8 min at 7 steps), a CoCo CNN with a 15-minute cap, and its 6-12-obstacle test cells.
+STEPS ?= 7
+HORIZON_N ?= 33000
+HORIZON_MINUTES ?= 15
+horizon: env
+	$(PY) -m coco_core.data generate --profile paper --n $(HORIZON_N) --steps $(STEPS) \
+		--out data/steps$(STEPS) --workers $(WORKERS)
+	$(PY) -m coco_core.train --data data/steps$(STEPS) --model coco --out models/steps$(STEPS) \
+		--max-minutes $(HORIZON_MINUTES) --skip-existing
+	$(MAKE) --no-print-directory generalization PROFILE=paper GEN_STEPS=$(STEPS)
 
 notebooks: evaluate generalization
 	@echo "== notebooks ($(PROFILE)): papermill, ~1 min"

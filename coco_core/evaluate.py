@@ -239,11 +239,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--generalization", type=Path, default=None, help="Figure 3 instead: test cells under this folder"
     )
+    ap.add_argument(
+        "--model-dirs",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="with --generalization: one folder per horizon",
+    )
     args = ap.parse_args(argv)
     if args.generalization is not None:
         settings = OnlineSettings(max_solves=args.max_solves, time_budget=args.cap_ms / 1e3)
-        models = args.models or Path("models") / "paper"
-        paths = sorted(p for p in Path(models).glob("*.pt") if p.stem in ("coco", "fixed"))
+        dirs = args.model_dirs or [args.models or Path("models") / "paper"]
+        paths = sorted(p for d in dirs for p in Path(d).glob("*.pt") if p.stem in ("coco", "fixed"))
         table, per = generalization(args.generalization, paths, settings)
         args.out.mkdir(parents=True, exist_ok=True)
         table.to_csv(args.out / "fig3_generalization.csv", index=False)
