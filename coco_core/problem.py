@@ -168,7 +168,6 @@ class Structure:
         # Big-M rows, ordered (box j, step t = 1..N, face f): SIGN[f] * p_axis(t) <= h + m y.
         n_rows = n_obstacles * n * N_FACES
         j, t, f = np.unravel_index(np.arange(n_rows), (n_obstacles, n, N_FACES))
-        self.face_box, self.face_face = j, f
         cols = lay.x[t + 1, FACE_AXIS[f]]
         self.G = sp.csc_matrix((FACE_SIGN[f], (np.arange(n_rows), cols)), shape=(n_rows, nz))
         # At least one face holds per (box, step): C y <= N_FACES - 1, one row per (box, step).

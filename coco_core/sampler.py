@@ -108,9 +108,3 @@ def sample_scene(
     else:
         x0 = _draw_start(i_rng, config, boxes, sampler.max_tries)
     return Scene(x0, xg, boxes, config)
-
-
-def sample_scenes(
-    n: int, seed: int, config: FreeFlyerConfig = FreeFlyerConfig(), start: int = 0, **kw
-) -> list[Scene]:
-    return [sample_scene(i, seed, config, **kw) for i in range(start, start + n)]
