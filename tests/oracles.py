@@ -44,10 +44,13 @@ def tiny_scene(rng: np.random.Generator, config: FreeFlyerConfig, n_boxes: int =
             return Scene(np.r_[p0, v0], np.r_[pg, 0.0, 0.0], boxes, config)
 
 
-def independent_pinned_cost(config: FreeFlyerConfig, scene: Scene, y: np.ndarray) -> float:
+def independent_pinned_cost(
+    config: FreeFlyerConfig, scene: Scene, y: np.ndarray, big_m: float | None = None
+) -> float:
     """The pinned problem typed from the config's constants alone, in cvxpy: no coco matrices.
 
-    y has shape (n_obs, n_steps, 4); y = 0 enforces a face. Returns inf when infeasible.
+    y has shape (n_obs, n_steps, 4); y = 0 enforces a face, y = 1 drops it, or with ``big_m``
+    shifts it by M (for an M too small to be implied by the table). Returns inf when infeasible.
     """
     import cvxpy as cp
 
@@ -66,9 +69,11 @@ def independent_pinned_cost(config: FreeFlyerConfig, scene: Scene, y: np.ndarray
     for j, (x_lo, x_hi, y_lo, y_hi) in enumerate(scene.boxes):
         for t in range(n):
             p = x[t + 1]
-            for f, con in enumerate((p[0] <= x_lo, p[0] >= x_hi, p[1] <= y_lo, p[1] >= y_hi)):
+            for f, (lhs, rhs) in enumerate(((p[0], x_lo), (-p[0], -x_hi), (p[1], y_lo), (-p[1], -y_hi))):
                 if y[j, t, f] == 0:
-                    cons.append(con)
+                    cons.append(lhs <= rhs)
+                elif big_m is not None:
+                    cons.append(lhs <= rhs + big_m)
     q, r = np.array(config.q_diag), np.array(config.r_diag)
     if config.cost == "quadratic":
         cost = sum(cp.sum(cp.multiply(q, cp.square(x[k] - scene.xg))) for k in range(n + 1))

@@ -37,17 +37,21 @@ def test_scip_equals_brute_force(n_steps, count, seed):
     assert changed >= count // 3, f"boxes changed the optimum in only {changed} of {count} instances"
 
 
-@pytest.mark.parametrize("cost", ["quadratic", "norm"])
-def test_pinned_problem_equals_independent_model(cost):
+@pytest.mark.parametrize(
+    "cost,big_m", [("quadratic", 100.0), ("norm", 100.0), ("quadratic", "tight"), ("quadratic", 0.3)]
+)
+def test_pinned_problem_equals_independent_model(cost, big_m):
     """The formulation's pinned problem against one typed from the constants alone, on random
-    pins: a constraint the formulation adds or drops changes a cost or a verdict here."""
-    cfg = FreeFlyerConfig(n_steps=3, n_obstacles=2, cost=cost)
+    pins: a constraint the formulation adds or drops changes a cost or a verdict here. An M of
+    0.3 is not implied by the table, so the full big-M rows must be used (and are compared)."""
+    cfg = FreeFlyerConfig(n_steps=3, n_obstacles=2, cost=cost, big_m=big_m)
     rng = np.random.default_rng(7)
     pinned = PinnedProblem(cfg, 2)
-    verdicts = set()
+    verdicts, compact = set(), set()
     for _ in range(40):
         scene = tiny_scene(rng, cfg)
-        # enforce, per (box, step), a face the start satisfies, or now and then a random one
+        # enforce, per (box, step), a face the start satisfies, or now and then a random one;
+        # sometimes a second face too (of the other axis, or the opposite one: infeasible)
         b, p = scene.boxes, scene.x0[:2]
         ok = np.stack([p[0] <= b[:, 0], p[0] >= b[:, 1], p[1] <= b[:, 2], p[1] >= b[:, 3]], axis=1)
         y = np.ones((2, 3, 4))
@@ -55,14 +59,18 @@ def test_pinned_problem_equals_independent_model(cost):
             for t in range(3):
                 faces = np.flatnonzero(ok[j]) if rng.random() < 0.8 and ok[j].any() else np.arange(4)
                 y[j, t, rng.choice(faces)] = 0
+                if rng.random() < 0.08:
+                    y[j, t, rng.integers(4)] = 0
         ours = pinned.solve(y, scene)
-        ref = independent_pinned_cost(cfg, scene, y)
+        compact.add(pinned.compact)
+        ref = independent_pinned_cost(cfg, scene, y, big_m if big_m == 0.3 else None)
         verdicts.add(np.isfinite(ref))
         if np.isinf(ref):
             assert ours.status == "infeasible"
         else:
             assert ours.optimal and abs(ours.cost - ref) <= 1e-5 * max(1.0, ref), (ours.cost, ref)
     assert verdicts == {True, False}
+    assert compact == ({False} if big_m == 0.3 else {True})
 
 
 @pytest.mark.parametrize("cost", ["quadratic", "norm"])

@@ -67,9 +67,15 @@ def test_other_strategies_are_infeasible_or_no_better(data):
 
 
 def test_impossible_strategy_is_infeasible(data):
+    """Left of box 0 and right of it at once: the compact rows see it without a solve, and the
+    full big-M rows (an M not implied by the table) let Clarabel certify it quickly."""
     train, _, _ = data
-    pinned = PinnedProblem(train.config, train.obstacles.shape[1])
     y = np.ones((train.obstacles.shape[1], train.config.n_steps, 4))
-    y[0, 2, [0, 1]] = 0  # left of box 0 and right of it at once
+    y[0, 2, [0, 1]] = 0
+    sol = PinnedProblem(train.config, train.obstacles.shape[1]).solve(y, train.scene(0))
+    assert sol.status == "infeasible" and sol.info["reason"] == "opposite faces enforced"
+    small_m = train.config.replace(big_m=0.01)
+    pinned = PinnedProblem(small_m, train.obstacles.shape[1])
     sol = pinned.solve(y, train.scene(0))
+    assert not pinned.compact
     assert sol.status == "infeasible" and sol.info["iterations"] < 30
