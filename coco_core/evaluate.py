@@ -96,6 +96,7 @@ def run_method(name: str, method, test, n: int | None = None, progress: bool = T
                 "cost": r.cost,
                 "cost_opt": float(test.cost[i]),
                 "n_solves": r.n_solves,
+                "n_screened": r.n_screened,
                 "time_total": r.time_total,
                 "time_render": r.time_render,
                 "time_network": r.time_network,

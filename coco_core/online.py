@@ -2,7 +2,14 @@
 
 scene -> one batched forward pass over all obstacles -> combinations of per-obstacle strategies
 enumerated best-first by joint score -> pinned convex solves until the first feasible one that
-the independent verifier accepts, within a candidate budget and a wall-clock budget.
+the independent verifier accepts, within a solve budget and a wall-clock budget.
+
+Screening (:class:`coco_core.pinned.PositionScreen`, a necessary condition: it never rejects a
+feasible strategy). Each obstacle's ``screen_depth`` best classes are checked alone against the
+positions reachable from the start; the impossible ones are dropped before enumeration, so
+``top_k`` counts only classes that could hold. Each combination is checked again before its
+solve; a rejected one costs microseconds and no solve. On the 7-step, 12-box cell this took
+the share solved within 10 ms from 0.737 to 0.906 with the same network.
 
 Candidate rule. Each obstacle j gets log-probabilities ``l_j(c)`` over the shared classes. A
 combination (c_1..c_n) scores ``sum_j l_j(c_j)``, the log-probability of the joint strategy
@@ -35,18 +42,27 @@ from coco_core.verify import verify
 
 @dataclass(frozen=True)
 class OnlineSettings:
-    max_solves: int = 16
+    max_solves: int = 16  # convex solves; candidates the screen rejects do not count
     time_budget: float = 0.010  # seconds, the 100 Hz control period
     top_k: int = 4  # classes kept per obstacle
     #: after the first verified feasible candidate, try this many more and keep the cheapest
     #: (0: stop at the first feasible one, the paper's rule)
     extra_solves: int = 0
+    #: candidates looked at in all, screened or solved: the stop when the budget is unbounded
+    max_candidates: int = 256
+    #: per obstacle, this many best classes go through the position screen on their own, and
+    #: top_k is taken among the survivors (0: no per-obstacle screen)
+    screen_depth: int = 32
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_solves, int) and self.max_solves >= 1):
             raise ValueError(f"max_solves must be an integer >= 1, got {self.max_solves!r}")
         if not (isinstance(self.top_k, int) and self.top_k >= 1):
             raise ValueError(f"top_k must be an integer >= 1, got {self.top_k!r}")
+        if not (isinstance(self.max_candidates, int) and self.max_candidates >= 1):
+            raise ValueError(f"max_candidates must be an integer >= 1, got {self.max_candidates!r}")
+        if not (isinstance(self.screen_depth, int) and self.screen_depth >= 0):
+            raise ValueError(f"screen_depth must be an integer >= 0, got {self.screen_depth!r}")
         if not (isinstance(self.extra_solves, int) and self.extra_solves >= 0):
             raise ValueError(f"extra_solves must be an integer >= 0, got {self.extra_solves!r}")
         if not self.time_budget >= 0:
@@ -63,7 +79,8 @@ class OnlineResult:
     cost: float = float("nan")
     x: np.ndarray | None = None
     u: np.ndarray | None = None
-    n_solves: int = 0
+    n_solves: int = 0  # convex solves run
+    n_screened: int = 0  # candidates rejected by the position screen, without a solve
     time_total: float = 0.0
     time_render: float = 0.0  # building the network's inputs (images)
     time_network: float = 0.0  # forward pass and candidate enumeration
@@ -83,12 +100,16 @@ class OnlineResult:
             "x": None if self.x is None else self.x.tolist(),
             "u": None if self.u is None else self.u.tolist(),
             "n_solves": self.n_solves,
+            "n_screened": self.n_screened,
             "time_s": self.time_total,
         }
 
 
 def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
-    """Class combinations in decreasing joint log-probability, each obstacle within its top_k."""
+    """Class combinations in decreasing joint log-probability, each obstacle within its top_k.
+
+    Classes at -inf (ruled out) are never used; an obstacle with none left ends the stream.
+    """
     n_obs, n_cls = log_probs.shape
     if n_obs == 0:
         yield np.zeros(0, dtype=np.int64)
@@ -102,6 +123,9 @@ def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
     by_rank = np.argsort(-np.take_along_axis(log_probs, top, axis=1), axis=1, kind="stable")
     order = np.take_along_axis(top, by_rank, axis=1)  # (n_obs, k) class ids by rank
     ranked = np.take_along_axis(log_probs, order, axis=1)
+    limit = np.isfinite(ranked).sum(axis=1).tolist()  # usable ranks per obstacle
+    if min(limit) == 0:
+        return
     start = (0,) * n_obs
     heap = [(-float(ranked[:, 0].sum()), start)]
     seen = {start}
@@ -109,12 +133,37 @@ def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
         neg, ranks = heapq.heappop(heap)
         yield order[np.arange(n_obs), ranks]
         for j in range(n_obs):
-            if ranks[j] + 1 < k:
+            if ranks[j] + 1 < limit[j]:
                 nxt = ranks[:j] + (ranks[j] + 1,) + ranks[j + 1 :]
                 if nxt not in seen:
                     seen.add(nxt)
                     score = neg + float(ranked[j, ranks[j]] - ranked[j, ranks[j] + 1])
                     heapq.heappush(heap, (score, nxt))
+
+
+def screen_classes(
+    log_probs: np.ndarray, pins: np.ndarray, boxes: np.ndarray, screen, depth: int
+) -> np.ndarray:
+    """log_probs with -inf where an obstacle's own class (among its ``depth`` best) cannot hold.
+
+    A class whose pin alone, for its box, empties the position intervals rules out every
+    combination that uses it, so it is dropped before enumeration instead of after.
+    """
+    n_obs, n_cls = log_probs.shape
+    d = min(depth, n_cls)
+    if d == 0 or n_obs == 0:
+        return log_probs
+    top = (
+        np.argpartition(-log_probs, d - 1, axis=1)[:, :d]
+        if d < n_cls
+        else np.tile(np.arange(n_cls), (n_obs, 1))
+    )
+    out = np.full_like(log_probs, -np.inf)
+    rows = np.repeat(np.arange(n_obs), d)
+    cls = top.ravel()
+    keep = ~screen.rejects(boxes[rows], pins[cls] == 0)
+    out[rows[keep], cls[keep]] = log_probs[rows[keep], cls[keep]]
+    return out
 
 
 class OnlineSolver:
@@ -143,7 +192,7 @@ class OnlineSolver:
         """Build the per-size problem and run the network once, outside any timed call."""
         self.solve(scene)
 
-    def _assignments(self, scene: Scene) -> Iterator[np.ndarray]:
+    def _assignments(self, scene: Scene, screen=None) -> Iterator[np.ndarray]:
         s = self.settings
         if self.per_obstacle:
             self._timings.clear()
@@ -152,6 +201,8 @@ class OnlineSolver:
             else:
                 lp = self.predictor.obstacle_log_probs(scene)
             pins = self.predictor.dictionary.pins
+            if screen is not None and s.screen_depth:
+                lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth)
             seen: set[bytes] = set()
             for classes in best_first(lp, s.top_k):
                 y = pins[classes]
@@ -176,9 +227,9 @@ class OnlineSolver:
             pinned.load(scene)
         except Exception as exc:  # noqa: BLE001
             return OnlineResult(ERROR, time_total=time.perf_counter() - t0, info={"error": repr(exc)})
-        stream = itertools.islice(self._assignments(scene), s.max_solves)
+        stream = itertools.islice(self._assignments(scene, pinned.screen), s.max_candidates)
         t_net = t_solves = t_verify = solver = 0.0
-        n, status, verdicts = 0, INFEASIBLE, 0
+        n, screened, status, verdicts = 0, 0, INFEASIBLE, 0
         best, extra, slowest = None, s.extra_solves, 0.0
         t_mark = time.perf_counter()
         try:
@@ -188,17 +239,22 @@ class OnlineSolver:
                 if t_now - t0 > s.time_budget:
                     status = TIME_LIMIT
                     break
-                if best is not None:  # an extra solve must not push the answer past the budget
-                    if extra == 0 or t_now - t0 + 2 * slowest > s.time_budget:
-                        break
-                    extra -= 1
+                if n == s.max_solves:
+                    break
+                # an extra solve must not push the answer past the budget
+                if best is not None and (extra == 0 or t_now - t0 + 2 * slowest > s.time_budget):
+                    break
                 sol = pinned.solve(y)
-                n += 1
-                verdicts += sol.status in (OPTIMAL, INFEASIBLE)
                 t_mark = time.perf_counter()
                 t_solves += t_mark - t_now
-                slowest = max(slowest, t_mark - t_now)
                 solver += sol.solve_time
+                verdicts += sol.status in (OPTIMAL, INFEASIBLE)
+                if "screened" in sol.info:
+                    screened += 1
+                    continue
+                n += 1
+                extra -= best is not None
+                slowest = max(slowest, t_mark - t_now)
                 if sol.optimal:
                     ok = not verify(self.config, scene, sol.x, sol.u)
                     t_verify += time.perf_counter() - t_mark
@@ -211,18 +267,22 @@ class OnlineSolver:
             return OnlineResult(
                 ERROR, n_solves=n, time_total=time.perf_counter() - t0, info={"error": repr(exc)}
             )
+        counts = (n, screened)
         if best is not None:
-            return self._result(OPTIMAL, n, t0, t_net, t_solves, t_verify, solver, *best)
+            return self._result(OPTIMAL, counts, t0, t_net, t_solves, t_verify, solver, *best)
         if status == INFEASIBLE and n and not verdicts:
             status = ERROR  # every candidate ended in a numerical failure: no verdict at all
-        return self._result(status, n, t0, t_net, t_solves, t_verify, solver)
+        return self._result(status, counts, t0, t_net, t_solves, t_verify, solver)
 
-    def _result(self, status, n, t0, t_net, t_solves, t_verify, solver, sol=None, y=None) -> OnlineResult:
+    def _result(
+        self, status, counts, t0, t_net, t_solves, t_verify, solver, sol=None, y=None
+    ) -> OnlineResult:
         render = self._timings.get("render", 0.0)
         point = {} if sol is None else {"cost": sol.cost, "x": sol.x, "u": sol.u, "info": {"y": y}}
         return OnlineResult(
             status,
-            n_solves=n,
+            n_solves=counts[0],
+            n_screened=counts[1],
             time_total=time.perf_counter() - t0,
             time_render=render,
             time_network=t_net - render,

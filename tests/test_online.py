@@ -64,12 +64,38 @@ def test_online_solver_with_oracle_finds_the_optimum(data):
         assert abs(r.cost - train.cost[i]) <= 1e-5 * max(1, train.cost[i])
         assert verify(train.config, train.scene(i), r.x, r.u) == []
         assert r.time_total >= r.time_solves + r.time_network
-    flipped = OnlineSolver(Oracle(train, sd, flip=True), train.config, OnlineSettings(time_budget=1.0))
-    results = [flipped.solve(train.scene(i)) for i in range(30)]
-    assert max(r.n_solves for r in results) >= 2  # when the first guess fails, the next is tried
-    for i, r in enumerate(results):  # the truth is among the first two: always feasible, never better
-        assert r.feasible and r.cost >= train.cost[i] * (1 - 1e-5) - 1e-7
-        assert r.n_solves > 1 or abs(r.cost - train.cost[i]) > 1e-9 or r.n_solves == 1
+    screened = {}
+    for depth in (0, 32):  # without and with the per-obstacle screen
+        settings = OnlineSettings(time_budget=1.0, screen_depth=depth)
+        flipped = OnlineSolver(Oracle(train, sd, flip=True), train.config, settings)
+        results = [flipped.solve(train.scene(i)) for i in range(30)]
+        for i, r in enumerate(results):  # the truth is among the first two: feasible, never better
+            assert r.feasible and r.cost >= train.cost[i] * (1 - 1e-5) - 1e-7
+        screened[depth] = sum(r.n_screened for r in results)
+        if depth == 0:  # when the first guess fails (in a solve or in the screen), the next is tried
+            assert max(r.n_solves + r.n_screened for r in results) >= 2
+    # the per-obstacle screen drops impossible first guesses before they become candidates
+    assert screened[32] < screened[0]
+
+
+def test_screen_keeps_the_truth_and_drops_impossible_classes(data):
+    """The per-obstacle screen never drops a problem's own class (it is feasible), and on other
+    problems' classes it drops some: otherwise it would be doing nothing."""
+    from coco_core.online import screen_classes
+    from coco_core.pinned import PositionScreen
+
+    train, sd = data
+    screen, oracle = PositionScreen(train.config), Oracle(train, sd)
+    dropped = 0
+    for i in range(30):
+        scene = train.scene(i)
+        screen.load(scene)
+        lp = np.zeros((scene.n_obstacles, len(sd)))
+        kept = np.isfinite(screen_classes(lp, sd.pins, scene.boxes, screen, depth=len(sd)))
+        true = oracle.labels[i][: scene.n_obstacles]
+        assert kept[np.arange(scene.n_obstacles), true].all()
+        dropped += (~kept).sum()
+    assert dropped > 0
 
 
 def test_scene_without_boxes(data):

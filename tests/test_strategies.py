@@ -67,15 +67,40 @@ def test_other_strategies_are_infeasible_or_no_better(data):
 
 
 def test_impossible_strategy_is_infeasible(data):
-    """Left of box 0 and right of it at once: the compact rows see it without a solve, and the
-    full big-M rows (an M not implied by the table) let Clarabel certify it quickly."""
+    """Left of box 0 and right of it at once: the screen sees it, the compact rows see it
+    without the screen, and the full big-M rows (an M not implied by the table) let Clarabel
+    certify it quickly."""
     train, _, _ = data
-    y = np.ones((train.obstacles.shape[1], train.config.n_steps, 4))
+    n_obs, scene = train.obstacles.shape[1], train.scene(0)
+    y = np.ones((n_obs, train.config.n_steps, 4))
     y[0, 2, [0, 1]] = 0
-    sol = PinnedProblem(train.config, train.obstacles.shape[1]).solve(y, train.scene(0))
-    assert sol.status == "infeasible" and sol.info["reason"] == "opposite faces enforced"
-    small_m = train.config.replace(big_m=0.01)
-    pinned = PinnedProblem(small_m, train.obstacles.shape[1])
-    sol = pinned.solve(y, train.scene(0))
+    sol = PinnedProblem(train.config, n_obs).solve(y, scene)
+    assert sol.status == "infeasible" and sol.info["screened"] == "position intervals"
+    sol = PinnedProblem(train.config, n_obs, screen=False).solve(y, scene)
+    assert sol.status == "infeasible" and sol.info["screened"] == "opposite faces enforced"
+    pinned = PinnedProblem(train.config.replace(big_m=0.01), n_obs, screen=False)
+    sol = pinned.solve(y, scene)
     assert not pinned.compact
     assert sol.status == "infeasible" and sol.info["iterations"] < 30
+
+
+def test_screen_never_rejects_a_feasible_candidate(data):
+    """Every candidate the screen rejects is infeasible for Clarabel; and it rejects most of the
+    infeasible ones among strategies taken from other problems."""
+    train, _, _ = data
+    n_obs = train.obstacles.shape[1]
+    screened, plain = PinnedProblem(train.config, n_obs), PinnedProblem(train.config, n_obs, screen=False)
+    rng = np.random.default_rng(3)
+    caught = infeasible = 0
+    for i in range(40):
+        scene = train.scene(i)
+        screened.load(scene)
+        plain.load(scene)
+        for k in [i, *rng.choice(len(train), 5, replace=False)]:
+            a, b = screened.solve(train.y[k]), plain.solve(train.y[k])
+            assert a.status == b.status or (a.info.get("screened") and b.status == "error")
+            if a.optimal:
+                assert abs(a.cost - b.cost) <= 1e-9 * max(1.0, b.cost)
+            infeasible += b.status == "infeasible"
+            caught += "screened" in a.info
+    assert infeasible >= 20 and caught >= infeasible // 2, (caught, infeasible)
