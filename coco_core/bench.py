@@ -33,6 +33,8 @@ def machine() -> str:
 
 
 def _quantiles(ms: np.ndarray, prefix: str) -> dict:
+    if not len(ms):
+        return {f"{prefix}_{q}_ms": float("nan") for q in ("median", "p90", "p99", "max")}
     return {
         f"{prefix}_median_ms": float(np.median(ms)),
         f"{prefix}_p90_ms": float(np.percentile(ms, 90)),
@@ -85,7 +87,8 @@ def bench_micp(n: int, seed: int, config: FreeFlyerConfig, progress: bool = True
 
 def bench_online_solve(data_root: Path, n: int, progress: bool = True) -> pd.DataFrame:
     """Pinned solves of the problems' own strategies (feasible) and of other problems'
-    strategies that turn out infeasible, timed directly and through cvxpy."""
+    strategies that turn out infeasible, timed directly and through cvxpy; and, for those
+    infeasible ones, the position screen: how many it rejects without a solve, and how fast."""
     from tqdm import tqdm
 
     from coco_core.data import load_dataset
@@ -93,14 +96,21 @@ def bench_online_solve(data_root: Path, n: int, progress: bool = True) -> pd.Dat
     test = load_dataset(data_root, "test")
     cfg, n_obs = test.config, test.obstacles.shape[1]
     n = min(n, len(test))
-    pinned = PinnedProblem(cfg, n_obs)
+    pinned, raw = PinnedProblem(cfg, n_obs), PinnedProblem(cfg, n_obs, screen=False)
     cvx = cvxpy_pinned(pinned.structure)
     rng = np.random.default_rng(0)
-    rec: dict[str, list] = {"direct_feasible": [], "direct_infeasible": [], "cvxpy_feasible": []}
+    rec: dict[str, list] = {
+        "direct_feasible": [],
+        "direct_infeasible": [],
+        "cvxpy_feasible": [],
+        "screen_rejected": [],
+        "screen_passed_infeasible": [],
+    }
     worst = 0.0
     for i in tqdm(range(n), desc="bench-online-solve", disable=not progress):
         scene = test.scene(i)
         form = pinned.load(scene)
+        raw.load(scene)
         t0 = time.perf_counter()
         sol = pinned.solve(test.y[i])
         rec["direct_feasible"].append(time.perf_counter() - t0)
@@ -111,10 +121,15 @@ def bench_online_solve(data_root: Path, n: int, progress: bool = True) -> pd.Dat
         for _ in range(20):  # another problem's assignment, until one is infeasible here
             j = int(rng.integers(len(test)))
             t0 = time.perf_counter()
-            other = pinned.solve(test.y[j])
+            other = raw.solve(test.y[j])
             dt = time.perf_counter() - t0
-            if other.status == "infeasible":
+            if other.status == "infeasible" and "screened" not in other.info:
                 rec["direct_infeasible"].append(dt)
+                t0 = time.perf_counter()
+                screened = "screened" in pinned.solve(test.y[j]).info
+                rec["screen_rejected" if screened else "screen_passed_infeasible"].append(
+                    time.perf_counter() - t0
+                )
                 break
     rows = []
     for name, times in rec.items():

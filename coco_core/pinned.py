@@ -105,55 +105,53 @@ class _Conic:
 
 
 class PositionScreen:
-    """Interval propagation on positions: True when the enforced faces cannot all hold."""
+    """Interval propagation on positions: True when the enforced faces cannot all hold.
+
+    Per axis and step t = 1..N the position lies in [lo_t, hi_t]: the reach from the start,
+    cut by the table and the enforced faces. A path exists (in the relaxation) only if
+    ``lo_u - hi_v <= |u - v| * dt * vel_max`` for all steps u, v: the whole check is one
+    broadcast comparison. The start itself adds nothing: the reach already lies within
+    ``p0 +- t * dt * vel_max``.
+    """
 
     def __init__(self, config: FreeFlyerConfig, eps: float = 1e-6):
-        self.config, self.eps = config, eps
-        self.travel = config.dt * config.vel_max * np.arange(config.n_knots)[:, None]  # (N+1, 1)
+        self.config = config
+        t = np.arange(1, config.n_knots)
+        # (N, N, 1): travel allowed between steps u and v, plus the tolerance
+        self.slack = (np.abs(t[:, None] - t[None, :]) * config.dt * config.vel_max + eps)[..., None]
         self.lo = self.hi = self.boxes = None
 
     def load(self, scene: Scene) -> None:
         """Reach from x0 per axis (|u_axis| <= umax, |v| <= vel_max), clipped to the table."""
         c = self.config
-        lo, hi = np.zeros((c.n_knots, 2)), np.zeros((c.n_knots, 2))
+        lo, hi = np.zeros((c.n_steps, 2)), np.zeros((c.n_steps, 2))
+        p_lo = p_hi = np.zeros(2)
         v_lo = v_hi = scene.x0[2:]
         for t in range(c.n_steps):
             n_lo = np.maximum(v_lo - c.dt * c.umax, -c.vel_max)
             n_hi = np.minimum(v_hi + c.dt * c.umax, c.vel_max)
-            lo[t + 1] = lo[t] + 0.5 * c.dt * (v_lo + n_lo)
-            hi[t + 1] = hi[t] + 0.5 * c.dt * (v_hi + n_hi)
+            p_lo, p_hi = p_lo + 0.5 * c.dt * (v_lo + n_lo), p_hi + 0.5 * c.dt * (v_hi + n_hi)
+            lo[t], hi[t] = p_lo, p_hi
             v_lo, v_hi = n_lo, n_hi
-        self.lo = np.maximum(scene.x0[:2] + lo, c.x_min[:2])
+        self.lo = np.maximum(scene.x0[:2] + lo, c.x_min[:2])  # (N, 2), steps 1..N
         self.hi = np.minimum(scene.x0[:2] + hi, c.x_max[:2])
         self.boxes = scene.boxes[:, None, :]  # (box, 1, 4)
 
     def infeasible(self, held: np.ndarray) -> bool:
         """One full candidate; ``held``: (box, step, 4) booleans, True = face enforced."""
         b = self.boxes
-        upper = np.where(held[..., 0::2], b[..., 0::2], np.inf).min(axis=0, initial=np.inf)  # (N, 2)
-        lower = np.where(held[..., 1::2], b[..., 1::2], -np.inf).max(axis=0, initial=-np.inf)
-        return bool(self._empty(upper, lower))
+        hi = np.where(held[..., 0::2], b[..., 0::2], np.inf).min(axis=0, initial=np.inf)  # (N, 2)
+        lo = np.where(held[..., 1::2], b[..., 1::2], -np.inf).max(axis=0, initial=-np.inf)
+        np.minimum(hi, self.hi, out=hi)
+        np.maximum(lo, self.lo, out=lo)
+        return bool(np.any(lo[:, None, :] - hi[None, :, :] > self.slack))
 
     def rejects(self, boxes: np.ndarray, held: np.ndarray) -> np.ndarray:
         """Single-box strategies, M at once: boxes (M, 4), held (M, step, 4) -> (M,) booleans."""
         b = boxes[:, None, :]
-        upper = np.where(held[..., 0::2], b[..., 0::2], np.inf)  # (M, N, 2)
-        lower = np.where(held[..., 1::2], b[..., 1::2], -np.inf)
-        return self._empty(upper, lower)
-
-    def _empty(self, upper: np.ndarray, lower: np.ndarray) -> np.ndarray:
-        """Face bounds (..., N, 2) at steps 1..N -> (...) True where no position path fits."""
-        shape = upper.shape[:-2] + self.hi.shape
-        hi, lo = np.broadcast_to(self.hi, shape).copy(), np.broadcast_to(self.lo, shape).copy()
-        np.minimum(hi[..., 1:, :], upper, out=hi[..., 1:, :])
-        np.maximum(lo[..., 1:, :], lower, out=lo[..., 1:, :])
-        # forward then backward: hi_t <= hi_u + |t - u| d and lo_t >= lo_u - |t - u| d
-        s = self.travel
-        hi = s + np.minimum.accumulate(hi - s, axis=-2)
-        lo = np.maximum.accumulate(lo + s, axis=-2) - s
-        hi = np.minimum.accumulate((hi + s)[..., ::-1, :], axis=-2)[..., ::-1, :] - s
-        lo = s + np.maximum.accumulate((lo - s)[..., ::-1, :], axis=-2)[..., ::-1, :]
-        return np.any(lo > hi + self.eps, axis=(-2, -1))
+        hi = np.minimum(np.where(held[..., 0::2], b[..., 0::2], np.inf), self.hi)  # (M, N, 2)
+        lo = np.maximum(np.where(held[..., 1::2], b[..., 1::2], -np.inf), self.lo)
+        return np.any(lo[:, :, None, :] - hi[:, None, :, :] > self.slack, axis=(1, 2, 3))
 
 
 class PinnedProblem:

@@ -199,6 +199,8 @@ def test_solve_command_with_the_committed_model(tmp_path):
         str(tmp_path / "in.jsonl"),
         "--out",
         str(tmp_path / "out.jsonl"),
+        "--budget-ms",
+        "200",  # a loaded CI machine must not turn this into a timing test
     ]
     subprocess.run(cmd, check=True, capture_output=True)
     out = [json.loads(line) for line in (tmp_path / "out.jsonl").read_text().splitlines()]
