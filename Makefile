@@ -20,11 +20,12 @@ GEN_DIR := $(if $(filter paper,$(PROFILE)),data/gen,data/$(PROFILE)-gen)
 GEN_N := $(if $(filter paper,$(PROFILE)),1000,40)
 GEN_OBSTACLES := $(if $(filter paper,$(PROFILE)),6 7 8 9 10 11 12,6 8 12)
 GEN_STEPS ?= 5
-# networks for other horizons, evaluated on their own cells (see the README's Figure 3)
-GEN_MODELS := $(if $(filter paper,$(PROFILE)),$(wildcard models/steps*),)
 GEN_SHARD := $(if $(filter paper,$(PROFILE)),500,50)
+# the other horizons of Figure 3: each its own data, network and cells (`make horizon STEPS=...`)
+HORIZONS := $(if $(filter paper,$(PROFILE)),7 9 11,)
+GEN_MODELS := $(foreach s,$(HORIZONS),models/steps$(s))
 
-.PHONY: env lock test lint format bench-micp bench-online-solve data audit train evaluate generalization horizon notebooks \
+.PHONY: env lock test lint format bench-micp bench-online-solve data audit train evaluate generalization horizon gen-cells notebooks \
 	figures strategies ci-artifacts clean-env
 
 # The venv is rebuilt only when the lock changes; the stamp makes `make env` idempotent.
@@ -81,25 +82,32 @@ evaluate: train
 	@echo "== evaluate ($(PROFILE)): every method on the test split; ci ~1 min, paper ~15 min"
 	$(PY) -m coco_core.evaluate --data data/$(PROFILE) --models $(MODELS) --out $(RESULTS)
 
-generalization: train
-	@echo "== generalization ($(PROFILE)): test cells with $(GEN_OBSTACLES) obstacles; paper ~6 min"
+# Test cells for one horizon (GEN_STEPS): 1,000 feasible problems per obstacle count (paper).
+gen-cells: env
 	for n in $(GEN_OBSTACLES); do \
 		$(PY) -m coco_core.data generate --profile gen --n $(GEN_N) --shard-size $(GEN_SHARD) --steps $(GEN_STEPS) --obstacles $$n \
 			--out $(GEN_DIR)/steps$(GEN_STEPS)_obs$$n --workers $(WORKERS) --no-progress || exit 1; \
 	done
+
+# Figure 3: the 5-step cells, every other horizon (paper only; each step is skipped when its
+# output is complete, so with the committed data and models this is the evaluation alone)
+generalization: train
+	@echo "== generalization ($(PROFILE)): 5-step cells, horizons '$(HORIZONS)', then every network on its cells"
+	$(MAKE) --no-print-directory gen-cells GEN_STEPS=5
+	for s in $(HORIZONS); do $(MAKE) --no-print-directory horizon PROFILE=paper STEPS=$$s || exit 1; done
 	$(PY) -m coco_core.evaluate --generalization $(GEN_DIR) --model-dirs $(MODELS) $(GEN_MODELS) --out $(RESULTS)
 
-# Another horizon for Figure 3 (e.g. STEPS=7): training data sized by throughput (33,000 problems,
-# ~8 min at 7 steps), a CoCo CNN with a 15-minute cap, and its 6-12-obstacle test cells.
+# One more horizon: training data sized by throughput (33,000 problems: 12 min at 7 steps,
+# 28 at 9, ~40 at 11 on 2 workers), a CoCo CNN capped at 15 minutes, its 6-12-obstacle cells.
 STEPS ?= 7
 HORIZON_N ?= 33000
 HORIZON_MINUTES ?= 15
 horizon: env
 	$(PY) -m coco_core.data generate --profile paper --n $(HORIZON_N) --steps $(STEPS) \
-		--out data/steps$(STEPS) --workers $(WORKERS)
+		--out data/steps$(STEPS) --workers $(WORKERS) --no-progress
 	$(PY) -m coco_core.train --data data/steps$(STEPS) --model coco --out models/steps$(STEPS) \
 		--max-minutes $(HORIZON_MINUTES) --skip-existing
-	$(MAKE) --no-print-directory generalization PROFILE=paper GEN_STEPS=$(STEPS)
+	$(MAKE) --no-print-directory gen-cells PROFILE=paper GEN_STEPS=$(STEPS)
 
 notebooks: evaluate generalization
 	@echo "== notebooks ($(PROFILE)): papermill, ~1 min"
