@@ -2,7 +2,7 @@
 
 Each input line: ``{"x0": [4], "xg": [4], "obstacles": [[x_min, x_max, y_min, y_max], ...]}``
 with any number of boxes (``xg`` defaults to the config's goal). Each output line, in input
-order: ``{"status", "cost", "x", "u", "n_solves", "time_s"}``; a bad line gets
+order: ``{"status", "cost", "x", "u", "n_solves", "n_screened", "time_s"}``; a bad line gets
 ``{"status": "error", "error": ...}`` on its own output line and the others are still solved.
 """
 
