@@ -344,6 +344,17 @@ class TorchPredictor(Predictor):
         while the model holds that epoch's weights; ``resume`` continues from a saved
         :class:`FitState`. Batches are assembled (rendered) one ahead in a helper thread.
         """
+        # Weight decay drives unused weights into float32 subnormals, and matmuls over those run
+        # ~60x slower on x86 (measured: 93 ms against 1.5 ms for a 256x512 @ 512x512 step);
+        # flushing them to zero costs nothing in accuracy. Restored after training.
+        flushing = torch.set_flush_denormal(True)
+        try:
+            return self._fit(train, val, settings, on_batch, on_epoch, resume)
+        finally:
+            if flushing:
+                torch.set_flush_denormal(False)
+
+    def _fit(self, train, val, settings, on_batch, on_epoch, resume) -> FitState:
         s = settings or self.train_settings()
         self.ensure_built(train)
         samples = self._train_samples(train)
