@@ -122,18 +122,17 @@ class PositionScreen:
         self.lo = self.hi = self.boxes = None
 
     def load(self, scene: Scene) -> None:
-        """Reach from x0 per axis (|u_axis| <= umax, |v| <= vel_max), clipped to the table."""
+        """Reach from x0 per axis (|u_axis| <= umax, |v| <= vel_max), clipped to the table: the
+        extreme velocity after t steps is min(v0 + t dt umax, vel_max), and p moves by the mean
+        of consecutive velocities times dt."""
         c = self.config
-        lo, hi = np.zeros((c.n_steps, 2)), np.zeros((c.n_steps, 2))
-        p_lo = p_hi = np.zeros(2)
-        v_lo = v_hi = scene.x0[2:]
-        for t in range(c.n_steps):
-            n_lo = np.maximum(v_lo - c.dt * c.umax, -c.vel_max)
-            n_hi = np.minimum(v_hi + c.dt * c.umax, c.vel_max)
-            p_lo, p_hi = p_lo + 0.5 * c.dt * (v_lo + n_lo), p_hi + 0.5 * c.dt * (v_hi + n_hi)
-            lo[t], hi[t] = p_lo, p_hi
-            v_lo, v_hi = n_lo, n_hi
-        self.lo = np.maximum(scene.x0[:2] + lo, c.x_min[:2])  # (N, 2), steps 1..N
+        t = np.arange(c.n_knots)[:, None]
+        v0, dv = scene.x0[2:], c.dt * c.umax
+        v_hi = np.minimum(v0 + t * dv, c.vel_max)
+        v_lo = np.maximum(v0 - t * dv, -c.vel_max)
+        hi = np.cumsum(0.5 * c.dt * (v_hi[:-1] + v_hi[1:]), axis=0)  # (N, 2), steps 1..N
+        lo = np.cumsum(0.5 * c.dt * (v_lo[:-1] + v_lo[1:]), axis=0)
+        self.lo = np.maximum(scene.x0[:2] + lo, c.x_min[:2])
         self.hi = np.minimum(scene.x0[:2] + hi, c.x_max[:2])
         self.boxes = scene.boxes[:, None, :]  # (box, 1, 4)
 
@@ -151,7 +150,10 @@ class PositionScreen:
         b = boxes[:, None, :]
         hi = np.minimum(np.where(held[..., 0::2], b[..., 0::2], np.inf), self.hi)  # (M, N, 2)
         lo = np.maximum(np.where(held[..., 1::2], b[..., 1::2], -np.inf), self.lo)
-        return np.any(lo[:, :, None, :] - hi[:, None, :, :] > self.slack, axis=(1, 2, 3))
+        # (axis, N, M) contiguous, so the pairwise comparison runs along M
+        hi, lo = np.ascontiguousarray(hi.transpose(2, 1, 0)), np.ascontiguousarray(lo.transpose(2, 1, 0))
+        gap = lo[:, :, None, :] - hi[:, None, :, :]  # (2, N, N, M)
+        return (gap > self.slack[None]).reshape(-1, len(boxes)).any(axis=0)
 
 
 class PinnedProblem:

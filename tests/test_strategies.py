@@ -104,3 +104,26 @@ def test_screen_never_rejects_a_feasible_candidate(data):
             infeasible += b.status == "infeasible"
             caught += "screened" in a.info
     assert infeasible >= 20 and caught >= infeasible // 2, (caught, infeasible)
+
+
+def test_screen_batch_agrees_with_single_checks(data):
+    """``rejects`` (many single-box strategies at once) gives what ``infeasible`` gives for
+    each of them alone, on a mix that it accepts and rejects."""
+    from coco_core.pinned import PositionScreen
+
+    train, _, _ = data
+    n_obs, n_steps = train.obstacles.shape[1], train.config.n_steps
+    screen, rng = PositionScreen(train.config), np.random.default_rng(5)
+    verdicts = set()
+    for i in range(10):
+        scene = train.scene(i)
+        screen.load(scene)
+        k, j = rng.integers(len(train), size=30), rng.integers(n_obs, size=30)
+        held = train.y[k, j] == 0
+        batch = screen.rejects(scene.boxes[j], held)
+        for m in range(30):
+            one = np.zeros((n_obs, n_steps, 4), bool)
+            one[j[m]] = held[m]
+            assert batch[m] == screen.infeasible(one)
+            verdicts.add(bool(batch[m]))
+    assert verdicts == {True, False}
