@@ -215,11 +215,10 @@ class PinnedProblem:
         if y.size != f.h.size:
             raise ValueError(f"y must have {f.h.size} entries, got {y.size}")
         t0 = time.perf_counter()
-        if self.screen is not None and self.screen.infeasible(
-            y.reshape(-1, self.config.n_steps, N_FACES) < 0.5
-        ):
+        held = y.reshape(-1, self.config.n_steps, N_FACES) < 0.5  # enforced faces
+        if self.screen is not None and self.screen.infeasible(held):
             return _screened("position intervals", t0)
-        sol = self._solve_compact(y, f) if self.compact else self._full.solve(f.h + f.m * y)
+        sol = self._solve_compact(held, f) if self.compact else self._full.solve(f.h + f.m * y)
         if sol is None:
             return _screened("opposite faces enforced", t0)
         elapsed = time.perf_counter() - t0
@@ -232,9 +231,9 @@ class PinnedProblem:
         status = INFEASIBLE if sol.status in _INFEASIBLE else ERROR
         return Solution(status, solve_time=elapsed, info=info)
 
-    def _solve_compact(self, y: np.ndarray, f: Formulation):
+    def _solve_compact(self, held: np.ndarray, f: Formulation):
         """One row per (box, step, axis); None when both faces of an axis are enforced."""
-        held = (y < 0.5).reshape(-1, 2, 2)  # (box * step, axis, face of that axis)
+        held = held.reshape(-1, 2, 2)  # (box * step, axis, face of that axis)
         first, second = held[..., 0], held[..., 1]
         if np.any(first & second):
             return None
