@@ -105,6 +105,14 @@ class OnlineResult:
         }
 
 
+def _top_classes(log_probs: np.ndarray, k: int) -> np.ndarray:
+    """(n_obs, k) ids of each obstacle's k best classes, unordered; 1 <= k <= n_classes."""
+    n_obs, n_cls = log_probs.shape
+    if k < n_cls:
+        return np.argpartition(-log_probs, k - 1, axis=1)[:, :k]
+    return np.tile(np.arange(n_cls), (n_obs, 1))
+
+
 def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
     """Class combinations in decreasing joint log-probability, each obstacle within its top_k.
 
@@ -115,11 +123,7 @@ def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
         yield np.zeros(0, dtype=np.int64)
         return
     k = min(top_k, n_cls)
-    top = (
-        np.argpartition(-log_probs, k - 1, axis=1)[:, :k]
-        if k < n_cls
-        else np.tile(np.arange(n_cls), (n_obs, 1))
-    )
+    top = _top_classes(log_probs, k)
     by_rank = np.argsort(-np.take_along_axis(log_probs, top, axis=1), axis=1, kind="stable")
     order = np.take_along_axis(top, by_rank, axis=1)  # (n_obs, k) class ids by rank
     ranked = np.take_along_axis(log_probs, order, axis=1)
@@ -153,11 +157,7 @@ def screen_classes(
     d = min(depth, n_cls)
     if d == 0 or n_obs == 0:
         return log_probs
-    top = (
-        np.argpartition(-log_probs, d - 1, axis=1)[:, :d]
-        if d < n_cls
-        else np.tile(np.arange(n_cls), (n_obs, 1))
-    )
+    top = _top_classes(log_probs, d)
     out = np.full_like(log_probs, -np.inf)
     rows = np.repeat(np.arange(n_obs), d)
     cls = top.ravel()
