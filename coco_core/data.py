@@ -241,7 +241,12 @@ class LocalExecutor:
                         if t is None:
                             break
                         w["tasks"].append(t)
-                        w["conn"].send(t)
+                        try:
+                            w["conn"].send(t)
+                        except OSError:
+                            # The worker died since its last reply; the receive below sees the
+                            # EOF and requeues everything it held, this task included.
+                            break
                 busy = [w for w in workers if w["tasks"]]
                 if not busy:
                     return

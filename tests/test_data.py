@@ -125,6 +125,32 @@ def test_dead_worker_is_retried_then_recorded(reference, tmp_path, monkeypatch):
     assert (rows.loc[same, "status"] == ref.loc[same, "status"]).all()
 
 
+def test_worker_found_dead_when_sending_is_retried(monkeypatch):
+    """A worker can die between two replies; the next send then hits a broken pipe. That must
+    count as a death (problem retried), not end the run."""
+    from coco_core import data
+
+    spawned = []
+    real_spawn = data.LocalExecutor._spawn
+
+    def spy(self):
+        w = real_spawn(self)
+        spawned.append(w["proc"])
+        return w
+
+    monkeypatch.setattr(data.LocalExecutor, "_spawn", spy)
+    executor = data.LocalExecutor(PROFILE, workers=1, prefetch=1)
+    tasks = [("train", i) for i in range(3)]
+    rows = executor.run(iter(tasks))
+    first = next(rows)
+    spawned[0].kill()
+    spawned[0].join()
+    rest = list(rows)
+    got = sorted((s, r["index"]) for s, r in [first, *rest])
+    assert got == tasks and len(spawned) == 2
+    assert all(r["status"] != "error" for _, r in rest)
+
+
 def test_dask_local_cluster_gives_the_same_dataset(reference, tmp_path):
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(
