@@ -11,6 +11,13 @@ positions reachable from the start; the impossible ones are dropped before enume
 solve; a rejected one costs microseconds and no solve. On the 7-step, 12-box cell this took
 the share solved within 10 ms from 0.737 to 0.906 with the same network.
 
+Pairwise enumeration (``pair_screen``). With each strategy's intervals closed under travel,
+the screen is pairwise: a combination fails it exactly when two of its obstacles' choices
+clash. So if the all-top-1 combination does not hold, one (n_obs * top_k)^2 clash table is
+built and :func:`compatible_first` enumerates only clash-free combinations, best first. At
+long horizons most combinations clash; generating and screening them one by one had used up
+the candidate stream (and the budget) on combinations sharing one bad pair.
+
 Candidate rule. Each obstacle j gets log-probabilities ``l_j(c)`` over the shared classes. A
 combination (c_1..c_n) scores ``sum_j l_j(c_j)``, the log-probability of the joint strategy
 if the obstacles' strategies were independent given θ. Combinations are visited in exactly
@@ -53,6 +60,9 @@ class OnlineSettings:
     #: per obstacle, this many best classes go through the position screen on their own, and
     #: top_k is taken among the survivors (0: no per-obstacle screen)
     screen_depth: int = 32
+    #: enumerate only the combinations that pass the position screen (its pairwise form: see
+    #: PositionScreen.closure) instead of generating every combination and screening each
+    pair_screen: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_solves, int) and self.max_solves >= 1):
@@ -113,6 +123,14 @@ def _top_classes(log_probs: np.ndarray, k: int) -> np.ndarray:
     return np.tile(np.arange(n_cls), (n_obs, 1))
 
 
+def _ranked_classes(log_probs: np.ndarray, top_k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n_obs, k) class ids of each obstacle's top_k classes by rank, and their scores."""
+    top = _top_classes(log_probs, min(top_k, log_probs.shape[1]))
+    by_rank = np.argsort(-np.take_along_axis(log_probs, top, axis=1), axis=1, kind="stable")
+    order = np.take_along_axis(top, by_rank, axis=1)
+    return order, np.take_along_axis(log_probs, order, axis=1)
+
+
 def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
     """Class combinations in decreasing joint log-probability, each obstacle within its top_k.
 
@@ -122,11 +140,7 @@ def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
     if n_obs == 0:
         yield np.zeros(0, dtype=np.int64)
         return
-    k = min(top_k, n_cls)
-    top = _top_classes(log_probs, k)
-    by_rank = np.argsort(-np.take_along_axis(log_probs, top, axis=1), axis=1, kind="stable")
-    order = np.take_along_axis(top, by_rank, axis=1)  # (n_obs, k) class ids by rank
-    ranked = np.take_along_axis(log_probs, order, axis=1)
+    order, ranked = _ranked_classes(log_probs, top_k)
     limit = np.isfinite(ranked).sum(axis=1).tolist()  # usable ranks per obstacle
     if min(limit) == 0:
         return
@@ -143,6 +157,46 @@ def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
                     seen.add(nxt)
                     score = neg + float(ranked[j, ranks[j]] - ranked[j, ranks[j] + 1])
                     heapq.heappush(heap, (score, nxt))
+
+
+def compatible_first(
+    ranked: np.ndarray, clash: np.ndarray, max_nodes: int = 100_000, deadline: float = np.inf
+) -> Iterator[tuple]:
+    """Rank vectors in decreasing joint score, skipping every combination with a clashing pair.
+
+    ``ranked`` (n_obs, k): each obstacle's scores by rank (-inf: unusable); ``clash``
+    (n_obs, k, n_obs, k): True where two obstacles' choices cannot hold together. A best-first
+    search over partial assignments, obstacle by obstacle: a node's bound is its score so far
+    plus each remaining obstacle's best choice still compatible with it (forward checking), so
+    complete assignments come out in exactly decreasing score, and a clash prunes a whole
+    subtree instead of being met once per combination. The search stops after ``max_nodes``
+    expansions or at ``deadline`` (a ``time.perf_counter`` value), so it never outlives the budget.
+    """
+    n_obs, k = ranked.shape
+    if n_obs == 0:
+        yield ()
+        return
+    allowed = np.isfinite(ranked)
+    best = np.where(allowed, ranked, -np.inf).max(axis=1)
+    if not np.isfinite(best).all():
+        return
+    heap = [(-float(best.sum()), 0, 0.0, (), allowed)]
+    tie = itertools.count(1)
+    for _ in range(max_nodes):
+        if not heap or time.perf_counter() > deadline:
+            return
+        _, _, g, ranks, allowed = heapq.heappop(heap)
+        j = len(ranks)
+        if j == n_obs:
+            yield ranks
+            continue
+        choices = np.flatnonzero(allowed[j])
+        kids = allowed[None] & ~clash[j, choices]  # (choices, n_obs, k)
+        bound = np.where(kids[:, j + 1 :], ranked[None, j + 1 :], -np.inf).max(axis=2).sum(axis=1)
+        for a, kid, rest in zip(choices.tolist(), kids, bound.tolist()):
+            if rest > -np.inf:
+                g_kid = g + float(ranked[j, a])
+                heapq.heappush(heap, (-(g_kid + rest), next(tie), g_kid, (*ranks, a), kid))
 
 
 def screen_classes(
@@ -192,7 +246,7 @@ class OnlineSolver:
         """Build the per-size problem and run the network once, outside any timed call."""
         self.solve(scene)
 
-    def _assignments(self, scene: Scene, screen=None) -> Iterator[np.ndarray]:
+    def _assignments(self, scene: Scene, screen=None, deadline: float = np.inf) -> Iterator[np.ndarray]:
         s = self.settings
         if self.per_obstacle:
             self._timings.clear()
@@ -203,8 +257,12 @@ class OnlineSolver:
             pins = self.predictor.dictionary.pins
             if screen is not None and s.screen_depth:
                 lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth)
+            if screen is not None and s.pair_screen:
+                stream = self._compatible(lp, pins, scene, screen, deadline)
+            else:
+                stream = best_first(lp, s.top_k)
             seen: set[bytes] = set()
-            for classes in best_first(lp, s.top_k):
+            for classes in stream:
                 y = pins[classes]
                 key = y.tobytes()
                 if key not in seen:  # two classes can share a pin
@@ -212,6 +270,26 @@ class OnlineSolver:
                     yield y
         else:
             yield from self.predictor.candidates(scene, s.max_solves)
+
+    def _compatible(self, lp, pins, scene: Scene, screen, deadline: float) -> Iterator[np.ndarray]:
+        """Class combinations that pass the position screen, best first. The all-top-1
+        combination goes first unchecked (most scenes stop there, and the solve screens it);
+        the clash table is built only if the stream goes on."""
+        order, ranked = _ranked_classes(lp, self.settings.top_k)
+        n_obs, k = order.shape
+        if np.isfinite(ranked[:, 0]).all():
+            yield order[:, 0]
+        if n_obs == 0:
+            return
+        lo, hi = screen.closure(np.repeat(scene.boxes, k, axis=0), pins[order.ravel()] == 0)
+        clash = screen.conflicts(lo, hi).reshape(n_obs, k, n_obs, k)
+        same = np.arange(n_obs)
+        alone = clash[same, :, same, :].diagonal(axis1=1, axis2=2)  # (n_obs, k): fails by itself
+        ranked = np.where(alone, -np.inf, ranked)
+        clash[same, :, same, :] = False
+        rows = np.arange(n_obs)
+        for ranks in compatible_first(ranked, clash, deadline=deadline):
+            yield order[rows, list(ranks)]
 
     def solve(self, scene: Scene) -> OnlineResult:
         """The first verified feasible trajectory among the ranked candidates.
@@ -227,7 +305,8 @@ class OnlineSolver:
             pinned.load(scene)
         except Exception as exc:  # noqa: BLE001
             return OnlineResult(ERROR, time_total=time.perf_counter() - t0, info={"error": repr(exc)})
-        stream = itertools.islice(self._assignments(scene, pinned.screen), s.max_candidates)
+        deadline = t0 + s.time_budget
+        stream = itertools.islice(self._assignments(scene, pinned.screen, deadline), s.max_candidates)
         t_net = t_solves = t_verify = solver = 0.0
         n, screened, status, verdicts = 0, 0, INFEASIBLE, 0
         best, extra, slowest = None, s.extra_solves, 0.0
@@ -268,6 +347,8 @@ class OnlineSolver:
                 ERROR, n_solves=n, time_total=time.perf_counter() - t0, info={"error": repr(exc)}
             )
         counts = (n, screened)
+        if best is None and status == INFEASIBLE and time.perf_counter() - t0 > s.time_budget:
+            status = TIME_LIMIT  # the stream itself stopped at the deadline
         if best is not None:
             return self._result(OPTIMAL, counts, t0, t_net, t_solves, t_verify, solver, *best)
         if status == INFEASIBLE and n and not verdicts:

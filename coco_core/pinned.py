@@ -118,7 +118,8 @@ class PositionScreen:
         self.config = config
         t = np.arange(1, config.n_knots)
         # (N, N, 1): travel allowed between steps u and v, plus the tolerance
-        self.slack = (np.abs(t[:, None] - t[None, :]) * config.dt * config.vel_max + eps)[..., None]
+        self.travel = (np.abs(t[:, None] - t[None, :]) * config.dt * config.vel_max)[..., None]
+        self.eps, self.slack = eps, self.travel + eps
         self.lo = self.hi = self.boxes = None
 
     def load(self, scene: Scene) -> None:
@@ -154,6 +155,29 @@ class PositionScreen:
         hi, lo = np.ascontiguousarray(hi.transpose(2, 1, 0)), np.ascontiguousarray(lo.transpose(2, 1, 0))
         gap = lo[:, :, None, :] - hi[:, None, :, :]  # (2, N, N, M)
         return (gap > self.slack[None]).reshape(-1, len(boxes)).any(axis=0)
+
+    def closure(self, boxes: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Single-box strategies' intervals closed under travel: boxes (M, 4), held (M, step, 4)
+        -> lo, hi (M, N, 2) with ``hi_t = min_v hi_v + |t - v| dt vel_max`` (lo alike).
+
+        Closed intervals make the screen pairwise: a combination fails it exactly when some
+        strategy's own lo exceeds its own hi, or one strategy's lo exceeds another's hi at some
+        step (the pair (u, v) behind a gap lo_u - hi_v is then met at t = u). So which
+        combinations pass is decided by an (M, M) table, see :meth:`conflicts`.
+        """
+        b = boxes[:, None, :]
+        hi = np.minimum(np.where(held[..., 0::2], b[..., 0::2], np.inf), self.hi)  # (M, N, 2)
+        lo = np.maximum(np.where(held[..., 1::2], b[..., 1::2], -np.inf), self.lo)
+        travel = self.travel[None]  # (1, N, N, 1)
+        return (lo[:, None] - travel).max(axis=2), (hi[:, None] + travel).min(axis=2)
+
+    def conflicts(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """(M, M) booleans from :meth:`closure`'s output: True where strategies i and j (of two
+        different boxes) cannot hold together; the diagonal says whether i fails alone."""
+        m = len(lo)
+        gap = lo.reshape(m, 1, -1) > hi.reshape(1, m, -1) + self.eps
+        clash = gap.any(axis=2)
+        return clash | clash.T
 
 
 class PinnedProblem:

@@ -8,7 +8,7 @@ from coco_core.__main__ import solve_lines
 from coco_core.config import FreeFlyerConfig
 from coco_core.data import generate, load_dataset, make_profile
 from coco_core.evaluate import ScipCapped, run_method, summarize
-from coco_core.online import OnlineSettings, OnlineSolver, best_first
+from coco_core.online import OnlineSettings, OnlineSolver, best_first, compatible_first
 from coco_core.strategies import StrategyDictionary, strategy_masks
 from coco_core.verify import verify
 
@@ -26,6 +26,31 @@ def test_best_first_is_exact_order():
     scores = [sum(lp[j, k] for j, k in enumerate(c)) for c in got]
     assert np.all(np.diff(scores) <= 1e-12) and set(got) == set(want)
     assert list(best_first(np.zeros((0, 4)), 2))[0].size == 0
+
+
+def test_compatible_first_is_exact_order_without_clashes():
+    """Against brute force: every clash-free combination of usable ranks, none other, in
+    decreasing joint score."""
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        n, k = int(rng.integers(1, 6)), int(rng.integers(1, 5))
+        ranked = -np.sort(rng.exponential(size=(n, k)), axis=1)
+        ranked[:, 1:][rng.random((n, k - 1)) < 0.1] = -np.inf
+        ranked = -np.sort(-ranked, axis=1)
+        clash = rng.random((n, k, n, k)) < 0.15
+        clash |= clash.transpose(2, 3, 0, 1)
+        clash[np.arange(n), :, np.arange(n), :] = False
+        got = list(compatible_first(ranked, clash))
+        want = {
+            r
+            for r in itertools.product(range(k), repeat=n)
+            if np.isfinite(ranked[np.arange(n), r]).all()
+            and not any(clash[i, r[i], j, r[j]] for i in range(n) for j in range(n))
+        }
+        scores = [ranked[np.arange(n), r].sum() for r in got]
+        assert len(got) == len(set(got)) and set(got) == want
+        assert np.all(np.diff(scores) <= 1e-12)
+    assert list(compatible_first(np.zeros((0, 3)), np.zeros((0, 3, 0, 3), bool))) == [()]
 
 
 class Oracle:
@@ -96,6 +121,38 @@ def test_screen_keeps_the_truth_and_drops_impossible_classes(data):
         assert kept[np.arange(scene.n_obstacles), true].all()
         dropped += (~kept).sum()
     assert dropped > 0
+
+
+class Noisy:
+    """A predictor with tie-free scores: enumeration order is then unique."""
+
+    def __init__(self, data, dictionary, seed):
+        self.oracle, self.dictionary, self.seed = Oracle(data, dictionary, flip=True), dictionary, seed
+
+    def obstacle_log_probs(self, scene):
+        lp = self.oracle.obstacle_log_probs(scene)
+        rng = np.random.default_rng([self.seed, int(1e6 * scene.x0[0])])
+        return lp + rng.uniform(0, 10, size=lp.shape)  # the truth is often not first
+
+
+def test_pair_screen_solves_what_screening_each_combination_solves(data):
+    """Skipping clashing combinations only skips candidates the screen would reject: the solved
+    candidates, and so the answers, are the same, with far fewer candidates looked at."""
+    train, sd = data
+    on, off = (
+        OnlineSolver(
+            Noisy(train, sd, 3), train.config, OnlineSettings(time_budget=1.0, screen_depth=0, pair_screen=p)
+        )
+        for p in (True, False)
+    )
+    screened = {True: 0, False: 0}
+    for i in range(40):
+        a, b = on.solve(train.scene(i)), off.solve(train.scene(i))
+        assert (a.status, a.n_solves) == (b.status, b.n_solves)
+        assert a.cost == b.cost or a.status != "optimal"
+        screened[True] += a.n_screened
+        screened[False] += b.n_screened
+    assert screened[True] < screened[False]
 
 
 def test_scene_without_boxes(data):

@@ -127,3 +127,28 @@ def test_screen_batch_agrees_with_single_checks(data):
             assert batch[m] == screen.infeasible(one)
             verdicts.add(bool(batch[m]))
     assert verdicts == {True, False}
+
+
+def test_pairwise_screen_is_the_combination_screen(data):
+    """With intervals closed under travel, a combination fails the screen exactly when one of
+    its strategies fails alone or two of them clash: ``conflicts`` decides what ``infeasible``
+    decides, on problems' own strategies with one obstacle's step changed at random."""
+    from coco_core.pinned import PositionScreen
+
+    train, _, _ = data
+    screen, rng = PositionScreen(train.config), np.random.default_rng(6)
+    verdicts = []
+    for i in range(20):
+        scene = train.scene(i)
+        screen.load(scene)
+        for _ in range(10):
+            held = train.y[i] == 0
+            for j in rng.choice(scene.n_obstacles, size=rng.integers(1, 3), replace=False):
+                t = rng.integers(held.shape[1])
+                held[j, t] = False
+                held[j, t, rng.integers(4)] = True
+            lo, hi = screen.closure(scene.boxes, held)
+            pairwise = bool(screen.conflicts(lo, hi).any())
+            assert pairwise == screen.infeasible(held)
+            verdicts.append(pairwise)
+    assert 0 < sum(verdicts) < len(verdicts)
