@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -247,7 +248,22 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="with --generalization: one folder per horizon",
     )
+    ap.add_argument(
+        "--threads", type=int, default=1, help="torch threads: one, as a controller would run (timed)"
+    )
     args = ap.parse_args(argv)
+    if args.threads < 1:
+        ap.error(f"--threads must be >= 1, got {args.threads}")
+    import torch
+
+    torch.set_num_threads(args.threads)
+    if os.environ.get("OMP_NUM_THREADS") != str(args.threads):
+        # numpy's BLAS (the network's forward pass) sizes its pool from this at import time
+        print(
+            f"warning: OMP_NUM_THREADS is {os.environ.get('OMP_NUM_THREADS')!r}, not {args.threads}: "
+            "numpy may time with more threads; the Makefile sets it",
+            file=sys.stderr,
+        )
     if args.generalization is not None:
         settings = OnlineSettings(max_solves=args.max_solves, time_budget=args.cap_ms / 1e3)
         dirs = args.model_dirs or [args.models or Path("models") / "paper"]
