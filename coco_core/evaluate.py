@@ -228,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", type=Path, default=None, help="default: models/<data dir name>")
     ap.add_argument("--n", type=int, default=None, help="test problems (default: all)")
     ap.add_argument("--out", type=Path, default=Path("results"))
-    ap.add_argument("--tag", default="fig2")
+    ap.add_argument("--tag", default=None, help="output name prefix (default: fig2, or fig3)")
     ap.add_argument("--max-solves", type=int, default=OnlineSettings.max_solves)
     ap.add_argument("--cap-ms", type=float, default=10.0)
     ap.add_argument(
@@ -249,6 +249,11 @@ def main(argv: list[str] | None = None) -> int:
         help="with --generalization: one folder per horizon",
     )
     ap.add_argument(
+        "--no-pair-screen",
+        action="store_true",
+        help="ablation: screen each enumerated combination instead of enumerating clash-free ones",
+    )
+    ap.add_argument(
         "--threads", type=int, default=1, help="torch threads: one, as a controller would run (timed)"
     )
     args = ap.parse_args(argv)
@@ -264,19 +269,21 @@ def main(argv: list[str] | None = None) -> int:
             "numpy may time with more threads; the Makefile sets it",
             file=sys.stderr,
         )
+    args.tag = args.tag or ("fig2" if args.generalization is None else "fig3")
+    settings = OnlineSettings(
+        max_solves=args.max_solves, time_budget=args.cap_ms / 1e3, pair_screen=not args.no_pair_screen
+    )
     if args.generalization is not None:
-        settings = OnlineSettings(max_solves=args.max_solves, time_budget=args.cap_ms / 1e3)
         dirs = args.model_dirs or [args.models or Path("models") / "paper"]
         paths = sorted(p for d in dirs for p in Path(d).glob("*.pt") if p.stem in ("coco", "fixed"))
         table, per = generalization(args.generalization, paths, settings)
         args.out.mkdir(parents=True, exist_ok=True)
-        table.to_csv(args.out / "fig3_generalization.csv", index=False)
-        per.to_parquet(args.out / "fig3_per_problem.parquet")
+        table.to_csv(args.out / f"{args.tag}_generalization.csv", index=False)
+        per.to_parquet(args.out / f"{args.tag}_per_problem.parquet")
         print(table.to_string())
         return 0
     test = load_dataset(args.data, "test")
     models = args.models or Path("models") / args.data.name
-    settings = OnlineSettings(max_solves=args.max_solves, time_budget=args.cap_ms / 1e3)
     methods = build_methods(models, test.config, settings, args.methods, args.extra_solves)
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"{args.tag}_per_problem.parquet"
