@@ -254,6 +254,12 @@ def main(argv: list[str] | None = None) -> int:
         help="ablation: screen each enumerated combination instead of enumerating clash-free ones",
     )
     ap.add_argument(
+        "--widen-to",
+        type=int,
+        default=OnlineSettings.widen_to,
+        help="classes per obstacle the pairwise search may widen to (0: never)",
+    )
+    ap.add_argument(
         "--threads", type=int, default=1, help="torch threads: one, as a controller would run (timed)"
     )
     args = ap.parse_args(argv)
@@ -271,7 +277,10 @@ def main(argv: list[str] | None = None) -> int:
         )
     args.tag = args.tag or ("fig2" if args.generalization is None else "fig3")
     settings = OnlineSettings(
-        max_solves=args.max_solves, time_budget=args.cap_ms / 1e3, pair_screen=not args.no_pair_screen
+        max_solves=args.max_solves,
+        time_budget=args.cap_ms / 1e3,
+        pair_screen=not args.no_pair_screen,
+        widen_to=args.widen_to,
     )
     if args.generalization is not None:
         dirs = args.model_dirs or [args.models or Path("models") / "paper"]

@@ -63,6 +63,9 @@ class OnlineSettings:
     #: enumerate only the combinations that pass the position screen (its pairwise form: see
     #: PositionScreen.closure) instead of generating every combination and screening each
     pair_screen: bool = True
+    #: with pair_screen, once no untried clash-free combination of the top_k classes is left,
+    #: top_k doubles up to this many classes per obstacle (<= top_k: never)
+    widen_to: int = 16
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_solves, int) and self.max_solves >= 1):
@@ -73,6 +76,8 @@ class OnlineSettings:
             raise ValueError(f"max_candidates must be an integer >= 1, got {self.max_candidates!r}")
         if not (isinstance(self.screen_depth, int) and self.screen_depth >= 0):
             raise ValueError(f"screen_depth must be an integer >= 0, got {self.screen_depth!r}")
+        if not (isinstance(self.widen_to, int) and self.widen_to >= 0):
+            raise ValueError(f"widen_to must be an integer >= 0, got {self.widen_to!r}")
         if not (isinstance(self.extra_solves, int) and self.extra_solves >= 0):
             raise ValueError(f"extra_solves must be an integer >= 0, got {self.extra_solves!r}")
         if not self.time_budget >= 0:
@@ -274,22 +279,31 @@ class OnlineSolver:
     def _compatible(self, lp, pins, scene: Scene, screen, deadline: float) -> Iterator[np.ndarray]:
         """Class combinations that pass the position screen, best first. The all-top-1
         combination goes first unchecked (most scenes stop there, and the solve screens it);
-        the clash table is built only if the stream goes on."""
-        order, ranked = _ranked_classes(lp, self.settings.top_k)
-        n_obs, k = order.shape
+        the clash table is built only if the stream goes on. When the clash-free combinations
+        of the top_k classes run out, the search restarts with twice as many classes (up to
+        ``widen_to``; combinations already tried are skipped by the caller)."""
+        s = self.settings
+        order, ranked = _ranked_classes(lp, s.top_k)
+        n_obs = len(order)
         if np.isfinite(ranked[:, 0]).all():
             yield order[:, 0]
         if n_obs == 0:
             return
-        lo, hi = screen.closure(np.repeat(scene.boxes, k, axis=0), pins[order.ravel()] == 0)
-        clash = screen.conflicts(lo, hi).reshape(n_obs, k, n_obs, k)
-        same = np.arange(n_obs)
-        alone = clash[same, :, same, :].diagonal(axis1=1, axis2=2)  # (n_obs, k): fails by itself
-        ranked = np.where(alone, -np.inf, ranked)
-        clash[same, :, same, :] = False
-        rows = np.arange(n_obs)
-        for ranks in compatible_first(ranked, clash, deadline=deadline):
-            yield order[rows, list(ranks)]
+        usable = int(np.isfinite(lp).sum(axis=1).max())
+        rows, same, k = np.arange(n_obs), np.arange(n_obs), s.top_k
+        while True:
+            order, ranked = _ranked_classes(lp, k)
+            k = order.shape[1]
+            lo, hi = screen.closure(np.repeat(scene.boxes, k, axis=0), pins[order.ravel()] == 0)
+            clash = screen.conflicts(lo, hi).reshape(n_obs, k, n_obs, k)
+            alone = clash[same, :, same, :].diagonal(axis1=1, axis2=2)  # (n_obs, k): fails alone
+            ranked = np.where(alone, -np.inf, ranked)
+            clash[same, :, same, :] = False
+            for ranks in compatible_first(ranked, clash, deadline=deadline):
+                yield order[rows, list(ranks)]
+            if k >= min(s.widen_to, usable) or time.perf_counter() > deadline:
+                return
+            k = min(2 * k, s.widen_to)
 
     def solve(self, scene: Scene) -> OnlineResult:
         """The first verified feasible trajectory among the ranked candidates.

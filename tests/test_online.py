@@ -141,7 +141,9 @@ def test_pair_screen_solves_what_screening_each_combination_solves(data):
     train, sd = data
     on, off = (
         OnlineSolver(
-            Noisy(train, sd, 3), train.config, OnlineSettings(time_budget=1.0, screen_depth=0, pair_screen=p)
+            Noisy(train, sd, 3),
+            train.config,
+            OnlineSettings(time_budget=1.0, screen_depth=0, pair_screen=p, widen_to=0),
         )
         for p in (True, False)
     )
@@ -155,6 +157,28 @@ def test_pair_screen_solves_what_screening_each_combination_solves(data):
     assert screened[True] < screened[False]
 
 
+def test_widening_goes_on_where_the_top_k_ran_out(data):
+    """With top_k = 1 the search has one combination; widening to 4 classes per obstacle keeps
+    that one first, then finds feasible answers where it had failed."""
+    train, sd = data
+    narrow, wide = (
+        OnlineSolver(
+            Noisy(train, sd, 4),
+            train.config,
+            OnlineSettings(time_budget=1.0, top_k=1, screen_depth=0, widen_to=w),
+        )
+        for w in (1, 4)
+    )
+    rescued = 0
+    for i in range(40):
+        a, b = narrow.solve(train.scene(i)), wide.solve(train.scene(i))
+        assert a.n_solves + a.n_screened <= 1
+        if a.feasible:
+            assert b.feasible and b.cost == a.cost
+        rescued += b.feasible and not a.feasible
+    assert rescued > 0
+
+
 def test_scene_without_boxes(data):
     train, sd = data
     solver = OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0))
@@ -164,7 +188,7 @@ def test_scene_without_boxes(data):
 
 
 def test_bad_settings_raise():
-    for kw in ({"max_solves": 0}, {"top_k": 0}, {"time_budget": -1.0}):
+    for kw in ({"max_solves": 0}, {"top_k": 0}, {"time_budget": -1.0}, {"widen_to": -1}):
         with pytest.raises(ValueError, match=next(iter(kw))):
             OnlineSettings(**kw)
 
