@@ -16,7 +16,10 @@ the screen is pairwise: a combination fails it exactly when two of its obstacles
 clash. So if the all-top-1 combination does not hold, one (n_obs * top_k)^2 clash table is
 built and :func:`compatible_first` enumerates only clash-free combinations, best first. At
 long horizons most combinations clash; generating and screening them one by one had used up
-the candidate stream (and the budget) on combinations sharing one bad pair.
+the candidate stream (and the budget) on combinations sharing one bad pair. When no untried
+clash-free combination of the top_k classes is left, the search restarts with twice as many
+classes per obstacle, up to ``widen_to`` (Figure 3, 11 steps, 12 boxes: 0.675 with screening
+each combination, 0.731 pairwise, 0.774 pairwise with widening to 16).
 
 Candidate rule. Each obstacle j gets log-probabilities ``l_j(c)`` over the shared classes. A
 combination (c_1..c_n) scores ``sum_j l_j(c_j)``, the log-probability of the joint strategy
