@@ -293,9 +293,8 @@ class OnlineSolver:
         if n_obs == 0:
             return
         usable = int(np.isfinite(lp).sum(axis=1).max())
-        rows, same, k = np.arange(n_obs), np.arange(n_obs), s.top_k
+        same = np.arange(n_obs)
         while True:
-            order, ranked = _ranked_classes(lp, k)
             k = order.shape[1]
             lo, hi = screen.closure(np.repeat(scene.boxes, k, axis=0), pins[order.ravel()] == 0)
             clash = screen.conflicts(lo, hi).reshape(n_obs, k, n_obs, k)
@@ -303,10 +302,10 @@ class OnlineSolver:
             ranked = np.where(alone, -np.inf, ranked)
             clash[same, :, same, :] = False
             for ranks in compatible_first(ranked, clash, deadline=deadline):
-                yield order[rows, list(ranks)]
+                yield order[same, list(ranks)]
             if k >= min(s.widen_to, usable) or time.perf_counter() > deadline:
                 return
-            k = min(2 * k, s.widen_to)
+            order, ranked = _ranked_classes(lp, min(2 * k, s.widen_to))
 
     def solve(self, scene: Scene) -> OnlineResult:
         """The first verified feasible trajectory among the ranked candidates.
