@@ -25,7 +25,7 @@ GEN_SHARD := $(if $(filter paper,$(PROFILE)),500,50)
 HORIZONS := $(if $(filter paper,$(PROFILE)),7 9 11,)
 GEN_MODELS := $(foreach s,$(HORIZONS),models/steps$(s))
 
-.PHONY: env lock test lint format bench-micp bench-online-solve data audit train evaluate generalization horizon gen-cells notebooks \
+.PHONY: env lock test lint format bench-micp bench-online-solve tune-widening data audit train evaluate generalization horizon gen-cells notebooks \
 	figures strategies ci-artifacts clean-env
 
 # The venv is rebuilt only when the lock changes; the stamp makes `make env` idempotent.
@@ -62,6 +62,14 @@ ci-artifacts: evaluate generalization
 
 bench-micp: env
 	$(PY) -m coco_core.bench micp --n 200 --out results/bench_micp.csv
+
+# How widen_to was chosen: the 11-step training set's own test split (8 obstacles; not a
+# Figure-3 cell), 1,500 problems per setting -> results/widen_dev_steps11/widen<W>_summary.csv
+tune-widening: env
+	for w in 0 8 16 32; do \
+		$(PY) -m coco_core.evaluate --data data/steps11 --models models/steps11 --methods coco --n 1500 \
+			--extra-solves 0 --widen-to $$w --tag widen$$w --out results/widen_dev_steps11 || exit 1; \
+	done
 
 bench-online-solve: env
 	$(PY) -m coco_core.bench online-solve --n 500 --out results/bench_online_solve.csv
