@@ -63,11 +63,12 @@ ci-artifacts: evaluate generalization
 bench-micp: env
 	$(PY) -m coco_core.bench micp --n 200 --out results/bench_micp.csv
 
-# How widen_to was chosen: the 11-step training set's own test split (8 obstacles; not a
-# Figure-3 cell), 1,500 problems per setting -> results/widen_dev_steps11/widen<W>_summary.csv
+# How widen_to was chosen: the 11-step training set's own test split, 1,500 problems from
+# index 1,100 on (the first ~1,040 share their start states with the Figure-3 cells, which are
+# drawn with the same seed) -> results/widen_dev_steps11/widen<W>_summary.csv
 tune-widening: env
 	for w in 0 8 16 32; do \
-		$(PY) -m coco_core.evaluate --data data/steps11 --models models/steps11 --methods coco --n 1500 \
+		$(PY) -m coco_core.evaluate --data data/steps11 --models models/steps11 --methods coco --start 1100 --n 1500 \
 			--extra-solves 0 --widen-to $$w --tag widen$$w --out results/widen_dev_steps11 || exit 1; \
 	done
 

@@ -227,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=Path("data/paper"))
     ap.add_argument("--models", type=Path, default=None, help="default: models/<data dir name>")
     ap.add_argument("--n", type=int, default=None, help="test problems (default: all)")
+    ap.add_argument("--start", type=int, default=0, help="skip this many test problems first")
     ap.add_argument("--out", type=Path, default=Path("results"))
     ap.add_argument("--tag", default=None, help="output name prefix (default: fig2, or fig3)")
     ap.add_argument("--max-solves", type=int, default=OnlineSettings.max_solves)
@@ -292,6 +293,9 @@ def main(argv: list[str] | None = None) -> int:
         print(table.to_string())
         return 0
     test = load_dataset(args.data, "test")
+    if not 0 <= args.start < len(test):
+        ap.error(f"--start must be in [0, {len(test)}), got {args.start}")
+    test = test.subset(np.arange(args.start, len(test)))
     models = args.models or Path("models") / args.data.name
     methods = build_methods(models, test.config, settings, args.methods, args.extra_solves)
     args.out.mkdir(parents=True, exist_ok=True)
