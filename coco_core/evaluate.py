@@ -293,9 +293,10 @@ def main(argv: list[str] | None = None) -> int:
         print(table.to_string())
         return 0
     test = load_dataset(args.data, "test")
-    if not 0 <= args.start < len(test):
-        ap.error(f"--start must be in [0, {len(test)}), got {args.start}")
-    test = test.subset(np.arange(args.start, len(test)))
+    if not 0 <= args.start <= len(test):
+        ap.error(f"--start must be in [0, {len(test)}], got {args.start}")
+    if args.start:
+        test = test.subset(np.arange(args.start, len(test)))
     models = args.models or Path("models") / args.data.name
     methods = build_methods(models, test.config, settings, args.methods, args.extra_solves)
     args.out.mkdir(parents=True, exist_ok=True)
