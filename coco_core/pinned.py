@@ -146,11 +146,17 @@ class PositionScreen:
         np.maximum(lo, self.lo, out=lo)
         return bool(np.any(lo[:, None, :] - hi[None, :, :] > self.slack))
 
+    def _intervals(self, boxes: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per single-box strategy (boxes (M, 4), held (M, step, 4)): lo, hi (M, N, 2), the
+        reach cut by that box's enforced faces."""
+        b = boxes[:, None, :]
+        hi = np.minimum(np.where(held[..., 0::2], b[..., 0::2], np.inf), self.hi)
+        lo = np.maximum(np.where(held[..., 1::2], b[..., 1::2], -np.inf), self.lo)
+        return lo, hi
+
     def rejects(self, boxes: np.ndarray, held: np.ndarray) -> np.ndarray:
         """Single-box strategies, M at once: boxes (M, 4), held (M, step, 4) -> (M,) booleans."""
-        b = boxes[:, None, :]
-        hi = np.minimum(np.where(held[..., 0::2], b[..., 0::2], np.inf), self.hi)  # (M, N, 2)
-        lo = np.maximum(np.where(held[..., 1::2], b[..., 1::2], -np.inf), self.lo)
+        lo, hi = self._intervals(boxes, held)
         # (axis, N, M) contiguous, so the pairwise comparison runs along M
         hi, lo = np.ascontiguousarray(hi.transpose(2, 1, 0)), np.ascontiguousarray(lo.transpose(2, 1, 0))
         gap = lo[:, :, None, :] - hi[:, None, :, :]  # (2, N, N, M)
@@ -165,9 +171,7 @@ class PositionScreen:
         step (the pair (u, v) behind a gap lo_u - hi_v is then met at t = u). So which
         combinations pass is decided by an (M, M) table, see :meth:`conflicts`.
         """
-        b = boxes[:, None, :]
-        hi = np.minimum(np.where(held[..., 0::2], b[..., 0::2], np.inf), self.hi)  # (M, N, 2)
-        lo = np.maximum(np.where(held[..., 1::2], b[..., 1::2], -np.inf), self.lo)
+        lo, hi = self._intervals(boxes, held)
         travel = self.travel[None]  # (1, N, N, 1)
         return (lo[:, None] - travel).max(axis=2), (hi[:, None] + travel).min(axis=2)
 
