@@ -19,6 +19,8 @@ TABLE = (3.6576, 2.7432)
 UMAX = 2.0 / 16.72
 
 Cost = Literal["quadratic", "norm"]
+Collision = Literal["knots", "path"]
+Terminal = Literal["free", "rest"]
 
 
 @dataclass(frozen=True)
@@ -31,6 +33,14 @@ class FreeFlyerConfig:
     ``cost="quadratic"`` is the reference code's sum of weighted squares;
     ``cost="norm"`` is the paper's text, a sum of unsquared weighted 2-norms
     ``||Q^1/2 (x_k - xg)|| + ||R^1/2 u_k||``.
+
+    ``collision="knots"`` is the paper's problem: every knot t = 1..N lies outside every box,
+    and the path between knots may cut a corner. ``collision="path"`` keeps the whole
+    continuous path out: per box and *segment* t = 0..N-1 one face is enforced at both end
+    knots, pushed out by :attr:`path_margin` = umax dt^2 / 8, the largest distance between the
+    zero-order-hold parabola and its chord (the binaries keep their shape, (box, segment, face)).
+    ``terminal="rest"`` adds v_N = 0: then "the rest of a plan, then stay" is always a safe
+    continuation, which a receding-horizon controller needs.
     """
 
     n_steps: int = 5
@@ -43,6 +53,8 @@ class FreeFlyerConfig:
     r_diag: tuple[float, float] = (0.1, 0.1)
     big_m: float | Literal["tight"] = 100.0
     cost: Cost = "quadratic"
+    collision: Collision = "knots"
+    terminal: Terminal = "free"
 
     def __post_init__(self) -> None:
         for name, size in (("pos_max", 2), ("q_diag", 4), ("r_diag", 2)):
@@ -73,6 +85,16 @@ class FreeFlyerConfig:
             raise ValueError(f"big_m must be a positive number or 'tight', got {self.big_m!r}")
         if self.cost not in ("quadratic", "norm"):
             raise ValueError(f"cost must be 'quadratic' or 'norm', got {self.cost!r}")
+        if self.collision not in ("knots", "path"):
+            raise ValueError(f"collision must be 'knots' or 'path', got {self.collision!r}")
+        if self.terminal not in ("free", "rest"):
+            raise ValueError(f"terminal must be 'free' or 'rest', got {self.terminal!r}")
+
+    @property
+    def path_margin(self) -> float:
+        """How far a face is pushed out in the path-safe problem (0 for the knot-only one):
+        within a step, |p(s) - chord(s)| = |u| s (dt - s) / 2 <= umax dt^2 / 8 per axis."""
+        return self.umax * self.dt**2 / 8.0 if self.collision == "path" else 0.0
 
     @property
     def n_knots(self) -> int:
@@ -93,7 +115,13 @@ class FreeFlyerConfig:
         return np.array([0.9 * self.pos_max[0], 0.9 * self.pos_max[1], 0.0, 0.0])
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """Plain fields; ``collision`` and ``terminal`` only when not the paper's, so manifests
+        and checkpoints of the knot-only problem read as before they existed."""
+        out = dataclasses.asdict(self)
+        for key, default in (("collision", "knots"), ("terminal", "free")):
+            if out[key] == default:
+                del out[key]
+        return out
 
     @classmethod
     def from_dict(cls, data: dict) -> FreeFlyerConfig:

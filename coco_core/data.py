@@ -68,6 +68,14 @@ class Profile:
 PROFILES = {
     "ci": Profile("ci", n_train=1500, n_test=300, shard_size=250),
     "paper": Profile("paper", n_train=90_000, n_test=10_000, shard_size=2_000),
+    # the path-safe problem with a terminal rest (the controller's), same scenes as "paper"
+    "path": Profile(
+        "path",
+        n_train=90_000,
+        n_test=10_000,
+        shard_size=2_000,
+        config=FreeFlyerConfig(collision="path", terminal="rest"),
+    ),
     # test sets only, for generalization cells (other horizons or obstacle counts via the CLI)
     "gen": Profile("gen", n_train=0, n_test=1_000, shard_size=500),
 }

@@ -94,9 +94,9 @@ def build_scip(form: Formulation, settings: ScipSettings = ScipSettings()):
     rows = _structure_rows(s)
     for r, row in enumerate(rows["eq"]):
         model.addCons(_affine(z, row, 0.0) == form.b_eq[r])
-    h, m = form.h.tolist(), form.m.tolist()
+    h, m, row_bin = form.h.tolist(), form.m.tolist(), s.row_bin.tolist()
     for r, ((i, v),) in enumerate(rows["face"]):  # one entry per face row: SIGN * p
-        model.addCons(v * z[i] - m[r] * y[r] <= h[r])
+        model.addCons(v * z[i] - m[r] * y[row_bin[r]] <= h[r])
     for row in rows["card"]:
         model.addCons(quicksum(v * y[i] for i, v in row) <= s.c_max)
     for F, g in zip(rows["socs"], form.soc_g):

@@ -493,14 +493,14 @@ class PerObstaclePredictor(_Classification, TorchPredictor):
 
     def prepare(self, train: Dataset) -> None:
         super().prepare(train)
-        self.dictionary = StrategyDictionary.fit(strategy_masks(train.x, train.obstacles), train.y)
+        self.dictionary = StrategyDictionary.fit(strategy_masks(train.x, train.obstacles, config=self.config), train.y)
         self.info["n_classes"] = len(self.dictionary)
 
     def n_samples(self, data: Dataset) -> int:
         return len(data) * data.obstacles.shape[1]
 
     def _labels(self, data: Dataset) -> np.ndarray:
-        return self.dictionary.labels(strategy_masks(data.x, data.obstacles)).ravel()
+        return self.dictionary.labels(strategy_masks(data.x, data.obstacles, config=self.config)).ravel()
 
     def _samples(self, data: Dataset) -> dict:
         self.check_obstacles(data.obstacles.shape[1])

@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from coco_core.config import FreeFlyerConfig
-from coco_core.problem import FACE_AXIS, FACE_SIGN, N_FACES, Formulation, Scene, Structure
+from coco_core.problem import FACE_AXIS, FACE_SIGN, N_FACES, START_TOL, Formulation, Scene, Structure
 from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, Solution
 
 _SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
@@ -116,6 +116,8 @@ class PositionScreen:
 
     def __init__(self, config: FreeFlyerConfig, eps: float = 1e-6):
         self.config = config
+        self.path = config.collision == "path"
+        self.push = config.path_margin * np.array([-1.0, 1.0, -1.0, 1.0])
         t = np.arange(1, config.n_knots)
         # (N, N, 1): travel allowed between steps u and v, plus the tolerance
         self.travel = (np.abs(t[:, None] - t[None, :]) * config.dt * config.vel_max)[..., None]
@@ -135,11 +137,27 @@ class PositionScreen:
         lo = np.cumsum(0.5 * c.dt * (v_lo[:-1] + v_lo[1:]), axis=0)
         self.lo = np.maximum(scene.x0[:2] + lo, c.x_min[:2])
         self.hi = np.minimum(scene.x0[:2] + hi, c.x_max[:2])
-        self.boxes = scene.boxes[:, None, :]  # (box, 1, 4)
+        self.x0, self.raw_boxes = scene.x0[:2], scene.boxes
+        self.boxes = (scene.boxes + self.push)[:, None, :]  # (box, 1, 4), pushed out (path-safe)
+
+    def _per_knot(self, boxes: np.ndarray, held: np.ndarray):
+        """The path-safe problem in the knot screen's terms: a face held on segment t holds at
+        knots t and t + 1, the boxes pushed out. Returns boxes, held per knot 1..N, and per
+        strategy whether the given start already breaks a face held on segment 0."""
+        held_k = held.copy()
+        held_k[..., :-1, :] |= held[..., 1:, :]
+        b = boxes + self.push
+        x0 = self.x0[FACE_AXIS]
+        broken = held[..., 0, :] & (FACE_SIGN * x0 > FACE_SIGN * b + START_TOL)
+        return b, held_k, broken.any(axis=-1)
 
     def infeasible(self, held: np.ndarray) -> bool:
         """One full candidate; ``held``: (box, step, 4) booleans, True = face enforced."""
         b = self.boxes
+        if self.path:
+            _, held, broken = self._per_knot(self.raw_boxes, held)
+            if broken.any():
+                return True
         hi = np.where(held[..., 0::2], b[..., 0::2], np.inf).min(axis=0, initial=np.inf)  # (N, 2)
         lo = np.where(held[..., 1::2], b[..., 1::2], -np.inf).max(axis=0, initial=-np.inf)
         np.minimum(hi, self.hi, out=hi)
@@ -148,10 +166,15 @@ class PositionScreen:
 
     def _intervals(self, boxes: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per single-box strategy (boxes (M, 4), held (M, step, 4)): lo, hi (M, N, 2), the
-        reach cut by that box's enforced faces."""
+        reach cut by that box's enforced faces (empty where the start breaks one)."""
+        broken = None
+        if self.path:
+            boxes, held, broken = self._per_knot(boxes, held)
         b = boxes[:, None, :]
         hi = np.minimum(np.where(held[..., 0::2], b[..., 0::2], np.inf), self.hi)
         lo = np.maximum(np.where(held[..., 1::2], b[..., 1::2], -np.inf), self.lo)
+        if broken is not None and broken.any():
+            lo[broken] = np.inf
         return lo, hi
 
     def rejects(self, boxes: np.ndarray, held: np.ndarray) -> np.ndarray:
@@ -201,8 +224,18 @@ class PinnedProblem:
         self.config = config
         self.structure = s = Structure(config, n_obstacles)
         self._settings = settings.make()
-        n_slots = n_obstacles * config.n_steps * 2  # (box, step, axis)
-        cols = np.broadcast_to(s.layout.x[1:, :2], (n_obstacles, config.n_steps, 2)).ravel()
+        self.path = config.collision == "path"
+        n, ends = config.n_steps, (2 if self.path else 1)
+        n_slots = n_obstacles * n * ends * 2  # (box, step, [end,] axis)
+        if self.path:  # segment t: knots t and t + 1
+            knots = np.stack([s.layout.x[:-1, :2], s.layout.x[1:, :2]], axis=1)  # (N, end, axis)
+            cols = np.broadcast_to(knots, (n_obstacles, n, 2, 2)).ravel()
+        else:
+            cols = np.broadcast_to(s.layout.x[1:, :2], (n_obstacles, n, 2)).ravel()
+        # the start's rows (path-safe: end 0 of segment 0) may lie START_TOL inside
+        self._start_slack = np.zeros(n_slots)
+        if self.path:
+            self._start_slack.reshape(n_obstacles, n, 2, 2)[:, 0, 0, :] = START_TOL
         rows = np.arange(n_slots)
         slots = sp.csr_matrix((np.ones(n_slots), (rows, cols)), shape=(n_slots, s.layout.n_z))
         self._compact = _Conic(s, slots, self._settings)
@@ -223,7 +256,7 @@ class PinnedProblem:
     def load(self, scene: Scene) -> Formulation:
         """Set the scene: everything but the pinned faces is updated here, once."""
         self.form = f = Formulation(self.config, scene, self.structure)
-        relaxed = (f.h + f.m).reshape(-1, N_FACES)
+        relaxed = (f.h_bin + f.m_bin).reshape(-1, N_FACES)
         self.compact = bool(np.all(relaxed >= self._reach - 1e-9))  # rounding of h + (reach - h)
         if not self.compact and self._full is None:
             self._full = _Conic(self.structure, self.structure.G, self._settings)
@@ -240,13 +273,13 @@ class PinnedProblem:
             raise RuntimeError("load(scene) before solve(y)")
         f = self.form
         y = np.asarray(y, dtype=float).ravel()
-        if y.size != f.h.size:
-            raise ValueError(f"y must have {f.h.size} entries, got {y.size}")
+        if y.size != self.structure.n_binaries:
+            raise ValueError(f"y must have {self.structure.n_binaries} entries, got {y.size}")
         t0 = time.perf_counter()
         held = y.reshape(-1, self.config.n_steps, N_FACES) < 0.5  # enforced faces
         if self.screen is not None and self.screen.infeasible(held):
             return _screened("position intervals", t0)
-        sol = self._solve_compact(held, f) if self.compact else self._full.solve(f.h + f.m * y)
+        sol = self._solve_compact(held, f) if self.compact else self._full.solve(self.structure.face_rhs(f.h, f.m, y))
         if sol is None:
             return _screened("opposite faces enforced", t0)
         elapsed = time.perf_counter() - t0
@@ -265,9 +298,13 @@ class PinnedProblem:
         first, second = held[..., 0], held[..., 1]
         if np.any(first & second):
             return None
-        h, m = f.h.reshape(-1, 2, 2), f.m.reshape(-1, 2, 2)
-        face_b = np.where(first, h[..., 0], np.where(second, h[..., 1], h[..., 0] + m[..., 0])).ravel()
-        sign = np.where(second, -1.0, 1.0).ravel()
+        h, m = f.h_bin.reshape(-1, 2, 2), f.m_bin.reshape(-1, 2, 2)
+        face_b = np.where(first, h[..., 0], np.where(second, h[..., 1], h[..., 0] + m[..., 0]))
+        sign = np.where(second, -1.0, 1.0)
+        if self.path:  # (box * segment, axis) -> (box * segment, end, axis)
+            face_b = np.repeat(face_b[:, None, :], 2, axis=1)
+            sign = np.repeat(sign[:, None, :], 2, axis=1)
+        face_b, sign = face_b.ravel() + self._start_slack, sign.ravel()
         flip = np.flatnonzero(sign != self._sign)
         if not flip.size:
             return self._compact.solve(face_b)

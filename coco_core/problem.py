@@ -7,8 +7,11 @@ The verifier (:mod:`coco_core.verify`) deliberately does not use it.
 
 Variables are stacked as ``z = [x_0..x_N (4 each), u_0..u_{N-1} (2 each), epigraphs]``; the
 epigraph block exists only for the ``norm`` cost. Constraints follow Clarabel's convention
-``b - A z in K``; for each box j, step t = 1..N and face f the big-M row reads
-``G z <= h + m * y`` with y = 1 relaxing the face. Faces: 0 left of the box (p_x <= x_min),
+``b - A z in K``; the binaries are y[j, t, f] for box j, step t = 0..N-1 and face f, y = 1
+relaxing the face. Knot-only collision (the paper's): binary (j, t, f) constrains knot t + 1,
+``G z <= h + m * y``. Path-safe collision: binary (j, t, f) constrains both ends of segment t
+(knots t and t + 1), the face pushed out by ``config.path_margin``; every face row r then
+reads ``G_r z <= h_r + m_r * y[row_bin[r]]``. Faces: 0 left of the box (p_x <= x_min),
 1 right (p_x >= x_max), 2 below (p_y <= y_min), 3 above (p_y >= y_max).
 """
 
@@ -25,6 +28,9 @@ N_FACES = 4
 #: face f constrains ``SIGN[f] * p[AXIS[f]] <= SIGN[f] * box[f]``
 FACE_AXIS = np.array([0, 0, 1, 1])
 FACE_SIGN = np.array([1.0, -1.0, 1.0, -1.0])
+#: Path-safe problem: the start may lie this far (m) inside a pushed-out face of the first
+#: segment (a plan's own next knot, reached up to the convex solver's accuracy).
+START_TOL = 1e-6
 
 
 def inside_boxes(boxes: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -157,6 +163,8 @@ class Structure:
             blk[:, lay.x[t]] = -A
             blk[:, lay.u[t]] = -B
             rows.append(blk.tocsr())
+        if config.terminal == "rest":  # v_N = 0
+            rows.append(sp.csr_matrix((np.ones(2), (np.arange(2), lay.x[n, 2:])), shape=(2, nz)))
         self.A_eq = sp.vstack(rows).tocsc()
 
         # Variable bounds: the state box on every knot; inputs and epigraphs are free.
@@ -165,15 +173,24 @@ class Structure:
         self.lb[lay.x] = config.x_min
         self.ub[lay.x] = config.x_max
 
-        # Big-M rows, ordered (box j, step t = 1..N, face f): SIGN[f] * p_axis(t) <= h + m y.
-        n_rows = n_obstacles * n * N_FACES
-        j, t, f = np.unravel_index(np.arange(n_rows), (n_obstacles, n, N_FACES))
-        cols = lay.x[t + 1, FACE_AXIS[f]]
-        self.G = sp.csc_matrix((FACE_SIGN[f], (np.arange(n_rows), cols)), shape=(n_rows, nz))
+        # Big-M rows: SIGN[f] * p_axis(knot) <= h + m y[row_bin]. Knot-only: one row per binary
+        # (box j, step t, face f), on knot t + 1. Path-safe: two, ordered (j, t, f, end), on
+        # knots t and t + 1.
+        self.n_bin = n_bin = n_obstacles * n * N_FACES
+        j, t, f = np.unravel_index(np.arange(n_bin), (n_obstacles, n, N_FACES))
+        if config.collision == "path":
+            self.row_bin = np.repeat(np.arange(n_bin), 2)
+            self.row_knot = np.repeat(t, 2) + np.tile([0, 1], n_bin)
+        else:
+            self.row_bin, self.row_knot = np.arange(n_bin), t + 1
+        n_rows = len(self.row_bin)
+        self.row_face = f[self.row_bin]
+        cols = lay.x[self.row_knot, FACE_AXIS[self.row_face]]
+        self.G = sp.csc_matrix((FACE_SIGN[self.row_face], (np.arange(n_rows), cols)), shape=(n_rows, nz))
         # At least one face holds per (box, step): C y <= N_FACES - 1, one row per (box, step).
         self.C = sp.csr_matrix(
-            (np.ones(n_rows), (np.arange(n_rows) // N_FACES, np.arange(n_rows))),
-            shape=(n_rows // N_FACES, n_rows),
+            (np.ones(n_bin), (np.arange(n_bin) // N_FACES, np.arange(n_bin))),
+            shape=(n_bin // N_FACES, n_bin),
         )
         self.c_max = float(N_FACES - 1)
 
@@ -204,7 +221,19 @@ class Structure:
 
     @property
     def n_binaries(self) -> int:
-        return self.G.shape[0]
+        return self.n_bin
+
+    def face_rhs(self, h: np.ndarray, m: np.ndarray, y) -> np.ndarray:
+        """Right-hand side of every face row for binaries y (numbers, or a cvxpy expression)."""
+        if isinstance(y, np.ndarray):
+            return h + m * y[self.row_bin]
+        import cvxpy as cp
+
+        if self.config.collision == "knots":
+            return h + cp.multiply(m, y)
+        n_rows = len(self.row_bin)
+        spread = sp.csr_matrix((np.ones(n_rows), (np.arange(n_rows), self.row_bin)), shape=(n_rows, self.n_bin))
+        return h + cp.multiply(m, spread @ y)
 
     def cvxpy_model(self, b_eq, rhs, q, soc_g, c0, extra: list):
         """The cvxpy model over these arrays (or Parameters); ``rhs`` is the faces' h + M y."""
@@ -232,7 +261,8 @@ class Formulation:
             raise ValueError("structure was built for another config or number of boxes")
         self.structure = s = structure
         self.layout = s.layout
-        self.b_eq = np.r_[scene.x0, np.zeros(4 * config.n_steps)]
+        self.b_eq = np.zeros(s.A_eq.shape[0])
+        self.b_eq[:4] = scene.x0
         # Scene-dependent cost: quadratic linear term, or the norm cones' offsets.
         self.q = s.q.copy()
         self.c0 = 0.0
@@ -244,7 +274,12 @@ class Formulation:
         else:
             for k in range(config.n_knots):
                 self.soc_g[config.n_steps + k][1:] = -np.sqrt(Qd) * scene.xg
-        self.h, self.m = face_offsets(config, scene.boxes)
+        #: per binary (box, step, face): the face's right-hand side and big-M
+        self.h_bin, self.m_bin = face_offsets(config, scene.boxes)
+        #: per face row (the same arrays for the knot-only problem)
+        self.h, self.m = self.h_bin[s.row_bin], self.m_bin[s.row_bin]
+        if config.collision == "path":  # the start is given: allow it START_TOL inside
+            self.h = self.h + np.where(s.row_knot == 0, START_TOL, 0.0)
 
     def cost(self, z: np.ndarray) -> float:
         """Objective value at z (for the norm cost, at the epigraphs' values)."""
@@ -258,7 +293,7 @@ class Formulation:
         s = self.structure
         binary = y is None
         yv = cp.Variable(s.n_binaries, boolean=True) if binary else np.asarray(y, float).ravel()
-        rhs = self.h + cp.multiply(self.m, yv) if binary else self.h + self.m * yv
+        rhs = s.face_rhs(self.h, self.m, yv)
         prob, z = s.cvxpy_model(
             self.b_eq, rhs, self.q, self.soc_g, self.c0, [s.C @ yv <= s.c_max] if binary else []
         )
@@ -271,12 +306,13 @@ def cvxpy_pinned(structure: Structure):
     import cvxpy as cp
 
     s = structure
-    b_eq, rhs, q = cp.Parameter(s.A_eq.shape[0]), cp.Parameter(s.n_binaries), cp.Parameter(s.layout.n_z)
+    b_eq, rhs, q = cp.Parameter(s.A_eq.shape[0]), cp.Parameter(s.G.shape[0]), cp.Parameter(s.layout.n_z)
     g = [cp.Parameter(c.F.shape[0]) for c in s.socs]
     prob, _ = s.cvxpy_model(b_eq, rhs, q, g, 0.0, [])
 
     def solve(form: Formulation, y: np.ndarray) -> tuple[str, float]:
-        b_eq.value, q.value, rhs.value = form.b_eq, form.q, form.h + form.m * np.ravel(y)
+        y = np.asarray(y, float).ravel()
+        b_eq.value, q.value, rhs.value = form.b_eq, form.q, s.face_rhs(form.h, form.m, y)
         for gi, val in zip(g, form.soc_g):
             gi.value = val
         prob.solve(solver="CLARABEL")
@@ -286,9 +322,10 @@ def cvxpy_pinned(structure: Structure):
 
 
 def face_offsets(config: FreeFlyerConfig, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Right-hand side h and big-M m of every face row, in (box, step, face) order."""
+    """Right-hand side h and big-M m of every binary's face, in (box, step, face) order (the
+    path-safe problem's faces pushed out by ``config.path_margin``)."""
     boxes = np.asarray(boxes, float).reshape(-1, 4)
-    h_face = FACE_SIGN * boxes  # (n_obs, 4): x_min, -x_max, y_min, -y_max
+    h_face = FACE_SIGN * boxes - config.path_margin  # (n_obs, 4): x_min, -x_max, y_min, -y_max
     if config.big_m == "tight":
         # Largest SIGN*p - h over the table: faces 0, 2 at p = pos_max, faces 1, 3 at p = 0.
         p_far = np.array([config.pos_max[0], 0.0, config.pos_max[1], 0.0])

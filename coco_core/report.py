@@ -77,9 +77,9 @@ def dataset_summary(root: Path) -> pd.DataFrame:
 
 def strategy_report(train: Dataset, test: Dataset) -> dict:
     """Per-obstacle and global class counts, unseen test strategies, Good-Turing mass."""
-    masks = strategy_masks(train.x, train.obstacles)
+    masks = strategy_masks(train.x, train.obstacles, config=train.config)
     sd = StrategyDictionary.fit(masks, train.y)
-    test_labels = sd.labels(strategy_masks(test.x, test.obstacles))
+    test_labels = sd.labels(strategy_masks(test.x, test.obstacles, config=test.config))
     train_global = set(global_keys(train.y))
     test_global = global_keys(test.y)
     return {

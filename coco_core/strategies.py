@@ -23,15 +23,21 @@ from coco_core.problem import FACE_AXIS, FACE_SIGN, N_FACES
 VIOLATION_TOL = 1e-5
 
 
-def violated_faces(x: np.ndarray, boxes: np.ndarray, tol: float = VIOLATION_TOL) -> np.ndarray:
-    """Boolean (..., n_obs, N, 4): face f of box j violated at knot t + 1.
+def violated_faces(x: np.ndarray, boxes: np.ndarray, tol: float = VIOLATION_TOL, config=None) -> np.ndarray:
+    """Boolean (..., n_obs, N, 4): face f of box j violated at knot t + 1, or, for a path-safe
+    ``config``, the face pushed out by ``config.path_margin`` violated at either end of
+    segment t (knot t or t + 1).
 
     ``x`` is (..., N + 1, 4) and ``boxes`` (..., n_obs, 4); leading batch axes broadcast.
     """
-    p = x[..., 1:, :2]  # (..., N, 2)
-    coord = p[..., None, :, FACE_AXIS]  # (..., 1, N, 4)
+    path = config is not None and config.collision == "path"
+    p = x[..., :, :2] if path else x[..., 1:, :2]  # (..., N [+ 1], 2)
+    coord = p[..., None, :, FACE_AXIS]  # (..., 1, N [+ 1], 4)
     offset = (FACE_SIGN * boxes)[..., :, None, :]  # (..., n_obs, 1, 4)
-    return FACE_SIGN * coord - offset > tol
+    if not path:
+        return FACE_SIGN * coord - offset > tol
+    broken = FACE_SIGN * coord - (offset - config.path_margin) > tol
+    return broken[..., :-1, :] | broken[..., 1:, :]
 
 
 def masks_from_faces(faces: np.ndarray) -> np.ndarray:
@@ -48,9 +54,10 @@ def faces_from_mask(mask: int, n_steps: int) -> np.ndarray:
     return bits.reshape(n_steps, N_FACES).astype(bool)
 
 
-def strategy_masks(x: np.ndarray, boxes: np.ndarray, tol: float = VIOLATION_TOL) -> np.ndarray:
-    """Per-obstacle strategy masks of optimal trajectories: (..., n_obs) int64."""
-    return masks_from_faces(violated_faces(x, boxes, tol))
+def strategy_masks(x: np.ndarray, boxes: np.ndarray, tol: float = VIOLATION_TOL, config=None) -> np.ndarray:
+    """Per-obstacle strategy masks of optimal trajectories: (..., n_obs) int64 (``config``:
+    see :func:`violated_faces`; None is the knot-only problem)."""
+    return masks_from_faces(violated_faces(x, boxes, tol, config))
 
 
 def global_keys(y: np.ndarray) -> list[bytes]:

@@ -21,7 +21,7 @@ TOL = 1e-5
 
 @dataclass(frozen=True)
 class Violation:
-    kind: str  # "shape", "initial", "dynamics", "bounds", "input", "collision"
+    kind: str  # "shape", "initial", "dynamics", "bounds", "input", "collision", "path", "terminal"
     index: tuple  # knot / step (and box) where it happens
     amount: float  # how far beyond the tolerance-free limit
 
@@ -52,18 +52,56 @@ def verify(config: FreeFlyerConfig, scene: Scene, x, u, tol: float = TOL) -> lis
     px, py, b = x[1:, 0, None], x[1:, 1, None], scene.boxes
     depth = np.minimum.reduce([px - b[:, 0], b[:, 1] - px, py - b[:, 2], b[:, 3] - py])  # (n, n_obs)
 
-    out: list[Violation] = []
-    for kind, amount, offset in (
+    checks = [
         ("initial", initial, 0),
         ("dynamics", dynamics, 0),
         ("bounds", bounds, 0),
         ("input", inputs, 0),
         ("collision", depth, 1),  # row t is knot t + 1
-    ):
+    ]
+    if getattr(config, "collision", "knots") == "path":
+        checks.append(("path", path_depth(x, u, h, scene.boxes), 0))  # (segment, box)
+    if getattr(config, "terminal", "free") == "rest":
+        checks.append(("terminal", np.abs(x[-1:, 2:]).max(axis=1), n))
+    out: list[Violation] = []
+    for kind, amount, offset in checks:
         for idx in zip(*np.nonzero(amount > tol)):
             where = (int(idx[0]) + offset, *(int(i) for i in idx[1:]))
             out.append(Violation(kind, where, float(amount[idx])))
     return out
+
+
+def path_depth(x, u, dt: float, boxes) -> np.ndarray:
+    """(n_steps, n_boxes): the deepest point inside each box of the continuous path of each step
+    (negative: the whole step stays outside). Exact for the zero-order hold: along a step every
+    distance to a face is a quadratic in time, so the maximum of their minimum lies at an end, at
+    a quadratic's vertex, or where two of them cross; all those times are tried."""
+    x, u = np.asarray(x, float), np.asarray(u, float)
+    b = np.asarray(boxes, float).reshape(-1, 4)
+    p, v = x[:-1, :2], x[:-1, 2:]  # (n, 2)
+    # distance to face f as c + l s + a s^2 for s in [0, dt]: (n, n_obs, 4)
+    sign = np.array([1.0, -1.0, 1.0, -1.0])
+    axis = np.array([0, 0, 1, 1])
+    c = sign * (p[:, None, axis] - b[None, :, :])
+    lin = np.broadcast_to(sign * v[:, None, axis], c.shape)
+    quad = np.broadcast_to(sign * 0.5 * u[:, None, axis], c.shape)
+    times = [np.zeros(c.shape[:2]), np.full(c.shape[:2], dt)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in (0, 2):  # vertices, one per axis
+            times.append(-lin[..., k] / (2.0 * quad[..., k]))
+        for i in range(4):
+            for j in range(i + 1, 4):
+                qa, qb, qc = quad[..., i] - quad[..., j], lin[..., i] - lin[..., j], c[..., i] - c[..., j]
+                disc = np.sqrt(qb * qb - 4.0 * qa * qc)
+                lone = -qc / qb  # linear case
+                times += [
+                    np.where(qa != 0, (-qb + disc) / (2.0 * qa), lone),
+                    np.where(qa != 0, (-qb - disc) / (2.0 * qa), lone),
+                ]
+    s = np.stack(times, axis=-1)  # (n, n_obs, T)
+    s = np.where(np.isfinite(s), np.clip(s, 0.0, dt), 0.0)[..., None, :]  # (n, n_obs, 1, T)
+    dist = c[..., None] + lin[..., None] * s + quad[..., None] * s * s  # (n, n_obs, 4, T)
+    return dist.min(axis=2).max(axis=-1)
 
 
 def is_feasible(config: FreeFlyerConfig, scene: Scene, x, u, tol: float = TOL) -> bool:
