@@ -307,8 +307,11 @@ class OnlineSolver:
                 return
             order, ranked = _ranked_classes(lp, min(2 * k, s.widen_to))
 
-    def solve(self, scene: Scene) -> OnlineResult:
+    def solve(self, scene: Scene, first: tuple = ()) -> OnlineResult:
         """The first verified feasible trajectory among the ranked candidates.
+
+        ``first``: assignments to try before the predictor's (a controller's shifted previous
+        strategy); they count against the same budgets.
 
         The per-size solver is built once, outside the timed region (call :meth:`warm_up` once
         per obstacle count to keep first-call costs out as well); loading the scene, the
@@ -322,7 +325,9 @@ class OnlineSolver:
         except Exception as exc:  # noqa: BLE001
             return OnlineResult(ERROR, time_total=time.perf_counter() - t0, info={"error": repr(exc)})
         deadline = t0 + s.time_budget
-        stream = itertools.islice(self._assignments(scene, pinned.screen, deadline), s.max_candidates)
+        stream = itertools.islice(
+            itertools.chain(first, self._assignments(scene, pinned.screen, deadline)), s.max_candidates
+        )
         t_net = t_solves = t_verify = solver = 0.0
         n, screened, status, verdicts = 0, 0, INFEASIBLE, 0
         best, extra, slowest = None, s.extra_solves, 0.0
