@@ -66,14 +66,21 @@ def independent_pinned_cost(
     cons += [x[:, :2] >= 0, x[:, 0] <= config.pos_max[0], x[:, 1] <= config.pos_max[1]]
     cons += [cp.abs(x[:, 2:]) <= config.vel_max]
     y = np.asarray(y).reshape(scene.n_obstacles, n, N_FACES)
+    path = config.collision == "path"
+    push = config.umax * dt * dt / 8 if path else 0.0  # chord-to-parabola distance
+    if config.terminal == "rest":
+        cons.append(x[n, 2:] == 0)
     for j, (x_lo, x_hi, y_lo, y_hi) in enumerate(scene.boxes):
+        x_lo, x_hi, y_lo, y_hi = x_lo - push, x_hi + push, y_lo - push, y_hi + push
         for t in range(n):
-            p = x[t + 1]
-            for f, (lhs, rhs) in enumerate(((p[0], x_lo), (-p[0], -x_hi), (p[1], y_lo), (-p[1], -y_hi))):
-                if y[j, t, f] == 0:
-                    cons.append(lhs <= rhs)
-                elif big_m is not None:
-                    cons.append(lhs <= rhs + big_m)
+            for k in (t, t + 1) if path else (t + 1,):
+                p = x[k]
+                tol = 1e-6 if k == 0 else 0.0  # the given start may sit on a pushed face
+                for f, (lhs, rhs) in enumerate(((p[0], x_lo), (-p[0], -x_hi), (p[1], y_lo), (-p[1], -y_hi))):
+                    if y[j, t, f] == 0:
+                        cons.append(lhs <= rhs + tol)
+                    elif big_m is not None:
+                        cons.append(lhs <= rhs + big_m)
     q, r = np.array(config.q_diag), np.array(config.r_diag)
     if config.cost == "quadratic":
         cost = sum(cp.sum(cp.multiply(q, cp.square(x[k] - scene.xg))) for k in range(n + 1))

@@ -1,0 +1,349 @@
+"""The path-safe formulation and the receding-horizon controller."""
+
+import itertools
+import threading
+
+import numpy as np
+import pytest
+
+from coco_core.config import FreeFlyerConfig
+from coco_core.control import (
+    STATE_TOL,
+    CocoPlanner,
+    Controller,
+    Plan,
+    ScipPlanner,
+    brake_inputs,
+    check_continuation,
+    rollout,
+)
+from coco_core.micp import solve_micp
+from coco_core.pinned import PinnedProblem
+from coco_core.problem import Scene
+from coco_core.strategies import StrategyDictionary, masks_from_faces, strategy_masks
+from coco_core.verify import path_depth, verify
+from tests.oracles import brute_force, independent_pinned_cost, tiny_scene
+
+KNOTS = FreeFlyerConfig(n_steps=3, n_obstacles=1)
+PATH = KNOTS.replace(collision="path")
+REST = PATH.replace(terminal="rest")
+# A crafted corner: the knot-only optimum goes through the box's lower-left corner.
+CORNER = dict(x0=[1.15, 0.25, 0.2, 0.1], xg=[2.0, 1.4, 0.0, 0.0], boxes=[[1.2, 1.6, 0.5, 1.1]])
+
+
+def sampled_depth(x, u, dt, boxes, n=4001):
+    """Deepest point inside any box along the path, from n samples per step."""
+    s = np.linspace(0, dt, n)[:, None]
+    worst = -np.inf
+    for t in range(len(u)):
+        p = x[t, :2] + x[t, 2:] * s + 0.5 * u[t] * s * s
+        for b in np.asarray(boxes):
+            d = np.minimum.reduce([p[:, 0] - b[0], b[1] - p[:, 0], p[:, 1] - b[2], b[3] - p[:, 1]])
+            worst = max(worst, float(d.max()))
+    return worst
+
+
+def test_margin_is_the_chord_to_parabola_bound():
+    c = FreeFlyerConfig(collision="path")
+    assert c.path_margin == pytest.approx(c.umax * c.dt**2 / 8) and 0.0084 < c.path_margin < 0.0085
+    assert FreeFlyerConfig().path_margin == 0.0
+    assert "collision" not in FreeFlyerConfig().to_dict()  # old manifests and checkpoints unchanged
+    assert FreeFlyerConfig.from_dict(c.to_dict()) == c
+    with pytest.raises(ValueError, match="collision"):
+        FreeFlyerConfig(collision="segments")
+    with pytest.raises(ValueError, match="terminal"):
+        FreeFlyerConfig(terminal="stop")
+
+
+def test_knot_formulation_cuts_the_corner_the_path_one_refuses():
+    knot = solve_micp(KNOTS, Scene(**CORNER, config=KNOTS))
+    path = solve_micp(PATH, Scene(**CORNER, config=PATH))
+    assert knot.optimal and path.optimal
+    assert verify(KNOTS, Scene(**CORNER, config=KNOTS), knot.x, knot.u) == []
+    cut = sampled_depth(knot.x, knot.u, KNOTS.dt, CORNER["boxes"])
+    assert cut > 0.05  # through the box by centimetres, between two knots outside it
+    kinds = {v.kind for v in verify(PATH, Scene(**CORNER, config=PATH), knot.x, knot.u)}
+    assert kinds == {"path"}
+    assert sampled_depth(path.x, path.u, PATH.dt, CORNER["boxes"]) <= 1e-6
+    assert verify(PATH, Scene(**CORNER, config=PATH), path.x, path.u) == []
+    assert path.cost >= knot.cost - 1e-6  # safety costs something, never less
+
+
+def test_path_depth_is_exact_against_dense_sampling():
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        x = np.r_[rng.uniform(0, 2, 2), rng.uniform(-0.2, 0.2, 2)]
+        u = rng.uniform(-0.12, 0.12, (1, 2))
+        xs = rollout(FreeFlyerConfig(), x, u)
+        lo = rng.uniform(0, 2, 2)
+        box = np.array([[lo[0], lo[0] + rng.uniform(0.05, 0.5), lo[1], lo[1] + rng.uniform(0.05, 0.5)]])
+        exact = path_depth(xs, u, 0.75, box).max()
+        dense = sampled_depth(xs, u, 0.75, box, n=20001)
+        # the sampled maximum is below the true one by at most speed * spacing
+        assert dense - 1e-12 <= exact <= dense + 0.3 * 0.75 / 20000
+
+
+def test_path_safe_solutions_stay_out_under_dense_sampling():
+    rng = np.random.default_rng(3)
+    n_checked = 0
+    for _ in range(12):
+        scene = tiny_scene(rng, REST.replace(n_obstacles=2), n_boxes=2)
+        sol = solve_micp(REST.replace(n_obstacles=2), scene)
+        if not sol.optimal:
+            continue
+        n_checked += 1
+        assert sampled_depth(sol.x, sol.u, REST.dt, scene.boxes) <= 1e-6
+        assert np.abs(sol.x[-1, 2:]).max() <= 1e-6  # terminal rest
+    assert n_checked >= 6
+
+
+def test_path_micp_matches_brute_force():
+    rng = np.random.default_rng(4)
+    cfg = PATH.replace(n_steps=2)
+    for _ in range(5):
+        scene = tiny_scene(rng, cfg, n_boxes=1)
+        best, _ = brute_force(cfg, scene)
+        sol = solve_micp(cfg, scene)
+        if np.isfinite(best):
+            assert sol.optimal and sol.cost == pytest.approx(best, rel=1e-4, abs=1e-6)
+        else:
+            assert sol.status == "infeasible"
+
+
+def test_path_pinned_matches_independent_model_and_screen_is_a_relaxation():
+    rng = np.random.default_rng(5)
+    cfg = REST.replace(n_obstacles=2)
+    screened = PinnedProblem(cfg, 2)
+    plain = PinnedProblem(cfg, 2, screen=False)
+    n_feasible = n_rejected = 0
+    for _ in range(16):
+        scene = tiny_scene(rng, cfg, n_boxes=2)
+        sol = solve_micp(cfg, scene)
+        if not sol.has_point:
+            continue
+        y = sol.y.astype(float)  # the optimum's pins, a few of them flipped
+        flip = rng.random(y.shape) < 0.06
+        y[flip] = 1 - y[flip]
+        want = independent_pinned_cost(cfg, scene, y)
+        got = plain.solve(y, scene)
+        scr = screened.solve(y, scene)
+        if np.isfinite(want):
+            n_feasible += 1
+            assert got.optimal and got.cost == pytest.approx(want, rel=1e-4, abs=1e-6)
+            assert scr.optimal  # the screen never rejects a feasible candidate
+            assert verify(cfg, scene, got.x, got.u) == []
+        else:
+            assert not got.optimal and not scr.optimal
+            n_rejected += "screened" in scr.info
+    assert n_feasible >= 4 and n_rejected >= 1
+
+
+def test_path_strategy_pins_reproduce_the_optimum():
+    rng = np.random.default_rng(6)
+    cfg = REST.replace(n_obstacles=2)
+    pinned = PinnedProblem(cfg, 2)
+    for _ in range(8):
+        scene = tiny_scene(rng, cfg, n_boxes=2)
+        sol = solve_micp(cfg, scene)
+        if not sol.optimal:
+            continue
+        masks = strategy_masks(sol.x, scene.boxes, config=cfg)
+        relax = np.stack([(int(m) >> np.arange(cfg.n_steps * 4)) & 1 for m in masks]).astype(float)
+        again = pinned.solve(relax, scene)
+        assert again.optimal and again.cost == pytest.approx(sol.cost, rel=1e-5, abs=1e-6)
+
+
+# -- the controller ---------------------------------------------------------------------------
+
+
+def small_scene():
+    return Scene(**CORNER, config=REST)
+
+
+def run(ctl, config, x0, steps, noise=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    x, out = np.asarray(x0, float), []
+    boxes = ctl._boxes
+    for _ in range(steps):
+        u, info = ctl.step(x + rng.normal(0, noise, 4) if noise else x)
+        assert np.hypot(*u) <= config.umax * (1 + 1e-9)
+        x_next = rollout(config, x, np.asarray(u)[None])[-1]
+        depth = path_depth(np.stack([x, x_next]), np.asarray(u)[None], config.dt, boxes).max()
+        out.append((info, depth))
+        x = x_next
+    return x, out
+
+
+def test_scip_controller_reaches_the_goal_without_collisions():
+    ctl = Controller(ScipPlanner(REST, capped=False), budget=60.0)
+    scene = small_scene()
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    x, out = run(ctl, REST, scene.x0, 14)
+    assert all(info["status"] == "planned" for info, _ in out)
+    assert max(d for _, d in out) <= 1e-6
+    assert np.hypot(*(x[:2] - scene.xg[:2])) < 0.05 and np.hypot(*x[2:]) < 0.02
+    u, info = ctl.step(x)
+    assert info["plan"][0].shape == (REST.n_steps + 1, 4) and info["time_s"] > 0
+
+
+class Flaky:
+    """A real plan once, then garbage: 'verified' plans through the box, or nothing."""
+
+    def __init__(self, config, seed=0):
+        self.config, self.inner = config, ScipPlanner(config, capped=False)
+        self.rng, self.calls = np.random.default_rng(seed), 0
+
+    def warm_up(self, scene):
+        pass
+
+    def plan(self, scene, first, budget):
+        self.calls += 1
+        if self.calls == 1:
+            return self.inner.plan(scene, first, budget)
+        if self.rng.random() < 0.5:
+            return Plan(False)
+        u = self.rng.uniform(-1, 1, (self.config.n_steps, 2)) * self.config.umax
+        return Plan(True, rollout(self.config, scene.x0, u), u, None)
+
+
+def test_garbage_plans_never_collide_the_fallback_carries_the_loop():
+    scene = small_scene()
+    for seed in range(3):
+        ctl = Controller(Flaky(REST, seed), budget=60.0)
+        ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+        _, out = run(ctl, REST, scene.x0, 12)
+        assert max(d for _, d in out) <= 1e-6
+        assert all(info["safe"] for info, _ in out)
+        statuses = {info["status"] for info, _ in out}
+        assert "fallback" in statuses and "stop" not in statuses
+
+
+class GarbageNet:
+    """A predictor whose network outputs noise."""
+
+    def __init__(self, config, seed=0):
+        rng = np.random.default_rng(seed)
+        y = rng.integers(0, 2, size=(64, 1, config.n_steps, 4)).astype(np.int8)
+        self.dictionary = StrategyDictionary.fit(masks_from_faces(y.astype(bool)), y)
+        self.rng, self.config = rng, config
+
+    def obstacle_log_probs(self, scene):
+        return np.log(self.rng.dirichlet(np.ones(len(self.dictionary)), size=scene.n_obstacles))
+
+
+@pytest.mark.parametrize("shift", [True, False])
+def test_garbage_network_never_collides(shift):
+    scene = small_scene()
+    ctl = Controller(CocoPlanner(GarbageNet(REST), REST, time_budget=1.0), budget=1.0, shift_strategy=shift)
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    _, out = run(ctl, REST, scene.x0, 12)
+    assert max(d for _, d in out) <= 1e-6
+    for info, _ in out:
+        assert info["status"] in ("planned", "fallback", "stop")
+        assert info["status"] != "stop" or info["safe"]
+
+
+def test_shifted_strategy_plans_when_the_network_fails():
+    """The garbage network rarely finds a plan on its own; the shifted previous strategy of
+    the first (SCIP-like good) plan keeps planning every step."""
+    scene = small_scene()
+    planner = CocoPlanner(GarbageNet(REST, seed=1), REST, time_budget=1.0)
+    ctl = Controller(planner, budget=1.0)
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    first = solve_micp(REST, scene)
+    ctl._plan_x, ctl._plan_u, ctl._plan_y, ctl._k = first.x, first.u, first.y, -1  # as if just planned
+    x, out = run(ctl, REST, scene.x0, 10)
+    assert all(info["status"] == "planned" for info, _ in out)
+    assert sum(info["shifted"] for info, _ in out) >= 5
+
+
+def test_noise_and_tolerances():
+    scene = small_scene()
+    ctl = Controller(ScipPlanner(REST, capped=False), budget=60.0)
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    _, out = run(ctl, REST, scene.x0, 10, noise=1e-7)
+    assert all(info["status"] in ("planned", "fallback") for info, _ in out)
+    assert max(d for _, d in out) <= 1e-6
+    box = scene.boxes[0]
+    # 1e-9 inside a face, 1e-8 over a velocity bound: accepted, not refused
+    for x in ([box[0] + 1e-9, 0.8, -0.05, 0.0], [0.5, 0.3, REST.vel_max + 1e-8, 0.0]):
+        ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+        u, info = ctl.step(x)
+        assert info["status"] in ("planned", "stop") and np.all(np.isfinite(u))
+        assert "inside" not in info.get("reason", "") and "beyond its bound" not in info.get("reason", "")
+
+
+def test_states_that_cannot_be_planned_from():
+    scene = small_scene()
+    ctl = Controller(ScipPlanner(REST, capped=False), budget=60.0)
+    with pytest.raises(RuntimeError, match="reset"):
+        ctl.step(scene.x0)
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    inside = [1.4, 0.8, 0.1, -0.05]
+    u, info = ctl.step(inside)
+    assert info["status"] == "stop" and "inside box 0" in info["reason"]
+    assert np.hypot(*u) <= REST.umax + 1e-12 and u @ np.array([0.1, -0.05]) < 0  # brakes
+    u, info = ctl.step([1.2 - 2 * STATE_TOL, 0.8, 0.0, 0.0])
+    assert info["status"] != "stop" or "inside" not in info["reason"]
+    for bad, field in (([np.nan, 0, 0, 0], "p_x"), ([0, 0, np.inf, 0], "v_x"), ([0, 0, 0, -np.inf], "v_y")):
+        with pytest.raises(ValueError, match=field):
+            ctl.step(bad)
+    with pytest.raises(ValueError, match="shape"):
+        ctl.step([0.0, 1.0])
+    u, info = ctl.step([0.5, 0.3, 0.5, 0.0])  # far beyond the velocity bound
+    assert info["status"] == "stop" and "v_x" in info["reason"]
+
+
+def test_braking_and_continuations():
+    v = np.array([0.2, -0.15])
+    u = brake_inputs(REST, v)
+    assert np.all(np.hypot(u[:, 0], u[:, 1]) <= REST.umax + 1e-12)
+    assert np.abs(rollout(REST, np.r_[1.0, 1.0, v], u)[-1, 2:]).max() < 1e-12
+    boxes = np.array(CORNER["boxes"])
+    ok, why, _, _ = check_continuation(REST, boxes, np.r_[1.1, 0.8, 0.2, 0.0], np.zeros((0, 2)))
+    assert not ok and "box 0" in why  # braking from 0.2 m/s runs into the box
+    ok, _, x_all, _ = check_continuation(REST, boxes, np.r_[0.5, 0.8, 0.0, 0.0], np.zeros((0, 2)))
+    assert ok and len(x_all) == 1
+
+
+def test_controller_load_checks_the_path_and_is_thread_safe():
+    with pytest.raises(FileNotFoundError, match="not found"):
+        Controller.load("models/none/coco.pt")
+    scene = small_scene()
+    ctl = Controller(ScipPlanner(REST, capped=False), budget=60.0)
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    results, errors = [], []
+
+    def work():
+        try:
+            for _ in range(3):
+                results.append(ctl.step(scene.x0)[1]["status"])
+        except Exception as exc:  # noqa: BLE001
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and results.count("planned") == 9
+
+
+def test_committed_path_model_drives_the_loop():
+    from pathlib import Path
+
+    if not Path("models/path/coco.pt").exists():
+        pytest.skip("models/path/coco.pt not trained yet (make train PROFILE=path)")
+    ctl = Controller.load()
+    assert ctl.config.collision == "path" and ctl.config.terminal == "rest"
+    from coco_core.sampler import sample_scene
+
+    scene = sample_scene(3, (11, 1), ctl.config)
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    _, out = run(ctl, ctl.config, scene.x0, 8)
+    assert max(d for _, d in out) <= 1e-6
+    assert sum(info["status"] == "planned" for info, _ in out) >= 6
+
+
+def _unused():
+    return itertools
