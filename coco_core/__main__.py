@@ -1,61 +1,274 @@
 """``python -m coco_core solve --scenes IN.jsonl --out OUT.jsonl [--model PATH]``.
 
 Each input line: ``{"x0": [4], "xg": [4], "obstacles": [[x_min, x_max, y_min, y_max], ...]}``
-with any number of boxes (``xg`` defaults to the config's goal). Each output line, in input
-order: ``{"status", "cost", "x", "u", "n_solves", "n_screened", "time_s"}``; a bad line gets
-``{"status": "error", "error": ...}`` on its own output line and the others are still solved.
+(``xg`` defaults to the config's goal), in metres and metres per second. Each output line, in
+input order and written (and flushed) as soon as it is solved: ``{"status", "cost", "x", "u",
+"n_solves", "n_screened", "time_s", "late"}``; a bad line gets ``{"status": "error", "error":
+"line N: reason"}`` on its own output line and the others are still solved. ``-`` for
+``--scenes`` or ``--out`` reads stdin or writes stdout.
+
+Limits, per line (each breach is that line's error, never the batch's): at most
+:data:`MAX_LINE_CHARS` characters and :data:`MAX_BOXES` boxes; every value a JSON number
+(no strings, booleans or NaN) with ``|value| <= MAX_COORD``; and the scene must pass
+:meth:`coco_core.problem.Scene.check`
+(start and goal on the table and within the velocity bounds, boxes overlapping the table and
+within the big-M's reach).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
+import os
+import signal
 import sys
 from pathlib import Path
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "paper" / "coco.pt"
 
+#: longest input line accepted, in characters (1,000 boxes of full-precision floats fit)
+MAX_LINE_CHARS = 200_000
+#: most boxes in one scene
+MAX_BOXES = 1_000
+#: largest |value| of any coordinate or velocity, metres (m/s); the table is 3.66 m x 2.74 m
+MAX_COORD = 1e3
+#: longest integer literal accepted, in digits
+MAX_INT_DIGITS = 20
+
+
+class LineError(ValueError):
+    """A problem with one input line; its message is the line's error."""
+
+
+def _parse_int(text: str) -> float:
+    if len(text.lstrip("-")) > MAX_INT_DIGITS:
+        raise LineError(f"integer with {len(text)} digits; write numbers as ordinary decimals")
+    return float(text)
+
+
+def _reject_constant(name: str):
+    raise LineError(f"{name} is not a number; give finite values")
+
+
+def _number(value, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise LineError(f"{where} must be a JSON number, got {json.dumps(value)[:40]}")
+    value = float(value)
+    if not math.isfinite(value) or abs(value) > MAX_COORD:
+        raise LineError(f"{where} = {value} is outside the accepted range |value| <= {MAX_COORD:g} (metres)")
+    return value
+
+
+def _vector(value, where: str, size: int) -> list[float]:
+    if not isinstance(value, list) or len(value) != size:
+        got = f"a list of {len(value)}" if isinstance(value, list) else type(value).__name__
+        raise LineError(f"{where} must be a list of {size} numbers, got {got}")
+    return [_number(v, f"{where}[{i}]") for i, v in enumerate(value)]
+
 
 def parse_scene(line: str, config):
+    """The scene of one input line; raises :class:`LineError` (a ValueError) saying what to fix."""
     from coco_core.problem import Scene
 
-    data = json.loads(line)
+    if len(line) > MAX_LINE_CHARS:
+        raise LineError(f"line is longer than {MAX_LINE_CHARS} characters")
+    try:
+        data = json.loads(line, parse_int=_parse_int, parse_constant=_reject_constant)
+    except LineError:
+        raise
+    except RecursionError:
+        raise LineError("JSON nested too deeply; a scene needs 3 levels (object, obstacles, box)") from None
+    except ValueError as exc:  # JSONDecodeError
+        raise LineError(f"not valid JSON: {exc}") from None
     if not isinstance(data, dict):
-        raise ValueError("each line must be a JSON object")
+        raise LineError("each line must be a JSON object")
     unknown = set(data) - {"x0", "xg", "obstacles"}
     if unknown:
-        raise ValueError(f"unknown fields {sorted(unknown)}")
+        raise LineError(f"unknown fields {sorted(unknown)}; allowed: x0, xg, obstacles")
     for key in ("x0", "obstacles"):
         if key not in data:
-            raise ValueError(f"missing field {key!r}")
-    return Scene(data["x0"], data.get("xg", config.goal), data["obstacles"], config)
+            raise LineError(f"missing field {key!r}")
+    x0 = _vector(data["x0"], "x0", 4)
+    xg = _vector(data["xg"], "xg", 4) if "xg" in data else config.goal
+    boxes = data["obstacles"]
+    if not isinstance(boxes, list):
+        raise LineError(f"obstacles must be a list of boxes, got {type(boxes).__name__}")
+    if len(boxes) > MAX_BOXES:
+        raise LineError(f"{len(boxes)} boxes; at most {MAX_BOXES} per scene")
+    boxes = [_vector(b, f"obstacles[{j}]", 4) for j, b in enumerate(boxes)]
+    return Scene(x0, xg, boxes, config)
 
 
-def solve_lines(lines, solver, config) -> list[dict]:
-    """One output per input line, in order (a blank line is an error line too, so that output
-    line n always answers input line n)."""
-    out, warmed = [], set()
-    for n, line in enumerate(lines, 1):
-        try:
-            if not line.strip():
-                raise ValueError("empty line")
-            scene = parse_scene(line, config)
-        except (ValueError, TypeError) as exc:  # JSONDecodeError is a ValueError
-            out.append({"status": "error", "error": f"line {n}: {exc}"})
-            continue
+def _error(n: int, reason: str) -> dict:
+    return {"status": "error", "error": f"line {n}: {reason}"}
+
+
+def solve_line(n: int, line: str, solver, config, warmed: set) -> dict:
+    """The output record of input line n; never raises (an unexpected failure is its error)."""
+    try:
+        if not line.strip():
+            raise LineError("empty line")
+        scene = parse_scene(line, config)
+    except (ValueError, TypeError) as exc:
+        return _error(n, str(exc))
+    except (MemoryError, RecursionError, OverflowError) as exc:
+        return _error(n, f"{type(exc).__name__}: {exc}")
+    try:
         if scene.n_obstacles not in warmed:  # first-call costs stay out of time_s
             solver.warm_up(scene)
             warmed.add(scene.n_obstacles)
-        out.append(solver.solve(scene).to_json())
+        out = solver.solve(scene).to_json()
+    except Exception as exc:  # noqa: BLE001 - one line's failure is that line's error
+        return _error(n, f"{type(exc).__name__}: {exc}")
+    if out["status"] == "error":
+        out["error"] = f"line {n}: {out.get('error') or 'the solver failed'}"
     return out
+
+
+def solve_lines(lines, solver, config):
+    """One output per input line, in order, yielded as each is solved (a blank line is an error
+    line too, so that output line n always answers input line n)."""
+    warmed: set = set()
+    for n, line in enumerate(lines, 1):
+        yield solve_line(n, line, solver, config, warmed)
+
+
+def read_lines(f):
+    """Lines of a text stream without their newline; a line over MAX_LINE_CHARS is read in
+    bounded pieces and comes back truncated to MAX_LINE_CHARS + 1 characters (so it fails the
+    length check without ever being held whole)."""
+    while True:
+        line = f.readline(MAX_LINE_CHARS + 2)
+        if not line:
+            return
+        if not line.endswith("\n") and len(line) > MAX_LINE_CHARS:
+            while True:  # skip the rest of the overlong line
+                rest = f.readline(1 << 20)
+                if not rest or rest.endswith("\n"):
+                    break
+        yield line.rstrip("\r\n")[: MAX_LINE_CHARS + 1]
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve() or (b.exists() and os.path.samefile(a, b))
+    except OSError:
+        return False
+
+
+class _Stop(BaseException):
+    """SIGTERM or SIGINT: not an Exception, so no solver's catch-all turns it into a status."""
+
+
+class _Signals:
+    """SIGTERM/SIGINT stop the run at once, except while a line is being written: then the
+    line is finished first, so the output never ends in half a record."""
+
+    def __init__(self):
+        self.writing, self.pending = False, None
+
+    def __enter__(self):
+        self.old = {s: signal.signal(s, self._handle) for s in (signal.SIGTERM, signal.SIGINT)}
+        return self
+
+    def __exit__(self, *exc):
+        for s, h in self.old.items():
+            signal.signal(s, h)
+
+    def _handle(self, signum, frame):
+        self.pending = signal.Signals(signum).name
+        if not self.writing:
+            raise _Stop(self.pending)
+
+    def check(self):
+        if self.pending:
+            raise _Stop(self.pending)
+
+
+def run_solve(args) -> int:
+    from coco_core.models import load_predictor
+    from coco_core.online import OnlineSettings, OnlineSolver
+
+    def fail(msg: str) -> int:
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+
+    stdin, stdout = str(args.scenes) == "-", str(args.out) == "-"
+    if not stdin and not args.scenes.is_file():
+        return fail(f"--scenes {args.scenes} is not a readable file (use - for stdin)")
+    if not stdin and not stdout and _same_file(args.scenes, args.out):
+        return fail(f"--out {args.out} is the input file; write the results to another path")
+    if not args.model.exists():
+        return fail(f"model {args.model} not found: train one with `make train` or pass --model")
+    changes = {"extra_solves": args.extra_solves}
+    if args.max_solves is not None:
+        changes["max_solves"] = args.max_solves
+    if args.budget_ms is not None:
+        if not (math.isfinite(args.budget_ms) and args.budget_ms >= 0):
+            return fail(f"--budget-ms must be a finite number >= 0, got {args.budget_ms}")
+        changes["time_budget"] = args.budget_ms / 1e3
+    try:
+        settings = OnlineSettings(**changes)
+        predictor = load_predictor(args.model)
+        solver = OnlineSolver(predictor, predictor.config, settings)
+    except (ValueError, OSError, RuntimeError) as exc:
+        return fail(str(exc))
+    # the output is opened (created or truncated) before any solve, so a bad path fails now
+    try:
+        if stdout:
+            out = sys.stdout
+        else:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            out = open(args.out, "w")  # noqa: SIM115 - closed below
+        src = sys.stdin if stdin else open(args.scenes, errors="replace")  # noqa: SIM115
+    except OSError as exc:
+        return fail(f"cannot open {exc.filename}: {exc.strerror}")
+    dest = "stdout" if stdout else args.out
+    n_done = n_ok = 0
+    rc = 0
+    try:
+        with _Signals() as signals:
+            for record in solve_lines(read_lines(src), solver, predictor.config):
+                text = json.dumps(record) + "\n"
+                signals.writing = True
+                good = None if stdout else out.tell()
+                try:  # each line is written and flushed whole before the next solve starts
+                    out.write(text)
+                    out.flush()
+                except OSError:
+                    if good is not None:  # no half record at the end of the file
+                        with contextlib.suppress(OSError):
+                            out.truncate(good)
+                    raise
+                signals.writing = False
+                n_done += 1
+                n_ok += record["status"] in ("feasible", "optimal")
+                signals.check()
+    except _Stop as stop:
+        print(f"stopped by {stop}: the {n_done} finished lines are in {dest}", file=sys.stderr)
+        rc = 130 if str(stop) == "SIGINT" else 143
+    except OSError as exc:
+        print(f"error: writing {dest} failed after {n_done} lines: {exc.strerror or exc}", file=sys.stderr)
+        rc = 1
+    finally:
+        with contextlib.suppress(OSError):
+            if not stdin:
+                src.close()
+            if not stdout:
+                out.close()
+    if rc == 0:
+        print(f"{n_ok}/{n_done} scenes solved feasibly -> {dest}", file=sys.stderr)
+    return rc
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m coco_core", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("solve", help="solve scenes with CoCo online")
-    s.add_argument("--scenes", type=Path, required=True)
-    s.add_argument("--out", type=Path, required=True)
+    s.add_argument("--scenes", type=Path, required=True, help="JSON lines in; - for stdin")
+    s.add_argument("--out", type=Path, required=True, help="JSON lines out; - for stdout")
     s.add_argument("--model", type=Path, default=DEFAULT_MODEL)
     s.add_argument("--max-solves", type=int, default=None)
     s.add_argument("--budget-ms", type=float, default=None)
@@ -63,33 +276,7 @@ def main(argv: list[str] | None = None) -> int:
         "--extra-solves", type=int, default=0, help="after the first feasible, try more; keep the best"
     )
     args = ap.parse_args(argv)
-
-    from coco_core.models import load_predictor
-    from coco_core.online import OnlineSettings, OnlineSolver
-
-    if not args.model.exists():
-        print(f"model {args.model} not found: train one with `make train` or pass --model", file=sys.stderr)
-        return 2
-    predictor = load_predictor(args.model)
-    changes = {"extra_solves": args.extra_solves}
-    if args.max_solves is not None:
-        changes["max_solves"] = args.max_solves
-    if args.budget_ms is not None:
-        changes["time_budget"] = args.budget_ms / 1e3
-    try:
-        settings = OnlineSettings(**changes)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    solver = OnlineSolver(predictor, predictor.config, settings)
-    results = solve_lines(args.scenes.read_text().splitlines(), solver, predictor.config)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    with open(args.out, "w") as f:
-        for r in results:
-            f.write(json.dumps(r) + "\n")
-    n_ok = sum(r["status"] == "optimal" for r in results)
-    print(f"{n_ok}/{len(results)} scenes solved feasibly -> {args.out}", file=sys.stderr)
-    return 0
+    return run_solve(args)
 
 
 if __name__ == "__main__":

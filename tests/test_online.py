@@ -231,7 +231,7 @@ def test_cli_lines_report_bad_input_and_keep_going(data):
         json.dumps({"x0": [0.1, 0.1, 0, 0], "obstacles": [[0, 1, 0, 1]]}),
         good,
     ]
-    out = solve_lines(lines, solver, FreeFlyerConfig())
+    out = list(solve_lines(lines, solver, FreeFlyerConfig()))
     assert [o["status"] for o in out] == ["optimal", "error", "error", "error", "optimal"]
     assert "line 3" in out[2]["error"] and "x0" in out[2]["error"] and "inside" in out[3]["error"]
     assert len(out[0]["x"]) == 6 and len(out[0]["u"]) == 5
