@@ -24,6 +24,7 @@ import math
 import os
 import signal
 import sys
+import threading
 from pathlib import Path
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "paper" / "coco.pt"
@@ -170,7 +171,8 @@ class _Signals:
         self.writing, self.pending = False, None
 
     def __enter__(self):
-        self.old = {s: signal.signal(s, self._handle) for s in (signal.SIGTERM, signal.SIGINT)}
+        main = threading.current_thread() is threading.main_thread()  # handlers only go there
+        self.old = {s: signal.signal(s, self._handle) for s in (signal.SIGTERM, signal.SIGINT) if main}
         return self
 
     def __exit__(self, *exc):
@@ -185,6 +187,31 @@ class _Signals:
     def check(self):
         if self.pending:
             raise _Stop(self.pending)
+
+
+def write_records(records, out, signals: _Signals, done: list[int]) -> None:
+    """Write each record as one JSON line and flush it before the next is solved. A failed
+    write (a full disk) is truncated away, so the file ends with the last whole line; the
+    error propagates. ``done`` counts [lines written, feasible ones]."""
+    for record in records:
+        text = json.dumps(record) + "\n"
+        signals.writing = True
+        try:
+            good = out.tell() if out.seekable() else None
+        except OSError:
+            good = None
+        try:
+            out.write(text)
+            out.flush()
+        except OSError:
+            if good is not None:
+                with contextlib.suppress(OSError, ValueError):
+                    out.truncate(good)
+            raise
+        signals.writing = False
+        done[0] += 1
+        done[1] += record["status"] in ("feasible", "optimal")
+        signals.check()
 
 
 def run_solve(args) -> int:
@@ -226,31 +253,16 @@ def run_solve(args) -> int:
     except OSError as exc:
         return fail(f"cannot open {exc.filename}: {exc.strerror}")
     dest = "stdout" if stdout else args.out
-    n_done = n_ok = 0
+    done = [0, 0]  # lines written, of which feasible
     rc = 0
     try:
         with _Signals() as signals:
-            for record in solve_lines(read_lines(src), solver, predictor.config):
-                text = json.dumps(record) + "\n"
-                signals.writing = True
-                good = None if stdout else out.tell()
-                try:  # each line is written and flushed whole before the next solve starts
-                    out.write(text)
-                    out.flush()
-                except OSError:
-                    if good is not None:  # no half record at the end of the file
-                        with contextlib.suppress(OSError):
-                            out.truncate(good)
-                    raise
-                signals.writing = False
-                n_done += 1
-                n_ok += record["status"] in ("feasible", "optimal")
-                signals.check()
+            write_records(solve_lines(read_lines(src), solver, predictor.config), out, signals, done)
     except _Stop as stop:
-        print(f"stopped by {stop}: the {n_done} finished lines are in {dest}", file=sys.stderr)
+        print(f"stopped by {stop}: the {done[0]} finished lines are in {dest}", file=sys.stderr)
         rc = 130 if str(stop) == "SIGINT" else 143
     except OSError as exc:
-        print(f"error: writing {dest} failed after {n_done} lines: {exc.strerror or exc}", file=sys.stderr)
+        print(f"error: writing {dest} failed after {done[0]} lines: {exc.strerror or exc}", file=sys.stderr)
         rc = 1
     finally:
         with contextlib.suppress(OSError):
@@ -259,7 +271,7 @@ def run_solve(args) -> int:
             if not stdout:
                 out.close()
     if rc == 0:
-        print(f"{n_ok}/{n_done} scenes solved feasibly -> {dest}", file=sys.stderr)
+        print(f"{done[1]}/{done[0]} scenes solved feasibly -> {dest}", file=sys.stderr)
     return rc
 
 

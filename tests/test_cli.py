@@ -61,3 +61,106 @@ def test_overlong_lines_are_read_in_bounded_pieces(tmp_path):
         lines = list(read_lines(f))
     assert [len(x) for x in lines] == [MAX_LINE_CHARS + 1, 5, MAX_LINE_CHARS + 1]
     assert lines[1] == "short"
+
+
+# --- the command itself: streamed output, checked paths, signals, pipes
+
+
+def _scene_lines(n):
+    from coco_core.sampler import sample_scene
+
+    scenes = [sample_scene(i, 7, CFG) for i in range(n)]
+    return [
+        json.dumps({"x0": s.x0.tolist(), "xg": s.xg.tolist(), "obstacles": s.boxes.tolist()}) for s in scenes
+    ]
+
+
+def _main(*args):
+    from coco_core.__main__ import DEFAULT_MODEL, main
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip("no committed paper model")
+    return main(["solve", *map(str, args), "--budget-ms", "200"])
+
+
+def test_same_path_and_unwritable_out_are_refused_before_any_solve(tmp_path, monkeypatch, capsys):
+    from coco_core.online import OnlineSolver
+
+    calls = []
+    monkeypatch.setattr(OnlineSolver, "solve", lambda self, scene: calls.append(scene))
+    src = tmp_path / "in.jsonl"
+    text = "\n".join(_scene_lines(2)) + "\n"
+    src.write_text(text)
+    assert _main("--scenes", src, "--out", src) == 2
+    assert "is the input file" in capsys.readouterr().err and src.read_text() == text
+    (tmp_path / "link.jsonl").symlink_to(src)
+    assert _main("--scenes", src, "--out", tmp_path / "link.jsonl") == 2
+    assert src.read_text() == text
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert _main("--scenes", src, "--out", blocker / "out.jsonl") == 2
+    assert "cannot open" in capsys.readouterr().err
+    assert _main("--scenes", src, "--out", tmp_path) == 2  # a directory
+    assert calls == []
+
+
+def test_stdin_to_stdout(monkeypatch, capsys):
+    import io
+
+    lines = _scene_lines(2)
+    monkeypatch.setattr("sys.stdin", io.StringIO("\n".join([lines[0], "[]", lines[1]]) + "\n"))
+    assert _main("--scenes", "-", "--out", "-") == 0
+    out = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert [o["status"] for o in out][1] == "error" and len(out) == 3
+    assert out[0]["status"] in ("feasible", "optimal", "infeasible", "time_limit") and out[0]["n_solves"] >= 1
+
+
+def test_full_disk_keeps_the_whole_lines_written_before(monkeypatch):
+    import errno
+    import io
+
+    from coco_core.__main__ import _Signals, write_records
+
+    class FillsUp(io.StringIO):
+        def write(self, text):
+            if self.tell() + len(text) > 50:
+                super().write(text[:7])  # half a record, then the disk is full
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return super().write(text)
+
+    out, done = FillsUp(), [0, 0]
+    records = iter([{"status": "feasible", "i": i} for i in range(10)])
+    with pytest.raises(OSError), _Signals() as signals:
+        write_records(records, out, signals, done)
+    lines = out.getvalue().splitlines()
+    assert done == [len(lines), len(lines)] and len(lines) >= 1
+    assert [json.loads(x)["i"] for x in lines] == list(range(len(lines)))
+    assert out.getvalue().endswith("\n")
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_signal_leaves_every_finished_line_on_disk(tmp_path, sig):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from coco_core.__main__ import DEFAULT_MODEL
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip("no committed paper model")
+    src, dst = tmp_path / "in.jsonl", tmp_path / "out.jsonl"
+    src.write_text("\n".join(_scene_lines(3) * 3000) + "\n")
+    cmd = [sys.executable, "-m", "coco_core", "solve", "--scenes", src, "--out", dst, "--budget-ms", "200"]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and (not dst.exists() or dst.read_text().count("\n") < 3):
+        time.sleep(0.1)
+    proc.send_signal(getattr(signal, sig))
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == (143 if sig == "SIGTERM" else 130), err
+    text = dst.read_text()
+    assert text.endswith("\n") and f"the {text.count(os.linesep)} finished lines" in err
+    out = [json.loads(x) for x in text.splitlines()]
+    assert 3 <= len(out) < 9000
