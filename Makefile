@@ -25,7 +25,7 @@ GEN_SHARD := $(if $(filter paper,$(PROFILE)),500,50)
 HORIZONS := $(if $(filter paper,$(PROFILE)),7 9 11,)
 GEN_MODELS := $(foreach s,$(HORIZONS),models/steps$(s))
 
-.PHONY: env lock test lint format bench-micp bench-online-solve tune-widening data audit train evaluate generalization horizon gen-cells notebooks \
+.PHONY: env lock test lint format checksums bench-micp bench-online-solve tune-widening data audit train evaluate generalization horizon gen-cells notebooks \
 	figures strategies ci-artifacts clean-env
 
 # The venv is rebuilt only when the lock changes; the stamp makes `make env` idempotent.
@@ -127,6 +127,11 @@ notebooks: evaluate generalization
 
 figures: notebooks
 	@echo "figures in $(FIGURES)/, tables in $(RESULTS)/, executed notebooks in build/notebooks/$(PROFILE)/"
+
+# sha256 sidecars (<file>.sha256) of the checkpoints under models/, checked at every load;
+# save() writes them for new checkpoints, this target for files put there by other means.
+checksums: env
+	$(PY) -m coco_core.models checksum $(wildcard models/*/*.pt)
 
 audit: env
 	$(PY) -m coco_core.data audit data/$(PROFILE) --sample 200 --out $(RESULTS)/audit.json

@@ -18,8 +18,10 @@ an input: the datasets fix it at ``config.goal`` (``prepare`` warns when it vari
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
 import os
+import sys
 import time
 import warnings
 from collections import Counter
@@ -221,8 +223,10 @@ class Predictor:
         }
 
     def save(self, path: str | Path, training: FitState | None = None) -> None:
-        """Write the checkpoint atomically: a crash mid-write never clobbers the old file."""
+        """Write the checkpoint atomically (a crash mid-write never clobbers the old file), and
+        its sha256 sidecar ``<path>.sha256``, checked by :func:`read_checkpoint`."""
         save_atomic(self.checkpoint(training), path)
+        write_sha256(path)
 
 
 def _plain(obj):
@@ -248,6 +252,52 @@ def save_atomic(obj: dict, path: str | Path) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def sha256_path(path: str | Path) -> Path:
+    """The checksum sidecar of a checkpoint: ``<file>.sha256``, in ``sha256sum`` format."""
+    path = Path(path)
+    return path.with_name(path.name + ".sha256")
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_sha256(path: str | Path) -> Path:
+    """Write (atomically) the sidecar ``<path>.sha256`` of an existing checkpoint."""
+    path, side = Path(path), sha256_path(path)
+    tmp = side.with_name(side.name + ".tmp")
+    tmp.write_text(f"{file_sha256(path)}  {path.name}\n")
+    os.replace(tmp, side)
+    return side
+
+
+def check_sha256(path: str | Path) -> None:
+    """Raise if the checkpoint does not match its sidecar; warn if it has none."""
+    path, side = Path(path), sha256_path(path)
+    if not side.exists():
+        warnings.warn(
+            f"{path} has no {side.name}: its integrity cannot be checked "
+            f"(write one with `make checksums` once you trust the file)",
+            stacklevel=3,
+        )
+        return
+    parts = side.read_text().split()
+    want = parts[0].lower() if parts else ""
+    if len(want) != 64 or any(c not in "0123456789abcdef" for c in want):
+        raise ValueError(f"{side}: not a sha256 sidecar (expected '<64 hex digits>  {path.name}')")
+    got = file_sha256(path)
+    if got != want:
+        raise ValueError(
+            f"{path}: sha256 {got} does not match {side.name} ({want}); the checkpoint is corrupt "
+            "or was replaced: restore it (git checkout / retrain), or if you trust it, rewrite the "
+            "sidecar with `make checksums`"
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1007,8 +1057,15 @@ def config_differences(a: FreeFlyerConfig, b: FreeFlyerConfig, ignore: tuple[str
 
 
 def read_checkpoint(path: str | Path) -> dict:
-    """The checkpoint dict, checked for format."""
-    ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
+    """The checkpoint dict, checked against its sha256 sidecar (see :func:`check_sha256`: a
+    mismatch is an error, a missing sidecar a warning) and for format."""
+    check_sha256(path)
+    try:
+        ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # unpickling, zip and torch errors alike: the file is unreadable
+        raise ValueError(f"{path}: not a readable checkpoint ({exc})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise ValueError(f"{path}: not a coco predictor checkpoint")
     if ckpt.get("format_version") != FORMAT_VERSION:
@@ -1041,6 +1098,27 @@ def from_checkpoint(
         model.dictionary = StrategyDictionary.from_dict(ckpt["dictionary"])
     model._set_state(ckpt["state"])
     return model
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m coco_core.models checksum FILE...``: write each checkpoint's sha256 sidecar."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m coco_core.models")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("checksum", help="write <file>.sha256 next to each checkpoint")
+    c.add_argument("files", type=Path, nargs="+")
+    args = ap.parse_args(argv)
+    for path in args.files:
+        if not path.is_file():
+            print(f"error: {path} is not a file", file=sys.stderr)
+            return 2
+        print(write_sha256(path))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
 
 
 def load_predictor(path: str | Path, config: FreeFlyerConfig | None = None) -> Predictor:

@@ -120,7 +120,12 @@ class OnlineResult:
             "n_solves": self.n_solves,
             "n_screened": self.n_screened,
             "time_s": self.time_total,
+            **({"error": str(self.info.get("error", "unknown failure"))} if self.status == ERROR else {}),
         }
+
+
+def _reason(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
 
 
 def _top_classes(log_probs: np.ndarray, k: int) -> np.ndarray:
@@ -228,6 +233,25 @@ def screen_classes(
     return out
 
 
+class NonFiniteOutput(ValueError):
+    """The predictor gave NaN or +inf: a corrupt model or an input far outside its training."""
+
+
+def check_log_probs(lp: np.ndarray, n_obstacles: int) -> None:
+    """Raise :class:`NonFiniteOutput` unless ``lp`` is (n_obstacles, n) log-probabilities
+    (finite or -inf: a class ruled out)."""
+    lp = np.asarray(lp)
+    if lp.ndim != 2 or lp.shape[0] != n_obstacles:
+        raise ValueError(f"predictor gave log-probabilities of shape {lp.shape} for {n_obstacles} obstacles")
+    bad = np.isnan(lp) | np.isposinf(lp)
+    if bad.any():
+        rows = np.flatnonzero(bad.any(axis=1))
+        raise NonFiniteOutput(
+            f"network output is not finite (NaN or +inf) for obstacles {rows[:10].tolist()}: the model "
+            "weights may be corrupt, or the scene far outside the training range"
+        )
+
+
 class OnlineSolver:
     """CoCo online, or any predictor on the same harness.
 
@@ -262,6 +286,7 @@ class OnlineSolver:
                 lp = self.predictor.obstacle_log_probs(scene, self._timings)
             else:
                 lp = self.predictor.obstacle_log_probs(scene)
+            check_log_probs(lp, scene.n_obstacles)
             pins = self.predictor.dictionary.pins
             if screen is not None and s.screen_depth:
                 lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth)
@@ -320,7 +345,7 @@ class OnlineSolver:
         try:
             pinned.load(scene)
         except Exception as exc:  # noqa: BLE001
-            return OnlineResult(ERROR, time_total=time.perf_counter() - t0, info={"error": repr(exc)})
+            return OnlineResult(ERROR, time_total=time.perf_counter() - t0, info={"error": _reason(exc)})
         deadline = t0 + s.time_budget
         stream = itertools.islice(self._assignments(scene, pinned.screen, deadline), s.max_candidates)
         t_net = t_solves = t_verify = solver = 0.0
@@ -360,7 +385,7 @@ class OnlineSolver:
                         break
         except Exception as exc:  # noqa: BLE001 - a controller gets a status, not a traceback
             return OnlineResult(
-                ERROR, n_solves=n, time_total=time.perf_counter() - t0, info={"error": repr(exc)}
+                ERROR, n_solves=n, time_total=time.perf_counter() - t0, info={"error": _reason(exc)}
             )
         counts = (n, screened)
         if best is None and status == INFEASIBLE and time.perf_counter() - t0 > s.time_budget:
@@ -369,6 +394,9 @@ class OnlineSolver:
             return self._result(OPTIMAL, counts, t0, t_net, t_solves, t_verify, solver, *best)
         if status == INFEASIBLE and n and not verdicts:
             status = ERROR  # every candidate ended in a numerical failure: no verdict at all
+            res = self._result(status, counts, t0, t_net, t_solves, t_verify, solver)
+            res.info["error"] = f"all {n} convex solves failed numerically (no verdict)"
+            return res
         return self._result(status, counts, t0, t_net, t_solves, t_verify, solver)
 
     def _result(
