@@ -86,7 +86,18 @@ class Scene:
         return np.flatnonzero(inside_boxes(self.boxes, p))
 
     def check(self, config: FreeFlyerConfig) -> None:
-        """Raise if the start or the goal lies off the table or beyond the velocity bounds."""
+        """Raise if the start or the goal lies off the table or beyond the velocity bounds, or
+        if a box is not one the formulation can hold.
+
+        Boxes (metres): each must overlap the table ``[0, pos_max[0]] x [0, pos_max[1]]`` (a box
+        wholly off it is rejected: it constrains nothing, and is most often a unit error), and
+        with a numeric ``big_m`` M, each face must lie within M of the whole table
+        (``x_min >= pos_max[0] - M``, ``x_max <= M``, likewise in y), so that a relaxed face
+        row ``SIGN * p <= h + M`` holds at every point of the table. Beyond that, a fixed M
+        would cut off feasible trajectories: the scene would read as infeasible. The ``"tight"``
+        M is computed per box and always holds; a numeric M below the table's extent (a test
+        configuration: it does not hold even for boxes on the table) is not checked.
+        """
         for name, state in (("x0", self.x0), ("xg", self.xg)):
             low = state < config.x_min - 1e-12
             high = state > config.x_max + 1e-12
@@ -97,6 +108,33 @@ class Scene:
                     f"{name}[{idx}] ({what} = {state[idx]}) is outside the bounds "
                     f"[{config.x_min[idx]}, {config.x_max[idx]}]"
                 )
+        self._check_boxes(config)
+
+    def _check_boxes(self, config: FreeFlyerConfig) -> None:
+        px, py = config.pos_max
+        table = f"[0, {px}] x [0, {py}] m"
+        b = self.boxes
+        off = (b[:, 0] >= px) | (b[:, 1] <= 0) | (b[:, 2] >= py) | (b[:, 3] <= 0)
+        if off.any():
+            j = int(np.flatnonzero(off)[0])
+            raise ValueError(
+                f"boxes[{j}] {b[j].tolist()} lies wholly outside the table {table}: remove it "
+                "(coordinates are in metres)"
+            )
+        if config.big_m == "tight" or float(config.big_m) < max(px, py):
+            return  # tight: always holds; an M below the table's extent holds for no box anyway
+        m = float(config.big_m)
+        # required M per face: faces 0/2 at the table's far side, faces 1/3 at its origin
+        need = np.stack([px - b[:, 0], b[:, 1], py - b[:, 2], b[:, 3]], axis=1)
+        bad = need > m
+        if bad.any():
+            j, f = (int(v[0]) for v in np.nonzero(bad))
+            name = ("x_min", "x_max", "y_min", "y_max")[f]
+            raise ValueError(
+                f"boxes[{j}] {b[j].tolist()}: {name} = {b[j, f]} is more than big_m = {m:g} m from "
+                f"the table {table}, so the big-M constraints would not hold; clip the box to the "
+                "table (coordinates are in metres)"
+            )
 
     def with_boxes(self, boxes: np.ndarray) -> Scene:
         return Scene(self.x0, self.xg, boxes, self.config)

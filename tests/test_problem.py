@@ -164,6 +164,11 @@ def test_verifier_flags_each_planted_violation():
         ({"boxes": [[0.5, 1.5, 0.5, 1.5]]}, "x0 position .* inside boxes"),
         ({"x0": [-0.1, 1, 0, 0]}, r"x0\[0\] \(p_x"),
         ({"x0": [1, 1, 0.5, 0]}, r"x0\[2\] \(v_x"),
+        ({"boxes": [[2, 2.5, 2, 2.5], [10, 11, 0.5, 1]]}, r"boxes\[1\] .* wholly outside the table"),
+        ({"boxes": [[-3, -1, 0.5, 1]]}, "wholly outside the table"),
+        ({"boxes": [[200, 250, 120, 150]]}, "wholly outside the table"),  # centimetres
+        ({"boxes": [[2, 150, 0.5, 1]]}, r"x_max = 150.0 is more than big_m = 100"),
+        ({"boxes": [[-99, 0.5, 2, 2.5]]}, r"x_min = -99.0 is more than big_m"),
     ],
 )
 def test_bad_scenes_raise(kwargs, match):
@@ -189,6 +194,39 @@ def test_bad_scenes_raise(kwargs, match):
 def test_bad_configs_raise(field, value):
     with pytest.raises(ValueError, match=field):
         CFG.replace(**{field: value})
+
+
+@pytest.mark.parametrize("big_m", [100.0, 5.0, "tight"])
+def test_big_m_holds_for_every_accepted_box(big_m):
+    """Every box Scene.check accepts gets faces whose relaxed row holds on the whole table (so a
+    relaxed face never cuts off a point of it), whatever its size or position."""
+    from coco_core.problem import FACE_AXIS, FACE_SIGN, face_offsets
+
+    cfg = CFG.replace(big_m=big_m)
+    rng = np.random.default_rng(4)
+    lo = rng.uniform(-150, 150, size=(4000, 2)) * rng.choice([1e-2, 1.0], size=(4000, 1))
+    side = rng.exponential(2.0, size=(4000, 2)) * rng.choice([1e-2, 1.0, 30.0], size=(4000, 1))
+    boxes = np.stack([lo[:, 0], lo[:, 0] + side[:, 0], lo[:, 1], lo[:, 1] + side[:, 1]], axis=1)
+    x0 = [0.0, 0.0, 0.0, 0.0]
+    accepted = []
+    for b in boxes:
+        try:
+            Scene(x0, cfg.goal, [b], cfg)
+        except ValueError as exc:
+            assert "big_m" in str(exc) or "outside the table" in str(exc) or "inside boxes" in str(exc)
+            continue
+        accepted.append(b)
+    accepted = np.array(accepted)
+    assert 50 < len(accepted) < len(boxes)
+    h, m = face_offsets(cfg, accepted)
+    h, m = h.reshape(len(accepted), -1, 4)[:, 0], m.reshape(len(accepted), -1, 4)[:, 0]
+    px, py = cfg.pos_max
+    for corner in ([0, 0], [px, 0], [0, py], [px, py]):  # rows are linear: corners suffice
+        lhs = FACE_SIGN * np.asarray(corner, float)[FACE_AXIS]
+        assert np.all(lhs - h <= m + 1e-9), big_m
+    # and the scene with a box just inside the limit is still feasible in the MICP
+    edge = Scene([0.2, 0.2, 0, 0], cfg.goal, [[1.0, 1.5, 1.0, 1.5], [3.0, 99.0, 0.1, 0.2]], CFG)
+    assert solve_micp(CFG, edge).optimal
 
 
 def test_any_number_of_boxes():
