@@ -24,7 +24,7 @@ from coco_core.config import FreeFlyerConfig
 from coco_core.micp import ScipSettings, solve_micp
 from coco_core.online import OnlineResult, OnlineSettings, OnlineSolver
 from coco_core.problem import Scene, Structure
-from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT
+from coco_core.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.verify import verify
 
 #: A feasible solution counts as globally optimal within this relative cost.
@@ -53,7 +53,7 @@ class ScipCapped:
         total = time.perf_counter() - t0
         if sol.has_point and not verify(self.config, scene, sol.x, sol.u):
             return OnlineResult(
-                OPTIMAL,
+                OPTIMAL if sol.optimal else FEASIBLE,  # a time-limited incumbent is not certified
                 sol.cost,
                 sol.x,
                 sol.u,
@@ -62,6 +62,7 @@ class ScipCapped:
                 time_solves=sol.solve_time,
                 solver_time=sol.solve_time,
                 info={"scip": sol.status},
+                late=total > self.cap,
             )
         status = (
             TIME_LIMIT if sol.status == TIME_LIMIT else (INFEASIBLE if sol.status == INFEASIBLE else ERROR)
@@ -94,6 +95,7 @@ def run_method(name: str, method, test, n: int | None = None, progress: bool = T
                 "n_obstacles": scene.n_obstacles,
                 "status": r.status,
                 "feasible": r.feasible,
+                "late": r.late,
                 "cost": r.cost,
                 "cost_opt": float(test.cost[i]),
                 "n_solves": r.n_solves,

@@ -46,8 +46,11 @@ import numpy as np
 from coco_core.config import FreeFlyerConfig
 from coco_core.pinned import PinnedProblem
 from coco_core.problem import Scene
-from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT
+from coco_core.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.verify import verify
+
+#: an OnlineResult's statuses
+ONLINE_STATUSES = (FEASIBLE, OPTIMAL, INFEASIBLE, TIME_LIMIT, ERROR)
 
 
 @dataclass(frozen=True)
@@ -89,9 +92,13 @@ class OnlineSettings:
 
 @dataclass
 class OnlineResult:
-    """What a control loop gets back. ``status``: optimal (a verified feasible trajectory: the
-    optimum of its pinned problem, not necessarily the global optimum), infeasible (every
-    candidate failed), time_limit (the budget ran out first) or error."""
+    """What a control loop gets back. ``status``: feasible (a verified feasible trajectory: the
+    optimum of its pinned problem, not certified globally optimal; every answer of
+    :class:`OnlineSolver`), optimal (verified and certified globally optimal: only a global
+    solver such as :class:`coco_core.evaluate.ScipCapped` gives it), infeasible (every
+    candidate failed), time_limit (the budget ran out before any feasible answer) or error
+    (``info["error"]`` says why). ``late``: the answer (feasible or optimal) is reported,
+    but it came after the time budget, i.e. too late for its control period."""
 
     status: str
     cost: float = float("nan")
@@ -106,10 +113,12 @@ class OnlineResult:
     time_verify: float = 0.0
     solver_time: float = 0.0  # solver-reported share, as the paper accounted time
     info: dict = field(default_factory=dict)
+    late: bool = False  # a feasible answer found after the time budget
 
     @property
     def feasible(self) -> bool:
-        return self.status == OPTIMAL
+        """A verified feasible trajectory (certified optimal or not, late or not)."""
+        return self.status in (FEASIBLE, OPTIMAL)
 
     def to_json(self) -> dict:
         return {
@@ -120,6 +129,7 @@ class OnlineResult:
             "n_solves": self.n_solves,
             "n_screened": self.n_screened,
             "time_s": self.time_total,
+            "late": self.late,
             **({"error": str(self.info.get("error", "unknown failure"))} if self.status == ERROR else {}),
         }
 
@@ -391,7 +401,9 @@ class OnlineSolver:
         if best is None and status == INFEASIBLE and time.perf_counter() - t0 > s.time_budget:
             status = TIME_LIMIT  # the stream itself stopped at the deadline
         if best is not None:
-            return self._result(OPTIMAL, counts, t0, t_net, t_solves, t_verify, solver, *best)
+            res = self._result(FEASIBLE, counts, t0, t_net, t_solves, t_verify, solver, *best)
+            res.late = res.time_total > s.time_budget
+            return res
         if status == INFEASIBLE and n and not verdicts:
             status = ERROR  # every candidate ended in a numerical failure: no verdict at all
             res = self._result(status, counts, t0, t_net, t_solves, t_verify, solver)

@@ -6,11 +6,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-OPTIMAL = "optimal"
+OPTIMAL = "optimal"  # certified optimal (SCIP's MICP optimum, or a convex solve's optimum)
+#: a verified feasible answer that no solver certified optimal (the online solver's answers,
+#: SCIP's time-limited incumbents in :class:`coco_core.evaluate.ScipCapped`)
+FEASIBLE = "feasible"
 INFEASIBLE = "infeasible"
 TIME_LIMIT = "time_limit"
 ERROR = "error"
-STATUSES = (OPTIMAL, INFEASIBLE, TIME_LIMIT, ERROR)
+STATUSES = (OPTIMAL, INFEASIBLE, TIME_LIMIT, ERROR)  # of a Solution (FEASIBLE is an OnlineResult's)
 
 
 @dataclass(frozen=True, eq=False)

@@ -151,7 +151,7 @@ def test_pair_screen_solves_what_screening_each_combination_solves(data):
     for i in range(40):
         a, b = on.solve(train.scene(i)), off.solve(train.scene(i))
         assert (a.status, a.n_solves) == (b.status, b.n_solves)
-        assert a.cost == b.cost or a.status != "optimal"
+        assert a.cost == b.cost or a.status != "feasible"
         screened[True] += a.n_screened
         screened[False] += b.n_screened
     assert screened[True] < screened[False]
@@ -217,7 +217,7 @@ def test_scip_capped_and_summary(data):
     s = summarize(__import__("pandas").concat([df, df2]), cap=1.0).set_index("method")
     assert s.loc["scip", "feasible"] == 1.0 and s.loc["oracle", "optimal_share_of_feasible"] == 1.0
     tiny = run_method("scip", ScipCapped(train.config, 1e-5), train, n=5, progress=False)
-    assert set(tiny["status"]) <= {"time_limit", "optimal"}
+    assert set(tiny["status"]) <= {"time_limit", "optimal", "feasible"}
 
 
 def test_cli_lines_report_bad_input_and_keep_going(data):
@@ -232,7 +232,7 @@ def test_cli_lines_report_bad_input_and_keep_going(data):
         good,
     ]
     out = list(solve_lines(lines, solver, FreeFlyerConfig()))
-    assert [o["status"] for o in out] == ["optimal", "error", "error", "error", "optimal"]
+    assert [o["status"] for o in out] == ["feasible", "error", "error", "error", "feasible"]
     assert "line 3" in out[2]["error"] and "x0" in out[2]["error"] and "inside" in out[3]["error"]
     assert len(out[0]["x"]) == 6 and len(out[0]["u"]) == 5
 
@@ -288,7 +288,27 @@ def test_solve_command_with_the_committed_model(tmp_path):
     assert len(out) == len(lines) and out[2]["status"] == "error" and "x_min" in out[2]["error"]
     solved = [o for i, o in enumerate(out) if i != 2]
     for scene, o in zip(scenes, solved):
-        if o["status"] == "optimal":
+        if o["status"] == "feasible":
             assert verify(cfg, Scene(scene.x0, scene.xg, scene.boxes), o["x"], o["u"]) == []
             assert o["time_s"] > 0 and o["n_solves"] >= 1
-    assert sum(o["status"] == "optimal" for o in solved) >= 3
+    assert sum(o["status"] == "feasible" for o in solved) >= 3
+
+
+def test_statuses_say_what_they_know(data):
+    """The online answer is "feasible" (verified, not certified optimal); "optimal" is kept for
+    certified answers (SCIP's); an answer that came after the budget is flagged late."""
+    import time
+
+    train, sd = data
+    solver = OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0))
+    r = solver.solve(train.scene(0))
+    assert r.status == "feasible" and r.feasible and not r.late
+    assert r.to_json()["status"] == "feasible" and r.to_json()["late"] is False
+    scip = ScipCapped(train.config, 5.0).solve(train.scene(0))
+    assert scip.status == "optimal" and scip.feasible and scip.info["scip"] == "optimal"
+    slow = OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=0.05))
+    pinned = slow.pinned(train.scene(0).n_obstacles)
+    solve = pinned.solve
+    pinned.solve = lambda y, *a: (time.sleep(0.1), solve(y, *a))[1]
+    r = slow.solve(train.scene(0))
+    assert r.status == "feasible" and r.late and r.time_total > 0.05 and r.to_json()["late"] is True
