@@ -34,9 +34,11 @@ spends the next solves where the network is least sure.
 
 from __future__ import annotations
 
+import functools
 import heapq
 import inspect
 import itertools
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -262,12 +264,28 @@ def check_log_probs(lp: np.ndarray, n_obstacles: int) -> None:
         )
 
 
+def _locked(method):
+    """Run the method under the instance's ``_lock``."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with self._lock:
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
 class OnlineSolver:
     """CoCo online, or any predictor on the same harness.
 
     ``predictor`` either gives per-obstacle log-probabilities (``obstacle_log_probs(scene)`` and
     a ``dictionary`` of pins: CoCo and the fixed-size CoCo), or full assignments in try order
     (``candidates(scene, k)``: regression, KNN, global classifier).
+
+    Thread safety: one solver may be shared between threads; :meth:`solve` holds a lock, so
+    calls on one solver run one at a time (the per-size Clarabel problems are updated in place
+    and cannot serve two solves at once). For solves in parallel, give each thread its own
+    OnlineSolver. The predictor's config must match ``config`` (checked here, ValueError).
     """
 
     def __init__(self, predictor, config: FreeFlyerConfig, settings: OnlineSettings = OnlineSettings()):
@@ -278,6 +296,7 @@ class OnlineSolver:
             self.per_obstacle and "timings" in inspect.signature(predictor.obstacle_log_probs).parameters
         )
         self._timings: dict = {}
+        self._lock = threading.RLock()
 
     def pinned(self, n_obstacles: int) -> PinnedProblem:
         if n_obstacles not in self._pinned:
@@ -342,6 +361,7 @@ class OnlineSolver:
                 return
             order, ranked = _ranked_classes(lp, min(2 * k, s.widen_to))
 
+    @_locked
     def solve(self, scene: Scene) -> OnlineResult:
         """The first verified feasible trajectory among the ranked candidates.
 

@@ -312,3 +312,18 @@ def test_statuses_say_what_they_know(data):
     pinned.solve = lambda y, *a: (time.sleep(0.1), solve(y, *a))[1]
     r = slow.solve(train.scene(0))
     assert r.status == "feasible" and r.late and r.time_total > 0.05 and r.to_json()["late"] is True
+
+
+def test_one_solver_shared_by_threads(data):
+    """Two threads on one OnlineSolver get the answers one thread gets, with no errors."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    train, sd = data
+    solver = OnlineSolver(Oracle(train, sd, flip=True), train.config, OnlineSettings(time_budget=5.0))
+    idx = list(range(20)) * 2
+    alone = {i: solver.solve(train.scene(i)) for i in range(20)}
+    with ThreadPoolExecutor(4) as pool:
+        shared = list(pool.map(lambda i: (i, solver.solve(train.scene(i))), idx))
+    for i, r in shared:
+        assert r.status == alone[i].status, (i, r.status, r.info)
+        assert r.cost == alone[i].cost or not r.feasible
