@@ -264,6 +264,25 @@ def check_log_probs(lp: np.ndarray, n_obstacles: int) -> None:
         )
 
 
+def check_predictor_config(predictor, config: FreeFlyerConfig) -> None:
+    """Raise ValueError if the predictor was built for another problem than ``config`` (another
+    horizon, dt, table, cost...): its strategies would not fit the solver's problem. The
+    obstacle count is not compared (a predictor checks the count it can take on each call)."""
+    if not isinstance(config, FreeFlyerConfig):
+        raise TypeError(f"config must be a FreeFlyerConfig, got {type(config).__name__}")
+    theirs = getattr(predictor, "config", None)
+    if not isinstance(theirs, FreeFlyerConfig):
+        return  # a predictor without a config (a test oracle) is taken on trust
+    a, b = theirs.to_dict(), config.to_dict()
+    diff = [f"{k}: predictor {a[k]!r} != solver {b[k]!r}" for k in a if k != "n_obstacles" and a[k] != b[k]]
+    if diff:
+        raise ValueError(
+            "the predictor was trained for another problem than the solver's config ("
+            + "; ".join(diff)
+            + "): load the model trained for this config, or build the solver with the model's config"
+        )
+
+
 def _locked(method):
     """Run the method under the instance's ``_lock``."""
 
@@ -289,6 +308,7 @@ class OnlineSolver:
     """
 
     def __init__(self, predictor, config: FreeFlyerConfig, settings: OnlineSettings = OnlineSettings()):
+        check_predictor_config(predictor, config)
         self.predictor, self.config, self.settings = predictor, config, settings
         self._pinned: dict[int, PinnedProblem] = {}
         self.per_obstacle = hasattr(predictor, "obstacle_log_probs")

@@ -83,3 +83,10 @@ def test_coordinates_beyond_the_sane_range_are_rejected_per_line():
     solver = type("S", (), {"warm_up": lambda s, sc: None, "solve": lambda s, sc: 1 / 0})()
     (out,) = solve_lines([json.dumps(far)], solver, CFG)
     assert out["status"] == "error" and "|value| <= 1000" in out["error"]
+
+
+@pytest.mark.parametrize("change", [{"n_steps": 7}, {"dt": 0.5}, {"cost": "norm"}])
+def test_a_model_for_another_problem_is_refused_at_construction(model, change):
+    with pytest.raises(ValueError, match=f"trained for another problem.*{next(iter(change))}: predictor"):
+        OnlineSolver(model, model.config.replace(**change))
+    OnlineSolver(model, model.config.replace(n_obstacles=11))  # the CNN takes any count
