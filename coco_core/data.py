@@ -3,6 +3,7 @@
 Layout of ``data/<profile>/``::
 
     manifest.json              config, seeds, solver, counts, sha256 of every shard
+    .lock                      held (fcntl.flock) by the one `generate` run writing here
     train-00000.parquet ...    one row per attempted problem, in index order
     test-00000.parquet ...
     .journal/<shard>.jsonl     rows of shards still in progress (append-only, fsync'd)
@@ -20,12 +21,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import json
 import multiprocessing as mp
 import os
 import sys
 import time
+import warnings
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
@@ -404,10 +407,44 @@ class Store:
         self.root, self.profile = Path(root), profile
         self.journal_dir = self.root / ".journal"
         self.root.mkdir(parents=True, exist_ok=True)
-        self.journal_dir.mkdir(exist_ok=True)
-        self.header = profile_header(profile)
-        self.manifest = self._load_manifest()
+        self._lock = self._acquire_lock()
+        try:
+            self.journal_dir.mkdir(exist_ok=True)
+            self.header = profile_header(profile)
+            self.manifest = self._load_manifest()
+        except BaseException:
+            self._release_lock()
+            raise
         self._journals: dict = {}
+        #: shards whose file no longer matched the manifest's sha256: dropped, to be re-solved
+        self.corrupt: list[str] = []
+
+    def _acquire_lock(self):
+        """An exclusive flock on ``<root>/.lock``: two writers on one folder would interleave
+        shards and manifest. Held until :meth:`close` (or the process's end)."""
+        path = self.root / ".lock"
+        f = open(path, "a+")  # noqa: SIM115 - held open while writing
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "unknown"
+            f.close()
+            raise RuntimeError(
+                f"{self.root} is being written by another `generate` run (pid {holder}, lock {path}); "
+                "wait for it to finish (it resumes where it stands) or pass another --out"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        return f
+
+    def _release_lock(self) -> None:
+        if self._lock is not None:
+            fcntl.flock(self._lock.fileno(), fcntl.LOCK_UN)
+            self._lock.close()
+            self._lock = None
 
     def _load_manifest(self) -> dict:
         path = self.root / "manifest.json"
@@ -435,10 +472,22 @@ class Store:
         return range(k * n, (k + 1) * n)
 
     def done_shard(self, split: str, k: int) -> dict | None:
-        entry = self.manifest["shards"].get(self.shard_name(split, k))
-        if entry and (self.root / entry["file"]).exists():
-            return entry
-        return None
+        """The manifest entry of a finished shard whose file is present and matches its
+        sha256. A mismatching file is moved aside (``<file>.corrupt``), its entry dropped and
+        its name recorded in :attr:`corrupt`, so the shard is solved again."""
+        name = self.shard_name(split, k)
+        entry = self.manifest["shards"].get(name)
+        if not entry or not (self.root / entry["file"]).exists():
+            return None
+        path = self.root / entry["file"]
+        if _sha256(path) != entry["sha256"]:
+            os.replace(path, path.with_name(path.name + ".corrupt"))
+            del self.manifest["shards"][name]
+            self.manifest["complete"] = False
+            self.save_manifest()
+            self.corrupt.append(name)
+            return None
+        return entry
 
     def journal_rows(self, split: str, k: int) -> dict[int, dict]:
         """Rows already solved for an unfinished shard; a torn last line is ignored."""
@@ -513,6 +562,7 @@ class Store:
         for f in self._journals.values():
             f.close()
         self._journals.clear()
+        self._release_lock()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -525,7 +575,7 @@ class _Plan:
     def __init__(self, store: Store):
         self.store = store
         self.feasible: dict[str, dict[int, int]] = {s: {} for s in SPLITS}
-        for name, e in store.manifest["shards"].items():
+        for name, e in list(store.manifest["shards"].items()):  # done_shard may drop one
             k = int(name.rsplit("-", 1)[1])
             if store.done_shard(e["split"], k):
                 self.feasible[e["split"]][k] = e["counts"][OPTIMAL]
@@ -571,8 +621,18 @@ def generate(
     from tqdm import tqdm
 
     store = Store(out, profile)
-    plan = _Plan(store)
-    executor = DaskExecutor(profile, scheduler) if scheduler else LocalExecutor(profile, workers)
+    try:
+        plan = _Plan(store)
+        for name in store.corrupt:
+            print(
+                f"{out}: shard {name} does not match its sha256 in the manifest (moved to "
+                f"{name}.parquet.corrupt); solving it again",
+                file=sys.stderr,
+            )
+        executor = DaskExecutor(profile, scheduler) if scheduler else LocalExecutor(profile, workers)
+    except BaseException:
+        store.close()
+        raise
     t_start, solved = time.perf_counter(), 0
     try:
         for split in SPLITS:
@@ -627,12 +687,14 @@ def generate(
         if isinstance(executor, DaskExecutor):
             executor.close()
         store.close()
-    _summary(store.manifest, solved, time.perf_counter() - t_start)
+    _summary(store.manifest, solved, time.perf_counter() - t_start, store.corrupt)
     return store.manifest
 
 
-def _summary(manifest: dict, solved: int, elapsed: float) -> None:
+def _summary(manifest: dict, solved: int, elapsed: float, corrupt: list[str] = ()) -> None:
     print(f"\n{manifest['profile']}: solved {solved} problems this run in {elapsed:.1f} s", file=sys.stderr)
+    if corrupt:
+        print(f"  re-solved {len(corrupt)} corrupt shard(s): {', '.join(corrupt)}", file=sys.stderr)
     if solved:
         print(f"  {elapsed / solved * 1e3:.2f} ms per problem (wall, all workers)", file=sys.stderr)
     for split, counts in manifest["counts"].items():
@@ -764,6 +826,12 @@ def audit(root: Path, sample: int = 200, seed: int = 0, progress: bool = True) -
     from tqdm import tqdm
 
     manifest = read_manifest(root)
+    if not manifest.get("complete"):
+        warnings.warn(
+            f"{root}: the dataset is unfinished (manifest not complete): auditing only the shards "
+            "written so far; run `python -m coco_core.data generate` again to finish it",
+            stacklevel=2,
+        )
     cfg = FreeFlyerConfig.from_dict(manifest["config"])
     rows = load_rows(root)
     rng = np.random.default_rng(seed)
@@ -781,6 +849,7 @@ def audit(root: Path, sample: int = 200, seed: int = 0, progress: bool = True) -
         elif sol.optimal:
             worst = max(worst, abs(sol.cost - r["cost"]) / max(1.0, abs(sol.cost)))
     return {
+        "complete": bool(manifest.get("complete")),
         "sample": len(pick),
         "seed": seed,
         "max_rel_cost_diff": worst,

@@ -233,3 +233,47 @@ def test_test_only_profile_for_generalization_cells(tmp_path):
     test = load_dataset(tmp_path, "test")
     assert len(test) == 20 and test.obstacles.shape[1] == 11
     assert not list(tmp_path.glob("train-*.parquet"))
+
+
+def test_second_generate_on_one_folder_is_refused(reference, tmp_path):
+    import fcntl
+    import shutil
+
+    root = tmp_path / "d"
+    shutil.copytree(reference, root)
+    with open(root / ".lock", "a+") as held:  # another run holds the folder
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(RuntimeError, match="being written by another `generate` run.*another --out"):
+            generate(PROFILE, root, workers=1, progress=False)
+    assert generate(PROFILE, root, workers=1, progress=False)["complete"]  # released: fine again
+
+
+def test_generate_detects_and_resolves_a_corrupt_shard(reference, tmp_path, capsys):
+    import shutil
+
+    root = tmp_path / "d"
+    shutil.copytree(reference, root)
+    shard = root / "train-00001.parquet"
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    generate(PROFILE, root, workers=1, progress=False)
+    err = capsys.readouterr().err
+    assert "train-00001 does not match its sha256" in err
+    assert "re-solved 1 corrupt shard(s): train-00001" in err
+    assert "solved 20 problems" in err and (root / "train-00001.parquet.corrupt").exists()
+    pd.testing.assert_frame_equal(comparable(root), comparable(reference))
+    assert manifest(root) == manifest(reference)
+
+
+def test_audit_warns_on_an_unfinished_dataset(reference, tmp_path):
+    import shutil
+
+    from coco_core.data import audit
+
+    root = tmp_path / "d"
+    shutil.copytree(reference, root)
+    _reopen(root)
+    with pytest.warns(UserWarning, match="unfinished"):
+        report = audit(root, sample=2, progress=False)
+    assert report["complete"] is False
