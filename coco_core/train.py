@@ -262,9 +262,40 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
+    for name, ok, want in (
+        ("epochs", args.epochs is None or args.epochs >= 1, "an integer >= 1"),
+        ("batch-size", args.batch_size is None or args.batch_size >= 1, "an integer >= 1"),
+        ("lr", args.lr is None or (math.isfinite(args.lr) and args.lr > 0), "a positive number"),
+        ("threads", args.threads >= 1, "an integer >= 1"),
+        ("val-fraction", 0 <= args.val_fraction < 1, "in [0, 1)"),
+        ("limit", args.limit is None or args.limit >= 1, "an integer >= 1"),
+        ("max-minutes", math.isfinite(args.max_minutes), "a finite number (0: no cap)"),
+    ):
+        if not ok:
+            ap.error(f"--{name} must be {want}, got {getattr(args, name.replace('-', '_'))}")
+    if args.hparams is not None:
+        _check_hparams(ap, args.hparams)
     if args.max_minutes is not None and args.max_minutes <= 0:
         args.max_minutes = None
     return args
+
+
+def _check_hparams(ap: argparse.ArgumentParser, text: str) -> None:
+    """--hparams must be a JSON object {kind: {name: value}} of known kinds and names."""
+    example = '\'{"global": {"max_classes": 5000}}\''
+    try:
+        hp = json.loads(text)
+    except json.JSONDecodeError as exc:
+        ap.error(f"--hparams is not valid JSON ({exc}); expected e.g. {example}")
+    if not isinstance(hp, dict) or not all(isinstance(v, dict) for v in hp.values()):
+        ap.error(f"--hparams must be a JSON object of kind -> object, e.g. {example}; got {text}")
+    for kind, values in hp.items():
+        if kind not in KINDS:
+            ap.error(f"--hparams: unknown kind {kind!r}; choose from {sorted(KINDS)}")
+        unknown = sorted(set(values) - set(KINDS[kind].defaults))
+        if unknown:
+            known = sorted(KINDS[kind].defaults)
+            ap.error(f"--hparams: {kind} has no hyperparameters {unknown}; known: {known}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,5 +1,6 @@
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -110,3 +111,26 @@ def test_interruption_keeps_the_best_checkpoint(root, tmp_path, monkeypatch):
     model = load_predictor(tmp_path / "fixed.pt")
     assert model.info["best"]["epoch"] >= 1
     assert len(read_curve(tmp_path / "fixed.curve.csv")) >= 2
+
+
+@pytest.mark.parametrize(
+    "extra,match",
+    [
+        (["--epochs", "-1"], "--epochs must be an integer >= 1, got -1"),
+        (["--epochs", "0"], "--epochs must be"),
+        (["--lr", "nan"], "--lr must be a positive number"),
+        (["--val-fraction", "1.5"], r"--val-fraction must be in \[0, 1\)"),
+        (["--hparams", "{global: 3"], "--hparams is not valid JSON"),
+        (["--hparams", "[1, 2]"], "must be a JSON object of kind -> object"),
+        (["--hparams", '{"global": 5}'], "must be a JSON object of kind -> object"),
+        (["--hparams", '{"nope": {}}'], "unknown kind 'nope'"),
+        (["--hparams", '{"global": {"max_clases": 5}}'], r"global has no hyperparameters \['max_clases'\]"),
+    ],
+)
+def test_bad_train_arguments_are_clear_errors(extra, match, capsys):
+    from coco_core.train import parse_args
+
+    with pytest.raises(SystemExit) as exc:
+        parse_args(["--data", "d", "--out", "o", *extra])
+    assert exc.value.code == 2
+    assert re.search(match, capsys.readouterr().err)
