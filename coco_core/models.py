@@ -36,7 +36,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from coco_core import __version__
+from coco_core import __version__, checks
 from coco_core.config import FreeFlyerConfig
 from coco_core.data import Dataset
 from coco_core.problem import N_FACES, Scene
@@ -108,6 +108,16 @@ class TrainSettings:
     max_seconds: float | None = None
     warmup_steps: int = 200
     final_lr_ratio: float = 0.02
+
+    def __post_init__(self) -> None:
+        # numpy numbers are accepted; True, strings and None are refused (see coco_core.checks)
+        for name, minimum in (("epochs", 1), ("batch_size", 1), ("warmup_steps", 0)):
+            object.__setattr__(self, name, checks.integer(name, getattr(self, name), minimum))
+        for name in ("lr", "weight_decay", "final_lr_ratio"):
+            object.__setattr__(self, name, checks.number(name, getattr(self, name), 0.0))
+        if self.max_seconds is not None:
+            seconds = checks.number("max_seconds", self.max_seconds, 0.0, allow_inf=True)
+            object.__setattr__(self, "max_seconds", seconds)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from coco_core import checks
 from coco_core.config import FreeFlyerConfig
 from coco_core.pinned import PinnedProblem
 from coco_core.problem import Scene
@@ -76,20 +77,19 @@ class OnlineSettings:
     widen_to: int = 16
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.max_solves, int) and self.max_solves >= 1):
-            raise ValueError(f"max_solves must be an integer >= 1, got {self.max_solves!r}")
-        if not (isinstance(self.top_k, int) and self.top_k >= 1):
-            raise ValueError(f"top_k must be an integer >= 1, got {self.top_k!r}")
-        if not (isinstance(self.max_candidates, int) and self.max_candidates >= 1):
-            raise ValueError(f"max_candidates must be an integer >= 1, got {self.max_candidates!r}")
-        if not (isinstance(self.screen_depth, int) and self.screen_depth >= 0):
-            raise ValueError(f"screen_depth must be an integer >= 0, got {self.screen_depth!r}")
-        if not (isinstance(self.widen_to, int) and self.widen_to >= 0):
-            raise ValueError(f"widen_to must be an integer >= 0, got {self.widen_to!r}")
-        if not (isinstance(self.extra_solves, int) and self.extra_solves >= 0):
-            raise ValueError(f"extra_solves must be an integer >= 0, got {self.extra_solves!r}")
-        if not self.time_budget >= 0:
-            raise ValueError(f"time_budget must be >= 0 seconds, got {self.time_budget!r}")
+        # numpy integers are accepted (stored as int); True, floats and None are refused
+        for name, minimum in (
+            ("max_solves", 1),
+            ("top_k", 1),
+            ("max_candidates", 1),
+            ("screen_depth", 0),
+            ("widen_to", 0),
+            ("extra_solves", 0),
+        ):
+            object.__setattr__(self, name, checks.integer(name, getattr(self, name), minimum))
+        budget = checks.number("time_budget", self.time_budget, 0.0, allow_inf=True)
+        object.__setattr__(self, "time_budget", budget)  # seconds; inf: no wall-clock budget
+        object.__setattr__(self, "pair_screen", checks.flag("pair_screen", self.pair_screen))
 
 
 @dataclass

@@ -164,3 +164,47 @@ def test_signal_leaves_every_finished_line_on_disk(tmp_path, sig):
     assert text.endswith("\n") and f"the {text.count(os.linesep)} finished lines" in err
     out = [json.loads(x) for x in text.splitlines()]
     assert 3 <= len(out) < 9000
+
+
+def test_numeric_strings_booleans_and_nan_are_not_numbers():
+    bad = [
+        {"x0": ["0.2", 0.2, 0, 0], "obstacles": []},
+        {"x0": [True, 0.2, 0, 0], "obstacles": []},
+        {"x0": [0.2, 0.2, 0, 0], "xg": [3, 2, False, 0], "obstacles": []},
+        {"x0": [0.2, 0.2, 0, 0], "obstacles": [[1, "1.5", 1, 1.5]]},
+        {"x0": [0.2, 0.2, 0, 0], "obstacles": [[1, 1.5, 1, None]]},
+        {"x0": [0.2, 0.2, 0, 0], "obstacles": [1, 1.5, 1, 1.5]},
+        {"x0": [0.2, 0.2, 0, 0], "obstacles": "none"},
+    ]
+    lines = [json.dumps(b) for b in bad] + ['{"x0": [NaN, 0.2, 0, 0], "obstacles": []}']
+    out, stub = run(lines)
+    assert [o["status"] for o in out] == ["error"] * len(lines) and not stub.solved
+    assert all("x0[0] must be a JSON number" in o["error"] for o in out[:2])
+    assert "xg[2]" in out[2]["error"] and "obstacles[0][1]" in out[3]["error"]
+    assert "obstacles[0][3]" in out[4]["error"] and "obstacles[0] must be a list of 4" in out[5]["error"]
+    assert "obstacles must be a list" in out[6]["error"] and "NaN is not a number" in out[7]["error"]
+
+
+def test_settings_types_are_consistent():
+    import numpy as np
+
+    from coco_core.models import TrainSettings
+    from coco_core.online import OnlineSettings
+
+    s = OnlineSettings(max_solves=np.int64(4), top_k=np.int32(2), time_budget=np.float32(0.02))
+    assert type(s.max_solves) is int and s.max_solves == 4 and type(s.time_budget) is float
+    assert OnlineSettings(time_budget=float("inf"), pair_screen=np.bool_(False)).pair_screen is False
+    for field, value in [("max_solves", True), ("top_k", 2.0), ("extra_solves", "1"), ("widen_to", -1)]:
+        with pytest.raises(ValueError, match=f"{field} must be an integer"):
+            OnlineSettings(**{field: value})
+    with pytest.raises(ValueError, match="max_solves must be an integer >= 1, got None"):
+        OnlineSettings(max_solves=None)
+    for value in (None, True, float("nan"), -1.0, "0.01"):
+        with pytest.raises(ValueError, match="time_budget must be a number >= 0"):
+            OnlineSettings(time_budget=value)
+    with pytest.raises(ValueError, match="pair_screen must be True or False"):
+        OnlineSettings(pair_screen=1)
+    assert TrainSettings(epochs=np.int32(3)).epochs == 3
+    for field, value in [("epochs", True), ("epochs", None), ("batch_size", 0), ("lr", "1e-3"), ("lr", None)]:
+        with pytest.raises(ValueError, match=field):
+            TrainSettings(**{field: value})

@@ -1,0 +1,44 @@
+"""Type checks for settings dataclasses: one rule everywhere.
+
+Integers: Python or numpy integers (stored as int); a bool, a float or None is refused.
+Numbers: Python or numpy reals (stored as float); a bool, a string or None is refused, NaN
+always, inf unless allowed. Flags: Python or numpy bools (stored as bool) only.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+
+import numpy as np
+
+
+def integer(name: str, value, minimum: int | None = None) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"{name} must be an integer{_at_least(minimum)}, got {value!r}")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be an integer{_at_least(minimum)}, got {value}")
+    return value
+
+
+def number(name: str, value, minimum: float | None = None, allow_inf: bool = False) -> float:
+    what = f"a {'' if allow_inf else 'finite '}number{_at_least(minimum)}"
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+    value = float(value)
+    if math.isnan(value) or (math.isinf(value) and not allow_inf):
+        raise ValueError(f"{name} must be {what}, got {value}")
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be {what}, got {value}")
+    return value
+
+
+def flag(name: str, value) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
+def _at_least(minimum) -> str:
+    return "" if minimum is None else f" >= {minimum}"
