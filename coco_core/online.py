@@ -52,6 +52,14 @@ from coco_core.problem import Scene
 from coco_core.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.verify import verify
 
+#: most strategies (obstacles x classes) in one pairwise clash table: it takes about
+#: MAX_CLASH_ROWS^2 * 2 * n_steps bytes while built (4096: ~170 MB at 5 steps), so with many
+#: boxes fewer classes per obstacle enter the pairwise search (1,000 boxes: 4)
+MAX_CLASH_ROWS = 4096
+#: memory for compatible_first's open nodes (bytes, roughly): caps its expansions when the
+#: masks are large (many boxes); 12 boxes x 16 classes keep the full 100,000
+MAX_SEARCH_BYTES = 200_000_000
+
 #: an OnlineResult's statuses
 ONLINE_STATUSES = (FEASIBLE, OPTIMAL, INFEASIBLE, TIME_LIMIT, ERROR)
 
@@ -368,6 +376,8 @@ class OnlineSolver:
             return
         usable = int(np.isfinite(lp).sum(axis=1).max())
         same = np.arange(n_obs)
+        k_cap = max(1, MAX_CLASH_ROWS // n_obs)  # the clash table's memory grows as (n_obs k)^2
+        order, ranked = order[:, :k_cap], ranked[:, :k_cap]
         while True:
             k = order.shape[1]
             lo, hi = screen.closure(np.repeat(scene.boxes, k, axis=0), pins[order.ravel()] == 0)
@@ -375,11 +385,13 @@ class OnlineSolver:
             alone = clash[same, :, same, :].diagonal(axis1=1, axis2=2)  # (n_obs, k): fails alone
             ranked = np.where(alone, -np.inf, ranked)
             clash[same, :, same, :] = False
-            for ranks in compatible_first(ranked, clash, deadline=deadline):
+            # each search node holds an (n_obs, k) mask, and a node pushes up to k children
+            nodes = int(min(100_000, MAX_SEARCH_BYTES // (n_obs * k * k)))
+            for ranks in compatible_first(ranked, clash, max_nodes=max(nodes, 1), deadline=deadline):
                 yield order[same, list(ranks)]
-            if k >= min(s.widen_to, usable) or time.perf_counter() > deadline:
+            if k >= min(s.widen_to, usable, k_cap) or time.perf_counter() > deadline:
                 return
-            order, ranked = _ranked_classes(lp, min(2 * k, s.widen_to))
+            order, ranked = _ranked_classes(lp, min(2 * k, s.widen_to, k_cap))
 
     @_locked
     def solve(self, scene: Scene) -> OnlineResult:
