@@ -58,11 +58,17 @@ def controller_specs(path_config: FreeFlyerConfig) -> dict:
 
     return {
         "coco_path": ("CoCo, path-safe model", coco("path/coco.pt")),
-        "coco_path_noshift": ("CoCo, path-safe model, no shifted strategy", coco("path/coco.pt", shift_strategy=False)),
+        "coco_path_noshift": (
+            "CoCo, path-safe model, no shifted strategy",
+            coco("path/coco.pt", shift_strategy=False),
+        ),
         "coco_paper": ("CoCo, paper (knot-only) model, knots checked", coco("paper/coco.pt", guard="knots")),
         "coco_paper_guarded": ("CoCo, paper model, continuous guard", coco("paper/coco.pt")),
         "regression": ("Regression, path-safe", coco("path/regression.pt")),
-        "scip_capped": ("SCIP in the loop, capped at 10 ms", lambda: Controller(ScipPlanner(path_config, capped=True))),
+        "scip_capped": (
+            "SCIP in the loop, capped at 10 ms",
+            lambda: Controller(ScipPlanner(path_config, capped=True)),
+        ),
         "scip_uncapped": (
             "SCIP uncapped (the ideal, not real-time)",
             lambda: Controller(ScipPlanner(path_config, capped=False), budget=3600.0),
@@ -96,7 +102,12 @@ def _depth_sampled(config: FreeFlyerConfig, boxes: np.ndarray, x: np.ndarray, u:
     p = x[:2] + x[2:] * s + 0.5 * u * s * s  # (S, 2)
     b = boxes[None]
     d = np.minimum.reduce(
-        [p[:, None, 0] - b[..., 0], b[..., 1] - p[:, None, 0], p[:, None, 1] - b[..., 2], b[..., 3] - p[:, None, 1]]
+        [
+            p[:, None, 0] - b[..., 0],
+            b[..., 1] - p[:, None, 0],
+            p[:, None, 1] - b[..., 2],
+            b[..., 3] - p[:, None, 1],
+        ]
     )
     return float(d.max())
 
@@ -110,7 +121,11 @@ def run_episode(ctl: Controller, config: FreeFlyerConfig, x0, xg, boxes, steps: 
         u, info = ctl.step(x)
         u = np.asarray(u, float)
         x_next = rollout(config, x, u[None])[-1]
-        exact = float(path_depth(np.stack([x, x_next]), u[None], config.dt, boxes).max()) if len(boxes) else -np.inf
+        exact = (
+            float(path_depth(np.stack([x, x_next]), u[None], config.dt, boxes).max())
+            if len(boxes)
+            else -np.inf
+        )
         rows.append(
             {
                 "step": k,
@@ -129,11 +144,11 @@ def run_episode(ctl: Controller, config: FreeFlyerConfig, x0, xg, boxes, steps: 
             }
         )
         x = x_next
+    end = {"step": steps, "x": x.tolist(), "u": None, "status": "end", "safe": True, "late": False}
+    end |= {"time_s": 0.0, "n_solves": 0, "shifted": False, "depth_knot": _depth_knot(boxes, x[:2])}
     rows.append(
-        {"step": steps, "x": x.tolist(), "u": None, "status": "end", "safe": True, "late": False, "time_s": 0.0,
-         "n_solves": 0, "shifted": False, "depth_knot": _depth_knot(boxes, x[:2]), "depth_sampled": -np.inf,
-         "depth_exact": -np.inf, "cost": stage_cost(config, x, xg, None)}
-    )  # fmt: skip
+        {**end, "depth_sampled": -np.inf, "depth_exact": -np.inf, "cost": stage_cost(config, x, xg, None)}
+    )
     return rows
 
 
@@ -160,7 +175,9 @@ def episodes_of(steps: pd.DataFrame, config: FreeFlyerConfig, xg_of: dict) -> pd
     return pd.DataFrame(out)
 
 
-def summarize(name: str, description: str, steps: pd.DataFrame, episodes: pd.DataFrame, ref: pd.DataFrame | None):
+def summarize(
+    name: str, description: str, steps: pd.DataFrame, episodes: pd.DataFrame, ref: pd.DataFrame | None
+):
     run = steps[steps["status"] != "end"]
     row = {
         "controller": name,
@@ -191,7 +208,9 @@ def summarize(name: str, description: str, steps: pd.DataFrame, episodes: pd.Dat
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m coco_core.closed_loop", description=__doc__.split("\n")[0])
     ap.add_argument("--profile", choices=sorted(PROFILES), default="ci")
-    ap.add_argument("--data", type=Path, default=ROOT / "data" / "path", help="path-safe dataset (test split)")
+    ap.add_argument(
+        "--data", type=Path, default=ROOT / "data" / "path", help="path-safe dataset (test split)"
+    )
     ap.add_argument("--scenes", type=int, default=None)
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--controllers", nargs="*", default=None, help="default: all")
@@ -209,16 +228,18 @@ def main(argv: list[str] | None = None) -> int:
     test = load_dataset(args.data, "test")
     config = test.config
     if config.collision != "path":
-        print(f"error: {args.data} is not a path-safe dataset (collision={config.collision!r})", file=sys.stderr)
+        print(
+            f"error: {args.data} is not a path-safe dataset (collision={config.collision!r})", file=sys.stderr
+        )
         return 2
     if n_scenes > len(test):
         print(f"error: --scenes {n_scenes} > {len(test)} feasible test problems", file=sys.stderr)
         return 2
     # starts from which no path-safe plan exists are left out: SCIP proved them infeasible
-    rows = pd.concat([pd.read_parquet(args.data / e["file"], columns=["index", "status"])
-                      for e in read_manifest(args.data)["shards"].values() if e["split"] == "test"])  # fmt: skip
-    last = int(test.index[n_scenes - 1]) if hasattr(test, "index") else None
-    excluded = int(((rows["status"] == "infeasible") & (rows["index"] <= last)).sum()) if last is not None else None
+    shards = [e for e in read_manifest(args.data)["shards"].values() if e["split"] == "test"]
+    rows = pd.concat([pd.read_parquet(args.data / e["file"], columns=["index", "status"]) for e in shards])
+    last = int(test.index[n_scenes - 1])
+    excluded = int(((rows["status"] != "optimal") & (rows["index"] <= last)).sum())
     specs = controller_specs(config)
     names = args.controllers or list(specs)
     unknown = set(names) - set(specs)
@@ -226,7 +247,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: unknown controllers {sorted(unknown)}; choose from {sorted(specs)}", file=sys.stderr)
         return 2
     xg_of = {i: test.xg[i] for i in range(n_scenes)}
-    meta = {"scenes": n_scenes, "steps": n_steps, "data": str(args.data), "excluded_infeasible_starts": excluded}
+    meta = {
+        "scenes": n_scenes,
+        "steps": n_steps,
+        "data": str(args.data),
+        "excluded_infeasible_starts": excluded,
+    }
     for name in names:
         path = out / "closed_loop" / f"{name}.parquet"
         if path.exists() and not args.force:
@@ -240,7 +266,10 @@ def main(argv: list[str] | None = None) -> int:
             for r in run_episode(ctl, config, test.x0[i], test.xg[i], test.obstacles[i], n_steps):
                 all_rows.append({"episode": i, **r})
             if (i + 1) % 25 == 0 or i + 1 == n_scenes:
-                print(f"   {name}: {i + 1}/{n_scenes} episodes, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+                print(
+                    f"   {name}: {i + 1}/{n_scenes} episodes, {time.perf_counter() - t0:.0f} s",
+                    file=sys.stderr,
+                )
         df = pd.DataFrame(all_rows)
         tmp = path.with_suffix(".tmp")
         df.to_parquet(tmp, index=False)

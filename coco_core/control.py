@@ -27,6 +27,7 @@ episode's state: use one per thread (``step`` takes a lock, so sharing one is sa
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -136,7 +137,9 @@ class ScipPlanner:
         return Plan(False, info=info)
 
     def warm_up(self, scene: Scene) -> None:
-        self._problem(scene.n_obstacles).solve(np.ones(self._problem(scene.n_obstacles).structure.n_binaries), scene)
+        self._problem(scene.n_obstacles).solve(
+            np.ones(self._problem(scene.n_obstacles).structure.n_binaries), scene
+        )
 
 
 def brake_inputs(config: FreeFlyerConfig, v: np.ndarray, max_steps: int = 64) -> np.ndarray:
@@ -174,11 +177,11 @@ def check_continuation(
 ) -> tuple[bool, str, np.ndarray, np.ndarray]:
     """Is "apply u from x0, then brake to rest, then stay" safe? Returns (ok, reason, knots,
     inputs including the braking). Inputs up to 1e-4 (relative) beyond umax are scaled onto
-    the bound first (solver round-off), and the knots re-simulated from them. Checked: table and velocity bounds at every
-    knot, and the exact continuous path against every box (positions along a step are
-    quadratic in time, their extremes lie within the knots' table bounds by convexity of the
-    table; only the boxes need the continuous check). ``continuous=False`` checks the knots
-    only, as the paper's formulation does (for comparisons)."""
+    the bound first (solver round-off), and the knots re-simulated from them. Checked: the
+    table and velocity bounds at every knot (velocity is linear within a step, so its bound
+    holds between knots too; the table's edges are bounds, not obstacles), and the exact
+    continuous path against every box. ``continuous=False`` checks the knots only, as the
+    paper's formulation does (for comparisons)."""
     u = np.array(u, float).reshape(-1, 2)
     norm = np.hypot(u[:, 0], u[:, 1])
     if np.any(norm > config.umax * (1 + 1e-4)):
@@ -199,7 +202,9 @@ def check_continuation(
             depth = path_depth(x_all, u_all, config.dt, boxes)
         else:
             p, b = x_all[1:, None, :2], boxes[None]
-            depth = np.minimum.reduce([p[..., 0] - b[..., 0], b[..., 1] - p[..., 0], p[..., 1] - b[..., 2], b[..., 3] - p[..., 1]])
+            depth = np.minimum.reduce(
+                [p[..., 0] - b[..., 0], b[..., 1] - p[..., 0], p[..., 1] - b[..., 2], b[..., 3] - p[..., 1]]
+            )
         if depth.max() > tol:
             t, j = np.unravel_index(int(np.argmax(depth)), depth.shape)
             return False, f"path enters box {j} at step {t} by {depth[t, j]:.3g} m", x_all, u_all
@@ -233,7 +238,9 @@ class Controller:
         guard: str = "path",
     ):
         if guard not in ("path", "knots"):
-            raise ValueError(f"guard must be 'path' (continuous check) or 'knots' (knots only), got {guard!r}")
+            raise ValueError(
+                f"guard must be 'path' (continuous check) or 'knots' (knots only), got {guard!r}"
+            )
         if not (isinstance(budget, (int, float)) and math.isfinite(budget) and budget > 0):
             raise ValueError(f"budget must be a positive number of seconds, got {budget!r}")
         self.planner, self.config = planner, planner.config
@@ -250,9 +257,13 @@ class Controller:
 
         path = Path(path) if path is not None else DEFAULT_MODEL
         if not path.exists():
-            raise FileNotFoundError(f"model {path} not found: pass the path of a checkpoint (models/*/coco.pt)")
+            raise FileNotFoundError(
+                f"model {path} not found: pass the path of a checkpoint (models/*/coco.pt)"
+            )
         predictor = load_predictor(path)
-        settings = {k: options.pop(k) for k in list(options) if k not in ("budget", "shift_strategy", "guard")}
+        settings = {
+            k: options.pop(k) for k in list(options) if k not in ("budget", "shift_strategy", "guard")
+        }
         return cls(CocoPlanner(predictor, **settings), **options)
 
     def reset(self, obstacles, goal=None) -> None:
@@ -274,11 +285,10 @@ class Controller:
     def _warm(self, n: int) -> None:
         """Build the per-size problems and run the network once, outside any timed step."""
         c = self.config
-        boxes = np.array([[-2.0 - i, -1.5 - i, -2.0, -1.5] for i in range(n)]).reshape(n, 4)
-        try:
+        w = 0.8 * c.pos_max[0] / max(n, 1)  # n small boxes along the bottom edge
+        boxes = np.array([[i * w, i * w + 0.5 * w, 0.0, 0.05] for i in range(n)]).reshape(n, 4)
+        with contextlib.suppress(Exception):  # warming is an optimisation only
             self.planner.warm_up(Scene(np.r_[0.5 * c.x_max[:2], 0.0, 0.0], c.goal, boxes, c))
-        except Exception:  # noqa: BLE001 - warming is an optimisation only
-            pass
         self._warmed.add(n)
 
     # -- one step ------------------------------------------------------------------------------
@@ -292,7 +302,9 @@ class Controller:
             raise ValueError(f"x must have shape (4,) (p_x, p_y, v_x, v_y), got {arr.shape}")
         bad = np.flatnonzero(~np.isfinite(arr))
         if bad.size:
-            raise ValueError(f"x[{bad[0]}] ({STATE_FIELDS[bad[0]]}) is {arr[bad[0]]}: the state must be finite")
+            raise ValueError(
+                f"x[{bad[0]}] ({STATE_FIELDS[bad[0]]}) is {arr[bad[0]]}: the state must be finite"
+            )
         return arr
 
     def _accept(self, x: np.ndarray) -> tuple[np.ndarray | None, str]:
@@ -359,20 +371,26 @@ class Controller:
         info = {"n_solves": plan.n_solves, "planner": plan.info, "late": late}
         if plan.ok and not late:
             ok, why = True, ""
-            ok, why, x_all, u_all = check_continuation(c, self._boxes, xa, plan.u, continuous=self.guard == "path")
+            ok, why, x_all, u_all = check_continuation(
+                c, self._boxes, xa, plan.u, continuous=self.guard == "path"
+            )
             if ok:
                 n = len(plan.u)
                 self._plan_x, self._plan_u, self._plan_y, self._k = x_all[: n + 1], u_all[:n], plan.y, 0
                 info.update(status="planned", plan=(self._plan_x, self._plan_u), safe=True)
-                info["shifted"] = shifted is not None and plan.y is not None and np.array_equal(
-                    np.asarray(plan.y).ravel(), shifted.ravel()
+                info["shifted"] = (
+                    shifted is not None
+                    and plan.y is not None
+                    and np.array_equal(np.asarray(plan.y).ravel(), shifted.ravel())
                 )
                 return np.array(u_all[0], float), info
             info["rejected"] = why
         # no new plan: follow the last verified one from where the robot is
         if self._plan_u is not None:
             rest = self._plan_u[self._k + 1 :]
-            ok, why, x_all, u_all = check_continuation(c, self._boxes, xa, rest, continuous=self.guard == "path")
+            ok, why, x_all, u_all = check_continuation(
+                c, self._boxes, xa, rest, continuous=self.guard == "path"
+            )
             if ok:
                 self._k += 1
                 u = u_all[0] if len(u_all) else np.zeros(2)

@@ -34,20 +34,35 @@ spends the next solves where the network is least sure.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import heapq
 import inspect
 import itertools
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from coco_core import checks
 from coco_core.config import FreeFlyerConfig
 from coco_core.pinned import PinnedProblem
 from coco_core.problem import Scene
-from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT
+from coco_core.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.verify import verify
+
+#: most strategies (obstacles x classes) in one pairwise clash table: it takes about
+#: MAX_CLASH_ROWS^2 * 2 * n_steps bytes while built (4096: ~170 MB at 5 steps), so with many
+#: boxes fewer classes per obstacle enter the pairwise search (1,000 boxes: 4)
+MAX_CLASH_ROWS = 4096
+#: memory for compatible_first's open nodes (bytes, roughly): caps its expansions when the
+#: masks are large (many boxes); 12 boxes x 16 classes keep the full 100,000
+MAX_SEARCH_BYTES = 200_000_000
+
+#: an OnlineResult's statuses
+ONLINE_STATUSES = (FEASIBLE, OPTIMAL, INFEASIBLE, TIME_LIMIT, ERROR)
 
 
 @dataclass(frozen=True)
@@ -71,27 +86,30 @@ class OnlineSettings:
     widen_to: int = 16
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.max_solves, int) and self.max_solves >= 1):
-            raise ValueError(f"max_solves must be an integer >= 1, got {self.max_solves!r}")
-        if not (isinstance(self.top_k, int) and self.top_k >= 1):
-            raise ValueError(f"top_k must be an integer >= 1, got {self.top_k!r}")
-        if not (isinstance(self.max_candidates, int) and self.max_candidates >= 1):
-            raise ValueError(f"max_candidates must be an integer >= 1, got {self.max_candidates!r}")
-        if not (isinstance(self.screen_depth, int) and self.screen_depth >= 0):
-            raise ValueError(f"screen_depth must be an integer >= 0, got {self.screen_depth!r}")
-        if not (isinstance(self.widen_to, int) and self.widen_to >= 0):
-            raise ValueError(f"widen_to must be an integer >= 0, got {self.widen_to!r}")
-        if not (isinstance(self.extra_solves, int) and self.extra_solves >= 0):
-            raise ValueError(f"extra_solves must be an integer >= 0, got {self.extra_solves!r}")
-        if not self.time_budget >= 0:
-            raise ValueError(f"time_budget must be >= 0 seconds, got {self.time_budget!r}")
+        # numpy integers are accepted (stored as int); True, floats and None are refused
+        for name, minimum in (
+            ("max_solves", 1),
+            ("top_k", 1),
+            ("max_candidates", 1),
+            ("screen_depth", 0),
+            ("widen_to", 0),
+            ("extra_solves", 0),
+        ):
+            object.__setattr__(self, name, checks.integer(name, getattr(self, name), minimum))
+        budget = checks.number("time_budget", self.time_budget, 0.0, allow_inf=True)
+        object.__setattr__(self, "time_budget", budget)  # seconds; inf: no wall-clock budget
+        object.__setattr__(self, "pair_screen", checks.flag("pair_screen", self.pair_screen))
 
 
 @dataclass
 class OnlineResult:
-    """What a control loop gets back. ``status``: optimal (a verified feasible trajectory: the
-    optimum of its pinned problem, not necessarily the global optimum), infeasible (every
-    candidate failed), time_limit (the budget ran out first) or error."""
+    """What a control loop gets back. ``status``: feasible (a verified feasible trajectory: the
+    optimum of its pinned problem, not certified globally optimal; every answer of
+    :class:`OnlineSolver`), optimal (verified and certified globally optimal: only a global
+    solver such as :class:`coco_core.evaluate.ScipCapped` gives it), infeasible (every
+    candidate failed), time_limit (the budget ran out before any feasible answer) or error
+    (``info["error"]`` says why). ``late``: the answer (feasible or optimal) is reported,
+    but it came after the time budget, i.e. too late for its control period."""
 
     status: str
     cost: float = float("nan")
@@ -106,10 +124,12 @@ class OnlineResult:
     time_verify: float = 0.0
     solver_time: float = 0.0  # solver-reported share, as the paper accounted time
     info: dict = field(default_factory=dict)
+    late: bool = False  # a feasible answer found after the time budget
 
     @property
     def feasible(self) -> bool:
-        return self.status == OPTIMAL
+        """A verified feasible trajectory (certified optimal or not, late or not)."""
+        return self.status in (FEASIBLE, OPTIMAL)
 
     def to_json(self) -> dict:
         return {
@@ -120,7 +140,13 @@ class OnlineResult:
             "n_solves": self.n_solves,
             "n_screened": self.n_screened,
             "time_s": self.time_total,
+            "late": self.late,
+            **({"error": str(self.info.get("error", "unknown failure"))} if self.status == ERROR else {}),
         }
+
+
+def _reason(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"
 
 
 def _top_classes(log_probs: np.ndarray, k: int) -> np.ndarray:
@@ -228,15 +254,70 @@ def screen_classes(
     return out
 
 
+class NonFiniteOutput(ValueError):
+    """The predictor gave NaN or +inf: a corrupt model or an input far outside its training."""
+
+
+def check_log_probs(lp: np.ndarray, n_obstacles: int) -> None:
+    """Raise :class:`NonFiniteOutput` unless ``lp`` is (n_obstacles, n) log-probabilities
+    (finite or -inf: a class ruled out)."""
+    lp = np.asarray(lp)
+    if lp.ndim != 2 or lp.shape[0] != n_obstacles:
+        raise ValueError(f"predictor gave log-probabilities of shape {lp.shape} for {n_obstacles} obstacles")
+    bad = np.isnan(lp) | np.isposinf(lp)
+    if bad.any():
+        rows = np.flatnonzero(bad.any(axis=1))
+        raise NonFiniteOutput(
+            f"network output is not finite (NaN or +inf) for obstacles {rows[:10].tolist()}: the model "
+            "weights may be corrupt, or the scene far outside the training range"
+        )
+
+
+def check_predictor_config(predictor, config: FreeFlyerConfig) -> None:
+    """Raise ValueError if the predictor was built for another problem than ``config`` (another
+    horizon, dt, table, cost...): its strategies would not fit the solver's problem. The
+    obstacle count is not compared (a predictor checks the count it can take on each call)."""
+    if not isinstance(config, FreeFlyerConfig):
+        raise TypeError(f"config must be a FreeFlyerConfig, got {type(config).__name__}")
+    theirs = getattr(predictor, "config", None)
+    if not isinstance(theirs, FreeFlyerConfig):
+        return  # a predictor without a config (a test oracle) is taken on trust
+    a, b = dataclasses.asdict(theirs), dataclasses.asdict(config)
+    diff = [f"{k}: predictor {a[k]!r} != solver {b[k]!r}" for k in a if k != "n_obstacles" and a[k] != b[k]]
+    if diff:
+        raise ValueError(
+            "the predictor was trained for another problem than the solver's config ("
+            + "; ".join(diff)
+            + "): load the model trained for this config, or build the solver with the model's config"
+        )
+
+
+def _locked(method):
+    """Run the method under the instance's ``_lock``."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with self._lock:
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
 class OnlineSolver:
     """CoCo online, or any predictor on the same harness.
 
     ``predictor`` either gives per-obstacle log-probabilities (``obstacle_log_probs(scene)`` and
     a ``dictionary`` of pins: CoCo and the fixed-size CoCo), or full assignments in try order
     (``candidates(scene, k)``: regression, KNN, global classifier).
+
+    Thread safety: one solver may be shared between threads; :meth:`solve` holds a lock, so
+    calls on one solver run one at a time (the per-size Clarabel problems are updated in place
+    and cannot serve two solves at once). For solves in parallel, give each thread its own
+    OnlineSolver. The predictor's config must match ``config`` (checked here, ValueError).
     """
 
     def __init__(self, predictor, config: FreeFlyerConfig, settings: OnlineSettings = OnlineSettings()):
+        check_predictor_config(predictor, config)
         self.predictor, self.config, self.settings = predictor, config, settings
         self._pinned: dict[int, PinnedProblem] = {}
         self.per_obstacle = hasattr(predictor, "obstacle_log_probs")
@@ -244,6 +325,7 @@ class OnlineSolver:
             self.per_obstacle and "timings" in inspect.signature(predictor.obstacle_log_probs).parameters
         )
         self._timings: dict = {}
+        self._lock = threading.RLock()
 
     def pinned(self, n_obstacles: int) -> PinnedProblem:
         if n_obstacles not in self._pinned:
@@ -262,6 +344,7 @@ class OnlineSolver:
                 lp = self.predictor.obstacle_log_probs(scene, self._timings)
             else:
                 lp = self.predictor.obstacle_log_probs(scene)
+            check_log_probs(lp, scene.n_obstacles)
             pins = self.predictor.dictionary.pins
             if screen is not None and s.screen_depth:
                 lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth)
@@ -294,6 +377,8 @@ class OnlineSolver:
             return
         usable = int(np.isfinite(lp).sum(axis=1).max())
         same = np.arange(n_obs)
+        k_cap = max(1, MAX_CLASH_ROWS // n_obs)  # the clash table's memory grows as (n_obs k)^2
+        order, ranked = order[:, :k_cap], ranked[:, :k_cap]
         while True:
             k = order.shape[1]
             lo, hi = screen.closure(np.repeat(scene.boxes, k, axis=0), pins[order.ravel()] == 0)
@@ -301,12 +386,15 @@ class OnlineSolver:
             alone = clash[same, :, same, :].diagonal(axis1=1, axis2=2)  # (n_obs, k): fails alone
             ranked = np.where(alone, -np.inf, ranked)
             clash[same, :, same, :] = False
-            for ranks in compatible_first(ranked, clash, deadline=deadline):
+            # each search node holds an (n_obs, k) mask, and a node pushes up to k children
+            nodes = int(min(100_000, MAX_SEARCH_BYTES // (n_obs * k * k)))
+            for ranks in compatible_first(ranked, clash, max_nodes=max(nodes, 1), deadline=deadline):
                 yield order[same, list(ranks)]
-            if k >= min(s.widen_to, usable) or time.perf_counter() > deadline:
+            if k >= min(s.widen_to, usable, k_cap) or time.perf_counter() > deadline:
                 return
-            order, ranked = _ranked_classes(lp, min(2 * k, s.widen_to))
+            order, ranked = _ranked_classes(lp, min(2 * k, s.widen_to, k_cap))
 
+    @_locked
     def solve(self, scene: Scene, first: tuple = ()) -> OnlineResult:
         """The first verified feasible trajectory among the ranked candidates.
 
@@ -323,7 +411,7 @@ class OnlineSolver:
         try:
             pinned.load(scene)
         except Exception as exc:  # noqa: BLE001
-            return OnlineResult(ERROR, time_total=time.perf_counter() - t0, info={"error": repr(exc)})
+            return OnlineResult(ERROR, time_total=time.perf_counter() - t0, info={"error": _reason(exc)})
         deadline = t0 + s.time_budget
         stream = itertools.islice(
             itertools.chain(first, self._assignments(scene, pinned.screen, deadline)), s.max_candidates
@@ -365,15 +453,20 @@ class OnlineSolver:
                         break
         except Exception as exc:  # noqa: BLE001 - a controller gets a status, not a traceback
             return OnlineResult(
-                ERROR, n_solves=n, time_total=time.perf_counter() - t0, info={"error": repr(exc)}
+                ERROR, n_solves=n, time_total=time.perf_counter() - t0, info={"error": _reason(exc)}
             )
         counts = (n, screened)
         if best is None and status == INFEASIBLE and time.perf_counter() - t0 > s.time_budget:
             status = TIME_LIMIT  # the stream itself stopped at the deadline
         if best is not None:
-            return self._result(OPTIMAL, counts, t0, t_net, t_solves, t_verify, solver, *best)
+            res = self._result(FEASIBLE, counts, t0, t_net, t_solves, t_verify, solver, *best)
+            res.late = res.time_total > s.time_budget
+            return res
         if status == INFEASIBLE and n and not verdicts:
             status = ERROR  # every candidate ended in a numerical failure: no verdict at all
+            res = self._result(status, counts, t0, t_net, t_solves, t_verify, solver)
+            res.info["error"] = f"all {n} convex solves failed numerically (no verdict)"
+            return res
         return self._result(status, counts, t0, t_net, t_solves, t_verify, solver)
 
     def _result(

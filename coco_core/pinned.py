@@ -279,7 +279,11 @@ class PinnedProblem:
         held = y.reshape(-1, self.config.n_steps, N_FACES) < 0.5  # enforced faces
         if self.screen is not None and self.screen.infeasible(held):
             return _screened("position intervals", t0)
-        sol = self._solve_compact(held, f) if self.compact else self._full.solve(self.structure.face_rhs(f.h, f.m, y))
+        sol = (
+            self._solve_compact(held, f)
+            if self.compact
+            else self._full.solve(self.structure.face_rhs(f.h, f.m, y))
+        )
         if sol is None:
             return _screened("opposite faces enforced", t0)
         elapsed = time.perf_counter() - t0
