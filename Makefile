@@ -14,7 +14,9 @@ RESULTS := $(if $(filter paper,$(PROFILE)),results,results/$(PROFILE))
 FIGURES := $(if $(filter paper,$(PROFILE)),figures,figures/$(PROFILE))
 MODELS := models/$(PROFILE)
 NOTEBOOKS := $(sort $(wildcard notebooks/0*.ipynb))
-TRAIN_MINUTES ?= $(if $(filter paper,$(PROFILE)),28,1)
+TRAIN_MINUTES ?= $(if $(filter paper path,$(PROFILE)),28,1)
+# the path-safe profile (the controller's problem) trains CoCo and the regression baseline only
+TRAIN_KINDS ?= $(if $(filter path,$(PROFILE)),coco regression,all)
 # Figure 3 test cells: 5 steps (the trained horizon), 6-12 obstacles
 GEN_DIR := $(if $(filter paper,$(PROFILE)),data/gen,data/$(PROFILE)-gen)
 GEN_N := $(if $(filter paper,$(PROFILE)),1000,40)
@@ -26,7 +28,7 @@ HORIZONS := $(if $(filter paper,$(PROFILE)),7 9 11,)
 GEN_MODELS := $(foreach s,$(HORIZONS),models/steps$(s))
 
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve tune-widening data audit train evaluate generalization horizon gen-cells notebooks \
-	figures strategies ci-artifacts clean-env
+	figures strategies ci-artifacts clean-env closed-loop path-safe
 
 # The venv is rebuilt only when the lock changes; the stamp makes `make env` idempotent.
 $(VENV)/.stamp: environment.lock pyproject.toml
@@ -58,7 +60,7 @@ test: lint
 	$(MAKE) --no-print-directory ci-artifacts PROFILE=ci
 	$(PY) -m pytest -q --nbval-lax -p no:cacheprovider notebooks
 
-ci-artifacts: evaluate generalization
+ci-artifacts: evaluate generalization closed-loop
 
 bench-micp: env
 	$(PY) -m coco_core.bench micp --n 200 --out results/bench_micp.csv
@@ -84,8 +86,10 @@ strategies: data
 
 train: data
 	@echo "== train ($(PROFILE)): ci ~3 min; paper ~1 h (CoCo CNN capped at $(TRAIN_MINUTES) min); skipped when trained"
-	$(PY) -m coco_core.train --data data/$(PROFILE) --model all --out $(MODELS) \
-		--max-minutes $(TRAIN_MINUTES) --skip-existing
+	for kind in $(TRAIN_KINDS); do \
+		$(PY) -m coco_core.train --data data/$(PROFILE) --model $$kind --out $(MODELS) \
+			--max-minutes $(TRAIN_MINUTES) --skip-existing || exit 1; \
+	done
 
 evaluate: train
 	@echo "== evaluate ($(PROFILE)): every method on the test split; ci ~1 min, paper ~15 min"
@@ -132,6 +136,16 @@ figures: notebooks
 # save() writes them for new checkpoints, this target for files put there by other means.
 checksums: env
 	$(PY) -m coco_core.models checksum $(wildcard models/*/*.pt)
+
+# The controller in closed loop (`python -m coco_core.closed_loop`): paper = 300 test scenes of
+# data/path x 40 steps, every controller (~20 min); ci = 3 scenes x 6 steps with the committed
+# path-safe data and models. Controllers already complete in results/closed_loop/ are skipped.
+closed-loop: env
+	$(PY) -m coco_core.closed_loop --profile $(if $(filter paper,$(PROFILE)),paper,ci)
+
+# The path-safe problem end to end: data/path (~40 min, committed), models/path, its Figure-2 row
+path-safe: env
+	$(MAKE) --no-print-directory evaluate PROFILE=path
 
 audit: env
 	$(PY) -m coco_core.data audit data/$(PROFILE) --sample 200 --out $(RESULTS)/audit.json

@@ -38,7 +38,7 @@ from typing import Protocol
 import numpy as np
 
 from coco_core.config import FreeFlyerConfig
-from coco_core.problem import Scene, dynamics, inside_boxes
+from coco_core.problem import Scene, inside_boxes
 from coco_core.verify import path_depth, verify
 
 #: A measured state this close to a face or a bound (m, m/s) is accepted, projected onto it.
@@ -160,11 +160,12 @@ def brake_inputs(config: FreeFlyerConfig, v: np.ndarray, max_steps: int = 64) ->
 
 def rollout(config: FreeFlyerConfig, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Knots of the exact zero-order-hold dynamics from x0 under inputs u: (len(u) + 1, 4)."""
-    A, B = dynamics(config)
-    x = [np.asarray(x0, float)]
-    for uk in np.asarray(u, float).reshape(-1, 2):
-        x.append(A @ x[-1] + B @ uk)
-    return np.array(x)
+    dt, x0 = config.dt, np.asarray(x0, float)
+    u = np.asarray(u, float).reshape(-1, 2)
+    v = x0[2:] + dt * np.vstack([np.zeros((1, 2)), np.cumsum(u, axis=0)])  # (k + 1, 2)
+    step = dt * v[:-1] + 0.5 * dt * dt * u
+    p = x0[:2] + np.vstack([np.zeros((1, 2)), np.cumsum(step, axis=0)])
+    return np.hstack([p, v])
 
 
 def check_continuation(

@@ -71,37 +71,53 @@ def verify(config: FreeFlyerConfig, scene: Scene, x, u, tol: float = TOL) -> lis
     return out
 
 
+_PAIRS = np.array([(i, j) for i in range(4) for j in range(i + 1, 4)])  # the 6 pairs of faces
+
+
 def path_depth(x, u, dt: float, boxes) -> np.ndarray:
-    """(n_steps, n_boxes): the deepest point inside each box of the continuous path of each step
-    (negative: the whole step stays outside). Exact for the zero-order hold: along a step every
-    distance to a face is a quadratic in time, so the maximum of their minimum lies at an end, at
-    a quadratic's vertex, or where two of them cross; all those times are tried."""
+    """(n_steps, n_boxes): how deep the continuous path of each step gets inside each box
+    (negative: the whole step stays outside). Exact wherever the step's bounding box reaches
+    the box, and otherwise an upper bound that is still negative (minus the gap between them).
+
+    Along a step of the zero-order hold every distance to a face is a quadratic in time, so the
+    maximum of their minimum lies at an end, at a quadratic's vertex, or where two of them
+    cross; all those times are tried. The bounding box of a step is its knots' hull widened by
+    |u_axis| dt^2 / 8, the largest gap between the parabola and its chord.
+    """
     x, u = np.asarray(x, float), np.asarray(u, float)
     b = np.asarray(boxes, float).reshape(-1, 4)
-    p, v = x[:-1, :2], x[:-1, 2:]  # (n, 2)
-    # distance to face f as c + l s + a s^2 for s in [0, dt]: (n, n_obs, 4)
+    n, m = len(u), len(b)
+    p, v = x[:-1, :2], x[:-1, 2:]
+    bulge = np.abs(u) * dt * dt / 8
+    lo = np.minimum(p, x[1:, :2]) - bulge  # (n, 2)
+    hi = np.maximum(p, x[1:, :2]) + bulge
+    gap = np.maximum(b[None, :, 0::2] - hi[:, None], lo[:, None] - b[None, :, 1::2]).max(axis=2)  # (n, m)
+    out = -gap
+    near = np.flatnonzero(gap.ravel() <= 0)
+    if not near.size:
+        return out
+    t, j = np.divmod(near, m)
     sign = np.array([1.0, -1.0, 1.0, -1.0])
     axis = np.array([0, 0, 1, 1])
-    c = sign * (p[:, None, axis] - b[None, :, :])
-    lin = np.broadcast_to(sign * v[:, None, axis], c.shape)
-    quad = np.broadcast_to(sign * 0.5 * u[:, None, axis], c.shape)
-    times = [np.zeros(c.shape[:2]), np.full(c.shape[:2], dt)]
+    # distance to face f along the step: c + lin s + quad s^2 for s in [0, dt]: (k, 4)
+    c = sign * (p[t][:, axis] - b[j])
+    lin = sign * v[t][:, axis]
+    quad = 0.5 * sign * u[t][:, axis]
+    qa = quad[:, _PAIRS[:, 0]] - quad[:, _PAIRS[:, 1]]  # (k, 6): where two faces' distances cross
+    qb = lin[:, _PAIRS[:, 0]] - lin[:, _PAIRS[:, 1]]
+    qc = c[:, _PAIRS[:, 0]] - c[:, _PAIRS[:, 1]]
     with np.errstate(divide="ignore", invalid="ignore"):
-        for k in (0, 2):  # vertices, one per axis
-            times.append(-lin[..., k] / (2.0 * quad[..., k]))
-        for i in range(4):
-            for j in range(i + 1, 4):
-                qa, qb, qc = quad[..., i] - quad[..., j], lin[..., i] - lin[..., j], c[..., i] - c[..., j]
-                disc = np.sqrt(qb * qb - 4.0 * qa * qc)
-                lone = -qc / qb  # linear case
-                times += [
-                    np.where(qa != 0, (-qb + disc) / (2.0 * qa), lone),
-                    np.where(qa != 0, (-qb - disc) / (2.0 * qa), lone),
-                ]
-    s = np.stack(times, axis=-1)  # (n, n_obs, T)
-    s = np.where(np.isfinite(s), np.clip(s, 0.0, dt), 0.0)[..., None, :]  # (n, n_obs, 1, T)
-    dist = c[..., None] + lin[..., None] * s + quad[..., None] * s * s  # (n, n_obs, 4, T)
-    return dist.min(axis=2).max(axis=-1)
+        disc = np.sqrt(qb * qb - 4.0 * qa * qc)
+        lone = -qc / qb
+        both = (-qb[..., None] + np.array([1.0, -1.0]) * disc[..., None]) / (2.0 * qa[..., None])  # (k, 6, 2)
+        roots = np.where((qa != 0)[..., None], both, lone[..., None])
+        vertex = -lin[:, 0::2] / (2.0 * quad[:, 0::2])  # (k, 2): one per axis
+    k = len(near)
+    s = np.concatenate([np.zeros((k, 1)), np.full((k, 1), dt), vertex, roots.reshape(k, -1)], axis=1)
+    s = np.where(np.isfinite(s), np.clip(s, 0.0, dt), 0.0)[:, None, :]  # (k, 1, T)
+    dist = c[..., None] + lin[..., None] * s + quad[..., None] * s * s  # (k, 4, T)
+    out[t, j] = dist.min(axis=1).max(axis=1)
+    return out
 
 
 def is_feasible(config: FreeFlyerConfig, scene: Scene, x, u, tol: float = TOL) -> bool:

@@ -71,16 +71,24 @@ def test_knot_formulation_cuts_the_corner_the_path_one_refuses():
 
 def test_path_depth_is_exact_against_dense_sampling():
     rng = np.random.default_rng(0)
-    for _ in range(300):
+    eps = 0.3 * 0.75 / 20000  # the sampled maximum is below the true one by <= speed * spacing
+    for k in range(300):
         x = np.r_[rng.uniform(0, 2, 2), rng.uniform(-0.2, 0.2, 2)]
         u = rng.uniform(-0.12, 0.12, (1, 2))
         xs = rollout(FreeFlyerConfig(), x, u)
-        lo = rng.uniform(0, 2, 2)
-        box = np.array([[lo[0], lo[0] + rng.uniform(0.05, 0.5), lo[1], lo[1] + rng.uniform(0.05, 0.5)]])
-        exact = path_depth(xs, u, 0.75, box).max()
+        if k % 2:  # a box anywhere: exact or a negative upper bound
+            lo = rng.uniform(0, 2, 2)
+        else:  # a box around a point of the path: within reach, so exact
+            s = rng.uniform(0, 0.75)
+            back = rng.uniform(0.01, 0.3, 2)
+            lo = x[:2] + x[2:] * s + 0.5 * u[0] * s * s - back
+        size = rng.uniform(0.05, 0.5, 2) + (0 if k % 2 else back)
+        box = np.array([[lo[0], lo[0] + size[0], lo[1], lo[1] + size[1]]])
+        got = path_depth(xs, u, 0.75, box).max()
         dense = sampled_depth(xs, u, 0.75, box, n=20001)
-        # the sampled maximum is below the true one by at most speed * spacing
-        assert dense - 1e-12 <= exact <= dense + 0.3 * 0.75 / 20000
+        assert dense - 1e-12 <= got <= max(dense, 0.0) + eps
+        if k % 2 == 0:
+            assert got <= dense + eps
 
 
 def test_path_safe_solutions_stay_out_under_dense_sampling():
