@@ -45,6 +45,10 @@ from coco_core.verify import path_depth, verify
 STATE_TOL = 1e-6
 #: Continuation checks: depth inside a box and excess over a bound allowed (m, m/s, m/s^2).
 SAFE_TOL = 5e-7
+#: Path-safe planning: a start up to this far (m) inside a face pushed out by the path margin is
+#: planned from its projection onto that face (measurement noise near a face); the plan's inputs
+#: are then checked from the measured state itself, exactly.
+SNAP = 2e-3
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "path" / "coco.pt"
 STATE_FIELDS = ("p_x", "p_y", "v_x", "v_y")
 
@@ -271,7 +275,9 @@ class Controller:
         """A new episode: boxes ``[[x_min, x_max, y_min, y_max], ...]`` and the goal state (4,)
         (default: the config's goal)."""
         c = self.config
-        goal = c.goal if goal is None else goal
+        goal = c.goal if goal is None else np.asarray(goal, dtype=float)
+        if goal.shape == (2,):  # a position: at rest there
+            goal = np.r_[goal, 0.0, 0.0]
         probe = Scene(np.r_[-1e6, -1e6, 0.0, 0.0], goal, obstacles)  # validates shapes and boxes
         if np.any(probe.xg < c.x_min - STATE_TOL) or np.any(probe.xg > c.x_max + STATE_TOL):
             raise ValueError(f"goal {probe.xg.tolist()} is outside the table or velocity bounds")
@@ -329,6 +335,31 @@ class Controller:
             return None, f"the position {x[:2].tolist()} is inside a box corner region"
         return x, ""
 
+    def _snapped(self, x: np.ndarray) -> np.ndarray:
+        """The state to plan from: for the path-safe problem, a position up to SNAP inside a
+        box's pushed-out margin moves onto the margin's nearest face (the first segment could
+        not hold any face of that box otherwise)."""
+        m = self.config.path_margin
+        if not m or not len(self._boxes):
+            return x
+        x = x.copy()
+        pushed = self._boxes + m * np.array([-1.0, 1.0, -1.0, 1.0])
+        for _ in range(4):  # a projection can land in a neighbour's margin
+            inside = np.flatnonzero(inside_boxes(pushed, x[:2]))
+            if not inside.size:
+                break
+            moved = False
+            for j in inside:
+                b = pushed[j]
+                d = np.array([x[0] - b[0], b[1] - x[0], x[1] - b[2], b[3] - x[1]])
+                f = int(np.argmin(d))
+                if d[f] <= SNAP:
+                    x[f // 2] = b[f]
+                    moved = True
+            if not moved:
+                break
+        return np.clip(x, self.config.x_min, self.config.x_max)
+
     def step(self, x) -> tuple[np.ndarray, dict]:
         """The input for measured state x, and ``info``: status, time_s, plan, n_solves, ..."""
         t0 = time.perf_counter()
@@ -358,7 +389,7 @@ class Controller:
         xa, why = self._accept(x)
         if xa is None:
             return self._brake(x, why, t0)
-        scene = Scene(xa, self._goal, self._boxes, c)
+        scene = Scene(self._snapped(xa), self._goal, self._boxes, c)
         first = ()
         shifted = None
         if self.shift_strategy and self._plan_y is not None:

@@ -272,6 +272,12 @@ def test_noise_and_tolerances():
     _, out = run(ctl, REST, scene.x0, 10, noise=1e-7)
     assert all(info["status"] in ("planned", "fallback") for info, _ in out)
     assert max(d for _, d in out) <= 1e-6
+    # a millimetre of measurement noise: planned from the margin's face, still out of the box
+    # by more than the noise
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg[:2])
+    _, out = run(ctl, REST, scene.x0, 10, noise=1e-3, seed=2)
+    assert max(d for _, d in out) <= 1e-3
+    assert sum(info["status"] == "planned" for info, _ in out) >= 7
     box = scene.boxes[0]
     # 1e-9 inside a face, 1e-8 over a velocity bound: accepted, not refused
     for x in ([box[0] + 1e-9, 0.8, -0.05, 0.0], [0.5, 0.3, REST.vel_max + 1e-8, 0.0]):
@@ -355,3 +361,21 @@ def test_committed_path_model_drives_the_loop():
 
 def _unused():
     return itertools
+
+
+def test_a_start_inside_the_path_margin_is_planned_from_its_face(monkeypatch):
+    """1 mm inside the pushed-out margin (7.4 mm from the box): no face of the box can hold on
+    the first segment as stated, so the plan starts from the margin's face; the inputs are then
+    checked from the measured state, exactly."""
+    import coco_core.control as control
+
+    scene = small_scene()
+    x0 = np.array([scene.boxes[0, 0] - REST.path_margin + 1e-3, 0.8, 0.0, 0.05])
+    for snap, want in ((0.0, "stop"), (control.SNAP, "planned")):
+        monkeypatch.setattr(control, "SNAP", snap)
+        ctl = Controller(ScipPlanner(REST, capped=False), budget=60.0)
+        ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+        u, info = ctl.step(x0)
+        assert info["status"] == want
+        x1 = rollout(REST, x0, u[None])
+        assert path_depth(x1, u[None], REST.dt, scene.boxes).max() <= 0
