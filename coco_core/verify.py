@@ -86,7 +86,7 @@ def path_depth(x, u, dt: float, boxes) -> np.ndarray:
     """
     x, u = np.asarray(x, float), np.asarray(u, float)
     b = np.asarray(boxes, float).reshape(-1, 4)
-    n, m = len(u), len(b)
+    m = len(b)
     p, v = x[:-1, :2], x[:-1, 2:]
     bulge = np.abs(u) * dt * dt / 8
     lo = np.minimum(p, x[1:, :2]) - bulge  # (n, 2)
