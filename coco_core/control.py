@@ -39,6 +39,7 @@ import numpy as np
 
 from coco_core.config import FreeFlyerConfig
 from coco_core.problem import Scene, inside_boxes
+from coco_core.threads import limit_threads
 from coco_core.verify import path_depth, verify
 
 #: A measured state this close to a face or a bound (m, m/s) is accepted, projected onto it.
@@ -216,22 +217,6 @@ def check_continuation(
     return True, "", x_all, u_all
 
 
-def _limit_threads() -> None:
-    """One thread for torch and for numpy's BLAS, whatever the environment says."""
-    import torch
-
-    if torch.get_num_threads() != 1:
-        torch.set_num_threads(1)
-    global _BLAS_LIMIT
-    if _BLAS_LIMIT is None:
-        from threadpoolctl import threadpool_limits
-
-        _BLAS_LIMIT = threadpool_limits(limits=1, user_api="blas")
-
-
-_BLAS_LIMIT = None
-
-
 class Controller:
     """The receding-horizon controller; see the module docstring for statuses and guarantees."""
 
@@ -253,7 +238,7 @@ class Controller:
         self._lock = threading.Lock()
         self._boxes: np.ndarray | None = None
         self._warmed: set[int] = set()
-        _limit_threads()
+        limit_threads()
 
     @classmethod
     def load(cls, path: str | Path | None = None, **options) -> Controller:

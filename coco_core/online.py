@@ -51,6 +51,7 @@ from coco_core.config import FreeFlyerConfig
 from coco_core.pinned import PinnedProblem
 from coco_core.problem import Scene
 from coco_core.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
+from coco_core.threads import limit_threads
 from coco_core.verify import verify
 
 #: most strategies (obstacles x classes) in one pairwise clash table: it takes about
@@ -325,6 +326,7 @@ class OnlineSolver:
             self.per_obstacle and "timings" in inspect.signature(predictor.obstacle_log_probs).parameters
         )
         self._timings: dict = {}
+        limit_threads()  # the timed path runs on one thread, whatever OMP_NUM_THREADS says
         self._lock = threading.RLock()
 
     def pinned(self, n_obstacles: int) -> PinnedProblem:

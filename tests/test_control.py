@@ -379,3 +379,25 @@ def test_a_start_inside_the_path_margin_is_planned_from_its_face(monkeypatch):
         assert info["status"] == want
         x1 = rollout(REST, x0, u[None])
         assert path_depth(x1, u[None], REST.dt, scene.boxes).max() <= 0
+
+
+def test_inference_runs_on_one_thread_whatever_the_environment():
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy, torch, threadpoolctl\n"
+        "from coco_core.config import FreeFlyerConfig\n"
+        "from coco_core.online import OnlineSolver\n"
+        "from tests.test_control import GarbageNet\n"
+        "before = max(i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas')\n"
+        "OnlineSolver(GarbageNet(FreeFlyerConfig()), FreeFlyerConfig())\n"
+        "after = [i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas']\n"
+        "print(before, max(after), torch.get_num_threads())\n"
+    )
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    env["OPENBLAS_NUM_THREADS"] = env["OMP_NUM_THREADS"] = "2"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    before, after, torch_threads = map(int, out.stdout.split())
+    assert before == 2 and after == 1 and torch_threads == 1
