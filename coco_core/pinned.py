@@ -11,14 +11,17 @@ enforced face of that axis, or a relaxed row when neither is enforced. That halv
 rows, and with them Clarabel's time per solve; the row's sign changes with the face, so ``A``
 is updated in place too (same sparsity). Scenes whose relaxed rows are not implied by the
 bounds (a small M, boxes off the table) fall back to the full big-M rows, built on first use.
-Presolve stays off: Clarabel refuses in-place updates once it has dropped a row.
+Presolve stays off: Clarabel refuses in-place updates once it has dropped a row. The
+path-safe problem has the same slots per (box, segment, axis), each written at both end knots
+of the segment (the start's row allowed ``START_TOL`` of slack).
 
 Screening. Before a solve, :class:`PositionScreen` propagates per-axis position intervals
 (reach from the start, the table, the enforced faces, and at most ``dt * vel_max`` of travel
 per step) forward and backward in time; an empty interval proves the candidate infeasible
-without Clarabel. It is a necessary condition only (a relaxation: per-axis input bounds instead
-of the norm ball), so it never rejects a feasible candidate; on the 7-step, 12-box test cell it
-settles ~90 % of the infeasible candidates the network proposes.
+without Clarabel. For the path-safe problem a face held on segment t holds at knots t and
+t + 1 with the boxes pushed out, and a face the given start already breaks rejects at once.
+It is a necessary condition only (a relaxation: per-axis input bounds instead of the norm
+ball, and no terminal rest), so it never rejects a feasible candidate.
 """
 
 from __future__ import annotations
