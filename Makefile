@@ -1,42 +1,72 @@
-# coco: every step of the artifact is a target. `make test` and `make figures` need nothing
-# installed beforehand: both build .venv from environment.lock first.
+# coco: every step of the artifact is a file target, so make skips what is current.
+# `make test` and `make figures` need nothing installed beforehand: both build .venv from
+# environment.lock first. `make figures` is the paper (the committed data and models);
+# PROFILE=ci is the toy-scale smoke run that `make test` (and so CI) uses.
 SHELL := /bin/bash
 PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
-PROFILE ?= ci
+PROFILE ?= paper
 WORKERS ?= 2
 export OMP_NUM_THREADS ?= 1
 export MKL_NUM_THREADS ?= 1
 
-# paper results sit at the top of results/ and figures/; other profiles in a subfolder
-RESULTS := $(if $(filter paper,$(PROFILE)),results,results/$(PROFILE))
-FIGURES := $(if $(filter paper,$(PROFILE)),figures,figures/$(PROFILE))
-MODELS := models/$(PROFILE)
-NOTEBOOKS := $(sort $(wildcard notebooks/0*.ipynb))
-TRAIN_MINUTES ?= $(if $(filter paper,$(PROFILE)),28,1)
-# Figure 3 test cells: 5 steps (the trained horizon), 6-12 obstacles
-GEN_DIR := $(if $(filter paper,$(PROFILE)),data/gen,data/$(PROFILE)-gen)
-GEN_N := $(if $(filter paper,$(PROFILE)),1000,40)
-GEN_OBSTACLES := $(if $(filter paper,$(PROFILE)),6 7 8 9 10 11 12,6 8 12)
+# ---- Output layout: defined once, in coco_core/layout.py (report.artifact_paths reads it too).
+# DATA MODELS RESULTS FIGURES GEN (test cells) NOTEBOOKS (executed) HTML; H_* are the patterns
+# of the horizon profiles steps<S> (data/steps%, models/steps%).
+$(foreach a,$(shell $(PYTHON) coco_core/layout.py $(PROFILE)) $(shell $(PYTHON) coco_core/layout.py 'steps%' H_),$(eval $(a)))
+ifeq ($(RESULTS),)
+$(error could not read the layout from coco_core/layout.py: need $(PYTHON) on PATH)
+endif
+
+# ---- Sizes per profile.
+IS_PAPER := $(filter paper,$(PROFILE))
+TRAIN_MINUTES ?= $(if $(IS_PAPER),28,1)
+KINDS := coco fixed regression knn global
+# Figure 3 test cells: 6-12 obstacles (paper), 1,000 feasible problems each
+GEN_N := $(if $(IS_PAPER),1000,40)
+GEN_OBSTACLES := $(if $(IS_PAPER),6 7 8 9 10 11 12,6 8 12)
+GEN_SHARD := $(if $(IS_PAPER),500,50)
 GEN_STEPS ?= 5
-GEN_SHARD := $(if $(filter paper,$(PROFILE)),500,50)
 # the other horizons of Figure 3: each its own data, network and cells (`make horizon STEPS=...`)
-HORIZONS := $(if $(filter paper,$(PROFILE)),7 9 11,)
-GEN_MODELS := $(foreach s,$(HORIZONS),models/steps$(s))
+HORIZONS := $(if $(IS_PAPER),7 9 11,)
+STEPS ?= 7
+HORIZON_N ?= 33000
+HORIZON_MINUTES ?= 15
+NB_NAMES := 01_dataset 02_training 03_figure2 04_figure3
 
-.PHONY: env lock test lint format checksums bench-micp bench-online-solve tune-widening data audit train evaluate generalization horizon gen-cells notebooks \
-	figures strategies ci-artifacts clean-env
+# ---- File targets. A dataset is current when its manifest says complete (an interrupted
+# run is resumed); everything else when it is newer than its inputs.
+incomplete = $(if $(shell grep -qs '"complete": true' $(1)/manifest.json && echo y),,FORCE)
+gen_cells = $(foreach n,$(GEN_OBSTACLES),$(GEN)/steps$(1)_obs$(n)/manifest.json)
+STAMP := $(VENV)/.stamp
+DATA_DONE := $(DATA)/manifest.json
+MODEL_FILES := $(KINDS:%=$(MODELS)/%.metrics.json)
+FIG2 := $(RESULTS)/fig2_summary.csv $(RESULTS)/fig2_per_problem.parquet $(RESULTS)/fig2_meta.json
+FIG3 := $(RESULTS)/fig3_generalization.csv $(RESULTS)/fig3_per_problem.parquet
+CELLS := $(call gen_cells,5) $(foreach s,$(HORIZONS),$(call gen_cells,$(s)))
+HORIZON_DATA := $(HORIZONS:%=$(H_DATA)/manifest.json)
+HORIZON_MODELS := $(HORIZONS:%=$(H_MODELS)/coco.metrics.json)
+NB_STAMPS := $(NB_NAMES:%=build/stamps/$(PROFILE)/%.done)
+HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
-# The venv is rebuilt only when the lock changes; the stamp makes `make env` idempotent.
-$(VENV)/.stamp: environment.lock pyproject.toml
+.PHONY: env lock test lint format checksums bench-micp bench-online-solve tune-widening data audit \
+	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
+	html check-html clean-env FORCE
+# every file target is kept (none is an intermediate make may delete)
+.SECONDARY:
+.SECONDEXPANSION:
+FORCE:
+
+# ---- Environment: rebuilt only when the lock changes.
+$(STAMP): environment.lock pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) on PATH"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --require-hashes --no-deps -r environment.lock
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $@
 
-env: $(VENV)/.stamp
+env: $(STAMP)
 
 # Re-resolve the lock from requirements.in (needs pip-tools; not part of the normal flow).
 lock:
@@ -44,24 +74,84 @@ lock:
 	$(VENV)/bin/pip-compile --generate-hashes --no-emit-index-url --no-emit-find-links \
 		--strip-extras --allow-unsafe -o environment.lock requirements.in
 
+# ---- Checks.
 lint: env
-	$(VENV)/bin/ruff check coco_core tests
-	$(VENV)/bin/ruff format --check coco_core tests
+	$(PY) -m ruff check coco_core tests
+	$(PY) -m ruff format --check coco_core tests
 
 format: env
-	$(VENV)/bin/ruff format coco_core tests
-	$(VENV)/bin/ruff check --fix coco_core tests
+	$(PY) -m ruff format coco_core tests
+	$(PY) -m ruff check --fix coco_core tests
 
-# Unit tests, then the notebooks executed end to end on the ci profile (built first if absent).
+# Unit tests; the notebooks executed on the ci profile (built first if absent) and run again
+# under nbval, which must see the ci profile (COCO_NOTEBOOK_PROFILE); the HTML pages of the
+# committed paper notebooks checked in a headless Chromium (skipped when there is none).
 test: lint
 	$(PY) -m pytest -q tests
-	$(MAKE) --no-print-directory ci-artifacts PROFILE=ci
-	$(PY) -m pytest -q --nbval-lax -p no:cacheprovider notebooks
+	$(MAKE) --no-print-directory notebooks PROFILE=ci
+	COCO_NOTEBOOK_PROFILE=ci $(PY) -m pytest -q --nbval-lax -p no:cacheprovider \
+		$(NB_NAMES:%=build/notebooks/ci/%.ipynb)
+	$(MAKE) --no-print-directory check-html PROFILE=paper
 
 ci-artifacts: evaluate generalization
 
-bench-micp: env
-	$(PY) -m coco_core.bench micp --n 200 --out results/bench_micp.csv
+# ---- Data.
+data: $(DATA_DONE)
+$(DATA_DONE): $$(call incomplete,$(DATA)) | $(STAMP)
+	@echo "== data ($(PROFILE)): ci ~1 min, paper ~25-45 min on 2 cores; resumable, rerun to continue"
+	$(PY) -m coco_core.data generate --profile $(PROFILE) --out $(DATA) --workers $(WORKERS)
+
+strategies: $(RESULTS)/strategies.json
+$(RESULTS)/strategies.json: $(DATA_DONE) | $(STAMP)
+	$(PY) -m coco_core.report strategies $(DATA) --out $@
+
+audit: $(RESULTS)/audit.json
+$(RESULTS)/audit.json: $(DATA_DONE) | $(STAMP)
+	$(PY) -m coco_core.data audit $(DATA) --sample 200 --out $@
+
+# Test cells <GEN>/steps<S>_obs<N>: GEN_N feasible problems per obstacle count.
+$(GEN)/steps%/manifest.json: $$(call incomplete,$$(@D)) | $(STAMP)
+	s=$*; $(PY) -m coco_core.data generate --profile gen --n $(GEN_N) --shard-size $(GEN_SHARD) \
+		--steps $${s%%_obs*} --obstacles $${s##*_obs} --out $(@D) --workers $(WORKERS) --no-progress
+
+gen-cells: $(call gen_cells,$(GEN_STEPS))
+
+# ---- Training. Each kind is skipped by coco_core.train itself when its checkpoint was trained
+# on this dataset with these arguments; KNN stores its training set, so it is not committed and
+# is refit in seconds (its committed metrics stay as they are when the refit reproduces them).
+train: $(MODEL_FILES) $(MODELS)/knn.pt
+$(MODEL_FILES) &: $(DATA_DONE) | $(STAMP)
+	@echo "== train ($(PROFILE)): ci ~3 min; paper ~1 h (CoCo CNN capped at $(TRAIN_MINUTES) min)"
+	$(PY) -m coco_core.train --data $(DATA) --model all --out $(MODELS) \
+		--max-minutes $(TRAIN_MINUTES) --skip-existing
+$(MODELS)/knn.pt: | $(MODEL_FILES)
+	$(PY) -m coco_core.train --data $(DATA) --model knn --out $(MODELS) \
+		--max-minutes $(TRAIN_MINUTES) --skip-existing
+
+# ---- Figure 2: every method on the test split (re-measures every timing when it runs).
+evaluate: $(FIG2)
+$(FIG2) &: $(MODEL_FILES) $(DATA_DONE) | $(MODELS)/knn.pt $(STAMP)
+	@echo "== evaluate ($(PROFILE)): every method on the test split; ci ~1 min, paper ~6 min"
+	$(PY) -m coco_core.evaluate --data $(DATA) --models $(MODELS) --out $(RESULTS)
+
+# ---- Figure 3: the 5-step cells and every other horizon (paper only), every network on its
+# cells. With the committed data and models, only what is missing or older than its inputs runs.
+generalization: $(FIG3)
+$(FIG3) &: $(CELLS) $(HORIZON_DATA) $(HORIZON_MODELS) $(MODELS)/coco.metrics.json $(MODELS)/fixed.metrics.json | $(STAMP)
+	@echo "== generalization ($(PROFILE)): horizons 5 $(HORIZONS), every network on its cells"
+	$(PY) -m coco_core.evaluate --generalization $(GEN) --out $(RESULTS) \
+		--model-dirs $(MODELS) $(foreach s,$(HORIZONS),$(subst %,$(s),$(H_MODELS)))
+
+# One more horizon: training data sized by throughput (33,000 problems: 12 min at 7 steps,
+# 28 at 9, ~40 at 11 on 2 workers), a CoCo CNN capped at 15 minutes, its 6-12-obstacle cells.
+horizon: $(subst %,$(STEPS),$(H_DATA))/manifest.json $(subst %,$(STEPS),$(H_MODELS))/coco.metrics.json \
+	$(call gen_cells,$(STEPS))
+$(H_DATA)/manifest.json: $$(call incomplete,$$(@D)) | $(STAMP)
+	$(PY) -m coco_core.data generate --profile paper --n $(HORIZON_N) --steps $* --out $(@D) \
+		--workers $(WORKERS) --no-progress
+$(H_MODELS)/coco.metrics.json: $(H_DATA)/manifest.json | $(STAMP)
+	$(PY) -m coco_core.train --data $(<D) --model coco --out $(@D) \
+		--max-minutes $(HORIZON_MINUTES) --skip-existing
 
 # How widen_to was chosen: the 11-step training set's own test split, 1,500 problems from
 # index 1,100 on (the first ~1,040 share their start states with the Figure-3 cells, which are
@@ -72,69 +162,46 @@ tune-widening: env
 			--extra-solves 0 --widen-to $$w --tag widen$$w --out results/widen_dev_steps11 || exit 1; \
 	done
 
+bench-micp: env
+	$(PY) -m coco_core.bench micp --n 200 --out results/bench_micp.csv
+
 bench-online-solve: env
 	$(PY) -m coco_core.bench online-solve --n 500 --out results/bench_online_solve.csv
 
-data: env
-	@echo "== data ($(PROFILE)): ci ~1 min, paper ~25-45 min on 2 cores; resumable, rerun to continue"
-	$(PY) -m coco_core.data generate --profile $(PROFILE) --workers $(WORKERS)
+# ---- Notebooks: papermill into build/notebooks/<profile>/, then cleaned of run timestamps
+# into NOTEBOOKS (the paper's are executed in place under notebooks/ and committed).
+nb_inputs_01 := $(DATA_DONE)
+nb_inputs_02 := $(MODEL_FILES)
+nb_inputs_03 := $(FIG2)
+nb_inputs_04 := $(FIG3)
+notebooks: $(NB_STAMPS)
+build/stamps/$(PROFILE)/%.done: notebooks/%.ipynb coco_core/report.py \
+		$$(nb_inputs_$$(firstword $$(subst _, ,$$*))) | $(STAMP)
+	@mkdir -p $(@D) build/notebooks/$(PROFILE) $(NOTEBOOKS)
+	$(PY) -m papermill --cwd . $(if $(IS_PAPER),,-p profile $(PROFILE)) $< build/notebooks/$(PROFILE)/$*.ipynb
+	$(PY) -m coco_core.report clean-notebook build/notebooks/$(PROFILE)/$*.ipynb --out $(NOTEBOOKS)/$*.ipynb
+	touch $@
 
-strategies: data
-	$(PY) -m coco_core.report strategies data/$(PROFILE) --out $(RESULTS)/strategies.json
-
-train: data
-	@echo "== train ($(PROFILE)): ci ~3 min; paper ~1 h (CoCo CNN capped at $(TRAIN_MINUTES) min); skipped when trained"
-	$(PY) -m coco_core.train --data data/$(PROFILE) --model all --out $(MODELS) \
-		--max-minutes $(TRAIN_MINUTES) --skip-existing
-
-evaluate: train
-	@echo "== evaluate ($(PROFILE)): every method on the test split; ci ~1 min, paper ~15 min"
-	$(PY) -m coco_core.evaluate --data data/$(PROFILE) --models $(MODELS) --out $(RESULTS)
-
-# Test cells for one horizon (GEN_STEPS): 1,000 feasible problems per obstacle count (paper).
-gen-cells: env
-	for n in $(GEN_OBSTACLES); do \
-		$(PY) -m coco_core.data generate --profile gen --n $(GEN_N) --shard-size $(GEN_SHARD) --steps $(GEN_STEPS) --obstacles $$n \
-			--out $(GEN_DIR)/steps$(GEN_STEPS)_obs$$n --workers $(WORKERS) --no-progress || exit 1; \
-	done
-
-# Figure 3: the 5-step cells, every other horizon (paper only; each step is skipped when its
-# output is complete, so with the committed data and models this is the evaluation alone)
-generalization: train
-	@echo "== generalization ($(PROFILE)): 5-step cells, horizons '$(HORIZONS)', then every network on its cells"
-	$(MAKE) --no-print-directory gen-cells GEN_STEPS=5
-	for s in $(HORIZONS); do $(MAKE) --no-print-directory horizon PROFILE=paper STEPS=$$s || exit 1; done
-	$(PY) -m coco_core.evaluate --generalization $(GEN_DIR) --model-dirs $(MODELS) $(GEN_MODELS) --out $(RESULTS)
-
-# One more horizon: training data sized by throughput (33,000 problems: 12 min at 7 steps,
-# 28 at 9, ~40 at 11 on 2 workers), a CoCo CNN capped at 15 minutes, its 6-12-obstacle cells.
-STEPS ?= 7
-HORIZON_N ?= 33000
-HORIZON_MINUTES ?= 15
-horizon: env
-	$(PY) -m coco_core.data generate --profile paper --n $(HORIZON_N) --steps $(STEPS) \
-		--out data/steps$(STEPS) --workers $(WORKERS) --no-progress
-	$(PY) -m coco_core.train --data data/steps$(STEPS) --model coco --out models/steps$(STEPS) \
-		--max-minutes $(HORIZON_MINUTES) --skip-existing
-	$(MAKE) --no-print-directory gen-cells PROFILE=paper GEN_STEPS=$(STEPS)
-
-notebooks: evaluate generalization
-	@echo "== notebooks ($(PROFILE)): papermill, ~1 min"
-	mkdir -p build/notebooks/$(PROFILE)
-	for nb in $(NOTEBOOKS); do \
-		$(VENV)/bin/papermill --cwd . -p profile $(PROFILE) $$nb build/notebooks/$(PROFILE)/$$(basename $$nb) || exit 1; \
-	done
+ifeq ($(IS_PAPER),)
+$(NOTEBOOKS)/%.ipynb: build/stamps/$(PROFILE)/%.done ;
+endif
 
 figures: notebooks
-	@echo "figures in $(FIGURES)/, tables in $(RESULTS)/, executed notebooks in build/notebooks/$(PROFILE)/"
+	@echo "figures in $(FIGURES)/, tables in $(RESULTS)/, executed notebooks in $(NOTEBOOKS)/"
+
+# ---- HTML for readers: the executed notebooks (for the paper: the committed ones, nothing is
+# run) -> build/html/; check-html opens each page in a headless Chromium.
+html: $(HTML_PAGES)
+$(HTML)/%.html: $(NOTEBOOKS)/%.ipynb | $(STAMP)
+	$(PY) -m nbconvert --to html --log-level WARN --output-dir $(HTML) $<
+
+check-html: html
+	$(PY) -m coco_core.htmlcheck --notebooks $(NOTEBOOKS) --screenshots $(HTML)/screenshots $(HTML_PAGES)
 
 # sha256 sidecars (<file>.sha256) of the checkpoints under models/, checked at every load;
 # save() writes them for new checkpoints, this target for files put there by other means.
 checksums: env
 	$(PY) -m coco_core.models checksum $(wildcard models/*/*.pt)
-
-audit: env
-	$(PY) -m coco_core.data audit data/$(PROFILE) --sample 200 --out $(RESULTS)/audit.json
 
 clean-env:
 	rm -rf $(VENV)

@@ -7,12 +7,14 @@ Numbers quoted from the paper and from the original authors' results live in
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from coco_core.data import Dataset, load_dataset, read_manifest
+from coco_core.layout import artifact_paths
 from coco_core.strategies import StrategyDictionary, global_keys, strategy_masks
 
 #: Workshop paper, Figure 2 / text (10,000 test problems, 5 steps, 8 obstacles, 10 ms cap).
@@ -47,6 +49,73 @@ REFERENCE_GENERALIZATION = pd.DataFrame(
     index=pd.Index([5, 7, 9, 11], name="steps"),
     columns=pd.Index(range(6, 13), name="obstacles"),
 )  # fmt: skip
+
+
+#: set by `make test`: notebooks executed under nbval must run on this profile (CI runs ci data)
+PROFILE_ENV = "COCO_NOTEBOOK_PROFILE"
+
+
+def repository_root(start: Path | None = None) -> Path:
+    """The folder holding ``coco_core/layout.py`` and ``pyproject.toml``: ``start`` (default
+    the working directory) or the nearest folder above it."""
+    start = Path.cwd() if start is None else Path(start)
+    for folder in (start, *start.resolve().parents):
+        if (folder / "pyproject.toml").is_file() and (folder / "coco_core" / "layout.py").is_file():
+            return folder
+    raise FileNotFoundError(f"no coco repository at or above {start}")
+
+
+def _kernel():
+    """The IPython kernel shell when running inside Jupyter or papermill, else None."""
+    try:
+        from IPython import get_ipython
+    except ImportError:
+        return None
+    ip = get_ipython()
+    return ip if ip is not None and getattr(ip, "kernel", None) is not None else None
+
+
+def notebook_setup(profile: str) -> dict[str, Path]:
+    """A notebook's first cell: work from the repository root (papermill and nbval start the
+    kernel in the notebook's folder), show figures inline when running in a kernel, create the
+    profile's figures and results folders; returns :func:`artifact_paths` of ``profile``.
+
+    When the environment variable ``COCO_NOTEBOOK_PROFILE`` is set (``make test`` sets it to
+    ``ci``), a different ``profile`` is an error, so CI can never run a notebook on other data.
+    """
+    want = os.environ.get(PROFILE_ENV)
+    if want and want != profile:
+        raise RuntimeError(f"{PROFILE_ENV}={want} but the notebook's profile is {profile!r}")
+    root = repository_root()
+    if root.resolve() != Path.cwd().resolve():
+        os.chdir(root)
+    kernel = _kernel()
+    if kernel is not None:
+        kernel.run_line_magic("matplotlib", "inline")
+    paths = artifact_paths(profile)
+    paths["figures"].mkdir(parents=True, exist_ok=True)
+    paths["results"].mkdir(parents=True, exist_ok=True)
+    return paths
+
+
+def show(fig, path: Path, dpi: int = 130, **savefig_kw) -> Path:
+    """Save ``fig`` (a matplotlib figure, or anything with ``.figure``, e.g. a seaborn grid) to
+    ``path`` and display that very file inline when running in a kernel, so an executed notebook
+    holds the image the figures folder holds. The figure is closed afterwards (the inline
+    backend would otherwise show it a second time)."""
+    import matplotlib.pyplot as plt
+
+    fig = getattr(fig, "figure", fig)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    savefig_kw.setdefault("bbox_inches", "tight")
+    fig.savefig(path, dpi=dpi, **savefig_kw)
+    plt.close(fig)
+    if _kernel() is not None:
+        from IPython.display import Image, display
+
+        display(Image(filename=str(path)))
+    return path
 
 
 def dataset_summary(root: Path) -> pd.DataFrame:
@@ -234,16 +303,36 @@ def model_metrics(models_dir: Path) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def clean_notebook(src: Path, dst: Path) -> None:
+    """Copy an executed notebook without what changes on every run: papermill's timestamps and
+    durations (notebook and cell metadata) and stderr streams (warnings quote absolute paths).
+    Outputs, images and execution counts stay; the result is byte-identical across reruns."""
+    nb = json.loads(Path(src).read_text())
+    nb["metadata"].pop("papermill", None)
+    for cell in nb["cells"]:
+        for key in ("papermill", "execution"):
+            cell.get("metadata", {}).pop(key, None)
+        if "outputs" in cell:
+            stderr = ("stream", "stderr")
+            cell["outputs"] = [o for o in cell["outputs"] if (o.get("output_type"), o.get("name")) != stderr]
+    errors = [o for c in nb["cells"] for o in c.get("outputs", []) if o.get("output_type") == "error"]
+    if errors:
+        raise ValueError(f"{src}: {len(errors)} cell(s) failed: {errors[0].get('ename')}")
+    Path(dst).write_text(json.dumps(nb, indent=1, ensure_ascii=False, sort_keys=True) + "\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m coco_core.report")
-    ap.add_argument("which", choices=["strategies", "dataset"])
-    ap.add_argument("root", type=Path)
+    ap.add_argument("which", choices=["strategies", "dataset", "clean-notebook"])
+    ap.add_argument("root", type=Path, help="dataset folder (clean-notebook: the executed notebook)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    if args.which == "strategies":
+    if args.which == "clean-notebook":
+        clean_notebook(args.root, args.out)
+    elif args.which == "strategies":
         rep = strategy_report(load_dataset(args.root, "train"), load_dataset(args.root, "test"))
         rep["dataset"] = str(args.root)
         rep["seed"] = read_manifest(args.root)["seed"]
@@ -258,14 +347,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
-
-
-def artifact_paths(profile: str) -> dict[str, Path]:
-    """Where each profile's data, models, results and figures live (paper at the top level)."""
-    top = profile == "paper"
-    return {
-        "data": Path("data") / profile,
-        "models": Path("models") / profile,
-        "results": Path("results") if top else Path("results") / profile,
-        "figures": Path("figures") if top else Path("figures") / profile,
-    }
