@@ -130,8 +130,9 @@ $(MODELS)/knn.pt: | $(MODEL_FILES)
 
 # ---- Figure 2: every method on the test split (re-measures every timing when it runs).
 evaluate: $(FIG2)
-$(FIG2) &: $(MODEL_FILES) $(DATA_DONE) | $(MODELS)/knn.pt $(STAMP)
+$(FIG2) &: $(MODEL_FILES) $(DATA_DONE) | $(STAMP)
 	@echo "== evaluate ($(PROFILE)): every method on the test split; ci ~1 min, paper ~6 min"
+	$(MAKE) --no-print-directory $(MODELS)/knn.pt
 	$(PY) -m coco_core.evaluate --data $(DATA) --models $(MODELS) --out $(RESULTS)
 
 # ---- Figure 3: the 5-step cells and every other horizon (paper only), every network on its

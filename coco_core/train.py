@@ -117,8 +117,10 @@ def inference_ms(model: Predictor, data: Dataset, n: int = 100) -> float:
 class Run:
     """One kind's training: files, progress bar and the hooks that keep them current."""
 
-    def __init__(self, kind: str, out: Path, args: argparse.Namespace, n_steps: int):
-        self.kind, self.out, self.args = kind, out, args
+    def __init__(
+        self, kind: str, out: Path, args: argparse.Namespace, n_steps: int, write_curve: bool = True
+    ):
+        self.kind, self.out, self.args, self.write_curve = kind, out, args, write_curve
         self.best_path = out / f"{kind}.pt"
         self.last_path = out / f"{kind}.last.pt"
         self.curve_path = out / f"{kind}.curve.csv"
@@ -135,13 +137,16 @@ class Run:
     def on_epoch(self, row: dict, is_best: bool, state: FitState) -> None:
         model = self.model
         primary = f"val_{model.primary_metric}"
-        self.bar.set_postfix_str(f"loss {row['train_loss']:.4f} {primary} {row[primary]:.4f}")
+        loss = row.get("train_loss")
+        shown = f"loss {loss:.4f} " if loss is not None and math.isfinite(loss) else ""  # KNN: no loss
+        self.bar.set_postfix_str(f"{shown}{primary} {row[primary]:.4f}")
         if is_best:
             model.info["best"] = dict(row)
             model.save(self.best_path)
         if isinstance(model, TorchPredictor):
             model.save(self.last_path, training=state)
-        write_text_atomic(curve_csv(state.history), self.curve_path)
+        if self.write_curve:
+            write_text_atomic(curve_csv(state.history), self.curve_path)
 
     def close(self) -> None:
         self.bar.close()
@@ -173,7 +178,8 @@ def train_one(kind: str, train: Dataset, val: Dataset, args: argparse.Namespace)
         max_seconds=None if args.max_minutes is None else 60.0 * args.max_minutes,
     )
     steps = settings.epochs * math.ceil(probe.n_samples(train) / settings.batch_size)
-    run = Run(kind, out, args, steps if isinstance(probe, TorchPredictor) else 1)
+    previous = refit_metrics(out, kind, args)
+    run = Run(kind, out, args, steps if isinstance(probe, TorchPredictor) else 1, previous is None)
     model, resume = build_model(kind, train, run, args)
     run.model = model
     if resume is not None:
@@ -183,8 +189,39 @@ def train_one(kind: str, train: Dataset, val: Dataset, args: argparse.Namespace)
     finally:
         run.close()
     metrics = summarise(model, state, train, val, args, settings)
+    if previous is not None:
+        if same_outcome(previous, _finite(metrics)):
+            print(
+                f"{kind}: refit (its checkpoint is not kept); the scores equal {kind}.metrics.json, "
+                "which is left as it is",
+                file=sys.stderr,
+            )
+            return metrics
+        print(f"{kind}: the refit differs from {kind}.metrics.json; rewriting it", file=sys.stderr)
+        write_text_atomic(curve_csv(state.history), run.curve_path)
     write_text_atomic(json.dumps(_finite(metrics), indent=1) + "\n", out / f"{kind}.metrics.json")
     return metrics
+
+
+#: metrics that are wall-clock measurements: a refit re-measures them, nothing else may change
+MEASURED = ("train_seconds", "inference_ms_per_scene")
+
+
+def refit_metrics(out: Path, kind: str, args: argparse.Namespace) -> dict | None:
+    """The metrics of a finished ``kind`` run on this dataset with these arguments whose
+    checkpoint is absent (KNN's, which stores the training set, is not committed), else None."""
+    metrics, ckpt = Path(out) / f"{kind}.metrics.json", Path(out) / f"{kind}.pt"
+    if ckpt.exists() or not metrics.exists():
+        return None
+    m = json.loads(metrics.read_text())
+    same = m.get("data_fingerprint") == fingerprint(args.data) and m.get("train_args") == train_args(args)
+    return m if same else None
+
+
+def same_outcome(old: dict, new: dict) -> bool:
+    """Whether two metrics files agree on everything but the wall-clock measurements."""
+    drop = set(MEASURED)
+    return {k: v for k, v in old.items() if k not in drop} == {k: v for k, v in new.items() if k not in drop}
 
 
 def summarise(model: Predictor, state: FitState, train: Dataset, val: Dataset, args, settings) -> dict:
@@ -315,8 +352,10 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{kind}: checkpoint for this dataset exists in {args.out}, skipped", file=sys.stderr)
                 continue
             m = train_one(kind, train, val, args)
-            scores = ", ".join(
-                f"{k} {m[k]:.4f}" for k in m if k.startswith("val_") and isinstance(m[k], float)
+            scores = ", ".join(  # KNN has no loss: NaN scores are not printed
+                f"{k} {m[k]:.4f}"
+                for k in m
+                if k.startswith("val_") and isinstance(m[k], float) and math.isfinite(m[k])
             )
             print(
                 f"{kind}: {scores}; {m['n_parameters']} parameters, {m['train_seconds']:.0f} s",
