@@ -45,12 +45,12 @@ def _quantiles(ms: np.ndarray, prefix: str) -> dict:
 
 def bench_micp(n: int, seed: int, config: FreeFlyerConfig, progress: bool = True) -> pd.DataFrame:
     """SCIP on n sampled scenes, tuned and default settings, with agreement between them."""
-    from tqdm import tqdm
+    from coco_core.progress import progress as show
 
     structure = Structure(config, config.n_obstacles)
     presets = {"tuned": ScipSettings(), "default": ScipSettings(preset="default", gap=1e-6)}
     per = {name: [] for name in presets}
-    for i in tqdm(range(n), desc="bench-micp", disable=not progress):
+    for i in show(range(n), desc="bench-micp", disable=not progress):
         scene = sample_scene(i, (seed, 99), config)
         for name, settings in presets.items():
             per[name].append(solve_micp(config, scene, settings, structure))
@@ -89,9 +89,8 @@ def bench_online_solve(data_root: Path, n: int, progress: bool = True) -> pd.Dat
     """Pinned solves of the problems' own strategies (feasible) and of other problems'
     strategies that turn out infeasible, timed directly and through cvxpy; and, for those
     infeasible ones, the position screen: how many it rejects without a solve, and how fast."""
-    from tqdm import tqdm
-
     from coco_core.data import load_dataset
+    from coco_core.progress import progress as show
 
     test = load_dataset(data_root, "test")
     cfg, n_obs = test.config, test.obstacles.shape[1]
@@ -107,7 +106,7 @@ def bench_online_solve(data_root: Path, n: int, progress: bool = True) -> pd.Dat
         "screen_passed_infeasible": [],
     }
     worst = 0.0
-    for i in tqdm(range(n), desc="bench-online-solve", disable=not progress):
+    for i in show(range(n), desc="bench-online-solve", disable=not progress):
         scene = test.scene(i)
         form = pinned.load(scene)
         raw.load(scene)

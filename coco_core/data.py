@@ -626,7 +626,7 @@ def generate(
     progress: bool = True,
 ) -> dict:
     """Generate (or resume) a dataset; returns the manifest."""
-    from tqdm import tqdm
+    from coco_core.progress import progress as show
 
     store = Store(out, profile)
     try:
@@ -645,12 +645,11 @@ def generate(
     try:
         for split in SPLITS:
             target = profile.target(split)
-            bar = tqdm(
+            bar = show(
                 total=target,
                 desc=f"{profile.name}/{split} feasible",
                 unit="prob",
                 disable=not progress,
-                dynamic_ncols=True,
                 smoothing=0.05,
             )
             bar.update(min(target, sum(plan.feasible[split].values())))
@@ -831,7 +830,7 @@ def load_dataset(root: Path, split: str = "train", config: FreeFlyerConfig | Non
 
 def audit(root: Path, sample: int = 200, seed: int = 0, progress: bool = True) -> dict:
     """Re-solve a random sample with SCIP's default settings; compare cost and status."""
-    from tqdm import tqdm
+    from coco_core.progress import progress as show
 
     manifest = read_manifest(root)
     if not manifest.get("complete"):
@@ -846,7 +845,7 @@ def audit(root: Path, sample: int = 200, seed: int = 0, progress: bool = True) -
     pick = rng.choice(len(rows), size=min(sample, len(rows)), replace=False)
     settings = ScipSettings(preset="default", gap=1e-6, time_limit=120.0)
     worst, disagree = 0.0, []
-    for i in tqdm(pick, desc="audit", disable=not progress):
+    for i in show(pick, desc="audit", disable=not progress):
         r = rows.iloc[int(i)]
         scene = Scene(np.array(r["x0"]), np.array(r["xg"]), np.stack(r["obstacles"]), cfg)
         sol = solve_micp(cfg, scene, settings)

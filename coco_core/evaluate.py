@@ -79,13 +79,13 @@ class ScipCapped:
 
 def run_method(name: str, method, test, n: int | None = None, progress: bool = True) -> pd.DataFrame:
     """Per-problem records of one method on the first n test problems."""
-    from tqdm import tqdm
+    from coco_core.progress import progress as show
 
     n = len(test) if n is None else min(n, len(test))
     if n:
         method.solve(test.scene(0))  # warm-up: allocations and first-call costs stay out of timings
     rows = []
-    for i in tqdm(range(n), desc=name, disable=not progress, mininterval=1.0):
+    for i in show(range(n), desc=name, disable=not progress, mininterval=1.0):
         scene = test.scene(i)
         r = method.solve(scene)
         rows.append(

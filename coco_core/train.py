@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from coco_core.data import Dataset, fingerprint, load_dataset, read_manifest
 from coco_core.models import (
@@ -43,6 +42,7 @@ from coco_core.models import (
     from_checkpoint,
     read_checkpoint,
 )
+from coco_core.progress import progress
 
 ORDER = ("coco", "fixed", "regression", "knn", "global")
 
@@ -124,7 +124,7 @@ class Run:
         self.best_path = out / f"{kind}.pt"
         self.last_path = out / f"{kind}.last.pt"
         self.curve_path = out / f"{kind}.curve.csv"
-        self.bar = tqdm(total=n_steps, desc=kind, unit="batch", disable=args.no_progress, dynamic_ncols=True)
+        self.bar = progress(total=n_steps, desc=kind, unit="batch", disable=args.no_progress)
         self.loss_avg: float | None = None
         self.model: Predictor | None = None
 
