@@ -98,7 +98,7 @@ def notebook_setup(profile: str) -> dict[str, Path]:
     return paths
 
 
-def show(fig, path: Path, dpi: int = 130, **savefig_kw) -> Path:
+def show(fig, path: Path, dpi: int = 130, **savefig_kw) -> None:
     """Save ``fig`` (a matplotlib figure, or anything with ``.figure``, e.g. a seaborn grid) to
     ``path`` and display that very file inline when running in a kernel, so an executed notebook
     holds the image the figures folder holds. The figure is closed afterwards (the inline
@@ -115,7 +115,6 @@ def show(fig, path: Path, dpi: int = 130, **savefig_kw) -> Path:
         from IPython.display import Image, display
 
         display(Image(filename=str(path)))
-    return path
 
 
 def dataset_summary(root: Path) -> pd.DataFrame:
