@@ -8,8 +8,8 @@ Screening (:class:`coco_core.pinned.PositionScreen`, a necessary condition: it n
 feasible strategy). Each obstacle's ``screen_depth`` best classes are checked alone against the
 positions reachable from the start; the impossible ones are dropped before enumeration, so
 ``top_k`` counts only classes that could hold. Each combination is checked again before its
-solve; a rejected one costs microseconds and no solve. On the 7-step, 12-box cell this took
-the share solved within 10 ms from 0.737 to 0.906 with the same network.
+solve; a rejected one costs microseconds and no solve, so the budget goes to candidates that
+could hold.
 
 Pairwise enumeration (``pair_screen``). With each strategy's intervals closed under travel,
 the screen is pairwise: a combination fails it exactly when two of its obstacles' choices
@@ -18,8 +18,8 @@ built and :func:`compatible_first` enumerates only clash-free combinations, best
 long horizons most combinations clash; generating and screening them one by one had used up
 the candidate stream (and the budget) on combinations sharing one bad pair. When no untried
 clash-free combination of the top_k classes is left, the search restarts with twice as many
-classes per obstacle, up to ``widen_to`` (Figure 3, 11 steps, 12 boxes: 0.675 with screening
-each combination, 0.731 pairwise, 0.774 pairwise with widening to 16).
+classes per obstacle, up to ``widen_to`` (long horizons, many boxes: the top few classes of
+every obstacle often hold no clash-free combination at all).
 
 Candidate rule. Each obstacle j gets log-probabilities ``l_j(c)`` over the shared classes. A
 combination (c_1..c_n) scores ``sum_j l_j(c_j)``, the log-probability of the joint strategy

@@ -17,8 +17,8 @@ Screening. Before a solve, :class:`PositionScreen` propagates per-axis position 
 (reach from the start, the table, the enforced faces, and at most ``dt * vel_max`` of travel
 per step) forward and backward in time; an empty interval proves the candidate infeasible
 without Clarabel. It is a necessary condition only (a relaxation: per-axis input bounds instead
-of the norm ball), so it never rejects a feasible candidate; on the 7-step, 12-box test cell it
-settles ~90 % of the infeasible candidates the network proposes.
+of the norm ball), so it never rejects a feasible candidate; what it rejects costs microseconds
+instead of a Clarabel solve.
 """
 
 from __future__ import annotations
