@@ -1,0 +1,158 @@
+"""Check the HTML pages of the executed notebooks in a real headless browser (``make check-html``).
+
+For each page: Chromium (headless) loads it with the network cut off (the pages must not need
+it: nbconvert embeds every figure as a data URI), a probe script counts the ``<img>`` elements
+and how many decoded to a non-empty bitmap, and a screenshot is taken. A page passes when it
+holds as many images as its notebook has image outputs, all of them loaded, and the screenshot
+is not blank. Without a Chromium on PATH (or in ``$CHROMIUM``) the check is skipped with a
+message saying so, and exits 0; ``--require-browser`` makes that an error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import html as html_lib
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
+IMAGE_TYPES = ("image/png", "image/jpeg", "image/svg+xml", "image/gif")
+MARK = "coco-image-check"
+#: decodes every image, then writes {"images", "loaded", "broken"} into the DOM
+PROBE = f"""<script>
+Promise.allSettled(Array.from(document.images, i => i.decode())).then(() => {{
+  const imgs = Array.from(document.images);
+  const ok = imgs.filter(i => i.complete && i.naturalWidth > 0 && i.naturalHeight > 0);
+  const out = document.createElement("pre");
+  out.id = "{MARK}";
+  out.textContent = JSON.stringify({{images: imgs.length, loaded: ok.length,
+    broken: imgs.filter(i => !ok.includes(i)).map(i => (i.src || "").slice(0, 60))}});
+  document.body.appendChild(out);
+}});
+</script>"""
+
+
+def find_browser() -> str | None:
+    """``$CHROMIUM``, else the first Chromium or Chrome on PATH."""
+    if os.environ.get("CHROMIUM"):
+        return os.environ["CHROMIUM"]
+    return next((p for p in map(shutil.which, BROWSERS) if p), None)
+
+
+def expected_images(notebook: Path) -> int:
+    """Image outputs in an executed notebook: what its HTML page must show."""
+    nb = json.loads(Path(notebook).read_text())
+    return sum(
+        any(t in out.get("data", {}) for t in IMAGE_TYPES)
+        for cell in nb["cells"]
+        for out in cell.get("outputs", [])
+    )
+
+
+def _chromium(browser: str, profile_dir: Path, *args: str, timeout: float = 120) -> str:
+    cmd = [
+        browser,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--no-first-run",
+        "--hide-scrollbars",
+        "--host-resolver-rules=MAP * ~NOTFOUND",  # no network: a page must render offline
+        f"--user-data-dir={profile_dir}",
+        "--virtual-time-budget=15000",
+        *args,
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{Path(browser).name} exited {proc.returncode}: {proc.stderr[-2000:]}")
+    return proc.stdout
+
+
+def image_probe(browser: str, page: Path, workdir: Path) -> dict:
+    """The probe's counts for ``page``, loaded from a copy with the probe appended."""
+    text = Path(page).read_text(encoding="utf-8")
+    probe_page = workdir / f"probe-{Path(page).name}"
+    cut = text.rfind("</body>")
+    probe_page.write_text(text[:cut] + PROBE + text[cut:] if cut >= 0 else text + PROBE, encoding="utf-8")
+    dom = _chromium(browser, workdir / "profile", "--dump-dom", probe_page.resolve().as_uri())
+    found = re.search(rf'<pre id="{MARK}">(.*?)</pre>', dom, re.S)
+    if not found:
+        raise RuntimeError(f"{page}: the probe did not report (the page's scripts did not run)")
+    return json.loads(html_lib.unescape(found.group(1)))
+
+
+def blank_share(png: Path) -> float:
+    """Share of the screenshot's pixels equal to its most common colour (1.0: blank)."""
+    from PIL import Image
+
+    with Image.open(png) as im:
+        colors = im.convert("RGB").getcolors(maxcolors=1 << 24)
+    total = sum(c for c, _ in colors)
+    return max(c for c, _ in colors) / total
+
+
+def check_page(browser: str, page: Path, notebook: Path | None, screenshot: Path, workdir: Path) -> list[str]:
+    """Problems found on one page (empty: it passes)."""
+    problems = []
+    probe = image_probe(browser, page, workdir)
+    want = expected_images(notebook) if notebook is not None and notebook.exists() else None
+    if want is not None and probe["images"] != want:
+        problems.append(f"{probe['images']} images on the page, its notebook has {want} image outputs")
+    if probe["images"] == 0:
+        problems.append("no image on the page")
+    if probe["loaded"] != probe["images"]:
+        problems.append(f"{probe['images'] - probe['loaded']} image(s) did not load: {probe['broken']}")
+    screenshot.parent.mkdir(parents=True, exist_ok=True)
+    _chromium(
+        browser,
+        workdir / "profile",
+        f"--screenshot={screenshot.resolve()}",
+        "--window-size=1280,4000",
+        page.resolve().as_uri(),
+    )
+    share = blank_share(screenshot)
+    if share > 0.998:  # the notebook pages have 15-30 % non-background
+        problems.append(f"the screenshot is blank ({share:.1%} of its pixels one colour)")
+    print(
+        f"{page}: {probe['loaded']}/{probe['images']} images loaded, screenshot {screenshot} "
+        f"({1 - share:.1%} non-background){'' if problems else ', ok'}"
+    )
+    return problems
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m coco_core.htmlcheck", description=__doc__.split("\n")[0])
+    ap.add_argument("pages", type=Path, nargs="+", help="HTML pages (nbconvert of executed notebooks)")
+    ap.add_argument("--notebooks", type=Path, default=None, help="folder of the notebooks they came from")
+    ap.add_argument("--screenshots", type=Path, default=Path("build/html/screenshots"))
+    ap.add_argument("--require-browser", action="store_true", help="fail instead of skipping without one")
+    args = ap.parse_args(argv)
+    browser = find_browser()
+    if browser is None:
+        msg = (
+            "SKIPPED: the HTML check needs Chromium (Debian: apt-get install -y chromium, or set "
+            f"$CHROMIUM); none of {', '.join(BROWSERS)} is on PATH. The pages were built, not checked."
+        )
+        print(msg, file=sys.stderr)
+        return 1 if args.require_browser else 0
+    failed = 0
+    with tempfile.TemporaryDirectory(prefix="coco-htmlcheck-") as tmp:
+        for page in args.pages:
+            nb = args.notebooks / f"{page.stem}.ipynb" if args.notebooks else None
+            problems = check_page(browser, page, nb, args.screenshots / f"{page.stem}.png", Path(tmp))
+            for p in problems:
+                print(f"{page}: FAIL: {p}", file=sys.stderr)
+            failed += bool(problems)
+    print(f"html check ({Path(browser).name}): {len(args.pages) - failed} of {len(args.pages)} pages pass")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

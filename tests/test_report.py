@@ -1,0 +1,153 @@
+"""The notebook helpers, the output layout, the notebook cleaner and the HTML check."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import pytest  # noqa: E402
+
+from coco_core import htmlcheck, layout, report  # noqa: E402
+from coco_core.train import same_outcome  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_layout_is_one_definition_for_python_and_make():
+    assert report.artifact_paths("paper")["results"] == Path("results")
+    assert report.artifact_paths("ci")["figures"] == Path("figures/ci")
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "coco_core" / "layout.py"), "ci"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    assert dict(a.split(":=") for a in out) == {
+        k.upper(): v.as_posix() for k, v in layout.artifact_paths("ci").items()
+    }
+    make = subprocess.run(
+        ["make", "-s", "-C", str(ROOT), "-n", "-p", "PROFILE=ci", "env"], capture_output=True, text=True
+    ).stdout
+    assert "RESULTS := results/ci" in make and "NOTEBOOKS := build/notebooks/ci" in make
+
+
+def test_notebook_setup_from_the_notebooks_folder(monkeypatch, tmp_path):
+    monkeypatch.chdir(ROOT / "notebooks")
+    monkeypatch.delenv(report.PROFILE_ENV, raising=False)
+    fig_dir = ROOT / "figures" / "unit-test-profile"
+    try:
+        paths = report.notebook_setup("unit-test-profile")
+        assert Path.cwd() == ROOT
+        assert paths == report.artifact_paths("unit-test-profile")
+        assert paths["figures"].is_dir() and paths["results"].is_dir()
+    finally:
+        for d in (fig_dir, ROOT / "results" / "unit-test-profile"):
+            if d.is_dir():
+                d.rmdir()
+
+
+def test_notebook_setup_refuses_another_profile_than_ci_asks(monkeypatch):
+    monkeypatch.setenv(report.PROFILE_ENV, "ci")
+    with pytest.raises(RuntimeError, match="paper"):
+        report.notebook_setup("paper")
+
+
+def test_show_saves_and_closes(tmp_path):
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [1, 0])
+    report.show(fig, tmp_path / "sub" / "f.png", dpi=50)
+    assert (tmp_path / "sub" / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not plt.fignum_exists(fig.number)
+
+
+def _notebook(outputs):
+    return {
+        "cells": [
+            {
+                "cell_type": "code",
+                "source": "x",
+                "metadata": {"papermill": {"duration": 1.5}},
+                "outputs": outputs,
+            }
+        ],
+        "metadata": {"papermill": {"start_time": "2026-01-01"}, "kernelspec": {}},
+        "nbformat": 4,
+        "nbformat_minor": 5,
+    }
+
+
+def test_clean_notebook_drops_timestamps_and_stderr_and_refuses_errors(tmp_path):
+    src, dst = tmp_path / "a.ipynb", tmp_path / "b.ipynb"
+    keep = {"output_type": "stream", "name": "stdout", "text": "ok"}
+    src.write_text(
+        json.dumps(_notebook([keep, {"output_type": "stream", "name": "stderr", "text": "/abs/path"}]))
+    )
+    report.clean_notebook(src, dst)
+    nb = json.loads(dst.read_text())
+    assert "papermill" not in nb["metadata"] and "papermill" not in nb["cells"][0]["metadata"]
+    assert nb["cells"][0]["outputs"] == [keep]
+    first = dst.read_bytes()
+    report.clean_notebook(src, dst)
+    assert dst.read_bytes() == first
+    src.write_text(json.dumps(_notebook([{"output_type": "error", "ename": "KeyError"}])))
+    with pytest.raises(ValueError, match="KeyError"):
+        report.clean_notebook(src, dst)
+
+
+def test_committed_notebooks_are_executed_on_paper_with_every_figure_inline():
+    for path in sorted((ROOT / "notebooks").glob("0*.ipynb")):
+        nb = json.loads(path.read_text())
+        code = [c for c in nb["cells"] if c["cell_type"] == "code"]
+        assert all(c["execution_count"] for c in code), path.name
+        assert 'profile = "paper"' in "".join(code[0]["source"])
+        shows = sum("report.show(" in "".join(c["source"]) for c in code)
+        assert shows >= 1 and htmlcheck.expected_images(path) == shows, path.name
+        assert "papermill" not in nb["metadata"]
+
+
+def test_refit_outcome_ignores_only_wall_clock_measurements():
+    old = {"val_top1": 0.5, "train_seconds": 3.0, "inference_ms_per_scene": 0.8, "n_train": 10}
+    assert same_outcome(old, {**old, "train_seconds": 4.1, "inference_ms_per_scene": 0.9})
+    assert not same_outcome(old, {**old, "val_top1": 0.51})
+
+
+@pytest.mark.skipif(htmlcheck.find_browser() is None, reason="no Chromium on PATH (apt-get install chromium)")
+def test_html_check_fails_a_page_with_a_broken_image_and_passes_a_good_one(tmp_path):
+    import base64
+    import io
+
+    fig, ax = plt.subplots(figsize=(6, 4), facecolor="tab:blue")
+    ax.plot([0, 1], [0, 1])
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    png = base64.b64encode(buf.getvalue()).decode()
+    good, bad = tmp_path / "good.html", tmp_path / "bad.html"
+    good.write_text(f'<html><body><h1>title</h1><img src="data:image/png;base64,{png}"></body></html>')
+    bad.write_text('<html><body><h1>title</h1><img src="data:image/png;base64,AAAA"></body></html>')
+    blank = tmp_path / "blank.html"
+    blank.write_text("<html><body></body></html>")
+    browser = htmlcheck.find_browser()
+    work = tmp_path / "work"
+    work.mkdir()
+    assert htmlcheck.check_page(browser, good, None, tmp_path / "good.png", work) == []
+    problems = htmlcheck.check_page(browser, bad, None, tmp_path / "bad.png", work)
+    assert any("did not load" in p for p in problems)
+    problems = htmlcheck.check_page(browser, blank, None, tmp_path / "blank.png", work)
+    assert any("blank" in p for p in problems) and any("no image" in p for p in problems)
+
+
+def test_html_check_without_a_browser_skips_with_a_message(monkeypatch, capsys, tmp_path):
+    monkeypatch.setattr(htmlcheck, "find_browser", lambda: None)
+    assert htmlcheck.main([str(tmp_path / "x.html")]) == 0
+    assert "SKIPPED" in capsys.readouterr().err
+    assert htmlcheck.main([str(tmp_path / "x.html"), "--require-browser"]) == 1
+
+
+if os.environ.get("COCO_NOTEBOOK_PROFILE"):  # pragma: no cover - nbval sets it; unit tests must not
+    raise RuntimeError("unit tests run without COCO_NOTEBOOK_PROFILE")
