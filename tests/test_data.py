@@ -13,8 +13,7 @@ import pytest
 
 from coco_core.data import TIMING_COLUMNS, generate, load_dataset, load_rows, make_profile
 from coco_core.verify import is_feasible
-
-PROFILE = make_profile("ci", n=60, seed=3, shard_size=20)
+from tests.datasets import REFERENCE_PROFILE as PROFILE
 
 
 def comparable(root: Path) -> pd.DataFrame:
@@ -30,10 +29,8 @@ def manifest(root: Path) -> dict:
 
 
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("ref")
-    generate(PROFILE, root, workers=2, progress=False)
-    return root
+def reference(reference_root) -> Path:
+    return reference_root
 
 
 def test_dataset_contents(reference):

@@ -1,12 +1,9 @@
-import dataclasses
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
 from coco_core.config import FreeFlyerConfig
-from coco_core.data import generate, load_dataset, make_profile
+from coco_core.data import load_dataset
 from coco_core.models import (
     KINDS,
     CocoCNN,
@@ -21,19 +18,9 @@ from coco_core.strategies import StrategyDictionary, strategy_masks
 torch.set_num_threads(1)
 
 
-def tiny_root(tmp_path_factory) -> Path:
-    """A small solved dataset (shared by the test modules of one session)."""
-    root = tmp_path_factory.getbasetemp() / "coco_tiny"
-    if not (root / "manifest.json").exists():
-        profile = dataclasses.replace(make_profile("ci", n=100), shard_size=25)  # ~130 solves
-        generate(profile, root, workers=1, progress=False)
-    return root
-
-
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tiny_root(tmp_path_factory)
-    return load_dataset(root, "train"), load_dataset(root, "test")
+def data(tiny_root):
+    return load_dataset(tiny_root, "train"), load_dataset(tiny_root, "test")
 
 
 @pytest.fixture(scope="module")

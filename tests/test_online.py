@@ -6,7 +6,7 @@ import pytest
 
 from coco_core.__main__ import solve_lines
 from coco_core.config import FreeFlyerConfig
-from coco_core.data import generate, load_dataset, make_profile
+from coco_core.data import load_dataset
 from coco_core.evaluate import ScipCapped, run_method, summarize
 from coco_core.online import OnlineSettings, OnlineSolver, best_first, compatible_first
 from coco_core.strategies import StrategyDictionary, strategy_masks
@@ -73,10 +73,8 @@ class Oracle:
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("online")
-    generate(make_profile("ci", n=80, seed=5, shard_size=100), root, workers=2, progress=False)
-    train = load_dataset(root, "train")
+def data(online_root):
+    train = load_dataset(online_root, "train")
     return train, StrategyDictionary.fit(strategy_masks(train.x, train.obstacles), train.y)
 
 

@@ -1,17 +1,15 @@
 import numpy as np
 import pytest
 
-from coco_core.data import generate, load_dataset, make_profile
+from coco_core.data import load_dataset
 from coco_core.pinned import PinnedProblem
 from coco_core.strategies import StrategyDictionary, faces_from_mask, global_keys, strategy_masks
 from coco_core.verify import verify
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("strat")
-    generate(make_profile("ci", n=260, seed=21, shard_size=300), root, workers=2, progress=False)
-    train = load_dataset(root, "train")
+def data(scenes_root):
+    train = load_dataset(scenes_root, "train")
     masks = strategy_masks(train.x, train.obstacles)
     return train, masks, StrategyDictionary.fit(masks, train.y)
 

@@ -9,14 +9,13 @@ import torch
 from coco_core import train as train_mod
 from coco_core.data import load_dataset
 from coco_core.models import load_predictor, read_checkpoint
-from tests.test_models import tiny_root
 
 torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    return tiny_root(tmp_path_factory)
+def root(tiny_root):
+    return tiny_root
 
 
 def run(root, out, *extra) -> int:
