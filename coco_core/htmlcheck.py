@@ -24,9 +24,10 @@ from pathlib import Path
 BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 IMAGE_TYPES = ("image/png", "image/jpeg", "image/svg+xml", "image/gif")
 MARK = "coco-image-check"
-#: decodes every image, then writes {"images", "loaded", "broken"} into the DOM
+#: after the load event (which waits for every image), writes {"images", "loaded", "broken"}
+#: into the DOM
 PROBE = f"""<script>
-Promise.allSettled(Array.from(document.images, i => i.decode())).then(() => {{
+window.addEventListener("load", () => {{
   const imgs = Array.from(document.images);
   const ok = imgs.filter(i => i.complete && i.naturalWidth > 0 && i.naturalHeight > 0);
   const out = document.createElement("pre");
@@ -66,7 +67,6 @@ def _chromium(browser: str, profile_dir: Path, *args: str, timeout: float = 120)
         "--hide-scrollbars",
         "--host-resolver-rules=MAP * ~NOTFOUND",  # no network: a page must render offline
         f"--user-data-dir={profile_dir}",
-        "--virtual-time-budget=15000",
         *args,
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
@@ -81,11 +81,18 @@ def image_probe(browser: str, page: Path, workdir: Path) -> dict:
     probe_page = workdir / f"probe-{Path(page).name}"
     cut = text.rfind("</body>")
     probe_page.write_text(text[:cut] + PROBE + text[cut:] if cut >= 0 else text + PROBE, encoding="utf-8")
-    dom = _chromium(browser, workdir / "profile", "--dump-dom", probe_page.resolve().as_uri())
-    found = re.search(rf'<pre id="{MARK}">(.*?)</pre>', dom, re.S)
-    if not found:
-        raise RuntimeError(f"{page}: the probe did not report (the page's scripts did not run)")
-    return json.loads(html_lib.unescape(found.group(1)))
+    for budget in (15_000, 60_000, 180_000):  # virtual ms; a loaded machine may need longer
+        dom = _chromium(
+            browser,
+            workdir / "profile",
+            f"--virtual-time-budget={budget}",
+            "--dump-dom",
+            probe_page.resolve().as_uri(),
+        )
+        found = re.search(rf'<pre id="{MARK}">(.*?)</pre>', dom, re.S)
+        if found:
+            return json.loads(html_lib.unescape(found.group(1)))
+    raise RuntimeError(f"{page}: the page never finished loading (no probe report after 3 tries)")
 
 
 def blank_share(png: Path) -> float:
