@@ -179,7 +179,7 @@ notebooks: $(NB_STAMPS)
 build/stamps/$(PROFILE)/%.done: notebooks/%.ipynb coco_core/report.py \
 		$$(nb_inputs_$$(firstword $$(subst _, ,$$*))) | $(STAMP)
 	@mkdir -p $(@D) build/notebooks/$(PROFILE) $(NOTEBOOKS)
-	$(PY) -m papermill --cwd . $(if $(IS_PAPER),,-p profile $(PROFILE)) $< build/notebooks/$(PROFILE)/$*.ipynb
+	$(PY) -m papermill --no-progress-bar --cwd . $(if $(IS_PAPER),,-p profile $(PROFILE)) $< build/notebooks/$(PROFILE)/$*.ipynb
 	$(PY) -m coco_core.report clean-notebook build/notebooks/$(PROFILE)/$*.ipynb --out $(NOTEBOOKS)/$*.ipynb
 	touch $@
 
