@@ -136,6 +136,8 @@ class Run:
 
     def on_epoch(self, row: dict, is_best: bool, state: FitState) -> None:
         model = self.model
+        if not isinstance(model, TorchPredictor):
+            self.bar.update(1)  # one fit, no batches
         primary = f"val_{model.primary_metric}"
         loss = row.get("train_loss")
         shown = f"loss {loss:.4f} " if loss is not None and math.isfinite(loss) else ""  # KNN: no loss

@@ -133,3 +133,26 @@ def test_bad_train_arguments_are_clear_errors(extra, match, capsys):
         parse_args(["--data", "d", "--out", "o", *extra])
     assert exc.value.code == 2
     assert re.search(match, capsys.readouterr().err)
+
+
+def test_knn_refit_keeps_its_committed_files_byte_identical(root, tmp_path, capsys):
+    """KNN's checkpoint is not committed: a refit that reproduces the metrics leaves the metrics
+    and curve files untouched (same bytes, same mtime), prints no NaN; a different outcome is
+    rewritten."""
+    assert run(root, tmp_path, "--model", "knn", "--skip-existing") == 0
+    metrics, curve = tmp_path / "knn.metrics.json", tmp_path / "knn.curve.csv"
+    before = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in (metrics, curve)}
+    (tmp_path / "knn.pt").unlink()
+    capsys.readouterr()
+    assert run(root, tmp_path, "--model", "knn", "--skip-existing") == 0
+    assert (tmp_path / "knn.pt").exists()
+    assert {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in (metrics, curve)} == before
+    err = capsys.readouterr().err
+    assert "left as it is" in err and "nan" not in err.lower()
+    m = json.loads(metrics.read_text())
+    m["val_top1"] = 0.123456  # a committed file the refit does not reproduce
+    metrics.write_text(json.dumps(m))
+    (tmp_path / "knn.pt").unlink()
+    assert run(root, tmp_path, "--model", "knn", "--skip-existing") == 0
+    assert json.loads(metrics.read_text())["val_top1"] != 0.123456
+    assert "differs" in capsys.readouterr().err
