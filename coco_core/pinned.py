@@ -21,7 +21,8 @@ per step) forward and backward in time; an empty interval proves the candidate i
 without Clarabel. For the path-safe problem a face held on segment t holds at knots t and
 t + 1 with the boxes pushed out, and a face the given start already breaks rejects at once.
 It is a necessary condition only (a relaxation: per-axis input bounds instead of the norm
-ball, and no terminal rest), so it never rejects a feasible candidate.
+ball, and no terminal rest), so it never rejects a feasible candidate; what it rejects costs
+microseconds instead of a Clarabel solve.
 """
 
 from __future__ import annotations
