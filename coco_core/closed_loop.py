@@ -57,7 +57,14 @@ def controller_specs(path_config: FreeFlyerConfig) -> dict:
         return lambda: Controller(CocoPlanner(load_predictor(_model(model))), **kw)
 
     return {
-        "coco_path": ("CoCo, path-safe model", coco("path/coco.pt")),
+        "coco_path": (
+            "CoCo, path-safe model (shifted strategy after the network's first)",
+            coco("path/coco.pt"),
+        ),
+        "coco_path_shift_first": (
+            "CoCo, path-safe model, shifted strategy tried first",
+            coco("path/coco.pt", shift_at=0),
+        ),
         "coco_path_noshift": (
             "CoCo, path-safe model, no shifted strategy",
             coco("path/coco.pt", shift_strategy=False),

@@ -7,7 +7,8 @@
     u, info = ctl.step(x)                          # measured state (4,) -> input (2,)
 
 Every step plans from the measured state (the planner: CoCo online, SCIP, any predictor on the
-online harness), the shifted previous strategy tried first. A new plan is taken only once the
+online harness), the shifted previous strategy a candidate beside the network's (after its
+first candidate, by default: see :class:`Controller`). A new plan is taken only once the
 *continuation* it implies passes :func:`check_continuation`: its inputs applied to the measured
 state under the exact zero-order-hold dynamics, then braking to rest, stay on the table, within
 the velocity and input bounds, and out of every box along the whole continuous path (the exact
@@ -71,7 +72,7 @@ class Planner(Protocol):
 
     config: FreeFlyerConfig
 
-    def plan(self, scene: Scene, first: tuple, budget: float) -> Plan: ...
+    def plan(self, scene: Scene, extra: tuple, budget: float, extra_at: int = 1) -> Plan: ...
 
     def warm_up(self, scene: Scene) -> None: ...
 
@@ -87,12 +88,12 @@ class CocoPlanner:
         self.settings = OnlineSettings(**settings)
         self.solver = OnlineSolver(predictor, self.config, self.settings)
 
-    def plan(self, scene: Scene, first: tuple, budget: float) -> Plan:
+    def plan(self, scene: Scene, extra: tuple, budget: float, extra_at: int = 1) -> Plan:
         if budget != self.solver.settings.time_budget:
             from dataclasses import replace
 
             self.solver.settings = replace(self.solver.settings, time_budget=budget)
-        res = self.solver.solve(scene, first=first)
+        res = self.solver.solve(scene, extra=extra, extra_at=extra_at)
         info = {"status": res.status, "n_screened": res.n_screened}
         if "error" in res.info:
             info["error"] = res.info["error"]
@@ -125,7 +126,7 @@ class ScipPlanner:
             self._pinned[n] = PinnedProblem(self.config, n)
         return self._pinned[n]
 
-    def plan(self, scene: Scene, first: tuple, budget: float) -> Plan:
+    def plan(self, scene: Scene, extra: tuple, budget: float, extra_at: int = 1) -> Plan:
         from coco_core.micp import solve_micp
 
         t0 = time.perf_counter()
@@ -218,7 +219,16 @@ def check_continuation(
 
 
 class Controller:
-    """The receding-horizon controller; see the module docstring for statuses and guarantees."""
+    """The receding-horizon controller; see the module docstring for statuses and guarantees.
+
+    ``budget``: seconds per step, planning included. ``shift_strategy``: also try the last
+    plan's strategy moved one step (always feasible on the exact plant with a terminal rest),
+    after the planner's first ``shift_at`` candidates: tried first (0) it is almost always taken
+    and the robot keeps an old plan's faces (measured in closed loop: far fewer episodes reach
+    the goal), so by default it comes after the network's top candidate. ``guard``: "path"
+    checks every continuation along the continuous path, "knots" at the knots only (the paper's
+    formulation, for comparisons).
+    """
 
     def __init__(
         self,
@@ -226,7 +236,11 @@ class Controller:
         budget: float = 0.010,
         shift_strategy: bool = True,
         guard: str = "path",
+        shift_at: int = 1,
     ):
+        if not (isinstance(shift_at, (int, np.integer)) and not isinstance(shift_at, bool) and shift_at >= 0):
+            raise ValueError(f"shift_at must be an integer >= 0, got {shift_at!r}")
+        self.shift_at = int(shift_at)
         if guard not in ("path", "knots"):
             raise ValueError(
                 f"guard must be 'path' (continuous check) or 'knots' (knots only), got {guard!r}"
@@ -252,7 +266,9 @@ class Controller:
             )
         predictor = load_predictor(path)
         settings = {
-            k: options.pop(k) for k in list(options) if k not in ("budget", "shift_strategy", "guard")
+            k: options.pop(k)
+            for k in list(options)
+            if k not in ("budget", "shift_strategy", "guard", "shift_at")
         }
         return cls(CocoPlanner(predictor, **settings), **options)
 
@@ -375,15 +391,15 @@ class Controller:
         if xa is None:
             return self._brake(x, why, t0)
         scene = Scene(self._snapped(xa), self._goal, self._boxes, c)
-        first = ()
+        extra = ()
         shifted = None
         if self.shift_strategy and self._plan_y is not None:
             y = np.asarray(self._plan_y).reshape(len(self._boxes), c.n_steps, -1)
             k = min(self._k + 1, c.n_steps)
             shifted = np.concatenate([y[:, k:], np.repeat(y[:, -1:], k, axis=1)], axis=1)
-            first = (shifted.astype(np.int8),)
+            extra = (shifted.astype(np.int8),)
         left = self.budget - (time.perf_counter() - t0)
-        plan = self.planner.plan(scene, first, max(left, 1e-6)) if left > 0 else Plan(False)
+        plan = self.planner.plan(scene, extra, max(left, 1e-6), self.shift_at) if left > 0 else Plan(False)
         late = time.perf_counter() - t0 > self.budget
         info = {"n_solves": plan.n_solves, "planner": plan.info, "late": late}
         if plan.ok and not late:

@@ -274,6 +274,13 @@ def check_log_probs(lp: np.ndarray, n_obstacles: int) -> None:
         )
 
 
+def _insert(stream: Iterator, extra: tuple, at: int) -> Iterator:
+    """``stream`` with ``extra`` inserted after its first ``at`` items (at the end if shorter)."""
+    yield from itertools.islice(stream, at)
+    yield from extra
+    yield from stream
+
+
 def check_predictor_config(predictor, config: FreeFlyerConfig) -> None:
     """Raise ValueError if the predictor was built for another problem than ``config`` (another
     horizon, dt, table, cost...): its strategies would not fit the solver's problem. The
@@ -397,11 +404,12 @@ class OnlineSolver:
             order, ranked = _ranked_classes(lp, min(2 * k, s.widen_to, k_cap))
 
     @_locked
-    def solve(self, scene: Scene, first: tuple = ()) -> OnlineResult:
+    def solve(self, scene: Scene, extra: tuple = (), extra_at: int = 0) -> OnlineResult:
         """The first verified feasible trajectory among the ranked candidates.
 
-        ``first``: assignments to try before the predictor's (a controller's shifted previous
-        strategy); they count against the same budgets.
+        ``extra``: assignments to try beside the predictor's (a controller's shifted previous
+        strategy), inserted after the predictor's first ``extra_at`` candidates; they count
+        against the same budgets.
 
         The per-size solver is built once, outside the timed region (call :meth:`warm_up` once
         per obstacle count to keep first-call costs out as well); loading the scene, the
@@ -416,7 +424,7 @@ class OnlineSolver:
             return OnlineResult(ERROR, time_total=time.perf_counter() - t0, info={"error": _reason(exc)})
         deadline = t0 + s.time_budget
         stream = itertools.islice(
-            itertools.chain(first, self._assignments(scene, pinned.screen, deadline)), s.max_candidates
+            _insert(self._assignments(scene, pinned.screen, deadline), extra, extra_at), s.max_candidates
         )
         t_net = t_solves = t_verify = solver = 0.0
         n, screened, status, verdicts = 0, 0, INFEASIBLE, 0
