@@ -257,7 +257,9 @@ def main(argv: list[str] | None = None) -> int:
     meta = {
         "scenes": n_scenes,
         "steps": n_steps,
-        "data": str(args.data),
+        "data": str(
+            args.data.resolve().relative_to(ROOT) if args.data.resolve().is_relative_to(ROOT) else args.data
+        ),
         "excluded_infeasible_starts": excluded,
     }
     for name in names:

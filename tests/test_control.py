@@ -204,10 +204,10 @@ class Flaky:
     def warm_up(self, scene):
         pass
 
-    def plan(self, scene, first, budget):
+    def plan(self, scene, extra, budget, extra_at=1):
         self.calls += 1
         if self.calls == 1:
-            return self.inner.plan(scene, first, budget)
+            return self.inner.plan(scene, extra, budget)
         if self.rng.random() < 0.5:
             return Plan(False)
         u = self.rng.uniform(-1, 1, (self.config.n_steps, 2)) * self.config.umax
