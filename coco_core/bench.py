@@ -1,4 +1,4 @@
-"""Benchmarks behind the README's tables: ``python -m coco_core.bench {micp,online-solve}``.
+"""Benchmarks behind the README's tables: ``python -m coco_core.bench {micp,online-solve,profile}``.
 
 Timings are wall-clock, one thread, on whatever machine runs them; each CSV row carries the
 machine description so tables from different machines are never mixed silently.
@@ -145,9 +145,55 @@ def bench_online_solve(data_root: Path, n: int, progress: bool = True) -> pd.Dat
     return pd.DataFrame(rows)
 
 
+STAGES = ("load", "render", "network", "solves", "verify")
+
+
+def bench_profile(data_root: Path, model: Path, n: int, progress: bool = True) -> pd.DataFrame:
+    """CoCo's answer split into stages, per problem, on the first n test problems: the scene
+    load (pinned problem and screen), rendering, the forward pass with screening and
+    enumeration, the convex solves, the verification (one row per stage, median and p99)."""
+    from coco_core.data import load_dataset
+    from coco_core.models import load_predictor
+    from coco_core.online import OnlineSolver
+    from coco_core.progress import progress as show
+
+    test = load_dataset(data_root, "test")
+    predictor = load_predictor(model)
+    solver = OnlineSolver(predictor, test.config)
+    solver.warm_up(test.scene(0))
+    per = {k: [] for k in ("total", *STAGES)}
+    for i in show(range(min(n, len(test))), desc="bench-profile", disable=not progress):
+        r = solver.solve(test.scene(i))
+        parts = {
+            "render": r.time_render,
+            "network": r.time_network,
+            "solves": r.time_solves,
+            "verify": r.time_verify,
+        }
+        per["total"].append(r.time_total)
+        per["load"].append(r.time_total - sum(parts.values()))
+        for k, v in parts.items():
+            per[k].append(v)
+    rows = []
+    for stage, values in per.items():
+        ms = np.array(values) * 1e3
+        rows.append(
+            {
+                "stage": stage,
+                "n": len(ms),
+                **_quantiles(ms, "time"),
+                "mean_ms": float(ms.mean()),
+                "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+                "machine": machine(),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m coco_core.bench")
-    ap.add_argument("which", choices=["micp", "online-solve"])
+    ap.add_argument("which", choices=["micp", "online-solve", "profile"])
+    ap.add_argument("--model", type=Path, default=Path("models/paper/coco.pt"))
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--data", type=Path, default=Path("data/paper"))
@@ -155,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.which == "micp":
         df = bench_micp(args.n, args.seed, FreeFlyerConfig())
+    elif args.which == "profile":
+        df = bench_profile(args.data, args.model, args.n)
     else:
         df = bench_online_solve(args.data, args.n)
     args.out.parent.mkdir(parents=True, exist_ok=True)

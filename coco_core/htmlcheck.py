@@ -51,6 +51,7 @@ def expected_images(notebook: Path) -> int:
     nb = json.loads(Path(notebook).read_text())
     return sum(
         any(t in out.get("data", {}) for t in IMAGE_TYPES)
+        or "<img" in "".join(out.get("data", {}).get("text/html", ""))  # an animation
         for cell in nb["cells"]
         for out in cell.get("outputs", [])
     )

@@ -111,9 +111,24 @@ def show(fig, path: Path, dpi: int = 130, **savefig_kw) -> None:
     savefig_kw.setdefault("bbox_inches", "tight")
     fig.savefig(path, dpi=dpi, **savefig_kw)
     plt.close(fig)
-    if _kernel() is not None:
-        from IPython.display import Image, display
+    show_image(path)
 
+
+def show_image(path: Path) -> None:
+    """Display an image file (a PNG, or a GIF animation a notebook wrote) inline when running
+    in a kernel, so the executed notebook holds it. A GIF goes in as an HTML ``<img>`` (nbconvert's
+    HTML pages drop ``image/gif`` outputs)."""
+    if _kernel() is None:
+        return
+    from IPython.display import HTML, Image, display
+
+    path = Path(path)
+    if path.suffix.lower() == ".gif":
+        import base64
+
+        data = base64.b64encode(path.read_bytes()).decode()
+        display(HTML(f'<img src="data:image/gif;base64,{data}" alt="{path.name}">'))
+    else:
         display(Image(filename=str(path)))
 
 

@@ -105,7 +105,10 @@ def test_committed_notebooks_are_executed_on_paper_with_every_figure_inline():
         code = [c for c in nb["cells"] if c["cell_type"] == "code"]
         assert all(c["execution_count"] for c in code), path.name
         assert 'profile = "paper"' in "".join(code[0]["source"])
-        shows = sum("report.show(" in "".join(c["source"]) for c in code)
+        shows = sum(
+            "report.show(" in "".join(c["source"]) or "report.show_image(" in "".join(c["source"])
+            for c in code
+        )
         assert shows >= 1 and htmlcheck.expected_images(path) == shows, path.name
         assert "papermill" not in nb["metadata"]
 
