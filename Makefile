@@ -55,7 +55,7 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve tune-widening data audit \
 	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
-	html check-html clean-env closed-loop FORCE
+	html check-html clean-env closed-loop profile FORCE
 # every file target is kept (none is an intermediate make may delete)
 .SECONDARY:
 .SECONDEXPANSION:
@@ -173,6 +173,14 @@ bench-micp: env
 
 bench-online-solve: env
 	$(PY) -m coco_core.bench online-solve --n 500 --out results/bench_online_solve.csv
+
+# CoCo's answer split into stages (load, render, network, solves, verify), median and p99, on
+# 1,000 Figure-2 test problems; once as the Makefile runs it (OMP_NUM_THREADS=1) and once with
+# the variable unset, which the library's own thread limit must make no slower.
+profile: env
+	$(PY) -m coco_core.bench profile --n 1000 --out results/profile_online.csv
+	env -u OMP_NUM_THREADS -u MKL_NUM_THREADS $(PY) -m coco_core.bench profile --n 1000 \
+		--out results/profile_online_no_omp.csv
 
 # ---- Notebooks: papermill into build/notebooks/<profile>/, then cleaned of run timestamps
 # into NOTEBOOKS (the paper's are executed in place under notebooks/ and committed).
