@@ -17,8 +17,9 @@ check of :func:`coco_core.verify.path_depth`, whatever formulation the planner u
 verified continuation: when no new plan comes within the budget, the controller follows it
 (status ``"fallback"``), re-checked from the measured state. Status ``"stop"``: no verified
 continuation exists (no plan yet, the last one no longer safe from where the robot is, or a
-state truly inside a box or beyond a bound): the input brakes toward rest, and
-``info["safe"]`` says whether the braking itself was verified.
+state truly inside a box or beyond a bound): the input brakes toward rest (or, when braking
+straight is not verified safe, follows the first verified evasive manoeuvre), and
+``info["safe"]`` says whether that continuation was verified.
 
 Tolerance: a measured state within :data:`STATE_TOL` (1e-6 m, m/s) of a face or a bound is
 accepted and projected onto it; further in is "stop". Threads: the forward pass runs on one
@@ -373,17 +374,37 @@ class Controller:
         return u, info
 
     def _brake(self, x: np.ndarray, reason: str, t0: float) -> tuple[np.ndarray, dict]:
+        """No verified plan to follow: brake, or, when braking straight is not verified safe,
+        the first evasive manoeuvre that is (full thrust in one of 8 directions around the
+        reverse of the velocity for 1 or 2 steps, then braking), checked like any plan."""
         c = self.config
         tail = brake_inputs(c, x[2:])
-        u = tail[0] if len(tail) else np.zeros(2)
-        ok = False
+        u, how, ok, plan = (tail[0] if len(tail) else np.zeros(2)), "brake", False, None
         if np.all(np.isfinite(x)):
-            ok, why, _, _ = check_continuation(
-                c, self._boxes, np.clip(x, c.x_min, c.x_max), tail, continuous=self.guard == "path"
-            )
-            reason = reason if ok else f"{reason}; braking not verified: {why}"
-        self._plan_x = self._plan_u = self._plan_y = None
-        return u, {"status": "stop", "reason": reason, "safe": bool(ok), "plan": None, "n_solves": 0}
+            xc = np.clip(x, c.x_min, c.x_max)
+            path = self.guard == "path"
+            ok, why, x_all, u_all = check_continuation(c, self._boxes, xc, tail, continuous=path)
+            if ok:
+                plan = (x_all, u_all)
+            elif len(tail):
+                back = math.atan2(-x[3], -x[2])
+                for k in (1, 2):
+                    for turn in (0.0, 0.25, -0.25, 0.5, -0.5, 0.75, -0.75, 1.0):
+                        a = back + math.pi * turn
+                        seq = np.tile([c.umax * math.cos(a), c.umax * math.sin(a)], (k, 1))
+                        good, _, x_all, u_all = check_continuation(c, self._boxes, xc, seq, continuous=path)
+                        if good:
+                            u, how, ok, plan = u_all[0], "evade", True, (x_all, u_all)
+                            break
+                    if ok:
+                        break
+            if not ok:
+                reason = f"{reason}; braking not verified: {why}"
+        # a verified stop is followed like a plan while no new plan comes (no strategy to shift)
+        self._plan_x, self._plan_u = plan if plan is not None else (None, None)
+        self._plan_y, self._k = None, 0
+        info = {"status": "stop", "reason": reason, "safe": bool(ok), "manoeuvre": how, "plan": plan}
+        return np.array(u, float), {**info, "n_solves": 0}
 
     def _step(self, x: np.ndarray, t0: float) -> tuple[np.ndarray, dict]:
         c = self.config

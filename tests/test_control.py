@@ -401,3 +401,34 @@ def test_inference_runs_on_one_thread_whatever_the_environment():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     before, after, torch_threads = map(int, out.stdout.split())
     assert before == 2 and after == 1 and torch_threads == 1
+
+
+class NoPlans:
+    """A planner that never finds a plan."""
+
+    config = REST
+
+    def plan(self, scene, extra, budget, extra_at=1):
+        return Plan(False)
+
+    def warm_up(self, scene):
+        pass
+
+
+def test_without_a_plan_an_evasive_manoeuvre_replaces_an_unsafe_braking():
+    boxes = np.array(CORNER["boxes"])
+    x = np.array([1.031, 1.081, 0.192, -0.171])  # heading into the box's upper-left corner
+    ok, *_ = check_continuation(REST, boxes, x, brake_inputs(REST, x[2:]))
+    assert not ok  # braking straight runs into the box
+    ctl = Controller(NoPlans(), budget=1.0)
+    ctl.reset(obstacles=boxes, goal=CORNER["xg"])
+    u, info = ctl.step(x)
+    assert info["status"] == "stop" and info["manoeuvre"] == "evade" and info["safe"]
+    assert np.hypot(*u) <= REST.umax * (1 + 1e-9)
+    x_plan, u_plan = info["plan"]  # the continuation it verified, followed while no plan comes
+    assert np.allclose(u_plan[0], u) and np.allclose(x_plan[0], x)
+    xs = rollout(REST, x, u_plan)
+    assert path_depth(xs, u_plan, REST.dt, boxes).max() <= 1e-6 and np.abs(xs[-1, 2:]).max() < 1e-9
+    x1 = xs[1]
+    u1, info1 = ctl.step(x1)
+    assert info1["status"] == "fallback" and np.allclose(u1, u_plan[1])
