@@ -43,6 +43,18 @@ def _quantiles(ms: np.ndarray, prefix: str) -> dict:
     }
 
 
+def _time_table(key: str, times: dict, extra) -> pd.DataFrame:
+    """One row per entry of ``times`` (name -> seconds): count, quantiles in ms, ``extra(name,
+    ms)``'s columns and the machine."""
+    rows = []
+    for name, values in times.items():
+        ms = np.array(values) * 1e3
+        rows.append(
+            {key: name, "n": len(ms), **_quantiles(ms, "time"), **extra(name, ms), "machine": machine()}
+        )
+    return pd.DataFrame(rows)
+
+
 def bench_micp(n: int, seed: int, config: FreeFlyerConfig, progress: bool = True) -> pd.DataFrame:
     """SCIP on n sampled scenes, tuned and default settings, with agreement between them."""
     from coco_core.progress import progress as show
@@ -130,19 +142,11 @@ def bench_online_solve(data_root: Path, n: int, progress: bool = True) -> pd.Dat
                     time.perf_counter() - t0
                 )
                 break
-    rows = []
-    for name, times in rec.items():
-        ms = np.array(times) * 1e3
-        rows.append(
-            {
-                "solver": name,
-                "n": len(ms),
-                **_quantiles(ms, "time"),
-                "max_rel_cost_diff_vs_micp": worst if name == "direct_feasible" else np.nan,
-                "machine": machine(),
-            }
-        )
-    return pd.DataFrame(rows)
+    return _time_table(
+        "solver",
+        rec,
+        lambda name, ms: {"max_rel_cost_diff_vs_micp": worst if name == "direct_feasible" else np.nan},
+    )
 
 
 STAGES = ("load", "render", "network", "solves", "verify")
@@ -174,20 +178,8 @@ def bench_profile(data_root: Path, model: Path, n: int, progress: bool = True) -
         per["load"].append(r.time_total - sum(parts.values()))
         for k, v in parts.items():
             per[k].append(v)
-    rows = []
-    for stage, values in per.items():
-        ms = np.array(values) * 1e3
-        rows.append(
-            {
-                "stage": stage,
-                "n": len(ms),
-                **_quantiles(ms, "time"),
-                "mean_ms": float(ms.mean()),
-                "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
-                "machine": machine(),
-            }
-        )
-    return pd.DataFrame(rows)
+    env = os.environ.get("OMP_NUM_THREADS")
+    return _time_table("stage", per, lambda name, ms: {"mean_ms": float(ms.mean()), "omp_num_threads": env})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,7 +25,7 @@ import pandas as pd
 
 from coco_core.config import FreeFlyerConfig
 from coco_core.control import CocoPlanner, Controller, ScipPlanner, rollout
-from coco_core.verify import path_depth
+from coco_core.verify import face_distances, path_depth
 
 #: depth (m) beyond which a knot or a path point counts as inside a box
 COLLISION_TOL = 1e-6
@@ -96,10 +96,7 @@ def stage_cost(config: FreeFlyerConfig, x: np.ndarray, xg: np.ndarray, u: np.nda
 
 
 def _depth_knot(boxes: np.ndarray, p: np.ndarray) -> float:
-    if not len(boxes):
-        return -np.inf
-    d = np.minimum.reduce([p[0] - boxes[:, 0], boxes[:, 1] - p[0], p[1] - boxes[:, 2], boxes[:, 3] - p[1]])
-    return float(d.max())
+    return float(face_distances(p, boxes).min(axis=-1).max()) if len(boxes) else -np.inf
 
 
 def _depth_sampled(config: FreeFlyerConfig, boxes: np.ndarray, x: np.ndarray, u: np.ndarray) -> float:
@@ -107,16 +104,7 @@ def _depth_sampled(config: FreeFlyerConfig, boxes: np.ndarray, x: np.ndarray, u:
         return -np.inf
     s = np.linspace(0.0, config.dt, SAMPLES)[:, None]
     p = x[:2] + x[2:] * s + 0.5 * u * s * s  # (S, 2)
-    b = boxes[None]
-    d = np.minimum.reduce(
-        [
-            p[:, None, 0] - b[..., 0],
-            b[..., 1] - p[:, None, 0],
-            p[:, None, 1] - b[..., 2],
-            b[..., 3] - p[:, None, 1],
-        ]
-    )
-    return float(d.max())
+    return float(face_distances(p, boxes).min(axis=-1).max())
 
 
 def run_episode(ctl: Controller, config: FreeFlyerConfig, x0, xg, boxes, steps: int) -> list[dict]:

@@ -30,6 +30,7 @@ episode's state: use one per thread (``step`` takes a lock, so sharing one is sa
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
 import threading
 import time
@@ -40,9 +41,9 @@ from typing import Protocol
 import numpy as np
 
 from coco_core.config import FreeFlyerConfig
-from coco_core.problem import Scene, inside_boxes
+from coco_core.problem import Scene
 from coco_core.threads import limit_threads
-from coco_core.verify import path_depth, verify
+from coco_core.verify import face_distances, path_depth, verify
 
 #: A measured state this close to a face or a bound (m, m/s) is accepted, projected onto it.
 STATE_TOL = 1e-6
@@ -209,14 +210,30 @@ def check_continuation(
         if continuous:
             depth = path_depth(x_all, u_all, config.dt, boxes)
         else:
-            p, b = x_all[1:, None, :2], boxes[None]
-            depth = np.minimum.reduce(
-                [p[..., 0] - b[..., 0], b[..., 1] - p[..., 0], p[..., 1] - b[..., 2], b[..., 3] - p[..., 1]]
-            )
+            depth = face_distances(x_all[1:, :2], boxes).min(axis=-1)
         if depth.max() > tol:
             t, j = np.unravel_index(int(np.argmax(depth)), depth.shape)
             return False, f"path enters box {j} at step {t} by {depth[t, j]:.3g} m", x_all, u_all
     return True, "", x_all, u_all
+
+
+def _onto_faces(x: np.ndarray, boxes: np.ndarray, limit: float, rounds: int = 4):
+    """Move a position inside boxes by at most ``limit`` onto each one's nearest face (a move can
+    land in a neighbour, hence a few rounds). Returns (state, box, depth): the first box the
+    position is still inside and how deep, or (state, None, 0.0) once it is inside none."""
+    x = np.array(x, float)
+    for _ in range(rounds if len(boxes) else 0):
+        d = face_distances(x[:2], boxes)  # (n_boxes, 4)
+        moved = False
+        for j in np.flatnonzero(d.min(axis=1) > 0):
+            f = int(np.argmin(d[j]))
+            if d[j, f] <= limit:
+                x[f // 2], moved = boxes[j, f], True
+        if not moved:
+            break
+    depth = face_distances(x[:2], boxes).min(axis=1) if len(boxes) else np.zeros(0)
+    inside = np.flatnonzero(depth > 0)
+    return (x, int(inside[0]), float(depth[inside[0]])) if inside.size else (x, None, 0.0)
 
 
 class Controller:
@@ -319,22 +336,13 @@ class Controller:
     def _accept(self, x: np.ndarray) -> tuple[np.ndarray | None, str]:
         """Project a state within STATE_TOL of a bound or face onto it; None if truly outside."""
         c = self.config
-        lo, hi = c.x_min, c.x_max
-        off = np.maximum(lo - x, x - hi)
+        off = np.maximum(c.x_min - x, x - c.x_max)
         if np.any(off > STATE_TOL):
             i = int(np.argmax(off))
             return None, f"{STATE_FIELDS[i]} = {x[i]} is beyond its bound by {off[i]:.3g}"
-        x = np.clip(x, lo, hi)
-        b = self._boxes
-        inside = np.flatnonzero(inside_boxes(b, x[:2]))
-        for j in inside:
-            d = np.array([x[0] - b[j, 0], b[j, 1] - x[0], x[1] - b[j, 2], b[j, 3] - x[1]])
-            f = int(np.argmin(d))
-            if d[f] > STATE_TOL:
-                return None, f"the position {x[:2].tolist()} is inside box {int(j)} by {d[f]:.3g} m"
-            x[f // 2] = b[j, f]  # onto the nearest face
-        if inside_boxes(b, x[:2]).any():
-            return None, f"the position {x[:2].tolist()} is inside a box corner region"
+        x, j, depth = _onto_faces(np.clip(x, c.x_min, c.x_max), self._boxes, STATE_TOL)
+        if j is not None:
+            return None, f"the position {x[:2].tolist()} is inside box {j} by {depth:.3g} m"
         return x, ""
 
     def _snapped(self, x: np.ndarray) -> np.ndarray:
@@ -344,23 +352,8 @@ class Controller:
         m = self.config.path_margin
         if not m or not len(self._boxes):
             return x
-        x = x.copy()
         pushed = self._boxes + m * np.array([-1.0, 1.0, -1.0, 1.0])
-        for _ in range(4):  # a projection can land in a neighbour's margin
-            inside = np.flatnonzero(inside_boxes(pushed, x[:2]))
-            if not inside.size:
-                break
-            moved = False
-            for j in inside:
-                b = pushed[j]
-                d = np.array([x[0] - b[0], b[1] - x[0], x[1] - b[2], b[3] - x[1]])
-                f = int(np.argmin(d))
-                if d[f] <= SNAP:
-                    x[f // 2] = b[f]
-                    moved = True
-            if not moved:
-                break
-        return np.clip(x, self.config.x_min, self.config.x_max)
+        return np.clip(_onto_faces(x, pushed, SNAP)[0], self.config.x_min, self.config.x_max)
 
     def step(self, x) -> tuple[np.ndarray, dict]:
         """The input for measured state x, and ``info``: status, time_s, plan, n_solves, ..."""
@@ -388,15 +381,13 @@ class Controller:
                 plan = (x_all, u_all)
             elif len(tail):
                 back = math.atan2(-x[3], -x[2])
-                for k in (1, 2):
-                    for turn in (0.0, 0.25, -0.25, 0.5, -0.5, 0.75, -0.75, 1.0):
-                        a = back + math.pi * turn
-                        seq = np.tile([c.umax * math.cos(a), c.umax * math.sin(a)], (k, 1))
-                        good, _, x_all, u_all = check_continuation(c, self._boxes, xc, seq, continuous=path)
-                        if good:
-                            u, how, ok, plan = u_all[0], "evade", True, (x_all, u_all)
-                            break
-                    if ok:
+                turns = (0.0, 0.25, -0.25, 0.5, -0.5, 0.75, -0.75, 1.0)
+                for k, turn in itertools.product((1, 2), turns):
+                    a = back + math.pi * turn
+                    seq = np.tile([c.umax * math.cos(a), c.umax * math.sin(a)], (k, 1))
+                    good, _, x_all, u_all = check_continuation(c, self._boxes, xc, seq, continuous=path)
+                    if good:
+                        u, how, ok, plan = u_all[0], "evade", True, (x_all, u_all)
                         break
             if not ok:
                 reason = f"{reason}; braking not verified: {why}"

@@ -49,8 +49,7 @@ def verify(config: FreeFlyerConfig, scene: Scene, x, u, tol: float = TOL) -> lis
     inputs = np.hypot(u[:, 0], u[:, 1]) - config.umax  # (n,)
     # A knot is clear of a box when it lies beyond at least one of its four faces: the depth
     # inside the box is the smallest of its four distances to the faces.
-    px, py, b = x[1:, 0, None], x[1:, 1, None], scene.boxes
-    depth = np.minimum.reduce([px - b[:, 0], b[:, 1] - px, py - b[:, 2], b[:, 3] - py])  # (n, n_obs)
+    depth = face_distances(x[1:, :2], scene.boxes).min(axis=-1)  # (n, n_obs)
 
     checks = [
         ("initial", initial, 0),
@@ -69,6 +68,16 @@ def verify(config: FreeFlyerConfig, scene: Scene, x, u, tol: float = TOL) -> lis
             where = (int(idx[0]) + offset, *(int(i) for i in idx[1:]))
             out.append(Violation(kind, where, float(amount[idx])))
     return out
+
+
+def face_distances(p, boxes) -> np.ndarray:
+    """(..., n_boxes, 4): how far each point of ``p`` (..., 2) lies inside each face of each box
+    (x - x_min, x_max - x, y - y_min, y_max - y); the smallest of the four is the depth inside
+    the box (negative: outside)."""
+    p, b = np.asarray(p, float)[..., None, :], np.asarray(boxes, float).reshape(-1, 4)
+    return np.stack(
+        [p[..., 0] - b[:, 0], b[:, 1] - p[..., 0], p[..., 1] - b[:, 2], b[:, 3] - p[..., 1]], axis=-1
+    )
 
 
 _PAIRS = np.array([(i, j) for i in range(4) for j in range(i + 1, 4)])  # the 6 pairs of faces
