@@ -56,6 +56,14 @@ def test_same_dataset_with_one_worker(reference, tmp_path):
     assert manifest(tmp_path) == manifest(reference)
 
 
+def _lines(path) -> int:
+    """Lines of a journal that the writer may finish (and delete) at any moment."""
+    try:
+        return len(path.read_text().splitlines())
+    except FileNotFoundError:
+        return 0
+
+
 def test_resume_after_kill_equals_uninterrupted_run(reference, tmp_path):
     cmd = [
         sys.executable,
@@ -83,11 +91,7 @@ def test_resume_after_kill_equals_uninterrupted_run(reference, tmp_path):
         )
         deadline = time.time() + 120
         while time.time() < deadline:
-            done = (
-                sum(len(p.read_text().splitlines()) for p in (tmp_path / ".journal").glob("*.jsonl"))
-                if (tmp_path / ".journal").exists()
-                else 0
-            )
+            done = sum(_lines(p) for p in (tmp_path / ".journal").glob("*.jsonl"))
             shards = len(list(tmp_path.glob("*.parquet")))
             if done + 20 * shards >= _kill_after:
                 break
