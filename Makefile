@@ -55,7 +55,7 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve tune-widening data audit \
 	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
-	html check-html clean-env closed-loop profile FORCE
+	html check-html clean-env closed-loop profile coverage FORCE
 # every file target is kept (none is an intermediate make may delete)
 .SECONDARY:
 .SECONDEXPANSION:
@@ -222,6 +222,41 @@ LOOP_INPUTS := data/path/manifest.json models/path/coco.metrics.json models/path
 closed-loop: $(RESULTS)/closed_loop.csv
 $(RESULTS)/closed_loop.csv: $(LOOP_INPUTS) | $(STAMP)
 	$(PY) -m coco_core.closed_loop --profile $(if $(IS_PAPER),paper,ci) --out $(RESULTS)
+
+# ---- Coverage (issue 13; python -m coco_core.dagger, coco_core.coverage). Coverage data:
+# profiles cover / path-cover (box sets from the reference's older generators: overlapping
+# boxes, boxes past the table edge); their train splits are added to the paper's, their test
+# splits are the overlap-heavy test sets. The paper-formulation CNN is retrained on paper +
+# cover (28 min); the path-safe one on path + path-cover (14 min), then two DAgger rounds, each
+# rolling the last model out on 300 training scenes x 40 steps, labelling the visited states
+# with SCIP and fine-tuning 7 min on everything so far: 28 min in all, the old budget.
+DAGGER_SCENES := --data data/path --data data/path-cover
+COVER_MODELS := models/path-cover/r0/coco.metrics.json models/path-cover/r1/coco.metrics.json \
+	models/path-cover/r2/coco.metrics.json models/paper-cover/coco.metrics.json
+data/cover/manifest.json data/path-cover/manifest.json: data/%/manifest.json: $$(call incomplete,data/$$*) | $(STAMP)
+	$(PY) -m coco_core.data generate --profile $* --out data/$* --workers $(WORKERS)
+models/paper-cover/coco.metrics.json: data/paper/manifest.json data/cover/manifest.json | $(STAMP)
+	$(PY) -m coco_core.train --data data/paper --extra data/cover --model coco --out $(@D) \
+		--max-minutes 28 --skip-existing
+models/path-cover/r0/coco.metrics.json: data/path/manifest.json data/path-cover/manifest.json | $(STAMP)
+	$(PY) -m coco_core.train --data data/path --extra data/path-cover --model coco --out $(@D) \
+		--max-minutes 14 --skip-existing
+data/dagger/path-r1/manifest.json: models/path-cover/r0/coco.metrics.json
+	$(PY) -m coco_core.dagger rollout --model models/path-cover/r0/coco.pt $(DAGGER_SCENES) --round 1 \
+		--out $(@D) --workers $(WORKERS)
+data/dagger/path-r2/manifest.json: models/path-cover/r1/coco.metrics.json
+	$(PY) -m coco_core.dagger rollout --model models/path-cover/r1/coco.pt $(DAGGER_SCENES) --round 2 \
+		--out $(@D) --workers $(WORKERS)
+models/path-cover/r1/coco.metrics.json: data/dagger/path-r1/manifest.json
+	$(PY) -m coco_core.train --data data/path --extra data/path-cover --extra data/dagger/path-r1 \
+		--init models/path-cover/r0/coco.pt --lr 3e-4 --model coco --out $(@D) --max-minutes 7 --skip-existing
+models/path-cover/r2/coco.metrics.json: data/dagger/path-r2/manifest.json
+	$(PY) -m coco_core.train --data data/path --extra data/path-cover --extra data/dagger/path-r1 \
+		--extra data/dagger/path-r2 --init models/path-cover/r1/coco.pt --lr 3e-4 --model coco --out $(@D) \
+		--max-minutes 7 --skip-existing
+coverage: results/coverage/summary.csv
+results/coverage/summary.csv: $(COVER_MODELS) | $(STAMP)
+	$(PY) -m coco_core.coverage --out $(@D)
 
 # sha256 sidecars (<file>.sha256) of the checkpoints under models/, checked at every load;
 # save() writes them for new checkpoints, this target for files put there by other means.

@@ -79,6 +79,27 @@ PROFILES = {
         shard_size=2_000,
         config=FreeFlyerConfig(collision="path", terminal="rest"),
     ),
+    # Coverage (issue 13): box sets only from the reference's older generators, half
+    # "overlap" (no overlap rejection), half "find_obs" (overlaps, boxes past the table edge);
+    # its own seed. Its train split is added to the paper's (a 3:1 mix of paper and coverage
+    # problems); its test split is the overlap-heavy test set.
+    "cover": Profile(
+        "cover",
+        n_train=30_000,
+        n_test=5_000,
+        shard_size=2_000,
+        seed=13,
+        sampler=SamplerConfig(p_overlap=0.5, p_find_obs=0.5),
+    ),
+    "path-cover": Profile(
+        "path-cover",
+        n_train=30_000,
+        n_test=5_000,
+        shard_size=2_000,
+        seed=13,
+        config=FreeFlyerConfig(collision="path", terminal="rest"),
+        sampler=SamplerConfig(p_overlap=0.5, p_find_obs=0.5),
+    ),
     # test sets only, for generalization cells (other horizons or obstacle counts via the CLI)
     "gen": Profile("gen", n_train=0, n_test=1_000, shard_size=500),
 }
@@ -401,10 +422,11 @@ def profile_header(profile: Profile) -> dict:
         "profile": profile.name,
         "seed": profile.seed,
         "config": profile.config.to_dict(),
-        "sampler": asdict(profile.sampler),
+        "sampler": profile.sampler.to_dict(),
         "targets": {s: profile.target(s) for s in SPLITS},
         "shard_size": profile.shard_size,
         "solver": solver_info(profile),
+        **({"mix": profile.sampler.mix()} if profile.sampler.p_overlap or profile.sampler.p_find_obs else {}),
     }
 
 
@@ -740,6 +762,23 @@ class Dataset:
     def subset(self, idx) -> Dataset:
         idx = np.asarray(idx)
         return Dataset(self.config, *(getattr(self, f)[idx] for f in list(self.__dataclass_fields__)[1:]))
+
+
+def concat_datasets(parts: list[Dataset]) -> Dataset:
+    """One dataset of several solved under one config with one obstacle count (indices keep
+    their per-part values; split validation per part first)."""
+    if not parts:
+        raise ValueError("no datasets to concatenate")
+    first = parts[0]
+    for d in parts[1:]:
+        if d.config != first.config:
+            raise ValueError(f"cannot mix datasets solved under {first.config} and {d.config}")
+        if d.obstacles.shape[1:] != first.obstacles.shape[1:]:
+            raise ValueError(
+                f"cannot mix {first.obstacles.shape[1]} and {d.obstacles.shape[1]} obstacles per problem"
+            )
+    fields = list(Dataset.__dataclass_fields__)[1:]
+    return Dataset(first.config, *(np.concatenate([getattr(d, f) for d in parts]) for f in fields))
 
 
 def read_manifest(root: Path) -> dict:

@@ -561,6 +561,31 @@ class PerObstaclePredictor(_Classification, TorchPredictor):
     def n_samples(self, data: Dataset) -> int:
         return len(data) * data.obstacles.shape[1]
 
+    def extend_classes(self, train: Dataset) -> int:
+        """Warm start on new data: append the strategies of ``train`` the dictionary lacks, and
+        grow the output layer for them (zero weights, the lowest existing bias), so the trained
+        classes keep their logits. Returns the number of classes added."""
+        if self.net is None:
+            raise RuntimeError("extend_classes needs a trained model (load a checkpoint first)")
+        if train.config != self.config:
+            raise ValueError(f"training data was solved under {train.config}, the model is for {self.config}")
+        old = len(self.dictionary)
+        self.dictionary = self.dictionary.extended(
+            strategy_masks(train.x, train.obstacles, config=self.config), train.y
+        )
+        added = len(self.dictionary) - old
+        last = [m for m in self.net.modules() if isinstance(m, nn.Linear)][-1]
+        if last.out_features != old:
+            raise ValueError(f"the output layer has {last.out_features} logits for {old} classes")
+        if added:
+            with torch.no_grad():
+                last.weight = nn.Parameter(torch.cat([last.weight, last.weight.new_zeros(added, last.in_features)]))
+                last.bias = nn.Parameter(torch.cat([last.bias, last.bias.min().expand(added).clone()]))
+            last.out_features = len(self.dictionary)
+        self.info.update(n_classes=len(self.dictionary), n_train=len(train))
+        self._mirror = None
+        return added
+
     def _labels(self, data: Dataset) -> np.ndarray:
         return self.dictionary.labels(strategy_masks(data.x, data.obstacles, config=self.config)).ravel()
 

@@ -98,6 +98,21 @@ class StrategyDictionary:
         pins = np.stack([flat_y[first_of[m]] for m in order]).astype(np.int8)
         return cls(y.shape[2], np.array(order, dtype=np.int64), pins, np.array([counts[m] for m in order]))
 
+    def extended(self, masks: np.ndarray, y: np.ndarray) -> StrategyDictionary:
+        """This dictionary with the strategies of (masks, y) it lacks appended (by frequency,
+        ties by mask), so existing class ids keep their meaning; counts add up."""
+        new = StrategyDictionary.fit(masks, y)
+        known = self.labels(new.masks)
+        add = known < 0
+        counts = self.counts.copy()
+        counts[known[~add]] += new.counts[~add]
+        return StrategyDictionary(
+            self.n_steps,
+            np.concatenate([self.masks, new.masks[add]]),
+            np.concatenate([self.pins, new.pins[add]]).astype(np.int8),
+            np.concatenate([counts, new.counts[add]]),
+        )
+
     def labels(self, masks: np.ndarray) -> np.ndarray:
         """Class ids for masks; -1 where the strategy was never seen in training."""
         flat = np.asarray(masks).ravel().tolist()

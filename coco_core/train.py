@@ -19,6 +19,7 @@ the CoCo CNN stops at ``--max-minutes`` (default 28) with its learning rate anne
 from __future__ import annotations
 
 import argparse
+import hashlib
 import csv
 import io
 import json
@@ -31,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from coco_core.data import Dataset, fingerprint, load_dataset, read_manifest
+from coco_core.data import Dataset, concat_datasets, fingerprint, load_dataset, read_manifest
 from coco_core.models import (
     KINDS,
     AssignmentPredictor,
@@ -164,6 +165,13 @@ def build_model(kind: str, train: Dataset, run: Run, args) -> tuple[Predictor, F
         state = FitState(**ckpt["training"])
         print(f"{kind}: resuming after epoch {state.epoch}", file=sys.stderr)
         return model, state
+    if args.init is not None:
+        model = from_checkpoint(read_checkpoint(args.init), train.config, str(args.init))
+        if not isinstance(model, PerObstaclePredictor) or model.kind != kind:
+            raise ValueError(f"--init {args.init} holds a {model.kind} model, not {kind}")
+        added = model.extend_classes(train)
+        print(f"{kind}: warm start from {args.init}, {added} new classes", file=sys.stderr)
+        return model, None
     hparams = json.loads(args.hparams).get(kind, {}) if args.hparams else {}
     return KINDS[kind](train.config, seed=args.seed, **hparams), None
 
@@ -216,7 +224,7 @@ def refit_metrics(out: Path, kind: str, args: argparse.Namespace) -> dict | None
     if ckpt.exists() or not metrics.exists():
         return None
     m = json.loads(metrics.read_text())
-    same = m.get("data_fingerprint") == fingerprint(args.data) and m.get("train_args") == train_args(args)
+    same = m.get("data_fingerprint") == data_fingerprint(args) and m.get("train_args") == train_args(args)
     return m if same else None
 
 
@@ -251,7 +259,9 @@ def summarise(model: Predictor, state: FitState, train: Dataset, val: Dataset, a
         "info": {k: v for k, v in model.info.items() if k not in ("best", "train_settings")},
         "inference_ms_per_scene": inference_ms(model, val),
         "checkpoint": str(Path(args.out) / f"{model.kind}.pt"),
-        "data_fingerprint": fingerprint(args.data),
+        "data_fingerprint": data_fingerprint(args),
+        **({"mix": args.mix} if getattr(args, "extra", None) else {}),
+        **({"init": str(args.init)} if getattr(args, "init", None) else {}),
         "train_args": train_args(args),
     }
     if isinstance(model, AssignmentPredictor):  # exact MICP assignment among the first candidates
@@ -262,7 +272,46 @@ def summarise(model: Predictor, state: FitState, train: Dataset, val: Dataset, a
 def train_args(args: argparse.Namespace) -> dict:
     """The arguments that change what a training run produces."""
     keys = ("epochs", "batch_size", "lr", "max_minutes", "seed", "val_fraction", "limit", "hparams")
-    return {k: getattr(args, k) for k in keys}
+    out = {k: getattr(args, k) for k in keys}
+    if getattr(args, "init", None):
+        out["init"] = str(args.init)
+    return out
+
+
+def data_fingerprint(args: argparse.Namespace) -> str:
+    """The training data's fingerprint: the dataset's, or that of all of them with --extra."""
+    roots = [args.data, *(getattr(args, "extra", None) or [])]
+    if len(roots) == 1:
+        return fingerprint(args.data)
+    payload = json.dumps([fingerprint(r) for r in roots])
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def load_training(args: argparse.Namespace) -> tuple[Dataset, Dataset]:
+    """(train, val) from --data and every --extra dataset, each split by its own sampler
+    groups; ``args.mix`` records what each part gave."""
+    trains, vals, args.mix = [], [], []
+    for root in [args.data, *(args.extra or [])]:
+        data = load_dataset(root, "train")
+        if args.limit is not None:
+            data = data.subset(np.arange(min(args.limit, len(data))))
+        manifest = read_manifest(root)
+        group_size = manifest.get("sampler", {}).get("group_size", 1)
+        train, val = split_validation(data, args.val_fraction, args.seed, group_size)
+        trains.append(train)
+        vals.append(val)
+        args.mix.append(
+            {
+                "data": str(root),
+                "source": manifest.get("source", "sampled"),
+                "round": manifest.get("round", 0),
+                "sampler_mix": manifest.get("mix"),
+                "n_train": len(train),
+                "n_val": len(val),
+                "fingerprint": fingerprint(root),
+            }
+        )
+    return concat_datasets(trains), concat_datasets(vals)
 
 
 def trained_on(out: Path, kind: str, args: argparse.Namespace) -> bool:
@@ -272,7 +321,7 @@ def trained_on(out: Path, kind: str, args: argparse.Namespace) -> bool:
     if not (metrics.exists() and ckpt.exists()):
         return False
     m = json.loads(metrics.read_text())
-    return m.get("data_fingerprint") == fingerprint(args.data) and m.get("train_args") == train_args(args)
+    return m.get("data_fingerprint") == data_fingerprint(args) and m.get("train_args") == train_args(args)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -292,6 +341,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--limit", type=int, default=None, help="use only the first N training problems")
     ap.add_argument(
         "--hparams", default=None, help='JSON per kind, e.g. \'{"global": {"max_classes": 5000}}\''
+    )
+    ap.add_argument(
+        "--extra",
+        type=Path,
+        action="append",
+        default=[],
+        help="another dataset whose train split is added (repeatable; same config)",
+    )
+    ap.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="warm start from this CoCo checkpoint (classes it lacks are appended)",
     )
     ap.add_argument("--resume", action="store_true", help="continue from <kind>.last.pt where present")
     ap.add_argument(
@@ -341,12 +403,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    data = load_dataset(args.data, "train")
-    if args.limit is not None:
-        data = data.subset(np.arange(min(args.limit, len(data))))
-    group_size = read_manifest(args.data).get("sampler", {}).get("group_size", 1)
-    train, val = split_validation(data, args.val_fraction, args.seed, group_size)
-    print(f"{args.data}: {len(train)} training / {len(val)} validation problems", file=sys.stderr)
+    train, val = load_training(args)
+    names = " + ".join(str(r) for r in [args.data, *args.extra])
+    print(f"{names}: {len(train)} training / {len(val)} validation problems", file=sys.stderr)
     kinds = ORDER if args.model == "all" else (args.model,)
     try:
         for kind in kinds:
