@@ -36,7 +36,7 @@ HORIZONS := $(if $(IS_PAPER),7 9 11,)
 STEPS ?= 7
 HORIZON_N ?= 33000
 HORIZON_MINUTES ?= 15
-NB_NAMES := 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop
+NB_NAMES := 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop 08_coverage
 
 # ---- File targets. A dataset is current when its manifest says complete (an interrupted
 # run is resumed); everything else when it is newer than its inputs.
@@ -96,7 +96,7 @@ test: lint
 		$(NB_NAMES:%=build/notebooks/ci/%.ipynb)
 	$(MAKE) --no-print-directory check-html PROFILE=paper
 
-ci-artifacts: evaluate generalization closed-loop
+ci-artifacts: evaluate generalization closed-loop coverage
 
 # ---- Data.
 data: $(DATA_DONE)
@@ -189,6 +189,7 @@ nb_inputs_02 := $(MODEL_FILES)
 nb_inputs_03 := $(FIG2)
 nb_inputs_04 := $(FIG3)
 nb_inputs_05 := $(RESULTS)/closed_loop.csv
+nb_inputs_08 := $(RESULTS)/coverage/summary.csv
 notebooks: $(NB_STAMPS)
 build/stamps/$(PROFILE)/%.done: notebooks/%.ipynb coco_core/report.py \
 		$$(nb_inputs_$$(firstword $$(subst _, ,$$*))) | $(STAMP)
@@ -254,9 +255,16 @@ models/path-cover/r2/coco.metrics.json: data/dagger/path-r2/manifest.json
 	$(PY) -m coco_core.train --data data/path --extra data/path-cover --extra data/dagger/path-r1 \
 		--extra data/dagger/path-r2 --init models/path-cover/r1/coco.pt --lr 3e-4 --model coco --out $(@D) \
 		--max-minutes 7 --skip-existing
-coverage: results/coverage/summary.csv
-results/coverage/summary.csv: $(COVER_MODELS) | $(STAMP)
+coverage: $(RESULTS)/coverage/summary.csv
+ifeq ($(IS_PAPER),)
+# ci: the committed models on the first 20 problems of each test split, 2 episodes x 4 steps
+$(RESULTS)/coverage/summary.csv: data/cover/manifest.json data/path-cover/manifest.json | $(STAMP)
+	$(PY) -m coco_core.coverage --out $(@D) --n 20 --scenes 2 --steps 4 \
+		--models paper paper-cover path path-cover-r2
+else
+$(RESULTS)/coverage/summary.csv: $(COVER_MODELS) | $(STAMP)
 	$(PY) -m coco_core.coverage --out $(@D)
+endif
 
 # sha256 sidecars (<file>.sha256) of the checkpoints under models/, checked at every load;
 # save() writes them for new checkpoints, this target for files put there by other means.

@@ -83,7 +83,9 @@ def single_solve(model: Model, set_name: str, root: str, out: Path, n: int | Non
         df = pd.read_parquet(path)
         if len(df) == n:
             return df
-    solver = OnlineSolver(load_predictor(ROOT / model.checkpoint), test.config, OnlineSettings(time_budget=CAP))
+    solver = OnlineSolver(
+        load_predictor(ROOT / model.checkpoint), test.config, OnlineSettings(time_budget=CAP)
+    )
     df = run_method(model.name, solver, test, n)
     df["overlap_pairs"] = overlap_pairs(test.obstacles[:n])
     df["test_set"] = set_name
@@ -110,7 +112,10 @@ def closed_loop(model: Model, set_name: str, root: str, out: Path, scenes: int, 
         for r in run_episode(ctl, test.config, test.x0[i], test.xg[i], test.obstacles[i], steps):
             rows.append({"episode": i, **r})
         if (i + 1) % 100 == 0:
-            print(f"   {model.name} loop {set_name}: {i + 1}/{scenes}, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+            print(
+                f"   {model.name} loop {set_name}: {i + 1}/{scenes}, {time.perf_counter() - t0:.0f} s",
+                file=sys.stderr,
+            )
     df = pd.DataFrame(rows)
     df["overlap_pairs"] = np.repeat(overlap_pairs(test.obstacles[:scenes]), steps + 1)
     _write(df, path)
@@ -119,7 +124,14 @@ def closed_loop(model: Model, set_name: str, root: str, out: Path, scenes: int, 
 
 def single_row(model: Model, set_name: str, df: pd.DataFrame) -> dict:
     s = summarize(df, CAP).iloc[0].to_dict()
-    keep = ("n", "feasible_within_cap", "optimal_share_of_feasible", "cost_ratio_mean", "time_median_ms", "time_p99_ms")
+    keep = (
+        "n",
+        "feasible_within_cap",
+        "optimal_share_of_feasible",
+        "cost_ratio_mean",
+        "time_median_ms",
+        "time_p99_ms",
+    )
     return {"model": model.name, "test_set": set_name, **{k: s[k] for k in keep}}
 
 
@@ -155,7 +167,9 @@ def by_overlap(df: pd.DataFrame) -> list[dict]:
                 "overlapping_pair": bool(has),
                 "n": len(g),
                 "feasible_within_cap": float((g["feasible"] & (g["time_total"] <= CAP)).mean()),
-                "optimal_share_of_feasible": float((ratio <= 1 + OPTIMAL_RTOL).mean()) if len(feas) else np.nan,
+                "optimal_share_of_feasible": float((ratio <= 1 + OPTIMAL_RTOL).mean())
+                if len(feas)
+                else np.nan,
                 "cost_ratio_mean": float(ratio.mean()) if len(feas) else np.nan,
             }
         )
@@ -197,7 +211,12 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"== {m.name} closed loop on {set_name}: {rows[-1]}", file=sys.stderr)
     pd.DataFrame(rows).to_csv(args.out / "summary.csv", index=False)
     pd.DataFrame(overlap).to_csv(args.out / "by_overlap.csv", index=False)
-    meta = {"cap_s": CAP, "optimal_rtol": OPTIMAL_RTOL, "models": [m.__dict__ for m in models], "splits": SPLITS}
+    meta = {
+        "cap_s": CAP,
+        "optimal_rtol": OPTIMAL_RTOL,
+        "models": [m.__dict__ for m in models],
+        "splits": SPLITS,
+    }
     meta |= {"scenes": args.scenes, "steps": args.steps, "n": args.n}
     (args.out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     print(pd.DataFrame(rows).to_string(index=False), file=sys.stderr)

@@ -28,7 +28,6 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from coco_core.config import FreeFlyerConfig
 from coco_core.data import SCHEMA, Profile, _row, _sha256, _write_atomic, load_dataset, solver_info
 from coco_core.micp import ScipSettings, solve_micp
 from coco_core.problem import Scene, Structure
@@ -138,8 +137,12 @@ def label_states(states: pd.DataFrame, config, out: Path, round_: int, workers: 
                 rows = pool.map(_label, [(config, settings, r) for r in chunk], chunksize=16)
                 table = pa.table({n: [r.get(n) for r in rows] for n in SCHEMA.names}, schema=SCHEMA)
                 for field in PROVENANCE:
-                    values = ["rollout"] * len(chunk) if field.name == "source" else (
-                        [round_] * len(chunk) if field.name == "round" else [r[field.name] for r in chunk]
+                    values = (
+                        ["rollout"] * len(chunk)
+                        if field.name == "source"
+                        else (
+                            [round_] * len(chunk) if field.name == "round" else [r[field.name] for r in chunk]
+                        )
                     )
                     table = table.append_column(field, pa.array(values, field.type))
                 _write_atomic(path, lambda p, t=table: pq.write_table(t, p))
@@ -167,7 +170,9 @@ def rollout_round(args: argparse.Namespace) -> dict:
         config = load_dataset(args.data[0], "train").config
         print(f"== round {args.round}: {len(states)} states from {states_path}", file=sys.stderr)
     else:
-        states, config = collect_states(args.model, args.data, args.episodes, args.steps, args.seed, args.round)
+        states, config = collect_states(
+            args.model, args.data, args.episodes, args.steps, args.seed, args.round
+        )
         _write_atomic(states_path, lambda p: states.to_parquet(p, index=False))
     settings = ScipSettings()
     shards = label_states(states, config, out, args.round, args.workers, settings)

@@ -579,7 +579,9 @@ class PerObstaclePredictor(_Classification, TorchPredictor):
             raise ValueError(f"the output layer has {last.out_features} logits for {old} classes")
         if added:
             with torch.no_grad():
-                last.weight = nn.Parameter(torch.cat([last.weight, last.weight.new_zeros(added, last.in_features)]))
+                last.weight = nn.Parameter(
+                    torch.cat([last.weight, last.weight.new_zeros(added, last.in_features)])
+                )
                 last.bias = nn.Parameter(torch.cat([last.bias, last.bias.min().expand(added).clone()]))
             last.out_features = len(self.dictionary)
         self.info.update(n_classes=len(self.dictionary), n_train=len(train))

@@ -53,9 +53,7 @@ class SamplerConfig:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.p_overlap + self.p_find_obs > 1.0 + 1e-12:
-            raise ValueError(
-                f"p_overlap + p_find_obs must be <= 1, got {self.p_overlap} + {self.p_find_obs}"
-            )
+            raise ValueError(f"p_overlap + p_find_obs must be <= 1, got {self.p_overlap} + {self.p_find_obs}")
 
     def to_dict(self) -> dict:
         """Every field; the coverage shares only when set (so the manifests of datasets made
@@ -134,7 +132,10 @@ def _draw_find_obs(rng, n: int, config: FreeFlyerConfig, sc: SamplerConfig, anch
 
 
 def group_mode(
-    group: int, seed: int | tuple[int, ...], sampler: SamplerConfig, config: FreeFlyerConfig = FreeFlyerConfig()
+    group: int,
+    seed: int | tuple[int, ...],
+    sampler: SamplerConfig,
+    config: FreeFlyerConfig = FreeFlyerConfig(),
 ) -> str:
     """The generator of box set ``group``: "random", "between", "overlap" or "find_obs"."""
     return _group_draws(group, seed, config, sampler)[2]

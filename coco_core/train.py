@@ -19,8 +19,8 @@ the CoCo CNN stops at ``--max-minutes`` (default 28) with its learning rate anne
 from __future__ import annotations
 
 import argparse
-import hashlib
 import csv
+import hashlib
 import io
 import json
 import math

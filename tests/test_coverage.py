@@ -83,7 +83,9 @@ def test_extended_dictionary_keeps_old_ids():
 def test_extra_data_and_warm_start(tiny_root, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     common = ["--no-progress", "--threads", "1", "--epochs", "1", "--model", "coco"]
-    assert train_mod.main(["--data", str(tiny_root), "--extra", str(tiny_root), "--out", str(a), *common]) == 0
+    assert (
+        train_mod.main(["--data", str(tiny_root), "--extra", str(tiny_root), "--out", str(a), *common]) == 0
+    )
     m = json.loads((a / "coco.metrics.json").read_text())
     assert [p["n_train"] for p in m["mix"]] == [m["n_train"] // 2] * 2
     first = load_predictor(a / "coco.pt")
