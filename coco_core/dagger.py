@@ -8,7 +8,8 @@ checkpoint ``M``) out for ``--steps`` steps from the starts of ``--episodes`` tr
 drawn (seeded) evenly from each ``--data`` train split. Every visited state after the start
 becomes a problem: that scene's boxes and goal, the state as x0. A state at the goal (within
 5 cm, under 2 cm/s) counts once per episode: an episode that parks would otherwise fill the
-round with one problem. Rows keep the dataset schema plus their provenance (``source`` =
+round with one problem. A state within ``STATE_TOL`` (1e-6) of a velocity or table bound is
+clipped onto it, as the controller does. Rows keep the dataset schema plus their provenance (``source`` =
 "rollout", ``round``, ``episode``, ``step``, the scene's dataset and index); the manifest records
 the model (and its sha256), the seed and the scenes. States are written first (``states.parquet``)
 and labelled shard by shard, so an interrupted round resumes where it stopped.
@@ -28,6 +29,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from coco_core.control import STATE_TOL
 from coco_core.data import SCHEMA, Profile, _row, _sha256, _write_atomic, load_dataset, solver_info
 from coco_core.micp import ScipSettings, solve_micp
 from coco_core.problem import Scene, Structure
@@ -107,8 +109,13 @@ _STRUCT: dict = {}
 def _label(task: tuple) -> dict:
     """One state -> a dataset row (the start is checked as any scene is; a bad one is an error row)."""
     config, settings, rec = task
+    x0 = np.asarray(rec["x0"], float)
+    # the controller accepts a state within STATE_TOL of a bound and plans from it clipped onto
+    # the bound (velocities at the speed limit are common along a path); so does the label
+    near = (x0 >= config.x_min - STATE_TOL) & (x0 <= config.x_max + STATE_TOL)
+    x0 = np.where(near, np.clip(x0, config.x_min, config.x_max), x0)
     try:
-        scene = Scene(rec["x0"], rec["xg"], rec["obstacles"], config)
+        scene = Scene(x0, rec["xg"], rec["obstacles"], config)
     except ValueError as exc:
         row = {name: None for name in SCHEMA.names}
         row |= {"index": rec["index"], "x0": list(rec["x0"]), "xg": list(rec["xg"])}
