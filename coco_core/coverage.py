@@ -195,20 +195,20 @@ def main(argv: list[str] | None = None) -> int:
     models = [known[n] for n in (args.models or known) if (ROOT / known[n].checkpoint).exists()]
     args.out.mkdir(parents=True, exist_ok=True)
     rows, overlap = [], []
-    with limit_threads(1):
-        for m in models:
-            for set_name, root in SPLITS[m.family].items():
-                df = single_solve(m, set_name, root, args.out, args.n)
-                rows.append(single_row(m, set_name, df))
-                overlap += by_overlap(df)
-                print(f"== {m.name} on {set_name}: {rows[-1]}", file=sys.stderr)
-            if m.family == "path" and not args.no_loop:
-                for set_name, root in SPLITS["path"].items():
-                    test = load_dataset(ROOT / root, "test")
-                    steps = closed_loop(m, set_name, root, args.out, args.scenes, args.steps)
-                    xg_of = {i: test.xg[i] for i in range(args.scenes)}
-                    rows.append(loop_row(m, set_name, steps, xg_of, test.config))
-                    print(f"== {m.name} closed loop on {set_name}: {rows[-1]}", file=sys.stderr)
+    limit_threads()
+    for m in models:
+        for set_name, root in SPLITS[m.family].items():
+            df = single_solve(m, set_name, root, args.out, args.n)
+            rows.append(single_row(m, set_name, df))
+            overlap += by_overlap(df)
+            print(f"== {m.name} on {set_name}: {rows[-1]}", file=sys.stderr)
+        if m.family == "path" and not args.no_loop:
+            for set_name, root in SPLITS["path"].items():
+                test = load_dataset(ROOT / root, "test")
+                steps = closed_loop(m, set_name, root, args.out, args.scenes, args.steps)
+                xg_of = {i: test.xg[i] for i in range(args.scenes)}
+                rows.append(loop_row(m, set_name, steps, xg_of, test.config))
+                print(f"== {m.name} closed loop on {set_name}: {rows[-1]}", file=sys.stderr)
     pd.DataFrame(rows).to_csv(args.out / "summary.csv", index=False)
     pd.DataFrame(overlap).to_csv(args.out / "by_overlap.csv", index=False)
     meta = {
