@@ -140,6 +140,14 @@ def loop_row(model: Model, set_name: str, steps: pd.DataFrame, xg_of: dict, conf
 
     run = steps[steps["status"] != "end"]
     eps = episodes_of(steps, config, xg_of)
+    ratio = {}
+    ref_path = ROOT / "results" / "closed_loop" / "scip_uncapped.parquet"
+    if set_name == "original" and ref_path.exists():  # SCIP uncapped on the same scenes (make closed-loop)
+        ref = pd.read_parquet(ref_path)
+        ref = episodes_of(ref[ref["episode"].isin(eps["episode"])], config, xg_of)
+        both = eps.merge(ref, on="episode", suffixes=("", "_ref"))
+        r = both["cost"] / both["cost_ref"]
+        ratio = {"cost_vs_scip_median": float(r.median()), "cost_vs_scip_mean": float(r.mean())}
     return {
         "model": model.name,
         "test_set": f"closed_loop_{set_name}",
@@ -152,6 +160,7 @@ def loop_row(model: Model, set_name: str, steps: pd.DataFrame, xg_of: dict, conf
         "unsafe_steps": int(eps["unsafe_steps"].sum()),
         "time_median_ms": float(1e3 * run["time_s"].median()),
         "time_p99_ms": float(1e3 * run["time_s"].quantile(0.99)),
+        **ratio,
     }
 
 
