@@ -61,6 +61,10 @@ def controller_specs(path_config: FreeFlyerConfig) -> dict:
             "CoCo, path-safe model (shifted strategy after the network's first)",
             coco("path/coco.pt"),
         ),
+        "coco_path_cover": (
+            "CoCo, path-safe, coverage data + 2 DAgger rounds (the default)",
+            coco("path-cover/r2/coco.pt"),
+        ),
         "coco_path_shift_first": (
             "CoCo, path-safe model, shifted strategy tried first",
             coco("path/coco.pt", shift_at=0),

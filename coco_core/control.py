@@ -53,7 +53,8 @@ SAFE_TOL = 5e-7
 #: planned from its projection onto that face (measurement noise near a face); the plan's inputs
 #: are then checked from the measured state itself, exactly.
 SNAP = 2e-3
-DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "path" / "coco.pt"
+#: the path-safe CNN trained with coverage data and two DAgger rounds (``make coverage``)
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "path-cover" / "r2" / "coco.pt"
 STATE_FIELDS = ("p_x", "p_y", "v_x", "v_y")
 
 
@@ -274,7 +275,7 @@ class Controller:
 
     @classmethod
     def load(cls, path: str | Path | None = None, **options) -> Controller:
-        """CoCo from a checkpoint (default: the committed path-safe model ``models/path/coco.pt``)."""
+        """CoCo from a checkpoint (default: :data:`DEFAULT_MODEL`, the committed path-safe model)."""
         from coco_core.models import load_predictor
 
         path = Path(path) if path is not None else DEFAULT_MODEL

@@ -344,10 +344,10 @@ def test_controller_load_checks_the_path_and_is_thread_safe():
 
 
 def test_committed_path_model_drives_the_loop():
-    from pathlib import Path
+    from coco_core.control import DEFAULT_MODEL
 
-    if not Path("models/path/coco.pt").exists():
-        pytest.skip("models/path/coco.pt not trained yet (make train PROFILE=path)")
+    if not DEFAULT_MODEL.exists():
+        pytest.skip(f"{DEFAULT_MODEL} not trained yet (make coverage)")
     ctl = Controller.load()
     assert ctl.config.collision == "path" and ctl.config.terminal == "rest"
     from coco_core.sampler import sample_scene

@@ -27,7 +27,7 @@ def model():
 def test_committed_checkpoints_carry_a_matching_sha256():
     from coco_core.models import check_sha256
 
-    for path in sorted(DEFAULT_MODEL.parent.parent.glob("*/*.pt")):
+    for path in sorted(DEFAULT_MODEL.parent.parent.glob("**/*.pt")):
         if path.name == "knn.pt" or path.name.endswith(".last.pt"):
             continue
         assert sha256_path(path).exists(), f"{path}: run `make checksums`"
