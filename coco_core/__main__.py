@@ -27,7 +27,9 @@ import sys
 import threading
 from pathlib import Path
 
-DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "paper" / "coco.pt"
+#: the paper-formulation CNN trained with coverage data (`make coverage`); Figures 2 and 3 use
+#: models/paper/coco.pt
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "paper-cover" / "coco.pt"
 
 #: longest input line accepted, in characters (1,000 boxes of full-precision floats fit)
 MAX_LINE_CHARS = 200_000
