@@ -35,7 +35,16 @@ import numpy as np
 import scipy.sparse as sp
 
 from coco_core.config import FreeFlyerConfig
-from coco_core.problem import FACE_AXIS, FACE_SIGN, N_FACES, START_TOL, Formulation, Scene, Structure
+from coco_core.problem import (
+    FACE_AXIS,
+    FACE_SIGN,
+    N_FACES,
+    START_TOL,
+    Formulation,
+    Scene,
+    Structure,
+    dynamics,
+)
 from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, Solution
 
 _SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
@@ -106,6 +115,127 @@ class _Conic:
             updates["b"] = (self.face_index, face_b)
         self.solver.update(**updates)
         return self.solver.solve()
+
+
+@dataclass(frozen=True)
+class CondensedSettings(ClarabelSettings):
+    """The condensed problem is better conditioned: tighter tolerances cost about one
+    iteration and keep optima within ~1e-8 of a 1e-10 solve; equilibration does not pay."""
+
+    tol: float = 1e-8
+    tol_ktratio: float = 1e-7
+    equilibrate: bool = False
+
+    def make(self) -> clarabel.DefaultSettings:
+        s = super().make()
+        s.equilibrate_enable = self.equilibrate
+        return s
+
+
+class _Condensed:
+    """The pinned problem of the quadratic cost over the inputs alone.
+
+    The states are eliminated through the dynamics, ``x_k = F_k x0 + S_k u`` for knots
+    k = 1..N, and with the binaries pinned every linear row bounds one state of one knot: the
+    table and the velocity box, and each face row ``SIGN * p <= h + M y`` (enforced or relaxed)
+    caps a knot's position on one axis. So the problem is 2 N inputs, a fixed Hessian, two
+    bounds per knot state and N input cones, whatever the number of boxes: one Clarabel
+    problem of fixed sparsity, of which only the bounds change per candidate (and the linear
+    cost per scene). Rows: ``[zero: v_N (terminal rest)] [upper: p, v] [lower: p, v] [cones]``.
+    """
+
+    def __init__(self, config: FreeFlyerConfig, settings: clarabel.DefaultSettings):
+        self.config = c = config
+        self.path = config.collision == "path"
+        n = c.n_steps
+        A, B = dynamics(c)
+        S, F = np.zeros((n, 4, 2 * n)), np.zeros((n, 4, 4))
+        powers = [np.eye(4)]
+        for _ in range(n):
+            powers.append(A @ powers[-1])
+        for k in range(1, n + 1):
+            F[k - 1] = powers[k]
+            for t in range(k):
+                S[k - 1, :, 2 * t : 2 * t + 2] = powers[k - 1 - t] @ B
+        self.S, self.F = S.reshape(4 * n, 2 * n), F.reshape(4 * n, 4)
+        q = np.tile(np.asarray(c.q_diag, float), n)
+        self.q_diag = np.asarray(c.q_diag, float)
+        self.H = 2.0 * (self.S.T @ (q[:, None] * self.S) + np.diag(np.tile(np.asarray(c.r_diag, float), n)))
+        self.Sq2 = 2.0 * self.S.T * q  # the linear cost: Sq2 @ (F x0 - xg per knot)
+        pos = (4 * np.arange(n)[:, None] + np.arange(2)).ravel()  # (knot, axis) rows of S
+        vel = pos + 2
+        self.rest = c.terminal == "rest"
+        zero = [self.S[4 * (n - 1) + 2 : 4 * n]] if self.rest else []
+        self.n_zero = 2 if self.rest else 0
+        Su = [self.S[pos], self.S[vel]]
+        cones = []
+        for t in range(n):
+            blk = np.zeros((3, 2 * n))
+            blk[1, 2 * t] = blk[2, 2 * t + 1] = -1.0
+            cones.append(blk)
+        A_all = np.vstack(zero + Su + [-m for m in Su] + cones)
+        self.pos, self.vel = pos, vel
+        z, m2 = self.n_zero, 2 * n
+        self.up_p, self.up_v = slice(z, z + m2), slice(z + m2, z + 2 * m2)
+        self.lo_p, self.lo_v = slice(z + 2 * m2, z + 3 * m2), slice(z + 3 * m2, z + 4 * m2)
+        self.b = np.zeros(A_all.shape[0])
+        self.b[z + 4 * m2 :] = np.tile([c.umax, 0.0, 0.0], n)
+        self.b[self.up_p] = self.b[self.lo_p] = 1.0  # any data builds the solver; load() sets it
+        self.b[self.up_v] = self.b[self.lo_v] = c.vel_max
+        cone_t = ([clarabel.ZeroConeT(z)] if z else []) + [clarabel.NonnegativeConeT(4 * m2)]
+        cone_t += [clarabel.SecondOrderConeT(3) for _ in range(n)]
+        self.solver = clarabel.DefaultSolver(
+            sp.triu(sp.csc_matrix(self.H)).tocsc(),
+            np.zeros(2 * n),
+            sp.csc_matrix(A_all),
+            self.b,
+            cone_t,
+            settings,
+        )
+        self.p_max = np.asarray(c.pos_max, float)
+        self.x0 = self.f_pos = None
+
+    def load(self, scene: Scene) -> None:
+        n = self.config.n_steps
+        self.x0 = x0 = scene.x0
+        f = self.F @ x0
+        dx = f - np.tile(scene.xg, n)
+        self.f = f
+        self.f_pos = f[self.pos].reshape(n, 2)
+        self.g = self.Sq2 @ dx
+        d0 = x0 - scene.xg
+        self.const = float(dx @ (np.tile(self.q_diag, n) * dx) + d0 @ (self.q_diag * d0))
+        vmax, f_vel = self.config.vel_max, f[self.vel]
+        self.b[self.up_v] = vmax - f_vel
+        self.b[self.lo_v] = f_vel + vmax
+        if self.rest:
+            self.b[: self.n_zero] = -f[4 * n - 2 :]
+        self.pending = True
+
+    def solve(self, rhs: np.ndarray):
+        """``rhs``: every face row's right-hand side ``h + M y``, (box, step, face). Returns
+        Clarabel's solution, x, u; None when the start breaks a face enforced on segment 0."""
+        cap = rhs.min(axis=0, initial=np.inf)  # (step, face): the tightest row per face
+        if self.path:
+            x0 = self.x0[FACE_AXIS]
+            if np.any(FACE_SIGN * x0 > cap[0] + START_TOL):
+                return None
+            cap = np.minimum(cap, np.vstack([cap[1:], cap[-1:]]))  # knot k: segments k - 1, k
+        b = self.b
+        b[self.up_p] = (np.minimum(cap[:, 0::2], self.p_max) - self.f_pos).ravel()
+        b[self.lo_p] = (self.f_pos + np.minimum(cap[:, 1::2], 0.0)).ravel()
+        if self.pending:
+            self.solver.update(q=self.g, b=b)
+            self.pending = False
+        else:
+            self.solver.update(b=b)
+        sol = self.solver.solve()
+        u = np.asarray(sol.x)
+        x = np.empty((self.config.n_knots, 4))
+        x[0] = self.x0
+        x[1:].flat = self.S @ u + self.f
+        cost = self.const + float(self.g @ u) + 0.5 * float(u @ (self.H @ u))
+        return sol, x, u.reshape(-1, 2), cost
 
 
 class PositionScreen:
@@ -224,6 +354,8 @@ class PinnedProblem:
         n_obstacles: int,
         settings: ClarabelSettings = ClarabelSettings(),
         screen: bool = True,
+        condensed: bool = True,
+        condensed_settings: ClarabelSettings = CondensedSettings(),
     ):
         self.config = config
         self.structure = s = Structure(config, n_obstacles)
@@ -252,6 +384,13 @@ class PinnedProblem:
         self.form: Formulation | None = None
         self.compact = True
         self.screen = PositionScreen(config) if screen else None
+        #: the quadratic cost's problem over the inputs alone (see _Condensed); None: the
+        #: conic forms above solve (the norm cost, or condensed=False: the reference)
+        self._cond = (
+            _Condensed(config, condensed_settings.make())
+            if condensed and config.cost == "quadratic"
+            else None
+        )
 
     @property
     def n_obstacles(self) -> int:
@@ -262,15 +401,21 @@ class PinnedProblem:
         self.form = f = Formulation(self.config, scene, self.structure)
         relaxed = (f.h_bin + f.m_bin).reshape(-1, N_FACES)
         self.compact = bool(np.all(relaxed >= self._reach - 1e-9))  # rounding of h + (reach - h)
-        if not self.compact and self._full is None:
-            self._full = _Conic(self.structure, self.structure.G, self._settings)
-        (self._compact if self.compact else self._full).load(f)
+        if self._cond is not None:
+            self._cond.load(scene)
+        else:
+            if not self.compact and self._full is None:
+                self._full = _Conic(self.structure, self.structure.G, self._settings)
+            (self._compact if self.compact else self._full).load(f)
         if self.screen is not None:
             self.screen.load(scene)
         return f
 
-    def solve(self, y, scene: Scene | None = None) -> Solution:
-        """Solve with the binaries pinned to y; statuses: optimal, infeasible or error."""
+    def solve(self, y, scene: Scene | None = None, *, screened: bool = False) -> Solution:
+        """Solve with the binaries pinned to y; statuses: optimal, infeasible or error.
+
+        ``screened``: y already passed the position screen (the online solver's pairwise
+        stream), so it is not screened again."""
         if scene is not None:
             self.load(scene)
         if self.form is None:
@@ -281,8 +426,10 @@ class PinnedProblem:
             raise ValueError(f"y must have {self.structure.n_binaries} entries, got {y.size}")
         t0 = time.perf_counter()
         held = y.reshape(-1, self.config.n_steps, N_FACES) < 0.5  # enforced faces
-        if self.screen is not None and self.screen.infeasible(held):
+        if self.screen is not None and not screened and self.screen.infeasible(held):
             return _screened("position intervals", t0)
+        if self._cond is not None:
+            return self._solve_condensed(held, y, f, t0)
         sol = (
             self._solve_compact(held, f)
             if self.compact
@@ -297,6 +444,21 @@ class PinnedProblem:
             x, u = f.layout.split(z)
             y = y.reshape(self.n_obstacles, self.config.n_steps, N_FACES)
             return Solution(OPTIMAL, f.cost(z), x, u, y, elapsed, info=info)
+        status = INFEASIBLE if sol.status in _INFEASIBLE else ERROR
+        return Solution(status, solve_time=elapsed, info=info)
+
+    def _solve_condensed(self, held: np.ndarray, y: np.ndarray, f: Formulation, t0: float) -> Solution:
+        if self.compact and np.any(held[..., 0::2] & held[..., 1::2]):
+            return _screened("opposite faces enforced", t0)
+        n = self.config.n_steps
+        out = self._cond.solve((f.h_bin + f.m_bin * y).reshape(-1, n, N_FACES))
+        if out is None:
+            return _screened("the start breaks a face enforced on segment 0", t0)
+        sol, x, u, cost = out
+        elapsed = time.perf_counter() - t0
+        info = {"iterations": int(sol.iterations), "clarabel_status": str(sol.status)}
+        if sol.status in _SOLVED:
+            return Solution(OPTIMAL, cost, x, u, y.reshape(-1, n, N_FACES), elapsed, info=info)
         status = INFEASIBLE if sol.status in _INFEASIBLE else ERROR
         return Solution(status, solve_time=elapsed, info=info)
 
