@@ -40,7 +40,7 @@ from coco_core import __version__, checks
 from coco_core.config import FreeFlyerConfig
 from coco_core.data import Dataset
 from coco_core.problem import N_FACES, Scene
-from coco_core.render import render_queries, render_samples
+from coco_core.render import render_patches, render_queries, render_samples
 from coco_core.strategies import StrategyDictionary, global_keys, strategy_masks
 
 FORMAT = "coco-predictor"
@@ -411,6 +411,7 @@ class TorchPredictor(Predictor):
         try:
             return self._fit(train, val, settings, on_batch, on_epoch, resume)
         finally:
+            self._mirror = None  # the weights changed: PerObstaclePredictor.mirror copies them anew
             if flushing:
                 torch.set_flush_denormal(False)
 
@@ -607,20 +608,31 @@ class PerObstaclePredictor(_Classification, TorchPredictor):
         self.check_obstacles(boxes.shape[1])
         if boxes.shape[1] == 0:
             return np.zeros((0, len(self.dictionary)), np.float32)
-        inputs = [t.numpy() for t in self._scene_inputs(x0, boxes)]
-        t1 = time.perf_counter()
-        out = self.mirror()(*inputs)
+        mirror = self.mirror()
+        if mirror.fused is not None and hasattr(self, "_patch_inputs"):
+            inputs = self._patch_inputs(x0[0], boxes[0])
+            t1 = time.perf_counter()
+            out = mirror.patches(*inputs)
+        else:
+            inputs = [t.numpy() for t in self._scene_inputs(x0, boxes)]
+            t1 = time.perf_counter()
+            out = mirror(*inputs)
         if timings is not None:
             timings["render"] = t1 - t0
             timings["network"] = time.perf_counter() - t1
         return out
 
     def mirror(self) -> NumpyMirror:
-        """The numpy copy of the net, refreshed whenever its parameters change."""
-        version = (id(self.net), sum(p._version for p in self.net.parameters()))
-        if getattr(self, "_mirror", None) is None or self._mirror_version != version:
-            self._mirror, self._mirror_version = NumpyMirror(self.net), version
+        """The numpy copy of the net, rebuilt when the net is replaced (load, build) or after
+        :meth:`fit`; weights changed in place by other means need :meth:`refresh_mirror`.
+        (Summing the parameters' versions on every call cost ~30 us of the hot path.)"""
+        if getattr(self, "_mirror", None) is None or self._mirror_net is not self.net:
+            self._mirror, self._mirror_net = NumpyMirror(self.net), self.net
         return self._mirror
+
+    def refresh_mirror(self) -> None:
+        """Forget the numpy copy: the next forward pass copies the net's weights again."""
+        self._mirror = None
 
 
 class NumpyMirror:
@@ -628,7 +640,7 @@ class NumpyMirror:
     then the ReLU MLP, then log-softmax. Mirrors ``_CocoNet`` and ``_MlpNet`` exactly (tests
     compare it with torch)."""
 
-    def __init__(self, net: nn.Module):
+    def __init__(self, net: nn.Module, dtype=np.float32):
         with torch.no_grad():
             convs = [m for m in getattr(net, "conv", []) if isinstance(m, nn.Conv2d)]
             for m in convs:
@@ -649,6 +661,58 @@ class NumpyMirror:
                 for m in head
                 if isinstance(m, nn.Linear)
             ]
+        self.fused = self._fuse(dtype) if len(self.convs) and self.convs[0][0].shape[0] == 12 else None
+
+    def _fuse(self, dtype) -> list:
+        """Weights for :meth:`patches`: the first layer takes (blue, query) instead of RGB, and
+        the head's first layer reads the conv features in (row, column, channel) order.
+        float32 weights have their subnormals flushed to zero (they would slow every matmul)."""
+
+        def cast(a):
+            a = np.asarray(a, dtype)
+            a[np.abs(a) < np.finfo(dtype).tiny] = 0.0
+            return a
+
+        w1, b1 = self.convs[0]
+        w1 = w1.reshape(2, 2, 3, -1)  # (dy, dx, RGB, out); RGB = (1 - blue, 1 - blue - q, 1 - q)
+        blue, query = -(w1[:, :, 0] + w1[:, :, 1]).reshape(4, -1), -(w1[:, :, 1] + w1[:, :, 2]).reshape(4, -1)
+        first = (cast(np.vstack([blue, query])), cast(b1 + w1.sum(axis=(0, 1, 2))))
+        layers = [(cast(w), cast(b)) for w, b in self.convs[1:]]
+        w0, b0 = self.linears[0]
+        c = self.convs[-1][0].shape[1]
+        n_conv = w0.shape[0] - self._n_extra(w0, c)
+        side = int(round((n_conv // c) ** 0.5))
+        conv_rows = w0[:n_conv].reshape(c, side, side, -1).transpose(1, 2, 0, 3).reshape(n_conv, -1)
+        head = [(cast(np.vstack([conv_rows, w0[n_conv:]])), cast(b0))]
+        head += [(cast(w), cast(b)) for w, b in self.linears[1:]]
+        return [first, layers, head]
+
+    @staticmethod
+    def _n_extra(w0: np.ndarray, c: int) -> int:
+        """Rows of the head's first layer that are not conv features (x0 and the box: 8 or 4)."""
+        for extra in (8, 4):
+            side2 = (w0.shape[0] - extra) / c
+            if side2 == int(side2) and int(side2**0.5) ** 2 == int(side2):
+                return extra
+        raise ValueError("cannot split the head's first layer into conv features and extra inputs")
+
+    def patches(self, pixels: np.ndarray, extra: np.ndarray) -> np.ndarray:
+        """Log-probabilities from :func:`coco_core.render.render_patches`' output: each conv
+        layer one GEMM over contiguous patches, no transposes."""
+        first, layers, head = self.fused
+        n = len(pixels)
+        x = pixels.reshape(-1, 8)
+        for w, b in (first, *layers):
+            x = x.reshape(-1, w.shape[0]) @ w
+            x += b
+            np.maximum(x, 0.0, out=x)
+        h = np.concatenate([x.reshape(n, -1), extra], axis=1, dtype=head[0][0].dtype)
+        for i, (w, b) in enumerate(head):
+            h = h @ w + b
+            if i + 1 < len(head):
+                np.maximum(h, 0.0, out=h)
+        h = h - h.max(axis=1, keepdims=True)
+        return h - np.log(np.exp(h).sum(axis=1, keepdims=True))
 
     def __call__(self, *inputs: np.ndarray) -> np.ndarray:
         if self.convs:
@@ -726,6 +790,15 @@ class CocoCNN(PerObstaclePredictor):
         image = render_samples(samples["boxes"][i], j, self.config.pos_max, self.hparams["image_size"])
         extra = self._extra(samples["states"][i], samples["scaled"][i, j])
         return (torch.from_numpy(image), extra), samples["labels"][idx]
+
+    def _patch_inputs(self, x0: np.ndarray, boxes: np.ndarray):
+        """One scene's inputs for :meth:`NumpyMirror.patches`: (blue, query) in conv-patch
+        order (:func:`render_patches`) and the extra features."""
+        pixels = render_patches(boxes, self.config.pos_max, self.hparams["image_size"])
+        states = np.broadcast_to(scaled_states(x0[None], self.config), (len(boxes), 4))
+        if not self.hparams["box_features"]:
+            return pixels, states
+        return pixels, np.concatenate([states, scaled_boxes(boxes, self.config)], axis=1)
 
     def _scene_inputs(self, x0: np.ndarray, boxes: np.ndarray):
         B, n_obs = boxes.shape[:2]

@@ -108,3 +108,44 @@ def render_samples(
 def render_scene(boxes: np.ndarray, pos_max: tuple[float, float], size: Size = 32) -> np.ndarray:
     """The query images of one scene: (n_obs, 3, H, W), for the online hot path."""
     return render_queries(np.asarray(boxes)[None], pos_max, size)[0]
+
+
+def _patch_order(h: int, w: int, levels: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column of every pixel in conv-patch order (see :func:`render_patches`)."""
+    two = (2,) * (2 * levels)
+    idx = np.indices((h >> levels, w >> levels, *two)).reshape(2 * levels + 2, -1)
+    rows, cols = idx[0] << levels, idx[1] << levels
+    for k in range(levels):  # level L first: weight 2^(L-1), down to level 1: weight 1
+        rows = rows + (idx[2 + 2 * k] << (levels - 1 - k))
+        cols = cols + (idx[3 + 2 * k] << (levels - 1 - k))
+    return rows, cols
+
+
+_ORDERS: dict = {}
+
+
+def render_patches(
+    boxes: np.ndarray, pos_max: tuple[float, float], size: Size = 32, levels: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
+    """One scene's query images as the two numbers their colours are made of, the blue share
+    and the queried box's coverage: (n_obs, H * W / 4, 8) float32, pixels in the order a
+    stack of ``levels`` 2x2 stride-2 convolutions reads them, (I, J, d_L, e_L, ..., d_1, e_1)
+    with pixel row ``2^L I + 2^(L-1) d_L + ... + d_1`` (columns alike, with J and e), each
+    first-layer patch as its 4 pixels' blue shares, then their 4 coverages. Every layer's patches are then
+    contiguous rows, so each layer is one GEMM without transposes.
+
+    The RGB pixel is ``(1 - blue, 1 - blue - query, 1 - query)`` (:func:`_compose`; its clip at
+    0 never binds, since blue <= 1 - query): an affine map that a first layer absorbs.
+    """
+    h, w = image_shape(size)
+    if h % 2**levels or w % 2**levels:
+        raise ValueError(f"image size {size!r} is not a multiple of 2^{levels}")
+    key = (h, w, levels)
+    if key not in _ORDERS:
+        _ORDERS[key] = tuple(a.reshape(-1, 4) for a in _patch_order(h, w, levels))
+    r_idx, c_idx = _ORDERS[key]
+    rows, cols = box_coverage(np.asarray(boxes)[None], pos_max, size)
+    query = rows[0][:, r_idx] * cols[0][:, c_idx]  # (n_obs, H * W / 4, 4): gathered, multiplied
+    blue = np.minimum(query.sum(axis=0) - query, 1.0 - query)
+    np.maximum(blue, 0.0, out=blue)
+    return np.concatenate([blue, query], axis=2)

@@ -125,3 +125,28 @@ def test_rejects_bad_shapes():
         render_queries(np.zeros((3, 4)), TABLE)
     with pytest.raises(ValueError, match="query"):
         render_samples(np.zeros((2, 3, 4)), np.zeros(3, int), TABLE)
+
+
+def test_patches_are_the_query_images_reordered():
+    """render_patches holds render_scene's pixels (blue = 1 - R, query = 1 - B, G = 1 - both),
+    each where a 3-level 2x2 conv stack reads it."""
+    from coco_core.config import FreeFlyerConfig
+    from coco_core.render import render_patches, render_scene
+    from coco_core.sampler import sample_scene
+
+    cfg = FreeFlyerConfig()
+    for i in range(3):
+        boxes = sample_scene(i, 5, cfg).boxes
+        img = render_scene(boxes, cfg.pos_max, 32)  # (n, 3, 32, 32)
+        p = render_patches(boxes, cfg.pos_max, 32).reshape(len(boxes), 4, 4, 2, 2, 2, 2, 2, 4)
+        # (n, I, J, d3, e3, d2, e2, [blue, query], (d1, e1)) -> (n, channel, row, column)
+        p = (
+            p.reshape(*p.shape[:-1], 2, 2)
+            .transpose(0, 7, 1, 3, 5, 8, 2, 4, 6, 9)
+            .reshape(len(boxes), 2, 32, 32)
+        )
+        blue, query = p[:, 0], p[:, 1]
+        np.testing.assert_allclose(img[:, 0], 1 - blue, atol=1e-6)
+        np.testing.assert_allclose(img[:, 1], np.maximum(1 - blue - query, 0), atol=1e-6)
+        np.testing.assert_allclose(img[:, 2], 1 - query, atol=1e-6)
+        assert (1 - blue - query).min() >= -1e-6
