@@ -360,16 +360,17 @@ class OnlineSolver:
             if screen is not None and s.pair_screen:
                 stream = self._compatible(lp, pins, scene, screen, deadline)
             else:
-                stream = best_first(lp, s.top_k)
+                stream = ((classes, False) for classes in best_first(lp, s.top_k))
             seen: set[bytes] = set()
-            for classes in stream:
+            for classes, checked in stream:
                 y = pins[classes]
                 key = y.tobytes()
                 if key not in seen:  # two classes can share a pin
                     seen.add(key)
-                    yield y
+                    yield y, checked
         else:
-            yield from self.predictor.candidates(scene, s.max_solves)
+            for y in self.predictor.candidates(scene, s.max_solves):
+                yield y, False
 
     def _compatible(self, lp, pins, scene: Scene, screen, deadline: float) -> Iterator[np.ndarray]:
         """Class combinations that pass the position screen, best first. The all-top-1
@@ -381,7 +382,7 @@ class OnlineSolver:
         order, ranked = _ranked_classes(lp, s.top_k)
         n_obs = len(order)
         if np.isfinite(ranked[:, 0]).all():
-            yield order[:, 0]
+            yield order[:, 0], False
         if n_obs == 0:
             return
         usable = int(np.isfinite(lp).sum(axis=1).max())
@@ -398,7 +399,7 @@ class OnlineSolver:
             # each search node holds an (n_obs, k) mask, and a node pushes up to k children
             nodes = int(min(100_000, MAX_SEARCH_BYTES // (n_obs * k * k)))
             for ranks in compatible_first(ranked, clash, max_nodes=max(nodes, 1), deadline=deadline):
-                yield order[same, list(ranks)]
+                yield order[same, list(ranks)], True  # clash-free: it passes the position screen
             if k >= min(s.widen_to, usable, k_cap) or time.perf_counter() > deadline:
                 return
             order, ranked = _ranked_classes(lp, min(2 * k, s.widen_to, k_cap))
@@ -423,6 +424,7 @@ class OnlineSolver:
         except Exception as exc:  # noqa: BLE001
             return OnlineResult(ERROR, time_total=time.perf_counter() - t0, info={"error": _reason(exc)})
         deadline = t0 + s.time_budget
+        extra = tuple((y, False) for y in extra)
         stream = itertools.islice(
             _insert(self._assignments(scene, pinned.screen, deadline), extra, extra_at), s.max_candidates
         )
@@ -431,7 +433,7 @@ class OnlineSolver:
         best, extra, slowest = None, s.extra_solves, 0.0
         t_mark = time.perf_counter()
         try:
-            for y in stream:
+            for y, checked in stream:
                 t_now = time.perf_counter()
                 t_net += t_now - t_mark  # the forward pass runs lazily, before the first candidate
                 if t_now - t0 > s.time_budget:
@@ -442,7 +444,7 @@ class OnlineSolver:
                 # an extra solve must not push the answer past the budget
                 if best is not None and (extra == 0 or t_now - t0 + 2 * slowest > s.time_budget):
                     break
-                sol = pinned.solve(y)
+                sol = pinned.solve(y, None, checked)
                 t_mark = time.perf_counter()
                 t_solves += t_mark - t_now
                 solver += sol.solve_time

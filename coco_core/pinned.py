@@ -411,7 +411,7 @@ class PinnedProblem:
             self.screen.load(scene)
         return f
 
-    def solve(self, y, scene: Scene | None = None, *, screened: bool = False) -> Solution:
+    def solve(self, y, scene: Scene | None = None, screened: bool = False) -> Solution:
         """Solve with the binaries pinned to y; statuses: optimal, infeasible or error.
 
         ``screened``: y already passed the position screen (the online solver's pairwise

@@ -293,7 +293,8 @@ class Formulation:
     """The MICP of one scene: a :class:`Structure` plus the scene-dependent vectors."""
 
     def __init__(self, config: FreeFlyerConfig, scene: Scene, structure: Structure | None = None):
-        scene.check(config)
+        if scene.config is not config and scene.config != config:
+            scene.check(config)  # a scene built with this config was checked on construction
         self.config, self.scene = config, scene
         if structure is None:
             structure = Structure(config, scene.n_obstacles)
