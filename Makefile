@@ -53,7 +53,8 @@ HORIZON_MODELS := $(HORIZONS:%=$(H_MODELS)/coco.metrics.json)
 NB_STAMPS := $(NB_NAMES:%=build/stamps/$(PROFILE)/%.done)
 HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
-.PHONY: env lock test lint format checksums bench-micp bench-online-solve tune-widening data audit \
+.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-online tune-widening \
+	data audit \
 	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
 	html check-html clean-env closed-loop profile FORCE
 # every file target is kept (none is an intermediate make may delete)
@@ -173,6 +174,16 @@ bench-micp: env
 
 bench-online-solve: env
 	$(PY) -m coco_core.bench online-solve --n 500 --out results/bench_online_solve.csv
+
+# The pinned solve: condensed against the conic Clarabel form, on the same 1,000 candidates.
+bench-pinned: env
+	$(PY) -m coco_core.bench pinned --n 1000 --out results/bench_pinned.csv
+
+# CoCo and tuned, uncapped SCIP (one thread) on the same 1,000 Figure-2 test problems in one
+# run, with the ratio of medians; resumes from results/bench_online_per_problem.csv (delete it
+# for a fresh run).
+bench-online: env
+	$(PY) -m coco_core.bench online --n 1000 --out results/bench_online.csv
 
 # CoCo's answer split into stages (load, render, network, solves, verify), median and p99, on
 # 1,000 Figure-2 test problems; once as the Makefile runs it (OMP_NUM_THREADS=1) and once with

@@ -1,4 +1,5 @@
-"""Benchmarks behind the README's tables: ``python -m coco_core.bench {micp,online-solve,profile}``.
+"""Benchmarks behind the README's tables:
+``python -m coco_core.bench {micp,online-solve,profile,pinned,online}``.
 
 Timings are wall-clock, one thread, on whatever machine runs them; each CSV row carries the
 machine description so tables from different machines are never mixed silently.
@@ -182,9 +183,113 @@ def bench_profile(data_root: Path, model: Path, n: int, progress: bool = True) -
     return _time_table("stage", per, lambda name, ms: {"mean_ms": float(ms.mean()), "omp_num_threads": env})
 
 
+def bench_pinned(data_root: Path, n: int, progress: bool = True) -> pd.DataFrame:
+    """The pinned solve, condensed (the default) against the conic Clarabel form it replaced,
+    side by side on the same n candidates: each test problem's own strategy and another
+    problem's (often infeasible), neither screened, in alternating order. Agreement: the same
+    verdict, and costs within 1e-6 relative; every condensed optimum is verified."""
+    from coco_core.data import load_dataset
+    from coco_core.progress import progress as show
+    from coco_core.threads import limit_threads
+    from coco_core.verify import verify
+
+    limit_threads()
+    test = load_dataset(data_root, "test")
+    cfg, n_obs = test.config, test.obstacles.shape[1]
+    solvers = {
+        "condensed": PinnedProblem(cfg, n_obs, screen=False),
+        "conic": PinnedProblem(cfg, n_obs, screen=False, condensed=False),
+    }
+    rng = np.random.default_rng(0)
+    times: dict[str, list] = {k: [] for k in solvers}
+    worst, disagree, unverified, feasible = 0.0, 0, 0, 0
+    for i in show(range(n), desc="bench-pinned", disable=not progress):
+        scene = test.scene(i // 2)
+        y = test.y[i // 2] if i % 2 == 0 else test.y[int(rng.integers(len(test)))]
+        sols = {}
+        for name in sorted(solvers, reverse=bool(i % 4 >= 2)):
+            solvers[name].load(scene)
+            t0 = time.perf_counter()
+            sols[name] = solvers[name].solve(y)
+            times[name].append(time.perf_counter() - t0)
+        a, b = sols["condensed"], sols["conic"]
+        disagree += a.status != b.status
+        if a.optimal and b.optimal:
+            feasible += 1
+            worst = max(worst, abs(a.cost - b.cost) / max(1.0, abs(b.cost)))
+            unverified += bool(verify(cfg, scene, a.x, a.u))
+    return _time_table(
+        "solver",
+        times,
+        lambda name, ms: {
+            "both_optimal": feasible,
+            "status_disagreements": disagree,
+            "max_rel_cost_diff": worst,
+            "unverified": unverified if name == "condensed" else np.nan,
+        },
+    )
+
+
+def bench_online(data_root: Path, model: Path, n: int, out: Path, progress: bool = True) -> pd.DataFrame:
+    """CoCo and tuned SCIP (uncapped, one thread) on the same first n test problems, one after
+    the other per problem, in one run: per method the time per answer (median, p99), feasible
+    share, and the ratio of SCIP's median to CoCo's. Each problem's row is appended to
+    ``<out stem>_per_problem.csv`` as it is done, so an interrupted run resumes there."""
+    from coco_core.data import load_dataset
+    from coco_core.models import load_predictor
+    from coco_core.online import OnlineSolver
+    from coco_core.progress import progress as show
+
+    test = load_dataset(data_root, "test")
+    solver = OnlineSolver(load_predictor(model), test.config)  # limits the threads to one
+    solver.warm_up(test.scene(0))
+    structure = Structure(test.config, test.obstacles.shape[1])
+    scip = ScipSettings()
+    journal = out.with_name(out.stem + "_per_problem.csv")
+    journal.parent.mkdir(parents=True, exist_ok=True)
+    done = pd.read_csv(journal) if journal.exists() else pd.DataFrame(columns=["i"])
+    todo = [i for i in range(min(n, len(test))) if i not in set(done["i"])]
+    for i in show(todo, desc="bench-online", disable=not progress):
+        scene = test.scene(i)
+        t0 = time.perf_counter()
+        r = solver.solve(scene)
+        t_coco = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        sol = solve_micp(test.config, scene, scip, structure)
+        t_scip = time.perf_counter() - t0
+        row = {
+            "i": i,
+            "coco_s": t_coco,
+            "coco_feasible": r.feasible,
+            "coco_cost": r.cost,
+            "scip_s": t_scip,
+            "scip_optimal": sol.optimal,
+            "scip_cost": sol.cost,
+        }
+        pd.DataFrame([row]).to_csv(journal, mode="a", header=not journal.exists(), index=False)
+    rows = pd.read_csv(journal)
+    rows = rows[rows["i"] < n]
+    both = rows["coco_feasible"].astype(bool) & rows["scip_optimal"].astype(bool)
+    gap = (rows["coco_cost"] - rows["scip_cost"]) / rows["scip_cost"].abs().clip(lower=1.0)
+    times = {"CoCo": rows["coco_s"].to_numpy(), "SCIP (tuned, uncapped)": rows["scip_s"].to_numpy()}
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    return _time_table(
+        "method",
+        times,
+        lambda name, ms: {
+            "feasible_share": float(
+                rows["coco_feasible"].astype(bool).mean() if name == "CoCo" else rows["scip_optimal"].mean()
+            ),
+            "optimal_share_of_feasible": float((gap[both] <= 1e-4).mean()) if name == "CoCo" else 1.0,
+            "scip_median_over_coco_median": med["SCIP (tuned, uncapped)"] / med["CoCo"],
+            "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+        },
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m coco_core.bench")
-    ap.add_argument("which", choices=["micp", "online-solve", "profile"])
+    ap.add_argument("which", choices=["micp", "online-solve", "profile", "pinned", "online"])
     ap.add_argument("--model", type=Path, default=Path("models/paper/coco.pt"))
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--seed", type=int, default=2024)
@@ -195,6 +300,10 @@ def main(argv: list[str] | None = None) -> int:
         df = bench_micp(args.n, args.seed, FreeFlyerConfig())
     elif args.which == "profile":
         df = bench_profile(args.data, args.model, args.n)
+    elif args.which == "pinned":
+        df = bench_pinned(args.data, args.n)
+    elif args.which == "online":
+        df = bench_online(args.data, args.model, args.n, args.out)
     else:
         df = bench_online_solve(args.data, args.n)
     args.out.parent.mkdir(parents=True, exist_ok=True)
