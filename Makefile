@@ -53,7 +53,7 @@ HORIZON_MODELS := $(HORIZONS:%=$(H_MODELS)/coco.metrics.json)
 NB_STAMPS := $(NB_NAMES:%=build/stamps/$(PROFILE)/%.done)
 HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
-.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-online tune-widening \
+.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-online agree-online bench-ab tune-widening \
 	data audit \
 	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
 	html check-html clean-env closed-loop profile FORCE
@@ -184,6 +184,17 @@ bench-pinned: env
 # for a fresh run).
 bench-online: env
 	$(PY) -m coco_core.bench online --n 1000 --out results/bench_online.csv
+
+# CoCo's answers (no time budget) on the first 1,000 Figure-2 test problems against the
+# reference answers of the online path before the issue-16 cuts: same statuses, costs within
+# 1e-9 relative (fails otherwise). `bench-ab REF=<rev>`: the online path's stages, this tree
+# against git revision REF in one process, in thread CPU time.
+agree-online: env
+	$(PY) -m coco_core.bench agree --n 1000 --against results/online_answers_ref.csv \
+		--out build/online_answers.csv
+REF ?= main
+bench-ab: env
+	$(PY) -m coco_core.bench ab --ref $(REF) --n 500 --out build/bench_ab.csv
 
 # CoCo's answer split into stages (load, render, network, solves, verify), median and p99, on
 # 1,000 Figure-2 test problems; once as the Makefile runs it (OMP_NUM_THREADS=1) and once with

@@ -1,5 +1,5 @@
 """Benchmarks behind the README's tables:
-``python -m coco_core.bench {micp,online-solve,profile,pinned,online}``.
+``python -m coco_core.bench {micp,online-solve,profile,pinned,online,agree,stages}``.
 
 Timings are wall-clock, one thread, on whatever machine runs them; each CSV row carries the
 machine description so tables from different machines are never mixed silently.
@@ -287,14 +287,156 @@ def bench_online(data_root: Path, model: Path, n: int, out: Path, progress: bool
     )
 
 
+def online_answers(data_root: Path, model: Path, n: int, progress: bool = True) -> pd.DataFrame:
+    """CoCo's answer on the first n test problems with no wall-clock budget (so the answers do
+    not depend on the machine's speed): status, cost and counts per problem. Two runs of this
+    (before and after a change to the online path) must agree: see :func:`compare_answers`."""
+    from coco_core.data import load_dataset
+    from coco_core.models import load_predictor
+    from coco_core.online import OnlineSettings, OnlineSolver
+    from coco_core.progress import progress as show
+
+    test = load_dataset(data_root, "test")
+    solver = OnlineSolver(load_predictor(model), test.config, OnlineSettings(time_budget=float("inf")))
+    rows = []
+    for i in show(range(min(n, len(test))), desc="agree", disable=not progress):
+        r = solver.solve(test.scene(i))
+        rows.append(
+            {"i": i, "status": r.status, "cost": r.cost, "n_solves": r.n_solves, "n_screened": r.n_screened}
+        )
+    return pd.DataFrame(rows)
+
+
+def compare_answers(new: pd.DataFrame, ref: pd.DataFrame, rtol: float = 1e-9) -> pd.DataFrame:
+    """One summary row: problems compared, status and count mismatches, the largest relative
+    cost difference, and ``agree`` (same statuses, costs within ``rtol``)."""
+    both = new.merge(ref, on="i", suffixes=("", "_ref"))
+    status = int((both["status"] != both["status_ref"]).sum())
+    counts = both["n_solves"] != both["n_solves_ref"]
+    counts = int((counts | (both["n_screened"] != both["n_screened_ref"])).sum())
+    feas = both["cost"].notna() & both["cost_ref"].notna()
+    rel = ((both["cost"] - both["cost_ref"]).abs() / both["cost_ref"].abs().clip(lower=1.0))[feas]
+    worst = float(rel.max()) if len(rel) else 0.0
+    nan_mismatch = int((both["cost"].isna() != both["cost_ref"].isna()).sum())
+    return pd.DataFrame(
+        [
+            {
+                "n": len(both),
+                "status_mismatches": status,
+                "count_mismatches": counts,
+                "cost_presence_mismatches": nan_mismatch,
+                "max_rel_cost_diff": worst,
+                "feasible_share": float(both["status"].isin(["feasible", "optimal"]).mean()),
+                "agree": bool(status == 0 and nan_mismatch == 0 and worst <= rtol),
+            }
+        ]
+    )
+
+
+def _tree_at(rev: str) -> dict:
+    """The modules of ``coco_core`` as of git revision ``rev``, imported beside the current ones
+    (extracted to build/ab/<rev>; every module the online path uses is imported while that tree
+    is ``coco_core``, then renamed, so its functions keep their own tree's globals)."""
+    import importlib
+    import subprocess
+    import sys
+
+    sha = subprocess.run(["git", "rev-parse", rev], capture_output=True, text=True, check=True).stdout.strip()
+    root = Path("build/ab") / sha[:12]
+    if not (root / "coco_core").exists():
+        root.mkdir(parents=True, exist_ok=True)
+        archive = subprocess.run(["git", "archive", sha, "coco_core"], capture_output=True, check=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(root)], input=archive, check=True)
+    mine = {k: v for k, v in sys.modules.items() if k == "coco_core" or k.startswith("coco_core.")}
+    for k in mine:
+        del sys.modules[k]
+    sys.path.insert(0, str(root))
+    try:
+        names = ("data", "models", "online", "pinned", "problem", "verify", "render")
+        mods = {name: importlib.import_module(f"coco_core.{name}") for name in names}
+    finally:
+        sys.path.remove(str(root))
+        for k in [k for k in sys.modules if k == "coco_core" or k.startswith("coco_core.")]:
+            sys.modules[f"_ab_{sha[:12]}.{k}"] = sys.modules.pop(k)
+        sys.modules.update(mine)
+    return mods
+
+
+def bench_ab(data_root: Path, model: Path, n: int, ref: str, progress: bool = True) -> pd.DataFrame:
+    """The online path's stages, the current tree against git revision ``ref`` in one process,
+    interleaved per scene (the order alternating), in thread CPU time (``time.thread_time``:
+    robust to other jobs on the machine): the scene load, the forward pass (render, network),
+    the first candidate (forward pass, screen, enumeration), the first candidate's pinned
+    solve, the verification of its answer, and the whole ``OnlineSolver.solve``. Medians
+    and p99 in microseconds, one row per (stage, tree)."""
+    import importlib
+
+    from coco_core.progress import progress as show
+    from coco_core.threads import limit_threads
+
+    limit_threads()
+    names = ("data", "models", "online", "verify")
+    trees = {"ref": _tree_at(ref), "new": {k: importlib.import_module(f"coco_core.{k}") for k in names}}
+    sides = {}
+    for name, m in trees.items():
+        test = m["data"].load_dataset(data_root, "test")
+        predictor = m["models"].load_predictor(model)
+        solver = m["online"].OnlineSolver(predictor, test.config)
+        solver.warm_up(test.scene(0))
+        sides[name] = (test, predictor, solver, m["verify"].verify)
+    stages = ("load", "forward", "first_candidate", "solve", "verify", "total")
+    times = {(st, name): [] for st in stages for name in sides}
+    tt = time.thread_time
+    for i in show(range(n), desc="bench-ab", disable=not progress):
+        for name in sorted(sides, reverse=bool(i % 2)):
+            test, predictor, solver, verify = sides[name]
+            scene = test.scene(i)
+            pinned = solver.pinned(scene.n_obstacles)
+            t = tt()
+            pinned.load(scene)
+            times["load", name].append(tt() - t)
+            t = tt()
+            predictor.obstacle_log_probs(scene)
+            times["forward", name].append(tt() - t)
+            t = tt()
+            y, checked = next(solver._assignments(scene, pinned.screen))
+            times["first_candidate", name].append(tt() - t)
+            t = tt()
+            sol = pinned.solve(y, None, checked)
+            times["solve", name].append(tt() - t)
+            if sol.optimal:
+                t = tt()
+                verify(test.config, scene, sol.x, sol.u)
+                times["verify", name].append(tt() - t)
+            t = tt()
+            solver.solve(scene)
+            times["total", name].append(tt() - t)
+    rows = []
+    for (stage, name), v in times.items():
+        us = np.array(v) * 1e6
+        rows.append(
+            {
+                "stage": stage,
+                "tree": name if name == "new" else f"ref {ref}",
+                "n": len(us),
+                "median_us": float(np.median(us)),
+                "p99_us": float(np.percentile(us, 99)),
+                "machine": machine(),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m coco_core.bench")
-    ap.add_argument("which", choices=["micp", "online-solve", "profile", "pinned", "online"])
+    ap.add_argument("which", choices=["micp", "online-solve", "profile", "pinned", "online", "agree", "ab"])
     ap.add_argument("--model", type=Path, default=Path("models/paper/coco.pt"))
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--data", type=Path, default=Path("data/paper"))
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--ref", default="main", help="ab: the git revision to compare with")
+    ap.add_argument("--against", type=Path, help="agree: a reference answers CSV to compare with")
     args = ap.parse_args(argv)
     if args.which == "micp":
         df = bench_micp(args.n, args.seed, FreeFlyerConfig())
@@ -304,12 +446,27 @@ def main(argv: list[str] | None = None) -> int:
         df = bench_pinned(args.data, args.n)
     elif args.which == "online":
         df = bench_online(args.data, args.model, args.n, args.out)
+    elif args.which == "ab":
+        df = bench_ab(args.data, args.model, args.n, args.ref)
+    elif args.which == "agree":
+        df = online_answers(args.data, args.model, args.n)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        df.to_csv(args.out, index=False)
+        if args.against is None:
+            print(f"{len(df)} answers -> {args.out}")
+            return 0
+        df = compare_answers(df, pd.read_csv(args.against))
+        args.out = args.out.with_name(args.out.stem + "_vs_reference.csv")
+        if not df["agree"].all():
+            print(df.T.to_string())
+            return 1
     else:
         df = bench_online_solve(args.data, args.n)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(args.out, index=False)
     with pd.option_context("display.width", 200, "display.max_columns", 30):
-        print(df.T.to_string())
+        ab = args.which == "ab"
+        print(df.drop(columns="machine").to_string() if ab else df.T.to_string())
     return 0
 
 
