@@ -121,7 +121,8 @@ def bench_online_solve(data_root: Path, n: int, progress: bool = True) -> pd.Dat
     worst = 0.0
     for i in show(range(n), desc="bench-online-solve", disable=not progress):
         scene = test.scene(i)
-        form = pinned.load(scene)
+        pinned.load(scene)
+        form = pinned.form
         raw.load(scene)
         t0 = time.perf_counter()
         sol = pinned.solve(test.y[i])

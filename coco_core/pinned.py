@@ -44,6 +44,7 @@ from coco_core.problem import (
     Scene,
     Structure,
     dynamics,
+    face_table,
 )
 from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, Solution
 
@@ -160,6 +161,7 @@ class _Condensed:
         self.S, self.F = S.reshape(4 * n, 2 * n), F.reshape(4 * n, 4)
         q = np.tile(np.asarray(c.q_diag, float), n)
         self.q_diag = np.asarray(c.q_diag, float)
+        self.q_tile = q
         self.H = 2.0 * (self.S.T @ (q[:, None] * self.S) + np.diag(np.tile(np.asarray(c.r_diag, float), n)))
         self.Sq2 = 2.0 * self.S.T * q  # the linear cost: Sq2 @ (F x0 - xg per knot)
         pos = (4 * np.arange(n)[:, None] + np.arange(2)).ravel()  # (knot, axis) rows of S
@@ -198,14 +200,14 @@ class _Condensed:
     def load(self, scene: Scene) -> None:
         n = self.config.n_steps
         self.x0 = x0 = scene.x0
-        f = self.F @ x0
-        dx = f - np.tile(scene.xg, n)
-        self.f = f
-        self.f_pos = f[self.pos].reshape(n, 2)
+        self.f = f = self.F @ x0
+        f4 = f.reshape(n, 4)
+        dx = (f4 - scene.xg).ravel()  # F x0 - xg per knot
+        self.f_pos = f4[:, :2]
         self.g = self.Sq2 @ dx
         d0 = x0 - scene.xg
-        self.const = float(dx @ (np.tile(self.q_diag, n) * dx) + d0 @ (self.q_diag * d0))
-        vmax, f_vel = self.config.vel_max, f[self.vel]
+        self.const = float(dx @ (self.q_tile * dx) + d0 @ (self.q_diag * d0))
+        vmax, f_vel = self.config.vel_max, f4[:, 2:].ravel()
         self.b[self.up_v] = vmax - f_vel
         self.b[self.lo_v] = f_vel + vmax
         if self.rest:
@@ -257,20 +259,26 @@ class PositionScreen:
         self.travel = (np.abs(t[:, None] - t[None, :]) * config.dt * config.vel_max)[..., None]
         self.eps, self.slack = eps, self.travel + eps
         self.lo = self.hi = self.boxes = None
+        tdv = np.arange(config.n_knots)[:, None] * (config.dt * config.umax)
+        self._dv = np.hstack([tdv, tdv, -tdv, -tdv])  # +- t dt umax per knot t and axis
+        vmax, inf = config.vel_max, np.inf
+        # columns [hi x, hi y, lo x, lo y]: the velocity and the table clip one side each
+        self._v_lo, self._v_hi = np.array([-inf, -inf, -vmax, -vmax]), np.array([vmax, vmax, inf, inf])
+        self._p_lo = np.r_[-inf, -inf, config.x_min[:2]]
+        self._p_hi = np.r_[config.x_max[:2], inf, inf]
+        self._half_dt = 0.5 * config.dt
 
     def load(self, scene: Scene) -> None:
         """Reach from x0 per axis (|u_axis| <= umax, |v| <= vel_max), clipped to the table: the
         extreme velocity after t steps is min(v0 + t dt umax, vel_max), and p moves by the mean
         of consecutive velocities times dt."""
-        c = self.config
-        t = np.arange(c.n_knots)[:, None]
-        v0, dv = scene.x0[2:], c.dt * c.umax
-        v_hi = np.minimum(v0 + t * dv, c.vel_max)
-        v_lo = np.maximum(v0 - t * dv, -c.vel_max)
-        hi = np.cumsum(0.5 * c.dt * (v_hi[:-1] + v_hi[1:]), axis=0)  # (N, 2), steps 1..N
-        lo = np.cumsum(0.5 * c.dt * (v_lo[:-1] + v_lo[1:]), axis=0)
-        self.lo = np.maximum(scene.x0[:2] + lo, c.x_min[:2])
-        self.hi = np.minimum(scene.x0[:2] + hi, c.x_max[:2])
+        x0 = scene.x0
+        v = x0[[2, 3, 2, 3]] + self._dv  # (knot, [v_hi x, y, v_lo x, y])
+        np.minimum(np.maximum(v, self._v_lo, out=v), self._v_hi, out=v)
+        reach = np.cumsum(self._half_dt * (v[:-1] + v[1:]), axis=0)  # (N, 4), steps 1..N
+        reach += x0[[0, 1, 0, 1]]
+        np.minimum(np.maximum(reach, self._p_lo, out=reach), self._p_hi, out=reach)
+        self.hi, self.lo = reach[:, :2], reach[:, 2:]
         self.x0, self.raw_boxes = scene.x0[:2], scene.boxes
         self.boxes = (scene.boxes + self.push)[:, None, :]  # (box, 1, 4), pushed out (path-safe)
 
@@ -381,7 +389,8 @@ class PinnedProblem:
         # Largest SIGN * p on the table per face: a relaxed row reaching it is implied by bounds.
         p_lo, p_hi = config.x_min[:2], config.x_max[:2]
         self._reach = np.where(FACE_SIGN > 0, p_hi[FACE_AXIS], -p_lo[FACE_AXIS])
-        self.form: Formulation | None = None
+        self._scene: Scene | None = None
+        self._form: Formulation | None = None
         self.compact = True
         self.screen = PositionScreen(config) if screen else None
         #: the quadratic cost's problem over the inputs alone (see _Condensed); None: the
@@ -396,20 +405,36 @@ class PinnedProblem:
     def n_obstacles(self) -> int:
         return self.structure.n_obstacles
 
-    def load(self, scene: Scene) -> Formulation:
-        """Set the scene: everything but the pinned faces is updated here, once."""
-        self.form = f = Formulation(self.config, scene, self.structure)
-        relaxed = (f.h_bin + f.m_bin).reshape(-1, N_FACES)
-        self.compact = bool(np.all(relaxed >= self._reach - 1e-9))  # rounding of h + (reach - h)
+    def load(self, scene: Scene) -> None:
+        """Set the scene: everything but the pinned faces is updated here, once.
+
+        The condensed problem needs only the boxes' face offsets (:func:`face_table`, the
+        arrays :class:`Formulation` spreads over the steps) and the start and goal, so no
+        Formulation is built for it; :attr:`form` builds one on first use. The conic forms
+        read the Formulation's vectors."""
+        if scene.n_obstacles != self.n_obstacles:
+            raise ValueError("structure was built for another config or number of boxes")
+        if scene.config is not self.config and scene.config != self.config:
+            scene.check(self.config)  # as Formulation does
+        self._scene, self._form = scene, None
+        h, m = face_table(self.config, scene.boxes)  # (box, face)
+        self._h, self._m = h[:, None, :], m[:, None, :]  # (box, 1, face): any step
+        self.compact = bool(np.all(h + m >= self._reach - 1e-9))  # rounding of h + (reach - h)
         if self._cond is not None:
             self._cond.load(scene)
         else:
             if not self.compact and self._full is None:
                 self._full = _Conic(self.structure, self.structure.G, self._settings)
-            (self._compact if self.compact else self._full).load(f)
+            (self._compact if self.compact else self._full).load(self.form)
         if self.screen is not None:
             self.screen.load(scene)
-        return f
+
+    @property
+    def form(self) -> Formulation | None:
+        """The loaded scene's :class:`Formulation` (None before :meth:`load`), built once."""
+        if self._form is None and self._scene is not None:
+            self._form = Formulation(self.config, self._scene, self.structure)
+        return self._form
 
     def solve(self, y, scene: Scene | None = None, screened: bool = False) -> Solution:
         """Solve with the binaries pinned to y; statuses: optimal, infeasible or error.
@@ -418,22 +443,23 @@ class PinnedProblem:
         stream), so it is not screened again."""
         if scene is not None:
             self.load(scene)
-        if self.form is None:
+        if self._scene is None:
             raise RuntimeError("load(scene) before solve(y)")
-        f = self.form
         y = np.asarray(y, dtype=float).ravel()
         if y.size != self.structure.n_binaries:
             raise ValueError(f"y must have {self.structure.n_binaries} entries, got {y.size}")
         t0 = time.perf_counter()
-        held = y.reshape(-1, self.config.n_steps, N_FACES) < 0.5  # enforced faces
+        y = y.reshape(-1, self.config.n_steps, N_FACES)
+        held = y < 0.5  # enforced faces
         if self.screen is not None and not screened and self.screen.infeasible(held):
             return _screened("position intervals", t0)
         if self._cond is not None:
-            return self._solve_condensed(held, y, f, t0)
+            return self._solve_condensed(held, y, t0)
+        f = self.form
         sol = (
             self._solve_compact(held, f)
             if self.compact
-            else self._full.solve(self.structure.face_rhs(f.h, f.m, y))
+            else self._full.solve(self.structure.face_rhs(f.h, f.m, y.ravel()))
         )
         if sol is None:
             return _screened("opposite faces enforced", t0)
@@ -442,23 +468,22 @@ class PinnedProblem:
         if sol.status in _SOLVED:
             z = np.asarray(sol.x)
             x, u = f.layout.split(z)
-            y = y.reshape(self.n_obstacles, self.config.n_steps, N_FACES)
             return Solution(OPTIMAL, f.cost(z), x, u, y, elapsed, info=info)
         status = INFEASIBLE if sol.status in _INFEASIBLE else ERROR
         return Solution(status, solve_time=elapsed, info=info)
 
-    def _solve_condensed(self, held: np.ndarray, y: np.ndarray, f: Formulation, t0: float) -> Solution:
+    def _solve_condensed(self, held: np.ndarray, y: np.ndarray, t0: float) -> Solution:
+        """``held``, ``y``: (box, step, face)."""
         if self.compact and np.any(held[..., 0::2] & held[..., 1::2]):
             return _screened("opposite faces enforced", t0)
-        n = self.config.n_steps
-        out = self._cond.solve((f.h_bin + f.m_bin * y).reshape(-1, n, N_FACES))
+        out = self._cond.solve(self._h + self._m * y)  # h + M y per (box, step, face)
         if out is None:
             return _screened("the start breaks a face enforced on segment 0", t0)
         sol, x, u, cost = out
         elapsed = time.perf_counter() - t0
         info = {"iterations": int(sol.iterations), "clarabel_status": str(sol.status)}
         if sol.status in _SOLVED:
-            return Solution(OPTIMAL, cost, x, u, y.reshape(-1, n, N_FACES), elapsed, info=info)
+            return Solution(OPTIMAL, cost, x, u, y, elapsed, info=info)
         status = INFEASIBLE if sol.status in _INFEASIBLE else ERROR
         return Solution(status, solve_time=elapsed, info=info)
 

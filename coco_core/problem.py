@@ -362,9 +362,10 @@ def cvxpy_pinned(structure: Structure):
     return solve
 
 
-def face_offsets(config: FreeFlyerConfig, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Right-hand side h and big-M m of every binary's face, in (box, step, face) order (the
-    path-safe problem's faces pushed out by ``config.path_margin``)."""
+def face_table(config: FreeFlyerConfig, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Right-hand side h and big-M m of each box's four faces, (n_obs, 4) each: the same for
+    every step (the path-safe problem's faces pushed out by ``config.path_margin``).
+    :func:`face_offsets` spreads them over the steps; the pinned problem reads them as they are."""
     boxes = np.asarray(boxes, float).reshape(-1, 4)
     h_face = FACE_SIGN * boxes - config.path_margin  # (n_obs, 4): x_min, -x_max, y_min, -y_max
     if config.big_m == "tight":
@@ -374,6 +375,13 @@ def face_offsets(config: FreeFlyerConfig, boxes: np.ndarray) -> tuple[np.ndarray
         m_face = np.maximum(m_face, 1e-3)
     else:
         m_face = np.full_like(h_face, float(config.big_m))
+    return h_face, m_face
+
+
+def face_offsets(config: FreeFlyerConfig, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Right-hand side h and big-M m of every binary's face, in (box, step, face) order (the
+    path-safe problem's faces pushed out by ``config.path_margin``)."""
+    h_face, m_face = face_table(config, boxes)
     reps = (1, config.n_steps, 1)
     h = np.tile(h_face[:, None, :], reps).ravel()
     m = np.tile(m_face[:, None, :], reps).ravel()

@@ -9,6 +9,7 @@ import pytest
 
 from coco_core.config import FreeFlyerConfig
 from coco_core.pinned import ClarabelSettings, PinnedProblem
+from coco_core.problem import Formulation, Scene
 from coco_core.verify import trajectory_cost, verify
 from tests.oracles import tiny_scene
 
@@ -71,3 +72,63 @@ def test_condensed_known_answers():
         assert _agree(test.config, scene, test.y[i], fast, ref) == "optimal"
         sol = fast.solve(test.y[i], scene)
         assert abs(sol.cost - test.cost[i]) <= 1e-5 * max(1.0, test.cost[i])
+
+
+def _random_scene(rng, cfg, n_boxes):
+    """Boxes anywhere on (and partly off) the table, overlapping now and then; a start outside."""
+    table = np.array(cfg.pos_max)
+    while True:
+        lo = rng.uniform(-0.2, table - 0.1, size=(n_boxes, 2))
+        side = rng.uniform(0.05, 0.9, size=(n_boxes, 2))
+        boxes = np.stack([lo[:, 0], lo[:, 0] + side[:, 0], lo[:, 1], lo[:, 1] + side[:, 1]], axis=1)
+        x0 = np.r_[rng.uniform(0, table), rng.uniform(-cfg.vel_max, cfg.vel_max, 2)]
+        xg = np.r_[rng.uniform(0, table), 0.0, 0.0]
+        try:
+            return Scene(x0, xg, boxes, cfg)
+        except ValueError:
+            continue
+
+
+@pytest.mark.parametrize(
+    "collision,terminal,big_m",
+    [("knots", "free", 100.0), ("path", "rest", 100.0), ("path", "free", "tight"), ("knots", "free", 0.3)],
+)
+def test_load_fast_path_equals_formulation(collision, terminal, big_m):
+    """PinnedProblem.load reads the boxes' face offsets without a Formulation: per binary they
+    equal the Formulation's h, M (and so every candidate's h + M y and the compact verdict);
+    the condensed problem's and the screen's per-scene data equal the formulas they replaced."""
+    cfg = FreeFlyerConfig(n_steps=5, n_obstacles=4, collision=collision, terminal=terminal, big_m=big_m)
+    p = PinnedProblem(cfg, 4)
+    n = cfg.n_steps
+    rng = np.random.default_rng(11)
+    for _ in range(40):
+        scene = _random_scene(rng, cfg, 4)
+        p.load(scene)
+        assert p._form is None  # not built on load
+        form = Formulation(cfg, scene, p.structure)
+        h = np.broadcast_to(p._h, (4, n, 4)).ravel()
+        m = np.broadcast_to(p._m, (4, n, 4)).ravel()
+        assert np.array_equal(h, form.h_bin) and np.array_equal(m, form.m_bin)
+        relaxed = (form.h_bin + form.m_bin).reshape(-1, 4)
+        assert p.compact == bool(np.all(relaxed >= p._reach - 1e-9))
+        y = (rng.random((4, n, 4)) < 0.7).astype(float)
+        assert np.array_equal((p._h + p._m * y).ravel(), form.h_bin + form.m_bin * y.ravel())
+        assert np.array_equal(p.form.h, form.h) and p.form is p.form
+        # the condensed problem's scene data, as first written (np.tile of the goal)
+        c = p._cond
+        f = c.F @ scene.x0
+        dx = f - np.tile(scene.xg, n)
+        d0 = scene.x0 - scene.xg
+        assert np.array_equal(c.g, c.Sq2 @ dx) and np.array_equal(c.f_pos, f[c.pos].reshape(n, 2))
+        assert c.const == float(dx @ (np.tile(c.q_diag, n) * dx) + d0 @ (c.q_diag * d0))
+        assert np.array_equal(c.b[c.up_v], cfg.vel_max - f[c.vel])
+        # the screen's reach, as first written
+        t = np.arange(cfg.n_knots)[:, None]
+        v0, dv = scene.x0[2:], cfg.dt * cfg.umax
+        v_hi, v_lo = np.minimum(v0 + t * dv, cfg.vel_max), np.maximum(v0 - t * dv, -cfg.vel_max)
+        hi = np.cumsum(0.5 * cfg.dt * (v_hi[:-1] + v_hi[1:]), axis=0)
+        lo = np.cumsum(0.5 * cfg.dt * (v_lo[:-1] + v_lo[1:]), axis=0)
+        assert np.array_equal(p.screen.hi, np.minimum(scene.x0[:2] + hi, cfg.x_max[:2]))
+        assert np.array_equal(p.screen.lo, np.maximum(scene.x0[:2] + lo, cfg.x_min[:2]))
+    with pytest.raises(ValueError, match="number of boxes"):
+        p.load(_random_scene(rng, cfg, 3))
