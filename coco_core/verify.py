@@ -29,23 +29,34 @@ class Violation:
         return f"{self.kind} at {self.index}: {self.amount:.3g}"
 
 
+#: face f of a box: ``_SIGN[f] * (p[_AXIS[f]] - box[f])`` is how far p lies inside it
+_SIGN = np.array([1.0, -1.0, 1.0, -1.0])
+_AXIS = np.array([0, 0, 1, 1])
+
+
 def verify(config: FreeFlyerConfig, scene: Scene, x, u, tol: float = TOL) -> list[Violation]:
-    """All violations of (x, u) against θ; an empty list means feasible within ``tol``."""
+    """All violations of (x, u) against θ; an empty list means feasible within ``tol``.
+
+    Every check's amounts are computed as whole arrays; a feasible trajectory (the usual case)
+    returns after one comparison per check, and only a violated one is listed entry by entry."""
     n = config.n_steps
     x, u = np.asarray(x, float), np.asarray(u, float)
     if x.shape != (n + 1, 4) or u.shape != (n, 2):
         return [Violation("shape", (x.shape, u.shape), float("inf"))]
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+    if not (np.isfinite(x).all() and np.isfinite(u).all()):
         return [Violation("shape", ("non-finite",), float("inf"))]
     h = config.dt
     # Each check is an array of "how far beyond the limit"; > tol is a violation.
-    initial = np.max(np.abs(x[0] - scene.x0), keepdims=True)  # (1,)
-    p_next = x[:-1, :2] + h * x[:-1, 2:] + 0.5 * h * h * u
-    v_next = x[:-1, 2:] + h * u
-    dynamics = np.max(np.abs(np.hstack([p_next, v_next]) - x[1:]), axis=1)  # (n,)
-    lo = np.array([0.0, 0.0, -config.vel_max, -config.vel_max])
-    hi = np.array([config.pos_max[0], config.pos_max[1], config.vel_max, config.vel_max])
-    bounds = np.maximum(lo - x, x - hi)  # (n + 1, 4)
+    initial = np.abs(x[0] - scene.x0).max(keepdims=True)  # (1,)
+    x_prev = x[:-1]
+    miss = np.empty((n, 4))  # the dynamics' prediction of knot t + 1, minus knot t + 1
+    np.add(x_prev[:, :2] + h * x_prev[:, 2:], 0.5 * h * h * u, out=miss[:, :2])
+    np.add(x_prev[:, 2:], h * u, out=miss[:, 2:])
+    miss -= x[1:]
+    dynamics = np.abs(miss, out=miss).max(axis=1)  # (n,)
+    v, (px, py) = config.vel_max, config.pos_max
+    limits = np.array([[0.0, 0.0, -v, -v], [px, py, v, v]])
+    bounds = np.maximum(limits[0] - x, x - limits[1])  # (n + 1, 4)
     inputs = np.hypot(u[:, 0], u[:, 1]) - config.umax  # (n,)
     # A knot is clear of a box when it lies beyond at least one of its four faces: the depth
     # inside the box is the smallest of its four distances to the faces.
@@ -62,6 +73,8 @@ def verify(config: FreeFlyerConfig, scene: Scene, x, u, tol: float = TOL) -> lis
         checks.append(("path", path_depth(x, u, h, scene.boxes), 0))  # (segment, box)
     if getattr(config, "terminal", "free") == "rest":
         checks.append(("terminal", np.abs(x[-1:, 2:]).max(axis=1), n))
+    if all(amount.max(initial=-np.inf) <= tol for _, amount, _ in checks):
+        return []
     out: list[Violation] = []
     for kind, amount, offset in checks:
         for idx in zip(*np.nonzero(amount > tol)):
@@ -74,10 +87,9 @@ def face_distances(p, boxes) -> np.ndarray:
     """(..., n_boxes, 4): how far each point of ``p`` (..., 2) lies inside each face of each box
     (x - x_min, x_max - x, y - y_min, y_max - y); the smallest of the four is the depth inside
     the box (negative: outside)."""
-    p, b = np.asarray(p, float)[..., None, :], np.asarray(boxes, float).reshape(-1, 4)
-    return np.stack(
-        [p[..., 0] - b[:, 0], b[:, 1] - p[..., 0], p[..., 1] - b[:, 2], b[:, 3] - p[..., 1]], axis=-1
-    )
+    p, b = np.asarray(p, float), np.asarray(boxes, float).reshape(-1, 4)
+    # sign * (p - b) is b - p exactly where the sign is -1 (rounding is symmetric)
+    return _SIGN * (p[..., None, _AXIS] - b)
 
 
 _PAIRS = np.array([(i, j) for i in range(4) for j in range(i + 1, 4)])  # the 6 pairs of faces
