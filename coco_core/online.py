@@ -235,12 +235,14 @@ def compatible_first(
 
 
 def screen_classes(
-    log_probs: np.ndarray, pins: np.ndarray, boxes: np.ndarray, screen, depth: int
+    log_probs: np.ndarray, pins: np.ndarray, boxes: np.ndarray, screen, depth: int, masks=None
 ) -> np.ndarray:
     """log_probs with -inf where an obstacle's own class (among its ``depth`` best) cannot hold.
 
     A class whose pin alone, for its box, empties the position intervals rules out every
     combination that uses it, so it is dropped before enumeration instead of after.
+    ``masks``: ``screen.class_masks(pins == 0)``, computed once per dictionary (the same
+    verdicts, without rebuilding the masks per scene).
     """
     n_obs, n_cls = log_probs.shape
     d = min(depth, n_cls)
@@ -250,8 +252,12 @@ def screen_classes(
     out = np.full_like(log_probs, -np.inf)
     rows = np.repeat(np.arange(n_obs), d)
     cls = top.ravel()
-    keep = ~screen.rejects(boxes[rows], pins[cls] == 0)
-    out[rows[keep], cls[keep]] = log_probs[rows[keep], cls[keep]]
+    if masks is None:
+        keep = ~screen.rejects(boxes[rows], pins[cls] == 0)
+    else:
+        keep = ~screen.rejects_classes(boxes, masks, rows, cls)
+    rows, cls = rows[keep], cls[keep]
+    out[rows, cls] = log_probs[rows, cls]
     return out
 
 
@@ -333,6 +339,7 @@ class OnlineSolver:
             self.per_obstacle and "timings" in inspect.signature(predictor.obstacle_log_probs).parameters
         )
         self._timings: dict = {}
+        self._class_masks: dict = {}  # id(screen) -> (pins, the screen's masks of them)
         limit_threads()  # the timed path runs on one thread, whatever OMP_NUM_THREADS says
         self._lock = threading.RLock()
 
@@ -340,6 +347,13 @@ class OnlineSolver:
         if n_obstacles not in self._pinned:
             self._pinned[n_obstacles] = PinnedProblem(self.config, n_obstacles)
         return self._pinned[n_obstacles]
+
+    def _masks(self, screen, pins: np.ndarray) -> tuple:
+        """The screen's per-class masks of the dictionary's pins, built once per pins array."""
+        cached = self._class_masks.get(id(screen))
+        if cached is None or cached[0] is not pins:
+            cached = self._class_masks[id(screen)] = (pins, screen.class_masks(pins == 0))
+        return cached[1]
 
     def warm_up(self, scene: Scene) -> None:
         """Build the per-size problem and run the network once, outside any timed call."""
@@ -356,7 +370,7 @@ class OnlineSolver:
             check_log_probs(lp, scene.n_obstacles)
             pins = self.predictor.dictionary.pins
             if screen is not None and s.screen_depth:
-                lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth)
+                lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth, self._masks(screen, pins))
             if screen is not None and s.pair_screen:
                 stream = self._compatible(lp, pins, scene, screen, deadline)
             else:

@@ -327,6 +327,41 @@ class PositionScreen:
         gap = lo[:, :, None, :] - hi[:, None, :, :]  # (2, N, N, M)
         return (gap > self.slack[None]).reshape(-1, len(boxes)).any(axis=0)
 
+    def class_masks(self, held: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A dictionary's single-box strategies (held (C, step, 4)) in the screen's terms, once:
+        the enforced upper (faces 0, 2) and lower (faces 1, 3) bounds per (axis, knot 1..N, C),
+        contiguous, and the faces held on segment 0 (C, 4). For :meth:`rejects_classes`."""
+        seg0 = held[:, 0, :].copy()
+        if self.path:  # a face held on segment t holds at knots t and t + 1
+            held = held.copy()
+            held[:, :-1, :] |= held[:, 1:, :].copy()
+        up = np.ascontiguousarray(held[..., 0::2].transpose(2, 1, 0))
+        low = np.ascontiguousarray(held[..., 1::2].transpose(2, 1, 0))
+        return up, low, seg0
+
+    def rejects_classes(
+        self, boxes: np.ndarray, masks: tuple, rows: np.ndarray, cls: np.ndarray
+    ) -> np.ndarray:
+        """:meth:`rejects` for the strategies (box rows[i], class cls[i]) of a dictionary whose
+        :meth:`class_masks` are ``masks``; boxes (n_obs, 4). The same arithmetic, laid out as
+        (axis, knot, strategy) from the start."""
+        up, low, seg0 = masks
+        b = boxes + self.push if self.path else boxes
+        bt = b.T.take(rows, axis=1)[:, None, :]  # (face, 1, strategy)
+        # np.take keeps (axis, knot, strategy) in C order (fancy indexing on the last axis would
+        # lay the result out strategy-first, and the (2, N, N, M) gap below would run strided)
+        hi = np.where(up.take(cls, axis=2), bt[0::2], np.inf)
+        lo = np.where(low.take(cls, axis=2), bt[1::2], -np.inf)
+        np.minimum(hi, self.hi.T[:, :, None], out=hi)
+        np.maximum(lo, self.lo.T[:, :, None], out=lo)
+        if self.path:  # the given start already breaks a face held on segment 0
+            breaks = FACE_SIGN * self.x0[FACE_AXIS] > FACE_SIGN * b + START_TOL  # (box, face)
+            broken = (seg0[cls] & breaks[rows]).any(axis=-1)
+            if broken.any():
+                lo[:, :, broken] = np.inf
+        gap = lo[:, :, None, :] - hi[:, None, :, :]  # (2, N, N, M)
+        return (gap > self.slack[None]).reshape(-1, len(rows)).any(axis=0)
+
     def closure(self, boxes: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Single-box strategies' intervals closed under travel: boxes (M, 4), held (M, step, 4)
         -> lo, hi (M, N, 2) with ``hi_t = min_v hi_v + |t - v| dt vel_max`` (lo alike).

@@ -132,3 +132,24 @@ def test_load_fast_path_equals_formulation(collision, terminal, big_m):
         assert np.array_equal(p.screen.lo, np.maximum(scene.x0[:2] + lo, cfg.x_min[:2]))
     with pytest.raises(ValueError, match="number of boxes"):
         p.load(_random_scene(rng, cfg, 3))
+
+
+@pytest.mark.parametrize("collision", ["knots", "path"])
+def test_rejects_classes_equals_rejects(collision):
+    """The screen's per-dictionary form (masks built once, strategies as (box, class) indices)
+    gives exactly the verdicts of ``rejects`` on the gathered strategies."""
+    from coco_core.pinned import PositionScreen
+
+    cfg = FreeFlyerConfig(n_steps=5, n_obstacles=4, collision=collision)
+    screen, rng = PositionScreen(cfg), np.random.default_rng(2)
+    held = rng.random((60, cfg.n_steps, 4)) < rng.uniform(0.1, 0.6, size=(60, 1, 1))
+    masks = screen.class_masks(held)
+    verdicts = set()
+    for _ in range(30):
+        scene = _random_scene(rng, cfg, 4)
+        screen.load(scene)
+        rows, cls = rng.integers(4, size=50), rng.integers(60, size=50)
+        want = screen.rejects(scene.boxes[rows], held[cls])
+        assert np.array_equal(screen.rejects_classes(scene.boxes, masks, rows, cls), want)
+        verdicts |= set(want.tolist())
+    assert verdicts == {True, False}
