@@ -161,9 +161,10 @@ def _top_classes(log_probs: np.ndarray, k: int) -> np.ndarray:
 def _ranked_classes(log_probs: np.ndarray, top_k: int) -> tuple[np.ndarray, np.ndarray]:
     """(n_obs, k) class ids of each obstacle's top_k classes by rank, and their scores."""
     top = _top_classes(log_probs, min(top_k, log_probs.shape[1]))
-    by_rank = np.argsort(-np.take_along_axis(log_probs, top, axis=1), axis=1, kind="stable")
-    order = np.take_along_axis(top, by_rank, axis=1)
-    return order, np.take_along_axis(log_probs, order, axis=1)
+    obs = np.arange(len(top))[:, None]  # plain indexing: what take_along_axis does, fewer calls
+    by_rank = np.argsort(-log_probs[obs, top], axis=1, kind="stable")
+    order = top[obs, by_rank]
+    return order, log_probs[obs, order]
 
 
 def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
@@ -271,6 +272,8 @@ def check_log_probs(lp: np.ndarray, n_obstacles: int) -> None:
     lp = np.asarray(lp)
     if lp.ndim != 2 or lp.shape[0] != n_obstacles:
         raise ValueError(f"predictor gave log-probabilities of shape {lp.shape} for {n_obstacles} obstacles")
+    if lp.dtype.kind == "f" and lp.max(initial=-np.inf) < np.inf:  # one pass: NaN, +inf fail it
+        return
     bad = np.isnan(lp) | np.isposinf(lp)
     if bad.any():
         rows = np.flatnonzero(bad.any(axis=1))

@@ -34,12 +34,18 @@ def image_shape(size: Size) -> tuple[int, int]:
     return int(h), int(w)
 
 
+_EDGES: dict = {}
+
+
 def axis_coverage(lo: np.ndarray, hi: np.ndarray, extent: float, n: int) -> np.ndarray:
     """Fraction of each of n equal cells of [0, extent] inside [lo, hi]: shape (*lo.shape, n).
 
     Intervals partly or wholly off [0, extent] are clipped; an empty overlap gives 0.
     """
-    edges = np.linspace(0.0, extent, n + 1, dtype=np.float64)
+    edges = _EDGES.get((extent, n))
+    if edges is None:  # the cells' edges, built once per (extent, n)
+        edges = _EDGES[extent, n] = np.linspace(0.0, extent, n + 1, dtype=np.float64)
+        edges.setflags(write=False)
     lo = np.asarray(lo, np.float64)[..., None]
     hi = np.asarray(hi, np.float64)[..., None]
     overlap = np.minimum(hi, edges[1:]) - np.maximum(lo, edges[:-1])
