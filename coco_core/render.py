@@ -148,10 +148,17 @@ def render_patches(
         raise ValueError(f"image size {size!r} is not a multiple of 2^{levels}")
     key = (h, w, levels)
     if key not in _ORDERS:
-        _ORDERS[key] = tuple(a.reshape(-1, 4) for a in _patch_order(h, w, levels))
-    r_idx, c_idx = _ORDERS[key]
+        r_idx, c_idx = (a.reshape(-1, 4) for a in _patch_order(h, w, levels))
+        flat = r_idx * w + c_idx  # (patch, 4): each patch's pixels in a row-major (H, W) image
+        # read from [blue plane, query plane]: per patch 4 blue shares, then 4 coverages
+        _ORDERS[key] = np.concatenate([flat, flat + h * w], axis=1).ravel()
     rows, cols = box_coverage(np.asarray(boxes)[None], pos_max, size)
-    query = rows[0][:, r_idx] * cols[0][:, c_idx]  # (n_obs, H * W / 4, 4): gathered, multiplied
-    blue = np.minimum(query.sum(axis=0) - query, 1.0 - query)
+    n = rows.shape[1]
+    # both planes in image order (one outer product), then one gather into patch order: the
+    # same products and sums as gathering rows and columns first
+    planes = np.empty((n, 2, h, w), np.float32)
+    query = np.multiply(rows[0][:, :, None], cols[0][:, None, :], out=planes[:, 1])
+    blue = np.minimum(query.sum(axis=0) - query, 1.0 - query, out=planes[:, 0])
     np.maximum(blue, 0.0, out=blue)
-    return np.concatenate([blue, query], axis=2)
+    # np.take: the result in C order (fancy indexing on the last axis is slower here)
+    return np.take(planes.reshape(n, 2 * h * w), _ORDERS[key], axis=1).reshape(n, h * w // 4, 8)

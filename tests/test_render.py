@@ -150,3 +150,23 @@ def test_patches_are_the_query_images_reordered():
         np.testing.assert_allclose(img[:, 1], np.maximum(1 - blue - query, 0), atol=1e-6)
         np.testing.assert_allclose(img[:, 2], 1 - query, atol=1e-6)
         assert (1 - blue - query).min() >= -1e-6
+
+
+def test_patches_equal_the_gathered_form():
+    """render_patches (outer product, then one gather into patch order) gives bit for bit what
+    gathering the row and column coverages first gave, on overlapping and partly off-table boxes."""
+    from coco_core.render import _patch_order, box_coverage, render_patches
+
+    rng = np.random.default_rng(4)
+    r_idx, c_idx = (a.reshape(-1, 4) for a in _patch_order(32, 32, 3))
+    for n in (0, 1, 5, 9):
+        lo = rng.uniform(-0.3, 3.0, size=(n, 2))
+        side = rng.uniform(0.01, 1.5, size=(n, 2))
+        boxes = np.stack([lo[:, 0], lo[:, 0] + side[:, 0], lo[:, 1], lo[:, 1] + side[:, 1]], axis=1)
+        rows, cols = box_coverage(boxes[None], TABLE, 32)
+        query = rows[0][:, r_idx] * cols[0][:, c_idx]
+        blue = np.minimum(query.sum(axis=0) - query, 1.0 - query)
+        np.maximum(blue, 0.0, out=blue)
+        want = np.concatenate([blue, query], axis=2)
+        got = render_patches(boxes, TABLE, 32)
+        assert got.shape == want.shape and got.dtype == want.dtype and np.array_equal(got, want)
