@@ -161,9 +161,10 @@ def _top_classes(log_probs: np.ndarray, k: int) -> np.ndarray:
 def _ranked_classes(log_probs: np.ndarray, top_k: int) -> tuple[np.ndarray, np.ndarray]:
     """(n_obs, k) class ids of each obstacle's top_k classes by rank, and their scores."""
     top = _top_classes(log_probs, min(top_k, log_probs.shape[1]))
-    by_rank = np.argsort(-np.take_along_axis(log_probs, top, axis=1), axis=1, kind="stable")
-    order = np.take_along_axis(top, by_rank, axis=1)
-    return order, np.take_along_axis(log_probs, order, axis=1)
+    obs = np.arange(len(top))[:, None]  # plain indexing: what take_along_axis does, fewer calls
+    by_rank = np.argsort(-log_probs[obs, top], axis=1, kind="stable")
+    order = top[obs, by_rank]
+    return order, log_probs[obs, order]
 
 
 def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
@@ -235,12 +236,14 @@ def compatible_first(
 
 
 def screen_classes(
-    log_probs: np.ndarray, pins: np.ndarray, boxes: np.ndarray, screen, depth: int
+    log_probs: np.ndarray, pins: np.ndarray, boxes: np.ndarray, screen, depth: int, masks=None
 ) -> np.ndarray:
     """log_probs with -inf where an obstacle's own class (among its ``depth`` best) cannot hold.
 
     A class whose pin alone, for its box, empties the position intervals rules out every
     combination that uses it, so it is dropped before enumeration instead of after.
+    ``masks``: ``screen.class_masks(pins == 0)``, computed once per dictionary (the same
+    verdicts, without rebuilding the masks per scene).
     """
     n_obs, n_cls = log_probs.shape
     d = min(depth, n_cls)
@@ -250,8 +253,12 @@ def screen_classes(
     out = np.full_like(log_probs, -np.inf)
     rows = np.repeat(np.arange(n_obs), d)
     cls = top.ravel()
-    keep = ~screen.rejects(boxes[rows], pins[cls] == 0)
-    out[rows[keep], cls[keep]] = log_probs[rows[keep], cls[keep]]
+    if masks is None:
+        keep = ~screen.rejects(boxes[rows], pins[cls] == 0)
+    else:
+        keep = ~screen.rejects_classes(boxes, masks, rows, cls)
+    rows, cls = rows[keep], cls[keep]
+    out[rows, cls] = log_probs[rows, cls]
     return out
 
 
@@ -265,6 +272,8 @@ def check_log_probs(lp: np.ndarray, n_obstacles: int) -> None:
     lp = np.asarray(lp)
     if lp.ndim != 2 or lp.shape[0] != n_obstacles:
         raise ValueError(f"predictor gave log-probabilities of shape {lp.shape} for {n_obstacles} obstacles")
+    if lp.dtype.kind == "f" and lp.max(initial=-np.inf) < np.inf:  # one pass: NaN, +inf fail it
+        return
     bad = np.isnan(lp) | np.isposinf(lp)
     if bad.any():
         rows = np.flatnonzero(bad.any(axis=1))
@@ -333,6 +342,7 @@ class OnlineSolver:
             self.per_obstacle and "timings" in inspect.signature(predictor.obstacle_log_probs).parameters
         )
         self._timings: dict = {}
+        self._class_masks: dict = {}  # id(screen) -> (pins, the screen's masks of them)
         limit_threads()  # the timed path runs on one thread, whatever OMP_NUM_THREADS says
         self._lock = threading.RLock()
 
@@ -340,6 +350,13 @@ class OnlineSolver:
         if n_obstacles not in self._pinned:
             self._pinned[n_obstacles] = PinnedProblem(self.config, n_obstacles)
         return self._pinned[n_obstacles]
+
+    def _masks(self, screen, pins: np.ndarray) -> tuple:
+        """The screen's per-class masks of the dictionary's pins, built once per pins array."""
+        cached = self._class_masks.get(id(screen))
+        if cached is None or cached[0] is not pins:
+            cached = self._class_masks[id(screen)] = (pins, screen.class_masks(pins == 0))
+        return cached[1]
 
     def warm_up(self, scene: Scene) -> None:
         """Build the per-size problem and run the network once, outside any timed call."""
@@ -356,20 +373,21 @@ class OnlineSolver:
             check_log_probs(lp, scene.n_obstacles)
             pins = self.predictor.dictionary.pins
             if screen is not None and s.screen_depth:
-                lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth)
+                lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth, self._masks(screen, pins))
             if screen is not None and s.pair_screen:
                 stream = self._compatible(lp, pins, scene, screen, deadline)
             else:
-                stream = best_first(lp, s.top_k)
+                stream = ((classes, False) for classes in best_first(lp, s.top_k))
             seen: set[bytes] = set()
-            for classes in stream:
+            for classes, checked in stream:
                 y = pins[classes]
                 key = y.tobytes()
                 if key not in seen:  # two classes can share a pin
                     seen.add(key)
-                    yield y
+                    yield y, checked
         else:
-            yield from self.predictor.candidates(scene, s.max_solves)
+            for y in self.predictor.candidates(scene, s.max_solves):
+                yield y, False
 
     def _compatible(self, lp, pins, scene: Scene, screen, deadline: float) -> Iterator[np.ndarray]:
         """Class combinations that pass the position screen, best first. The all-top-1
@@ -381,7 +399,7 @@ class OnlineSolver:
         order, ranked = _ranked_classes(lp, s.top_k)
         n_obs = len(order)
         if np.isfinite(ranked[:, 0]).all():
-            yield order[:, 0]
+            yield order[:, 0], False
         if n_obs == 0:
             return
         usable = int(np.isfinite(lp).sum(axis=1).max())
@@ -398,7 +416,7 @@ class OnlineSolver:
             # each search node holds an (n_obs, k) mask, and a node pushes up to k children
             nodes = int(min(100_000, MAX_SEARCH_BYTES // (n_obs * k * k)))
             for ranks in compatible_first(ranked, clash, max_nodes=max(nodes, 1), deadline=deadline):
-                yield order[same, list(ranks)]
+                yield order[same, list(ranks)], True  # clash-free: it passes the position screen
             if k >= min(s.widen_to, usable, k_cap) or time.perf_counter() > deadline:
                 return
             order, ranked = _ranked_classes(lp, min(2 * k, s.widen_to, k_cap))
@@ -423,6 +441,7 @@ class OnlineSolver:
         except Exception as exc:  # noqa: BLE001
             return OnlineResult(ERROR, time_total=time.perf_counter() - t0, info={"error": _reason(exc)})
         deadline = t0 + s.time_budget
+        extra = tuple((y, False) for y in extra)
         stream = itertools.islice(
             _insert(self._assignments(scene, pinned.screen, deadline), extra, extra_at), s.max_candidates
         )
@@ -431,7 +450,7 @@ class OnlineSolver:
         best, extra, slowest = None, s.extra_solves, 0.0
         t_mark = time.perf_counter()
         try:
-            for y in stream:
+            for y, checked in stream:
                 t_now = time.perf_counter()
                 t_net += t_now - t_mark  # the forward pass runs lazily, before the first candidate
                 if t_now - t0 > s.time_budget:
@@ -442,7 +461,7 @@ class OnlineSolver:
                 # an extra solve must not push the answer past the budget
                 if best is not None and (extra == 0 or t_now - t0 + 2 * slowest > s.time_budget):
                     break
-                sol = pinned.solve(y)
+                sol = pinned.solve(y, None, checked)
                 t_mark = time.perf_counter()
                 t_solves += t_mark - t_now
                 solver += sol.solve_time

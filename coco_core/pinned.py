@@ -35,7 +35,17 @@ import numpy as np
 import scipy.sparse as sp
 
 from coco_core.config import FreeFlyerConfig
-from coco_core.problem import FACE_AXIS, FACE_SIGN, N_FACES, START_TOL, Formulation, Scene, Structure
+from coco_core.problem import (
+    FACE_AXIS,
+    FACE_SIGN,
+    N_FACES,
+    START_TOL,
+    Formulation,
+    Scene,
+    Structure,
+    dynamics,
+    face_table,
+)
 from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, Solution
 
 _SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
@@ -108,6 +118,128 @@ class _Conic:
         return self.solver.solve()
 
 
+@dataclass(frozen=True)
+class CondensedSettings(ClarabelSettings):
+    """The condensed problem is better conditioned: tighter tolerances cost about one
+    iteration and keep optima within ~1e-8 of a 1e-10 solve; equilibration does not pay."""
+
+    tol: float = 1e-8
+    tol_ktratio: float = 1e-7
+    equilibrate: bool = False
+
+    def make(self) -> clarabel.DefaultSettings:
+        s = super().make()
+        s.equilibrate_enable = self.equilibrate
+        return s
+
+
+class _Condensed:
+    """The pinned problem of the quadratic cost over the inputs alone.
+
+    The states are eliminated through the dynamics, ``x_k = F_k x0 + S_k u`` for knots
+    k = 1..N, and with the binaries pinned every linear row bounds one state of one knot: the
+    table and the velocity box, and each face row ``SIGN * p <= h + M y`` (enforced or relaxed)
+    caps a knot's position on one axis. So the problem is 2 N inputs, a fixed Hessian, two
+    bounds per knot state and N input cones, whatever the number of boxes: one Clarabel
+    problem of fixed sparsity, of which only the bounds change per candidate (and the linear
+    cost per scene). Rows: ``[zero: v_N (terminal rest)] [upper: p, v] [lower: p, v] [cones]``.
+    """
+
+    def __init__(self, config: FreeFlyerConfig, settings: clarabel.DefaultSettings):
+        self.config = c = config
+        self.path = config.collision == "path"
+        n = c.n_steps
+        A, B = dynamics(c)
+        S, F = np.zeros((n, 4, 2 * n)), np.zeros((n, 4, 4))
+        powers = [np.eye(4)]
+        for _ in range(n):
+            powers.append(A @ powers[-1])
+        for k in range(1, n + 1):
+            F[k - 1] = powers[k]
+            for t in range(k):
+                S[k - 1, :, 2 * t : 2 * t + 2] = powers[k - 1 - t] @ B
+        self.S, self.F = S.reshape(4 * n, 2 * n), F.reshape(4 * n, 4)
+        q = np.tile(np.asarray(c.q_diag, float), n)
+        self.q_diag = np.asarray(c.q_diag, float)
+        self.q_tile = q
+        self.H = 2.0 * (self.S.T @ (q[:, None] * self.S) + np.diag(np.tile(np.asarray(c.r_diag, float), n)))
+        self.Sq2 = 2.0 * self.S.T * q  # the linear cost: Sq2 @ (F x0 - xg per knot)
+        pos = (4 * np.arange(n)[:, None] + np.arange(2)).ravel()  # (knot, axis) rows of S
+        vel = pos + 2
+        self.rest = c.terminal == "rest"
+        zero = [self.S[4 * (n - 1) + 2 : 4 * n]] if self.rest else []
+        self.n_zero = 2 if self.rest else 0
+        Su = [self.S[pos], self.S[vel]]
+        cones = []
+        for t in range(n):
+            blk = np.zeros((3, 2 * n))
+            blk[1, 2 * t] = blk[2, 2 * t + 1] = -1.0
+            cones.append(blk)
+        A_all = np.vstack(zero + Su + [-m for m in Su] + cones)
+        self.pos, self.vel = pos, vel
+        z, m2 = self.n_zero, 2 * n
+        self.up_p, self.up_v = slice(z, z + m2), slice(z + m2, z + 2 * m2)
+        self.lo_p, self.lo_v = slice(z + 2 * m2, z + 3 * m2), slice(z + 3 * m2, z + 4 * m2)
+        self.b = np.zeros(A_all.shape[0])
+        self.b[z + 4 * m2 :] = np.tile([c.umax, 0.0, 0.0], n)
+        self.b[self.up_p] = self.b[self.lo_p] = 1.0  # any data builds the solver; load() sets it
+        self.b[self.up_v] = self.b[self.lo_v] = c.vel_max
+        cone_t = ([clarabel.ZeroConeT(z)] if z else []) + [clarabel.NonnegativeConeT(4 * m2)]
+        cone_t += [clarabel.SecondOrderConeT(3) for _ in range(n)]
+        self.solver = clarabel.DefaultSolver(
+            sp.triu(sp.csc_matrix(self.H)).tocsc(),
+            np.zeros(2 * n),
+            sp.csc_matrix(A_all),
+            self.b,
+            cone_t,
+            settings,
+        )
+        self.p_max = np.asarray(c.pos_max, float)
+        self.x0 = self.f_pos = None
+
+    def load(self, scene: Scene) -> None:
+        n = self.config.n_steps
+        self.x0 = x0 = scene.x0
+        self.f = f = self.F @ x0
+        f4 = f.reshape(n, 4)
+        dx = (f4 - scene.xg).ravel()  # F x0 - xg per knot
+        self.f_pos = f4[:, :2]
+        self.g = self.Sq2 @ dx
+        d0 = x0 - scene.xg
+        self.const = float(dx @ (self.q_tile * dx) + d0 @ (self.q_diag * d0))
+        vmax, f_vel = self.config.vel_max, f4[:, 2:].ravel()
+        self.b[self.up_v] = vmax - f_vel
+        self.b[self.lo_v] = f_vel + vmax
+        if self.rest:
+            self.b[: self.n_zero] = -f[4 * n - 2 :]
+        self.pending = True
+
+    def solve(self, rhs: np.ndarray):
+        """``rhs``: every face row's right-hand side ``h + M y``, (box, step, face). Returns
+        Clarabel's solution, x, u; None when the start breaks a face enforced on segment 0."""
+        cap = rhs.min(axis=0, initial=np.inf)  # (step, face): the tightest row per face
+        if self.path:
+            x0 = self.x0[FACE_AXIS]
+            if np.any(FACE_SIGN * x0 > cap[0] + START_TOL):
+                return None
+            cap = np.minimum(cap, np.vstack([cap[1:], cap[-1:]]))  # knot k: segments k - 1, k
+        b = self.b
+        b[self.up_p] = (np.minimum(cap[:, 0::2], self.p_max) - self.f_pos).ravel()
+        b[self.lo_p] = (self.f_pos + np.minimum(cap[:, 1::2], 0.0)).ravel()
+        if self.pending:
+            self.solver.update(q=self.g, b=b)
+            self.pending = False
+        else:
+            self.solver.update(b=b)
+        sol = self.solver.solve()
+        u = np.asarray(sol.x)
+        x = np.empty((self.config.n_knots, 4))
+        x[0] = self.x0
+        x[1:].flat = self.S @ u + self.f
+        cost = self.const + float(self.g @ u) + 0.5 * float(u @ (self.H @ u))
+        return sol, x, u.reshape(-1, 2), cost
+
+
 class PositionScreen:
     """Interval propagation on positions: True when the enforced faces cannot all hold.
 
@@ -127,20 +259,26 @@ class PositionScreen:
         self.travel = (np.abs(t[:, None] - t[None, :]) * config.dt * config.vel_max)[..., None]
         self.eps, self.slack = eps, self.travel + eps
         self.lo = self.hi = self.boxes = None
+        tdv = np.arange(config.n_knots)[:, None] * (config.dt * config.umax)
+        self._dv = np.hstack([tdv, tdv, -tdv, -tdv])  # +- t dt umax per knot t and axis
+        vmax, inf = config.vel_max, np.inf
+        # columns [hi x, hi y, lo x, lo y]: the velocity and the table clip one side each
+        self._v_lo, self._v_hi = np.array([-inf, -inf, -vmax, -vmax]), np.array([vmax, vmax, inf, inf])
+        self._p_lo = np.r_[-inf, -inf, config.x_min[:2]]
+        self._p_hi = np.r_[config.x_max[:2], inf, inf]
+        self._half_dt = 0.5 * config.dt
 
     def load(self, scene: Scene) -> None:
         """Reach from x0 per axis (|u_axis| <= umax, |v| <= vel_max), clipped to the table: the
         extreme velocity after t steps is min(v0 + t dt umax, vel_max), and p moves by the mean
         of consecutive velocities times dt."""
-        c = self.config
-        t = np.arange(c.n_knots)[:, None]
-        v0, dv = scene.x0[2:], c.dt * c.umax
-        v_hi = np.minimum(v0 + t * dv, c.vel_max)
-        v_lo = np.maximum(v0 - t * dv, -c.vel_max)
-        hi = np.cumsum(0.5 * c.dt * (v_hi[:-1] + v_hi[1:]), axis=0)  # (N, 2), steps 1..N
-        lo = np.cumsum(0.5 * c.dt * (v_lo[:-1] + v_lo[1:]), axis=0)
-        self.lo = np.maximum(scene.x0[:2] + lo, c.x_min[:2])
-        self.hi = np.minimum(scene.x0[:2] + hi, c.x_max[:2])
+        x0 = scene.x0
+        v = x0[[2, 3, 2, 3]] + self._dv  # (knot, [v_hi x, y, v_lo x, y])
+        np.minimum(np.maximum(v, self._v_lo, out=v), self._v_hi, out=v)
+        reach = np.cumsum(self._half_dt * (v[:-1] + v[1:]), axis=0)  # (N, 4), steps 1..N
+        reach += x0[[0, 1, 0, 1]]
+        np.minimum(np.maximum(reach, self._p_lo, out=reach), self._p_hi, out=reach)
+        self.hi, self.lo = reach[:, :2], reach[:, 2:]
         self.x0, self.raw_boxes = scene.x0[:2], scene.boxes
         self.boxes = (scene.boxes + self.push)[:, None, :]  # (box, 1, 4), pushed out (path-safe)
 
@@ -189,6 +327,41 @@ class PositionScreen:
         gap = lo[:, :, None, :] - hi[:, None, :, :]  # (2, N, N, M)
         return (gap > self.slack[None]).reshape(-1, len(boxes)).any(axis=0)
 
+    def class_masks(self, held: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A dictionary's single-box strategies (held (C, step, 4)) in the screen's terms, once:
+        the enforced upper (faces 0, 2) and lower (faces 1, 3) bounds per (axis, knot 1..N, C),
+        contiguous, and the faces held on segment 0 (C, 4). For :meth:`rejects_classes`."""
+        seg0 = held[:, 0, :].copy()
+        if self.path:  # a face held on segment t holds at knots t and t + 1
+            held = held.copy()
+            held[:, :-1, :] |= held[:, 1:, :].copy()
+        up = np.ascontiguousarray(held[..., 0::2].transpose(2, 1, 0))
+        low = np.ascontiguousarray(held[..., 1::2].transpose(2, 1, 0))
+        return up, low, seg0
+
+    def rejects_classes(
+        self, boxes: np.ndarray, masks: tuple, rows: np.ndarray, cls: np.ndarray
+    ) -> np.ndarray:
+        """:meth:`rejects` for the strategies (box rows[i], class cls[i]) of a dictionary whose
+        :meth:`class_masks` are ``masks``; boxes (n_obs, 4). The same arithmetic, laid out as
+        (axis, knot, strategy) from the start."""
+        up, low, seg0 = masks
+        b = boxes + self.push if self.path else boxes
+        bt = b.T.take(rows, axis=1)[:, None, :]  # (face, 1, strategy)
+        # np.take keeps (axis, knot, strategy) in C order (fancy indexing on the last axis would
+        # lay the result out strategy-first, and the (2, N, N, M) gap below would run strided)
+        hi = np.where(up.take(cls, axis=2), bt[0::2], np.inf)
+        lo = np.where(low.take(cls, axis=2), bt[1::2], -np.inf)
+        np.minimum(hi, self.hi.T[:, :, None], out=hi)
+        np.maximum(lo, self.lo.T[:, :, None], out=lo)
+        if self.path:  # the given start already breaks a face held on segment 0
+            breaks = FACE_SIGN * self.x0[FACE_AXIS] > FACE_SIGN * b + START_TOL  # (box, face)
+            broken = (seg0[cls] & breaks[rows]).any(axis=-1)
+            if broken.any():
+                lo[:, :, broken] = np.inf
+        gap = lo[:, :, None, :] - hi[:, None, :, :]  # (2, N, N, M)
+        return (gap > self.slack[None]).reshape(-1, len(rows)).any(axis=0)
+
     def closure(self, boxes: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Single-box strategies' intervals closed under travel: boxes (M, 4), held (M, step, 4)
         -> lo, hi (M, N, 2) with ``hi_t = min_v hi_v + |t - v| dt vel_max`` (lo alike).
@@ -224,6 +397,8 @@ class PinnedProblem:
         n_obstacles: int,
         settings: ClarabelSettings = ClarabelSettings(),
         screen: bool = True,
+        condensed: bool = True,
+        condensed_settings: ClarabelSettings = CondensedSettings(),
     ):
         self.config = config
         self.structure = s = Structure(config, n_obstacles)
@@ -249,44 +424,77 @@ class PinnedProblem:
         # Largest SIGN * p on the table per face: a relaxed row reaching it is implied by bounds.
         p_lo, p_hi = config.x_min[:2], config.x_max[:2]
         self._reach = np.where(FACE_SIGN > 0, p_hi[FACE_AXIS], -p_lo[FACE_AXIS])
-        self.form: Formulation | None = None
+        self._scene: Scene | None = None
+        self._form: Formulation | None = None
         self.compact = True
         self.screen = PositionScreen(config) if screen else None
+        #: the quadratic cost's problem over the inputs alone (see _Condensed); None: the
+        #: conic forms above solve (the norm cost, or condensed=False: the reference)
+        self._cond = (
+            _Condensed(config, condensed_settings.make())
+            if condensed and config.cost == "quadratic"
+            else None
+        )
 
     @property
     def n_obstacles(self) -> int:
         return self.structure.n_obstacles
 
-    def load(self, scene: Scene) -> Formulation:
-        """Set the scene: everything but the pinned faces is updated here, once."""
-        self.form = f = Formulation(self.config, scene, self.structure)
-        relaxed = (f.h_bin + f.m_bin).reshape(-1, N_FACES)
-        self.compact = bool(np.all(relaxed >= self._reach - 1e-9))  # rounding of h + (reach - h)
-        if not self.compact and self._full is None:
-            self._full = _Conic(self.structure, self.structure.G, self._settings)
-        (self._compact if self.compact else self._full).load(f)
+    def load(self, scene: Scene) -> None:
+        """Set the scene: everything but the pinned faces is updated here, once.
+
+        The condensed problem needs only the boxes' face offsets (:func:`face_table`, the
+        arrays :class:`Formulation` spreads over the steps) and the start and goal, so no
+        Formulation is built for it; :attr:`form` builds one on first use. The conic forms
+        read the Formulation's vectors."""
+        if scene.n_obstacles != self.n_obstacles:
+            raise ValueError("structure was built for another config or number of boxes")
+        if scene.config is not self.config and scene.config != self.config:
+            scene.check(self.config)  # as Formulation does
+        self._scene, self._form = scene, None
+        h, m = face_table(self.config, scene.boxes)  # (box, face)
+        self._h, self._m = h[:, None, :], m[:, None, :]  # (box, 1, face): any step
+        self.compact = bool(np.all(h + m >= self._reach - 1e-9))  # rounding of h + (reach - h)
+        if self._cond is not None:
+            self._cond.load(scene)
+        else:
+            if not self.compact and self._full is None:
+                self._full = _Conic(self.structure, self.structure.G, self._settings)
+            (self._compact if self.compact else self._full).load(self.form)
         if self.screen is not None:
             self.screen.load(scene)
-        return f
 
-    def solve(self, y, scene: Scene | None = None) -> Solution:
-        """Solve with the binaries pinned to y; statuses: optimal, infeasible or error."""
+    @property
+    def form(self) -> Formulation | None:
+        """The loaded scene's :class:`Formulation` (None before :meth:`load`), built once."""
+        if self._form is None and self._scene is not None:
+            self._form = Formulation(self.config, self._scene, self.structure)
+        return self._form
+
+    def solve(self, y, scene: Scene | None = None, screened: bool = False) -> Solution:
+        """Solve with the binaries pinned to y; statuses: optimal, infeasible or error.
+
+        ``screened``: y already passed the position screen (the online solver's pairwise
+        stream), so it is not screened again."""
         if scene is not None:
             self.load(scene)
-        if self.form is None:
+        if self._scene is None:
             raise RuntimeError("load(scene) before solve(y)")
-        f = self.form
         y = np.asarray(y, dtype=float).ravel()
         if y.size != self.structure.n_binaries:
             raise ValueError(f"y must have {self.structure.n_binaries} entries, got {y.size}")
         t0 = time.perf_counter()
-        held = y.reshape(-1, self.config.n_steps, N_FACES) < 0.5  # enforced faces
-        if self.screen is not None and self.screen.infeasible(held):
+        y = y.reshape(-1, self.config.n_steps, N_FACES)
+        held = y < 0.5  # enforced faces
+        if self.screen is not None and not screened and self.screen.infeasible(held):
             return _screened("position intervals", t0)
+        if self._cond is not None:
+            return self._solve_condensed(held, y, t0)
+        f = self.form
         sol = (
             self._solve_compact(held, f)
             if self.compact
-            else self._full.solve(self.structure.face_rhs(f.h, f.m, y))
+            else self._full.solve(self.structure.face_rhs(f.h, f.m, y.ravel()))
         )
         if sol is None:
             return _screened("opposite faces enforced", t0)
@@ -295,8 +503,22 @@ class PinnedProblem:
         if sol.status in _SOLVED:
             z = np.asarray(sol.x)
             x, u = f.layout.split(z)
-            y = y.reshape(self.n_obstacles, self.config.n_steps, N_FACES)
             return Solution(OPTIMAL, f.cost(z), x, u, y, elapsed, info=info)
+        status = INFEASIBLE if sol.status in _INFEASIBLE else ERROR
+        return Solution(status, solve_time=elapsed, info=info)
+
+    def _solve_condensed(self, held: np.ndarray, y: np.ndarray, t0: float) -> Solution:
+        """``held``, ``y``: (box, step, face)."""
+        if self.compact and np.any(held[..., 0::2] & held[..., 1::2]):
+            return _screened("opposite faces enforced", t0)
+        out = self._cond.solve(self._h + self._m * y)  # h + M y per (box, step, face)
+        if out is None:
+            return _screened("the start breaks a face enforced on segment 0", t0)
+        sol, x, u, cost = out
+        elapsed = time.perf_counter() - t0
+        info = {"iterations": int(sol.iterations), "clarabel_status": str(sol.status)}
+        if sol.status in _SOLVED:
+            return Solution(OPTIMAL, cost, x, u, y, elapsed, info=info)
         status = INFEASIBLE if sol.status in _INFEASIBLE else ERROR
         return Solution(status, solve_time=elapsed, info=info)
 

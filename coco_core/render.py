@@ -34,12 +34,18 @@ def image_shape(size: Size) -> tuple[int, int]:
     return int(h), int(w)
 
 
+_EDGES: dict = {}
+
+
 def axis_coverage(lo: np.ndarray, hi: np.ndarray, extent: float, n: int) -> np.ndarray:
     """Fraction of each of n equal cells of [0, extent] inside [lo, hi]: shape (*lo.shape, n).
 
     Intervals partly or wholly off [0, extent] are clipped; an empty overlap gives 0.
     """
-    edges = np.linspace(0.0, extent, n + 1, dtype=np.float64)
+    edges = _EDGES.get((extent, n))
+    if edges is None:  # the cells' edges, built once per (extent, n)
+        edges = _EDGES[extent, n] = np.linspace(0.0, extent, n + 1, dtype=np.float64)
+        edges.setflags(write=False)
     lo = np.asarray(lo, np.float64)[..., None]
     hi = np.asarray(hi, np.float64)[..., None]
     overlap = np.minimum(hi, edges[1:]) - np.maximum(lo, edges[:-1])
@@ -108,3 +114,51 @@ def render_samples(
 def render_scene(boxes: np.ndarray, pos_max: tuple[float, float], size: Size = 32) -> np.ndarray:
     """The query images of one scene: (n_obs, 3, H, W), for the online hot path."""
     return render_queries(np.asarray(boxes)[None], pos_max, size)[0]
+
+
+def _patch_order(h: int, w: int, levels: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column of every pixel in conv-patch order (see :func:`render_patches`)."""
+    two = (2,) * (2 * levels)
+    idx = np.indices((h >> levels, w >> levels, *two)).reshape(2 * levels + 2, -1)
+    rows, cols = idx[0] << levels, idx[1] << levels
+    for k in range(levels):  # level L first: weight 2^(L-1), down to level 1: weight 1
+        rows = rows + (idx[2 + 2 * k] << (levels - 1 - k))
+        cols = cols + (idx[3 + 2 * k] << (levels - 1 - k))
+    return rows, cols
+
+
+_ORDERS: dict = {}
+
+
+def render_patches(
+    boxes: np.ndarray, pos_max: tuple[float, float], size: Size = 32, levels: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
+    """One scene's query images as the two numbers their colours are made of, the blue share
+    and the queried box's coverage: (n_obs, H * W / 4, 8) float32, pixels in the order a
+    stack of ``levels`` 2x2 stride-2 convolutions reads them, (I, J, d_L, e_L, ..., d_1, e_1)
+    with pixel row ``2^L I + 2^(L-1) d_L + ... + d_1`` (columns alike, with J and e), each
+    first-layer patch as its 4 pixels' blue shares, then their 4 coverages. Every layer's patches are then
+    contiguous rows, so each layer is one GEMM without transposes.
+
+    The RGB pixel is ``(1 - blue, 1 - blue - query, 1 - query)`` (:func:`_compose`; its clip at
+    0 never binds, since blue <= 1 - query): an affine map that a first layer absorbs.
+    """
+    h, w = image_shape(size)
+    if h % 2**levels or w % 2**levels:
+        raise ValueError(f"image size {size!r} is not a multiple of 2^{levels}")
+    key = (h, w, levels)
+    if key not in _ORDERS:
+        r_idx, c_idx = (a.reshape(-1, 4) for a in _patch_order(h, w, levels))
+        flat = r_idx * w + c_idx  # (patch, 4): each patch's pixels in a row-major (H, W) image
+        # read from [blue plane, query plane]: per patch 4 blue shares, then 4 coverages
+        _ORDERS[key] = np.concatenate([flat, flat + h * w], axis=1).ravel()
+    rows, cols = box_coverage(np.asarray(boxes)[None], pos_max, size)
+    n = rows.shape[1]
+    # both planes in image order (one outer product), then one gather into patch order: the
+    # same products and sums as gathering rows and columns first
+    planes = np.empty((n, 2, h, w), np.float32)
+    query = np.multiply(rows[0][:, :, None], cols[0][:, None, :], out=planes[:, 1])
+    blue = np.minimum(query.sum(axis=0) - query, 1.0 - query, out=planes[:, 0])
+    np.maximum(blue, 0.0, out=blue)
+    # np.take: the result in C order (fancy indexing on the last axis is slower here)
+    return np.take(planes.reshape(n, 2 * h * w), _ORDERS[key], axis=1).reshape(n, h * w // 4, 8)
