@@ -1,0 +1,308 @@
+"""The problem interface: what a system declares so that generic code can run CoCo on it.
+
+A system is one parametric mixed-integer convex program (MIQP or MISOCP) in a standard form
+
+    minimise    1/2 z'P z + q(θ)'z + r'y + c(θ)
+    subject to  A_eq z + B_eq y  = b_eq(θ)
+                A_in z + B_in y <= b_in(θ)
+                lb <= z <= ub
+                F_i z + H_i y + g_i(θ) in SOC,   i = 1..n_soc
+                y in {0, 1}^n_y
+
+where a second-order cone block ``v in SOC`` means ``v[0] >= ||v[1:]||``. Everything that
+multiplies a variable (P, A_eq, B_eq, A_in, B_in, F_i, H_i, lb, ub, r) is fixed by the
+system's configuration; θ enters only the vectors q, c, b_eq, b_in and g_i. That is what lets
+the pinned convex problem (y fixed) be built once and updated in place per θ
+(:mod:`coco_core.generic.pinned`), and SCIP read the same arrays (:mod:`coco_core.generic.micp`):
+no constraint is typed twice.
+
+The system also declares its parameters θ by name and shape, how θ is sampled (seeded and
+index-deterministic: problem i depends only on (seed, i)), an independent verifier (it must
+not read the standard form: it re-derives the physics or logic from the system's own model,
+so that a mistake in the matrices cannot also pass the check), the network's features, the
+named view of a solution (``decode``) and, optionally, a decomposition of the binaries into
+groups (None: one global classifier over whole assignments).
+
+Subclass :class:`System` (an ABC: every abstract method must be given) and register a factory
+with :func:`coco_core.systems.register`. Generic code calls only the methods listed here; it
+never probes a system for optional capabilities.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+#: a value of θ: parameter name -> array of the declared shape
+Theta = dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class Param:
+    """One named parameter of θ and its shape (``()`` for a scalar)."""
+
+    name: str
+    shape: tuple[int, ...]
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape, dtype=int))
+
+
+@dataclass(frozen=True, eq=False)
+class SocBlock:
+    """One cone ``F z + H y + g(θ) in SOC`` (rows m; the first row bounds the norm of the
+    rest). ``H`` is None when the cone involves no binary."""
+
+    F: sp.csr_matrix
+    H: sp.csr_matrix | None = None
+
+    @property
+    def dim(self) -> int:
+        return self.F.shape[0]
+
+
+def _csr(name: str, m, shape: tuple[int, int]) -> sp.csr_matrix:
+    m = sp.csr_matrix((shape[0], shape[1])) if m is None else sp.csr_matrix(m, dtype=float)
+    if m.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {m.shape}")
+    if m.nnz and not np.all(np.isfinite(m.data)):
+        raise ValueError(f"{name} has NaN or inf entries")
+    return m
+
+
+@dataclass(frozen=True, eq=False)
+class StandardForm:
+    """The θ-independent matrices of the standard form (see the module docstring).
+
+    ``n_z`` continuous variables, ``n_y`` binaries. Matrices left None are empty (no rows of
+    that kind, or no binary coefficients). ``in_names`` optionally labels the inequality rows
+    (for reports of tight constraints). Validated on construction: shapes must agree and P
+    must be symmetric positive semidefinite on its nonzero pattern (symmetry is checked;
+    definiteness is the system's promise and SCIP's convexity check catches a breach).
+    """
+
+    n_z: int
+    n_y: int
+    P: sp.csr_matrix | None = None
+    A_eq: sp.csr_matrix | None = None
+    B_eq: sp.csr_matrix | None = None
+    A_in: sp.csr_matrix | None = None
+    B_in: sp.csr_matrix | None = None
+    lb: np.ndarray | None = None
+    ub: np.ndarray | None = None
+    socs: tuple[SocBlock, ...] = ()
+    r: np.ndarray | None = None
+    in_names: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        nz, ny = int(self.n_z), int(self.n_y)
+        if nz < 0 or ny < 0:
+            raise ValueError(f"n_z and n_y must be >= 0, got {nz}, {ny}")
+        n_eq = 0 if self.A_eq is None else self.A_eq.shape[0]
+        if self.A_eq is None and self.B_eq is not None:
+            n_eq = self.B_eq.shape[0]
+        n_in = 0 if self.A_in is None else self.A_in.shape[0]
+        if self.A_in is None and self.B_in is not None:
+            n_in = self.B_in.shape[0]
+        put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - frozen dataclass
+        P = _csr("P", self.P, (nz, nz))
+        if P.nnz and abs(P - P.T).max() > 1e-12 * max(1.0, abs(P).max()):
+            raise ValueError("P must be symmetric (the cost is 1/2 z'P z)")
+        put("P", P)
+        put("A_eq", _csr("A_eq", self.A_eq, (n_eq, nz)))
+        put("B_eq", _csr("B_eq", self.B_eq, (n_eq, ny)))
+        put("A_in", _csr("A_in", self.A_in, (n_in, nz)))
+        put("B_in", _csr("B_in", self.B_in, (n_in, ny)))
+        for name, default in (("lb", -np.inf), ("ub", np.inf)):
+            v = getattr(self, name)
+            v = np.full(nz, default) if v is None else np.array(v, dtype=float).reshape(-1)
+            if v.shape != (nz,):
+                raise ValueError(f"{name} must have {nz} entries, got {v.shape}")
+            v.setflags(write=False)
+            put(name, v)
+        if np.any(self.lb > self.ub):
+            i = int(np.flatnonzero(self.lb > self.ub)[0])
+            raise ValueError(f"lb[{i}] = {self.lb[i]} exceeds ub[{i}] = {self.ub[i]}")
+        r = np.zeros(ny) if self.r is None else np.array(self.r, dtype=float).reshape(-1)
+        if r.shape != (ny,):
+            raise ValueError(f"r must have {ny} entries, got {r.shape}")
+        put("r", r)
+        socs = []
+        for i, c in enumerate(self.socs):
+            F = _csr(f"socs[{i}].F", c.F, (c.F.shape[0], nz))
+            if F.shape[0] < 1:
+                raise ValueError(f"socs[{i}] needs at least one row")
+            H = None if c.H is None else _csr(f"socs[{i}].H", c.H, (F.shape[0], ny))
+            socs.append(SocBlock(F, H))
+        put("socs", tuple(socs))
+        if self.in_names is not None and len(self.in_names) != n_in:
+            raise ValueError(f"in_names has {len(self.in_names)} labels for {n_in} inequality rows")
+
+    @property
+    def n_eq(self) -> int:
+        return self.A_eq.shape[0]
+
+    @property
+    def n_in(self) -> int:
+        return self.A_in.shape[0]
+
+    @property
+    def soc_dims(self) -> tuple[int, ...]:
+        return tuple(c.dim for c in self.socs)
+
+
+@dataclass(frozen=True, eq=False)
+class Vectors:
+    """The θ-dependent vectors of one problem: q (n_z), c (scalar), b_eq, b_in and one offset
+    g_i per cone (``soc_g``, in the order of :attr:`StandardForm.socs`)."""
+
+    q: np.ndarray
+    b_eq: np.ndarray
+    b_in: np.ndarray
+    soc_g: tuple[np.ndarray, ...] = ()
+    c: float = 0.0
+
+    def check(self, form: StandardForm) -> Vectors:
+        """Raise if a vector's length does not match the form or holds NaN/inf."""
+        want = {"q": form.n_z, "b_eq": form.n_eq, "b_in": form.n_in}
+        for name, n in want.items():
+            v = getattr(self, name)
+            if np.shape(v) != (n,):
+                raise ValueError(f"vectors.{name} must have {n} entries, got shape {np.shape(v)}")
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f"vectors.{name} contains NaN or inf")
+        if len(self.soc_g) != len(form.socs):
+            raise ValueError(f"vectors.soc_g has {len(self.soc_g)} offsets for {len(form.socs)} cones")
+        for i, (g, d) in enumerate(zip(self.soc_g, form.soc_dims)):
+            if np.shape(g) != (d,) or not np.all(np.isfinite(g)):
+                raise ValueError(f"vectors.soc_g[{i}] must be {d} finite numbers, got shape {np.shape(g)}")
+        if not np.isfinite(self.c):
+            raise ValueError("vectors.c is not finite")
+        return self
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """An independent verifier's answer: ``ok``, the largest violation found (in the units of
+    the system's model) and, when not ok, what failed."""
+
+    ok: bool
+    max_violation: float = 0.0
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class Groups:
+    """A decomposition of the binaries: ``index[g]`` are the positions in y of group g. Groups
+    of one ``kind`` share a strategy dictionary and a network head (the free-flyer's
+    obstacles); the groups must partition 0..n_y-1."""
+
+    index: tuple[np.ndarray, ...]
+    kind: str = "group"
+    names: tuple[str, ...] = field(default=())
+
+    def check(self, n_y: int) -> Groups:
+        allidx = np.concatenate([np.asarray(g, int) for g in self.index]) if self.index else np.zeros(0, int)
+        if np.sort(allidx).tolist() != list(range(n_y)):
+            raise ValueError(f"groups must partition the {n_y} binaries exactly once each")
+        return self
+
+
+class System(abc.ABC):
+    """One parametric MICP. Subclasses set :attr:`name` and implement the abstract methods;
+    ``form`` must be built once (in ``__init__``) and never change afterwards."""
+
+    #: registry name (``get_system(name)``)
+    name: str = ""
+
+    @property
+    @abc.abstractmethod
+    def params(self) -> tuple[Param, ...]:
+        """θ's parameters, by name and shape, in the order features and datasets use."""
+
+    @property
+    @abc.abstractmethod
+    def form(self) -> StandardForm:
+        """The θ-independent matrices (the same object on every call)."""
+
+    @abc.abstractmethod
+    def vectors(self, theta: Theta) -> Vectors:
+        """q(θ), c(θ), b_eq(θ), b_in(θ), g_i(θ) for a checked θ."""
+
+    @abc.abstractmethod
+    def sample(self, seed: int, index: int) -> Theta:
+        """Problem ``index`` of the stream ``seed``: depends only on (seed, index)."""
+
+    @abc.abstractmethod
+    def check_theta(self, theta: dict) -> Theta:
+        """θ as float arrays of the declared shapes; raise ValueError saying what to fix (a
+        missing or misshapen parameter, a value outside what the formulation holds)."""
+
+    @abc.abstractmethod
+    def verify(self, theta: Theta, z: np.ndarray, y: np.ndarray) -> Verdict:
+        """Check a solution against the system's own model, not the standard form."""
+
+    @abc.abstractmethod
+    def decode(self, z: np.ndarray, y: np.ndarray) -> dict[str, np.ndarray]:
+        """The named arrays of a solution (for the free-flyer and the cart-pole: x, u, y)."""
+
+    @abc.abstractmethod
+    def cost(self, theta: Theta, z: np.ndarray, y: np.ndarray) -> float:
+        """The objective at (z, y), from the system's own model (the verifier's yardstick)."""
+
+    def features(self, theta: Theta) -> np.ndarray:
+        """Predictor inputs: θ flattened in :attr:`params` order (override to scale)."""
+        return np.concatenate([np.asarray(theta[p.name], float).ravel() for p in self.params])
+
+    def groups(self) -> Groups | None:
+        """A decomposition of the binaries, or None for a global classifier."""
+        return None
+
+    def config_dict(self) -> dict:
+        """The configuration a dataset or checkpoint records (rebuilds the system)."""
+        return {}
+
+    # ---- helpers every system gets
+    @property
+    def n_features(self) -> int:
+        return int(sum(p.size for p in self.params))
+
+    def theta_to_json(self, theta: Theta) -> dict:
+        return {p.name: np.asarray(theta[p.name]).tolist() for p in self.params}
+
+    def stack_theta(self, thetas: list[Theta]) -> dict[str, np.ndarray]:
+        return {p.name: np.stack([np.asarray(t[p.name], float) for t in thetas]) for p in self.params}
+
+    def check_shapes(self, theta: dict, allowed_extra: tuple[str, ...] = ()) -> Theta:
+        """θ as read-only float arrays of the declared shapes; raises ValueError otherwise.
+        A convenience for :meth:`check_theta`."""
+        names = {p.name for p in self.params}
+        unknown = set(theta) - names - set(allowed_extra)
+        if unknown:
+            raise ValueError(f"unknown parameters {sorted(unknown)}; {self.name} takes {sorted(names)}")
+        out = {}
+        for p in self.params:
+            if p.name not in theta:
+                raise ValueError(f"missing parameter {p.name!r} (shape {p.shape})")
+            try:
+                v = np.array(theta[p.name], dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"{p.name} must be numeric, got {theta[p.name]!r}") from None
+            if v.shape != p.shape:
+                raise ValueError(f"{p.name} must have shape {p.shape}, got {v.shape}")
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f"{p.name} contains NaN or inf")
+            v.setflags(write=False)
+            out[p.name] = v
+        return out
+
+
+def rng_for(seed: int, index: int) -> np.random.Generator:
+    """The generator of problem ``index`` in stream ``seed`` (index-deterministic sampling)."""
+    if int(seed) < 0 or int(index) < 0:
+        raise ValueError(f"seed and index must be >= 0, got {seed}, {index}")
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index)]))
