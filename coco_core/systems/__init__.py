@@ -43,6 +43,7 @@ BUILTIN = {
     "free_flyer": "coco_core.systems.free_flyer",
     "cartpole": "coco_core.systems.cartpole",
     "example": "coco_core.systems.example",
+    "grasping": "coco_core.systems.grasping",
 }
 
 

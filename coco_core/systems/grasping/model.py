@@ -158,57 +158,84 @@ class PinnedGrasp:
 
     Variables z = [a (d), f (|S|, d, 3)] (contacts outside S carry no force, so they have no
     variables). Rows: the wrench equalities (zero cone, 6d), a >= 0 and f_n <= F_max
-    (non-negative cone), and one cone (mu f_n, f_t0, f_t1) per (contact, direction). Only q
-    changes with w: :meth:`solve` updates it in place and solves."""
+    (non-negative cone), and one cone (mu f_n, f_t0, f_t1) per (contact, direction). Every
+    contact slot stores all 18 entries of its G (zeros too), so one solver serves every set of
+    the same size: :meth:`set_contacts` rewrites A's data in place, and :meth:`solve` updates
+    only q from w (the only vector θ changes)."""
 
     def __init__(self, cfg: GraspConfig, contacts, geom: Geometry | None = None, settings=None):
-        S = tuple(sorted(int(j) for j in contacts))
-        if len(set(S)) != len(S) or any(not 0 <= j < cfg.n_points for j in S):
-            raise ValueError(f"contacts must be distinct indices in 0..{cfg.n_points - 1}, got {contacts!r}")
-        if len(S) > cfg.max_contacts:
-            raise ValueError(f"at most {cfg.max_contacts} contacts may be pinned, got {len(S)}")
-        self.cfg, self.contacts = cfg, S
-        g = geom or build_geometry(cfg)
+        S = self._check(cfg, contacts)
+        self.cfg, self.geom = cfg, geom or build_geometry(cfg)
         d, k, mu = cfg.n_dir, len(S), cfg.mu
-        self.nz = d + 3 * k * d
+        self.k, self.nz = k, d + 3 * k * d
 
         def fi(s, i, c):
             return d + (s * d + i) * 3 + c
 
-        rows, cols, vals = [], [], []
+        rows, cols, tags = [], [], []  # tag: (slot, r, c) of a G entry, or a fixed value
         r = 0
         for i in range(d):  # wrench equalities: sum_s G f - V a = 0
             for q in range(6):
-                for s, j in enumerate(S):
+                for s in range(k):
                     for c in range(3):
-                        if g.G[j, q, c] != 0.0:
-                            rows.append(r), cols.append(fi(s, i, c)), vals.append(g.G[j, q, c])
-                if g.V[q, i] != 0.0:
-                    rows.append(r), cols.append(i), vals.append(-g.V[q, i])
+                        rows.append(r), cols.append(fi(s, i, c)), tags.append((s, q, c))
+                if self.geom.V[q, i] != 0.0:
+                    rows.append(r), cols.append(i), tags.append(-self.geom.V[q, i])
                 r += 1
         n_eq = r
         for i in range(d):  # -a <= 0
-            rows.append(r), cols.append(i), vals.append(-1.0)
+            rows.append(r), cols.append(i), tags.append(-1.0)
             r += 1
         for s in range(k):  # f_n <= F_max
             for i in range(d):
-                rows.append(r), cols.append(fi(s, i, 2)), vals.append(1.0)
+                rows.append(r), cols.append(fi(s, i, 2)), tags.append(1.0)
                 r += 1
         n_nn = r - n_eq
         for s in range(k):  # (mu f_n, f_t0, f_t1) in SOC: s = -A z
             for i in range(d):
                 for c, v in ((2, -mu), (0, -1.0), (1, -1.0)):
-                    rows.append(r), cols.append(fi(s, i, c)), vals.append(v)
+                    rows.append(r), cols.append(fi(s, i, c)), tags.append(v)
                     r += 1
-        A = sp.csc_matrix((vals, (rows, cols)), shape=(r, self.nz))
-        A.sort_indices()
+        order = sp.csc_matrix((np.arange(1.0, len(rows) + 1), (rows, cols)), shape=(r, self.nz))
+        order.sort_indices()
+        self._perm = order.data.astype(int) - 1  # data position -> entry
+        self._tags = tags
+        self._g_pos = np.array([p for p, e in enumerate(self._perm) if isinstance(tags[e], tuple)])
+        self._g_tag = np.array([tags[self._perm[p]] for p in self._g_pos], dtype=int)
+        self.A = order.copy()
+        self.A.data = np.array([0.0 if isinstance(tags[e], tuple) else tags[e] for e in self._perm])
+        self.contacts = S
+        self._write_g(S)
         b = np.zeros(r)
         b[n_eq + d : n_eq + n_nn] = cfg.f_max
         cones = [clarabel.ZeroConeT(n_eq), clarabel.NonnegativeConeT(n_nn)]
         cones += [clarabel.SecondOrderConeT(3)] * (k * d)
         self._q = np.zeros(self.nz)
         P = sp.csc_matrix((self.nz, self.nz))
-        self.solver = clarabel.DefaultSolver(P, self._q, A, b, cones, settings or clarabel_settings())
+        self.solver = clarabel.DefaultSolver(P, self._q, self.A, b, cones, settings or clarabel_settings())
+
+    @staticmethod
+    def _check(cfg: GraspConfig, contacts) -> tuple[int, ...]:
+        S = tuple(sorted(int(j) for j in contacts))
+        if len(set(S)) != len(S) or any(not 0 <= j < cfg.n_points for j in S):
+            raise ValueError(f"contacts must be distinct indices in 0..{cfg.n_points - 1}, got {contacts!r}")
+        if len(S) > cfg.max_contacts:
+            raise ValueError(f"at most {cfg.max_contacts} contacts may be pinned, got {len(S)}")
+        return S
+
+    def _write_g(self, S: tuple[int, ...]) -> None:
+        if S:
+            t = self._g_tag
+            self.A.data[self._g_pos] = self.geom.G[np.asarray(S)[t[:, 0]], t[:, 1], t[:, 2]]
+
+    def set_contacts(self, contacts) -> None:
+        """Pin another set of the same size: A's data rewritten in place (same sparsity)."""
+        S = self._check(self.cfg, contacts)
+        if len(S) != self.k:
+            raise ValueError(f"this pinned problem has {self.k} contact slots; got {len(S)} contacts")
+        self.contacts = S
+        self._write_g(S)
+        self.solver.update(A=self.A.data)
 
     def solve(self, w) -> Grasp:
         """max w'a for these contacts; status "optimal" when Clarabel solved it."""
@@ -256,8 +283,14 @@ def reach_table(cfg: GraspConfig, sizes=None, progress=None) -> tuple[list[tuple
     g = build_geometry(cfg)
     sets, rows = [], []
     ones = np.ones(cfg.n_dir)
+    pinned: dict[int, PinnedGrasp] = {}
     for s in subsets(cfg, sizes):
-        ans = PinnedGrasp(cfg, s, g).solve(ones)
+        p = pinned.get(len(s))
+        if p is None:
+            p = pinned[len(s)] = PinnedGrasp(cfg, s, g)
+        else:
+            p.set_contacts(s)
+        ans = p.solve(ones)
         if ans.status != OPTIMAL:
             raise RuntimeError(f"the pinned SOCP for contacts {s} did not solve: {ans.info}")
         sets.append(s)
