@@ -307,8 +307,14 @@ def brute_force(cfg: GraspConfig, w, sizes=None) -> Grasp:
     g = build_geometry(cfg)
     best = no_grasp(cfg)
     sizes = range(0, min(cfg.max_contacts, cfg.n_points) + 1) if sizes is None else sizes
+    pinned: dict[int, PinnedGrasp] = {}
     for s in subsets(cfg, sizes):
-        ans = PinnedGrasp(cfg, s, g).solve(w)
+        p = pinned.get(len(s))
+        if p is None:
+            p = pinned[len(s)] = PinnedGrasp(cfg, s, g)
+        else:
+            p.set_contacts(s)
+        ans = p.solve(w)
         if ans.status == OPTIMAL and ans.quality > best.quality:
             best = ans
     return best

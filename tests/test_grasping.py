@@ -1,0 +1,137 @@
+"""Grasping MI-SOCP: geometry, SCIP against brute force on a tiny instance, the pinned SOCP,
+the verifier (each check must be able to fail), the standard form, the sampler."""
+
+from __future__ import annotations
+
+import collections
+
+import numpy as np
+import pytest
+
+from coco_core.systems import get_system
+from coco_core.systems.grasping import model as M
+from coco_core.systems.grasping.config import REFERENCE, TINY, GraspConfig
+from coco_core.systems.grasping.geometry import build_geometry, radical_inverse
+from coco_core.systems.grasping.system import sample_w
+
+
+def test_geometry_matches_the_authors_construction():
+    g = build_geometry(REFERENCE)
+    assert collections.Counter(g.face) == {"side": 18, "top": 6, "bottom": 6}
+    assert [radical_inverse(i, 2) for i in (1, 2, 3)] == [0.5, 0.25, 0.75]
+    for R in g.R:
+        assert np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+    side = np.array([f != "top" for f in g.face])
+    assert np.allclose(g.R[side, :, 2], g.normals[side])  # frame z = inward normal
+    top = ~side
+    assert np.allclose(g.R[top, :, 2], [0, 0, 1])  # the authors' top frame points out
+    gi = build_geometry(REFERENCE.replace(top_frame="inward"))
+    assert np.allclose(gi.R[:, :, 2], gi.normals)
+    on_side = np.isclose(np.hypot(g.points[:, 0], g.points[:, 1]), 1.0)
+    on_disk = np.isclose(np.abs(g.points[:, 2]), 1.0)
+    assert np.all(on_side | on_disk)
+
+
+@pytest.mark.parametrize("bad", [{"n_heights": 0}, {"mu": -0.1}, {"directions": (0, 0)}, {"directions": (12,)}, {"top_frame": "x"}])
+def test_config_rejects_bad_values(bad):
+    with pytest.raises(ValueError, match="GraspConfig"):
+        GraspConfig(**bad)
+
+
+def _ws(cfg, n=2):
+    return [sample_w(dist, cfg.n_dir, 7, i) for dist in ("rand", "randn") for i in range(n)]
+
+
+def test_scip_agrees_with_brute_force_on_a_tiny_instance():
+    g = build_geometry(TINY)
+    for w in _ws(TINY):
+        bf = M.brute_force(TINY, w)
+        sc = M.solve_scip(TINY, w, geom=g)
+        assert sc.status == M.OPTIMAL
+        chk = M.verify(TINY, w, sc.y, sc.a, sc.forces, geom=g)
+        assert chk.ok, chk.reasons
+        assert bf.quality > 0.05
+        assert abs(sc.quality - bf.quality) <= 1e-5 * bf.quality
+
+
+def test_reach_table_gives_the_brute_force_optimum():
+    """a*(S) is w-independent and the K-sets dominate: max_S w'a*(S) is the optimum."""
+    sets, A = M.reach_table(TINY)
+    assert all(len(s) == TINY.max_contacts for s in sets)
+    for w in _ws(TINY):
+        bf = M.brute_force(TINY, w)
+        assert abs((A @ w).max() - bf.quality) <= 1e-6 * bf.quality
+
+
+def test_pinned_in_place_matches_a_fresh_build():
+    cfg = REFERENCE
+    w = sample_w("randn", cfg.n_dir, 3, 0)
+    p = M.PinnedGrasp(cfg, (0, 5, 19, 25))
+    p.solve(w)
+    p.set_contacts((2, 7, 17, 22))
+    a, b = p.solve(w), M.PinnedGrasp(cfg, (2, 7, 17, 22)).solve(w)
+    assert a.status == M.OPTIMAL and abs(a.quality - b.quality) < 1e-7
+    assert M.verify(cfg, w, a.y, a.a, a.forces).ok
+    with pytest.raises(ValueError, match="contact slots"):
+        p.set_contacts((1, 2))
+    with pytest.raises(ValueError, match="at most 4"):
+        M.PinnedGrasp(cfg, (1, 2, 3, 4, 5))
+
+
+def test_verifier_catches_each_violation():
+    cfg = TINY
+    w = sample_w("rand", cfg.n_dir, 1, 0)
+    ok = M.brute_force(cfg, w)
+    assert ok.quality > 0.05 and M.verify(cfg, w, ok.y, ok.a, ok.forces).ok
+    zero = M.no_grasp(cfg)
+    assert M.verify(cfg, w, zero.y, zero.a, zero.forces).ok
+
+    def bad(y=None, a=None, f=None):
+        return M.verify(cfg, w, ok.y if y is None else y, ok.a if a is None else a, ok.forces if f is None else f)
+
+    y = ok.y.copy()
+    y[[1, 2]] = 1
+    assert "at most" in " ".join(bad(y=y).reasons)
+    y = ok.y.copy()
+    y[0] = 0.5
+    assert "binary" in " ".join(bad(y=y).reasons)
+    y = ok.y.copy()
+    y[np.flatnonzero(ok.y)[0]] = 0
+    assert "unselected" in " ".join(bad(y=y).reasons)
+    a = ok.a * 1.01
+    assert "wrench" in " ".join(bad(a=a).reasons)
+    f = ok.forces.copy()
+    f[0, :, 0] += 0.2
+    r = " ".join(bad(f=f).reasons)
+    assert "cone" in r and "wrench" in r
+
+
+def test_standard_form_encodes_the_same_problem():
+    """A verified pinned answer satisfies the interface's matrices; a perturbed one does not."""
+    sysm = get_system("grasping", config=TINY.to_dict(), w_dist="randn")
+    th = sysm.check_theta(sysm.sample(0, 3))
+    ans = M.PinnedGrasp(TINY, (1, 4, 6)).solve(th["w"])
+    z, y = sysm.encode(ans.a, ans.forces), ans.y
+    f, v = sysm.form, sysm.vectors(th)
+    assert np.abs(f.A_eq @ z + f.B_eq @ y - v.b_eq).max() < 1e-6
+    assert (f.A_in @ z + f.B_in @ y - v.b_in).max() < 1e-6
+    assert np.all(z >= f.lb - 1e-9)
+    for c, g in zip(f.socs, v.soc_g):
+        s = c.F @ z + g
+        assert s[0] >= np.linalg.norm(s[1:]) - 1e-6
+    assert abs(sysm.cost(th, z, y) + ans.quality) < 1e-12
+    assert sysm.verify(th, z, y).ok
+    z2 = z.copy()
+    z2[0] += 0.1
+    assert np.abs(f.A_eq @ z2 - v.b_eq).max() > 1e-3 and not sysm.verify(th, z2, y).ok
+    with pytest.raises(ValueError, match="mu is fixed"):
+        sysm.check_theta({"w": th["w"], "mu": 0.2})
+
+
+def test_sampler_is_index_deterministic():
+    a = sample_w("randn", 12, 5, 17)
+    assert np.array_equal(a, sample_w("randn", 12, 5, 17))
+    assert not np.array_equal(a, sample_w("randn", 12, 5, 18))
+    assert np.isclose(a.sum(), 1.0) and a.min() > 0
+    r = np.array([sample_w("rand", 12, 0, i) for i in range(200)])
+    assert r.max() < np.e / 11  # softmax(rand) weights are within a factor e of each other
