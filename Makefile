@@ -36,7 +36,7 @@ HORIZONS := $(if $(IS_PAPER),7 9 11,)
 STEPS ?= 7
 HORIZON_N ?= 33000
 HORIZON_MINUTES ?= 15
-NB_NAMES := 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop
+NB_NAMES := 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop 07_grasping
 
 # ---- File targets. A dataset is current when its manifest says complete (an interrupted
 # run is resumed); everything else when it is newer than its inputs.
@@ -55,7 +55,7 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve tune-widening data audit \
 	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
-	html check-html clean-env closed-loop profile FORCE
+	html check-html clean-env closed-loop profile grasping FORCE
 # every file target is kept (none is an intermediate make may delete)
 .SECONDARY:
 .SECONDEXPANSION:
@@ -189,6 +189,7 @@ nb_inputs_02 := $(MODEL_FILES)
 nb_inputs_03 := $(FIG2)
 nb_inputs_04 := $(FIG3)
 nb_inputs_05 := $(RESULTS)/closed_loop.csv
+nb_inputs_07 := results/grasping/summary.csv
 notebooks: $(NB_STAMPS)
 build/stamps/$(PROFILE)/%.done: notebooks/%.ipynb coco_core/report.py \
 		$$(nb_inputs_$$(firstword $$(subst _, ,$$*))) | $(STAMP)
@@ -222,6 +223,21 @@ LOOP_INPUTS := data/path/manifest.json models/path/coco.metrics.json models/path
 closed-loop: $(RESULTS)/closed_loop.csv
 $(RESULTS)/closed_loop.csv: $(LOOP_INPUTS) | $(STAMP)
 	$(PY) -m coco_core.closed_loop --profile $(if $(IS_PAPER),paper,ci) --out $(RESULTS)
+
+# ---- Task-oriented grasping (coco_core/systems/grasping): the reach table of all 27,405
+# four-contact sets (~2-5 min), both w distributions' splits, the CoCo classifier and the
+# regression MLP (~2 min each), SCIP capped (GRASP_N_SCIP_CAPPED problems, GRASP_SCIP_CAP s) and
+# uncapped (GRASP_N_SCIP; ~1-100 s each, one CSV row per problem: rerun to continue or extend),
+# then every method on the 1,000-problem test splits -> results/grasping/. Stages already done
+# are skipped; the evaluation re-measures every timing.
+GRASP_N_SCIP ?= 30
+GRASP_N_SCIP_CAPPED ?= 200
+GRASP_SCIP_CAP ?= 0.1
+grasping: | $(STAMP)
+	$(PY) -m coco_core.systems.grasping.pipeline all --n-scip $(GRASP_N_SCIP) \
+		--n-scip-capped $(GRASP_N_SCIP_CAPPED) --scip-cap $(GRASP_SCIP_CAP)
+results/grasping/summary.csv:
+	$(MAKE) --no-print-directory grasping
 
 # sha256 sidecars (<file>.sha256) of the checkpoints under models/, checked at every load;
 # save() writes them for new checkpoints, this target for files put there by other means.

@@ -281,13 +281,22 @@ def main(argv: list[str] | None = None) -> int:
     s = sub.add_parser("solve", help="solve scenes with CoCo online")
     s.add_argument("--scenes", type=Path, required=True, help="JSON lines in; - for stdin")
     s.add_argument("--out", type=Path, required=True, help="JSON lines out; - for stdout")
-    s.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    s.add_argument("--system", choices=["free_flyer", "grasping"], default="free_flyer",
+                   help="grasping: lines {\"w\": [12], \"mu\": 0.1} (coco_core/systems/grasping/cli.py)")
+    s.add_argument("--model", type=Path, default=None, help=f"default {DEFAULT_MODEL} (free_flyer)")
+    s.add_argument("--forces", action="store_true", help="grasping: add the contact forces to each line")
     s.add_argument("--max-solves", type=int, default=None)
     s.add_argument("--budget-ms", type=float, default=None)
     s.add_argument(
         "--extra-solves", type=int, default=0, help="after the first feasible, try more; keep the best"
     )
     args = ap.parse_args(argv)
+    if args.system == "grasping":
+        from coco_core.systems.grasping.cli import run
+
+        return run(args)
+    if args.model is None:
+        args.model = DEFAULT_MODEL
     return run_solve(args)
 
 

@@ -1,0 +1,356 @@
+"""The grasping artifact: reach table, datasets, predictors, evaluation (``make grasping``).
+
+Stages (each resumable: a stage whose output exists is skipped, and the SCIP stages append one
+row per problem to a CSV and continue where it stopped):
+
+- ``table``: a*(S) for all C(30, 4) = 27,405 four-contact sets, one Clarabel SOCP each (w = 1;
+  the directions decouple given y, so a*(S) does not depend on w). max_S w'a*(S) is then the
+  exact optimum of any w >= 0 (tests check it against brute force and SCIP).
+- ``data``: per w distribution, train / val / test w drawn from seeds (recorded in the
+  manifest), labelled by the table: optimum, optimal set, and its index in the strategy
+  dictionary (the distinct optimal sets of the training split).
+- ``scip``: SCIP uncapped on the first ``--n-scip`` test problems of each distribution, and
+  capped at ``--scip-cap`` seconds on the first ``--n-scip-capped``; every answer verified.
+- ``train``: the CoCo classifier over strategies and the regression baseline (MLPs, torch).
+- ``evaluate``: every method on the test split through :class:`OnlineGrasp`-style solvers,
+  each answer checked by the independent verifier; per-problem CSVs and a summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from coco_core.systems.grasping import model as M
+from coco_core.systems.grasping.config import REFERENCE, GraspConfig
+from coco_core.systems.grasping.system import W_DISTS, sample_w
+
+DATA = Path("data/grasping")
+MODELS = Path("models/grasping")
+RESULTS = Path("results/grasping")
+#: seeds of the splits, per distribution (recorded in the manifest)
+SEEDS = {"train": 101, "val": 202, "test": 303}
+DIST_OFFSET = {"rand": 0, "randn": 1000}
+
+
+def log(msg: str) -> None:
+    print(f"[grasping {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+# ---- table
+
+
+def table_path(data: Path = DATA) -> Path:
+    return data / "reach.npz"
+
+
+def build_table(cfg: GraspConfig = REFERENCE, data: Path = DATA) -> Path:
+    out = table_path(data)
+    if out.exists():
+        log(f"table: {out} exists")
+        return out
+    data.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    sets, A = M.reach_table(cfg, progress=lambda k: log(f"table: {k} sets solved ({time.perf_counter() - t0:.0f} s)") if k % 5000 == 0 else None)
+    tmp = out.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, sets=np.array(sets, dtype=np.int8), reach=A, config=json.dumps(cfg.to_dict()))
+    tmp.replace(out)
+    log(f"table: {len(sets)} sets in {time.perf_counter() - t0:.0f} s -> {out}")
+    return out
+
+
+def load_table(data: Path = DATA) -> tuple[np.ndarray, np.ndarray]:
+    z = np.load(table_path(data))
+    return z["sets"].astype(int), z["reach"]
+
+
+# ---- data
+
+
+def split_seed(dist: str, split: str) -> int:
+    return SEEDS[split] + DIST_OFFSET[dist]
+
+
+def draw(dist: str, split: str, n: int, cfg: GraspConfig = REFERENCE) -> np.ndarray:
+    s = split_seed(dist, split)
+    return np.array([sample_w(dist, cfg.n_dir, s, i) for i in range(n)])
+
+
+def label(W: np.ndarray, sets: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(optimum, index into ``sets`` of the optimal set) per row of W."""
+    Q = W @ reach.T
+    best = Q.argmax(1)
+    return Q[np.arange(len(W)), best], best
+
+
+def build_data(sizes: dict[str, int], data: Path = DATA) -> None:
+    sets, reach = load_table(data)
+    manifest = {"seeds": {d: {s: split_seed(d, s) for s in SEEDS} for d in W_DISTS}, "sizes": sizes, "table": str(table_path(data))}
+    for dist in W_DISTS:
+        for split, n in sizes.items():
+            out = data / f"{split}_{dist}.npz"
+            if out.exists() and len(np.load(out)["w"]) == n:
+                continue
+            W = draw(dist, split, n)
+            opt, best = label(W, sets, reach)
+            np.savez_compressed(out, w=W, optimum=opt, set_index=best, seed=split_seed(dist, split))
+            log(f"data: {out} ({n} problems)")
+    (data / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+
+
+def load_split(dist: str, split: str, data: Path = DATA) -> dict:
+    z = np.load(data / f"{split}_{dist}.npz")
+    return {k: z[k] for k in z.files}
+
+
+def strategy_growth(data: Path = DATA) -> list[dict]:
+    """Distinct optimal sets among the first N training problems, for growing N."""
+    rows = []
+    for dist in W_DISTS:
+        idx = load_split(dist, "train", data)["set_index"]
+        for n in (100, 300, 1000, 3000, 10000, 30000, 100000):
+            if n <= len(idx):
+                rows.append({"dist": dist, "n_train": n, "strategies": len(np.unique(idx[:n]))})
+    return rows
+
+
+# ---- train
+
+
+def strategies_of(data: Path = DATA, dist: str = "randn") -> tuple[np.ndarray, np.ndarray]:
+    """The strategy dictionary (distinct optimal sets of the training split, by first
+    appearance) and each training problem's class."""
+    idx = load_split(dist, "train", data)["set_index"]
+    uniq, first = np.unique(idx, return_index=True)
+    order = uniq[np.argsort(first)]
+    pos = {int(s): k for k, s in enumerate(order)}
+    return order, np.array([pos[int(s)] for s in idx])
+
+
+def build_models(data: Path = DATA, models: Path = MODELS, epochs: int = 150) -> None:
+    from coco_core.systems.grasping import learn
+    from coco_core.systems.grasping.online import features
+
+    sets, reach = load_table(data)
+    for dist in W_DISTS:
+        tr, va = load_split(dist, "train", data), load_split(dist, "val", data)
+        order, cls = strategies_of(data, dist)
+        pos = {int(s): k for k, s in enumerate(order)}
+        vcls = np.array([pos.get(int(s), -1) for s in va["set_index"]])
+        out = models / f"coco_{dist}.npz"
+        if not out.exists():
+            log(f"train: CoCo classifier {dist}, {len(order)} strategies, {len(cls)} problems")
+            net, rec = learn.train_mlp(features(tr["w"]), cls, "classify", len(order), seed=11, epochs=epochs,
+                                       Xval=features(va["w"]), tval=vcls)
+            rec |= {"dist": dist, "n_strategies": int(len(order)), "val_in_dictionary": float((vcls >= 0).mean())}
+            learn.save(net, out, rec, {"set_index": order, "sets": sets[order], "reach": reach[order]})
+            log(f"train: {out} val accuracy {rec['val_accuracy']:.4f} ({rec['train_s']:.0f} s)")
+        out = models / f"regression_{dist}.npz"
+        if not out.exists():
+            Y = np.zeros((len(cls), REFERENCE.n_points))
+            for r, s in enumerate(tr["set_index"]):
+                Y[r, sets[s]] = 1.0
+            Yv = np.zeros((len(vcls), REFERENCE.n_points))
+            for r, s in enumerate(va["set_index"]):
+                Yv[r, sets[s]] = 1.0
+            log(f"train: regression {dist}")
+            net, rec = learn.train_mlp(features(tr["w"]), Y, "multilabel", REFERENCE.n_points, seed=12, epochs=epochs,
+                                       Xval=features(va["w"]), tval=Yv)
+            rec |= {"dist": dist}
+            learn.save(net, out, rec)
+            log(f"train: {out} val exact-y accuracy {rec['val_accuracy']:.4f} ({rec['train_s']:.0f} s)")
+
+
+def methods(dist: str, data: Path = DATA, models: Path = MODELS) -> dict:
+    """Every online method of the benchmark for one w distribution."""
+    from coco_core.systems.grasping import learn
+    from coco_core.systems.grasping.online import Coco, Exhaustive, Knn, NoGrasp, Regression
+
+    sets, reach = load_table(data)
+    net, extra = learn.load(models / f"coco_{dist}.npz")
+    order = extra["set_index"]
+    reg, _ = learn.load(models / f"regression_{dist}.npz")
+    tr = load_split(dist, "train", data)
+    cfg = REFERENCE
+    ms = [
+        Coco(cfg, net, sets[order], reach[order], top_k=1),
+        Coco(cfg, net, sets[order], reach[order], top_k=10, rank=True),
+        Regression(cfg, reg),
+        Knn(cfg, tr["w"], sets[tr["set_index"]]),
+        NoGrasp(cfg),
+        Exhaustive(cfg, sets, reach),
+    ]
+    return {m.name: m for m in ms}
+
+
+# ---- SCIP (resumable: one CSV row per problem)
+
+SCIP_FIELDS = ["i", "status", "quality", "optimum", "ratio", "success", "verified", "time_s", "gap", "nodes",
+               "contacts", "coco_time_s", "coco_quality", "reason"]
+
+
+def _done_rows(path: Path) -> dict[int, dict]:
+    if not path.exists():
+        return {}
+    with path.open() as fh:
+        return {int(r["i"]): r for r in csv.DictReader(fh)}
+
+
+def run_scip(n: int, cap: float | None, data: Path = DATA, results: Path = RESULTS) -> None:
+    """SCIP (uncapped when ``cap`` is None) on the first ``n`` test problems of each
+    distribution; CoCo (top-1) timed on the same problem right after, in the same process."""
+    results.mkdir(parents=True, exist_ok=True)
+    tag = "scip" if cap is None else f"scip_cap{cap:g}s"
+    for dist in W_DISTS:
+        te = load_split(dist, "test", data)
+        path = results / f"{tag}_{dist}.csv"
+        done = _done_rows(path)
+        todo = [i for i in range(min(n, len(te["w"]))) if i not in done]
+        if not todo:
+            continue
+        coco = methods(dist, data)["coco_top1"]
+        new = not path.exists()
+        with path.open("a", newline="") as fh:
+            wr = csv.DictWriter(fh, SCIP_FIELDS)
+            if new:
+                wr.writeheader()
+            for k, i in enumerate(todo):
+                w, opt = te["w"][i], float(te["optimum"][i])
+                st = M.GraspScipSettings() if cap is None else M.GraspScipSettings(time_limit=cap)
+                g = M.solve_scip(REFERENCE, w, st)
+                row = {"i": i, "status": g.status, "time_s": g.solve_time, "gap": g.gap, "nodes": g.nodes, "optimum": opt,
+                       "reason": g.info.get("reason", "")}
+                if g.y is not None:
+                    chk = M.verify(REFERENCE, w, g.y, g.a, g.forces)
+                    q = chk.quality if chk.ok else float("nan")
+                    row |= {"verified": chk.ok, "quality": q, "ratio": M.quality_ratio(q, opt) if chk.ok else 0.0,
+                            "success": chk.ok and M.success(q, opt), "contacts": " ".join(map(str, np.flatnonzero(g.y))),
+                            "reason": "; ".join(chk.reasons)}
+                else:
+                    row |= {"verified": False, "quality": float("nan"), "ratio": 0.0, "success": False}
+                c = coco.solve(w)
+                row |= {"coco_time_s": c["time_s"], "coco_quality": c.get("quality", float("nan"))}
+                wr.writerow(row)
+                fh.flush()
+                log(f"{tag} {dist}: {len(done) + k + 1}/{min(n, len(te['w']))} i={i} {g.status} {g.solve_time:.2f} s "
+                    f"ratio {row['ratio']:.6f}")
+
+
+# ---- evaluate
+
+
+EVAL_FIELDS = ["method", "i", "status", "quality", "optimum", "ratio", "success", "time_s", "contacts", "reason"]
+
+
+def evaluate(data: Path = DATA, results: Path = RESULTS, repeats: int = 1) -> None:
+    """Every method on every test problem; per-problem rows, verified answers only count."""
+    results.mkdir(parents=True, exist_ok=True)
+    for dist in W_DISTS:
+        te = load_split(dist, "test", data)
+        ms = methods(dist, data)
+        rows = []
+        for name, m in ms.items():
+            m.solve(te["w"][0])  # warm: first-call setup (solver build) is not per-problem time
+            t0 = time.perf_counter()
+            for i, (w, opt) in enumerate(zip(te["w"], te["optimum"])):
+                r = min((m.solve(w) for _ in range(repeats)), key=lambda r: r["time_s"])
+                ok = r["status"] == "feasible"
+                q = r.get("quality", float("nan"))
+                rows.append({"method": name, "i": i, "status": r["status"], "quality": q, "optimum": float(opt),
+                             "ratio": M.quality_ratio(q, float(opt)) if ok else 0.0, "success": ok and M.success(q, float(opt)),
+                             "time_s": r["time_s"], "contacts": " ".join(map(str, r.get("contacts", ()))),
+                             "reason": r.get("reason", "")})
+            log(f"evaluate {dist}: {name} on {len(te['w'])} problems in {time.perf_counter() - t0:.1f} s")
+        with (results / f"per_problem_{dist}.csv").open("w", newline="") as fh:
+            wr = csv.DictWriter(fh, EVAL_FIELDS)
+            wr.writeheader()
+            wr.writerows(rows)
+    summarize(results)
+
+
+def _stats(name: str, dist: str, rows: list[dict], n_total: int) -> dict:
+    ratio = np.array([float(r["ratio"]) for r in rows])
+    t = np.array([float(r["time_s"]) for r in rows])
+    succ = np.array([str(r["success"]) == "True" for r in rows])
+    ver = np.array([r["status"] in ("feasible", "optimal", "time_limit") and str(r.get("verified", "True")) == "True" for r in rows])
+    return {"dist": dist, "method": name, "n": len(rows), "success_pct": 100 * succ.mean(), "verified_pct": 100 * ver.mean(),
+            "ratio_mean": ratio.mean(), "ratio_min": ratio.min(), "ratio_p1": np.percentile(ratio, 1),
+            "time_median_ms": 1e3 * np.median(t), "time_mean_ms": 1e3 * t.mean(), "time_p90_ms": 1e3 * np.percentile(t, 90),
+            "time_max_ms": 1e3 * t.max()}
+
+
+def summarize(results: Path = RESULTS) -> None:
+    """summary.csv (every method, both distributions) and speedup.csv (SCIP vs CoCo, same run)."""
+    out, speed = [], []
+    for dist in W_DISTS:
+        p = results / f"per_problem_{dist}.csv"
+        if p.exists():
+            with p.open() as fh:
+                rows = list(csv.DictReader(fh))
+            for name in dict.fromkeys(r["method"] for r in rows):
+                mine = [r for r in rows if r["method"] == name]
+                out.append(_stats(name, dist, mine, len(mine)))
+        for f in sorted(results.glob(f"scip*_{dist}.csv")):
+            with f.open() as fh:
+                rows = list(csv.DictReader(fh))
+            if not rows:
+                continue
+            name = f.stem[: -len(dist) - 1]
+            out.append(_stats(name, dist, rows, len(rows)))
+            ts, tc = np.array([float(r["time_s"]) for r in rows]), np.array([float(r["coco_time_s"]) for r in rows])
+            speed.append({"dist": dist, "solver": name, "n": len(rows), "solver_median_s": np.median(ts),
+                          "coco_median_ms": 1e3 * np.median(tc), "speedup_of_medians": np.median(ts) / np.median(tc),
+                          "median_speedup": float(np.median(ts / tc))})
+    _write(results / "summary.csv", out)
+    _write(results / "speedup.csv", speed)
+    log(f"summary: {results / 'summary.csv'}, {results / 'speedup.csv'}")
+
+
+def _write(path: Path, rows: list[dict]) -> None:
+    if not rows:
+        return
+    with path.open("w", newline="") as fh:
+        wr = csv.DictWriter(fh, list(rows[0]))
+        wr.writeheader()
+        for r in rows:
+            wr.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m coco_core.systems.grasping.pipeline", description=__doc__.split("\n")[0])
+    ap.add_argument("stage", choices=["table", "data", "train", "scip", "evaluate", "summarize", "all"])
+    ap.add_argument("--n-train", type=int, default=20000)
+    ap.add_argument("--n-val", type=int, default=2000)
+    ap.add_argument("--n-test", type=int, default=1000)
+    ap.add_argument("--n-scip", type=int, default=30, help="uncapped SCIP on the first N test problems per distribution")
+    ap.add_argument("--n-scip-capped", type=int, default=200)
+    ap.add_argument("--scip-cap", type=float, default=0.1, help="seconds")
+    ap.add_argument("--epochs", type=int, default=150)
+    a = ap.parse_args(argv)
+    st = a.stage
+    if st in ("table", "all"):
+        build_table()
+    if st in ("data", "all"):
+        build_data({"train": a.n_train, "val": a.n_val, "test": a.n_test})
+        _write(RESULTS / "strategies.csv", strategy_growth()) if RESULTS.mkdir(parents=True, exist_ok=True) is None else None
+    if st in ("train", "all"):
+        build_models(epochs=a.epochs)
+    if st in ("scip", "all"):
+        run_scip(a.n_scip_capped, a.scip_cap)
+        run_scip(a.n_scip, None)
+    if st in ("evaluate", "all"):
+        evaluate()
+    if st == "summarize":
+        summarize()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
