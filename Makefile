@@ -227,14 +227,15 @@ $(RESULTS)/closed_loop.csv: $(LOOP_INPUTS) | $(STAMP)
 # ---- Task-oriented grasping (coco_core/systems/grasping): the reach table of all 27,405
 # four-contact sets (~2-5 min), both w distributions' splits, the CoCo classifier and the
 # regression MLP (~2 min each), SCIP capped (GRASP_N_SCIP_CAPPED problems, GRASP_SCIP_CAP s) and
-# uncapped (GRASP_N_SCIP; ~1-100 s each, one CSV row per problem: rerun to continue or extend),
+# uncapped (GRASP_N_SCIP randn, GRASP_N_SCIP_RAND rand; ~1-100 s each, one CSV row per problem: rerun to continue or extend),
 # then every method on the 1,000-problem test splits -> results/grasping/. Stages already done
 # are skipped; the evaluation re-measures every timing.
 GRASP_N_SCIP ?= 30
+GRASP_N_SCIP_RAND ?= 10
 GRASP_N_SCIP_CAPPED ?= 200
 GRASP_SCIP_CAP ?= 0.1
 grasping: | $(STAMP)
-	$(PY) -m coco_core.systems.grasping.pipeline all --n-scip $(GRASP_N_SCIP) \
+	$(PY) -m coco_core.systems.grasping.pipeline all --n-scip $(GRASP_N_SCIP) --n-scip-rand $(GRASP_N_SCIP_RAND) \
 		--n-scip-capped $(GRASP_N_SCIP_CAPPED) --scip-cap $(GRASP_SCIP_CAP)
 results/grasping/summary.csv:
 	$(MAKE) --no-print-directory grasping

@@ -135,3 +135,42 @@ def test_sampler_is_index_deterministic():
     assert np.isclose(a.sum(), 1.0) and a.min() > 0
     r = np.array([sample_w("rand", 12, 0, i) for i in range(200)])
     assert r.max() < np.e / 11  # softmax(rand) weights are within a factor e of each other
+
+
+def _tiny_solver():
+    """CoCo over three hand-picked strategies with a random network (for the CLI's plumbing)."""
+    from coco_core.systems.grasping.online import Coco, NumpyMLP
+
+    rng = np.random.default_rng(0)
+    sets = np.array([(0, 5, 19, 25), (2, 7, 17, 22), (11, 16, 17, 21)])
+    reach = np.array([M.PinnedGrasp(REFERENCE, s).solve(np.ones(12)).a for s in sets])
+    net = NumpyMLP([rng.standard_normal((8, 24)), rng.standard_normal((3, 8))], [np.zeros(8), np.zeros(3)], np.zeros(24), np.ones(24))
+    return Coco(REFERENCE, net, sets, reach, top_k=3, rank=True), sets, reach
+
+
+def test_cli_lines_are_verified_and_errors_say_what_to_fix():
+    import json
+
+    from coco_core.systems.grasping.cli import solve_line
+
+    solver, sets, reach = _tiny_solver()
+    w = sample_w("randn", 12, 9, 0)
+    out = solve_line(1, json.dumps({"w": w.tolist(), "mu": 0.1}), solver, forces=True, budget_s=None)
+    assert out["status"] == "feasible" and len(out["y"]) == 30 and len(out["a"]) == 12
+    assert abs(out["quality"] - (reach @ w).max()) < 1e-6  # the ranked best of its three sets
+    f = np.array(out["forces"])
+    assert M.verify(REFERENCE, w, np.array(out["y"], float), np.array(out["a"]), f).ok
+    assert "forces" not in solve_line(1, json.dumps({"w": w.tolist()}), solver, False, None)
+    assert solve_line(1, json.dumps({"w": w.tolist()}), solver, False, 0.0)["status"] == "late"
+    for line, msg in [
+        ('{"w": [1, 2]}', "12 numbers"),
+        ('{"w": ' + json.dumps([1.0] * 11 + [-1.0]) + "}", "non-negative"),
+        ('{"w": ' + json.dumps([1.0] * 12) + ', "mu": 0.3}', "mu is fixed"),
+        ('{"w": ' + json.dumps([1.0] * 11 + ["a"]) + "}", "JSON number"),
+        ('{"x": 1}', "unknown fields"),
+        ("[1]", "JSON object"),
+        ("{", "not valid JSON"),
+        ("", "empty line"),
+    ]:
+        r = solve_line(4, line, solver, False, None)
+        assert r["status"] == "error" and r["error"].startswith("line 4:") and msg in r["error"], (line, r)

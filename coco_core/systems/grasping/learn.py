@@ -68,7 +68,7 @@ def train_mlp(
             loss = lossf(net(Xt[idx]), tt[idx])
             loss.backward()
             opt.step()
-            tot += float(loss) * len(idx)
+            tot += float(loss.detach()) * len(idx)
         sched.step()
         losses.append(tot / len(Xt))
     lin = [m for m in net if isinstance(m, torch.nn.Linear)]

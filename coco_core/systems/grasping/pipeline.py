@@ -85,9 +85,12 @@ def draw(dist: str, split: str, n: int, cfg: GraspConfig = REFERENCE) -> np.ndar
 
 def label(W: np.ndarray, sets: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(optimum, index into ``sets`` of the optimal set) per row of W."""
-    Q = W @ reach.T
-    best = Q.argmax(1)
-    return Q[np.arange(len(W)), best], best
+    opt, best = np.empty(len(W)), np.empty(len(W), dtype=int)
+    for k in range(0, len(W), 500):  # chunks: the full product would be n x 27,405
+        Q = W[k : k + 500] @ reach.T
+        best[k : k + 500] = Q.argmax(1)
+        opt[k : k + 500] = Q[np.arange(len(Q)), best[k : k + 500]]
+    return opt, best
 
 
 def build_data(sizes: dict[str, int], data: Path = DATA) -> None:
@@ -115,7 +118,7 @@ def strategy_growth(data: Path = DATA) -> list[dict]:
     rows = []
     for dist in W_DISTS:
         idx = load_split(dist, "train", data)["set_index"]
-        for n in (100, 300, 1000, 3000, 10000, 30000, 100000):
+        for n in (100, 300, 1000, 3000, 10000, 20000, 30000):
             if n <= len(idx):
                 rows.append({"dist": dist, "n_train": n, "strategies": len(np.unique(idx[:n]))})
     return rows
@@ -203,12 +206,14 @@ def _done_rows(path: Path) -> dict[int, dict]:
         return {int(r["i"]): r for r in csv.DictReader(fh)}
 
 
-def run_scip(n: int, cap: float | None, data: Path = DATA, results: Path = RESULTS) -> None:
+def run_scip(n: int | dict, cap: float | None, data: Path = DATA, results: Path = RESULTS) -> None:
     """SCIP (uncapped when ``cap`` is None) on the first ``n`` test problems of each
     distribution; CoCo (top-1) timed on the same problem right after, in the same process."""
     results.mkdir(parents=True, exist_ok=True)
     tag = "scip" if cap is None else f"scip_cap{cap:g}s"
+    counts = n if isinstance(n, dict) else dict.fromkeys(W_DISTS, n)
     for dist in W_DISTS:
+        n = counts[dist]
         te = load_split(dist, "test", data)
         path = results / f"{tag}_{dist}.csv"
         done = _done_rows(path)
@@ -326,10 +331,11 @@ def _write(path: Path, rows: list[dict]) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m coco_core.systems.grasping.pipeline", description=__doc__.split("\n")[0])
     ap.add_argument("stage", choices=["table", "data", "train", "scip", "evaluate", "summarize", "all"])
-    ap.add_argument("--n-train", type=int, default=20000)
+    ap.add_argument("--n-train", type=int, default=30000)
     ap.add_argument("--n-val", type=int, default=2000)
     ap.add_argument("--n-test", type=int, default=1000)
     ap.add_argument("--n-scip", type=int, default=30, help="uncapped SCIP on the first N test problems per distribution")
+    ap.add_argument("--n-scip-rand", type=int, default=10, help="the same for softmax(rand) (SCIP: ~30-120 s each)")
     ap.add_argument("--n-scip-capped", type=int, default=200)
     ap.add_argument("--scip-cap", type=float, default=0.1, help="seconds")
     ap.add_argument("--epochs", type=int, default=150)
@@ -344,7 +350,7 @@ def main(argv=None) -> int:
         build_models(epochs=a.epochs)
     if st in ("scip", "all"):
         run_scip(a.n_scip_capped, a.scip_cap)
-        run_scip(a.n_scip, None)
+        run_scip({"rand": a.n_scip_rand, "randn": a.n_scip}, None)
     if st in ("evaluate", "all"):
         evaluate()
     if st == "summarize":
