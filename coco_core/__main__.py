@@ -281,8 +281,12 @@ def main(argv: list[str] | None = None) -> int:
     s = sub.add_parser("solve", help="solve scenes with CoCo online")
     s.add_argument("--scenes", type=Path, required=True, help="JSON lines in; - for stdin")
     s.add_argument("--out", type=Path, required=True, help="JSON lines out; - for stdout")
-    s.add_argument("--system", choices=["free_flyer", "grasping"], default="free_flyer",
-                   help="grasping: lines {\"w\": [12], \"mu\": 0.1} (coco_core/systems/grasping/cli.py)")
+    s.add_argument(
+        "--system",
+        choices=["free_flyer", "grasping"],
+        default="free_flyer",
+        help='grasping: lines {"w": [12], "mu": 0.1} (coco_core/systems/grasping/cli.py)',
+    )
     s.add_argument("--model", type=Path, default=None, help=f"default {DEFAULT_MODEL} (free_flyer)")
     s.add_argument("--forces", action="store_true", help="grasping: add the contact forces to each line")
     s.add_argument("--max-solves", type=int, default=None)

@@ -32,7 +32,9 @@ def test_geometry_matches_the_authors_construction():
     assert np.all(on_side | on_disk)
 
 
-@pytest.mark.parametrize("bad", [{"n_heights": 0}, {"mu": -0.1}, {"directions": (0, 0)}, {"directions": (12,)}, {"top_frame": "x"}])
+@pytest.mark.parametrize(
+    "bad", [{"n_heights": 0}, {"mu": -0.1}, {"directions": (0, 0)}, {"directions": (12,)}, {"top_frame": "x"}]
+)
 def test_config_rejects_bad_values(bad):
     with pytest.raises(ValueError, match="GraspConfig"):
         GraspConfig(**bad)
@@ -87,7 +89,9 @@ def test_verifier_catches_each_violation():
     assert M.verify(cfg, w, zero.y, zero.a, zero.forces).ok
 
     def bad(y=None, a=None, f=None):
-        return M.verify(cfg, w, ok.y if y is None else y, ok.a if a is None else a, ok.forces if f is None else f)
+        return M.verify(
+            cfg, w, ok.y if y is None else y, ok.a if a is None else a, ok.forces if f is None else f
+        )
 
     y = ok.y.copy()
     y[[1, 2]] = 1
@@ -144,7 +148,12 @@ def _tiny_solver():
     rng = np.random.default_rng(0)
     sets = np.array([(0, 5, 19, 25), (2, 7, 17, 22), (11, 16, 17, 21)])
     reach = np.array([M.PinnedGrasp(REFERENCE, s).solve(np.ones(12)).a for s in sets])
-    net = NumpyMLP([rng.standard_normal((8, 24)), rng.standard_normal((3, 8))], [np.zeros(8), np.zeros(3)], np.zeros(24), np.ones(24))
+    net = NumpyMLP(
+        [rng.standard_normal((8, 24)), rng.standard_normal((3, 8))],
+        [np.zeros(8), np.zeros(3)],
+        np.zeros(24),
+        np.ones(24),
+    )
     return Coco(REFERENCE, net, sets, reach, top_k=3, rank=True), sets, reach
 
 
@@ -174,3 +183,19 @@ def test_cli_lines_are_verified_and_errors_say_what_to_fix():
     ]:
         r = solve_line(4, line, solver, False, None)
         assert r["status"] == "error" and r["error"].startswith("line 4:") and msg in r["error"], (line, r)
+
+
+def test_generic_pinned_problem_agrees_with_the_grasping_one():
+    """The issue-14 generic layer, handed the grasping standard form, reaches the same optimum
+    for a pinned y as the system's own reduced SOCP (and its answer passes the verifier)."""
+    from coco_core.generic.pinned import PinnedProblem
+
+    sysm = get_system("grasping", config=TINY.to_dict())
+    pp = PinnedProblem(sysm)
+    for i in range(2):
+        th = sysm.check_theta(sysm.sample(5, i))
+        bf = M.brute_force(TINY, th["w"])
+        pp.load(th)
+        r = pp.solve(bf.y)
+        assert r.status == "optimal" and abs(-r.cost - bf.quality) < 1e-6
+        assert sysm.verify(th, r.z, bf.y).ok

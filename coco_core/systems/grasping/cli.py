@@ -34,7 +34,7 @@ def parse_w(line: str, cfg) -> list[float]:
     except LineError:
         raise
     except RecursionError:
-        raise LineError("JSON nested too deeply; a line is {\"w\": [...], \"mu\": 0.1}") from None
+        raise LineError('JSON nested too deeply; a line is {"w": [...], "mu": 0.1}') from None
     except ValueError as exc:
         raise LineError(f"not valid JSON: {exc}") from None
     if not isinstance(data, dict):
@@ -47,7 +47,9 @@ def parse_w(line: str, cfg) -> list[float]:
     w = data["w"]
     if not isinstance(w, list) or len(w) != cfg.n_dir:
         got = f"a list of {len(w)}" if isinstance(w, list) else type(w).__name__
-        raise LineError(f"w must be a list of {cfg.n_dir} numbers (one weight per wrench direction), got {got}")
+        raise LineError(
+            f"w must be a list of {cfg.n_dir} numbers (one weight per wrench direction), got {got}"
+        )
     out = []
     for i, v in enumerate(w):
         if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -59,7 +61,9 @@ def parse_w(line: str, cfg) -> list[float]:
     if "mu" in data:
         mu = data["mu"]
         if isinstance(mu, bool) or not isinstance(mu, (int, float)) or abs(float(mu) - cfg.mu) > 1e-12:
-            raise LineError(f"mu is fixed at {cfg.mu} (the model was trained for it), got {json.dumps(mu)[:40]}")
+            raise LineError(
+                f"mu is fixed at {cfg.mu} (the model was trained for it), got {json.dumps(mu)[:40]}"
+            )
     return out
 
 
@@ -88,11 +92,20 @@ def solve_line(n: int, line: str, solver, forces: bool, budget_s: float | None) 
     except Exception as exc:  # noqa: BLE001 - one line's failure is that line's error
         return {"status": "error", "error": f"line {n}: {type(exc).__name__}: {exc}"}
     if r["status"] != "feasible":
-        return {"status": "error", "error": f"line {n}: {r.get('reason', 'the solver failed')}", "time_s": r["time_s"]}
+        return {
+            "status": "error",
+            "error": f"line {n}: {r.get('reason', 'the solver failed')}",
+            "time_s": r["time_s"],
+        }
     g = r["grasp"]
     late = budget_s is not None and r["time_s"] > budget_s
-    out = {"status": "late" if late else "feasible", "quality": r["quality"], "y": [int(v) for v in g.y],
-           "a": g.a.tolist(), "time_s": r["time_s"]}
+    out = {
+        "status": "late" if late else "feasible",
+        "quality": r["quality"],
+        "y": [int(v) for v in g.y],
+        "a": g.a.tolist(),
+        "time_s": r["time_s"],
+    }
     if forces:
         out["forces"] = g.forces.tolist()
     return out
@@ -133,7 +146,9 @@ def run(args) -> int:
         return fail(f"cannot open {exc.filename}: {exc.strerror}")
     dest = "stdout" if stdout else args.out
     done, rc = [0, 0], 0
-    records = (solve_line(n, line, solver, args.forces, budget) for n, line in enumerate(cli.read_lines(src), 1))
+    records = (
+        solve_line(n, line, solver, args.forces, budget) for n, line in enumerate(cli.read_lines(src), 1)
+    )
     try:
         with cli._Signals() as signals:
             cli.write_records(records, out, signals, done)

@@ -72,12 +72,27 @@ def train_mlp(
         sched.step()
         losses.append(tot / len(Xt))
     lin = [m for m in net if isinstance(m, torch.nn.Linear)]
-    out = NumpyMLP([m.weight.detach().numpy() for m in lin], [m.bias.detach().numpy() for m in lin], mean, std)
-    rec = {"kind": kind, "seed": seed, "hidden": list(hidden), "epochs": epochs, "batch": batch, "lr": lr,
-           "train_s": time.perf_counter() - t0, "final_loss": losses[-1], "n_train": len(X)}
+    out = NumpyMLP(
+        [m.weight.detach().numpy() for m in lin], [m.bias.detach().numpy() for m in lin], mean, std
+    )
+    rec = {
+        "kind": kind,
+        "seed": seed,
+        "hidden": list(hidden),
+        "epochs": epochs,
+        "batch": batch,
+        "lr": lr,
+        "train_s": time.perf_counter() - t0,
+        "final_loss": losses[-1],
+        "n_train": len(X),
+    }
     if Xval is not None:
         s = out(Xval)
-        rec["val_accuracy"] = float((s.argmax(1) == tval).mean()) if kind == "classify" else float(((s > 0) == (tval > 0.5)).all(1).mean())
+        rec["val_accuracy"] = (
+            float((s.argmax(1) == tval).mean())
+            if kind == "classify"
+            else float(((s > 0) == (tval > 0.5)).all(1).mean())
+        )
     return out, rec
 
 

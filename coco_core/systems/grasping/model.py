@@ -87,7 +87,9 @@ class GraspScipSettings:
             model.setHeuristics(SCIP_PARAMSETTING.FAST)
 
 
-def solve_scip(cfg: GraspConfig, w, settings: GraspScipSettings = GraspScipSettings(), geom: Geometry | None = None) -> Grasp:
+def solve_scip(
+    cfg: GraspConfig, w, settings: GraspScipSettings = GraspScipSettings(), geom: Geometry | None = None
+) -> Grasp:
     """The MI-SOCP solved by SCIP, the cones as ``ft0^2 + ft1^2 <= mu^2 fn^2`` with fn >= 0
     (SCIP recognises them as second-order cones). ``solve_time`` is the wall clock around
     ``optimize`` (the model build, ~0.1 s, is in ``info["build_s"]``)."""
@@ -102,12 +104,17 @@ def solve_scip(cfg: GraspConfig, w, settings: GraspScipSettings = GraspScipSetti
     y = [m.addVar(vtype="B", name=f"y{j}") for j in range(n)]
     a = [m.addVar(lb=0.0, name=f"a{i}") for i in range(d)]
     f = [
-        [[m.addVar(lb=-mu * fmax if c < 2 else 0.0, ub=mu * fmax if c < 2 else fmax) for c in range(3)] for i in range(d)]
+        [
+            [m.addVar(lb=-mu * fmax if c < 2 else 0.0, ub=mu * fmax if c < 2 else fmax) for c in range(3)]
+            for i in range(d)
+        ]
         for j in range(n)
     ]
     for i in range(d):
         for r in range(6):
-            terms = [(g.G[j, r, c], f[j][i][c]) for j in range(n) for c in range(3) if abs(g.G[j, r, c]) > 1e-15]
+            terms = [
+                (g.G[j, r, c], f[j][i][c]) for j in range(n) for c in range(3) if abs(g.G[j, r, c]) > 1e-15
+            ]
             m.addCons(quicksum(v * x for v, x in terms) == g.V[r, i] * a[i])
     for j in range(n):
         for i in range(d):
@@ -135,7 +142,15 @@ def solve_scip(cfg: GraspConfig, w, settings: GraspScipSettings = GraspScipSetti
     if st == "gaplimit":
         status = OPTIMAL
     return Grasp(
-        status, yv, av, fv, float(w @ av), elapsed, float(m.getGap()), int(m.getNNodes()), info={**info, "dual_bound": m.getDualbound()}
+        status,
+        yv,
+        av,
+        fv,
+        float(w @ av),
+        elapsed,
+        float(m.getGap()),
+        int(m.getNNodes()),
+        info={**info, "dual_bound": m.getDualbound()},
     )
 
 
@@ -348,7 +363,11 @@ def verify(cfg: GraspConfig, w, y, a, forces, tol: float = 1e-6, geom: Geometry 
     a = np.asarray(a, dtype=float)
     f = np.asarray(forces, dtype=float)
     if y.shape != (n,) or a.shape != (d,) or f.shape != (n, d, 3):
-        return GraspCheck(False, float("nan"), (f"shapes y {y.shape}, a {a.shape}, forces {f.shape}; want ({n},), ({d},), ({n}, {d}, 3)",))
+        return GraspCheck(
+            False,
+            float("nan"),
+            (f"shapes y {y.shape}, a {a.shape}, forces {f.shape}; want ({n},), ({d},), ({n}, {d}, 3)",),
+        )
     if not (np.all(np.isfinite(y)) and np.all(np.isfinite(a)) and np.all(np.isfinite(f))):
         return GraspCheck(False, float("nan"), ("non-finite values",))
     if np.any((y != 0.0) & (y != 1.0)):
@@ -369,7 +388,9 @@ def verify(cfg: GraspConfig, w, y, a, forces, tol: float = 1e-6, geom: Geometry 
         reasons.append(f"negative normal force {fn.min():.3g}")
     over = float(np.max(fn - cfg.f_max * y[:, None]))
     if over > tol:
-        reasons.append(f"normal force exceeds F_max y by {over:.3g} (force at an unselected contact or above F_max)")
+        reasons.append(
+            f"normal force exceeds F_max y by {over:.3g} (force at an unselected contact or above F_max)"
+        )
     return GraspCheck(not reasons, float(w @ a), tuple(reasons), res, max(cone, 0.0))
 
 

@@ -84,10 +84,27 @@ class Method:
         g, chk = self.pinned.solve(w, contacts)
         elapsed = time.perf_counter() - t0
         if chk is None:
-            return {"status": ERROR, "reason": g.info.get("reason", "pinned SOCP failed"), "time_s": elapsed, **info}
+            return {
+                "status": ERROR,
+                "reason": g.info.get("reason", "pinned SOCP failed"),
+                "time_s": elapsed,
+                **info,
+            }
         if not chk.ok:
-            return {"status": ERROR, "reason": "verifier: " + "; ".join(chk.reasons), "time_s": elapsed, **info}
-        return {"status": FEASIBLE, "grasp": g, "quality": chk.quality, "contacts": contacts, "time_s": elapsed, **info}
+            return {
+                "status": ERROR,
+                "reason": "verifier: " + "; ".join(chk.reasons),
+                "time_s": elapsed,
+                **info,
+            }
+        return {
+            "status": FEASIBLE,
+            "grasp": g,
+            "quality": chk.quality,
+            "contacts": contacts,
+            "time_s": elapsed,
+            **info,
+        }
 
 
 class NoGrasp(Method):
@@ -117,7 +134,15 @@ class Coco(Method):
     score; with ``rank`` they are ordered by w'a*(S) (cached per strategy, exact for the pinned
     problem) and only the best is solved; without, the top-1 is solved (the authors' one solve)."""
 
-    def __init__(self, cfg, net: NumpyMLP, strategies: np.ndarray, reach: np.ndarray, top_k: int = 1, rank: bool = False):
+    def __init__(
+        self,
+        cfg,
+        net: NumpyMLP,
+        strategies: np.ndarray,
+        reach: np.ndarray,
+        top_k: int = 1,
+        rank: bool = False,
+    ):
         super().__init__(cfg)
         self.net, self.strategies, self.reach = net, strategies, reach
         self.top_k, self.rank = int(top_k), bool(rank)

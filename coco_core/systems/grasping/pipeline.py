@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -58,7 +57,12 @@ def build_table(cfg: GraspConfig = REFERENCE, data: Path = DATA) -> Path:
         return out
     data.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    sets, A = M.reach_table(cfg, progress=lambda k: log(f"table: {k} sets solved ({time.perf_counter() - t0:.0f} s)") if k % 5000 == 0 else None)
+    sets, A = M.reach_table(
+        cfg,
+        progress=lambda k: (
+            log(f"table: {k} sets solved ({time.perf_counter() - t0:.0f} s)") if k % 5000 == 0 else None
+        ),
+    )
     tmp = out.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, sets=np.array(sets, dtype=np.int8), reach=A, config=json.dumps(cfg.to_dict()))
     tmp.replace(out)
@@ -95,7 +99,11 @@ def label(W: np.ndarray, sets: np.ndarray, reach: np.ndarray) -> tuple[np.ndarra
 
 def build_data(sizes: dict[str, int], data: Path = DATA) -> None:
     sets, reach = load_table(data)
-    manifest = {"seeds": {d: {s: split_seed(d, s) for s in SEEDS} for d in W_DISTS}, "sizes": sizes, "table": str(table_path(data))}
+    manifest = {
+        "seeds": {d: {s: split_seed(d, s) for s in SEEDS} for d in W_DISTS},
+        "sizes": sizes,
+        "table": str(table_path(data)),
+    }
     for dist in W_DISTS:
         for split, n in sizes.items():
             out = data / f"{split}_{dist}.npz"
@@ -137,7 +145,7 @@ def strategies_of(data: Path = DATA, dist: str = "randn") -> tuple[np.ndarray, n
     return order, np.array([pos[int(s)] for s in idx])
 
 
-def build_models(data: Path = DATA, models: Path = MODELS, epochs: int = 150) -> None:
+def build_models(data: Path = DATA, models: Path = MODELS, epochs: int = 40) -> None:
     from coco_core.systems.grasping import learn
     from coco_core.systems.grasping.online import features
 
@@ -150,9 +158,21 @@ def build_models(data: Path = DATA, models: Path = MODELS, epochs: int = 150) ->
         out = models / f"coco_{dist}.npz"
         if not out.exists():
             log(f"train: CoCo classifier {dist}, {len(order)} strategies, {len(cls)} problems")
-            net, rec = learn.train_mlp(features(tr["w"]), cls, "classify", len(order), seed=11, epochs=epochs,
-                                       Xval=features(va["w"]), tval=vcls)
-            rec |= {"dist": dist, "n_strategies": int(len(order)), "val_in_dictionary": float((vcls >= 0).mean())}
+            net, rec = learn.train_mlp(
+                features(tr["w"]),
+                cls,
+                "classify",
+                len(order),
+                seed=11,
+                epochs=epochs,
+                Xval=features(va["w"]),
+                tval=vcls,
+            )
+            rec |= {
+                "dist": dist,
+                "n_strategies": int(len(order)),
+                "val_in_dictionary": float((vcls >= 0).mean()),
+            }
             learn.save(net, out, rec, {"set_index": order, "sets": sets[order], "reach": reach[order]})
             log(f"train: {out} val accuracy {rec['val_accuracy']:.4f} ({rec['train_s']:.0f} s)")
         out = models / f"regression_{dist}.npz"
@@ -164,8 +184,16 @@ def build_models(data: Path = DATA, models: Path = MODELS, epochs: int = 150) ->
             for r, s in enumerate(va["set_index"]):
                 Yv[r, sets[s]] = 1.0
             log(f"train: regression {dist}")
-            net, rec = learn.train_mlp(features(tr["w"]), Y, "multilabel", REFERENCE.n_points, seed=12, epochs=epochs,
-                                       Xval=features(va["w"]), tval=Yv)
+            net, rec = learn.train_mlp(
+                features(tr["w"]),
+                Y,
+                "multilabel",
+                REFERENCE.n_points,
+                seed=12,
+                epochs=epochs,
+                Xval=features(va["w"]),
+                tval=Yv,
+            )
             rec |= {"dist": dist}
             learn.save(net, out, rec)
             log(f"train: {out} val exact-y accuracy {rec['val_accuracy']:.4f} ({rec['train_s']:.0f} s)")
@@ -195,8 +223,22 @@ def methods(dist: str, data: Path = DATA, models: Path = MODELS) -> dict:
 
 # ---- SCIP (resumable: one CSV row per problem)
 
-SCIP_FIELDS = ["i", "status", "quality", "optimum", "ratio", "success", "verified", "time_s", "gap", "nodes",
-               "contacts", "coco_time_s", "coco_quality", "reason"]
+SCIP_FIELDS = [
+    "i",
+    "status",
+    "quality",
+    "optimum",
+    "ratio",
+    "success",
+    "verified",
+    "time_s",
+    "gap",
+    "nodes",
+    "contacts",
+    "coco_time_s",
+    "coco_quality",
+    "reason",
+]
 
 
 def _done_rows(path: Path) -> dict[int, dict]:
@@ -230,28 +272,53 @@ def run_scip(n: int | dict, cap: float | None, data: Path = DATA, results: Path 
                 w, opt = te["w"][i], float(te["optimum"][i])
                 st = M.GraspScipSettings() if cap is None else M.GraspScipSettings(time_limit=cap)
                 g = M.solve_scip(REFERENCE, w, st)
-                row = {"i": i, "status": g.status, "time_s": g.solve_time, "gap": g.gap, "nodes": g.nodes, "optimum": opt,
-                       "reason": g.info.get("reason", "")}
+                row = {
+                    "i": i,
+                    "status": g.status,
+                    "time_s": g.solve_time,
+                    "gap": g.gap,
+                    "nodes": g.nodes,
+                    "optimum": opt,
+                    "reason": g.info.get("reason", ""),
+                }
                 if g.y is not None:
                     chk = M.verify(REFERENCE, w, g.y, g.a, g.forces)
                     q = chk.quality if chk.ok else float("nan")
-                    row |= {"verified": chk.ok, "quality": q, "ratio": M.quality_ratio(q, opt) if chk.ok else 0.0,
-                            "success": chk.ok and M.success(q, opt), "contacts": " ".join(map(str, np.flatnonzero(g.y))),
-                            "reason": "; ".join(chk.reasons)}
+                    row |= {
+                        "verified": chk.ok,
+                        "quality": q,
+                        "ratio": M.quality_ratio(q, opt) if chk.ok else 0.0,
+                        "success": chk.ok and M.success(q, opt),
+                        "contacts": " ".join(map(str, np.flatnonzero(g.y))),
+                        "reason": "; ".join(chk.reasons),
+                    }
                 else:
                     row |= {"verified": False, "quality": float("nan"), "ratio": 0.0, "success": False}
                 c = coco.solve(w)
                 row |= {"coco_time_s": c["time_s"], "coco_quality": c.get("quality", float("nan"))}
                 wr.writerow(row)
                 fh.flush()
-                log(f"{tag} {dist}: {len(done) + k + 1}/{min(n, len(te['w']))} i={i} {g.status} {g.solve_time:.2f} s "
-                    f"ratio {row['ratio']:.6f}")
+                log(
+                    f"{tag} {dist}: {len(done) + k + 1}/{min(n, len(te['w']))} i={i} {g.status} "
+                    f"{g.solve_time:.2f} s ratio {row['ratio']:.6f}"
+                )
 
 
 # ---- evaluate
 
 
-EVAL_FIELDS = ["method", "i", "status", "quality", "optimum", "ratio", "success", "time_s", "contacts", "reason"]
+EVAL_FIELDS = [
+    "method",
+    "i",
+    "status",
+    "quality",
+    "optimum",
+    "ratio",
+    "success",
+    "time_s",
+    "contacts",
+    "reason",
+]
 
 
 def evaluate(data: Path = DATA, results: Path = RESULTS, repeats: int = 1) -> None:
@@ -268,10 +335,20 @@ def evaluate(data: Path = DATA, results: Path = RESULTS, repeats: int = 1) -> No
                 r = min((m.solve(w) for _ in range(repeats)), key=lambda r: r["time_s"])
                 ok = r["status"] == "feasible"
                 q = r.get("quality", float("nan"))
-                rows.append({"method": name, "i": i, "status": r["status"], "quality": q, "optimum": float(opt),
-                             "ratio": M.quality_ratio(q, float(opt)) if ok else 0.0, "success": ok and M.success(q, float(opt)),
-                             "time_s": r["time_s"], "contacts": " ".join(map(str, r.get("contacts", ()))),
-                             "reason": r.get("reason", "")})
+                rows.append(
+                    {
+                        "method": name,
+                        "i": i,
+                        "status": r["status"],
+                        "quality": q,
+                        "optimum": float(opt),
+                        "ratio": M.quality_ratio(q, float(opt)) if ok else 0.0,
+                        "success": ok and M.success(q, float(opt)),
+                        "time_s": r["time_s"],
+                        "contacts": " ".join(map(str, r.get("contacts", ()))),
+                        "reason": r.get("reason", ""),
+                    }
+                )
             log(f"evaluate {dist}: {name} on {len(te['w'])} problems in {time.perf_counter() - t0:.1f} s")
         with (results / f"per_problem_{dist}.csv").open("w", newline="") as fh:
             wr = csv.DictWriter(fh, EVAL_FIELDS)
@@ -284,11 +361,26 @@ def _stats(name: str, dist: str, rows: list[dict], n_total: int) -> dict:
     ratio = np.array([float(r["ratio"]) for r in rows])
     t = np.array([float(r["time_s"]) for r in rows])
     succ = np.array([str(r["success"]) == "True" for r in rows])
-    ver = np.array([r["status"] in ("feasible", "optimal", "time_limit") and str(r.get("verified", "True")) == "True" for r in rows])
-    return {"dist": dist, "method": name, "n": len(rows), "success_pct": 100 * succ.mean(), "verified_pct": 100 * ver.mean(),
-            "ratio_mean": ratio.mean(), "ratio_min": ratio.min(), "ratio_p1": np.percentile(ratio, 1),
-            "time_median_ms": 1e3 * np.median(t), "time_mean_ms": 1e3 * t.mean(), "time_p90_ms": 1e3 * np.percentile(t, 90),
-            "time_max_ms": 1e3 * t.max()}
+    ver = np.array(
+        [
+            r["status"] in ("feasible", "optimal", "time_limit") and str(r.get("verified", "True")) == "True"
+            for r in rows
+        ]
+    )
+    return {
+        "dist": dist,
+        "method": name,
+        "n": len(rows),
+        "success_pct": 100 * succ.mean(),
+        "verified_pct": 100 * ver.mean(),
+        "ratio_mean": ratio.mean(),
+        "ratio_min": ratio.min(),
+        "ratio_p1": np.percentile(ratio, 1),
+        "time_median_ms": 1e3 * np.median(t),
+        "time_mean_ms": 1e3 * t.mean(),
+        "time_p90_ms": 1e3 * np.percentile(t, 90),
+        "time_max_ms": 1e3 * t.max(),
+    }
 
 
 def summarize(results: Path = RESULTS) -> None:
@@ -309,10 +401,21 @@ def summarize(results: Path = RESULTS) -> None:
                 continue
             name = f.stem[: -len(dist) - 1]
             out.append(_stats(name, dist, rows, len(rows)))
-            ts, tc = np.array([float(r["time_s"]) for r in rows]), np.array([float(r["coco_time_s"]) for r in rows])
-            speed.append({"dist": dist, "solver": name, "n": len(rows), "solver_median_s": np.median(ts),
-                          "coco_median_ms": 1e3 * np.median(tc), "speedup_of_medians": np.median(ts) / np.median(tc),
-                          "median_speedup": float(np.median(ts / tc))})
+            ts, tc = (
+                np.array([float(r["time_s"]) for r in rows]),
+                np.array([float(r["coco_time_s"]) for r in rows]),
+            )
+            speed.append(
+                {
+                    "dist": dist,
+                    "solver": name,
+                    "n": len(rows),
+                    "solver_median_s": np.median(ts),
+                    "coco_median_ms": 1e3 * np.median(tc),
+                    "speedup_of_medians": np.median(ts) / np.median(tc),
+                    "median_speedup": float(np.median(ts / tc)),
+                }
+            )
     _write(results / "summary.csv", out)
     _write(results / "speedup.csv", speed)
     log(f"summary: {results / 'summary.csv'}, {results / 'speedup.csv'}")
@@ -329,23 +432,31 @@ def _write(path: Path, rows: list[dict]) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m coco_core.systems.grasping.pipeline", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m coco_core.systems.grasping.pipeline", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("stage", choices=["table", "data", "train", "scip", "evaluate", "summarize", "all"])
     ap.add_argument("--n-train", type=int, default=30000)
     ap.add_argument("--n-val", type=int, default=2000)
     ap.add_argument("--n-test", type=int, default=1000)
-    ap.add_argument("--n-scip", type=int, default=30, help="uncapped SCIP on the first N test problems per distribution")
-    ap.add_argument("--n-scip-rand", type=int, default=10, help="the same for softmax(rand) (SCIP: ~30-120 s each)")
+    ap.add_argument(
+        "--n-scip", type=int, default=30, help="uncapped SCIP on the first N test problems per distribution"
+    )
+    ap.add_argument(
+        "--n-scip-rand", type=int, default=10, help="the same for softmax(rand) (SCIP: ~30-120 s each)"
+    )
     ap.add_argument("--n-scip-capped", type=int, default=200)
     ap.add_argument("--scip-cap", type=float, default=0.1, help="seconds")
-    ap.add_argument("--epochs", type=int, default=150)
+    ap.add_argument("--epochs", type=int, default=40)
     a = ap.parse_args(argv)
     st = a.stage
     if st in ("table", "all"):
         build_table()
     if st in ("data", "all"):
         build_data({"train": a.n_train, "val": a.n_val, "test": a.n_test})
-        _write(RESULTS / "strategies.csv", strategy_growth()) if RESULTS.mkdir(parents=True, exist_ok=True) is None else None
+        _write(RESULTS / "strategies.csv", strategy_growth()) if RESULTS.mkdir(
+            parents=True, exist_ok=True
+        ) is None else None
     if st in ("train", "all"):
         build_models(epochs=a.epochs)
     if st in ("scip", "all"):

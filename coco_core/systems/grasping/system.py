@@ -82,12 +82,22 @@ class GraspingSystem(System):
         for j in range(n):
             for i in range(d):
                 F = sp.csr_matrix(
-                    ([cfg.mu, 1.0, 1.0], ([0, 1, 2], [self.f_index(j, i, 2), self.f_index(j, i, 0), self.f_index(j, i, 1)])),
+                    (
+                        [cfg.mu, 1.0, 1.0],
+                        ([0, 1, 2], [self.f_index(j, i, 2), self.f_index(j, i, 0), self.f_index(j, i, 1)]),
+                    ),
                     shape=(3, nz),
                 )
                 socs.append(SocBlock(F))
         return StandardForm(
-            n_z=nz, n_y=n, A_eq=eq.tocsr(), A_in=A_in.tocsr(), B_in=B_in.tocsr(), lb=lb, socs=tuple(socs), in_names=tuple(names)
+            n_z=nz,
+            n_y=n,
+            A_eq=eq.tocsr(),
+            A_in=A_in.tocsr(),
+            B_in=B_in.tocsr(),
+            lb=lb,
+            socs=tuple(socs),
+            in_names=tuple(names),
         )
 
     # ---- the interface
@@ -113,8 +123,14 @@ class GraspingSystem(System):
     def check_theta(self, theta: dict) -> Theta:
         if "mu" in theta:
             mu = theta["mu"]
-            if not isinstance(mu, (int, float)) or isinstance(mu, bool) or abs(float(mu) - self.cfg.mu) > 1e-12:
-                raise ValueError(f"mu is fixed at {self.cfg.mu} for this system (got {mu!r}); omit it or pass {self.cfg.mu}")
+            if (
+                not isinstance(mu, (int, float))
+                or isinstance(mu, bool)
+                or abs(float(mu) - self.cfg.mu) > 1e-12
+            ):
+                raise ValueError(
+                    f"mu is fixed at {self.cfg.mu} for this system (got {mu!r}); omit it or pass it as is"
+                )
         out = self.check_shapes(theta, allowed_extra=("mu",))
         if np.any(out["w"] < 0):
             raise ValueError("w must be >= 0 (one quality weight per wrench direction)")
