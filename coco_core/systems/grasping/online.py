@@ -145,8 +145,8 @@ class Coco(Method):
     ):
         super().__init__(cfg)
         self.net, self.strategies, self.reach = net, strategies, reach
-        self.top_k, self.rank = int(top_k), bool(rank)
         self.name = f"coco_top{top_k}" + ("_ranked" if rank else "")
+        self.top_k, self.rank = min(int(top_k), len(strategies)), bool(rank)  # a dictionary may be smaller
 
     def choose(self, w):
         s = self.net(features(w))[0]
