@@ -133,7 +133,8 @@ def solve_scip(
     st = m.getStatus()
     info = {"scip_status": st, "build_s": build}
     if m.getNSols() == 0:
-        return Grasp(ERROR, solve_time=elapsed, info={**info, "reason": f"SCIP found no solution ({st})"})
+        status = TIME_LIMIT if st == "timelimit" else ERROR
+        return Grasp(status, solve_time=elapsed, info={**info, "reason": f"SCIP found no solution ({st})"})
     sol = m.getBestSol()
     yv = np.array([round(m.getSolVal(sol, v)) for v in y], dtype=float)
     av = np.array([m.getSolVal(sol, v) for v in a])

@@ -237,15 +237,29 @@ SCIP_FIELDS = [
     "contacts",
     "coco_time_s",
     "coco_quality",
+    "coco_ranked_time_s",
+    "coco_ranked_quality",
     "reason",
 ]
 
 
 def _done_rows(path: Path) -> dict[int, dict]:
+    """The rows already written; a file with an older header is rewritten with the current one
+    (new columns blank), so appended rows line up."""
     if not path.exists():
         return {}
     with path.open() as fh:
-        return {int(r["i"]): r for r in csv.DictReader(fh)}
+        rd = csv.DictReader(fh)
+        rows = list(rd)
+        header = rd.fieldnames
+    if header != SCIP_FIELDS:
+        tmp = path.with_suffix(".tmp")
+        with tmp.open("w", newline="") as fh:
+            wr = csv.DictWriter(fh, SCIP_FIELDS)
+            wr.writeheader()
+            wr.writerows({k: r.get(k, "") for k in SCIP_FIELDS} for r in rows)
+        tmp.replace(path)
+    return {int(r["i"]): r for r in rows}
 
 
 def run_scip(n: int | dict, cap: float | None, data: Path = DATA, results: Path = RESULTS) -> None:
@@ -254,7 +268,7 @@ def run_scip(n: int | dict, cap: float | None, data: Path = DATA, results: Path 
     results.mkdir(parents=True, exist_ok=True)
     tag = "scip" if cap is None else f"scip_cap{cap:g}s"
     counts = n if isinstance(n, dict) else dict.fromkeys(W_DISTS, n)
-    for dist in W_DISTS:
+    for dist in counts:  # in the order given
         n = counts[dist]
         te = load_split(dist, "test", data)
         path = results / f"{tag}_{dist}.csv"
@@ -262,7 +276,10 @@ def run_scip(n: int | dict, cap: float | None, data: Path = DATA, results: Path 
         todo = [i for i in range(min(n, len(te["w"]))) if i not in done]
         if not todo:
             continue
-        coco = methods(dist, data)["coco_top1"]
+        ms = methods(dist, data)
+        coco, ranked = ms["coco_top1"], ms["coco_top10_ranked"]
+        coco.solve(te["w"][0])  # first-call setup (the pinned solver's build) stays out of the timings
+        ranked.solve(te["w"][0])
         new = not path.exists()
         with path.open("a", newline="") as fh:
             wr = csv.DictWriter(fh, SCIP_FIELDS)
@@ -295,7 +312,12 @@ def run_scip(n: int | dict, cap: float | None, data: Path = DATA, results: Path 
                 else:
                     row |= {"verified": False, "quality": float("nan"), "ratio": 0.0, "success": False}
                 c = coco.solve(w)
+                c2 = ranked.solve(w)
                 row |= {"coco_time_s": c["time_s"], "coco_quality": c.get("quality", float("nan"))}
+                row |= {
+                    "coco_ranked_time_s": c2["time_s"],
+                    "coco_ranked_quality": c2.get("quality", float("nan")),
+                }
                 wr.writerow(row)
                 fh.flush()
                 log(
@@ -353,7 +375,9 @@ def evaluate(data: Path = DATA, results: Path = RESULTS, repeats: int = 1) -> No
         with (results / f"per_problem_{dist}.csv").open("w", newline="") as fh:
             wr = csv.DictWriter(fh, EVAL_FIELDS)
             wr.writeheader()
-            wr.writerows(rows)
+            wr.writerows(
+                {k: (f"{v:.10g}" if isinstance(v, float) else v) for k, v in r.items()} for r in rows
+            )
     summarize(results)
 
 
@@ -401,21 +425,24 @@ def summarize(results: Path = RESULTS) -> None:
                 continue
             name = f.stem[: -len(dist) - 1]
             out.append(_stats(name, dist, rows, len(rows)))
-            ts, tc = (
-                np.array([float(r["time_s"]) for r in rows]),
-                np.array([float(r["coco_time_s"]) for r in rows]),
-            )
-            speed.append(
-                {
-                    "dist": dist,
-                    "solver": name,
-                    "n": len(rows),
-                    "solver_median_s": np.median(ts),
-                    "coco_median_ms": 1e3 * np.median(tc),
-                    "speedup_of_medians": np.median(ts) / np.median(tc),
-                    "median_speedup": float(np.median(ts / tc)),
-                }
-            )
+            ts = np.array([float(r["time_s"]) for r in rows])
+            for col, label in (("coco_time_s", "coco_top1"), ("coco_ranked_time_s", "coco_top10_ranked")):
+                tc = np.array([float(r[col]) if r.get(col) else np.nan for r in rows])
+                ok = np.isfinite(tc)
+                if not ok.any():
+                    continue
+                speed.append(
+                    {
+                        "dist": dist,
+                        "solver": name,
+                        "coco": label,
+                        "n": int(ok.sum()),
+                        "solver_median_s": np.median(ts[ok]),
+                        "coco_median_ms": 1e3 * np.median(tc[ok]),
+                        "speedup_of_medians": np.median(ts[ok]) / np.median(tc[ok]),
+                        "median_speedup": float(np.median(ts[ok] / tc[ok])),
+                    }
+                )
     _write(results / "summary.csv", out)
     _write(results / "speedup.csv", speed)
     log(f"summary: {results / 'summary.csv'}, {results / 'speedup.csv'}")
@@ -461,7 +488,7 @@ def main(argv=None) -> int:
         build_models(epochs=a.epochs)
     if st in ("scip", "all"):
         run_scip(a.n_scip_capped, a.scip_cap)
-        run_scip({"rand": a.n_scip_rand, "randn": a.n_scip}, None)
+        run_scip({"randn": a.n_scip, "rand": a.n_scip_rand}, None)  # the authors' 2020 distribution first
     if st in ("evaluate", "all"):
         evaluate()
     if st == "summarize":
