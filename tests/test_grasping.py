@@ -199,3 +199,25 @@ def test_generic_pinned_problem_agrees_with_the_grasping_one():
         r = pp.solve(bf.y)
         assert r.status == "optimal" and abs(-r.cost - bf.quality) < 1e-6
         assert sysm.verify(th, r.z, bf.y).ok
+
+
+def test_labels_and_resumed_scip_rows(tmp_path):
+    """Chunked labelling equals the direct argmax; a SCIP CSV with an older header is upgraded
+    in place (rows kept, new columns blank) so appended rows line up."""
+    import csv
+
+    from coco_core.systems.grasping import pipeline as P
+
+    rng = np.random.default_rng(1)
+    reach, W = rng.random((50, 12)), rng.random((1203, 12))
+    opt, best = P.label(W, np.zeros((50, 4), int), reach)
+    assert np.array_equal(best, (W @ reach.T).argmax(1)) and np.allclose(opt, (W @ reach.T).max(1))
+    path = tmp_path / "scip_randn.csv"
+    path.write_text("i,status,time_s\n0,optimal,1.5\n3,optimal,2.5\n")
+    assert sorted(P._done_rows(path)) == [0, 3]
+    with path.open() as fh:
+        rd = csv.DictReader(fh)
+        rows = list(rd)
+    assert (
+        rd.fieldnames == P.SCIP_FIELDS and rows[1]["time_s"] == "2.5" and rows[1]["coco_ranked_time_s"] == ""
+    )
