@@ -221,3 +221,33 @@ def test_labels_and_resumed_scip_rows(tmp_path):
     assert (
         rd.fieldnames == P.SCIP_FIELDS and rows[1]["time_s"] == "2.5" and rows[1]["coco_ranked_time_s"] == ""
     )
+
+
+def test_cli_entry_point_with_the_committed_model():
+    """`python -m coco_core solve --system grasping` end to end: one verified line, one error."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from coco_core.systems.grasping.cli import DEFAULT_MODEL
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip("models/grasping/coco_randn.npz not trained yet (make grasping)")
+    w = sample_w("randn", 12, 4, 2).tolist()
+    lines = json.dumps({"w": w, "mu": 0.1}) + "\n" + '{"w": [1]}\n'
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run(
+        [sys.executable, "-m", "coco_core", "solve", "--system", "grasping", "--scenes", "-", "--out", "-"],
+        input=lines,
+        capture_output=True,
+        text=True,
+        cwd=root,
+        timeout=120,
+        check=True,
+    )
+    recs = [json.loads(r) for r in out.stdout.splitlines()]
+    assert [r["status"] for r in recs] == ["feasible", "error"]
+    assert set(recs[0]) == {"status", "quality", "y", "a", "time_s"} and sum(recs[0]["y"]) <= 4
+    assert recs[1]["error"].startswith("line 2:")
+    assert "1/2 grasps verified" in out.stderr

@@ -481,9 +481,8 @@ def main(argv=None) -> int:
         build_table()
     if st in ("data", "all"):
         build_data({"train": a.n_train, "val": a.n_val, "test": a.n_test})
-        _write(RESULTS / "strategies.csv", strategy_growth()) if RESULTS.mkdir(
-            parents=True, exist_ok=True
-        ) is None else None
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        _write(RESULTS / "strategies.csv", strategy_growth())
     if st in ("train", "all"):
         build_models(epochs=a.epochs)
     if st in ("scip", "all"):
