@@ -7,6 +7,11 @@ input order and written (and flushed) as soon as it is solved: ``{"status", "cos
 "line N: reason"}`` on its own output line and the others are still solved. ``-`` for
 ``--scenes`` or ``--out`` reads stdin or writes stdout.
 
+``--system cartpole`` (any registered system other than the default free-flyer): input
+lines ``{"x0": [4]}`` with an optional ``"xg"``; output lines ``{"status", "cost", "x", "u",
+"y", "time_s", "n_solves"}`` (status feasible, late, or with ``--fallback scip`` optimal or
+infeasible when SCIP certified it, error with a reason otherwise).
+
 Limits, per line (each breach is that line's error, never the batch's): at most
 :data:`MAX_LINE_CHARS` characters and :data:`MAX_BOXES` boxes; every value a JSON number
 (no strings, booleans or NaN) with ``|value| <= MAX_COORD``; and the scene must pass
@@ -275,19 +280,202 @@ def run_solve(args) -> int:
     return rc
 
 
+# ---- any registered system other than the free-flyer (``--system NAME``)
+
+SYSTEM_MODELS = Path(__file__).resolve().parent.parent / "models"
+
+
+def parse_theta(line: str, system):
+    """θ of one input line for a registered system: a JSON object of the system's parameters
+    (by name; a parameter the system defaults may be left out), each a list of numbers."""
+    if len(line) > MAX_LINE_CHARS:
+        raise LineError(f"line is longer than {MAX_LINE_CHARS} characters")
+    try:
+        data = json.loads(line, parse_int=_parse_int, parse_constant=_reject_constant)
+    except LineError:
+        raise
+    except RecursionError:
+        raise LineError("JSON nested too deeply") from None
+    except ValueError as exc:
+        raise LineError(f"not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise LineError("each line must be a JSON object")
+    names = [p.name for p in system.params]
+    unknown = set(data) - set(names)
+    if unknown:
+        raise LineError(f"unknown fields {sorted(unknown)}; allowed: {', '.join(names)}")
+    import numpy as np
+
+    theta = {}
+    for p in system.params:
+        if p.name in data:
+            value = data[p.name]
+            flat = value if isinstance(value, list) else [value]
+            if any(isinstance(v, list) for v in flat):
+                raise LineError(f"{p.name} must be a flat list of {p.size} numbers")
+            theta[p.name] = np.reshape(_vector(flat, p.name, p.size), p.shape)
+    try:
+        return system.check_theta(theta)
+    except ValueError as exc:
+        raise LineError(str(exc)) from None
+
+
+def system_record(system, answer, budget: float, fallback_used: bool = False) -> dict:
+    """The output line of one answer: status, cost, the system's named arrays, time."""
+    point = answer.z is not None
+    named = system.decode(answer.z, answer.y) if point else {}
+    late = point and answer.time_s > budget
+    status = "late" if late else answer.status
+    rec = {"status": status, "cost": answer.cost if point else None}
+    rec.update({k: v.tolist() for k, v in named.items()})
+    rec.update({"time_s": answer.time_s, "n_solves": answer.n_solves})
+    if answer.reason or late:
+        certified = " (certified optimal)" if answer.status == "optimal" else ""
+        rec["reason"] = answer.reason or f"verified answer{certified} after the {budget * 1e3:g} ms budget"
+    return rec
+
+
+def solve_system_line(n: int, line: str, solver, fallback, warmed: list) -> dict:
+    """The output record of input line n for a registered system; never raises."""
+    system = solver.system
+    try:
+        if not line.strip():
+            raise LineError("empty line")
+        theta = parse_theta(line, system)
+    except (ValueError, TypeError) as exc:
+        return _error(n, str(exc))
+    except (MemoryError, RecursionError, OverflowError) as exc:
+        return _error(n, f"{type(exc).__name__}: {exc}")
+    try:
+        if not warmed:
+            solver.warm_up(theta)
+            warmed.append(True)
+        a = solver.solve(theta)
+        if a.status != "feasible" and fallback is not None:
+            a = fallback(theta, a)
+        out = system_record(system, a, solver.settings.time_budget)
+    except Exception as exc:  # noqa: BLE001 - one line's failure is that line's error
+        return _error(n, f"{type(exc).__name__}: {exc}")
+    if out["status"] in ("error", "no_candidate", "time_limit"):
+        out["error"] = f"line {n}: {out.get('reason') or 'the solver failed'}"
+        out["status"] = "error" if out["status"] == "no_candidate" else out["status"]
+    return out
+
+
+def scip_fallback(system):
+    """After a failed CoCo attempt: SCIP on the same θ, its answer verified; says optimal
+    (certified, verified), infeasible (certified) or error."""
+    from coco_core.generic.dataset import GROUND_TRUTH
+    from coco_core.generic.micp import solve_micp
+    from coco_core.generic.online import OnlineAnswer
+
+    def run(theta, first):
+        import time as _time
+
+        t0 = _time.perf_counter()
+        r = solve_micp(system, theta, GROUND_TRUTH)
+        total = first.time_s + (_time.perf_counter() - t0)
+        why = f"CoCo: {first.reason}; then SCIP"
+        if r.status == "infeasible":
+            return OnlineAnswer(
+                "infeasible", time_s=total, n_solves=first.n_solves, reason=f"{why} proved it infeasible"
+            )
+        if r.z is not None and system.verify(theta, r.z, r.y).ok:
+            status = "optimal" if r.status == "optimal" else "feasible"
+            return OnlineAnswer(status, r.cost, r.z, r.y, first.n_solves, total, reason=f"{why} ({r.status})")
+        return OnlineAnswer(
+            "error", time_s=total, n_solves=first.n_solves, reason=f"{why} failed ({r.status})"
+        )
+
+    return run
+
+
+def run_solve_system(args) -> int:
+    from coco_core.generic.online import OnlineSettings, OnlineSolver
+    from coco_core.generic.predictors import load_ranker
+    from coco_core.systems import get_system
+
+    def fail(msg: str) -> int:
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+
+    stdin, stdout = str(args.scenes) == "-", str(args.out) == "-"
+    if not stdin and not args.scenes.is_file():
+        return fail(f"--scenes {args.scenes} is not a readable file (use - for stdin)")
+    if not stdin and not stdout and _same_file(args.scenes, args.out):
+        return fail(f"--out {args.out} is the input file; write the results to another path")
+    model = args.model or SYSTEM_MODELS / args.system / "coco.npz"
+    changes = {}
+    if args.max_solves is not None:
+        changes["max_solves"] = args.max_solves
+    if args.budget_ms is not None:
+        if not (math.isfinite(args.budget_ms) and args.budget_ms >= 0):
+            return fail(f"--budget-ms must be a finite number >= 0, got {args.budget_ms}")
+        changes["time_budget"] = args.budget_ms / 1e3
+    try:
+        system = get_system(args.system)
+        solver = OnlineSolver(system, load_ranker(model), OnlineSettings(**changes))
+    except (ValueError, OSError, RuntimeError) as exc:
+        return fail(str(exc))
+    fallback = scip_fallback(system) if args.fallback == "scip" else None
+    try:
+        if stdout:
+            out = sys.stdout
+        else:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            out = open(args.out, "w")  # noqa: SIM115 - closed below
+        src = sys.stdin if stdin else open(args.scenes, errors="replace")  # noqa: SIM115
+    except OSError as exc:
+        return fail(f"cannot open {exc.filename}: {exc.strerror}")
+    dest = "stdout" if stdout else args.out
+    done, warmed, rc = [0, 0], [], 0
+    records = (
+        solve_system_line(n, line, solver, fallback, warmed) for n, line in enumerate(read_lines(src), 1)
+    )
+    try:
+        with _Signals() as signals:
+            write_records(records, out, signals, done)
+    except _Stop as stop:
+        print(f"stopped by {stop}: the {done[0]} finished lines are in {dest}", file=sys.stderr)
+        rc = 130 if str(stop) == "SIGINT" else 143
+    except OSError as exc:
+        print(f"error: writing {dest} failed after {done[0]} lines: {exc.strerror or exc}", file=sys.stderr)
+        rc = 1
+    finally:
+        with contextlib.suppress(OSError):
+            if not stdin:
+                src.close()
+            if not stdout:
+                out.close()
+    if rc == 0:
+        print(f"{done[1]}/{done[0]} problems solved feasibly -> {dest}", file=sys.stderr)
+    return rc
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m coco_core", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("solve", help="solve scenes with CoCo online")
     s.add_argument("--scenes", type=Path, required=True, help="JSON lines in; - for stdin")
     s.add_argument("--out", type=Path, required=True, help="JSON lines out; - for stdout")
-    s.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    s.add_argument("--system", default="free_flyer", help="a registered system (default: the free-flyer)")
+    s.add_argument("--model", type=Path, default=None, help="default: the system's committed CoCo model")
+    s.add_argument(
+        "--fallback",
+        choices=["scip", "none"],
+        default="none",
+        help="other systems: when CoCo finds no verified point, solve with SCIP (late if over budget)",
+    )
     s.add_argument("--max-solves", type=int, default=None)
     s.add_argument("--budget-ms", type=float, default=None)
     s.add_argument(
         "--extra-solves", type=int, default=0, help="after the first feasible, try more; keep the best"
     )
     args = ap.parse_args(argv)
+    if args.system != "free_flyer":
+        return run_solve_system(args)
+    if args.model is None:
+        args.model = DEFAULT_MODEL
     return run_solve(args)
 
 

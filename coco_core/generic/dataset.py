@@ -255,7 +255,7 @@ def load_split(root: Path, split: str, verify: bool = True):
     import pandas as pd
 
     root = Path(root)
-    manifest = json.loads((root / "manifest.json").read_text())
+    manifest = read_manifest(root)
     if split not in manifest["splits"]:
         raise ValueError(f"{root} has no split {split!r}; it has {sorted(manifest['splits'])}")
     frames = []
@@ -265,6 +265,19 @@ def load_split(root: Path, split: str, verify: bool = True):
             raise ValueError(f"{path} does not match its sha256 in the manifest: regenerate it")
         frames.append(pq.read_table(path).to_pandas())
     return pd.concat(frames, ignore_index=True), manifest
+
+
+def read_manifest(root: Path) -> dict:
+    path = Path(root) / "manifest.json"
+    if not path.is_file():
+        raise ValueError(f"{root} has no manifest.json: generate the dataset first")
+    return json.loads(path.read_text())
+
+
+def fingerprint(root: Path, split: str) -> str:
+    """A hash of a split's shard checksums: what a model was trained on."""
+    shards = read_manifest(root)["splits"][split]["shards"]
+    return hashlib.sha256("".join(s["sha256"] for s in shards).encode()).hexdigest()[:16]
 
 
 def system_of(manifest: dict) -> System:

@@ -258,6 +258,12 @@ class System(abc.ABC):
         """Predictor inputs: θ flattened in :attr:`params` order (override to scale)."""
         return np.concatenate([np.asarray(theta[p.name], float).ravel() for p in self.params])
 
+    def screen(self, theta: Theta, y: np.ndarray) -> str | None:
+        """A necessary condition on a candidate y before its pinned solve: a reason when y
+        cannot be feasible for θ, else None. It must never reject a feasible y (the default
+        rejects nothing)."""
+        return None
+
     def groups(self) -> Groups | None:
         """A decomposition of the binaries, or None for a global classifier."""
         return None

@@ -171,6 +171,21 @@ class CartPole(System):
         x, u = self.split(z)
         return trajectory_cost(self.config, x, u, theta["xg"])
 
+    def screen(self, theta: Theta, y: np.ndarray) -> str | None:
+        """Step 0's contact bits are fixed by x0: penetration iff δ_0 >= 0, pushing iff
+        κδ_0 + νδ̇_0 >= 0 (each only where x0 decides it by more than 1e-9)."""
+        c = self.config
+        x0 = np.asarray(theta["x0"], float)
+        tip, tip_v = x0[0] - c.pole_length * x0[1], x0[2] - c.pole_length * x0[3]
+        y0 = np.asarray(y)[:4]
+        for j, s in enumerate((-1.0, 1.0)):
+            delta = s * tip - c.wall_distance
+            phi = c.stiffness * delta + c.damping * s * tip_v
+            for bit, val in ((y0[2 * j], delta), (y0[2 * j + 1], phi)):
+                if (val > 1e-9 and bit < 0.5) or (val < -1e-9 and bit > 0.5):
+                    return f"step 0 contact bits of the {WALLS[j]} wall disagree with x0"
+        return None
+
     def decode(self, z: np.ndarray, y: np.ndarray) -> dict[str, np.ndarray]:
         x, u = self.split(z)
         return {"x": x, "u": u, "y": np.rint(np.asarray(y)).astype(int).reshape(self.config.n_steps, 4)}

@@ -1,0 +1,191 @@
+"""Evaluation of every method on a dataset's test split, for any system.
+
+``python -m coco_core.generic.evaluate --data data/cartpole --models models/cartpole
+--out results/cartpole`` writes ``summary.csv`` (one row per method) and
+``per_problem.parquet``. Per method and test problem: the status, whether the answer was
+verified feasible by the system's checker (never a solver's status alone), its cost against
+the ground truth J*, the end-to-end wall time and the number of convex solves.
+
+Columns of the summary: ``feasible_pct`` = verified feasible within the cap (``--cap-ms``;
+a late answer counts as a failure), ``optimal_pct_of_feasible`` = of those, J <= J*(1 +
+1e-3), ``mean_cost_ratio`` J / J* over the feasible, ``median_ms``/``p99_ms`` of the wall
+time over all problems, ``mean_solves``. SCIP capped runs SCIP with the cap as its
+end-to-end deadline (model building included) and counts its verified incumbent; SCIP
+uncapped is the ground truth itself, with the times recorded when the dataset was made.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from coco_core.generic.dataset import GROUND_TRUTH, Problems, load_problems
+from coco_core.generic.micp import solve_micp
+from coco_core.generic.online import OnlineSettings, OnlineSolver
+from coco_core.generic.predictors import load_ranker
+from coco_core.systems.base import System
+
+#: J <= J*(1 + OPT_TOL) counts as globally optimal
+OPT_TOL = 1e-3
+METHODS = ("coco", "groups", "regression", "knn")
+
+
+def run_online(
+    name: str, solver: OnlineSolver, test: Problems, n: int, progress: bool = True
+) -> pd.DataFrame:
+    solver.warm_up(test.theta_at(0))
+    rows, last = [], time.monotonic()
+    for i in range(n):
+        a = solver.solve(test.theta_at(i))
+        rows.append(
+            {
+                "method": name,
+                "problem": int(test.index[i]),
+                "status": a.status,
+                "feasible": a.feasible,
+                "late": a.late,
+                "cost": a.cost,
+                "time_s": a.time_s,
+                "n_solves": a.n_solves,
+            }
+        )
+        if progress and time.monotonic() - last > 30:
+            last = time.monotonic()
+            print(f"[{name}] {i + 1}/{n}", file=sys.stderr, flush=True)
+    return pd.DataFrame(rows)
+
+
+def run_scip_capped(
+    system: System, test: Problems, n: int, cap: float, progress: bool = True
+) -> pd.DataFrame:
+    rows, last = [], time.monotonic()
+    for i in range(n):
+        theta = test.theta_at(i)
+        t0 = time.perf_counter()
+        r = solve_micp(system, theta, GROUND_TRUTH, deadline=t0 + cap)
+        ok = r.z is not None and system.verify(theta, r.z, r.y).ok
+        elapsed = time.perf_counter() - t0
+        rows.append(
+            {
+                "method": "scip_capped",
+                "problem": int(test.index[i]),
+                "status": r.status,
+                "feasible": ok,
+                "late": elapsed > cap * 1.05,
+                "cost": r.cost if ok else np.nan,
+                "time_s": elapsed,
+                "n_solves": 0,
+            }
+        )
+        if progress and time.monotonic() - last > 30:
+            last = time.monotonic()
+            print(f"[scip_capped] {i + 1}/{n}", file=sys.stderr, flush=True)
+    return pd.DataFrame(rows)
+
+
+def scip_uncapped(test: Problems, n: int) -> pd.DataFrame:
+    return pd.DataFrame(
+        {
+            "method": "scip",
+            "problem": test.index[:n],
+            "status": "optimal",
+            "feasible": True,
+            "late": False,
+            "cost": test.cost[:n],
+            "time_s": test.solve_time[:n],
+            "n_solves": 0,
+        }
+    )
+
+
+def summarize(df: pd.DataFrame, test: Problems, cap: float) -> pd.DataFrame:
+    jstar = pd.Series(test.cost, index=test.index)
+    out = []
+    for name, g in df.groupby("method", sort=False):
+        js = jstar.loc[g["problem"]].to_numpy()
+        ok = g["feasible"].to_numpy() & ~g["late"].to_numpy()
+        if name != "scip":
+            ok &= g["time_s"].to_numpy() <= cap * (1.05 if name == "scip_capped" else 1.0)
+        cost = g["cost"].to_numpy()
+        ratio = cost[ok] / js[ok]
+        opt = cost[ok] <= js[ok] * (1 + OPT_TOL) + 1e-9
+        t = g["time_s"].to_numpy() * 1e3
+        out.append(
+            {
+                "method": name,
+                "n": len(g),
+                "feasible_pct": 100 * ok.mean(),
+                "optimal_pct_of_feasible": 100 * opt.mean() if ok.any() else np.nan,
+                "mean_cost_ratio": ratio.mean() if ok.any() else np.nan,
+                "median_ms": float(np.median(t)),
+                "p99_ms": float(np.percentile(t, 99)),
+                "mean_solves": g["n_solves"].mean(),
+            }
+        )
+    return pd.DataFrame(out)
+
+
+def evaluate(
+    data: Path, models: Path, out: Path, n: int | None, cap: float, methods, scip: bool = True
+) -> pd.DataFrame:
+    test, system = load_problems(data, "test")
+    n = len(test) if n is None else min(n, len(test))
+    frames = []
+    for m in methods:
+        path = models / f"{m}.npz"
+        if not path.is_file():
+            print(f"skipping {m}: {path} not found", file=sys.stderr)
+            continue
+        solver = OnlineSolver(system, load_ranker(path), OnlineSettings(time_budget=cap))
+        frames.append(run_online(m, solver, test, n))
+    if scip:
+        frames.append(run_scip_capped(system, test, n, cap))
+    frames.append(scip_uncapped(test, n))
+    df = pd.concat(frames, ignore_index=True)
+    summary = summarize(df, test, cap)
+    out.mkdir(parents=True, exist_ok=True)
+    df.to_parquet(out / "per_problem.parquet", index=False)
+    summary.to_csv(out / "summary.csv", index=False, float_format="%.4f")
+    meta = {
+        "data": str(data),
+        "models": str(models),
+        "n": n,
+        "cap_s": cap,
+        "opt_tol": OPT_TOL,
+        "scip_uncapped_times": "recorded at dataset generation (SCIP, relative gap 1e-4)",
+    }
+    (out / "summary_meta.json").write_text(json.dumps(meta, indent=1))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m coco_core.generic.evaluate", description=__doc__.split("\n")[0]
+    )
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--models", type=Path, required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--n", type=int, default=None, help="first n test problems (default: all)")
+    ap.add_argument("--cap-ms", type=float, default=10.0)
+    ap.add_argument("--methods", nargs="+", default=list(METHODS))
+    ap.add_argument("--no-scip", action="store_true", help="skip SCIP capped")
+    args = ap.parse_args(argv)
+    try:
+        s = evaluate(
+            args.data, args.models, args.out, args.n, args.cap_ms / 1e3, args.methods, not args.no_scip
+        )
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(s.to_string(index=False), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

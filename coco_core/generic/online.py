@@ -1,0 +1,130 @@
+"""The online solver for any system: θ -> ranked candidate assignments -> pinned convex
+solves, in order, until one is verified feasible by the system's own checker.
+
+Budget: candidates are tried while the wall-clock budget (``time_budget``, end to end from
+the call) lasts and at most ``max_solves`` of them. The answer says no more than is known:
+``feasible`` (a verified point; the optimum of its pinned problem, never certified globally
+optimal), ``late`` is set when that point came after the budget (only the solve that was
+running when the budget ran out can finish late), ``time_limit`` when the budget ran out
+before any feasible candidate, and ``no_candidate`` when every candidate was tried and
+failed: the MICP may still be feasible, nothing was proved about it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from coco_core import checks
+from coco_core.generic.pinned import PinnedProblem
+from coco_core.generic.predictors import Ranker
+from coco_core.systems.base import System, Theta
+
+FEASIBLE, TIME_LIMIT, NO_CANDIDATE, ERROR = "feasible", "time_limit", "no_candidate", "error"
+
+
+@dataclass(frozen=True)
+class OnlineSettings:
+    max_solves: int = 10  # the authors' top 10
+    time_budget: float = 0.010  # seconds
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "max_solves", checks.integer("max_solves", self.max_solves, 1))
+        object.__setattr__(
+            self, "time_budget", checks.number("time_budget", self.time_budget, 0.0, allow_inf=True)
+        )
+
+
+@dataclass
+class OnlineAnswer:
+    status: str
+    cost: float = float("nan")
+    z: np.ndarray | None = None
+    y: np.ndarray | None = None
+    n_solves: int = 0
+    time_s: float = 0.0
+    time_predict: float = 0.0
+    time_solves: float = 0.0
+    late: bool = False
+    reason: str = ""
+    info: dict = field(default_factory=dict)
+
+    @property
+    def feasible(self) -> bool:
+        return self.status == FEASIBLE
+
+
+class OnlineSolver:
+    """Built once per (system, predictor); ``solve(theta)`` per problem."""
+
+    def __init__(self, system: System, ranker: Ranker, settings: OnlineSettings = OnlineSettings()):
+        meta_system = ranker.meta.get("system")
+        if meta_system is not None and meta_system != system.name:
+            raise ValueError(f"the predictor was trained for {meta_system!r}, not {system.name!r}")
+        if ranker.meta.get("config") not in (None, json.loads(json.dumps(system.config_dict()))):
+            raise ValueError("the predictor was trained for another configuration of the system; retrain it")
+        self.system, self.ranker, self.settings = system, ranker, settings
+        self.pinned = PinnedProblem(system)
+
+    def warm_up(self, theta: Theta) -> None:
+        """One untimed solve (first-call costs: allocation, caches)."""
+        self.solve(theta)
+
+    def solve(self, theta: Theta) -> OnlineAnswer:
+        s, t0 = self.settings, time.perf_counter()
+        deadline = t0 + s.time_budget
+        try:
+            cands = self.ranker.candidates(self.system.features(theta), s.max_solves)
+        except Exception as exc:  # noqa: BLE001 - a status, not a crash
+            return OnlineAnswer(ERROR, time_s=time.perf_counter() - t0, reason=f"predictor failed: {exc!r}")
+        t1 = time.perf_counter()
+        self.pinned.load(theta)
+        n, t_solves, failures = 0, 0.0, {}
+        for y in cands:
+            if time.perf_counter() >= deadline:
+                return OnlineAnswer(
+                    TIME_LIMIT,
+                    n_solves=n,
+                    time_s=time.perf_counter() - t0,
+                    time_predict=t1 - t0,
+                    time_solves=t_solves,
+                    reason=f"budget of {s.time_budget * 1e3:g} ms spent on {n} candidates",
+                )
+            if self.system.screen(theta, y) is not None:
+                failures["screened"] = failures.get("screened", 0) + 1
+                continue
+            ts = time.perf_counter()
+            r = self.pinned.solve(y)
+            n += 1
+            if r.status == "optimal":
+                verdict = self.system.verify(theta, r.z, y)
+                t_solves += time.perf_counter() - ts
+                if verdict.ok:
+                    end = time.perf_counter()
+                    return OnlineAnswer(
+                        FEASIBLE,
+                        r.cost,
+                        r.z,
+                        np.asarray(y, np.int8),
+                        n,
+                        end - t0,
+                        t1 - t0,
+                        t_solves,
+                        late=end > deadline,
+                    )
+                failures["verifier"] = failures.get("verifier", 0) + 1
+            else:
+                t_solves += time.perf_counter() - ts
+                failures[r.status] = failures.get(r.status, 0) + 1
+        what = ", ".join(f"{v} {k}" for k, v in sorted(failures.items()))
+        return OnlineAnswer(
+            NO_CANDIDATE,
+            n_solves=n,
+            time_s=time.perf_counter() - t0,
+            time_predict=t1 - t0,
+            time_solves=t_solves,
+            reason=f"none of {n} candidate strategies gave a verified point ({what})",
+        )

@@ -1,0 +1,456 @@
+"""Predictors for any system: θ's features in, candidate assignments y out, best first.
+
+Every predictor is a :class:`Ranker`: ``candidates(features, k)`` returns at most k
+assignments (k, n_y). They are trained with torch under a time budget and run online in
+numpy (a few matrix products; no torch on the online path).
+
+- :class:`GlobalClassifier` (CoCo as the authors ran the cart-pole and grasping): one class
+  per whole assignment seen in training; the top-k classes by probability.
+- :class:`GroupClassifier` (the decomposition ablation): one dictionary per group of
+  binaries and one softmax head per group on a shared trunk; combinations of the groups'
+  classes are visited in decreasing joint log-probability (the groups taken as independent
+  given θ), each combination one candidate.
+- :class:`Regression` (the authors' baseline): a sigmoid per binary, rounded: one candidate.
+- :class:`Knn`: the strategies of the nearest training problems, nearest first, repeats
+  dropped.
+
+``python -m coco_core.generic.predictors train --data DIR --kind coco --out FILE`` trains one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from coco_core.generic.strategies import StrategyDictionary
+from coco_core.systems.base import Groups
+
+
+class Ranker:
+    """The predictor interface the online solver calls."""
+
+    kind: str = ""
+    meta: dict
+
+    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
+        raise NotImplementedError
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    def save(self, path: Path) -> None:
+        """One ``.npz``: the arrays, and the metadata as JSON (system, config, training)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, meta=np.array(json.dumps({"kind": self.kind, **self.meta})), **self.arrays())
+        tmp.replace(path)
+
+
+# ---- numpy MLP (inference) and its torch training
+
+
+@dataclass
+class Mlp:
+    """ReLU network weights: ``W[i]`` (in, out), ``b[i]``; inputs standardised by mean/std."""
+
+    W: list[np.ndarray]
+    b: list[np.ndarray]
+    mean: np.ndarray
+    std: np.ndarray
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        h = (np.asarray(x, float) - self.mean) / self.std
+        for i, (W, b) in enumerate(zip(self.W, self.b)):
+            h = h @ W + b
+            if i < len(self.W) - 1:
+                np.maximum(h, 0.0, out=h)
+        return h
+
+    def arrays(self, prefix: str = "") -> dict[str, np.ndarray]:
+        out = {f"{prefix}mean": self.mean, f"{prefix}std": self.std}
+        for i, (W, b) in enumerate(zip(self.W, self.b)):
+            out[f"{prefix}W{i}"], out[f"{prefix}b{i}"] = W, b
+        return out
+
+    @classmethod
+    def from_arrays(cls, a, prefix: str = "") -> Mlp:
+        n = sum(1 for k in a if k.startswith(f"{prefix}W"))
+        return cls(
+            [a[f"{prefix}W{i}"] for i in range(n)],
+            [a[f"{prefix}b{i}"] for i in range(n)],
+            a[f"{prefix}mean"],
+            a[f"{prefix}std"],
+        )
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    hidden: tuple[int, ...] = (32, 32, 32)
+    minutes: float = 2.0
+    max_epochs: int = 2000
+    batch_size: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    seed: int = 0
+    val_share: float = 0.1
+    patience: int = 200
+
+    def to_dict(self) -> dict:
+        return {**self.__dict__, "hidden": list(self.hidden)}
+
+
+def train_mlp(X: np.ndarray, loss_fn, n_out: int, metric_fn, s: TrainSettings) -> tuple[Mlp, dict]:
+    """Adam on minibatches until the time budget, ``max_epochs`` or ``patience`` epochs without
+    a better validation metric; returns the best-validation weights and a training log.
+    ``loss_fn(out, idx)`` and ``metric_fn(out, idx)`` index the targets themselves."""
+    import torch
+    from torch import nn
+
+    torch.manual_seed(s.seed)
+    rng = np.random.default_rng(s.seed)
+    n = len(X)
+    perm = rng.permutation(n)
+    n_val = max(1, int(round(s.val_share * n))) if n > 10 else 0
+    val, tr = perm[:n_val], perm[n_val:]
+    mean, std = X[tr].mean(0), X[tr].std(0) + 1e-8
+    Xt = torch.tensor((X - mean) / std, dtype=torch.float32)
+    layers, width = [], X.shape[1]
+    for h in s.hidden:
+        layers += [nn.Linear(width, h), nn.ReLU()]
+        width = h
+    layers.append(nn.Linear(width, n_out))
+    net = nn.Sequential(*layers)
+    opt = torch.optim.Adam(net.parameters(), lr=s.lr, weight_decay=s.weight_decay)
+    t0, best, best_state, since, epoch = time.monotonic(), -np.inf, None, 0, 0
+    tr_t = torch.tensor(tr)
+    while epoch < s.max_epochs:
+        epoch += 1
+        net.train()
+        order = tr_t[torch.randperm(len(tr_t))]
+        for i in range(0, len(order), s.batch_size):
+            idx = order[i : i + s.batch_size]
+            opt.zero_grad()
+            loss = loss_fn(net(Xt[idx]), idx)
+            loss.backward()
+            opt.step()
+        net.eval()
+        with torch.no_grad():
+            ev = val if n_val else tr
+            score = float(metric_fn(net(Xt[torch.tensor(ev)]), torch.tensor(ev)))
+        if score > best:
+            best, since = score, 0
+            best_state = [p.detach().clone() for p in net.parameters()]
+        else:
+            since += 1
+        if since >= s.patience or time.monotonic() - t0 > 60 * s.minutes:
+            break
+    with torch.no_grad():
+        for p, b in zip(net.parameters(), best_state):
+            p.copy_(b)
+    lin = [m for m in net if isinstance(m, nn.Linear)]
+    mlp = Mlp(
+        [m.weight.detach().numpy().T.astype(float).copy() for m in lin],
+        [m.bias.detach().numpy().astype(float).copy() for m in lin],
+        mean,
+        std,
+    )
+    log = {
+        "epochs": epoch,
+        "seconds": round(time.monotonic() - t0, 1),
+        "val_metric": best,
+        "n_train": len(tr),
+        "n_val": n_val,
+    }
+    return mlp, log
+
+
+def _ce_fns(labels: np.ndarray, n_classes: int):
+    import torch
+
+    target = torch.tensor(labels)
+
+    def loss(out, idx):
+        return torch.nn.functional.cross_entropy(out, target[idx])
+
+    def acc(out, idx):
+        return (out.argmax(1) == target[idx]).float().mean()
+
+    return loss, acc
+
+
+# ---- predictors
+
+
+class GlobalClassifier(Ranker):
+    kind = "coco"
+
+    def __init__(self, dictionary: StrategyDictionary, net: Mlp, meta: dict):
+        self.dictionary, self.net, self.meta = dictionary, net, meta
+
+    @classmethod
+    def train(cls, X, y, s: TrainSettings, meta: dict) -> GlobalClassifier:
+        d = StrategyDictionary.fit(y)
+        loss, acc = _ce_fns(d.labels(y), len(d))
+        net, log = train_mlp(X, loss, len(d), acc, s)
+        return cls(d, net, {**meta, "train": s.to_dict(), "log": log, "n_classes": len(d)})
+
+    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
+        logits = self.net(features[None])[0]
+        k = min(k, len(logits))
+        top = np.argpartition(-logits, k - 1)[:k]
+        return self.dictionary.pins[top[np.argsort(-logits[top], kind="stable")]]
+
+    def arrays(self) -> dict:
+        return {"pins": self.dictionary.pins, "counts": self.dictionary.counts, **self.net.arrays()}
+
+    @classmethod
+    def from_arrays(cls, a, meta) -> GlobalClassifier:
+        return cls(StrategyDictionary(a["pins"], a["counts"]), Mlp.from_arrays(a), meta)
+
+
+class GroupClassifier(Ranker):
+    kind = "groups"
+
+    def __init__(self, groups: Groups, dicts: list[StrategyDictionary], net: Mlp, meta: dict, n_y: int):
+        self.groups, self.dicts, self.net, self.meta, self.n_y = groups, dicts, net, meta, n_y
+        self.offsets = np.cumsum([0] + [len(d) for d in dicts])
+
+    @classmethod
+    def train(cls, X, y, groups: Groups, s: TrainSettings, meta: dict) -> GroupClassifier:
+        import torch
+
+        dicts = [StrategyDictionary.fit(y[:, g]) for g in groups.index]
+        labels = [torch.tensor(d.labels(y[:, g])) for d, g in zip(dicts, groups.index)]
+        off = np.cumsum([0] + [len(d) for d in dicts])
+
+        def loss(out, idx):
+            return sum(
+                torch.nn.functional.cross_entropy(out[:, off[j] : off[j + 1]], lab[idx])
+                for j, lab in enumerate(labels)
+            )
+
+        def acc(out, idx):
+            ok = torch.ones(len(idx), dtype=torch.bool)
+            for j, lab in enumerate(labels):
+                ok &= out[:, off[j] : off[j + 1]].argmax(1) == lab[idx]
+            return ok.float().mean()
+
+        net, log = train_mlp(X, loss, int(off[-1]), acc, s)
+        meta = {
+            **meta,
+            "train": s.to_dict(),
+            "log": log,
+            "n_classes": [len(d) for d in dicts],
+            "groups": groups.kind,
+        }
+        return cls(groups, dicts, net, meta, y.shape[1])
+
+    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
+        out = self.net(features[None])[0]
+        lps, orders = [], []
+        for j in range(len(self.dicts)):
+            z = out[self.offsets[j] : self.offsets[j + 1]]
+            lp = z - (z.max() + np.log(np.exp(z - z.max()).sum()))
+            o = np.argsort(-lp, kind="stable")[:k]
+            lps.append(lp[o])
+            orders.append(o)
+        result = []
+        start = (0,) * len(lps)
+        heap = [(-sum(lp[0] for lp in lps), start)]
+        seen = {start}
+        while heap and len(result) < k:
+            neg, ranks = heapq.heappop(heap)
+            y = np.zeros(self.n_y, np.int8)
+            for j, r in enumerate(ranks):
+                y[self.groups.index[j]] = self.dicts[j].pins[orders[j][r]]
+            result.append(y)
+            for j in range(len(ranks)):
+                if ranks[j] + 1 < len(lps[j]):
+                    nxt = ranks[:j] + (ranks[j] + 1,) + ranks[j + 1 :]
+                    if nxt not in seen:
+                        seen.add(nxt)
+                        heapq.heappush(heap, (neg + lps[j][ranks[j]] - lps[j][ranks[j] + 1], nxt))
+        return np.stack(result)
+
+    def arrays(self) -> dict:
+        out = {f"g{j}_pins": d.pins for j, d in enumerate(self.dicts)}
+        out.update({f"g{j}_counts": d.counts for j, d in enumerate(self.dicts)})
+        out.update({f"g{j}_index": np.asarray(g) for j, g in enumerate(self.groups.index)})
+        return {**out, **self.net.arrays()}
+
+    @classmethod
+    def from_arrays(cls, a, meta) -> GroupClassifier:
+        n = sum(1 for k in a if k.endswith("_pins"))
+        dicts = [StrategyDictionary(a[f"g{j}_pins"], a[f"g{j}_counts"]) for j in range(n)]
+        groups = Groups(tuple(a[f"g{j}_index"] for j in range(n)), kind=meta.get("groups", "group"))
+        n_y = int(sum(len(g) for g in groups.index))
+        return cls(groups, dicts, Mlp.from_arrays(a), meta, n_y)
+
+
+class Regression(Ranker):
+    kind = "regression"
+
+    def __init__(self, net: Mlp, meta: dict):
+        self.net, self.meta = net, meta
+
+    @classmethod
+    def train(cls, X, y, s: TrainSettings, meta: dict) -> Regression:
+        import torch
+
+        target = torch.tensor(y, dtype=torch.float32)
+
+        def loss(out, idx):
+            return torch.nn.functional.binary_cross_entropy_with_logits(out, target[idx])
+
+        def exact(out, idx):
+            return ((out > 0).float() == target[idx]).all(1).float().mean()
+
+        net, log = train_mlp(X, loss, y.shape[1], exact, s)
+        return cls(net, {**meta, "train": s.to_dict(), "log": log})
+
+    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
+        return (self.net(features[None]) > 0).astype(np.int8)
+
+    def arrays(self) -> dict:
+        return self.net.arrays()
+
+    @classmethod
+    def from_arrays(cls, a, meta) -> Regression:
+        return cls(Mlp.from_arrays(a), meta)
+
+
+class Knn(Ranker):
+    kind = "knn"
+
+    def __init__(
+        self, X: np.ndarray, labels: np.ndarray, dictionary: StrategyDictionary, meta: dict, n_near: int = 64
+    ):
+        self.mean, self.std = X.mean(0), X.std(0) + 1e-8
+        self.X = (X - self.mean) / self.std
+        self.labels, self.dictionary, self.meta, self.n_near = labels, dictionary, meta, n_near
+
+    @classmethod
+    def train(cls, X, y, meta: dict) -> Knn:
+        d = StrategyDictionary.fit(y)
+        return cls(np.asarray(X, float), d.labels(y), d, meta)
+
+    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
+        d2 = np.sum((self.X - (features - self.mean) / self.std) ** 2, axis=1)
+        m = min(self.n_near, len(d2))
+        near = np.argpartition(d2, m - 1)[:m]
+        near = near[np.argsort(d2[near], kind="stable")]
+        _, first = np.unique(self.labels[near], return_index=True)
+        classes = self.labels[near][np.sort(first)][:k]
+        return self.dictionary.pins[classes]
+
+    def arrays(self) -> dict:
+        return {
+            "X": self.X * self.std + self.mean,
+            "labels": self.labels,
+            "pins": self.dictionary.pins,
+            "counts": self.dictionary.counts,
+        }
+
+    @classmethod
+    def from_arrays(cls, a, meta) -> Knn:
+        return cls(a["X"], a["labels"], StrategyDictionary(a["pins"], a["counts"]), meta)
+
+
+KINDS = {"coco": GlobalClassifier, "groups": GroupClassifier, "regression": Regression, "knn": Knn}
+
+
+def load_ranker(path: Path) -> Ranker:
+    """A saved predictor; raises ValueError saying what is wrong with the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"model {path} not found: train one with `make cartpole` or pass --model")
+    with np.load(path, allow_pickle=False) as a:
+        meta = json.loads(str(a["meta"]))
+        arrays = {k: a[k] for k in a.files if k != "meta"}
+    kind = meta.get("kind")
+    if kind not in KINDS:
+        raise ValueError(f"{path}: unknown predictor kind {kind!r}")
+    return KINDS[kind].from_arrays(arrays, meta)
+
+
+def per_step_groups(n_steps: int, per: int) -> Groups:
+    """Consecutive blocks of ``per`` binaries (the cart-pole's 4 bits of one step)."""
+    return Groups(tuple(np.arange(per * t, per * (t + 1)) for t in range(n_steps)), kind="step")
+
+
+def train_kind(
+    kind: str, data: Path, out: Path, settings: TrainSettings, groups: Groups | None = None
+) -> Ranker:
+    """Train one predictor on the train split of a dataset and save it."""
+    from coco_core.generic.dataset import fingerprint, load_problems
+
+    train, system = load_problems(data, "train")
+    meta = {
+        "system": system.name,
+        "config": system.config_dict(),
+        "data": str(data),
+        "data_fingerprint": fingerprint(data, "train"),
+        "n_problems": len(train),
+    }
+    if kind == "coco":
+        r = GlobalClassifier.train(train.features, train.y, settings, meta)
+    elif kind == "groups":
+        g = groups or system.groups()
+        if g is None:
+            raise ValueError(f"{system.name} declares no decomposition; pass groups")
+        r = GroupClassifier.train(train.features, train.y, g.check(system.form.n_y), settings, meta)
+    elif kind == "regression":
+        r = Regression.train(train.features, train.y, settings, meta)
+    elif kind == "knn":
+        r = Knn.train(train.features, train.y, meta)
+    else:
+        raise ValueError(f"unknown kind {kind!r}; one of {sorted(KINDS)}")
+    r.save(out)
+    return r
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m coco_core.generic.predictors", description=__doc__.split("\n")[0]
+    )
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train")
+    t.add_argument("--data", type=Path, required=True)
+    t.add_argument("--kind", required=True, choices=sorted(KINDS))
+    t.add_argument("--out", type=Path, required=True)
+    t.add_argument("--minutes", type=float, default=2.0)
+    t.add_argument("--hidden", type=int, nargs="+", default=[32, 32, 32])
+    t.add_argument(
+        "--groups",
+        choices=["system", "step"],
+        default="system",
+        help="for --kind groups: the system's decomposition, or one group per step",
+    )
+    t.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    s = TrainSettings(hidden=tuple(args.hidden), minutes=args.minutes, seed=args.seed)
+    groups = None
+    if args.kind == "groups" and args.groups == "step":
+        from coco_core.generic.dataset import read_manifest, system_of
+
+        system = system_of(read_manifest(args.data))
+        groups = per_step_groups(system.config.n_steps, system.form.n_y // system.config.n_steps)
+    try:
+        r = train_kind(args.kind, args.data, args.out, s, groups)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.kind} -> {args.out}: {json.dumps(r.meta.get('log', {}))}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,107 @@
+"""Strategies of a solved problem, as the paper and mlopt define them: the optimal binaries
+y* and the set of inequality rows tight at the optimum; and the dictionary of classes.
+
+CoCo classifies over whole assignments y* (the authors' cart-pole and grasping classifiers);
+the tight set is reported beside it (how many distinct (y*, tight set) pairs appear), since
+pinning y* alone already reproduces the optimum of its problem. With a decomposition
+(:class:`coco_core.systems.Groups`), each group of binaries has its own dictionary.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from coco_core.systems.base import StandardForm, Vectors
+
+#: a row counts as tight when its slack is within this of zero, relative to 1 + |b|
+TIGHT_TOL = 1e-6
+
+
+def keys(y: np.ndarray) -> list[bytes]:
+    """Each row of y (n, n_y) as a hashable key."""
+    y = np.asarray(y, dtype=np.uint8).reshape(len(y), -1)
+    return [row.tobytes() for row in np.packbits(y, axis=1)]
+
+
+def tight_rows(
+    form: StandardForm, v: Vectors, z: np.ndarray, y: np.ndarray, tol: float = TIGHT_TOL
+) -> np.ndarray:
+    """Boolean per inequality row and per finite bound (lb then ub): tight at (z, y)."""
+    slack = v.b_in - form.A_in @ z - form.B_in @ y
+    rows = slack <= tol * (1 + np.abs(v.b_in))
+    lo = np.isfinite(form.lb) & (z - form.lb <= tol * (1 + np.abs(form.lb)))
+    hi = np.isfinite(form.ub) & (form.ub - z <= tol * (1 + np.abs(form.ub)))
+    return np.concatenate([rows, lo, hi])
+
+
+def good_turing_unseen(labels_or_counts) -> float:
+    """Good-Turing estimate of the probability that a new draw's strategy was never seen:
+    (strategies seen once) / (draws)."""
+    counts = np.asarray(list(Counter(labels_or_counts).values()))
+    return float(np.sum(counts == 1) / max(1, counts.sum()))
+
+
+def growth(keys_in_order: list, sizes) -> list[dict]:
+    """Distinct strategies and the Good-Turing unseen mass among the first N draws, per N."""
+    out = []
+    for n in sizes:
+        head = keys_in_order[:n]
+        c = Counter(head)
+        out.append(
+            {
+                "n": len(head),
+                "distinct": len(c),
+                "unseen_mass": float(sum(v == 1 for v in c.values()) / max(1, len(head))),
+            }
+        )
+    return out
+
+
+@dataclass
+class StrategyDictionary:
+    """Classes of assignments over ``n_bits`` binaries, sorted by training frequency
+    (descending; ties by key), so class ids are deterministic. ``pins[c]`` is class c's y."""
+
+    pins: np.ndarray  # (n_classes, n_bits) int8
+    counts: np.ndarray  # (n_classes,)
+
+    def __post_init__(self) -> None:
+        self.pins = np.asarray(self.pins, dtype=np.int8).reshape(len(self.counts), -1)
+        self._lookup = {k: c for c, k in enumerate(keys(self.pins))}
+
+    def __len__(self) -> int:
+        return len(self.counts)
+
+    @classmethod
+    def fit(cls, y: np.ndarray) -> StrategyDictionary:
+        y = np.asarray(y, dtype=np.int8)
+        ks = keys(y)
+        counts = Counter(ks)
+        first = {}
+        for i, k in enumerate(ks):
+            first.setdefault(k, i)
+        order = sorted(counts, key=lambda k: (-counts[k], k))
+        pins = np.stack([y[first[k]] for k in order]) if order else np.zeros((0, y.shape[1]), np.int8)
+        return cls(pins, np.array([counts[k] for k in order]))
+
+    def labels(self, y: np.ndarray) -> np.ndarray:
+        """Class ids of assignments; -1 where the assignment was never seen in training."""
+        return np.array([self._lookup.get(k, -1) for k in keys(y)], dtype=np.int64)
+
+    def good_turing_unseen(self) -> float:
+        return float(np.sum(self.counts == 1) / max(1, self.counts.sum()))
+
+    def to_dict(self) -> dict:
+        return {"pins": self.pins.tolist(), "counts": self.counts.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> StrategyDictionary:
+        return cls(np.array(d["pins"], dtype=np.int8), np.array(d["counts"], dtype=np.int64))
+
+    def save(self, path) -> None:
+        with open(path, "w") as f:
+            json.dump(self.to_dict(), f)
