@@ -1,0 +1,258 @@
+"""The problem interface, the generic layer, the example system and the cart-pole."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from coco_core.generic.dataset import generate, load_problems
+from coco_core.generic.micp import solve_micp
+from coco_core.generic.online import OnlineSettings, OnlineSolver
+from coco_core.generic.pinned import PinnedProblem, Relaxation
+from coco_core.generic.predictors import Knn, TrainSettings, load_ranker, per_step_groups, train_kind
+from coco_core.micp import ScipSettings
+from coco_core.systems import StandardForm, get_system, names, register
+from coco_core.systems.cartpole import CartPoleConfig
+from tests.system_oracles import CartpoleModeQp, cartpole_brute_force, example_brute_force, example_pinned
+
+EXACT = ScipSettings(gap=1e-8)
+#: SCIP closes a convex MIQP's gap by outer approximation: at 1e-6 even the 2-step cart-pole
+#: (8 binaries) ran into a 20 s limit; 1e-4 is what the datasets use
+GAP4 = ScipSettings(gap=1e-4, time_limit=20)
+
+
+# ---- interface and registry
+
+
+def test_registry_names_and_errors():
+    assert {"free_flyer", "cartpole", "example"} <= set(names())
+    with pytest.raises(ValueError, match="unknown system 'nope'"):
+        get_system("nope")
+    get_system("example")
+    with pytest.raises(ValueError, match="already registered"):
+        register("example", lambda: None)
+
+
+def test_standard_form_validation():
+    with pytest.raises(ValueError, match="P must be symmetric"):
+        StandardForm(n_z=2, n_y=0, P=np.array([[1.0, 1.0], [0.0, 1.0]]))
+    with pytest.raises(ValueError, match=r"A_in must have shape \(1, 3\)"):
+        StandardForm(n_z=3, n_y=1, A_in=sp.csr_matrix((1, 2)), B_in=sp.csr_matrix((1, 1)))
+    with pytest.raises(ValueError, match="lb\\[0\\] = 1.0 exceeds"):
+        StandardForm(n_z=1, n_y=0, lb=[1.0], ub=[0.0])
+
+
+def test_sampling_is_index_deterministic():
+    s = get_system("cartpole")
+    a, b = s.sample(3, 17), s.sample(3, 17)
+    assert np.array_equal(a["x0"], b["x0"])
+    assert not np.array_equal(s.sample(3, 18)["x0"], a["x0"])
+    assert not np.array_equal(s.sample(4, 17)["x0"], a["x0"])
+
+
+# ---- the example system: every part of the standard form against a closed form
+
+
+def test_example_scip_pinned_relaxation_match_closed_form():
+    s = get_system("example")
+    c = s.config
+    pinned, relax = PinnedProblem(s), Relaxation(s)
+    for i in range(12):
+        th = s.check_theta(s.sample(0, i))
+        best = example_brute_force(th["p"], c.n, c.k, c.radius, c.price)
+        r = solve_micp(s, th, EXACT)
+        assert r.status == "optimal" and abs(r.cost - best) < 1e-6  # no quadratic epigraph gap here
+        assert s.verify(th, r.z, r.y).ok
+        pinned.load(th)
+        for y in ([1, 1, 0, 0], [0, 1, 0, 1], [1, 0, 0, 0]):
+            p = pinned.solve(np.array(y))
+            assert p.status == "optimal"
+            assert abs(p.cost - example_pinned(th["p"], np.array(y), c.radius, c.price)) < 1e-6
+        # three coordinates on breaks the binaries-only row: rejected without a solve
+        assert pinned.solve(np.array([1, 1, 1, 0])).status == "infeasible"
+        assert relax.solve(th) == "optimal"
+
+
+def test_example_end_to_end(tmp_path):
+    """sample -> SCIP -> dataset -> train a tiny classifier -> online solve -> verify."""
+    s = get_system("example")
+    generate(s, tmp_path / "d", "train", 80, seed=1, shard_size=50, progress=False)
+    generate(s, tmp_path / "d", "test", 20, seed=2, shard_size=50, progress=False)
+    again = generate(s, tmp_path / "d", "test", 20, seed=2, shard_size=50, progress=False)  # resumed: no-op
+    assert again["complete"] and again["n_optimal"] == 20
+    train_kind("coco", tmp_path / "d", tmp_path / "coco.npz", TrainSettings(hidden=(16,), minutes=0.05))
+    solver = OnlineSolver(s, load_ranker(tmp_path / "coco.npz"), OnlineSettings(time_budget=np.inf))
+    test, _ = load_problems(tmp_path / "d", "test")
+    found = 0
+    for i in range(len(test)):
+        th = test.theta_at(i)
+        a = solver.solve(th)
+        if a.feasible:
+            found += 1
+            assert s.verify(th, a.z, a.y).ok and a.cost >= test.cost[i] - 1e-6
+    assert found >= 15  # 10 candidates over at most 11 assignments: nearly always one holds
+
+
+def test_dataset_refuses_another_seed(tmp_path):
+    s = get_system("example")
+    generate(s, tmp_path, "train", 3, seed=1, shard_size=10, progress=False)
+    with pytest.raises(ValueError, match="seed 1, not 2"):
+        generate(s, tmp_path, "train", 3, seed=2, shard_size=10, progress=False)
+
+
+# ---- the cart-pole
+
+
+def test_cartpole_scip_matches_brute_force_on_two_steps():
+    """In contact with the right wall from the start, and approaching it fast."""
+    cfg = CartPoleConfig(n_steps=2)
+    s = get_system("cartpole", n_steps=2)
+    xg, pen = np.zeros(4), 0
+    for x0 in (np.array([0.45, -0.1, 0.0, 0.0]), np.array([0.3, 0.0, 1.5, -0.5])):
+        best, best_y = cartpole_brute_force(cfg, x0, xg)
+        r = solve_micp(s, s.check_theta({"x0": x0}), GAP4)
+        assert np.isfinite(best) and r.z is not None
+        assert abs(r.cost - best) <= 1e-4 * best
+        assert s.verify({"x0": x0, "xg": xg}, r.z, r.y).ok
+        pen += int(best_y[:, 0::2].sum())
+    assert pen > 0  # a penetration mode was exercised
+
+
+def test_cartpole_pinned_matches_mode_qp_and_verifier_catches_faults():
+    s = get_system("cartpole")
+    cfg = s.config
+    pinned, mode_qp = PinnedProblem(s), CartpoleModeQp(cfg)
+    checked = 0
+    for i in range(40):
+        th = s.check_theta(s.sample(5, i))
+        r = solve_micp(s, th, GAP4)
+        if r.status != "optimal":
+            continue
+        y = r.y.reshape(cfg.n_steps, 4)
+        assert s.verify(th, r.z, r.y).ok
+        assert s.screen(th, r.y) is None  # the screen never rejects a feasible assignment
+        pinned.load(th)
+        p = pinned.solve(r.y)
+        assert p.status == "optimal" and s.verify(th, p.z, r.y).ok
+        assert abs(p.cost - mode_qp(th["x0"], th["xg"], y)) <= 1e-5 * (1 + p.cost)
+        assert abs(p.cost - s.cost(th, p.z, r.y)) <= 1e-6 * (1 + p.cost)
+        x, u = s.split(p.z)
+        bad = u.copy()
+        bad[np.unravel_index(np.argmax(np.abs(bad[:, 0])), (cfg.n_steps,)), 0] += 1e-3
+        assert not s.verify(th, np.r_[x.ravel(), bad.ravel()], r.y).ok  # dynamics
+        bad = u.copy()
+        bad[:, 1] += 0.5  # a left-wall force without contact (or wrong in contact)
+        assert "contact force" in s.verify(th, np.r_[x.ravel(), bad.ravel()], r.y).reason
+        flipped = r.y.copy()
+        flipped[0] ^= 1  # step 0 penetration bit against the physics of x0
+        assert not s.verify(th, p.z, flipped).ok
+        assert s.screen(th, flipped) is not None
+        checked += 1
+        if checked == 3:
+            break
+    assert checked == 3
+
+
+def test_cartpole_theta_errors():
+    s = get_system("cartpole")
+    with pytest.raises(ValueError, match="missing parameter 'x0'"):
+        s.check_theta({})
+    with pytest.raises(ValueError, match=r"x0\[2\] \(cart velocity\) = 3.0 is outside"):
+        s.check_theta({"x0": [0, 0, 3.0, 0]})
+    with pytest.raises(ValueError, match="unknown parameters"):
+        s.check_theta({"x0": [0, 0, 0, 0], "u": 1})
+
+
+def test_group_classifier_candidates_are_distinct_combinations():
+    rng = np.random.default_rng(0)
+    y = (rng.random((60, 8)) < 0.3).astype(np.int8)
+    X = rng.normal(size=(60, 3))
+    from coco_core.generic.predictors import GroupClassifier
+
+    g = GroupClassifier.train(X, y, per_step_groups(2, 4), TrainSettings(hidden=(8,), minutes=0.02), {})
+    cands = g.candidates(X[0], 6)
+    assert len({c.tobytes() for c in cands}) == len(cands) == 6
+    k = Knn.train(X, y, {})
+    assert np.array_equal(k.candidates(X[3], 1)[0], y[3])  # its own strategy is nearest
+
+
+def test_cli_cartpole_lines(tmp_path):
+    s = get_system("cartpole")
+    thetas, ys = [], []
+    for i in range(30):
+        th = s.check_theta(s.sample(7, i))
+        r = solve_micp(s, th, GAP4)
+        if r.status == "optimal":
+            thetas.append(th)
+            ys.append(r.y)
+        if len(ys) == 4:
+            break
+    X = np.stack([s.features(t) for t in thetas])
+    Knn.train(X, np.stack(ys), {"system": "cartpole", "config": s.config_dict()}).save(tmp_path / "knn.npz")
+    lines = [
+        json.dumps({"x0": thetas[0]["x0"].tolist()}),
+        '{"x0": [0, 0, 0]}',
+        '{"x0": [0, 0, 0, 0], "w": 1}',
+        "",
+    ]
+    (tmp_path / "in.jsonl").write_text("\n".join(lines) + "\n")
+    cmd = [
+        sys.executable,
+        "-m",
+        "coco_core",
+        "solve",
+        "--system",
+        "cartpole",
+        "--scenes",
+        str(tmp_path / "in.jsonl"),
+        "--out",
+        str(tmp_path / "out.jsonl"),
+        "--model",
+        str(tmp_path / "knn.npz"),
+        "--budget-ms",
+        "1000",
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=Path(__file__).parent.parent)
+    assert res.returncode == 0, res.stderr
+    out = [json.loads(x) for x in (tmp_path / "out.jsonl").read_text().splitlines()]
+    assert len(out) == 4
+    assert out[0]["status"] == "feasible"
+    assert (
+        np.shape(out[0]["x"]) == (11, 4)
+        and np.shape(out[0]["u"]) == (10, 3)
+        and np.shape(out[0]["y"]) == (10, 4)
+    )
+    z = np.r_[np.ravel(out[0]["x"]), np.ravel(out[0]["u"])]
+    assert s.verify(thetas[0], z, np.ravel(out[0]["y"])).ok
+    assert out[1]["status"] == "error" and "x0 must be a list of 4 numbers" in out[1]["error"]
+    assert "unknown fields ['w']" in out[2]["error"]
+    assert "empty line" in out[3]["error"]
+    same = subprocess.run(
+        cmd[:6] + ["--scenes", str(tmp_path / "in.jsonl"), "--out", str(tmp_path / "in.jsonl")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).parent.parent,
+    )
+    assert same.returncode == 2 and "is the input file" in same.stderr
+
+
+def test_free_flyer_on_the_interface_matches_its_own_scip():
+    from coco_core.micp import solve_micp as free_flyer_scip
+
+    s = get_system("free_flyer", n_obstacles=2, n_steps=4)
+    pinned = PinnedProblem(s)
+    for i in range(2):
+        th = s.check_theta(s.sample(0, i))
+        r, ref = solve_micp(s, th), free_flyer_scip(s.config, s.scene(th))
+        assert r.status == ref.status == "optimal" and abs(r.cost - ref.cost) <= 1e-6 * (1 + ref.cost)
+        assert s.verify(th, r.z, r.y).ok
+        pinned.load(th)
+        assert abs(pinned.solve(r.y).cost - ref.cost) <= 1e-5 * (1 + ref.cost)
+    assert len(s.groups().index) == 2
