@@ -36,7 +36,7 @@ HORIZONS := $(if $(IS_PAPER),7 9 11,)
 STEPS ?= 7
 HORIZON_N ?= 33000
 HORIZON_MINUTES ?= 15
-NB_NAMES := 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop
+NB_NAMES := 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop 06_cartpole
 
 # ---- File targets. A dataset is current when its manifest says complete (an interrupted
 # run is resumed); everything else when it is newer than its inputs.
@@ -55,7 +55,7 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve tune-widening data audit \
 	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
-	html check-html clean-env closed-loop profile FORCE
+	html check-html clean-env closed-loop profile cartpole cartpole-data cartpole-models FORCE
 # every file target is kept (none is an intermediate make may delete)
 .SECONDARY:
 .SECONDEXPANSION:
@@ -189,6 +189,7 @@ nb_inputs_02 := $(MODEL_FILES)
 nb_inputs_03 := $(FIG2)
 nb_inputs_04 := $(FIG3)
 nb_inputs_05 := $(RESULTS)/closed_loop.csv
+nb_inputs_06 = $(CP_SUMMARY)
 notebooks: $(NB_STAMPS)
 build/stamps/$(PROFILE)/%.done: notebooks/%.ipynb coco_core/report.py \
 		$$(nb_inputs_$$(firstword $$(subst _, ,$$*))) | $(STAMP)
@@ -222,6 +223,36 @@ LOOP_INPUTS := data/path/manifest.json models/path/coco.metrics.json models/path
 closed-loop: $(RESULTS)/closed_loop.csv
 $(RESULTS)/closed_loop.csv: $(LOOP_INPUTS) | $(STAMP)
 	$(PY) -m coco_core.closed_loop --profile $(if $(IS_PAPER),paper,ci) --out $(RESULTS)
+
+# ---- The cart-pole with soft walls on the problem interface (coco_core/systems/cartpole,
+# coco_core/generic). `make cartpole` = data (resumable, continues the committed splits up to
+# their targets), the four predictors, the strategy counts and the evaluation table in
+# results/cartpole/. SCIP needs ~0.1-0.3 s per feasible problem and ~3/4 of uniform draws are
+# infeasible: the full 20,000 + 10,000 is ~2-3 h on one quiet core (WORKERS is not used: one
+# process). The training target: where the Good-Turing unseen mass of strategies is small
+# (results/cartpole/strategies.csv).
+CP_DATA := data/cartpole
+CP_MODELS := models/cartpole
+CP_RESULTS := results/cartpole
+CP_TRAIN_N ?= 20000
+CP_TEST_N ?= 10000
+CP_MINUTES ?= 10
+CP_KINDS := coco groups regression knn
+CP_SUMMARY := $(CP_RESULTS)/summary.csv
+CP_GEN = $(PY) -m coco_core.generic.dataset generate --system cartpole --out $(CP_DATA) --shard-size 250
+cartpole-data: | $(STAMP)
+	$(CP_GEN) --split train --n $(CP_TRAIN_N) --seed 1
+	$(CP_GEN) --split test --n $(CP_TEST_N) --seed 2
+cartpole-models: $(CP_KINDS:%=$(CP_MODELS)/%.npz)
+$(CP_MODELS)/%.npz: $(CP_DATA)/manifest.json | $(STAMP)
+	$(PY) -m coco_core.generic.predictors train --data $(CP_DATA) --kind $* --out $@ \
+		--minutes $(CP_MINUTES) $(if $(filter groups,$*),--groups step)
+$(CP_RESULTS)/strategies.csv: $(CP_DATA)/manifest.json | $(STAMP)
+	$(PY) -m coco_core.generic.strategies --data $(CP_DATA) --out $@
+$(CP_SUMMARY): $(CP_KINDS:%=$(CP_MODELS)/%.npz) $(CP_RESULTS)/strategies.csv | $(STAMP)
+	$(PY) -m coco_core.generic.evaluate --data $(CP_DATA) --models $(CP_MODELS) --out $(CP_RESULTS)
+cartpole: cartpole-data
+	$(MAKE) --no-print-directory $(CP_SUMMARY)
 
 # sha256 sidecars (<file>.sha256) of the checkpoints under models/, checked at every load;
 # save() writes them for new checkpoints, this target for files put there by other means.

@@ -203,6 +203,7 @@ def generate(
 ) -> dict:
     """Solve problems of ``split`` until ``n`` have a certified optimum (or ``max_index``)."""
     store = Store(out, system, settings, shard_size)
+    before = json.dumps(store.manifest, sort_keys=True)
     d = store.split(Split(split, seed, n))
     relax = Relaxation(system)
     optimal = sum(sh["counts"].get("optimal", 0) for sh in d["shards"])
@@ -241,7 +242,8 @@ def generate(
         k += 1
     d["complete"] = optimal >= n
     d["n_optimal"] = optimal
-    store.save()
+    if json.dumps(store.manifest, sort_keys=True) != before:  # a no-op run leaves the file (and make) alone
+        store.save()
     if progress:
         print(
             f"[{split}] {optimal} optimal problems in {sum(s['n'] for s in d['shards'])} draws",

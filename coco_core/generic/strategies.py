@@ -105,3 +105,74 @@ class StrategyDictionary:
     def save(self, path) -> None:
         with open(path, "w") as f:
             json.dump(self.to_dict(), f)
+
+
+def growth_table(data, split: str = "train", steps: int = 12):
+    """Distinct strategies (y*, and y* with its tight set) and the Good-Turing unseen mass
+    among the first N problems of a split, for N on a log grid up to the split's size; and
+    how many problems of the test split have a y* never seen in training."""
+    import pandas as pd
+
+    from coco_core.generic.dataset import load_problems
+
+    probs, system = load_problems(data, split)
+    ky = keys(probs.y)
+    kt = []
+    for i in range(len(probs)):
+        th = probs.theta_at(i)
+        v = system.vectors(th)
+        tight = tight_rows(system.form, v, probs.z[i], probs.y[i].astype(float))
+        kt.append(ky[i] + np.packbits(tight).tobytes())
+    n = len(probs)
+    sizes = sorted({int(round(v)) for v in np.geomspace(min(50, n), n, steps)} | {n}) if n else []
+    rows = []
+    for a, b in zip(growth(ky, sizes), growth(kt, sizes)):
+        rows.append(
+            {
+                "n": a["n"],
+                "distinct_y": a["distinct"],
+                "unseen_mass_y": a["unseen_mass"],
+                "distinct_y_tight": b["distinct"],
+                "unseen_mass_y_tight": b["unseen_mass"],
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def test_coverage(data) -> dict:
+    """Share of test problems whose y* is in the training dictionary (what a perfect
+    global classifier could reach)."""
+    from coco_core.generic.dataset import load_problems
+
+    train, _ = load_problems(data, "train")
+    test, _ = load_problems(data, "test")
+    d = StrategyDictionary.fit(train.y)
+    seen = d.labels(test.y) >= 0
+    return {
+        "n_train": len(train),
+        "n_test": len(test),
+        "n_classes": len(d),
+        "test_seen_share": float(seen.mean()),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    from pathlib import Path
+
+    ap = argparse.ArgumentParser(
+        prog="python -m coco_core.generic.strategies", description="strategy counts of a dataset as N grows"
+    )
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--out", type=Path, required=True, help="CSV; a .json beside it gets the test coverage")
+    args = ap.parse_args(argv)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    table = growth_table(args.data)
+    table.to_csv(args.out, index=False, float_format="%.5f")
+    args.out.with_suffix(".json").write_text(json.dumps(test_coverage(args.data), indent=1))
+    print(table.to_string(index=False))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
