@@ -189,7 +189,7 @@ nb_inputs_02 := $(MODEL_FILES)
 nb_inputs_03 := $(FIG2)
 nb_inputs_04 := $(FIG3)
 nb_inputs_05 := $(RESULTS)/closed_loop.csv
-nb_inputs_06 = $(CP_SUMMARY)
+nb_inputs_06 = $(if $(IS_PAPER),$(CP_SUMMARY),)  # ci: the committed cart-pole results, read only
 notebooks: $(NB_STAMPS)
 build/stamps/$(PROFILE)/%.done: notebooks/%.ipynb coco_core/report.py \
 		$$(nb_inputs_$$(firstword $$(subst _, ,$$*))) | $(STAMP)

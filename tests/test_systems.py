@@ -218,7 +218,8 @@ def test_cli_cartpole_lines(tmp_path):
         "--budget-ms",
         "1000",
     ]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=Path(__file__).parent.parent)
+    root = Path(__file__).parent.parent
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=root)
     assert res.returncode == 0, res.stderr
     out = [json.loads(x) for x in (tmp_path / "out.jsonl").read_text().splitlines()]
     assert len(out) == 4
@@ -233,6 +234,15 @@ def test_cli_cartpole_lines(tmp_path):
     assert out[1]["status"] == "error" and "x0 must be a list of 4 numbers" in out[1]["error"]
     assert "unknown fields ['w']" in out[2]["error"]
     assert "empty line" in out[3]["error"]
+    # an infeasible start: CoCo finds nothing, SCIP proves it (the answer says so, and no more)
+    (tmp_path / "bad.jsonl").write_text('{"x0": [0.5, 0, 2, 0]}\n')
+    fb = cmd[:6] + ["--scenes", str(tmp_path / "bad.jsonl"), "--out", str(tmp_path / "fb.jsonl")] + cmd[10:]
+    res = subprocess.run(fb + ["--fallback", "scip"], capture_output=True, text=True, timeout=120, cwd=root)
+    rec = json.loads((tmp_path / "fb.jsonl").read_text())
+    assert rec["status"] == "infeasible" and "proved it infeasible" in rec["reason"], rec
+    res = subprocess.run(fb, capture_output=True, text=True, timeout=120, cwd=root)
+    rec = json.loads((tmp_path / "fb.jsonl").read_text())
+    assert rec["status"] == "error" and "none of" in rec["error"], rec
     same = subprocess.run(
         cmd[:6] + ["--scenes", str(tmp_path / "in.jsonl"), "--out", str(tmp_path / "in.jsonl")],
         capture_output=True,
