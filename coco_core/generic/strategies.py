@@ -139,6 +139,21 @@ def growth_table(data, split: str = "train", steps: int = 12):
     return pd.DataFrame(rows)
 
 
+def extrapolate(table, target: float = 0.01) -> dict:
+    """A power law m(N) = a N^-b fitted (log-log least squares) to the unseen mass of y* over
+    the larger half of the grid, and the N where it would reach ``target``: a sizing estimate
+    for the training split, not a measurement."""
+    t = table[table["unseen_mass_y"] > 0]
+    t = t[t["n"] >= t["n"].median()] if len(t) >= 4 else t
+    if len(t) < 2:
+        return {}
+    slope, icpt = np.polyfit(np.log(t["n"]), np.log(t["unseen_mass_y"]), 1)
+    if slope >= 0:
+        return {"unseen_fit_slope": float(slope)}
+    n_target = float(np.exp((np.log(target) - icpt) / slope))
+    return {"unseen_fit_slope": float(slope), f"n_for_unseen_{target:g}": round(n_target)}
+
+
 def test_coverage(data) -> dict:
     """Share of test problems whose y* is in the training dictionary (what a perfect
     global classifier could reach)."""
@@ -169,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     table = growth_table(args.data)
     table.to_csv(args.out, index=False, float_format="%.5f")
-    args.out.with_suffix(".json").write_text(json.dumps(test_coverage(args.data), indent=1))
+    info = {**test_coverage(args.data), **extrapolate(table)}
+    args.out.with_suffix(".json").write_text(json.dumps(info, indent=1))
     print(table.to_string(index=False))
     return 0
 
