@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 from coco_core.config import FreeFlyerConfig
+from coco_core.evaluate import OPTIMAL_RTOL
 from coco_core.micp import ScipSettings, solve_micp
 from coco_core.pinned import PinnedProblem
 from coco_core.problem import Structure, cvxpy_pinned
@@ -152,6 +153,8 @@ def bench_online_solve(data_root: Path, n: int, progress: bool = True) -> pd.Dat
 
 
 STAGES = ("load", "render", "network", "solves", "verify")
+#: bench-online: problems per block (CoCo on the block, then SCIP on the same block)
+BLOCK = 50
 
 
 def bench_profile(data_root: Path, model: Path, n: int, progress: bool = True) -> pd.DataFrame:
@@ -232,10 +235,11 @@ def bench_pinned(data_root: Path, n: int, progress: bool = True) -> pd.DataFrame
 
 
 def bench_online(data_root: Path, model: Path, n: int, out: Path, progress: bool = True) -> pd.DataFrame:
-    """CoCo and tuned SCIP (uncapped, one thread) on the same first n test problems, one after
-    the other per problem, in one run: per method the time per answer (median, p99), feasible
-    share, and the ratio of SCIP's median to CoCo's. Each problem's row is appended to
-    ``<out stem>_per_problem.csv`` as it is done, so an interrupted run resumes there."""
+    """CoCo and tuned SCIP (uncapped, one thread) on the same first n test problems in one run,
+    block by block (:data:`BLOCK` CoCo answers, then SCIP on the same problems): per method the
+    time per answer (median, p99), feasible share, and the ratio of SCIP's median to CoCo's.
+    Each block's rows are appended to ``<out stem>_per_problem.csv`` as it is done, so an
+    interrupted run resumes there."""
     from coco_core.data import load_dataset
     from coco_core.models import load_predictor
     from coco_core.online import OnlineSolver
@@ -250,24 +254,37 @@ def bench_online(data_root: Path, model: Path, n: int, out: Path, progress: bool
     journal.parent.mkdir(parents=True, exist_ok=True)
     done = pd.read_csv(journal) if journal.exists() else pd.DataFrame(columns=["i"])
     todo = [i for i in range(min(n, len(test))) if i not in set(done["i"])]
-    for i in show(todo, desc="bench-online", disable=not progress):
-        scene = test.scene(i)
-        t0 = time.perf_counter()
-        r = solver.solve(scene)
-        t_coco = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        sol = solve_micp(test.config, scene, scip, structure)
-        t_scip = time.perf_counter() - t0
-        row = {
-            "i": i,
-            "coco_s": t_coco,
-            "coco_feasible": r.feasible,
-            "coco_cost": r.cost,
-            "scip_s": t_scip,
-            "scip_optimal": sol.optimal,
-            "scip_cost": sol.cost,
-        }
-        pd.DataFrame([row]).to_csv(journal, mode="a", header=not journal.exists(), index=False)
+    bar = show(total=len(todo), desc="bench-online", disable=not progress)
+    for start in range(0, len(todo), BLOCK):
+        # a block of CoCo answers, then SCIP on the same block: both see the same drift, and
+        # CoCo does not run each time on caches SCIP's last solve just evicted
+        block = todo[start : start + BLOCK]
+        coco = []
+        for i in block:
+            scene = test.scene(i)
+            t0 = time.perf_counter()
+            r = solver.solve(scene)
+            coco.append((time.perf_counter() - t0, r))
+        rows = []
+        for i, (t_coco, r) in zip(block, coco):
+            scene = test.scene(i)
+            t0 = time.perf_counter()
+            sol = solve_micp(test.config, scene, scip, structure)
+            t_scip = time.perf_counter() - t0
+            rows.append(
+                {
+                    "i": i,
+                    "coco_s": t_coco,
+                    "coco_feasible": r.feasible,
+                    "coco_cost": r.cost,
+                    "scip_s": t_scip,
+                    "scip_optimal": sol.optimal,
+                    "scip_cost": sol.cost,
+                }
+            )
+        pd.DataFrame(rows).to_csv(journal, mode="a", header=not journal.exists(), index=False)
+        bar.update(len(block))
+    bar.close()
     rows = pd.read_csv(journal)
     rows = rows[rows["i"] < n]
     both = rows["coco_feasible"].astype(bool) & rows["scip_optimal"].astype(bool)
@@ -281,7 +298,7 @@ def bench_online(data_root: Path, model: Path, n: int, out: Path, progress: bool
             "feasible_share": float(
                 rows["coco_feasible"].astype(bool).mean() if name == "CoCo" else rows["scip_optimal"].mean()
             ),
-            "optimal_share_of_feasible": float((gap[both] <= 1e-4).mean()) if name == "CoCo" else 1.0,
+            "optimal_share_of_feasible": float((gap[both] <= OPTIMAL_RTOL).mean()) if name == "CoCo" else 1.0,
             "scip_median_over_coco_median": med["SCIP (tuned, uncapped)"] / med["CoCo"],
             "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
         },
