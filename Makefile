@@ -189,7 +189,8 @@ nb_inputs_02 := $(MODEL_FILES)
 nb_inputs_03 := $(FIG2)
 nb_inputs_04 := $(FIG3)
 nb_inputs_05 := $(RESULTS)/closed_loop.csv
-nb_inputs_06 = $(if $(IS_PAPER),$(CP_SUMMARY),)  # ci: the committed cart-pole results, read only
+# ci renders notebook 06 from the committed cart-pole results, read only
+nb_inputs_06 = $(if $(IS_PAPER),$(CP_SUMMARY),)
 notebooks: $(NB_STAMPS)
 build/stamps/$(PROFILE)/%.done: notebooks/%.ipynb coco_core/report.py \
 		$$(nb_inputs_$$(firstword $$(subst _, ,$$*))) | $(STAMP)
@@ -228,12 +229,13 @@ $(RESULTS)/closed_loop.csv: $(LOOP_INPUTS) | $(STAMP)
 # coco_core/generic). `make cartpole` = data (resumable, continues the committed splits up to
 # their targets), the four predictors, the strategy counts and the evaluation table in
 # results/cartpole/. SCIP needs ~0.1-0.3 s per feasible problem and ~3/4 of uniform draws are
-# infeasible: the full 20,000 + 10,000 is ~2-3 h on one quiet core (WORKERS is not used: one
+# infeasible: the rest of the 20,000 + 10,000 is ~5 h on one quiet core (WORKERS is not used: one
 # process). The training target: where the Good-Turing unseen mass of strategies is small
 # (results/cartpole/strategies.csv).
 CP_DATA := data/cartpole
 CP_MODELS := models/cartpole
 CP_RESULTS := results/cartpole
+# the unseen-strategy fit m(N) ~ 66/N (results/cartpole/strategies.json) gives ~0.3 % at 20,000
 CP_TRAIN_N ?= 20000
 CP_TEST_N ?= 10000
 CP_MINUTES ?= 10
