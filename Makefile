@@ -293,12 +293,13 @@ endif
 # coco_core/generic). `make cartpole` = data (resumable, continues the committed splits up to
 # their targets), the four predictors, the strategy counts and the evaluation table in
 # results/cartpole/. SCIP needs ~0.1-0.3 s per feasible problem and ~3/4 of uniform draws are
-# infeasible: the full 20,000 + 10,000 is ~2-3 h on one quiet core (WORKERS is not used: one
+# infeasible: the rest of the 20,000 + 10,000 is ~5 h on one quiet core (WORKERS is not used: one
 # process). The training target: where the Good-Turing unseen mass of strategies is small
 # (results/cartpole/strategies.csv).
 CP_DATA := data/cartpole
 CP_MODELS := models/cartpole
 CP_RESULTS := results/cartpole
+# the unseen-strategy fit m(N) ~ 66/N (results/cartpole/strategies.json) gives ~0.3 % at 20,000
 CP_TRAIN_N ?= 20000
 CP_TEST_N ?= 10000
 CP_MINUTES ?= 10

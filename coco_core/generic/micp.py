@@ -60,7 +60,7 @@ def _form_rows(f: StandardForm) -> dict:
 
 def build_scip(system: System, theta: Theta, settings: ScipSettings = ScipSettings()):
     """The SCIP model of one problem; returns (model, z variables, y variables, vectors)."""
-    from pyscipopt import Model, quicksum
+    from pyscipopt import Model, quicksum, sqrt
 
     f = system.form
     v = system.vectors(theta).check(f)
@@ -86,7 +86,9 @@ def build_scip(system: System, theta: Theta, settings: ScipSettings = ScipSettin
         tail = [expr(F[i], H[i], float(g[i])) for i in range(1, len(F))]
         model.addCons(head >= 0)
         if tail:
-            model.addCons(quicksum(e * e for e in tail) <= head * head)
+            # ||tail|| <= head as SCIP's sqrt expression: the squared form ||tail||^2 <= head^2
+            # left SCIP's answers outside the cone by up to 1e-4 (measured on the grasping MISOCP)
+            model.addCons(sqrt(quicksum(e * e for e in tail)) <= head)
     lin = quicksum(float(v.q[i]) * z[i] for i in np.flatnonzero(v.q)) + quicksum(
         float(f.r[i]) * y[i] for i in np.flatnonzero(f.r)
     )
