@@ -22,6 +22,7 @@ import hashlib
 import math
 import os
 import sys
+import threading
 import time
 import warnings
 from collections import Counter
@@ -689,6 +690,7 @@ class NumpyMirror:
                 if isinstance(m, nn.Linear)
             ]
         self.fused = self._fuse(dtype) if len(self.convs) and self.convs[0][0].shape[0] == 12 else None
+        self._scratch = threading.local()  # patches' buffers, per thread
 
     def _fuse(self, dtype) -> list:
         """Weights for :meth:`patches`: the first layer takes (blue, query) instead of RGB, and
@@ -725,21 +727,63 @@ class NumpyMirror:
 
     def patches(self, pixels: np.ndarray, extra: np.ndarray) -> np.ndarray:
         """Log-probabilities from :func:`coco_core.render.render_patches`' output: each conv
-        layer one GEMM over contiguous patches, no transposes."""
+        layer one GEMM over contiguous patches, no transposes. The layers write into buffers
+        kept per thread and row count (a fresh 128 KiB array per call is an mmap and its page
+        faults); bias and ReLU run in place. The result is a new array."""
         first, layers, head = self.fused
         n = len(pixels)
+        key = (pixels.shape, extra.shape)
+        bufs = getattr(self._scratch, "bufs", None)
+        if bufs is None or bufs[0] != key:
+            bufs = self._scratch.bufs = (key, *self._buffers(pixels.shape, extra.shape[1]))
+        convs, biases, feats, hidden = bufs[1:]
         x = pixels.reshape(-1, 8)
+        for (w, _), out, b in zip((first, *layers), convs, biases):
+            np.matmul(x.reshape(-1, w.shape[0]), w, out=out)
+            flat = out.reshape(n, -1)
+            flat += b  # one obstacle's biases per row: a 16-wide broadcast is a slow inner loop
+            np.maximum(flat, 0.0, out=flat)
+            x = out
+        n_conv = x.size // n
+        feats[:, :n_conv] = x.reshape(n, -1)
+        feats[:, n_conv:] = extra
+        h = feats
+        for (w, b), out in zip(head[:-1], hidden):
+            np.matmul(h, w, out=out)
+            out += b
+            np.maximum(out, 0.0, out=out)
+            h = out
+        w, b = head[-1]
+        h = h @ w
+        h += b
+        h -= h.max(axis=1, keepdims=True)
+        e = np.exp(h)
+        h -= np.log(e.sum(axis=1, keepdims=True))
+        return h
+
+    def _buffers(self, shape: tuple, n_extra: int) -> tuple:
+        """Scratch arrays for :meth:`patches` on pixels of ``shape``: per conv layer the output
+        and its bias tiled over one obstacle's patches, the head's input, per hidden head layer."""
+        first, layers, head = self.fused
+        dtype = head[0][0].dtype
+        size, convs, biases = int(np.prod(shape)), [], []
         for w, b in (first, *layers):
-            x = x.reshape(-1, w.shape[0]) @ w
-            x += b
-            np.maximum(x, 0.0, out=x)
-        h = np.concatenate([x.reshape(n, -1), extra], axis=1, dtype=head[0][0].dtype)
-        for i, (w, b) in enumerate(head):
-            h = h @ w + b
-            if i + 1 < len(head):
-                np.maximum(h, 0.0, out=h)
-        h = h - h.max(axis=1, keepdims=True)
-        return h - np.log(np.exp(h).sum(axis=1, keepdims=True))
+            size = size // w.shape[0]
+            convs.append(np.empty((size, w.shape[1]), dtype))
+            biases.append(np.tile(b, size // shape[0]))
+            size *= w.shape[1]
+        feats = np.empty((shape[0], head[0][0].shape[0]), dtype)
+        hidden = [np.empty((shape[0], w.shape[1]), dtype) for w, _ in head[:-1]]
+        return convs, biases, feats, hidden
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state.pop("_scratch", None)  # per-thread buffers: neither picklable nor worth copying
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._scratch = threading.local()
 
     def __call__(self, *inputs: np.ndarray) -> np.ndarray:
         if self.convs:
