@@ -372,12 +372,16 @@ class OnlineSolver:
                 lp = self.predictor.obstacle_log_probs(scene)
             check_log_probs(lp, scene.n_obstacles)
             pins = self.predictor.dictionary.pins
-            if screen is not None and s.screen_depth:
-                lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth, self._masks(screen, pins))
-            if screen is not None and s.pair_screen:
-                stream = self._compatible(lp, pins, scene, screen, deadline)
+            if screen is not None and s.screen_depth and s.pair_screen and scene.n_obstacles:
+                stream = self._lazy_screen(lp, pins, scene, screen, deadline)
             else:
-                stream = ((classes, False) for classes in best_first(lp, s.top_k))
+                if screen is not None and s.screen_depth:
+                    masks = self._masks(screen, pins)
+                    lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth, masks)
+                if screen is not None and s.pair_screen:
+                    stream = self._compatible(lp, pins, scene, screen, deadline)
+                else:
+                    stream = ((classes, False) for classes in best_first(lp, s.top_k))
             seen: set[bytes] = set()
             for classes, checked in stream:
                 y = pins[classes]
@@ -388,6 +392,21 @@ class OnlineSolver:
         else:
             for y in self.predictor.candidates(scene, s.max_solves):
                 yield y, False
+
+    def _lazy_screen(self, lp, pins, scene: Scene, screen, deadline: float) -> Iterator[np.ndarray]:
+        """:func:`screen_classes` then :meth:`_compatible`, with the first candidate early: when
+        every obstacle's best class passes the per-obstacle screen on its own, that combination
+        is what the screened stream starts with, so it goes out after screening just those
+        n_obs strategies; the full screen (depth classes per obstacle) runs only if the stream
+        goes on (most scenes stop at the first candidate). The caller skips the repeat."""
+        s, masks = self.settings, self._masks(screen, pins)
+        rows = np.arange(len(lp))
+        best = lp.argmax(axis=1)
+        alone = screen.rejects_classes(scene.boxes, masks, rows, best)
+        if np.isfinite(lp[rows, best]).all() and not alone.any():
+            yield best, False
+        lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth, masks)
+        yield from self._compatible(lp, pins, scene, screen, deadline)
 
     def _compatible(self, lp, pins, scene: Scene, screen, deadline: float) -> Iterator[np.ndarray]:
         """Class combinations that pass the position screen, best first. The all-top-1
