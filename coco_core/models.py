@@ -757,7 +757,11 @@ class NumpyMirror:
         h = h @ w
         h += b
         h -= h.max(axis=1, keepdims=True)
-        e = np.exp(h)
+        # exp of a shifted logit below -87 is a float32 subnormal (or 0), ~10x slower to
+        # compute; such terms (< 2e-38 each, beside the max's 1) are summed as 0 instead
+        e = np.maximum(h, -87.0)
+        np.exp(e, out=e)
+        e *= h > -87.0
         h -= np.log(e.sum(axis=1, keepdims=True))
         return h
 
