@@ -155,6 +155,31 @@ def test_pair_screen_solves_what_screening_each_combination_solves(data):
     assert screened[True] < screened[False]
 
 
+def test_early_first_candidate_keeps_the_screened_stream(data):
+    """The first candidate, sent after screening only each obstacle's best class, and what
+    follows are the stream of the full per-obstacle screen then the pairwise search."""
+    from coco_core.online import screen_classes
+
+    train, sd = data
+    solver = OnlineSolver(Noisy(train, sd, 5), train.config, OnlineSettings(time_budget=1.0))
+    early = 0
+    for i in range(30):
+        scene = train.scene(i)
+        screen = solver.pinned(scene.n_obstacles).screen
+        screen.load(scene)
+        lp = solver.predictor.obstacle_log_probs(scene)
+        full = screen_classes(lp, sd.pins, scene.boxes, screen, 32, solver._masks(screen, sd.pins))
+        want = [
+            sd.pins[c].tobytes()
+            for c, _ in itertools.islice(solver._compatible(full, sd.pins, scene, screen, np.inf), 12)
+        ]
+        want = list(dict.fromkeys(want))  # the caller drops repeats
+        got = [y.tobytes() for y, _ in itertools.islice(solver._assignments(scene, screen), len(want))]
+        assert got == want
+        early += np.isfinite(full[np.arange(len(lp)), lp.argmax(axis=1)]).all()
+    assert early > 0  # the early path was taken
+
+
 def test_widening_goes_on_where_the_top_k_ran_out(data):
     """With top_k = 1 the search has one combination; widening to 4 classes per obstacle keeps
     that one first, then finds feasible answers where it had failed."""
