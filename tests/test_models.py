@@ -167,3 +167,13 @@ def test_numpy_mirror_matches_torch_forward():
             slow = model.obstacle_log_probs_batch(scene.x0[None], scene.boxes[None])[0]
             np.testing.assert_allclose(fast, slow, atol=2e-5)
             assert set(timings) == {"render", "network"}
+        if cls is CocoCNN:  # scratch buffers: per obstacle count, never shared with a result
+            import pickle
+
+            a, b = sample_scene(5, 2, cfg), sample_scene(6, 4, cfg)
+            first = model.obstacle_log_probs(b)
+            kept = first.copy()
+            model.obstacle_log_probs(a)
+            np.testing.assert_array_equal(model.obstacle_log_probs(b), kept)
+            np.testing.assert_array_equal(first, kept)
+            np.testing.assert_array_equal(pickle.loads(pickle.dumps(model)).obstacle_log_probs(b), kept)
