@@ -170,7 +170,7 @@ def test_numpy_mirror_matches_torch_forward():
         if cls is CocoCNN:  # scratch buffers: per obstacle count, never shared with a result
             import pickle
 
-            a, b = sample_scene(5, 2, cfg), sample_scene(6, 4, cfg)
+            a, b = sample_scene(5, 4, cfg, n_obstacles=3), sample_scene(6, 4, cfg)
             first = model.obstacle_log_probs(b)
             kept = first.copy()
             model.obstacle_log_probs(a)
