@@ -221,19 +221,65 @@ def write_records(records, out, signals: _Signals, done: list[int]) -> None:
         signals.check()
 
 
+def fail(msg: str) -> int:
+    """Print a usage error; the exit status 2."""
+    print(f"error: {msg}", file=sys.stderr)
+    return 2
+
+
+def path_error(args) -> str | None:
+    """What is wrong with --scenes / --out (``-``: stdin / stdout) before any solve, or None."""
+    stdin, stdout = str(args.scenes) == "-", str(args.out) == "-"
+    if not stdin and not args.scenes.is_file():
+        return f"--scenes {args.scenes} is not a readable file (use - for stdin)"
+    if not stdin and not stdout and _same_file(args.scenes, args.out):
+        return f"--out {args.out} is the input file; write the results to another path"
+    return None
+
+
+def stream(args, solve, counted: str) -> int:
+    """Open --scenes and --out, write ``solve(lines)`` record by record (:func:`write_records`)
+    under SIGTERM/SIGINT handling, close both; the summary line counts ``counted`` records."""
+    stdin, stdout = str(args.scenes) == "-", str(args.out) == "-"
+    try:
+        if stdout:
+            out = sys.stdout
+        else:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            out = open(args.out, "w")  # noqa: SIM115 - closed below
+        src = sys.stdin if stdin else open(args.scenes, errors="replace")  # noqa: SIM115
+    except OSError as exc:
+        return fail(f"cannot open {exc.filename}: {exc.strerror}")
+    dest = "stdout" if stdout else args.out
+    done = [0, 0]  # lines written, of which feasible
+    rc = 0
+    try:
+        with _Signals() as signals:
+            write_records(solve(read_lines(src)), out, signals, done)
+    except _Stop as stop:
+        print(f"stopped by {stop}: the {done[0]} finished lines are in {dest}", file=sys.stderr)
+        rc = 130 if str(stop) == "SIGINT" else 143
+    except OSError as exc:
+        print(f"error: writing {dest} failed after {done[0]} lines: {exc.strerror or exc}", file=sys.stderr)
+        rc = 1
+    finally:
+        with contextlib.suppress(OSError):
+            if not stdin:
+                src.close()
+            if not stdout:
+                out.close()
+    if rc == 0:
+        print(f"{done[1]}/{done[0]} {counted} -> {dest}", file=sys.stderr)
+    return rc
+
+
 def run_solve(args) -> int:
     from coco_core.models import load_predictor
     from coco_core.online import OnlineSettings, OnlineSolver
 
-    def fail(msg: str) -> int:
-        print(f"error: {msg}", file=sys.stderr)
-        return 2
-
-    stdin, stdout = str(args.scenes) == "-", str(args.out) == "-"
-    if not stdin and not args.scenes.is_file():
-        return fail(f"--scenes {args.scenes} is not a readable file (use - for stdin)")
-    if not stdin and not stdout and _same_file(args.scenes, args.out):
-        return fail(f"--out {args.out} is the input file; write the results to another path")
+    bad = path_error(args)
+    if bad:
+        return fail(bad)
     if not args.model.exists():
         return fail(f"model {args.model} not found: train one with `make train` or pass --model")
     changes = {"extra_solves": args.extra_solves}
@@ -250,36 +296,7 @@ def run_solve(args) -> int:
     except (ValueError, OSError, RuntimeError) as exc:
         return fail(str(exc))
     # the output is opened (created or truncated) before any solve, so a bad path fails now
-    try:
-        if stdout:
-            out = sys.stdout
-        else:
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            out = open(args.out, "w")  # noqa: SIM115 - closed below
-        src = sys.stdin if stdin else open(args.scenes, errors="replace")  # noqa: SIM115
-    except OSError as exc:
-        return fail(f"cannot open {exc.filename}: {exc.strerror}")
-    dest = "stdout" if stdout else args.out
-    done = [0, 0]  # lines written, of which feasible
-    rc = 0
-    try:
-        with _Signals() as signals:
-            write_records(solve_lines(read_lines(src), solver, predictor.config), out, signals, done)
-    except _Stop as stop:
-        print(f"stopped by {stop}: the {done[0]} finished lines are in {dest}", file=sys.stderr)
-        rc = 130 if str(stop) == "SIGINT" else 143
-    except OSError as exc:
-        print(f"error: writing {dest} failed after {done[0]} lines: {exc.strerror or exc}", file=sys.stderr)
-        rc = 1
-    finally:
-        with contextlib.suppress(OSError):
-            if not stdin:
-                src.close()
-            if not stdout:
-                out.close()
-    if rc == 0:
-        print(f"{done[1]}/{done[0]} scenes solved feasibly -> {dest}", file=sys.stderr)
-    return rc
+    return stream(args, lambda lines: solve_lines(lines, solver, predictor.config), "scenes solved feasibly")
 
 
 # ---- any registered system other than the free-flyer (``--system NAME``)
@@ -397,15 +414,9 @@ def run_solve_system(args) -> int:
     from coco_core.generic.predictors import load_ranker
     from coco_core.systems import get_system
 
-    def fail(msg: str) -> int:
-        print(f"error: {msg}", file=sys.stderr)
-        return 2
-
-    stdin, stdout = str(args.scenes) == "-", str(args.out) == "-"
-    if not stdin and not args.scenes.is_file():
-        return fail(f"--scenes {args.scenes} is not a readable file (use - for stdin)")
-    if not stdin and not stdout and _same_file(args.scenes, args.out):
-        return fail(f"--out {args.out} is the input file; write the results to another path")
+    bad = path_error(args)
+    if bad:
+        return fail(bad)
     model = args.model or SYSTEM_MODELS / args.system / "coco.npz"
     changes = {}
     if args.max_solves is not None:
@@ -420,38 +431,12 @@ def run_solve_system(args) -> int:
     except (ValueError, OSError, RuntimeError) as exc:
         return fail(str(exc))
     fallback = scip_fallback(system) if args.fallback == "scip" else None
-    try:
-        if stdout:
-            out = sys.stdout
-        else:
-            args.out.parent.mkdir(parents=True, exist_ok=True)
-            out = open(args.out, "w")  # noqa: SIM115 - closed below
-        src = sys.stdin if stdin else open(args.scenes, errors="replace")  # noqa: SIM115
-    except OSError as exc:
-        return fail(f"cannot open {exc.filename}: {exc.strerror}")
-    dest = "stdout" if stdout else args.out
-    done, warmed, rc = [0, 0], [], 0
-    records = (
-        solve_system_line(n, line, solver, fallback, warmed) for n, line in enumerate(read_lines(src), 1)
-    )
-    try:
-        with _Signals() as signals:
-            write_records(records, out, signals, done)
-    except _Stop as stop:
-        print(f"stopped by {stop}: the {done[0]} finished lines are in {dest}", file=sys.stderr)
-        rc = 130 if str(stop) == "SIGINT" else 143
-    except OSError as exc:
-        print(f"error: writing {dest} failed after {done[0]} lines: {exc.strerror or exc}", file=sys.stderr)
-        rc = 1
-    finally:
-        with contextlib.suppress(OSError):
-            if not stdin:
-                src.close()
-            if not stdout:
-                out.close()
-    if rc == 0:
-        print(f"{done[1]}/{done[0]} problems solved feasibly -> {dest}", file=sys.stderr)
-    return rc
+    warmed: list = []
+
+    def solve(lines):
+        return (solve_system_line(n, line, solver, fallback, warmed) for n, line in enumerate(lines, 1))
+
+    return stream(args, solve, "problems solved feasibly")
 
 
 def main(argv: list[str] | None = None) -> int:

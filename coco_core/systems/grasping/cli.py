@@ -113,19 +113,13 @@ def solve_line(n: int, line: str, solver, forces: bool, budget_s: float | None) 
 
 def run(args) -> int:
     """The grasping branch of ``python -m coco_core solve`` (args from its parser)."""
-    import sys
 
     from coco_core import __main__ as cli
 
-    def fail(msg: str) -> int:
-        print(f"error: {msg}", file=sys.stderr)
-        return 2
-
-    stdin, stdout = str(args.scenes) == "-", str(args.out) == "-"
-    if not stdin and not args.scenes.is_file():
-        return fail(f"--scenes {args.scenes} is not a readable file (use - for stdin)")
-    if not stdin and not stdout and cli._same_file(args.scenes, args.out):
-        return fail(f"--out {args.out} is the input file; write the results to another path")
+    fail = cli.fail
+    bad = cli.path_error(args)
+    if bad:
+        return fail(bad)
     model = DEFAULT_MODEL if args.model is None else args.model
     if not model.exists():
         return fail(f"model {model} not found: train it with `make grasping` or pass --model")
@@ -139,30 +133,8 @@ def run(args) -> int:
         solver.solve([1.0 / solver.cfg.n_dir] * solver.cfg.n_dir)  # first-call setup stays out of time_s
     except (ValueError, OSError, KeyError) as exc:
         return fail(str(exc))
-    try:
-        out = sys.stdout if stdout else open(args.out, "w")  # noqa: SIM115 - closed below
-        src = sys.stdin if stdin else open(args.scenes, errors="replace")  # noqa: SIM115
-    except OSError as exc:
-        return fail(f"cannot open {exc.filename}: {exc.strerror}")
-    dest = "stdout" if stdout else args.out
-    done, rc = [0, 0], 0
-    records = (
-        solve_line(n, line, solver, args.forces, budget) for n, line in enumerate(cli.read_lines(src), 1)
-    )
-    try:
-        with cli._Signals() as signals:
-            cli.write_records(records, out, signals, done)
-    except cli._Stop as stop:
-        print(f"stopped by {stop}: the {done[0]} finished lines are in {dest}", file=sys.stderr)
-        rc = 130 if str(stop) == "SIGINT" else 143
-    except OSError as exc:
-        print(f"error: writing {dest} failed after {done[0]} lines: {exc.strerror or exc}", file=sys.stderr)
-        rc = 1
-    finally:
-        if not stdin:
-            src.close()
-        if not stdout:
-            out.close()
-    if rc == 0:
-        print(f"{done[1]}/{done[0]} grasps verified -> {dest}", file=sys.stderr)
-    return rc
+
+    def solve(lines):
+        return (solve_line(n, line, solver, args.forces, budget) for n, line in enumerate(lines, 1))
+
+    return cli.stream(args, solve, "grasps verified")
