@@ -20,6 +20,16 @@ from coco_core.problem import N_FACES, Formulation, Scene, Structure
 from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT, Solution
 
 
+def set_limits(model, time_limit: float, gap: float, threads: int, seed: int) -> None:
+    """Silence a SCIP model and set its time limit, relative gap, threads and random seed."""
+    model.hideOutput()
+    model.setParam("limits/time", float(time_limit))
+    model.setParam("limits/gap", float(gap))
+    model.setParam("parallel/maxnthreads", int(threads))
+    model.setParam("lp/threads", int(threads))
+    model.setParam("randomization/randomseedshift", int(seed))
+
+
 @dataclass(frozen=True)
 class ScipSettings:
     """SCIP parameters. ``preset="tuned"`` keeps optima within 1e-4 of the defaults at ~5x the
@@ -34,12 +44,7 @@ class ScipSettings:
     def apply(self, model) -> None:
         from pyscipopt import SCIP_PARAMSETTING
 
-        model.hideOutput()
-        model.setParam("limits/time", float(self.time_limit))
-        model.setParam("limits/gap", float(self.gap))
-        model.setParam("parallel/maxnthreads", int(self.threads))
-        model.setParam("lp/threads", int(self.threads))
-        model.setParam("randomization/randomseedshift", int(self.seed))
+        set_limits(model, self.time_limit, self.gap, self.threads, self.seed)
         if self.preset == "tuned":
             model.setPresolve(SCIP_PARAMSETTING.FAST)
             model.setSeparating(SCIP_PARAMSETTING.OFF)

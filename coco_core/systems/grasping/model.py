@@ -72,13 +72,16 @@ class GraspScipSettings:
     cone: str = "sqrt"
     preset: str = "default"
 
+    def __post_init__(self) -> None:
+        if self.cone not in ("sqrt", "square"):
+            raise ValueError(f"cone must be 'sqrt' or 'square', got {self.cone!r}")
+        if self.preset not in ("default", "fast"):
+            raise ValueError(f"preset must be 'default' or 'fast', got {self.preset!r}")
+
     def apply(self, model) -> None:
-        model.hideOutput()
-        model.setParam("limits/time", float(self.time_limit))
-        model.setParam("limits/gap", float(self.gap))
-        model.setParam("parallel/maxnthreads", int(self.threads))
-        model.setParam("lp/threads", int(self.threads))
-        model.setParam("randomization/randomseedshift", int(self.seed))
+        from coco_core.micp import set_limits
+
+        set_limits(model, self.time_limit, self.gap, self.threads, self.seed)
         model.setParam("numerics/feastol", float(self.feastol))
         if self.preset == "fast":
             from pyscipopt import SCIP_PARAMSETTING
@@ -90,8 +93,9 @@ class GraspScipSettings:
 def solve_scip(
     cfg: GraspConfig, w, settings: GraspScipSettings = GraspScipSettings(), geom: Geometry | None = None
 ) -> Grasp:
-    """The MI-SOCP solved by SCIP, the cones as ``ft0^2 + ft1^2 <= mu^2 fn^2`` with fn >= 0
-    (SCIP recognises them as second-order cones). ``solve_time`` is the wall clock around
+    """The MI-SOCP solved by SCIP, the cones as ``sqrt(ft0^2 + ft1^2) <= mu fn`` (``cone="sqrt"``,
+    the default; ``"square"`` writes ``ft0^2 + ft1^2 <= mu^2 fn^2``, which SCIP left up to 1e-4
+    outside the cones). ``solve_time`` is the wall clock around
     ``optimize`` (the model build, ~0.1 s, is in ``info["build_s"]``)."""
     from pyscipopt import Model, quicksum, sqrt
 
