@@ -297,12 +297,10 @@ def subsets(cfg: GraspConfig, sizes=None):
         yield from itertools.combinations(range(n), k)
 
 
-def reach_table(cfg: GraspConfig, sizes=None, progress=None) -> tuple[list[tuple[int, ...]], np.ndarray]:
-    """a*(S) for every selected set S (rows), from one Clarabel solve with w = 1 each (the
-    directions decouple, so the maximiser of 1'a is the per-direction maximum)."""
+def _each_set(cfg: GraspConfig, sizes, w):
+    """(S, the pinned SOCP's answer for w) for every selected set S; one solver per set size,
+    its contacts rewritten in place."""
     g = build_geometry(cfg)
-    sets, rows = [], []
-    ones = np.ones(cfg.n_dir)
     pinned: dict[int, PinnedGrasp] = {}
     for s in subsets(cfg, sizes):
         p = pinned.get(len(s))
@@ -310,7 +308,14 @@ def reach_table(cfg: GraspConfig, sizes=None, progress=None) -> tuple[list[tuple
             p = pinned[len(s)] = PinnedGrasp(cfg, s, g)
         else:
             p.set_contacts(s)
-        ans = p.solve(ones)
+        yield s, p.solve(w)
+
+
+def reach_table(cfg: GraspConfig, sizes=None, progress=None) -> tuple[list[tuple[int, ...]], np.ndarray]:
+    """a*(S) for every selected set S (rows), from one Clarabel solve with w = 1 each (the
+    directions decouple, so the maximiser of 1'a is the per-direction maximum)."""
+    sets, rows = [], []
+    for s, ans in _each_set(cfg, sizes, np.ones(cfg.n_dir)):
         if ans.status != OPTIMAL:
             raise RuntimeError(f"the pinned SOCP for contacts {s} did not solve: {ans.info}")
         sets.append(s)
@@ -324,17 +329,9 @@ def brute_force(cfg: GraspConfig, w, sizes=None) -> Grasp:
     """The exhaustive optimum: every selected set's pinned SOCP solved with this w (tiny
     instances only: C(n, K) solves)."""
     w = check_w(cfg, w)
-    g = build_geometry(cfg)
     best = no_grasp(cfg)
     sizes = range(0, min(cfg.max_contacts, cfg.n_points) + 1) if sizes is None else sizes
-    pinned: dict[int, PinnedGrasp] = {}
-    for s in subsets(cfg, sizes):
-        p = pinned.get(len(s))
-        if p is None:
-            p = pinned[len(s)] = PinnedGrasp(cfg, s, g)
-        else:
-            p.set_contacts(s)
-        ans = p.solve(w)
+    for _, ans in _each_set(cfg, sizes, w):
         if ans.status == OPTIMAL and ans.quality > best.quality:
             best = ans
     return best
