@@ -151,6 +151,22 @@ def run_episode(ctl: Controller, config: FreeFlyerConfig, x0, xg, boxes, steps: 
     return rows
 
 
+def run_episodes(
+    ctl: Controller, test, n_scenes: int, steps: int, name: str, every: int = 25
+) -> pd.DataFrame:
+    """One controller on the first ``n_scenes`` problems of a dataset: per-step rows with their
+    episode, progress on stderr every ``every`` episodes."""
+    t0, rows = time.perf_counter(), []
+    for i in range(n_scenes):
+        for r in run_episode(ctl, test.config, test.x0[i], test.xg[i], test.obstacles[i], steps):
+            rows.append({"episode": i, **r})
+        if (i + 1) % every == 0 or i + 1 == n_scenes:
+            print(
+                f"   {name}: {i + 1}/{n_scenes} episodes, {time.perf_counter() - t0:.0f} s", file=sys.stderr
+            )
+    return pd.DataFrame(rows)
+
+
 def episodes_of(steps: pd.DataFrame, config: FreeFlyerConfig, xg_of: dict) -> pd.DataFrame:
     """Per-episode outcomes from per-step rows."""
     out = []
@@ -261,17 +277,7 @@ def main(argv: list[str] | None = None) -> int:
             if done["episode"].nunique() == n_scenes and done["step"].max() == n_steps:
                 print(f"== {name}: done ({path})", file=sys.stderr)
                 continue
-        ctl = specs[name][1]()
-        t0, all_rows = time.perf_counter(), []
-        for i in range(n_scenes):
-            for r in run_episode(ctl, config, test.x0[i], test.xg[i], test.obstacles[i], n_steps):
-                all_rows.append({"episode": i, **r})
-            if (i + 1) % 25 == 0 or i + 1 == n_scenes:
-                print(
-                    f"   {name}: {i + 1}/{n_scenes} episodes, {time.perf_counter() - t0:.0f} s",
-                    file=sys.stderr,
-                )
-        df = pd.DataFrame(all_rows)
+        df = run_episodes(specs[name][1](), test, n_scenes, n_steps, name)
         tmp = path.with_suffix(".tmp")
         df.to_parquet(tmp, index=False)
         tmp.replace(path)

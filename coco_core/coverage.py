@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,7 +94,7 @@ def single_solve(model: Model, set_name: str, root: str, out: Path, n: int | Non
 
 def closed_loop(model: Model, set_name: str, root: str, out: Path, scenes: int, steps: int) -> pd.DataFrame:
     """Per-step records of the controller with this model on the first test scenes."""
-    from coco_core.closed_loop import run_episode
+    from coco_core.closed_loop import run_episodes
     from coco_core.control import CocoPlanner, Controller
     from coco_core.data import load_dataset
     from coco_core.models import load_predictor
@@ -107,16 +106,7 @@ def closed_loop(model: Model, set_name: str, root: str, out: Path, scenes: int, 
             return df
     test = load_dataset(ROOT / root, "test")
     ctl = Controller(CocoPlanner(load_predictor(ROOT / model.checkpoint)))
-    rows, t0 = [], time.perf_counter()
-    for i in range(scenes):
-        for r in run_episode(ctl, test.config, test.x0[i], test.xg[i], test.obstacles[i], steps):
-            rows.append({"episode": i, **r})
-        if (i + 1) % 100 == 0:
-            print(
-                f"   {model.name} loop {set_name}: {i + 1}/{scenes}, {time.perf_counter() - t0:.0f} s",
-                file=sys.stderr,
-            )
-    df = pd.DataFrame(rows)
+    df = run_episodes(ctl, test, scenes, steps, f"{model.name} loop {set_name}", every=100)
     df["overlap_pairs"] = np.repeat(overlap_pairs(test.obstacles[:scenes]), steps + 1)
     _write(df, path)
     return df
