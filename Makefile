@@ -305,7 +305,8 @@ CP_TEST_N ?= 10000
 CP_MINUTES ?= 10
 CP_KINDS := coco groups regression knn
 CP_SUMMARY := $(CP_RESULTS)/summary.csv
-CP_GEN = $(PY) -m coco_core.generic.dataset generate --system cartpole --out $(CP_DATA) --shard-size 250
+CP_GEN = $(PY) -m coco_core.generic.dataset generate --system cartpole --out $(CP_DATA) --shard-size 250 \
+	--workers $(WORKERS)
 cartpole-data: | $(STAMP)
 	$(CP_GEN) --split train --n $(CP_TRAIN_N) --seed 1
 	$(CP_GEN) --split test --n $(CP_TEST_N) --seed 2

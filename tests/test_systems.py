@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from coco_core.generic.dataset import generate, load_problems
+from coco_core.generic.dataset import generate, load_problems, load_split
 from coco_core.generic.micp import solve_micp
 from coco_core.generic.online import OnlineSettings, OnlineSolver
 from coco_core.generic.pinned import PinnedProblem, Relaxation
@@ -97,6 +97,25 @@ def test_example_end_to_end(tmp_path):
             found += 1
             assert s.verify(th, a.z, a.y).ok and a.cost >= test.cost[i] - 1e-6
     assert found >= 15  # 10 candidates over at most 11 assignments: nearly always one holds
+
+
+def test_dataset_same_with_workers_and_resumed(tmp_path):
+    """Two worker processes, or a run cut by max_index and resumed, give the serial dataset:
+    the same rows (all but the solve times) in the same shards, ending at the same index."""
+    s = get_system("cartpole")
+
+    def rows(root):
+        df, _ = load_split(root, "test")
+        return df.drop(columns=["solve_time"]).to_json()
+
+    generate(s, tmp_path / "a", "test", 6, seed=5, shard_size=8, progress=False)
+    generate(s, tmp_path / "b", "test", 6, seed=5, shard_size=8, progress=False, workers=2)
+    generate(s, tmp_path / "c", "test", 6, seed=5, shard_size=8, progress=False, max_index=8)
+    done = generate(s, tmp_path / "c", "test", 6, seed=5, shard_size=8, progress=False, workers=2)
+    assert done["complete"] and done["n_optimal"] == 6
+    assert rows(tmp_path / "a") == rows(tmp_path / "b") == rows(tmp_path / "c")
+    with pytest.raises(ValueError, match="workers"):
+        generate(s, tmp_path / "d", "test", 1, seed=5, workers=0)
 
 
 def test_dataset_refuses_another_seed(tmp_path):

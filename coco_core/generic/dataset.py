@@ -20,9 +20,12 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import multiprocessing as mp
 import os
 import sys
 import time
+from collections.abc import Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +33,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from coco_core.generic.micp import MicpResult, solve_micp
+from coco_core.generic.micp import OBJECTIVE_FORM, MicpResult, solve_micp
 from coco_core.generic.pinned import Relaxation
 from coco_core.micp import ScipSettings
 from coco_core.systems import System, get_system
@@ -128,6 +131,7 @@ class Store:
                 "name": "SCIP",
                 "settings": settings.to_dict(),
                 "prefilter": "convex relaxation (Clarabel)",
+                "objective": OBJECTIVE_FORM,
             },
             "shard_size": shard_size,
         }
@@ -190,6 +194,57 @@ class Store:
         }
 
 
+_WORKER: tuple | None = None
+
+
+def _init_worker(system: System, seed: int, settings: ScipSettings) -> None:
+    global _WORKER
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _WORKER = (system, Relaxation(system), seed, settings)
+
+
+def _solve_in_worker(index: int) -> dict:
+    system, relax, seed, settings = _WORKER
+    return solve_row(system, relax, seed, index, settings)
+
+
+def _solved(system, relax, seed, settings, indices: list[int], pool) -> Iterator[tuple[int, dict]]:
+    """(index, row) for every index: in order in this process, or as they finish in ``pool``
+    (at most 4 per worker in flight; the rest is cancelled when the caller stops early)."""
+    if pool is None:
+        for i in indices:
+            yield i, solve_row(system, relax, seed, i, settings)
+        return
+    todo, pending = iter(indices), {}
+    window = 4 * pool._max_workers
+    try:
+        while True:
+            while len(pending) < window:
+                i = next(todo, None)
+                if i is None:
+                    break
+                pending[pool.submit(_solve_in_worker, i)] = i
+            if not pending:
+                return
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                yield pending.pop(fut), fut.result()
+    finally:
+        for fut in pending:
+            fut.cancel()
+
+
+def _advance(rows: dict, nxt: int, end: int, have: int, n: int) -> tuple[int, int, int | None]:
+    """Walk the contiguous solved prefix from ``nxt``, counting optima into ``have``; the cut is
+    the index where the count reaches ``n`` (the shard ends there), None before."""
+    while nxt < end and nxt in rows:
+        have += rows[nxt]["status"] == "optimal"
+        nxt += 1
+        if have >= n:
+            return nxt, have, nxt - 1
+    return nxt, have, None
+
+
 def generate(
     system: System,
     out: Path,
@@ -200,8 +255,16 @@ def generate(
     settings: ScipSettings = GROUND_TRUTH,
     progress: bool = True,
     max_index: int | None = None,
+    workers: int = 1,
 ) -> dict:
-    """Solve problems of ``split`` until ``n`` have a certified optimum (or ``max_index``)."""
+    """Solve problems of ``split`` until ``n`` have a certified optimum (or ``max_index``).
+
+    With ``workers > 1`` the problems are solved in that many processes; the dataset is the
+    same (a shard ends at the first index where the count of optima reaches ``n``, whatever
+    finished beyond it). A worker that dies stops the run with an error; the journal keeps
+    every row that was solved, and a rerun resumes."""
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
     store = Store(out, system, settings, shard_size)
     before = json.dumps(store.manifest, sort_keys=True)
     d = store.split(Split(split, seed, n))
@@ -209,37 +272,56 @@ def generate(
     optimal = sum(sh["counts"].get("optimal", 0) for sh in d["shards"])
     k = len(d["shards"])
     t0, last, solved = time.monotonic(), 0.0, 0
-    while optimal < n and (max_index is None or k * shard_size < max_index):
-        rows = store.read_journal(split, k)
-        jpath = store.journal(split, k)
-        with open(jpath, "a") as journal:
-            for i in range(k * shard_size, (k + 1) * shard_size):
-                if i in rows:
-                    continue
-                if optimal + sum(r["status"] == "optimal" for r in rows.values()) >= n:
-                    break  # the target is met mid-shard: the shard is written short
-                r = solve_row(system, relax, seed, i, settings)
-                rows[i] = r
-                journal.write(json.dumps(r) + "\n")
-                journal.flush()
-                solved += 1
-                now = time.monotonic()
-                if progress and now - last > 30:
-                    last = now
-                    have = optimal + sum(x["status"] == "optimal" for x in rows.values())
-                    rate = solved / (now - t0)
-                    print(
-                        f"[{split}] index {i}: {have}/{n} optimal, {rate:.1f} problems/s, "
-                        f"{(now - t0) / 60:.1f} min",
-                        file=sys.stderr,
-                        flush=True,
-                    )
-        ordered = [rows[i] for i in sorted(rows)]
-        d["shards"].append(store.write_shard(split, k, ordered))
-        optimal += d["shards"][-1]["counts"].get("optimal", 0)
-        store.save()
-        jpath.unlink()
-        k += 1
+    pool = (
+        None
+        if workers == 1
+        else ProcessPoolExecutor(
+            workers,
+            mp_context=mp.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(system, seed, settings),
+        )
+    )
+    try:
+        while optimal < n and (max_index is None or k * shard_size < max_index):
+            rows = store.read_journal(split, k)
+            jpath = store.journal(split, k)
+            first, end = k * shard_size, (k + 1) * shard_size
+            nxt, have, cut = _advance(rows, first, end, optimal, n)
+            with open(jpath, "a") as journal:
+                todo = [] if cut is not None else [i for i in range(first, end) if i not in rows]
+                stream = _solved(system, relax, seed, settings, todo, pool)
+                try:
+                    for i, r in stream:
+                        if cut is not None and i > cut:
+                            continue
+                        rows[i] = r
+                        journal.write(json.dumps(r) + "\n")
+                        journal.flush()
+                        solved += 1
+                        nxt, have, cut = _advance(rows, nxt, end, have, n)
+                        if cut is not None:
+                            break  # every index up to the cut is in: the shard is written short
+                        now = time.monotonic()
+                        if progress and now - last > 30:
+                            last = now
+                            print(
+                                f"[{split}] index {nxt}: {have}/{n} optimal, "
+                                f"{solved / (now - t0):.1f} problems/s, {(now - t0) / 60:.1f} min",
+                                file=sys.stderr,
+                                flush=True,
+                            )
+                finally:
+                    stream.close()
+            ordered = [rows[i] for i in sorted(rows) if cut is None or i <= cut]
+            d["shards"].append(store.write_shard(split, k, ordered))
+            optimal += d["shards"][-1]["counts"].get("optimal", 0)
+            store.save()
+            jpath.unlink()
+            k += 1
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
     d["complete"] = optimal >= n
     d["n_optimal"] = optimal
     if json.dumps(store.manifest, sort_keys=True) != before:  # a no-op run leaves the file (and make) alone
@@ -359,6 +441,7 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--n", type=int, required=True, help="certified-optimal problems wanted")
     g.add_argument("--seed", type=int, required=True)
     g.add_argument("--shard-size", type=int, default=1000)
+    g.add_argument("--workers", type=int, default=1, help="solver processes (default 1)")
     g.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     if args.n < 1 or args.shard_size < 1 or args.seed < 0:
@@ -367,7 +450,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         system = get_system(args.system)
         generate(
-            system, args.out, args.split, args.n, args.seed, args.shard_size, progress=not args.no_progress
+            system,
+            args.out,
+            args.split,
+            args.n,
+            args.seed,
+            args.shard_size,
+            progress=not args.no_progress,
+            workers=args.workers,
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -1,8 +1,10 @@
 """Ground truth for any system: its standard form handed to SCIP through PySCIPOpt.
 
-The model is rebuilt per θ from the same arrays the pinned problem reads (cached as Python
-row lists per form). One thread per solve, as for the free-flyer (:mod:`coco_core.micp`,
-whose tuned :class:`~coco_core.micp.ScipSettings` are used here too).
+A diagonal P (the cart-pole's) is written as one epigraph per square term, any other P as
+one convex quadratic constraint (:data:`OBJECTIVE_FORM`). The model is rebuilt per θ from the
+same arrays the pinned problem reads (cached as Python row lists per form). One thread per
+solve, as for the free-flyer (:mod:`coco_core.micp`, whose tuned
+:class:`~coco_core.micp.ScipSettings` are used here too).
 """
 
 from __future__ import annotations
@@ -17,6 +19,9 @@ import scipy.sparse as sp
 
 from coco_core.micp import ScipSettings
 from coco_core.systems.base import StandardForm, System, Theta
+
+#: how the quadratic objective reaches SCIP (recorded in every dataset manifest)
+OBJECTIVE_FORM = "diagonal P: one epigraph per square term; otherwise one quadratic constraint"
 
 _ROWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
@@ -93,7 +98,18 @@ def build_scip(system: System, theta: Theta, settings: ScipSettings = ScipSettin
         float(f.r[i]) * y[i] for i in np.flatnonzero(f.r)
     )
     P = R["P"]
-    if P.nnz:
+    if P.nnz and np.all(P.row == P.col):
+        # a diagonal P: one epigraph t_i >= p_i z_i^2 / 2 per term. SCIP outer-approximates each
+        # square by its own tangents, a much tighter relaxation than tangents of the sum: on the
+        # cart-pole it halves the solve time (~0.2 -> ~0.1 s per feasible problem, same optima).
+        ts = []
+        for i, c in zip(P.row.tolist(), P.data.tolist()):
+            t = model.addVar(f"t{i}", lb=0.0)
+            model.addCons(0.5 * c * z[i] * z[i] <= t)
+            ts.append(t)
+        model.setObjective(lin + quicksum(ts), "minimize")
+        model.addObjoffset(float(v.c))  # SCIP's gap is on the original objective, offset included
+    elif P.nnz:
         # 1/2 z'Pz from the upper triangle: diagonal entries once, off-diagonal ones doubled
         quad = quicksum((0.5 if i == j else 1.0) * c * z[i] * z[j] for i, j, c in zip(P.row, P.col, P.data))
         tau = model.addVar("tau", lb=None)
