@@ -302,6 +302,8 @@ def run_solve(args) -> int:
 # ---- any registered system other than the free-flyer (``--system NAME``)
 
 SYSTEM_MODELS = Path(__file__).resolve().parent.parent / "models"
+#: each system's default predictor under models/<system>/ (coco.npz where not listed)
+SYSTEM_DEFAULT_MODEL = {"cartpole": "coco_plus.npz"}
 
 
 def parse_theta(line: str, system):
@@ -410,14 +412,14 @@ def scip_fallback(system):
 
 
 def run_solve_system(args) -> int:
-    from coco_core.generic.online import OnlineSettings, OnlineSolver
+    from coco_core.generic.online import OnlineSolver, settings_for
     from coco_core.generic.predictors import load_ranker
     from coco_core.systems import get_system
 
     bad = path_error(args)
     if bad:
         return fail(bad)
-    model = args.model or SYSTEM_MODELS / args.system / "coco.npz"
+    model = args.model or SYSTEM_MODELS / args.system / SYSTEM_DEFAULT_MODEL.get(args.system, "coco.npz")
     changes = {}
     if args.max_solves is not None:
         changes["max_solves"] = args.max_solves
@@ -427,7 +429,8 @@ def run_solve_system(args) -> int:
         changes["time_budget"] = args.budget_ms / 1e3
     try:
         system = get_system(args.system)
-        solver = OnlineSolver(system, load_ranker(model), OnlineSettings(**changes))
+        ranker = load_ranker(model)
+        solver = OnlineSolver(system, ranker, settings_for(ranker, **changes))
     except (ValueError, OSError, RuntimeError) as exc:
         return fail(str(exc))
     fallback = scip_fallback(system) if args.fallback == "scip" else None

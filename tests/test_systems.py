@@ -178,6 +178,102 @@ def test_cartpole_pinned_matches_mode_qp_and_verifier_catches_faults():
     assert checked == 3
 
 
+def _cartpole_optima(seed: int, n: int):
+    s = get_system("cartpole")
+    out = []
+    for i in range(60):
+        th = s.check_theta(s.sample(seed, i))
+        r = solve_micp(s, th, GAP4)
+        if r.status == "optimal":
+            out.append((th, r))
+        if len(out) == n:
+            break
+    assert len(out) == n
+    return s, out
+
+
+class _Fixed:
+    """A ranker that returns given candidates, whatever θ."""
+
+    kind, meta = "fixed", {}
+
+    def __init__(self, ys):
+        self.ys = np.asarray(ys, np.int8)
+
+    def candidates(self, features, k):
+        return self.ys[:k]
+
+
+def test_cartpole_rounding_relaxation_and_best_of():
+    """rounding() of SCIP's optimum gives back its modes (the MLD is the contact law); an
+    infeasible-only ranker is rescued by the rounding of the relaxation; best_of keeps the
+    cheaper of two verified candidates."""
+    s, opt = _cartpole_optima(11, 3)
+    rescued = 0
+    for th, r in opt:
+        assert np.array_equal(s.rounding(th, r.z), r.y)
+        hopeless = np.ones((1, s.form.n_y), np.int8)  # in contact with both walls at once
+        inf = OnlineSettings(time_budget=np.inf)
+        assert OnlineSolver(s, _Fixed(hopeless), inf).solve(th).status == "no_candidate"
+        a = OnlineSolver(
+            s, _Fixed(hopeless), OnlineSettings(time_budget=np.inf, round_relaxation=True)
+        ).solve(th)
+        if a.feasible:
+            rescued += 1
+            assert s.verify(th, a.z, a.y).ok and a.cost >= r.cost * (1 - 1e-4) - 1e-9
+    assert rescued >= 2
+    # two feasible candidates: the optimum's modes and the rounding of a worse plan's forces
+    th, r = opt[0]
+    pinned = PinnedProblem(s)
+    pinned.load(th)
+    worse = None
+    for scale in (0.0, 0.5, -1.0, 2.0):
+        x, u = s.split(r.z)
+        z = np.r_[x.ravel(), (u * [scale, 1, 1]).ravel()]
+        y = s.rounding(th, z)
+        p = pinned.solve(y)
+        if p.status == "optimal" and s.verify(th, p.z, y).ok and p.cost > r.cost * (1 + 1e-3):
+            worse = y
+            break
+    if worse is None:
+        pytest.skip("no second strategy with a worse optimum near this start")
+    inf = OnlineSettings(time_budget=np.inf)
+    first = OnlineSolver(s, _Fixed([worse, r.y]), inf).solve(th)
+    best = OnlineSolver(s, _Fixed([worse, r.y]), OnlineSettings(time_budget=np.inf, best_of=2)).solve(th)
+    assert first.n_solves == 1 and np.array_equal(first.y, worse)
+    assert best.n_solves == 2 and np.array_equal(best.y, r.y) and best.cost < first.cost
+
+
+def test_chain_file_dedupes_and_carries_its_settings(tmp_path):
+    rng = np.random.default_rng(1)
+    y = (rng.random((40, 8)) < 0.3).astype(np.int8)
+    X = rng.normal(size=(40, 3))
+    meta = {"system": "cartpole", "config": {"a": 1}}
+    k = Knn.train(X, y, meta)
+    k.save(tmp_path / "knn.npz")
+    from coco_core.generic.online import settings_for
+    from coco_core.generic.predictors import Chain, main
+
+    rc = main(
+        ["chain", "--parts", f"{tmp_path / 'knn.npz'}:3", f"{tmp_path / 'knn.npz'}:6"]
+        + ["--best-of", "2", "--round-relaxation", "--out", str(tmp_path / "c.npz")]
+    )
+    assert rc == 0
+    c = load_ranker(tmp_path / "c.npz")
+    assert isinstance(c, Chain) and c.meta["system"] == "cartpole"
+    got, want = c.candidates(X[5], 10), k.candidates(X[5], 6)
+    assert np.array_equal(got, want)  # the second part adds only what the first did not give
+    assert len(c.candidates(X[5], 4)) == 4
+    st = settings_for(c, time_budget=0.5)
+    assert st.best_of == 2 and st.round_relaxation and st.time_budget == 0.5
+    assert main(["chain", "--parts", "nope", "--out", str(tmp_path / "d.npz")]) == 2
+    other = Knn.train(X, y, {"system": "cartpole", "config": {"a": 2}})
+    with pytest.raises(ValueError, match="same system and config"):
+        Chain.of([(k, 2), (other, 2)], {})
+    with pytest.raises(ValueError, match="best_of"):
+        OnlineSettings(best_of=0)
+
+
 def test_cartpole_theta_errors():
     s = get_system("cartpole")
     with pytest.raises(ValueError, match="missing parameter 'x0'"):

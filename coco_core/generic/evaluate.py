@@ -27,13 +27,13 @@ import pandas as pd
 
 from coco_core.generic.dataset import GROUND_TRUTH, Problems, load_problems
 from coco_core.generic.micp import solve_micp
-from coco_core.generic.online import OnlineSettings, OnlineSolver
+from coco_core.generic.online import OnlineSolver, settings_for
 from coco_core.generic.predictors import load_ranker
 from coco_core.systems.base import System
 
 #: J <= J*(1 + OPT_TOL) counts as globally optimal
 OPT_TOL = 1e-3
-METHODS = ("coco", "groups", "regression", "knn")
+METHODS = ("coco_plus", "coco", "groups", "regression", "knn")
 
 
 def run_online(
@@ -142,7 +142,8 @@ def evaluate(
         if not path.is_file():
             print(f"skipping {m}: {path} not found", file=sys.stderr)
             continue
-        solver = OnlineSolver(system, load_ranker(path), OnlineSettings(time_budget=cap))
+        ranker = load_ranker(path)
+        solver = OnlineSolver(system, ranker, settings_for(ranker, time_budget=cap))
         frames.append(run_online(m, solver, test, n))
     if scip:
         frames.append(run_scip_capped(system, test, n, cap))

@@ -2,12 +2,18 @@
 solves, in order, until one is verified feasible by the system's own checker.
 
 Budget: candidates are tried while the wall-clock budget (``time_budget``, end to end from
-the call) lasts and at most ``max_solves`` of them. The answer says no more than is known:
-``feasible`` (a verified point; the optimum of its pinned problem, never certified globally
-optimal), ``late`` is set when that point came after the budget (only the solve that was
-running when the budget ran out can finish late), ``time_limit`` when the budget ran out
-before any feasible candidate, and ``no_candidate`` when every candidate was tried and
-failed: the MICP may still be feasible, nothing was proved about it.
+the call) lasts and at most ``max_solves`` of them. ``best_of = m`` keeps solving until m
+candidates have been solved (screened ones do not count) and returns the cheapest verified
+one, or, when none of those m holds, the first that does after them. ``round_relaxation``
+adds one last candidate when every ranked one failed: the system's rounding of the convex
+relaxation's solution (:meth:`~coco_core.systems.base.System.rounding`).
+
+The answer says no more than is known: ``feasible`` (a verified point; the optimum of its
+pinned problem, never certified globally optimal), ``late`` is set when that point came
+after the budget (only the solve that was running when the budget ran out can finish
+late), ``time_limit`` when the budget ran out before any feasible candidate, and
+``no_candidate`` when every candidate was tried and failed: the MICP may still be
+feasible, nothing was proved about it.
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coco_core import checks
-from coco_core.generic.pinned import PinnedProblem
+from coco_core.generic.pinned import PinnedProblem, Relaxation
 from coco_core.generic.predictors import Ranker
 from coco_core.systems.base import System, Theta
 
@@ -30,12 +36,23 @@ FEASIBLE, TIME_LIMIT, NO_CANDIDATE, ERROR = "feasible", "time_limit", "no_candid
 class OnlineSettings:
     max_solves: int = 10  # the authors' top 10
     time_budget: float = 0.010  # seconds
+    best_of: int = 1  # 1: the first verified candidate (the authors' rule)
+    round_relaxation: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "max_solves", checks.integer("max_solves", self.max_solves, 1))
+        object.__setattr__(self, "best_of", checks.integer("best_of", self.best_of, 1))
+        if not isinstance(self.round_relaxation, bool):
+            raise ValueError(f"round_relaxation must be True or False, got {self.round_relaxation!r}")
         object.__setattr__(
             self, "time_budget", checks.number("time_budget", self.time_budget, 0.0, allow_inf=True)
         )
+
+
+def settings_for(ranker: Ranker, **changes) -> OnlineSettings:
+    """The online settings a predictor file was made for (a chain's ``meta["online"]``; the
+    defaults otherwise), with ``changes`` on top."""
+    return OnlineSettings(**{**ranker.meta.get("online", {}), **changes})
 
 
 @dataclass
@@ -68,6 +85,7 @@ class OnlineSolver:
             raise ValueError("the predictor was trained for another configuration of the system; retrain it")
         self.system, self.ranker, self.settings = system, ranker, settings
         self.pinned = PinnedProblem(system)
+        self.relaxation = Relaxation(system) if settings.round_relaxation else None
 
     def warm_up(self, theta: Theta) -> None:
         """One untimed solve (first-call costs: allocation, caches)."""
@@ -77,54 +95,55 @@ class OnlineSolver:
         s, t0 = self.settings, time.perf_counter()
         deadline = t0 + s.time_budget
         try:
-            cands = self.ranker.candidates(self.system.features(theta), s.max_solves)
+            cands = list(self.ranker.candidates(self.system.features(theta), s.max_solves))
         except Exception as exc:  # noqa: BLE001 - a status, not a crash
             return OnlineAnswer(ERROR, time_s=time.perf_counter() - t0, reason=f"predictor failed: {exc!r}")
         t1 = time.perf_counter()
         self.pinned.load(theta)
-        n, t_solves, failures = 0, 0.0, {}
-        for y in cands:
-            if time.perf_counter() >= deadline:
-                return OnlineAnswer(
-                    TIME_LIMIT,
-                    n_solves=n,
-                    time_s=time.perf_counter() - t0,
-                    time_predict=t1 - t0,
-                    time_solves=t_solves,
-                    reason=f"budget of {s.time_budget * 1e3:g} ms spent on {n} candidates",
-                )
+        n, t_solves, failures, best, out_of_time = 0, 0.0, {}, None, False
+
+        def attempt(y) -> None:
+            nonlocal n, t_solves, best
             if self.system.screen(theta, y) is not None:
                 failures["screened"] = failures.get("screened", 0) + 1
-                continue
+                return
             ts = time.perf_counter()
             r = self.pinned.solve(y)
             n += 1
-            if r.status == "optimal":
-                verdict = self.system.verify(theta, r.z, y)
-                t_solves += time.perf_counter() - ts
-                if verdict.ok:
-                    end = time.perf_counter()
-                    return OnlineAnswer(
-                        FEASIBLE,
-                        r.cost,
-                        r.z,
-                        np.asarray(y, np.int8),
-                        n,
-                        end - t0,
-                        t1 - t0,
-                        t_solves,
-                        late=end > deadline,
-                    )
-                failures["verifier"] = failures.get("verifier", 0) + 1
+            ok = r.status == "optimal" and self.system.verify(theta, r.z, y).ok
+            t_solves += time.perf_counter() - ts
+            if ok:
+                if best is None or r.cost < best[0]:
+                    best = (r.cost, r.z, np.asarray(y, np.int8), time.perf_counter())
             else:
-                t_solves += time.perf_counter() - ts
-                failures[r.status] = failures.get(r.status, 0) + 1
+                why = "verifier" if r.status == "optimal" else r.status
+                failures[why] = failures.get(why, 0) + 1
+
+        for y in cands:
+            if time.perf_counter() >= deadline:
+                out_of_time = True
+                break
+            attempt(y)
+            if best is not None and n >= s.best_of:
+                break
+        if best is None and s.round_relaxation and not out_of_time:
+            if time.perf_counter() >= deadline:
+                out_of_time = True
+            elif self.relaxation.solve(theta) == "optimal":
+                y = self.system.rounding(theta, self.relaxation.z)
+                if y is not None and not any(np.array_equal(y, c) for c in cands):
+                    attempt(y)
+            else:
+                failures["relaxation infeasible"] = 1
+        end = time.perf_counter()
+        common = dict(n_solves=n, time_s=end - t0, time_predict=t1 - t0, time_solves=t_solves)
+        if best is not None:
+            return OnlineAnswer(FEASIBLE, best[0], best[1], best[2], late=best[3] > deadline, **common)
+        if out_of_time:
+            return OnlineAnswer(
+                TIME_LIMIT, reason=f"budget of {s.time_budget * 1e3:g} ms spent on {n} candidates", **common
+            )
         what = ", ".join(f"{v} {k}" for k, v in sorted(failures.items()))
         return OnlineAnswer(
-            NO_CANDIDATE,
-            n_solves=n,
-            time_s=time.perf_counter() - t0,
-            time_predict=t1 - t0,
-            time_solves=t_solves,
-            reason=f"none of {n} candidate strategies gave a verified point ({what})",
+            NO_CANDIDATE, reason=f"none of {n} candidate strategies gave a verified point ({what})", **common
         )

@@ -163,6 +163,7 @@ class Relaxation:
         s = settings.make()
         s.max_iter = 100
         self.solver = clarabel.DefaultSolver(sp.triu(P).tocsc(), self.q, A, self.b, cones, s)
+        self.z: np.ndarray | None = None
 
     def solve(self, theta: Theta) -> str:
         """'optimal' (the relaxation is feasible), 'infeasible' or 'error'."""
@@ -176,5 +177,7 @@ class Relaxation:
         self.solver.update(q=self.q, b=self.b)
         sol = self.solver.solve()
         if sol.status in _SOLVED:
+            self.z = np.asarray(sol.x)[: self.form.n_z]  # the continuous part, for rounding
             return "optimal"
+        self.z = None
         return "infeasible" if sol.status in _INFEASIBLE else "error"

@@ -14,7 +14,12 @@ numpy (a few matrix products; no torch on the online path).
 - :class:`Knn`: the strategies of the nearest training problems, nearest first, repeats
   dropped.
 
-``python -m coco_core.generic.predictors train --data DIR --kind coco --out FILE`` trains one.
+- :class:`Chain`: several of the above in turn (new candidates only), with the online
+  settings it was made for.
+
+``python -m coco_core.generic.predictors train --data DIR --kind coco --out FILE`` trains one;
+``... chain --parts coco.npz:10 groups.npz:30 --best-of 3 --round-relaxation --out FILE``
+chains trained ones.
 """
 
 from __future__ import annotations
@@ -364,7 +369,68 @@ class Knn(Ranker):
         return cls(a["X"], a["labels"], StrategyDictionary(a["pins"], a["counts"]), meta)
 
 
-KINDS = {"coco": GlobalClassifier, "groups": GroupClassifier, "regression": Regression, "knn": Knn}
+class Chain(Ranker):
+    """Several predictors' candidates in turn: the first ``k_1`` of the first, then the first
+    ``k_2`` of the next that are new, ...; ``meta["online"]`` holds the online settings the
+    chain was made for (``best_of``, ``round_relaxation``), which the evaluation and the CLI
+    apply. One file, the parts' arrays under ``p<j>_`` prefixes."""
+
+    kind = "chain"
+
+    def __init__(self, parts: list[tuple[Ranker, int]], meta: dict):
+        if not parts:
+            raise ValueError("a chain needs at least one predictor")
+        for r, k in parts:
+            if isinstance(r, Chain) or k < 1:
+                raise ValueError("a chain's parts are single predictors, each with k >= 1")
+        self.parts, self.meta = parts, meta
+
+    @classmethod
+    def of(cls, parts: list[tuple[Ranker, int]], online: dict) -> Chain:
+        first = parts[0][0].meta
+        for r, _ in parts[1:]:
+            if (r.meta.get("system"), r.meta.get("config")) != (first.get("system"), first.get("config")):
+                raise ValueError("a chain's predictors must be trained for the same system and config")
+        meta = {
+            "system": first.get("system"),
+            "config": first.get("config"),
+            "online": online,
+            "parts": [{"kind": r.kind, "k": int(k), "meta": r.meta} for r, k in parts],
+        }
+        return cls(parts, meta)
+
+    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
+        out, seen = [], set()
+        for r, kj in self.parts:
+            for y in r.candidates(features, kj):
+                key = y.tobytes()
+                if key not in seen:
+                    seen.add(key)
+                    out.append(y)
+                    if len(out) == k:
+                        return np.stack(out)
+        return np.stack(out)
+
+    def arrays(self) -> dict:
+        return {f"p{j}_{name}": a for j, (r, _) in enumerate(self.parts) for name, a in r.arrays().items()}
+
+    @classmethod
+    def from_arrays(cls, a, meta) -> Chain:
+        parts = []
+        for j, p in enumerate(meta["parts"]):
+            pre = f"p{j}_"
+            sub = {name[len(pre) :]: v for name, v in a.items() if name.startswith(pre)}
+            parts.append((KINDS[p["kind"]].from_arrays(sub, p["meta"]), p["k"]))
+        return cls(parts, meta)
+
+
+KINDS = {
+    "coco": GlobalClassifier,
+    "groups": GroupClassifier,
+    "regression": Regression,
+    "knn": Knn,
+    "chain": Chain,
+}
 
 
 def load_ranker(path: Path) -> Ranker:
@@ -424,7 +490,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("train")
     t.add_argument("--data", type=Path, required=True)
-    t.add_argument("--kind", required=True, choices=sorted(KINDS))
+    t.add_argument("--kind", required=True, choices=sorted(set(KINDS) - {"chain"}))
     t.add_argument("--out", type=Path, required=True)
     t.add_argument("--minutes", type=float, default=2.0)
     t.add_argument("--hidden", type=int, nargs="+", default=[32, 32, 32])
@@ -435,7 +501,14 @@ def main(argv: list[str] | None = None) -> int:
         help="for --kind groups: the system's decomposition, or one group per step",
     )
     t.add_argument("--seed", type=int, default=0)
+    c = sub.add_parser("chain", help="one file that tries several trained predictors in turn")
+    c.add_argument("--parts", nargs="+", required=True, metavar="FILE:K", help="e.g. coco.npz:10")
+    c.add_argument("--best-of", type=int, default=1)
+    c.add_argument("--round-relaxation", action="store_true")
+    c.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
+    if args.cmd == "chain":
+        return _chain_main(args)
     s = TrainSettings(hidden=tuple(args.hidden), minutes=args.minutes, seed=args.seed)
     groups = None
     if args.kind == "groups" and args.groups == "step":
@@ -449,6 +522,26 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"{args.kind} -> {args.out}: {json.dumps(r.meta.get('log', {}))}", file=sys.stderr)
+    return 0
+
+
+def _chain_main(args) -> int:
+    try:
+        parts = []
+        for spec in args.parts:
+            path, sep, k = spec.rpartition(":")
+            if not sep or not k.isdigit():
+                raise ValueError(f"--parts takes FILE:K (K a positive integer), got {spec!r}")
+            parts.append((load_ranker(Path(path)), int(k)))
+        online = {"best_of": args.best_of, "round_relaxation": args.round_relaxation}
+        from coco_core.generic.online import OnlineSettings
+
+        OnlineSettings(**online)  # validated before anything is written
+        Chain.of(parts, online).save(args.out)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"chain -> {args.out}", file=sys.stderr)
     return 0
 
 

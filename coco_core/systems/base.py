@@ -268,6 +268,14 @@ class System(abc.ABC):
         """A decomposition of the binaries, or None for a global classifier."""
         return None
 
+    def rounding(self, theta: Theta, z: np.ndarray) -> np.ndarray | None:
+        """An assignment y for the continuous part ``z`` of a relaxed solution (0 <= y <= 1),
+        from the system's own logic: for the cart-pole, the contact modes that a simulation of
+        z's cart forces under the true contact law passes through. The online solver tries it
+        (``OnlineSettings.round_relaxation``) when every ranked candidate failed. None (the
+        default): no rounding, no extra candidate."""
+        return None
+
     def config_dict(self) -> dict:
         """The configuration a dataset or checkpoint records (rebuilds the system)."""
         return {}

@@ -13,7 +13,7 @@ import scipy.sparse as sp
 
 from coco_core.systems.base import Param, StandardForm, System, Theta, Vectors, Verdict, rng_for
 from coco_core.systems.cartpole.config import CartPoleConfig
-from coco_core.systems.cartpole.verify import trajectory_cost, verify_trajectory
+from coco_core.systems.cartpole.verify import penetration, trajectory_cost, verify_trajectory
 
 WALLS = ("left", "right")
 #: a start must lie this far inside the state box (the verifier's tolerance is 1e-5)
@@ -185,6 +185,25 @@ class CartPole(System):
                 if (val > 1e-9 and bit < 0.5) or (val < -1e-9 and bit > 0.5):
                     return f"step 0 contact bits of the {WALLS[j]} wall disagree with x0"
         return None
+
+    def rounding(self, theta: Theta, z: np.ndarray) -> np.ndarray:
+        """The contact modes of a simulation: z's cart forces applied from x0 under the true
+        contact law (a wall pushes with max(0, κδ + νδ̇) while penetrated), each step's bits
+        read off the simulated state. A relaxed solution cheats on contact; its cart forces
+        mostly do not, and the simulated modes are then a strategy of the MIQP."""
+        c = self.config
+        A, B = c.continuous()
+        Ad, Bd = np.eye(4) + c.dt * A, c.dt * B
+        _, u = self.split(z)
+        x = np.asarray(theta["x0"], float)
+        y = np.zeros((c.n_steps, 4), np.int8)
+        for k in range(c.n_steps):
+            delta, ddelta = penetration(c, x[None])
+            phi = c.stiffness * delta[0] + c.damping * ddelta[0]
+            pen, push = delta[0] > 0, phi > 0
+            y[k, 0::2], y[k, 1::2] = pen, push
+            x = Ad @ x + Bd @ np.r_[u[k, 0], np.where(pen & push, phi, 0.0)]
+        return y.ravel()
 
     def decode(self, z: np.ndarray, y: np.ndarray) -> dict[str, np.ndarray]:
         x, u = self.split(z)
