@@ -291,11 +291,10 @@ $(RESULTS)/coverage/summary.csv: $(COVER_MODELS) | $(STAMP)
 endif
 # ---- The cart-pole with soft walls on the problem interface (coco_core/systems/cartpole,
 # coco_core/generic). `make cartpole` = data (resumable, continues the committed splits up to
-# their targets), the four predictors, the strategy counts and the evaluation table in
-# results/cartpole/. SCIP needs ~0.1-0.3 s per feasible problem and ~3/4 of uniform draws are
-# infeasible: the rest of the 20,000 + 10,000 is ~5 h on one quiet core (WORKERS is not used: one
-# process). The training target: where the Good-Turing unseen mass of strategies is small
-# (results/cartpole/strategies.csv).
+# their targets), the four predictors and CoCo+, the strategy counts and the evaluation table in
+# results/cartpole/. SCIP needs ~0.1 s per feasible problem and ~3/4 of uniform draws are
+# infeasible: 20,000 + 10,000 take ~1 h on WORKERS=2. The training target: where the
+# Good-Turing unseen mass of strategies is small (results/cartpole/strategies.csv).
 CP_DATA := data/cartpole
 CP_MODELS := models/cartpole
 CP_RESULTS := results/cartpole
@@ -310,14 +309,20 @@ CP_GEN = $(PY) -m coco_core.generic.dataset generate --system cartpole --out $(C
 cartpole-data: | $(STAMP)
 	$(CP_GEN) --split train --n $(CP_TRAIN_N) --seed 1
 	$(CP_GEN) --split test --n $(CP_TEST_N) --seed 2
-cartpole-models: $(CP_KINDS:%=$(CP_MODELS)/%.npz)
+cartpole-models: $(CP_KINDS:%=$(CP_MODELS)/%.npz) $(CP_MODELS)/coco_plus.npz
 $(CP_MODELS)/%.npz: $(CP_DATA)/manifest.json | $(STAMP)
 	$(PY) -m coco_core.generic.predictors train --data $(CP_DATA) --kind $* --out $@ \
 		--minutes $(CP_MINUTES) $(if $(filter groups,$*),--groups step)
+# CoCo+ (the CLI's default): the classifier's top 10, then the per-step decomposition's top 30,
+# the cheapest of the first 3 solved, and the rounding of the relaxation when all fail
+$(CP_MODELS)/coco_plus.npz: $(CP_MODELS)/coco.npz $(CP_MODELS)/groups.npz | $(STAMP)
+	$(PY) -m coco_core.generic.predictors chain --parts $(CP_MODELS)/coco.npz:10 \
+		$(CP_MODELS)/groups.npz:30 --best-of 3 --round-relaxation --out $@
 $(CP_RESULTS)/strategies.csv: $(CP_DATA)/manifest.json | $(STAMP)
 	$(PY) -m coco_core.generic.strategies --data $(CP_DATA) --out $@
-$(CP_SUMMARY): $(CP_KINDS:%=$(CP_MODELS)/%.npz) $(CP_RESULTS)/strategies.csv | $(STAMP)
-	$(PY) -m coco_core.generic.evaluate --data $(CP_DATA) --models $(CP_MODELS) --out $(CP_RESULTS)
+$(CP_SUMMARY): $(CP_KINDS:%=$(CP_MODELS)/%.npz) $(CP_MODELS)/coco_plus.npz $(CP_RESULTS)/strategies.csv | $(STAMP)
+	$(PY) -m coco_core.generic.evaluate --data $(CP_DATA) --models $(CP_MODELS) --out $(CP_RESULTS) \
+		--scip-caps-ms 28.7 --n-scip 500
 cartpole: cartpole-data
 	$(MAKE) --no-print-directory $(CP_SUMMARY)
 

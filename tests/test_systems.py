@@ -89,14 +89,24 @@ def test_example_end_to_end(tmp_path):
     train_kind("coco", tmp_path / "d", tmp_path / "coco.npz", TrainSettings(hidden=(16,), minutes=0.05))
     solver = OnlineSolver(s, load_ranker(tmp_path / "coco.npz"), OnlineSettings(time_budget=np.inf))
     test, _ = load_problems(tmp_path / "d", "test")
-    found = 0
+    found = found_first10 = 0
     for i in range(len(test)):
         th = test.theta_at(i)
         a = solver.solve(th)
         if a.feasible:
             found += 1
+            found_first10 += i < 10
             assert s.verify(th, a.z, a.y).ok and a.cost >= test.cost[i] - 1e-6
     assert found >= 15  # 10 candidates over at most 11 assignments: nearly always one holds
+    from coco_core.generic.evaluate import evaluate
+
+    summary = evaluate(
+        tmp_path / "d", tmp_path, tmp_path / "ev", 10, 1.0, ("coco",), scip_caps=(0.5,), n_scip=3
+    ).set_index("method")
+    assert list(summary.index) == ["coco", "scip_capped", "scip_capped_500ms", "scip_uncapped", "scip"]
+    assert summary.loc["scip_uncapped", "n"] == 3 and summary.loc["scip", "feasible_pct"] == 100
+    assert summary.loc["scip_uncapped", "optimal_pct_of_feasible"] == 100  # the same optima again
+    assert summary.loc["coco", "feasible_pct"] == 100 * found_first10 / 10
 
 
 def test_dataset_same_with_workers_and_resumed(tmp_path):

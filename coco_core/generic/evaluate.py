@@ -10,8 +10,10 @@ Columns of the summary: ``feasible_pct`` = verified feasible within the cap (``-
 a late answer counts as a failure), ``optimal_pct_of_feasible`` = of those, J <= J*(1 +
 1e-3), ``mean_cost_ratio`` J / J* over the feasible, ``median_ms``/``p99_ms`` of the wall
 time over all problems, ``mean_solves``. SCIP capped runs SCIP with the cap as its
-end-to-end deadline (model building included) and counts its verified incumbent; SCIP
-uncapped is the ground truth itself, with the times recorded when the dataset was made.
+end-to-end deadline (model building included) and counts its verified incumbent (also at
+the ``--scip-caps-ms``, e.g. the 28.7 ms of the authors' capped Mosek); ``scip`` is the
+ground truth itself with the times recorded when the dataset was made, ``scip_uncapped``
+the same solver re-timed in this run on the first ``--n-scip`` problems.
 """
 
 from __future__ import annotations
@@ -62,18 +64,20 @@ def run_online(
 
 
 def run_scip_capped(
-    system: System, test: Problems, n: int, cap: float, progress: bool = True
+    system: System, test: Problems, n: int, cap: float, progress: bool = True, name: str = "scip_capped"
 ) -> pd.DataFrame:
+    """SCIP with ``cap`` seconds end to end (model building included); its verified incumbent
+    counts. ``cap = inf``: uncapped, timed in this run (the ``scip`` row's re-measure)."""
     rows, last = [], time.monotonic()
     for i in range(n):
         theta = test.theta_at(i)
         t0 = time.perf_counter()
-        r = solve_micp(system, theta, GROUND_TRUTH, deadline=t0 + cap)
+        r = solve_micp(system, theta, GROUND_TRUTH, deadline=t0 + cap if np.isfinite(cap) else None)
         ok = r.z is not None and system.verify(theta, r.z, r.y).ok
         elapsed = time.perf_counter() - t0
         rows.append(
             {
-                "method": "scip_capped",
+                "method": name,
                 "problem": int(test.index[i]),
                 "status": r.status,
                 "feasible": ok,
@@ -85,7 +89,7 @@ def run_scip_capped(
         )
         if progress and time.monotonic() - last > 30:
             last = time.monotonic()
-            print(f"[scip_capped] {i + 1}/{n}", file=sys.stderr, flush=True)
+            print(f"[{name}] {i + 1}/{n}", file=sys.stderr, flush=True)
     return pd.DataFrame(rows)
 
 
@@ -104,14 +108,18 @@ def scip_uncapped(test: Problems, n: int) -> pd.DataFrame:
     )
 
 
-def summarize(df: pd.DataFrame, test: Problems, cap: float) -> pd.DataFrame:
+def summarize(df: pd.DataFrame, test: Problems, cap: float, caps: dict | None = None) -> pd.DataFrame:
+    """One row per method; ``caps`` maps the SCIP capped rows to their caps (default ``cap``)."""
+    caps = caps or {}
     jstar = pd.Series(test.cost, index=test.index)
     out = []
     for name, g in df.groupby("method", sort=False):
         js = jstar.loc[g["problem"]].to_numpy()
         ok = g["feasible"].to_numpy() & ~g["late"].to_numpy()
-        if name != "scip":
-            ok &= g["time_s"].to_numpy() <= cap * (1.05 if name == "scip_capped" else 1.0)
+        if name.startswith("scip_capped"):
+            ok &= g["time_s"].to_numpy() <= caps.get(name, cap) * 1.05
+        elif not name.startswith("scip"):
+            ok &= g["time_s"].to_numpy() <= cap
         cost = g["cost"].to_numpy()
         ratio = cost[ok] / js[ok]
         opt = cost[ok] <= js[ok] * (1 + OPT_TOL) + 1e-9
@@ -132,8 +140,19 @@ def summarize(df: pd.DataFrame, test: Problems, cap: float) -> pd.DataFrame:
 
 
 def evaluate(
-    data: Path, models: Path, out: Path, n: int | None, cap: float, methods, scip: bool = True
+    data: Path,
+    models: Path,
+    out: Path,
+    n: int | None,
+    cap: float,
+    methods,
+    scip: bool = True,
+    scip_caps: tuple[float, ...] = (),
+    n_scip: int = 0,
 ) -> pd.DataFrame:
+    """Every method on the first ``n`` test problems. SCIP capped at ``cap`` and at each of
+    ``scip_caps`` (seconds); SCIP uncapped re-timed here on the first ``n_scip`` problems (the
+    ``scip_uncapped`` row), beside the ground truth's own times from generation (``scip``)."""
     test, system = load_problems(data, "test")
     n = len(test) if n is None else min(n, len(test))
     frames = []
@@ -145,11 +164,17 @@ def evaluate(
         ranker = load_ranker(path)
         solver = OnlineSolver(system, ranker, settings_for(ranker, time_budget=cap))
         frames.append(run_online(m, solver, test, n))
+    caps = {}
     if scip:
-        frames.append(run_scip_capped(system, test, n, cap))
+        for c in (cap, *scip_caps):
+            name = "scip_capped" if c == cap else f"scip_capped_{c * 1e3:g}ms"
+            caps[name] = c
+            frames.append(run_scip_capped(system, test, n, c, name=name))
+    if n_scip:
+        frames.append(run_scip_capped(system, test, min(n_scip, n), np.inf, name="scip_uncapped"))
     frames.append(scip_uncapped(test, n))
     df = pd.concat(frames, ignore_index=True)
-    summary = summarize(df, test, cap)
+    summary = summarize(df, test, cap, caps)
     out.mkdir(parents=True, exist_ok=True)
     df.to_parquet(out / "per_problem.parquet", index=False)
     summary.to_csv(out / "summary.csv", index=False, float_format="%.4f")
@@ -158,8 +183,11 @@ def evaluate(
         "models": str(models),
         "n": n,
         "cap_s": cap,
+        "scip_caps_s": list(scip_caps),
+        "n_scip_uncapped": min(n_scip, n),
         "opt_tol": OPT_TOL,
-        "scip_uncapped_times": "recorded at dataset generation (SCIP, relative gap 1e-4)",
+        "scip": "the ground truth: times recorded at dataset generation (SCIP, relative gap 1e-4)",
+        "scip_uncapped": "SCIP at the ground truth's settings, re-timed in this run",
     }
     (out / "summary_meta.json").write_text(json.dumps(meta, indent=1))
     return summary
@@ -176,10 +204,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cap-ms", type=float, default=10.0)
     ap.add_argument("--methods", nargs="+", default=list(METHODS))
     ap.add_argument("--no-scip", action="store_true", help="skip SCIP capped")
+    ap.add_argument("--scip-caps-ms", type=float, nargs="*", default=[], help="more SCIP capped rows")
+    ap.add_argument("--n-scip", type=int, default=0, help="SCIP uncapped re-timed on the first N")
     args = ap.parse_args(argv)
     try:
         s = evaluate(
-            args.data, args.models, args.out, args.n, args.cap_ms / 1e3, args.methods, not args.no_scip
+            args.data,
+            args.models,
+            args.out,
+            args.n,
+            args.cap_ms / 1e3,
+            args.methods,
+            not args.no_scip,
+            tuple(c / 1e3 for c in args.scip_caps_ms),
+            args.n_scip,
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
