@@ -15,7 +15,7 @@ infeasible when SCIP certified it, error with a reason otherwise).
 Limits, per line (each breach is that line's error, never the batch's): at most
 :data:`MAX_LINE_CHARS` characters and :data:`MAX_BOXES` boxes; every value a JSON number
 (no strings, booleans or NaN) with ``|value| <= MAX_COORD``; and the scene must pass
-:meth:`coco_core.problem.Scene.check`
+:meth:`coco_core.systems.free_flyer.problem.Scene.check`
 (start and goal on the table and within the velocity bounds, boxes overlapping the table and
 within the big-M's reach).
 """
@@ -78,7 +78,7 @@ def _vector(value, where: str, size: int) -> list[float]:
 
 def parse_scene(line: str, config):
     """The scene of one input line; raises :class:`LineError` (a ValueError) saying what to fix."""
-    from coco_core.problem import Scene
+    from coco_core.systems.free_flyer.problem import Scene
 
     if len(line) > MAX_LINE_CHARS:
         raise LineError(f"line is longer than {MAX_LINE_CHARS} characters")
@@ -274,8 +274,8 @@ def stream(args, solve, counted: str) -> int:
 
 
 def run_solve(args) -> int:
-    from coco_core.models import load_predictor
-    from coco_core.online import OnlineSettings, OnlineSolver
+    from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
+    from coco_core.systems.free_flyer.predictors import load_predictor
 
     bad = path_error(args)
     if bad:

@@ -8,7 +8,7 @@ whose Parquet file is complete is skipped, so an interrupted run resumes.
 
 Per step the plant applies the controller's input; the knot is checked against every box, and
 the path between knots both at 30 evenly spaced samples and exactly
-(:func:`coco_core.verify.path_depth`). A collision is any depth beyond ``COLLISION_TOL``.
+(:func:`~coco_core.systems.free_flyer.verify.path_depth`). A collision is any depth beyond ``COLLISION_TOL``.
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from coco_core.config import FreeFlyerConfig
 from coco_core.control import CocoPlanner, Controller, ScipPlanner, rollout
-from coco_core.verify import face_distances, path_depth
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.verify import face_distances, path_depth
 
 #: depth (m) beyond which a knot or a path point counts as inside a box
 COLLISION_TOL = 1e-6
@@ -49,7 +49,7 @@ def _model(name: str) -> Path:
 
 def controller_specs(path_config: FreeFlyerConfig) -> dict:
     """name -> (description, factory). Every factory builds a fresh Controller."""
-    from coco_core.models import load_predictor
+    from coco_core.systems.free_flyer.predictors import load_predictor
 
     free = path_config.replace(terminal="free")
 

@@ -12,7 +12,7 @@ first candidate, by default: see :class:`Controller`). A new plan is taken only 
 *continuation* it implies passes :func:`check_continuation`: its inputs applied to the measured
 state under the exact zero-order-hold dynamics, then braking to rest, stay on the table, within
 the velocity and input bounds, and out of every box along the whole continuous path (the exact
-check of :func:`coco_core.verify.path_depth`, whatever formulation the planner used). With
+check of :func:`~coco_core.systems.free_flyer.verify.path_depth`, whatever formulation the planner used). With
 ``terminal="rest"`` a plan ends at rest, so "the rest of the last plan, then stay" is itself a
 verified continuation: when no new plan comes within the budget, the controller follows it
 (status ``"fallback"``), re-checked from the measured state. Status ``"stop"``: no verified
@@ -40,10 +40,10 @@ from typing import Protocol
 
 import numpy as np
 
-from coco_core.config import FreeFlyerConfig
-from coco_core.problem import Scene
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.problem import Scene
+from coco_core.systems.free_flyer.verify import face_distances, path_depth, verify
 from coco_core.threads import limit_threads
-from coco_core.verify import face_distances, path_depth, verify
 
 #: A measured state this close to a face or a bound (m, m/s) is accepted, projected onto it.
 STATE_TOL = 1e-6
@@ -84,7 +84,7 @@ class CocoPlanner:
     """Any predictor on the online harness (CoCo, regression, ...), within ``budget`` seconds."""
 
     def __init__(self, predictor, config: FreeFlyerConfig | None = None, **settings):
-        from coco_core.online import OnlineSettings, OnlineSolver
+        from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
 
         self.config = config or predictor.config
         self.predictor = predictor
@@ -116,21 +116,21 @@ class ScipPlanner:
     own point is kept only when that fails."""
 
     def __init__(self, config: FreeFlyerConfig, capped: bool = True, time_limit: float = 60.0):
-        from coco_core.micp import ScipSettings
+        from coco_core.systems.free_flyer.micp import ScipSettings
 
         self.config, self.capped = config, capped
         self.settings = ScipSettings(time_limit=time_limit)
         self._pinned: dict = {}
 
     def _problem(self, n: int):
-        from coco_core.pinned import PinnedProblem
+        from coco_core.systems.free_flyer.pinned import PinnedProblem
 
         if n not in self._pinned:
             self._pinned[n] = PinnedProblem(self.config, n)
         return self._pinned[n]
 
     def plan(self, scene: Scene, extra: tuple, budget: float, extra_at: int = 1) -> Plan:
-        from coco_core.micp import solve_micp
+        from coco_core.systems.free_flyer.micp import solve_micp
 
         t0 = time.perf_counter()
         pinned = self._problem(scene.n_obstacles)
@@ -276,7 +276,7 @@ class Controller:
     @classmethod
     def load(cls, path: str | Path | None = None, **options) -> Controller:
         """CoCo from a checkpoint (default: :data:`DEFAULT_MODEL`, the committed path-safe model)."""
-        from coco_core.models import load_predictor
+        from coco_core.systems.free_flyer.predictors import load_predictor
 
         path = Path(path) if path is not None else DEFAULT_MODEL
         if not path.exists():

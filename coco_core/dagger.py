@@ -31,9 +31,9 @@ import pyarrow.parquet as pq
 
 from coco_core.control import STATE_TOL
 from coco_core.data import SCHEMA, Profile, _row, _sha256, _write_atomic, load_dataset, solver_info
-from coco_core.micp import ScipSettings, solve_micp
-from coco_core.problem import Scene, Structure
 from coco_core.solution import ERROR, STATUSES
+from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
+from coco_core.systems.free_flyer.problem import Scene, Structure
 
 GOAL_POS, GOAL_SPEED = 0.05, 0.02
 SHARD = 2000
@@ -64,7 +64,7 @@ def collect_states(model: Path, roots: list[Path], episodes: int, steps: int, se
     """Roll the controller out; one row per visited state (DataFrame)."""
     from coco_core.closed_loop import run_episode
     from coco_core.control import CocoPlanner, Controller
-    from coco_core.models import load_predictor
+    from coco_core.systems.free_flyer.predictors import load_predictor
 
     ctl = Controller(CocoPlanner(load_predictor(model)))
     data = {root: load_dataset(root, "train") for root in roots}

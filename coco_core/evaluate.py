@@ -1,10 +1,10 @@
 """The side-by-side comparison of the paper's Figure 2, on one harness.
 
-Every method maps a scene to an :class:`~coco_core.online.OnlineResult`; its trajectory counts
-as feasible only when the independent verifier accepts it. Times are wall-clock, end to end,
-from the scene in to the trajectory out (one thread); ``solver_time`` is the share the paper
-accounted (network forward pass + solver-reported times). Cost ratios are J / J* against the
-dataset's global optimum.
+Every method maps a scene to an :class:`~coco_core.systems.free_flyer.online.OnlineResult`; its
+trajectory counts as feasible only when the independent verifier accepts it. Times are
+wall-clock, end to end, from the scene in to the trajectory out (one thread); ``solver_time``
+is the share the paper accounted (network forward pass + solver-reported times). Cost ratios
+are J / J* against the dataset's global optimum.
 """
 
 from __future__ import annotations
@@ -20,12 +20,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from coco_core.config import FreeFlyerConfig
-from coco_core.micp import ScipSettings, solve_micp
-from coco_core.online import OnlineResult, OnlineSettings, OnlineSolver
-from coco_core.problem import Scene, Structure
 from coco_core.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
-from coco_core.verify import verify
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
+from coco_core.systems.free_flyer.online import OnlineResult, OnlineSettings, OnlineSolver
+from coco_core.systems.free_flyer.problem import Scene, Structure
+from coco_core.systems.free_flyer.verify import verify
 
 #: A feasible solution counts as globally optimal within this relative cost.
 OPTIMAL_RTOL = 1e-3
@@ -148,7 +148,7 @@ def build_methods(
 ) -> dict:
     """The harness's methods: SCIP capped two ways, every predictor checkpoint found (first
     feasible candidate, the paper's rule), and CoCo keeping the best of ``extra_solves`` more."""
-    from coco_core.models import load_predictor
+    from coco_core.systems.free_flyer.predictors import load_predictor
 
     names = {
         "coco": "CoCo (CNN)",
@@ -182,8 +182,8 @@ def generalization(
     Returns (one row per cell and method, per-problem records).
     """
     from coco_core.data import load_dataset
-    from coco_core.models import load_predictor
     from coco_core.report import REFERENCE_GENERALIZATION
+    from coco_core.systems.free_flyer.predictors import load_predictor
 
     models = [load_predictor(p) for p in model_paths]
     rows, frames = [], []

@@ -15,7 +15,7 @@ import pandas as pd
 
 from coco_core.data import Dataset, load_dataset, read_manifest
 from coco_core.layout import artifact_paths
-from coco_core.strategies import StrategyDictionary, global_keys, strategy_masks
+from coco_core.systems.free_flyer.strategies import StrategyDictionary, global_keys, strategy_masks
 
 #: Workshop paper, Figure 2 / text (10,000 test problems, 5 steps, 8 obstacles, 10 ms cap).
 PAPER = pd.DataFrame(

@@ -33,7 +33,8 @@ import numpy as np
 import torch
 
 from coco_core.data import Dataset, concat_datasets, fingerprint, load_dataset, read_manifest
-from coco_core.models import (
+from coco_core.progress import progress
+from coco_core.systems.free_flyer.predictors import (
     KINDS,
     AssignmentPredictor,
     FitState,
@@ -43,7 +44,6 @@ from coco_core.models import (
     from_checkpoint,
     read_checkpoint,
 )
-from coco_core.progress import progress
 
 ORDER = ("coco", "fixed", "regression", "knn", "global")
 

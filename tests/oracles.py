@@ -6,9 +6,9 @@ import itertools
 
 import numpy as np
 
-from coco_core.config import FreeFlyerConfig
-from coco_core.pinned import PinnedProblem
-from coco_core.problem import N_FACES, Scene
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.pinned import PinnedProblem
+from coco_core.systems.free_flyer.problem import N_FACES, Scene
 
 
 def brute_force(config: FreeFlyerConfig, scene: Scene) -> tuple[float, np.ndarray | None]:

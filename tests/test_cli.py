@@ -5,7 +5,7 @@ import json
 import pytest
 
 from coco_core.__main__ import MAX_BOXES, MAX_LINE_CHARS, read_lines, solve_lines
-from coco_core.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
 
 CFG = FreeFlyerConfig()
 GOOD = {"x0": [0.2, 0.2, 0.0, 0.0], "obstacles": [[1.0, 1.5, 1.0, 1.5]]}
@@ -67,7 +67,7 @@ def test_overlong_lines_are_read_in_bounded_pieces(tmp_path):
 
 
 def _scene_lines(n):
-    from coco_core.sampler import sample_scene
+    from coco_core.systems.free_flyer.sampler import sample_scene
 
     scenes = [sample_scene(i, 7, CFG) for i in range(n)]
     return [
@@ -84,7 +84,7 @@ def _main(*args):
 
 
 def test_same_path_and_unwritable_out_are_refused_before_any_solve(tmp_path, monkeypatch, capsys):
-    from coco_core.online import OnlineSolver
+    from coco_core.systems.free_flyer.online import OnlineSolver
 
     calls = []
     monkeypatch.setattr(OnlineSolver, "solve", lambda self, scene: calls.append(scene))
@@ -188,8 +188,8 @@ def test_numeric_strings_booleans_and_nan_are_not_numbers():
 def test_settings_types_are_consistent():
     import numpy as np
 
-    from coco_core.models import TrainSettings
-    from coco_core.online import OnlineSettings
+    from coco_core.systems.free_flyer.online import OnlineSettings
+    from coco_core.systems.free_flyer.predictors import TrainSettings
 
     s = OnlineSettings(max_solves=np.int64(4), top_k=np.int32(2), time_budget=np.float32(0.02))
     assert type(s.max_solves) is int and s.max_solves == 4 and type(s.time_budget) is float

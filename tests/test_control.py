@@ -6,7 +6,6 @@ import threading
 import numpy as np
 import pytest
 
-from coco_core.config import FreeFlyerConfig
 from coco_core.control import (
     STATE_TOL,
     CocoPlanner,
@@ -17,11 +16,12 @@ from coco_core.control import (
     check_continuation,
     rollout,
 )
-from coco_core.micp import solve_micp
-from coco_core.pinned import PinnedProblem
-from coco_core.problem import Scene
-from coco_core.strategies import StrategyDictionary, masks_from_faces, strategy_masks
-from coco_core.verify import path_depth, verify
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.micp import solve_micp
+from coco_core.systems.free_flyer.pinned import PinnedProblem
+from coco_core.systems.free_flyer.problem import Scene
+from coco_core.systems.free_flyer.strategies import StrategyDictionary, masks_from_faces, strategy_masks
+from coco_core.systems.free_flyer.verify import path_depth, verify
 from tests.oracles import brute_force, independent_pinned_cost, tiny_scene
 
 KNOTS = FreeFlyerConfig(n_steps=3, n_obstacles=1)
@@ -350,7 +350,7 @@ def test_committed_path_model_drives_the_loop():
         pytest.skip(f"{DEFAULT_MODEL} not trained yet (make coverage)")
     ctl = Controller.load()
     assert ctl.config.collision == "path" and ctl.config.terminal == "rest"
-    from coco_core.sampler import sample_scene
+    from coco_core.systems.free_flyer.sampler import sample_scene
 
     scene = sample_scene(3, (11, 1), ctl.config)
     ctl.reset(obstacles=scene.boxes, goal=scene.xg)
@@ -388,8 +388,8 @@ def test_inference_runs_on_one_thread_whatever_the_environment():
 
     code = (
         "import numpy, torch, threadpoolctl\n"
-        "from coco_core.config import FreeFlyerConfig\n"
-        "from coco_core.online import OnlineSolver\n"
+        "from coco_core.systems.free_flyer.config import FreeFlyerConfig\n"
+        "from coco_core.systems.free_flyer.online import OnlineSolver\n"
         "from tests.test_control import GarbageNet\n"
         "before = max(i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas')\n"
         "OnlineSolver(GarbageNet(FreeFlyerConfig()), FreeFlyerConfig())\n"

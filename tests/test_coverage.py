@@ -8,13 +8,13 @@ import pytest
 import torch
 
 from coco_core import train as train_mod
-from coco_core.config import FreeFlyerConfig
 from coco_core.coverage import overlap_pairs
 from coco_core.dagger import main as dagger_main
 from coco_core.data import load_dataset, load_rows, make_profile
-from coco_core.models import load_predictor
-from coco_core.sampler import SamplerConfig, group_mode, sample_scene
-from coco_core.strategies import StrategyDictionary
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.predictors import load_predictor
+from coco_core.systems.free_flyer.sampler import SamplerConfig, group_mode, sample_scene
+from coco_core.systems.free_flyer.strategies import StrategyDictionary
 
 torch.set_num_threads(1)
 CFG = FreeFlyerConfig()

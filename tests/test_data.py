@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from coco_core.data import TIMING_COLUMNS, generate, load_dataset, load_rows, make_profile
-from coco_core.verify import is_feasible
+from coco_core.systems.free_flyer.verify import is_feasible
 from tests.datasets import REFERENCE_PROFILE as PROFILE
 
 

@@ -2,18 +2,18 @@ import numpy as np
 import pytest
 import torch
 
-from coco_core.config import FreeFlyerConfig
 from coco_core.data import load_dataset
-from coco_core.models import (
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.predictors import (
     KINDS,
     CocoCNN,
     FixedSizeCoco,
     load_predictor,
     read_checkpoint,
 )
-from coco_core.problem import N_FACES
-from coco_core.sampler import sample_scene
-from coco_core.strategies import StrategyDictionary, strategy_masks
+from coco_core.systems.free_flyer.problem import N_FACES
+from coco_core.systems.free_flyer.sampler import sample_scene
+from coco_core.systems.free_flyer.strategies import StrategyDictionary, strategy_masks
 
 torch.set_num_threads(1)
 
@@ -144,8 +144,8 @@ def test_cnn_overfits_a_tiny_dataset(data):
 
 def test_numpy_mirror_matches_torch_forward():
     """The online hot path's numpy net gives torch's log-probabilities."""
-    from coco_core.models import CocoCNN, FixedSizeCoco
-    from coco_core.sampler import sample_scene
+    from coco_core.systems.free_flyer.predictors import CocoCNN, FixedSizeCoco
+    from coco_core.systems.free_flyer.sampler import sample_scene
 
     cfg = FreeFlyerConfig()
     rng = np.random.default_rng(0)

@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 
 from coco_core.__main__ import solve_lines
-from coco_core.config import FreeFlyerConfig
 from coco_core.data import load_dataset
 from coco_core.evaluate import ScipCapped, run_method, summarize
-from coco_core.online import OnlineSettings, OnlineSolver, best_first, compatible_first
-from coco_core.strategies import StrategyDictionary, strategy_masks
-from coco_core.verify import verify
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver, best_first, compatible_first
+from coco_core.systems.free_flyer.strategies import StrategyDictionary, strategy_masks
+from coco_core.systems.free_flyer.verify import verify
 
 
 def test_best_first_is_exact_order():
@@ -104,8 +104,8 @@ def test_online_solver_with_oracle_finds_the_optimum(data):
 def test_screen_keeps_the_truth_and_drops_impossible_classes(data):
     """The per-obstacle screen never drops a problem's own class (it is feasible), and on other
     problems' classes it drops some: otherwise it would be doing nothing."""
-    from coco_core.online import screen_classes
-    from coco_core.pinned import PositionScreen
+    from coco_core.systems.free_flyer.online import screen_classes
+    from coco_core.systems.free_flyer.pinned import PositionScreen
 
     train, sd = data
     screen, oracle = PositionScreen(train.config), Oracle(train, sd)
@@ -158,7 +158,7 @@ def test_pair_screen_solves_what_screening_each_combination_solves(data):
 def test_early_first_candidate_keeps_the_screened_stream(data):
     """The first candidate, sent after screening only each obstacle's best class, and what
     follows are the stream of the full per-obstacle screen then the pairwise search."""
-    from coco_core.online import screen_classes
+    from coco_core.systems.free_flyer.online import screen_classes
 
     train, sd = data
     solver = OnlineSolver(Noisy(train, sd, 5), train.config, OnlineSettings(time_budget=1.0))
@@ -282,8 +282,8 @@ def test_solve_command_with_the_committed_model(tmp_path):
     import sys
 
     from coco_core.__main__ import DEFAULT_MODEL
-    from coco_core.problem import Scene
-    from coco_core.sampler import sample_scene
+    from coco_core.systems.free_flyer.problem import Scene
+    from coco_core.systems.free_flyer.sampler import sample_scene
 
     if not DEFAULT_MODEL.exists():
         pytest.skip("no committed paper model")

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coco_core.config import FreeFlyerConfig
-from coco_core.pinned import ClarabelSettings, PinnedProblem
-from coco_core.problem import Formulation, Scene
-from coco_core.verify import trajectory_cost, verify
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.pinned import ClarabelSettings, PinnedProblem
+from coco_core.systems.free_flyer.problem import Formulation, Scene
+from coco_core.systems.free_flyer.verify import trajectory_cost, verify
 from tests.oracles import tiny_scene
 
 #: the reference solved tightly, so that the comparison measures the condensed solve's error
@@ -138,7 +138,7 @@ def test_load_fast_path_equals_formulation(collision, terminal, big_m):
 def test_rejects_classes_equals_rejects(collision):
     """The screen's per-dictionary form (masks built once, strategies as (box, class) indices)
     gives exactly the verdicts of ``rejects`` on the gathered strategies."""
-    from coco_core.pinned import PositionScreen
+    from coco_core.systems.free_flyer.pinned import PositionScreen
 
     cfg = FreeFlyerConfig(n_steps=5, n_obstacles=4, collision=collision)
     screen, rng = PositionScreen(cfg), np.random.default_rng(2)

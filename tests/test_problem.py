@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from coco_core.config import FreeFlyerConfig
-from coco_core.micp import ScipSettings, solve_micp
-from coco_core.pinned import PinnedProblem
-from coco_core.problem import Formulation, Scene
-from coco_core.sampler import SamplerConfig, sample_scene
-from coco_core.verify import is_feasible, trajectory_cost, verify
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
+from coco_core.systems.free_flyer.pinned import PinnedProblem
+from coco_core.systems.free_flyer.problem import Formulation, Scene
+from coco_core.systems.free_flyer.sampler import SamplerConfig, sample_scene
+from coco_core.systems.free_flyer.verify import is_feasible, trajectory_cost, verify
 from tests.oracles import brute_force, independent_pinned_cost, tiny_scene
 
 CFG = FreeFlyerConfig()
@@ -200,7 +200,7 @@ def test_bad_configs_raise(field, value):
 def test_big_m_holds_for_every_accepted_box(big_m):
     """Every box Scene.check accepts gets faces whose relaxed row holds on the whole table (so a
     relaxed face never cuts off a point of it), whatever its size or position."""
-    from coco_core.problem import FACE_AXIS, FACE_SIGN, face_offsets
+    from coco_core.systems.free_flyer.problem import FACE_AXIS, FACE_SIGN, face_offsets
 
     cfg = CFG.replace(big_m=big_m)
     rng = np.random.default_rng(4)

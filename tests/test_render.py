@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from coco_core.render import box_coverage, render_queries, render_samples, render_scene
+from coco_core.systems.free_flyer.render import box_coverage, render_queries, render_samples, render_scene
 
 TABLE = (3.6576, 2.7432)
 WHITE, BLUE, RED = np.ones(3), np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
@@ -130,9 +130,9 @@ def test_rejects_bad_shapes():
 def test_patches_are_the_query_images_reordered():
     """render_patches holds render_scene's pixels (blue = 1 - R, query = 1 - B, G = 1 - both),
     each where a 3-level 2x2 conv stack reads it."""
-    from coco_core.config import FreeFlyerConfig
-    from coco_core.render import render_patches, render_scene
-    from coco_core.sampler import sample_scene
+    from coco_core.systems.free_flyer.config import FreeFlyerConfig
+    from coco_core.systems.free_flyer.render import render_patches, render_scene
+    from coco_core.systems.free_flyer.sampler import sample_scene
 
     cfg = FreeFlyerConfig()
     for i in range(3):
@@ -155,7 +155,7 @@ def test_patches_are_the_query_images_reordered():
 def test_patches_equal_the_gathered_form():
     """render_patches (outer product, then one gather into patch order) gives bit for bit what
     gathering the row and column coverages first gave, on overlapping and partly off-table boxes."""
-    from coco_core.render import _patch_order, box_coverage, render_patches
+    from coco_core.systems.free_flyer.render import _patch_order, box_coverage, render_patches
 
     rng = np.random.default_rng(4)
     r_idx, c_idx = (a.reshape(-1, 4) for a in _patch_order(32, 32, 3))

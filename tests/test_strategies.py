@@ -2,9 +2,14 @@ import numpy as np
 import pytest
 
 from coco_core.data import load_dataset
-from coco_core.pinned import PinnedProblem
-from coco_core.strategies import StrategyDictionary, faces_from_mask, global_keys, strategy_masks
-from coco_core.verify import verify
+from coco_core.systems.free_flyer.pinned import PinnedProblem
+from coco_core.systems.free_flyer.strategies import (
+    StrategyDictionary,
+    faces_from_mask,
+    global_keys,
+    strategy_masks,
+)
+from coco_core.systems.free_flyer.verify import verify
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +112,7 @@ def test_screen_never_rejects_a_feasible_candidate(data):
 def test_screen_batch_agrees_with_single_checks(data):
     """``rejects`` (many single-box strategies at once) gives what ``infeasible`` gives for
     each of them alone, on a mix that it accepts and rejects."""
-    from coco_core.pinned import PositionScreen
+    from coco_core.systems.free_flyer.pinned import PositionScreen
 
     train, _, _ = data
     n_obs, n_steps = train.obstacles.shape[1], train.config.n_steps
@@ -131,7 +136,7 @@ def test_pairwise_screen_is_the_combination_screen(data):
     """With intervals closed under travel, a combination fails the screen exactly when one of
     its strategies fails alone or two of them clash: ``conflicts`` decides what ``infeasible``
     decides, on problems' own strategies with one obstacle's step changed at random."""
-    from coco_core.pinned import PositionScreen
+    from coco_core.systems.free_flyer.pinned import PositionScreen
 
     train, _, _ = data
     screen, rng = PositionScreen(train.config), np.random.default_rng(6)

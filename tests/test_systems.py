@@ -16,9 +16,9 @@ from coco_core.generic.micp import solve_micp
 from coco_core.generic.online import OnlineSettings, OnlineSolver
 from coco_core.generic.pinned import PinnedProblem, Relaxation
 from coco_core.generic.predictors import Knn, TrainSettings, load_ranker, per_step_groups, train_kind
-from coco_core.micp import ScipSettings
 from coco_core.systems import StandardForm, get_system, names, register
 from coco_core.systems.cartpole import CartPoleConfig
+from coco_core.systems.free_flyer.micp import ScipSettings
 from tests.system_oracles import CartpoleModeQp, cartpole_brute_force, example_brute_force, example_pinned
 
 EXACT = ScipSettings(gap=1e-8)
@@ -273,7 +273,7 @@ def test_cli_cartpole_lines(tmp_path):
 
 
 def test_free_flyer_on_the_interface_matches_its_own_scip():
-    from coco_core.micp import solve_micp as free_flyer_scip
+    from coco_core.systems.free_flyer.micp import solve_micp as free_flyer_scip
 
     s = get_system("free_flyer", n_obstacles=2, n_steps=4)
     pinned = PinnedProblem(s)

@@ -5,10 +5,10 @@ trajectories, for the knot-only and the path-safe problem."""
 import numpy as np
 import pytest
 
-from coco_core import verify as fast
-from coco_core.config import FreeFlyerConfig
-from coco_core.pinned import PinnedProblem
-from coco_core.problem import dynamics
+from coco_core.systems.free_flyer import verify as fast
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.pinned import PinnedProblem
+from coco_core.systems.free_flyer.problem import dynamics
 from tests import verify_reference as ref
 from tests.oracles import tiny_scene
 

@@ -1,13 +1,13 @@
 """The verifier as first written (before issue 16 made it faster): per-check loops, no early
-exit. The tests hold :mod:`coco_core.verify` to exactly these results."""
+exit. The tests hold :mod:`coco_core.systems.free_flyer.verify` to exactly these results."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from coco_core.config import FreeFlyerConfig
-from coco_core.problem import Scene
-from coco_core.verify import TOL, Violation
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.problem import Scene
+from coco_core.systems.free_flyer.verify import TOL, Violation
 
 
 def verify(config: FreeFlyerConfig, scene: Scene, x, u, tol: float = TOL) -> list[Violation]:

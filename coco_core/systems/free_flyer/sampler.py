@@ -27,8 +27,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from coco_core.config import FreeFlyerConfig
-from coco_core.problem import Scene, inside_boxes
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.problem import Scene, inside_boxes
 
 
 @dataclass(frozen=True)

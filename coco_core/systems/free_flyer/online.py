@@ -4,7 +4,7 @@ scene -> one batched forward pass over all obstacles -> combinations of per-obst
 enumerated best-first by joint score -> pinned convex solves until the first feasible one that
 the independent verifier accepts, within a solve budget and a wall-clock budget.
 
-Screening (:class:`coco_core.pinned.PositionScreen`, a necessary condition: it never rejects a
+Screening (:class:`.pinned.PositionScreen`, a necessary condition: it never rejects a
 feasible strategy). Each obstacle's ``screen_depth`` best classes are checked alone against the
 positions reachable from the start; the impossible ones are dropped before enumeration, so
 ``top_k`` counts only classes that could hold. Each combination is checked again before its
@@ -47,12 +47,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coco_core import checks
-from coco_core.config import FreeFlyerConfig
-from coco_core.pinned import PinnedProblem
-from coco_core.problem import Scene
 from coco_core.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.pinned import PinnedProblem
+from coco_core.systems.free_flyer.problem import Scene
+from coco_core.systems.free_flyer.verify import verify
 from coco_core.threads import limit_threads
-from coco_core.verify import verify
 
 #: most strategies (obstacles x classes) in one pairwise clash table: it takes about
 #: MAX_CLASH_ROWS^2 * 2 * n_steps bytes while built (4096: ~170 MB at 5 steps), so with many

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coco_core.problem import FACE_AXIS, FACE_SIGN, N_FACES
+from coco_core.systems.free_flyer.problem import FACE_AXIS, FACE_SIGN, N_FACES
 
 #: A face counts as violated when the knot is more than this far (m) on its wrong side.
 VIOLATION_TOL = 1e-5

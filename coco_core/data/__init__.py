@@ -41,11 +41,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from coco_core import __version__
-from coco_core.config import FreeFlyerConfig
-from coco_core.micp import ScipSettings, solve_micp
-from coco_core.problem import Scene, Structure
-from coco_core.sampler import SamplerConfig, sample_scene
 from coco_core.solution import ERROR, OPTIMAL, STATUSES, Solution
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
+from coco_core.systems.free_flyer.problem import Scene, Structure
+from coco_core.systems.free_flyer.sampler import SamplerConfig, sample_scene
 
 SPLITS = {"train": 0, "test": 1}
 TIMING_COLUMNS = ("solve_time", "build_time")

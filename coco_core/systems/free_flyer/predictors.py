@@ -38,11 +38,11 @@ from torch import nn
 from torch.nn import functional as F
 
 from coco_core import __version__, checks
-from coco_core.config import FreeFlyerConfig
 from coco_core.data import Dataset
-from coco_core.problem import N_FACES, Scene
-from coco_core.render import render_patches, render_queries, render_samples
-from coco_core.strategies import StrategyDictionary, global_keys, strategy_masks
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.problem import N_FACES, Scene
+from coco_core.systems.free_flyer.render import render_patches, render_queries, render_samples
+from coco_core.systems.free_flyer.strategies import StrategyDictionary, global_keys, strategy_masks
 
 FORMAT = "coco-predictor"
 FORMAT_VERSION = 1
@@ -726,7 +726,7 @@ class NumpyMirror:
         raise ValueError("cannot split the head's first layer into conv features and extra inputs")
 
     def patches(self, pixels: np.ndarray, extra: np.ndarray) -> np.ndarray:
-        """Log-probabilities from :func:`coco_core.render.render_patches`' output: each conv
+        """Log-probabilities from :func:`.render.render_patches`' output: each conv
         layer one GEMM over contiguous patches, no transposes. The layers write into buffers
         kept per thread and row count (a fresh 128 KiB array per call is an mmap and its page
         faults); bias and ReLU run in place. The result is a new array."""
@@ -833,7 +833,7 @@ class _CocoNet(nn.Module):
 class CocoCNN(PerObstaclePredictor):
     """The paper's task-specific classifier; takes scenes with any number of obstacles.
 
-    Input: the query image (3 x 32 x 32, :mod:`coco_core.render`) through 3 conv layers of 16
+    Input: the query image (3 x 32 x 32, :mod:`.render`) through 3 conv layers of 16
     channels -> 256 features, concatenated with the scaled start state x0 (4) and, unlike the
     reference (``box_features=False`` restores it), the queried box's scaled coordinates (4):
     a 32-pixel image resolves the table only to ~10 cm, the coordinates give the exact geometry.

@@ -1,9 +1,9 @@
 """The free-flyer MICP as data: a validated scene and the formulation derived from it.
 
 :class:`Formulation` is the single source of truth for the constraints. The SCIP model
-(:mod:`coco_core.micp`), the pinned Clarabel problem (:mod:`coco_core.online`) and the cvxpy
+(:mod:`.micp`), the pinned Clarabel problem (:mod:`.pinned`) and the cvxpy
 view (:func:`Formulation.to_cvxpy`) all read its arrays; none of them types a constraint again.
-The verifier (:mod:`coco_core.verify`) deliberately does not use it.
+The verifier (:mod:`.verify`) deliberately does not use it.
 
 Variables are stacked as ``z = [x_0..x_N (4 each), u_0..u_{N-1} (2 each), epigraphs]``; the
 epigraph block exists only for the ``norm`` cost. Constraints follow Clarabel's convention
@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from coco_core.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
 
 N_FACES = 4
 #: face f constrains ``SIGN[f] * p[AXIS[f]] <= SIGN[f] * box[f]``

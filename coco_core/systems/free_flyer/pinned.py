@@ -1,6 +1,6 @@
 """The convex problem left when every binary is pinned, solved with Clarabel directly.
 
-Built once per (config, number of boxes) from :class:`coco_core.problem.Structure` and updated
+Built once per (config, number of boxes) from :class:`.problem.Structure` and updated
 in place per call, so no modelling layer runs on the online hot path.
 
 Compact rows. With y pinned, a relaxed big-M row ``SIGN p <= h + M`` is implied by the table
@@ -34,8 +34,9 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from coco_core.config import FreeFlyerConfig
-from coco_core.problem import (
+from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, Solution
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.problem import (
     FACE_AXIS,
     FACE_SIGN,
     N_FACES,
@@ -46,7 +47,6 @@ from coco_core.problem import (
     dynamics,
     face_table,
 )
-from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, Solution
 
 _SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
 _INFEASIBLE = {clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible}

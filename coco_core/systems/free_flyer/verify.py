@@ -1,7 +1,7 @@
 """An independent feasibility checker for free-flyer trajectories.
 
 It re-derives everything from the scene and the config's constants, with its own arithmetic,
-and shares no matrices with :mod:`coco_core.problem`: a bug in the formulation cannot hide
+and shares no matrices with :mod:`.problem`: a bug in the formulation cannot hide
 itself here. Every solution coco counts as feasible passes :func:`verify`.
 """
 
@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coco_core.config import FreeFlyerConfig
-from coco_core.problem import Scene
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.problem import Scene
 
 #: Absolute tolerance in SI units (m, m/s, m/s^2). Interior-point solvers stop at ~1e-7-1e-6
 #: relative accuracy; 1e-5 m is a hundredth of a millimetre, far below any physical margin.

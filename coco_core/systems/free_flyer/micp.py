@@ -1,6 +1,6 @@
 """Ground truth: the MICP solved to global optimality with SCIP through PySCIPOpt.
 
-The model is built directly from :class:`coco_core.problem.Formulation` (cvxpy's SCIP
+The model is built directly from :class:`.problem.Formulation` (cvxpy's SCIP
 interface costs ~15 ms per solve and rebuilds everything). One thread per solve: parallelise
 across processes, never inside SCIP (see ``shared/reference/solvers.md``).
 """
@@ -15,9 +15,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from coco_core.config import FreeFlyerConfig
-from coco_core.problem import N_FACES, Formulation, Scene, Structure
 from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT, Solution
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.problem import N_FACES, Formulation, Scene, Structure
 
 
 def set_limits(model, time_limit: float, gap: float, threads: int, seed: int) -> None:
