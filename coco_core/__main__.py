@@ -274,8 +274,8 @@ def stream(args, solve, counted: str) -> int:
 
 
 def run_solve(args) -> int:
+    from coco_core.learn.checkpoint import load_predictor
     from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
-    from coco_core.systems.free_flyer.predictors import load_predictor
 
     bad = path_error(args)
     if bad:

@@ -162,9 +162,9 @@ def bench_profile(data_root: Path, model: Path, n: int, progress: bool = True) -
     load (pinned problem and screen), rendering, the forward pass with screening and
     enumeration, the convex solves, the verification (one row per stage, median and p99)."""
     from coco_core.data import load_dataset
+    from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer.online import OnlineSolver
-    from coco_core.systems.free_flyer.predictors import load_predictor
 
     test = load_dataset(data_root, "test")
     predictor = load_predictor(model)
@@ -241,9 +241,9 @@ def bench_online(data_root: Path, model: Path, n: int, out: Path, progress: bool
     Each block's rows are appended to ``<out stem>_per_problem.csv`` as it is done, so an
     interrupted run resumes there."""
     from coco_core.data import load_dataset
+    from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer.online import OnlineSolver
-    from coco_core.systems.free_flyer.predictors import load_predictor
 
     test = load_dataset(data_root, "test")
     solver = OnlineSolver(load_predictor(model), test.config)  # limits the threads to one
@@ -310,9 +310,9 @@ def online_answers(data_root: Path, model: Path, n: int, progress: bool = True) 
     not depend on the machine's speed): status, cost and counts per problem. Two runs of this
     (before and after a change to the online path) must agree: see :func:`compare_answers`."""
     from coco_core.data import load_dataset
+    from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
-    from coco_core.systems.free_flyer.predictors import load_predictor
 
     test = load_dataset(data_root, "test")
     solver = OnlineSolver(load_predictor(model), test.config, OnlineSettings(time_budget=float("inf")))

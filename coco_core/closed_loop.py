@@ -49,7 +49,7 @@ def _model(name: str) -> Path:
 
 def controller_specs(path_config: FreeFlyerConfig) -> dict:
     """name -> (description, factory). Every factory builds a fresh Controller."""
-    from coco_core.systems.free_flyer.predictors import load_predictor
+    from coco_core.learn.checkpoint import load_predictor
 
     free = path_config.replace(terminal="free")
 

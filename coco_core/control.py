@@ -276,7 +276,7 @@ class Controller:
     @classmethod
     def load(cls, path: str | Path | None = None, **options) -> Controller:
         """CoCo from a checkpoint (default: :data:`DEFAULT_MODEL`, the committed path-safe model)."""
-        from coco_core.systems.free_flyer.predictors import load_predictor
+        from coco_core.learn.checkpoint import load_predictor
 
         path = Path(path) if path is not None else DEFAULT_MODEL
         if not path.exists():

@@ -72,8 +72,8 @@ def _write(df: pd.DataFrame, path: Path) -> None:
 def single_solve(model: Model, set_name: str, root: str, out: Path, n: int | None) -> pd.DataFrame:
     """Per-problem records of the online solver with this model on a test split."""
     from coco_core.data import load_dataset
+    from coco_core.learn.checkpoint import load_predictor
     from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
-    from coco_core.systems.free_flyer.predictors import load_predictor
 
     path = out / f"{model.name}__{set_name}.parquet"
     test = load_dataset(ROOT / root, "test")
@@ -97,7 +97,7 @@ def closed_loop(model: Model, set_name: str, root: str, out: Path, scenes: int, 
     from coco_core.closed_loop import run_episodes
     from coco_core.control import CocoPlanner, Controller
     from coco_core.data import load_dataset
-    from coco_core.systems.free_flyer.predictors import load_predictor
+    from coco_core.learn.checkpoint import load_predictor
 
     path = out / f"{model.name}__loop_{set_name}.parquet"
     if path.exists():

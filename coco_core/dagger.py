@@ -64,7 +64,7 @@ def collect_states(model: Path, roots: list[Path], episodes: int, steps: int, se
     """Roll the controller out; one row per visited state (DataFrame)."""
     from coco_core.closed_loop import run_episode
     from coco_core.control import CocoPlanner, Controller
-    from coco_core.systems.free_flyer.predictors import load_predictor
+    from coco_core.learn.checkpoint import load_predictor
 
     ctl = Controller(CocoPlanner(load_predictor(model)))
     data = {root: load_dataset(root, "train") for root in roots}

@@ -148,7 +148,7 @@ def build_methods(
 ) -> dict:
     """The harness's methods: SCIP capped two ways, every predictor checkpoint found (first
     feasible candidate, the paper's rule), and CoCo keeping the best of ``extra_solves`` more."""
-    from coco_core.systems.free_flyer.predictors import load_predictor
+    from coco_core.learn.checkpoint import load_predictor
 
     names = {
         "coco": "CoCo (CNN)",
@@ -182,8 +182,8 @@ def generalization(
     Returns (one row per cell and method, per-problem records).
     """
     from coco_core.data import load_dataset
+    from coco_core.learn.checkpoint import load_predictor
     from coco_core.report import REFERENCE_GENERALIZATION
-    from coco_core.systems.free_flyer.predictors import load_predictor
 
     models = [load_predictor(p) for p in model_paths]
     rows, frames = [], []

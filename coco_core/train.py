@@ -33,16 +33,14 @@ import numpy as np
 import torch
 
 from coco_core.data import Dataset, concat_datasets, fingerprint, load_dataset, read_manifest
+from coco_core.learn.checkpoint import KINDS, from_checkpoint, read_checkpoint
+from coco_core.learn.train_loop import FitState
 from coco_core.progress import progress
 from coco_core.systems.free_flyer.predictors import (
-    KINDS,
     AssignmentPredictor,
-    FitState,
     PerObstaclePredictor,
     Predictor,
     TorchPredictor,
-    from_checkpoint,
-    read_checkpoint,
 )
 
 ORDER = ("coco", "fixed", "regression", "knn", "global")

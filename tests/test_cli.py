@@ -188,8 +188,8 @@ def test_numeric_strings_booleans_and_nan_are_not_numbers():
 def test_settings_types_are_consistent():
     import numpy as np
 
+    from coco_core.learn.train_loop import TrainSettings
     from coco_core.systems.free_flyer.online import OnlineSettings
-    from coco_core.systems.free_flyer.predictors import TrainSettings
 
     s = OnlineSettings(max_solves=np.int64(4), top_k=np.int32(2), time_budget=np.float32(0.02))
     assert type(s.max_solves) is int and s.max_solves == 4 and type(s.time_budget) is float

@@ -11,8 +11,8 @@ from coco_core import train as train_mod
 from coco_core.coverage import overlap_pairs
 from coco_core.dagger import main as dagger_main
 from coco_core.data import load_dataset, load_rows, make_profile
+from coco_core.learn.checkpoint import load_predictor
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
-from coco_core.systems.free_flyer.predictors import load_predictor
 from coco_core.systems.free_flyer.sampler import SamplerConfig, group_mode, sample_scene
 from coco_core.systems.free_flyer.strategies import StrategyDictionary
 

@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from coco_core.__main__ import DEFAULT_MODEL, solve_lines
+from coco_core.learn.checkpoint import load_predictor, read_checkpoint, sha256_path
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
-from coco_core.systems.free_flyer.predictors import load_predictor, read_checkpoint, sha256_path
 from coco_core.systems.free_flyer.sampler import sample_scene
 
 CFG = FreeFlyerConfig()
@@ -25,7 +25,7 @@ def model():
 
 
 def test_committed_checkpoints_carry_a_matching_sha256():
-    from coco_core.systems.free_flyer.predictors import check_sha256
+    from coco_core.learn.checkpoint import check_sha256
 
     for path in sorted(DEFAULT_MODEL.parent.parent.glob("**/*.pt")):
         if path.name == "knn.pt" or path.name.endswith(".last.pt"):

@@ -36,17 +36,39 @@ def test_an_old_module_path_is_the_moved_module(old):
 
 def test_old_and_new_names_are_the_same_objects():
     from coco_core.config import FreeFlyerConfig as OldConfig
+    from coco_core.learn.checkpoint import load_predictor
     from coco_core.models import CocoCNN as OldCNN
     from coco_core.models import load_predictor as old_load
     from coco_core.online import OnlineSolver as OldSolver
     from coco_core.problem import Scene as OldScene
     from coco_core.systems.free_flyer.config import FreeFlyerConfig
     from coco_core.systems.free_flyer.online import OnlineSolver
-    from coco_core.systems.free_flyer.predictors import CocoCNN, load_predictor
+    from coco_core.systems.free_flyer.predictors import CocoCNN
     from coco_core.systems.free_flyer.problem import Scene
 
     assert OldConfig is FreeFlyerConfig and OldScene is Scene and OldSolver is OnlineSolver
     assert OldCNN is CocoCNN and old_load is load_predictor
+
+
+def test_every_name_of_the_old_models_module_is_its_new_home():
+    import coco_core.models as models
+    from coco_core.learn import checkpoint, numpy_engine, train_loop
+    from coco_core.systems.free_flyer import features, predictors
+
+    homes = [
+        (checkpoint, ("FORMAT", "KINDS", "load_predictor", "read_checkpoint", "from_checkpoint", "main")),
+        (checkpoint, ("save_atomic", "sha256_path", "write_sha256", "check_sha256", "config_differences")),
+        (train_loop, ("TrainSettings", "FitState", "EpochHook", "BatchHook", "_lr_at")),
+        (numpy_engine, ("NumpyMirror",)),
+        (features, ("scaled_states", "scaled_boxes", "problem_features")),
+        (predictors, ("Predictor", "TorchPredictor", "PerObstaclePredictor", "AssignmentPredictor", "mlp")),
+        (predictors, ("CocoCNN", "FixedSizeCoco", "RegressionBaseline", "KnnBaseline", "GlobalClassifier")),
+    ]
+    for module, names in homes:
+        for name in names:
+            assert getattr(models, name) is getattr(module, name), name
+    assert models._scene_arrays is features.scene_arrays
+    assert list(models.KINDS) == ["coco", "fixed", "regression", "knn", "global"]  # the old order
 
 
 def test_a_pickle_naming_an_old_path_loads():

@@ -8,7 +8,7 @@ import torch
 
 from coco_core import train as train_mod
 from coco_core.data import load_dataset
-from coco_core.systems.free_flyer.predictors import load_predictor, read_checkpoint
+from coco_core.learn.checkpoint import load_predictor, read_checkpoint
 
 torch.set_num_threads(1)
 

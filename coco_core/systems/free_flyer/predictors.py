@@ -2,33 +2,28 @@
 
 Every predictor is built from a :class:`FreeFlyerConfig`, learns from a training
 :class:`~coco_core.data.Dataset` with ``fit``, scores itself on held-out data with ``evaluate``
-and travels as one checkpoint file (``save`` / :func:`load_predictor`). Two kinds of output feed
-the online solver:
+and travels as one checkpoint file (``save`` /
+:func:`~coco_core.learn.checkpoint.load_predictor`, which finds the class by its registered
+``kind``). Two kinds of output feed the online solver:
 
 * per-obstacle predictors (:class:`CocoCNN`, :class:`FixedSizeCoco`) give
   ``obstacle_log_probs(scene) -> (n_obs, n_classes)`` over the classes of ``.dictionary``;
 * full-assignment predictors (:class:`RegressionBaseline`, :class:`KnnBaseline`,
   :class:`GlobalClassifier`) give ``candidates(scene, k)``: binaries (n_obs, N, 4) in try order.
 
-Inputs are scaled so that all features are O(1): positions (box coordinates included) divided by
-the table size, velocities by ``vel_max``; images are the renderer's [0, 1] RGB. The goal is not
-an input: the datasets fix it at ``config.goal`` (``prepare`` warns when it varies).
+The training loop is :class:`~coco_core.learn.train_loop.TorchFit`, the numpy copy of a net for
+the online path :class:`~coco_core.learn.numpy_engine.NumpyMirror`, the inputs
+:mod:`.features` (all O(1)) and :mod:`.render` (the [0, 1] RGB images). The goal is not an
+input: the datasets fix it at ``config.goal`` (``prepare`` warns when it varies).
 """
 
 from __future__ import annotations
 
-import copy
-import hashlib
 import math
-import os
-import sys
-import threading
 import time
 import warnings
 from collections import Counter
-from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import ClassVar
 
@@ -37,42 +32,29 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from coco_core import __version__, checks
+from coco_core import __version__
 from coco_core.data import Dataset
+from coco_core.learn.checkpoint import (
+    FORMAT,
+    FORMAT_VERSION,
+    _plain,
+    config_differences,
+    register_predictor,
+    save_atomic,
+    write_sha256,
+)
+from coco_core.learn.numpy_engine import NumpyMirror
+from coco_core.learn.train_loop import FitState, TorchFit, TrainSettings
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.features import problem_features, scaled_boxes, scaled_states, scene_arrays
 from coco_core.systems.free_flyer.problem import N_FACES, Scene
 from coco_core.systems.free_flyer.render import render_patches, render_queries, render_samples
 from coco_core.systems.free_flyer.strategies import StrategyDictionary, global_keys, strategy_masks
 
-FORMAT = "coco-predictor"
-FORMAT_VERSION = 1
 #: scenes per forward pass when scoring many scenes (bounds memory, not results)
 EVAL_SCENES = 512
 #: queries per distance matrix in the k-NN baseline (64 x 90k floats = 23 MB)
 KNN_CHUNK = 64
-
-
-# ---------------------------------------------------------------------------------------------
-# Features.
-
-
-def scaled_states(x0: np.ndarray, config: FreeFlyerConfig) -> np.ndarray:
-    """Start states (..., 4) with positions / table size and velocities / vel_max."""
-    px, py = config.pos_max
-    return (np.asarray(x0) / np.array([px, py, config.vel_max, config.vel_max])).astype(np.float32)
-
-
-def scaled_boxes(boxes: np.ndarray, config: FreeFlyerConfig) -> np.ndarray:
-    """Boxes (..., 4) as fractions of the table: ``[x_min, x_max] / px``, ``[y_min, y_max] / py``."""
-    px, py = config.pos_max
-    return (np.asarray(boxes) / np.array([px, px, py, py])).astype(np.float32)
-
-
-def problem_features(x0: np.ndarray, boxes: np.ndarray, config: FreeFlyerConfig) -> np.ndarray:
-    """The flat parameter vector [x0, all boxes] (B, 4 + 4 n_obs) of the fixed-size models."""
-    boxes = np.asarray(boxes)
-    flat = scaled_boxes(boxes, config).reshape(len(boxes), -1)
-    return np.concatenate([scaled_states(x0, config), flat], axis=1)
 
 
 def mlp(n_in: int, hidden: tuple[int, ...], n_out: int) -> nn.Sequential:
@@ -83,67 +65,6 @@ def mlp(n_in: int, hidden: tuple[int, ...], n_out: int) -> nn.Sequential:
         n_in = width
     layers.append(nn.Linear(n_in, n_out))
     return nn.Sequential(*layers)
-
-
-def _scene_arrays(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-    return scene.x0[None], scene.boxes[None]
-
-
-# ---------------------------------------------------------------------------------------------
-# Training settings and the base class.
-
-
-@dataclass(frozen=True)
-class TrainSettings:
-    """Optimiser (Adam with L2 weight decay, as the reference) and budget.
-
-    The learning rate warms up linearly, then follows a cosine to ``final_lr_ratio * lr``;
-    progress is whichever budget (epochs or ``max_seconds``) is more used up, so a wall-clock
-    cap still ends training at a low learning rate.
-    """
-
-    epochs: int = 20
-    batch_size: int = 512
-    lr: float = 2e-3
-    weight_decay: float = 1e-5
-    max_seconds: float | None = None
-    warmup_steps: int = 200
-    final_lr_ratio: float = 0.02
-
-    def __post_init__(self) -> None:
-        # numpy numbers are accepted; True, strings and None are refused (see coco_core.checks)
-        for name, minimum in (("epochs", 1), ("batch_size", 1), ("warmup_steps", 0)):
-            object.__setattr__(self, name, checks.integer(name, getattr(self, name), minimum))
-        for name in ("lr", "weight_decay", "final_lr_ratio"):
-            object.__setattr__(self, name, checks.number(name, getattr(self, name), 0.0))
-        if self.max_seconds is not None:
-            seconds = checks.number("max_seconds", self.max_seconds, 0.0, allow_inf=True)
-            object.__setattr__(self, "max_seconds", seconds)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-@dataclass
-class FitState:
-    """Everything needed to continue an interrupted ``fit``: stored in the "last" checkpoint."""
-
-    epoch: int = 0
-    step: int = 0
-    elapsed: float = 0.0
-    best_score: float = -math.inf
-    best_epoch: int = 0
-    best_state: dict | None = None
-    optimizer: dict | None = None
-    history: list | None = None
-    stopped_by: str = ""
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-EpochHook = Callable[[dict, bool, "FitState"], None]
-BatchHook = Callable[[float], None]
 
 
 class Predictor:
@@ -235,100 +156,36 @@ class Predictor:
 
     def save(self, path: str | Path, training: FitState | None = None) -> None:
         """Write the checkpoint atomically (a crash mid-write never clobbers the old file), and
-        its sha256 sidecar ``<path>.sha256``, checked by :func:`read_checkpoint`."""
+        its sha256 sidecar ``<path>.sha256``, checked by
+        :func:`~coco_core.learn.checkpoint.read_checkpoint`."""
         save_atomic(self.checkpoint(training), path)
         write_sha256(path)
 
-
-def _plain(obj):
-    """numpy scalars/arrays -> Python numbers/tensors, recursively (for ``weights_only`` loads)."""
-    if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_plain(v) for v in obj)
-    if isinstance(obj, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(obj))
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
-
-
-def save_atomic(obj: dict, path: str | Path) -> None:
-    """torch.save to a temporary file, fsync, then rename over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    @classmethod
+    def restore(
+        cls, ckpt: dict, config: FreeFlyerConfig | None = None, source: str = "checkpoint"
+    ) -> Predictor:
+        """Rebuild a predictor of this kind from its checkpoint dict (see
+        :func:`coco_core.learn.checkpoint.from_checkpoint`)."""
+        stored = FreeFlyerConfig.from_dict(ckpt["config"])
+        if config is not None:
+            diff = config_differences(stored, config, ("n_obstacles",) if cls.any_obstacle_count else ())
+            if diff:
+                raise ValueError(
+                    f"{source}: the {ckpt['kind']} predictor was trained for another config: "
+                    + "; ".join(diff)
+                )
+        model = cls(stored, seed=ckpt["seed"], **ckpt["hparams"])
+        model.n_obstacles = ckpt["n_obstacles"]
+        model.info = dict(ckpt.get("info") or {})
+        if ckpt["dictionary"] is not None:
+            model.dictionary = StrategyDictionary.from_dict(ckpt["dictionary"])
+        model._set_state(ckpt["state"])
+        return model
 
 
-def sha256_path(path: str | Path) -> Path:
-    """The checksum sidecar of a checkpoint: ``<file>.sha256``, in ``sha256sum`` format."""
-    path = Path(path)
-    return path.with_name(path.name + ".sha256")
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def write_sha256(path: str | Path) -> Path:
-    """Write (atomically) the sidecar ``<path>.sha256`` of an existing checkpoint."""
-    path, side = Path(path), sha256_path(path)
-    tmp = side.with_name(side.name + ".tmp")
-    tmp.write_text(f"{file_sha256(path)}  {path.name}\n")
-    os.replace(tmp, side)
-    return side
-
-
-def check_sha256(path: str | Path) -> None:
-    """Raise if the checkpoint does not match its sidecar; warn if it has none."""
-    path, side = Path(path), sha256_path(path)
-    if not side.exists():
-        warnings.warn(
-            f"{path} has no {side.name}: its integrity cannot be checked "
-            f"(write one with `make checksums` once you trust the file)",
-            stacklevel=3,
-        )
-        return
-    parts = side.read_text().split()
-    want = parts[0].lower() if parts else ""
-    if len(want) != 64 or any(c not in "0123456789abcdef" for c in want):
-        raise ValueError(f"{side}: not a sha256 sidecar (expected '<64 hex digits>  {path.name}')")
-    got = file_sha256(path)
-    if got != want:
-        raise ValueError(
-            f"{path}: sha256 {got} does not match {side.name} ({want}); the checkpoint is corrupt "
-            "or was replaced: restore it (git checkout / retrain), or if you trust it, rewrite the "
-            "sidecar with `make checksums`"
-        )
-
-
-# ---------------------------------------------------------------------------------------------
-# Neural predictors: one training loop for all.
-
-
-def _lr_at(s: TrainSettings, step: int, total_steps: int, elapsed: float) -> float:
-    """Linear warm-up (at most 5 % of the steps), then cosine decay by the more advanced budget."""
-    warmup = min(s.warmup_steps, total_steps // 20)
-    if step < warmup:
-        return s.lr * (step + 1) / warmup
-    progress = (step - warmup) / max(1, total_steps - warmup)
-    if s.max_seconds:
-        progress = max(progress, elapsed / s.max_seconds)
-    cos = 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
-    return s.lr * (s.final_lr_ratio + (1.0 - s.final_lr_ratio) * cos)
-
-
-class TorchPredictor(Predictor):
-    """A predictor backed by a torch module ``self.net``.
+class TorchPredictor(TorchFit, Predictor):
+    """A predictor backed by a torch module ``self.net``, trained by :class:`TorchFit`'s loop.
 
     Subclasses define the samples (``_samples``: arrays built once per dataset), how a batch of
     sample indices becomes tensors (``_batch``), the loss, and additive per-batch statistics
@@ -338,174 +195,6 @@ class TorchPredictor(Predictor):
     def __init__(self, config: FreeFlyerConfig, seed: int = 0, **hparams):
         super().__init__(config, seed, **hparams)
         self.net: nn.Module | None = None
-
-    def _build(self) -> nn.Module:
-        raise NotImplementedError
-
-    def _samples(self, data: Dataset) -> dict:
-        raise NotImplementedError
-
-    def _batch(self, samples: dict, idx: np.ndarray) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
-        raise NotImplementedError
-
-    def _loss(self, out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
-
-    def _stats(self, out: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
-        raise NotImplementedError
-
-    def _metrics(self, sums: dict[str, float]) -> dict[str, float]:
-        raise NotImplementedError
-
-    def n_parameters(self) -> int:
-        return 0 if self.net is None else sum(p.numel() for p in self.net.parameters())
-
-    def ensure_built(self, train: Dataset) -> None:
-        """Prepare and build the network unless a loaded checkpoint already did."""
-        if self.net is None:
-            self.prepare(train)
-            torch.manual_seed(self.seed)
-            self.net = self._build()
-
-    def _state(self) -> dict:
-        return {"net": self.net.state_dict() if self.net is not None else None}
-
-    def _set_state(self, state: dict) -> None:
-        torch.manual_seed(self.seed)
-        self.net = self._build()
-        self.net.load_state_dict(state["net"])
-        self.net.eval()
-
-    @torch.inference_mode()
-    def evaluate(self, data: Dataset, batch_size: int = 1024) -> dict[str, float]:
-        """Scores on a dataset (loss and the kind's metrics)."""
-        if self.net is None:
-            raise RuntimeError("model is not trained")
-        self.net.eval()
-        samples = self._samples(data)
-        sums: Counter = Counter()
-        for start in range(0, samples["n"], batch_size):
-            idx = np.arange(start, min(start + batch_size, samples["n"]))
-            inputs, target = self._batch(samples, idx)
-            sums.update(self._stats(self.net(*inputs), target))
-        return self._metrics(dict(sums))
-
-    def fit(
-        self,
-        train: Dataset,
-        val: Dataset | None = None,
-        settings: TrainSettings | None = None,
-        on_batch: BatchHook | None = None,
-        on_epoch: EpochHook | None = None,
-        resume: FitState | None = None,
-    ) -> FitState:
-        """Train; keeps (and ends with) the weights of the best epoch by the primary val metric.
-
-        ``on_epoch(row, is_best, state)`` runs after every epoch with its learning-curve row,
-        while the model holds that epoch's weights; ``resume`` continues from a saved
-        :class:`FitState`. Batches are assembled (rendered) one ahead in a helper thread.
-        """
-        # Weight decay drives unused weights into float32 subnormals, and matmuls over those run
-        # ~60x slower on x86 (measured: 93 ms against 1.5 ms for a 256x512 @ 512x512 step);
-        # flushing them to zero costs nothing in accuracy. Restored after training.
-        flushing = torch.set_flush_denormal(True)
-        try:
-            return self._fit(train, val, settings, on_batch, on_epoch, resume)
-        finally:
-            self._mirror = None  # the weights changed: PerObstaclePredictor.mirror copies them anew
-            if flushing:
-                torch.set_flush_denormal(False)
-
-    def _fit(self, train, val, settings, on_batch, on_epoch, resume) -> FitState:
-        s = settings or self.train_settings()
-        self.ensure_built(train)
-        samples = self._train_samples(train)
-        state = resume or FitState(history=[])
-        state.stopped_by = ""
-        opt = torch.optim.Adam(self.net.parameters(), lr=s.lr, weight_decay=s.weight_decay)
-        if state.optimizer is not None:
-            opt.load_state_dict(state.optimizer)
-        total = s.epochs * math.ceil(samples["n"] / s.batch_size)
-        self.info["train_settings"] = s.to_dict()
-        eval_time = 0.0
-        while not self._stop(state, s, eval_time):
-            t0 = time.perf_counter() - state.elapsed
-            loss, n_batches = self._train_epoch(samples, opt, s, state, total, t0, eval_time, on_batch)
-            if n_batches == 0:
-                break
-            t_eval = time.perf_counter()
-            scores = self.evaluate(val if val is not None else train)
-            eval_time = time.perf_counter() - t_eval
-            state.epoch += 1
-            state.elapsed = time.perf_counter() - t0
-            self._end_epoch(state, loss, scores, opt, on_epoch)
-        if state.best_state is not None:
-            self.net.load_state_dict(state.best_state)
-        self.net.eval()
-        return state
-
-    @staticmethod
-    def _stop(state: FitState, s: TrainSettings, eval_time: float) -> bool:
-        """Before an epoch: out of epochs, or (after the first) out of wall-clock time."""
-        if state.epoch >= s.epochs:
-            state.stopped_by = "epochs"
-        elif state.epoch and s.max_seconds and state.elapsed + eval_time >= s.max_seconds:
-            state.stopped_by = "max_seconds"
-        return bool(state.stopped_by)
-
-    def _train_samples(self, data: Dataset) -> dict:
-        return self._samples(data)
-
-    def _train_epoch(self, samples, opt, s, state, total, t0, eval_time, on_batch) -> tuple[float, int]:
-        """One pass over a fresh permutation; stops early (after at least one step) when the
-        wall-clock budget, less the time the last evaluation took, is spent."""
-        self.net.train()
-        perm = np.random.default_rng([self.seed, state.epoch]).permutation(samples["n"])
-        total_loss, n_seen, n_batches = 0.0, 0, 0
-        for inputs, target in self._prefetch(samples, perm, s.batch_size):
-            elapsed = time.perf_counter() - t0
-            if s.max_seconds and n_batches and elapsed + eval_time >= s.max_seconds:
-                state.stopped_by = "max_seconds"
-                break
-            for group in opt.param_groups:
-                group["lr"] = _lr_at(s, state.step, total, elapsed)
-            loss = self._loss(self.net(*inputs), target)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            state.step += 1
-            value = float(loss.detach())
-            total_loss += value * len(target)
-            n_seen += len(target)
-            n_batches += 1
-            if on_batch is not None:
-                on_batch(value)
-        return total_loss / max(1, n_seen), n_batches
-
-    def _prefetch(self, samples: dict, perm: np.ndarray, batch_size: int):
-        """Yield the batches of ``perm`` in order, building the next one while this one trains."""
-        with ThreadPoolExecutor(max_workers=1) as pool:
-            ahead = None
-            for start in range(0, len(perm), batch_size):
-                job = pool.submit(self._batch, samples, perm[start : start + batch_size])
-                if ahead is not None:
-                    yield ahead.result()
-                ahead = job
-            if ahead is not None:
-                yield ahead.result()
-
-    def _end_epoch(self, state: FitState, loss: float, scores: dict, opt, on_epoch) -> None:
-        row = {"epoch": state.epoch, "train_loss": loss, **{f"val_{k}": v for k, v in scores.items()}}
-        row["seconds"] = state.elapsed
-        state.history.append(row)
-        score = scores[self.primary_metric]
-        is_best = score > state.best_score
-        if is_best:
-            state.best_score, state.best_epoch = score, state.epoch
-            state.best_state = copy.deepcopy(self.net.state_dict())
-        state.optimizer = opt.state_dict()
-        if on_epoch is not None:
-            on_epoch(row, is_best, state)
 
 
 def _class_stats(logits: torch.Tensor, labels: torch.Tensor, ks: tuple[int, ...]) -> dict[str, float]:
@@ -632,7 +321,7 @@ class PerObstaclePredictor(_Classification, TorchPredictor):
         given) receives the seconds spent building inputs (``render``) and in the net.
         """
         t0 = time.perf_counter()
-        x0, boxes = _scene_arrays(scene)
+        x0, boxes = scene_arrays(scene)
         self.check_obstacles(boxes.shape[1])
         if boxes.shape[1] == 0:
             return np.zeros((0, len(self.dictionary)), np.float32)
@@ -662,151 +351,8 @@ class PerObstaclePredictor(_Classification, TorchPredictor):
         """Forget the numpy copy: the next forward pass copies the net's weights again."""
         self._mirror = None
 
-
-class NumpyMirror:
-    """A trained per-obstacle net as numpy: conv layers with kernel = stride as patch matmuls,
-    then the ReLU MLP, then log-softmax. Mirrors ``_CocoNet`` and ``_MlpNet`` exactly (tests
-    compare it with torch)."""
-
-    def __init__(self, net: nn.Module, dtype=np.float32):
-        with torch.no_grad():
-            convs = [m for m in getattr(net, "conv", []) if isinstance(m, nn.Conv2d)]
-            for m in convs:
-                if m.kernel_size != m.stride or m.padding != (0, 0) or m.kernel_size != (2, 2):
-                    raise ValueError("NumpyMirror handles 2x2 stride-2 convolutions without padding only")
-            # float64 on purpose: weight decay leaves float32 subnormals in the weights, and
-            # float32 matmuls over subnormals run ~20x slower; in float64 they are normal numbers.
-            self.convs = [
-                (
-                    m.weight.permute(2, 3, 1, 0).reshape(-1, m.out_channels).double().numpy(),
-                    m.bias.double().numpy(),
-                )
-                for m in convs
-            ]
-            head = net.head if hasattr(net, "head") else net.body
-            self.linears = [
-                (m.weight.T.double().numpy().copy(), m.bias.double().numpy())
-                for m in head
-                if isinstance(m, nn.Linear)
-            ]
-        self.fused = self._fuse(dtype) if len(self.convs) and self.convs[0][0].shape[0] == 12 else None
-        self._scratch = threading.local()  # patches' buffers, per thread
-
-    def _fuse(self, dtype) -> list:
-        """Weights for :meth:`patches`: the first layer takes (blue, query) instead of RGB, and
-        the head's first layer reads the conv features in (row, column, channel) order.
-        float32 weights have their subnormals flushed to zero (they would slow every matmul)."""
-
-        def cast(a):
-            a = np.asarray(a, dtype)
-            a[np.abs(a) < np.finfo(dtype).tiny] = 0.0
-            return a
-
-        w1, b1 = self.convs[0]
-        w1 = w1.reshape(2, 2, 3, -1)  # (dy, dx, RGB, out); RGB = (1 - blue, 1 - blue - q, 1 - q)
-        blue, query = -(w1[:, :, 0] + w1[:, :, 1]).reshape(4, -1), -(w1[:, :, 1] + w1[:, :, 2]).reshape(4, -1)
-        first = (cast(np.vstack([blue, query])), cast(b1 + w1.sum(axis=(0, 1, 2))))
-        layers = [(cast(w), cast(b)) for w, b in self.convs[1:]]
-        w0, b0 = self.linears[0]
-        c = self.convs[-1][0].shape[1]
-        n_conv = w0.shape[0] - self._n_extra(w0, c)
-        side = int(round((n_conv // c) ** 0.5))
-        conv_rows = w0[:n_conv].reshape(c, side, side, -1).transpose(1, 2, 0, 3).reshape(n_conv, -1)
-        head = [(cast(np.vstack([conv_rows, w0[n_conv:]])), cast(b0))]
-        head += [(cast(w), cast(b)) for w, b in self.linears[1:]]
-        return [first, layers, head]
-
-    @staticmethod
-    def _n_extra(w0: np.ndarray, c: int) -> int:
-        """Rows of the head's first layer that are not conv features (x0 and the box: 8 or 4)."""
-        for extra in (8, 4):
-            side2 = (w0.shape[0] - extra) / c
-            if side2 == int(side2) and int(side2**0.5) ** 2 == int(side2):
-                return extra
-        raise ValueError("cannot split the head's first layer into conv features and extra inputs")
-
-    def patches(self, pixels: np.ndarray, extra: np.ndarray) -> np.ndarray:
-        """Log-probabilities from :func:`.render.render_patches`' output: each conv
-        layer one GEMM over contiguous patches, no transposes. The layers write into buffers
-        kept per thread and row count (a fresh 128 KiB array per call is an mmap and its page
-        faults); bias and ReLU run in place. The result is a new array."""
-        first, layers, head = self.fused
-        n = len(pixels)
-        key = (pixels.shape, extra.shape)
-        bufs = getattr(self._scratch, "bufs", None)
-        if bufs is None or bufs[0] != key:
-            bufs = self._scratch.bufs = (key, *self._buffers(pixels.shape, extra.shape[1]))
-        convs, biases, feats, hidden = bufs[1:]
-        x = pixels.reshape(-1, 8)
-        for (w, _), out, b in zip((first, *layers), convs, biases):
-            np.matmul(x.reshape(-1, w.shape[0]), w, out=out)
-            flat = out.reshape(n, -1)
-            flat += b  # one obstacle's biases per row: a 16-wide broadcast is a slow inner loop
-            np.maximum(flat, 0.0, out=flat)
-            x = out
-        n_conv = x.size // n
-        feats[:, :n_conv] = x.reshape(n, -1)
-        feats[:, n_conv:] = extra
-        h = feats
-        for (w, b), out in zip(head[:-1], hidden):
-            np.matmul(h, w, out=out)
-            out += b
-            np.maximum(out, 0.0, out=out)
-            h = out
-        w, b = head[-1]
-        h = h @ w
-        h += b
-        h -= h.max(axis=1, keepdims=True)
-        # exp of a shifted logit below -87 is a float32 subnormal (or 0), ~10x slower to
-        # compute; such terms (< 2e-38 each, beside the max's 1) are summed as 0 instead
-        e = np.maximum(h, -87.0)
-        np.exp(e, out=e)
-        e *= h > -87.0
-        h -= np.log(e.sum(axis=1, keepdims=True))
-        return h
-
-    def _buffers(self, shape: tuple, n_extra: int) -> tuple:
-        """Scratch arrays for :meth:`patches` on pixels of ``shape``: per conv layer the output
-        and its bias tiled over one obstacle's patches, the head's input, per hidden head layer."""
-        first, layers, head = self.fused
-        dtype = head[0][0].dtype
-        size, convs, biases = int(np.prod(shape)), [], []
-        for w, b in (first, *layers):
-            size = size // w.shape[0]
-            convs.append(np.empty((size, w.shape[1]), dtype))
-            biases.append(np.tile(b, size // shape[0]))
-            size *= w.shape[1]
-        feats = np.empty((shape[0], head[0][0].shape[0]), dtype)
-        hidden = [np.empty((shape[0], w.shape[1]), dtype) for w, _ in head[:-1]]
-        return convs, biases, feats, hidden
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state.pop("_scratch", None)  # per-thread buffers: neither picklable nor worth copying
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        self._scratch = threading.local()
-
-    def __call__(self, *inputs: np.ndarray) -> np.ndarray:
-        if self.convs:
-            image, extra = inputs
-            x = image.transpose(0, 2, 3, 1).astype(np.float64)  # NHWC
-            for w, b in self.convs:
-                n, h, wd, c = x.shape
-                x = x.reshape(n, h // 2, 2, wd // 2, 2, c).transpose(0, 1, 3, 2, 4, 5)
-                # one 2-D GEMM over all patches (a 4-D matmul loops over small ones)
-                x = np.maximum(x.reshape(-1, 4 * c) @ w + b, 0.0).reshape(n, h // 2, wd // 2, -1)
-            h = np.concatenate([x.transpose(0, 3, 1, 2).reshape(len(x), -1), extra], axis=1)
-        else:
-            h = inputs[0].astype(np.float64)
-        for i, (w, b) in enumerate(self.linears):
-            h = h @ w + b
-            if i + 1 < len(self.linears):
-                np.maximum(h, 0.0, out=h)
-        h = h - h.max(axis=1, keepdims=True)
-        return h - np.log(np.exp(h).sum(axis=1, keepdims=True))
+    def _weights_changed(self) -> None:
+        self.refresh_mirror()  # after fit: the mirror copies the new weights on next use
 
 
 class _CocoNet(nn.Module):
@@ -830,6 +376,7 @@ class _CocoNet(nn.Module):
         return self.head(torch.cat([self.conv(image), extra], dim=1))
 
 
+@register_predictor
 class CocoCNN(PerObstaclePredictor):
     """The paper's task-specific classifier; takes scenes with any number of obstacles.
 
@@ -895,6 +442,7 @@ class _MlpNet(nn.Module):
         return self.body(features)
 
 
+@register_predictor
 class FixedSizeCoco(PerObstaclePredictor):
     """The earlier CoCo classifier: MLP on [x0, all boxes, one-hot obstacle index].
 
@@ -942,7 +490,7 @@ class AssignmentPredictor(Predictor):
 
     def candidates(self, scene: Scene, k: int = 1) -> list[np.ndarray]:
         """Up to k distinct int8 assignments (n_obs, N, 4), best first."""
-        return self.candidates_batch(*_scene_arrays(scene), k)[0]
+        return self.candidates_batch(*scene_arrays(scene), k)[0]
 
     def hit_rates(self, data: Dataset, k: int) -> dict[str, float]:
         """Share of problems whose exact MICP assignment is the first / among the first k."""
@@ -988,6 +536,7 @@ class _ProblemTorchPredictor(TorchPredictor, AssignmentPredictor):
         return self.net(torch.from_numpy(problem_features(x0, boxes, self.config)))
 
 
+@register_predictor
 class RegressionBaseline(_ProblemTorchPredictor):
     """After Masti & Bemporad: an MLP regresses every binary (BCE), the output is rounded.
 
@@ -1054,59 +603,7 @@ class RegressionBaseline(_ProblemTorchPredictor):
         return out
 
 
-class GlobalClassifier(_Classification, _ProblemTorchPredictor):
-    """After Bertsimas & Stellato: one class per full binary assignment, an MLP ranks them.
-
-    Paper-scale data has tens of thousands of distinct assignments, most seen once; only the
-    ``max_classes`` most frequent training assignments (ties: first seen) become classes.
-    Problems of the others are left out of the loss and count as misses.
-    """
-
-    kind = "global"
-    defaults = {"hidden": (128, 128, 128), "max_classes": 10_000}
-    train_defaults = {"epochs": 60, "batch_size": 256, "lr": 1e-3}
-    metric_names = ("top1", "top3")
-    ks: ClassVar[tuple[int, ...]] = (1, 3)
-
-    def prepare(self, train: Dataset) -> None:
-        super().prepare(train)
-        keys = global_keys(train.y)
-        counts = Counter(keys)
-        first = {}
-        for i, key in enumerate(keys):
-            first.setdefault(key, i)
-        order = sorted(counts, key=lambda key: (-counts[key], first[key]))[: self.hparams["max_classes"]]
-        self.assignments = np.stack([train.y[first[key]] for key in order]).astype(np.int8)
-        self._lookup = {key: c for c, key in enumerate(order)}
-        self.info.update(n_classes=len(order), n_distinct=len(counts))
-        self.info["train_coverage"] = sum(counts[key] for key in order) / len(keys)
-
-    def _n_outputs(self) -> int:
-        return len(self.assignments)
-
-    def _train_samples(self, data: Dataset) -> dict:
-        """Training skips problems whose assignment is not a class: they carry no gradient."""
-        samples = self._samples(data)
-        keep = torch.from_numpy(np.flatnonzero(samples["targets"].numpy() >= 0))
-        return {"n": len(keep), "features": samples["features"][keep], "targets": samples["targets"][keep]}
-
-    def _targets(self, data: Dataset) -> torch.Tensor:
-        return torch.tensor([self._lookup.get(key, -1) for key in global_keys(data.y)], dtype=torch.int64)
-
-    def candidates_batch(self, x0: np.ndarray, boxes: np.ndarray, k: int) -> list[list[np.ndarray]]:
-        logits = self._logits(x0, boxes)
-        top = logits.topk(min(k, logits.shape[1]), dim=1).indices.numpy()
-        return [list(self.assignments[row]) for row in top]
-
-    def _state(self) -> dict:
-        return {**super()._state(), "assignments": torch.from_numpy(self.assignments)}
-
-    def _set_state(self, state: dict) -> None:
-        self.assignments = state["assignments"].numpy().astype(np.int8)
-        self._lookup = {key: c for c, key in enumerate(global_keys(self.assignments))}
-        super()._set_state(state)
-
-
+@register_predictor
 class KnnBaseline(AssignmentPredictor):
     """After Zhu & Martius: assignments of the nearest training problems, in order of distance.
 
@@ -1202,85 +699,55 @@ class KnnBaseline(AssignmentPredictor):
         return 0
 
 
-# ---------------------------------------------------------------------------------------------
-# Loading.
+@register_predictor
+class GlobalClassifier(_Classification, _ProblemTorchPredictor):
+    """After Bertsimas & Stellato: one class per full binary assignment, an MLP ranks them.
 
-KINDS: dict[str, type[Predictor]] = {
-    c.kind: c for c in (CocoCNN, FixedSizeCoco, RegressionBaseline, KnnBaseline, GlobalClassifier)
-}
-
-
-def config_differences(a: FreeFlyerConfig, b: FreeFlyerConfig, ignore: tuple[str, ...] = ()) -> list[str]:
-    """Fields where two configs differ, as 'name: a != b'."""
-    da, db = a.to_dict(), b.to_dict()
-    return [f"{k}: {da[k]!r} != {db[k]!r}" for k in da if k not in ignore and da[k] != db[k]]
-
-
-def read_checkpoint(path: str | Path) -> dict:
-    """The checkpoint dict, checked against its sha256 sidecar (see :func:`check_sha256`: a
-    mismatch is an error, a missing sidecar a warning) and for format."""
-    check_sha256(path)
-    try:
-        ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as exc:  # unpickling, zip and torch errors alike: the file is unreadable
-        raise ValueError(f"{path}: not a readable checkpoint ({exc})") from exc
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise ValueError(f"{path}: not a coco predictor checkpoint")
-    if ckpt.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: checkpoint format {ckpt.get('format_version')}, expected {FORMAT_VERSION}")
-    if ckpt.get("kind") not in KINDS:
-        raise ValueError(f"{path}: unknown predictor kind {ckpt.get('kind')!r}")
-    return ckpt
-
-
-def from_checkpoint(
-    ckpt: dict, config: FreeFlyerConfig | None = None, source: str = "checkpoint"
-) -> Predictor:
-    """Rebuild a predictor; refuses another problem config than ``config`` (when given).
-
-    Predictors that take any number of obstacles (CocoCNN) accept a config that differs only
-    in ``n_obstacles``.
+    Paper-scale data has tens of thousands of distinct assignments, most seen once; only the
+    ``max_classes`` most frequent training assignments (ties: first seen) become classes.
+    Problems of the others are left out of the loss and count as misses.
     """
-    cls = KINDS[ckpt["kind"]]
-    stored = FreeFlyerConfig.from_dict(ckpt["config"])
-    if config is not None:
-        diff = config_differences(stored, config, ("n_obstacles",) if cls.any_obstacle_count else ())
-        if diff:
-            raise ValueError(
-                f"{source}: the {ckpt['kind']} predictor was trained for another config: " + "; ".join(diff)
-            )
-    model = cls(stored, seed=ckpt["seed"], **ckpt["hparams"])
-    model.n_obstacles = ckpt["n_obstacles"]
-    model.info = dict(ckpt.get("info") or {})
-    if ckpt["dictionary"] is not None:
-        model.dictionary = StrategyDictionary.from_dict(ckpt["dictionary"])
-    model._set_state(ckpt["state"])
-    return model
 
+    kind = "global"
+    defaults = {"hidden": (128, 128, 128), "max_classes": 10_000}
+    train_defaults = {"epochs": 60, "batch_size": 256, "lr": 1e-3}
+    metric_names = ("top1", "top3")
+    ks: ClassVar[tuple[int, ...]] = (1, 3)
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m coco_core.models checksum FILE...``: write each checkpoint's sha256 sidecar."""
-    import argparse
+    def prepare(self, train: Dataset) -> None:
+        super().prepare(train)
+        keys = global_keys(train.y)
+        counts = Counter(keys)
+        first = {}
+        for i, key in enumerate(keys):
+            first.setdefault(key, i)
+        order = sorted(counts, key=lambda key: (-counts[key], first[key]))[: self.hparams["max_classes"]]
+        self.assignments = np.stack([train.y[first[key]] for key in order]).astype(np.int8)
+        self._lookup = {key: c for c, key in enumerate(order)}
+        self.info.update(n_classes=len(order), n_distinct=len(counts))
+        self.info["train_coverage"] = sum(counts[key] for key in order) / len(keys)
 
-    ap = argparse.ArgumentParser(prog="python -m coco_core.models")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    c = sub.add_parser("checksum", help="write <file>.sha256 next to each checkpoint")
-    c.add_argument("files", type=Path, nargs="+")
-    args = ap.parse_args(argv)
-    for path in args.files:
-        if not path.is_file():
-            print(f"error: {path} is not a file", file=sys.stderr)
-            return 2
-        print(write_sha256(path))
-    return 0
+    def _n_outputs(self) -> int:
+        return len(self.assignments)
 
+    def _train_samples(self, data: Dataset) -> dict:
+        """Training skips problems whose assignment is not a class: they carry no gradient."""
+        samples = self._samples(data)
+        keep = torch.from_numpy(np.flatnonzero(samples["targets"].numpy() >= 0))
+        return {"n": len(keep), "features": samples["features"][keep], "targets": samples["targets"][keep]}
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+    def _targets(self, data: Dataset) -> torch.Tensor:
+        return torch.tensor([self._lookup.get(key, -1) for key in global_keys(data.y)], dtype=torch.int64)
 
+    def candidates_batch(self, x0: np.ndarray, boxes: np.ndarray, k: int) -> list[list[np.ndarray]]:
+        logits = self._logits(x0, boxes)
+        top = logits.topk(min(k, logits.shape[1]), dim=1).indices.numpy()
+        return [list(self.assignments[row]) for row in top]
 
-def load_predictor(path: str | Path, config: FreeFlyerConfig | None = None) -> Predictor:
-    """Any predictor from its checkpoint file (see :func:`from_checkpoint`)."""
-    return from_checkpoint(read_checkpoint(path), config, str(path))
+    def _state(self) -> dict:
+        return {**super()._state(), "assignments": torch.from_numpy(self.assignments)}
+
+    def _set_state(self, state: dict) -> None:
+        self.assignments = state["assignments"].numpy().astype(np.int8)
+        self._lookup = {key: c for c, key in enumerate(global_keys(self.assignments))}
+        super()._set_state(state)

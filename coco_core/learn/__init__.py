@@ -1,0 +1,3 @@
+"""Learning machinery that knows no system: predictor checkpoints and their kind registry
+(:mod:`.checkpoint`), the torch training loop (:mod:`.train_loop`) and the numpy inference
+engine (:mod:`.numpy_engine`)."""

@@ -1,0 +1,196 @@
+"""Predictor checkpoints: one file per trained predictor, its sha256 sidecar, and the registry
+of kinds that turns a checkpoint back into a predictor.
+
+A checkpoint is a plain dict (tensors, lists, numbers, strings: ``torch.load(weights_only=True)``
+reads it) with ``format``/``format_version`` and a ``kind`` string. The class that loads a kind is
+looked up in :data:`KINDS` (filled by :func:`register_predictor`), so moving a class to another
+module never breaks a checkpoint. System-independent: the kind's class rebuilds itself
+(``cls.restore(ckpt, config, source)``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import os
+import sys
+import warnings
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+FORMAT = "coco-predictor"
+FORMAT_VERSION = 1
+
+
+class Restorable(Protocol):
+    """What :func:`register_predictor` takes: a class with a ``kind`` that rebuilds itself from
+    its checkpoint dict (refusing another problem config than ``config``, when given)."""
+
+    kind: str
+
+    @classmethod
+    def restore(cls, ckpt: dict, config: Any = None, source: str = "checkpoint") -> Any: ...
+
+
+#: kind (the checkpoint's "kind" string) -> the class that loads it, in registration order
+KINDS: dict[str, type[Restorable]] = {}
+#: the built-in kinds: kind -> the module that registers it when imported (on first lookup)
+BUILTIN = dict.fromkeys(
+    ("coco", "fixed", "regression", "knn", "global"), "coco_core.systems.free_flyer.predictors"
+)
+
+
+def register_predictor(cls: type[Restorable]) -> type[Restorable]:
+    """Class decorator: checkpoints of kind ``cls.kind`` load as ``cls``. Registering a kind
+    again with another class is an error (two classes would answer to one kind)."""
+    kind = getattr(cls, "kind", "")
+    if not kind:
+        raise ValueError(f"{cls.__qualname__} has no kind to register under")
+    old = KINDS.get(kind)
+    if old is not None and old is not cls:
+        raise ValueError(f"predictor kind {kind!r} is already registered by {old.__qualname__}")
+    KINDS[kind] = cls
+    return cls
+
+
+def _load_builtin(kind: object) -> None:
+    """Import the module of a built-in kind that is not registered yet."""
+    if kind not in KINDS and kind in BUILTIN:
+        importlib.import_module(BUILTIN[kind])
+
+
+def predictor_class(kind: str) -> type[Restorable]:
+    """The class registered for ``kind`` (KeyError if none)."""
+    _load_builtin(kind)
+    return KINDS[kind]
+
+
+def _plain(obj):
+    """numpy scalars/arrays -> Python numbers/tensors, recursively (for ``weights_only`` loads)."""
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_plain(v) for v in obj)
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(obj))
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def save_atomic(obj: dict, path: str | Path) -> None:
+    """torch.save to a temporary file, fsync, then rename over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def sha256_path(path: str | Path) -> Path:
+    """The checksum sidecar of a checkpoint: ``<file>.sha256``, in ``sha256sum`` format."""
+    path = Path(path)
+    return path.with_name(path.name + ".sha256")
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_sha256(path: str | Path) -> Path:
+    """Write (atomically) the sidecar ``<path>.sha256`` of an existing checkpoint."""
+    path, side = Path(path), sha256_path(path)
+    tmp = side.with_name(side.name + ".tmp")
+    tmp.write_text(f"{file_sha256(path)}  {path.name}\n")
+    os.replace(tmp, side)
+    return side
+
+
+def check_sha256(path: str | Path) -> None:
+    """Raise if the checkpoint does not match its sidecar; warn if it has none."""
+    path, side = Path(path), sha256_path(path)
+    if not side.exists():
+        warnings.warn(
+            f"{path} has no {side.name}: its integrity cannot be checked "
+            f"(write one with `make checksums` once you trust the file)",
+            stacklevel=3,
+        )
+        return
+    parts = side.read_text().split()
+    want = parts[0].lower() if parts else ""
+    if len(want) != 64 or any(c not in "0123456789abcdef" for c in want):
+        raise ValueError(f"{side}: not a sha256 sidecar (expected '<64 hex digits>  {path.name}')")
+    got = file_sha256(path)
+    if got != want:
+        raise ValueError(
+            f"{path}: sha256 {got} does not match {side.name} ({want}); the checkpoint is corrupt "
+            "or was replaced: restore it (git checkout / retrain), or if you trust it, rewrite the "
+            "sidecar with `make checksums`"
+        )
+
+
+def config_differences(a: Any, b: Any, ignore: tuple[str, ...] = ()) -> list[str]:
+    """Fields where two configs (dataclasses with ``to_dict``) differ, as 'name: a != b'."""
+    da, db = a.to_dict(), b.to_dict()
+    return [f"{k}: {da[k]!r} != {db[k]!r}" for k in da if k not in ignore and da[k] != db[k]]
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The checkpoint dict, checked against its sha256 sidecar (see :func:`check_sha256`: a
+    mismatch is an error, a missing sidecar a warning) and for format."""
+    check_sha256(path)
+    try:
+        ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # unpickling, zip and torch errors alike: the file is unreadable
+        raise ValueError(f"{path}: not a readable checkpoint ({exc})") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a coco predictor checkpoint")
+    if ckpt.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: checkpoint format {ckpt.get('format_version')}, expected {FORMAT_VERSION}")
+    _load_builtin(ckpt.get("kind"))
+    if ckpt.get("kind") not in KINDS:
+        raise ValueError(f"{path}: unknown predictor kind {ckpt.get('kind')!r}")
+    return ckpt
+
+
+def from_checkpoint(ckpt: dict, config: Any = None, source: str = "checkpoint") -> Any:
+    """Rebuild a predictor; refuses another problem config than ``config`` (when given).
+
+    Predictors that take any number of obstacles (CocoCNN) accept a config that differs only
+    in ``n_obstacles``. The kind's registered class does the work (``restore``).
+    """
+    return predictor_class(ckpt["kind"]).restore(ckpt, config, source)
+
+
+def load_predictor(path: str | Path, config: Any = None) -> Any:
+    """Any predictor from its checkpoint file (see :func:`from_checkpoint`)."""
+    return from_checkpoint(read_checkpoint(path), config, str(path))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m coco_core.models checksum FILE...``: write each checkpoint's sha256 sidecar."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m coco_core.models")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("checksum", help="write <file>.sha256 next to each checkpoint")
+    c.add_argument("files", type=Path, nargs="+")
+    args = ap.parse_args(argv)
+    for path in args.files:
+        if not path.is_file():
+            print(f"error: {path} is not a file", file=sys.stderr)
+            return 2
+        print(write_sha256(path))
+    return 0
