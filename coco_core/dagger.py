@@ -30,7 +30,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from coco_core.control import STATE_TOL
-from coco_core.data import SCHEMA, Profile, _row, _sha256, _write_atomic, load_dataset, solver_info
+from coco_core.data import SCHEMA, Profile, load_dataset, solver_info
+from coco_core.data.store import _row, _sha256, _write_atomic
 from coco_core.solution import ERROR, STATUSES
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.problem import Scene, Structure

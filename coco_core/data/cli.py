@@ -1,0 +1,52 @@
+"""``python -m coco_core.data generate|audit``: the dataset command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from coco_core import data
+from coco_core.data.auditing import audit
+from coco_core.data.generation import generate
+from coco_core.data.profiles import PROFILES, make_profile
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m coco_core.data", description=data.__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    g = sub.add_parser("generate", help="generate or resume a dataset")
+    g.add_argument("--profile", choices=sorted(PROFILES), default="ci")
+    g.add_argument("--n", type=int, default=None, help="total feasible problems (split 9:1)")
+    g.add_argument("--seed", type=int, default=None)
+    g.add_argument("--steps", type=int, default=None, help="horizon (config n_steps)")
+    g.add_argument("--obstacles", type=int, default=None, help="boxes per scene")
+    g.add_argument("--shard-size", type=int, default=None, help="problems per shard")
+    g.add_argument("--out", type=Path, default=None, help="default: data/<profile>")
+    ex = g.add_mutually_exclusive_group()
+    ex.add_argument("--workers", type=int, default=2)
+    ex.add_argument("--scheduler", default=None, help="dask scheduler address, e.g. tcp://host:8786")
+    g.add_argument("--no-progress", action="store_true")
+    a = sub.add_parser("audit", help="re-solve a sample with SCIP defaults")
+    a.add_argument("root", type=Path)
+    a.add_argument("--sample", type=int, default=200)
+    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--out", type=Path, default=None, help="write the report as JSON here")
+    args = ap.parse_args(argv)
+    if args.cmd == "generate":
+        changes = {}
+        if args.steps is not None:
+            changes["n_steps"] = args.steps
+        if args.obstacles is not None:
+            changes["n_obstacles"] = args.obstacles
+        profile = make_profile(args.profile, args.n, args.seed, args.shard_size, **changes)
+        out = args.out or Path("data") / args.profile
+        generate(profile, out, workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
+        return 0
+    report = audit(args.root, args.sample, args.seed)
+    text = json.dumps(report, indent=1)
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+    return 0

@@ -1,0 +1,214 @@
+"""Solving problems: the per-problem function every worker runs, and the executors that run
+it (local worker processes, or a dask.distributed cluster). Both yield rows."""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+from collections import Counter
+from collections.abc import Iterator
+from multiprocessing.connection import wait
+from pathlib import Path
+
+from coco_core.data.profiles import SPLITS, Profile
+from coco_core.data.store import _row
+from coco_core.systems.free_flyer.micp import solve_micp
+from coco_core.systems.free_flyer.problem import Scene, Structure
+from coco_core.systems.free_flyer.sampler import sample_scene
+
+_STRUCTURES: dict = {}
+
+
+def _scene_of(profile: Profile, split: str, index: int) -> Scene:
+    return sample_scene(index, (profile.seed, SPLITS[split]), profile.config, profile.sampler)
+
+
+def solve_problem(profile: Profile, split: str, index: int) -> dict:
+    """Sample problem ``index`` of ``split`` and solve it; returns a dataset row."""
+    cfg = profile.config
+    scene = _scene_of(profile, split, index)
+    key = (cfg, scene.n_obstacles)
+    if key not in _STRUCTURES:
+        _STRUCTURES[key] = Structure(cfg, scene.n_obstacles)
+    return _row(index, scene, solve_micp(cfg, scene, profile.scip, _STRUCTURES[key]))
+
+
+def error_row(profile: Profile, split: str, index: int, reason: str) -> dict:
+    return _row(index, _scene_of(profile, split, index), None, reason)
+
+
+def _worker_main(conn, profile: Profile) -> None:
+    """Worker loop: receive (split, index), send back the row. Dies with SCIP if SCIP dies."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    while True:
+        task = conn.recv()
+        if task is None:
+            return
+        _test_crash_hook(*task)
+        conn.send(solve_problem(profile, split=task[0], index=task[1]))
+
+
+def _test_crash_hook(split: str, index: int) -> None:
+    """Tests simulate a SCIP segfault: COCO_TEST_CRASH_AT="train:3,test:0" kills the worker on
+    those problems; with COCO_TEST_CRASH_ONCE_DIR set, only on the first attempt of each."""
+    crash_at = os.environ.get("COCO_TEST_CRASH_AT")
+    if not crash_at or f"{split}:{index}" not in crash_at.split(","):
+        return
+    once_dir = os.environ.get("COCO_TEST_CRASH_ONCE_DIR")
+    if once_dir:
+        marker = Path(once_dir) / f"{split}-{index}"
+        if marker.exists():
+            return
+        marker.touch()
+    os._exit(139)
+
+
+class LocalExecutor:
+    """K worker processes. A worker that dies is replaced; its problem is retried once, then
+    recorded with status ``error``."""
+
+    def __init__(self, profile: Profile, workers: int, prefetch: int = 2):
+        if workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {workers}")
+        self.profile, self.n, self.prefetch = profile, workers, prefetch
+        self.ctx = mp.get_context("spawn")
+
+    def _spawn(self):
+        parent, child = self.ctx.Pipe()
+        proc = self.ctx.Process(target=_worker_main, args=(child, self.profile), daemon=True)
+        proc.start()
+        child.close()
+        return {"proc": proc, "conn": parent, "tasks": []}
+
+    def run(self, tasks: Iterator[tuple[str, int]]) -> Iterator[tuple[str, dict]]:
+        workers = [self._spawn() for _ in range(self.n)]
+        retry: list[tuple[str, int]] = []
+        attempts: Counter = Counter()
+        exhausted = False
+
+        def next_task():
+            nonlocal exhausted
+            if retry:
+                return retry.pop()
+            if exhausted:
+                return None
+            try:
+                return next(tasks)
+            except StopIteration:
+                exhausted = True
+                return None
+
+        try:
+            while True:
+                for w in workers:
+                    while len(w["tasks"]) < self.prefetch:
+                        t = next_task()
+                        if t is None:
+                            break
+                        w["tasks"].append(t)
+                        try:
+                            w["conn"].send(t)
+                        except OSError:
+                            # The worker died since its last reply; the receive below sees the
+                            # EOF and requeues everything it held, this task included.
+                            break
+                busy = [w for w in workers if w["tasks"]]
+                if not busy:
+                    return
+                for conn in wait([w["conn"] for w in busy]):
+                    w = next(w for w in busy if w["conn"] is conn)
+                    try:
+                        row = conn.recv()
+                    except (EOFError, OSError):
+                        culprit, *rest = w["tasks"]
+                        attempts[culprit] += 1
+                        w["proc"].join(timeout=5)
+                        code = w["proc"].exitcode
+                        retry.extend(reversed(rest))
+                        if attempts[culprit] >= 2:
+                            split, index = culprit
+                            reason = f"worker died twice (exit code {code})"
+                            yield split, error_row(self.profile, split, index, reason)
+                        else:
+                            retry.append(culprit)
+                        workers[workers.index(w)] = self._spawn()
+                        continue
+                    split, _ = w["tasks"].pop(0)
+                    yield split, row
+        finally:
+            for w in workers:
+                with contextlib.suppress(OSError):
+                    w["conn"].send(None)
+            for w in workers:
+                w["proc"].join(timeout=2)
+                if w["proc"].is_alive():
+                    w["proc"].kill()
+
+
+def _solve_chunk(profile: Profile, split: str, indices: list[int]) -> list[dict]:
+    return [solve_problem(profile, split, i) for i in indices]
+
+
+class DaskExecutor:
+    """The same per-problem function on a dask.distributed cluster, in chunks. A chunk whose
+    worker died is retried one problem at a time; a problem that fails again becomes an
+    ``error`` row."""
+
+    def __init__(self, profile: Profile, address: str, chunk: int = 25):
+        from distributed import Client
+
+        self.profile, self.chunk = profile, chunk
+        self.client = Client(address)
+
+    def run(self, tasks: Iterator[tuple[str, int]]) -> Iterator[tuple[str, dict]]:
+        from distributed import as_completed
+
+        n_threads = max(1, sum(self.client.nthreads().values()))
+        window = 4 * n_threads
+        pending = as_completed()
+        meta: dict = {}
+
+        def submit(split, indices, single=False):
+            fut = self.client.submit(_solve_chunk, self.profile, split, indices, pure=False, retries=0)
+            meta[fut.key] = (split, indices, single)
+            pending.add(fut)
+
+        def fill():
+            while pending.count() < window:
+                chunk = []
+                for t in tasks:
+                    chunk.append(t)
+                    if len(chunk) == self.chunk or t[0] != chunk[0][0]:
+                        break
+                if not chunk:
+                    return
+                # a chunk never straddles splits
+                if chunk[-1][0] != chunk[0][0]:
+                    last = chunk.pop()
+                    submit(chunk[0][0], [i for _, i in chunk])
+                    submit(last[0], [last[1]])
+                else:
+                    submit(chunk[0][0], [i for _, i in chunk])
+
+        fill()
+        while pending.count():
+            fut = next(pending)
+            split, indices, single = meta.pop(fut.key)
+            try:
+                rows = fut.result()
+            except Exception as exc:  # noqa: BLE001 - KilledWorker and friends
+                if single:
+                    yield split, error_row(self.profile, split, indices[0], f"dask task failed: {exc!r}")
+                else:
+                    for i in indices:
+                        submit(split, [i], single=True)
+                continue
+            finally:
+                fut.release()
+            for row in rows:
+                yield split, row
+            fill()
+
+    def close(self):
+        self.client.close()
