@@ -193,7 +193,7 @@ def generalization(
         for model in models:
             if model.config.replace(n_obstacles=test.config.n_obstacles) != test.config:
                 continue  # another horizon or problem
-            if not getattr(model, "any_obstacle_count", False) and model.n_obstacles != n_obs:
+            if not model.any_obstacle_count and model.n_obstacles != n_obs:
                 continue
             label = {"coco": "CoCo (CNN)", "fixed": "CoCo (fixed-size)"}.get(model.kind, model.kind)
             solver = OnlineSolver(model, test.config, settings)

@@ -34,6 +34,7 @@ import torch
 
 from coco_core.data import Dataset, concat_datasets, fingerprint, load_dataset, read_manifest
 from coco_core.learn.checkpoint import KINDS, from_checkpoint, read_checkpoint
+from coco_core.learn.protocols import ObstacleRanker
 from coco_core.learn.train_loop import FitState
 from coco_core.progress import progress
 from coco_core.systems.free_flyer.predictors import (
@@ -101,11 +102,11 @@ def _finite(obj):
 
 def inference_ms(model: Predictor, data: Dataset, n: int = 100) -> float:
     """Median wall time (ms) of one scene's prediction: the online hot path."""
-    times = []
+    times, per_obstacle = [], isinstance(model, ObstacleRanker)
     for i in range(min(n, len(data))):
         scene = data.scene(i)
         t = time.perf_counter()
-        if isinstance(model, PerObstaclePredictor):
+        if per_obstacle:
             model.obstacle_log_probs(scene)
         else:
             model.candidates(scene, 3)

@@ -16,6 +16,7 @@ from coco_core.control import (
     check_continuation,
     rollout,
 )
+from coco_core.learn.protocols import ObstacleRanker
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.micp import solve_micp
 from coco_core.systems.free_flyer.pinned import PinnedProblem
@@ -226,7 +227,7 @@ def test_garbage_plans_never_collide_the_fallback_carries_the_loop():
         assert "fallback" in statuses and "stop" not in statuses
 
 
-class GarbageNet:
+class GarbageNet(ObstacleRanker):
     """A predictor whose network outputs noise."""
 
     def __init__(self, config, seed=0):
@@ -235,7 +236,7 @@ class GarbageNet:
         self.dictionary = StrategyDictionary.fit(masks_from_faces(y.astype(bool)), y)
         self.rng, self.config = rng, config
 
-    def obstacle_log_probs(self, scene):
+    def obstacle_log_probs(self, scene, timings=None):
         return np.log(self.rng.dirichlet(np.ones(len(self.dictionary)), size=scene.n_obstacles))
 
 

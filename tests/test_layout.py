@@ -87,3 +87,40 @@ def test_the_old_checksum_command_writes_a_sidecar(tmp_path):
     path.write_bytes(b"not a checkpoint, only bytes to hash")
     subprocess.run([sys.executable, "-m", "coco_core.models", "checksum", str(path)], cwd=ROOT, check=True)
     assert (tmp_path / "file.pt.sha256").read_text().endswith("  file.pt\n")
+
+
+CHECKPOINTS = sorted(p for p in (ROOT / "models").rglob("*.pt") if not p.name.endswith(".last.pt"))
+
+
+@pytest.mark.parametrize("path", CHECKPOINTS, ids=[str(p.relative_to(ROOT)) for p in CHECKPOINTS])
+def test_every_committed_checkpoint_loads_by_its_kind(path):
+    from coco_core.learn.checkpoint import KINDS, load_predictor, read_checkpoint
+    from coco_core.learn.protocols import ranking_protocol
+
+    model = load_predictor(path)
+    assert type(model) is KINDS[read_checkpoint(path)["kind"]]
+    assert type(model).__module__ == "coco_core.systems.free_flyer.predictors"
+    ranking_protocol(model)  # declares one of the two protocols
+
+
+def test_the_kind_registry():
+    from coco_core.learn.checkpoint import predictor_class, register_predictor
+    from coco_core.systems.free_flyer.predictors import CocoCNN
+
+    assert predictor_class("coco") is CocoCNN
+    assert register_predictor(CocoCNN) is CocoCNN  # the same class again: a no-op
+    with pytest.raises(ValueError, match="already registered"):
+        register_predictor(type("Impostor", (CocoCNN,), {}))
+    with pytest.raises(KeyError):
+        predictor_class("no such kind")
+
+
+def test_a_checkpoint_loads_with_only_the_checkpoint_module_imported():
+    """The built-in kinds' module is imported on first lookup."""
+    code = (
+        "from coco_core.learn.checkpoint import load_predictor\n"
+        "m = load_predictor('models/paper/fixed.pt')\n"
+        "print(type(m).__module__, type(m).__name__)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["coco_core.systems.free_flyer.predictors", "FixedSizeCoco"]

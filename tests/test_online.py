@@ -7,6 +7,7 @@ import pytest
 from coco_core.__main__ import solve_lines
 from coco_core.data import load_dataset
 from coco_core.evaluate import ScipCapped, run_method, summarize
+from coco_core.learn.protocols import AssignmentRanker, ObstacleRanker
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver, best_first, compatible_first
 from coco_core.systems.free_flyer.strategies import StrategyDictionary, strategy_masks
@@ -53,14 +54,14 @@ def test_compatible_first_is_exact_order_without_clashes():
     assert list(compatible_first(np.zeros((0, 3)), np.zeros((0, 3, 0, 3), bool))) == [()]
 
 
-class Oracle:
+class Oracle(ObstacleRanker):
     """Puts a problem's true class first and the classes of other problems after it."""
 
     def __init__(self, data, dictionary, flip=False):
         self.data, self.dictionary, self.flip = data, dictionary, flip
         self.labels = dictionary.labels(strategy_masks(data.x, data.obstacles))
 
-    def obstacle_log_probs(self, scene):
+    def obstacle_log_probs(self, scene, timings=None):
         i = int(np.flatnonzero((self.data.x0 == scene.x0).all(axis=1))[0])
         lp = np.full((scene.n_obstacles, len(self.dictionary)), -10.0)
         true = self.labels[i][: scene.n_obstacles]
@@ -101,6 +102,35 @@ def test_online_solver_with_oracle_finds_the_optimum(data):
     assert screened[32] < screened[0]
 
 
+def test_the_solver_dispatches_on_the_declared_ranking_protocol(data):
+    """A predictor says what it is (subclass or register with a protocol ABC); having the
+    methods is not enough, and declaring both is an error."""
+    train, sd = data
+
+    class Undeclared:
+        dictionary = sd
+
+        def obstacle_log_probs(self, scene, timings=None):
+            return Oracle(train, sd).obstacle_log_probs(scene)
+
+    with pytest.raises(TypeError, match="declares no ranking protocol"):
+        OnlineSolver(Undeclared(), train.config)
+
+    class Registered(Undeclared):
+        pass
+
+    ObstacleRanker.register(Registered)
+    solver = OnlineSolver(Registered(), train.config, OnlineSettings(time_budget=1.0))
+    assert solver.per_obstacle and solver.solve(train.scene(0)).feasible
+
+    class Both(Oracle, AssignmentRanker):
+        def candidates(self, scene, k=1):
+            return []
+
+    with pytest.raises(TypeError, match="declares both"):
+        OnlineSolver(Both(train, sd), train.config)
+
+
 def test_screen_keeps_the_truth_and_drops_impossible_classes(data):
     """The per-obstacle screen never drops a problem's own class (it is feasible), and on other
     problems' classes it drops some: otherwise it would be doing nothing."""
@@ -121,13 +151,13 @@ def test_screen_keeps_the_truth_and_drops_impossible_classes(data):
     assert dropped > 0
 
 
-class Noisy:
+class Noisy(ObstacleRanker):
     """A predictor with tie-free scores: enumeration order is then unique."""
 
     def __init__(self, data, dictionary, seed):
         self.oracle, self.dictionary, self.seed = Oracle(data, dictionary, flip=True), dictionary, seed
 
-    def obstacle_log_probs(self, scene):
+    def obstacle_log_probs(self, scene, timings=None):
         lp = self.oracle.obstacle_log_probs(scene)
         rng = np.random.default_rng([self.seed, int(1e6 * scene.x0[0])])
         return lp + rng.uniform(0, 10, size=lp.shape)  # the truth is often not first

@@ -7,10 +7,21 @@ is exact up to float rounding (the tests compare it with torch).
 from __future__ import annotations
 
 import threading
+from collections.abc import Iterable
+from typing import Protocol
 
 import numpy as np
 import torch
 from torch import nn
+
+
+class MirroredNet(Protocol):
+    """A net :class:`NumpyMirror` can copy: it names its layers in order."""
+
+    def mirror_layers(self) -> tuple[Iterable[nn.Module], Iterable[nn.Module]]:
+        """(its 2x2 stride-2 convolutions, none for a plain MLP; the ReLU MLP after them, whose
+        first layer reads the flattened conv features and then the extra inputs)."""
+        ...
 
 
 class NumpyMirror:
@@ -18,9 +29,10 @@ class NumpyMirror:
     then the ReLU MLP, then log-softmax. Mirrors the free-flyer's ``_CocoNet`` and ``_MlpNet``
     (:mod:`coco_core.systems.free_flyer.predictors`) exactly (tests compare it with torch)."""
 
-    def __init__(self, net: nn.Module, dtype=np.float32):
+    def __init__(self, net: MirroredNet, dtype=np.float32):
         with torch.no_grad():
-            convs = [m for m in getattr(net, "conv", []) if isinstance(m, nn.Conv2d)]
+            conv_stack, head = net.mirror_layers()
+            convs = [m for m in conv_stack if isinstance(m, nn.Conv2d)]
             for m in convs:
                 if m.kernel_size != m.stride or m.padding != (0, 0) or m.kernel_size != (2, 2):
                     raise ValueError("NumpyMirror handles 2x2 stride-2 convolutions without padding only")
@@ -33,7 +45,6 @@ class NumpyMirror:
                 )
                 for m in convs
             ]
-            head = net.head if hasattr(net, "head") else net.body
             self.linears = [
                 (m.weight.T.double().numpy().copy(), m.bias.double().numpy())
                 for m in head

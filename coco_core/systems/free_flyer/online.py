@@ -37,7 +37,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import heapq
-import inspect
 import itertools
 import threading
 import time
@@ -47,6 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coco_core import checks
+from coco_core.learn.protocols import ObstacleRanker, ranking_protocol
 from coco_core.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.pinned import PinnedProblem
@@ -323,9 +323,11 @@ def _locked(method):
 class OnlineSolver:
     """CoCo online, or any predictor on the same harness.
 
-    ``predictor`` either gives per-obstacle log-probabilities (``obstacle_log_probs(scene)`` and
-    a ``dictionary`` of pins: CoCo and the fixed-size CoCo), or full assignments in try order
-    (``candidates(scene, k)``: regression, KNN, global classifier).
+    ``predictor`` declares one of the two ranking protocols (:mod:`coco_core.learn.protocols`):
+    an :class:`~coco_core.learn.protocols.ObstacleRanker` gives per-obstacle log-probabilities
+    (``obstacle_log_probs(scene, timings)`` and a ``dictionary`` of pins: CoCo and the fixed-size
+    CoCo), an :class:`~coco_core.learn.protocols.AssignmentRanker` full assignments in try order
+    (``candidates(scene, k)``: regression, KNN, global classifier). Anything else is a TypeError.
 
     Thread safety: one solver may be shared between threads; :meth:`solve` holds a lock, so
     calls on one solver run one at a time (the per-size Clarabel problems are updated in place
@@ -337,10 +339,7 @@ class OnlineSolver:
         check_predictor_config(predictor, config)
         self.predictor, self.config, self.settings = predictor, config, settings
         self._pinned: dict[int, PinnedProblem] = {}
-        self.per_obstacle = hasattr(predictor, "obstacle_log_probs")
-        self._timed = (
-            self.per_obstacle and "timings" in inspect.signature(predictor.obstacle_log_probs).parameters
-        )
+        self.per_obstacle = ranking_protocol(predictor) is ObstacleRanker
         self._timings: dict = {}
         self._class_masks: dict = {}  # id(screen) -> (pins, the screen's masks of them)
         limit_threads()  # the timed path runs on one thread, whatever OMP_NUM_THREADS says
@@ -366,10 +365,7 @@ class OnlineSolver:
         s = self.settings
         if self.per_obstacle:
             self._timings.clear()
-            if self._timed:
-                lp = self.predictor.obstacle_log_probs(scene, self._timings)
-            else:
-                lp = self.predictor.obstacle_log_probs(scene)
+            lp = self.predictor.obstacle_log_probs(scene, self._timings)
             check_log_probs(lp, scene.n_obstacles)
             pins = self.predictor.dictionary.pins
             if screen is not None and s.screen_depth and s.pair_screen and scene.n_obstacles:

@@ -44,6 +44,7 @@ from coco_core.learn.checkpoint import (
     write_sha256,
 )
 from coco_core.learn.numpy_engine import NumpyMirror
+from coco_core.learn.protocols import AssignmentRanker, ObstacleRanker
 from coco_core.learn.train_loop import FitState, TorchFit, TrainSettings
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.features import problem_features, scaled_boxes, scaled_states, scene_arrays
@@ -236,11 +237,13 @@ class _Classification:
         return _class_metrics(sums, self.ks)
 
 
-class PerObstaclePredictor(_Classification, TorchPredictor):
+class PerObstaclePredictor(_Classification, TorchPredictor, ObstacleRanker):
     """One sample per (problem, obstacle); one class per obstacle from a shared dictionary."""
 
     metric_names = ("top1", "top2")
     ks: ClassVar[tuple[int, ...]] = (1, 2)
+    #: its online inputs come as conv patches (:meth:`_patch_inputs`, for NumpyMirror.patches)
+    renders_patches: ClassVar[bool] = False
 
     def prepare(self, train: Dataset) -> None:
         super().prepare(train)
@@ -298,6 +301,10 @@ class PerObstaclePredictor(_Classification, TorchPredictor):
         """Network inputs for every obstacle of every scene, obstacle-major within a scene."""
         raise NotImplementedError
 
+    def _patch_inputs(self, x0: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One scene's inputs for :meth:`NumpyMirror.patches` (where ``renders_patches``)."""
+        raise NotImplementedError
+
     @torch.inference_mode()
     def obstacle_log_probs_batch(self, x0: np.ndarray, boxes: np.ndarray) -> np.ndarray:
         """Log-probabilities (B, n_obs, n_classes) for B scenes with the same obstacle count."""
@@ -326,7 +333,7 @@ class PerObstaclePredictor(_Classification, TorchPredictor):
         if boxes.shape[1] == 0:
             return np.zeros((0, len(self.dictionary)), np.float32)
         mirror = self.mirror()
-        if mirror.fused is not None and hasattr(self, "_patch_inputs"):
+        if mirror.fused is not None and self.renders_patches:
             inputs = self._patch_inputs(x0[0], boxes[0])
             t1 = time.perf_counter()
             out = mirror.patches(*inputs)
@@ -375,6 +382,10 @@ class _CocoNet(nn.Module):
     def forward(self, image: torch.Tensor, extra: torch.Tensor) -> torch.Tensor:
         return self.head(torch.cat([self.conv(image), extra], dim=1))
 
+    def mirror_layers(self) -> tuple[nn.Sequential, nn.Sequential]:
+        """What :class:`NumpyMirror` copies: the conv stack, then the MLP head."""
+        return self.conv, self.head
+
 
 @register_predictor
 class CocoCNN(PerObstaclePredictor):
@@ -389,6 +400,7 @@ class CocoCNN(PerObstaclePredictor):
 
     kind = "coco"
     any_obstacle_count = True
+    renders_patches = True
     defaults = {"image_size": 32, "channels": 16, "hidden": (128, 128, 128), "box_features": True}
     train_defaults = {"epochs": 40, "batch_size": 256, "lr": 1e-3}
 
@@ -441,6 +453,10 @@ class _MlpNet(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.body(features)
 
+    def mirror_layers(self) -> tuple[tuple, nn.Sequential]:
+        """What :class:`NumpyMirror` copies: no convolutions, the MLP."""
+        return (), self.body
+
 
 @register_predictor
 class FixedSizeCoco(PerObstaclePredictor):
@@ -477,7 +493,7 @@ class FixedSizeCoco(PerObstaclePredictor):
 # Full-assignment predictors (baselines).
 
 
-class AssignmentPredictor(Predictor):
+class AssignmentPredictor(Predictor, AssignmentRanker):
     """Predicts whole binary assignments (n_obs, N, 4); fixed number of obstacles."""
 
     k_eval: ClassVar[int] = 3
