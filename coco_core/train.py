@@ -6,7 +6,7 @@ The validation split is carved from the training split only, by sampler group (p
 share a box set stay on one side, so validation never sees a training box set), seeded. Per
 model kind, ``--out`` receives:
 
-    <kind>.pt            best epoch by the primary validation metric (``models.load_predictor``)
+    <kind>.pt            best epoch by the primary validation metric (``load_predictor``)
     <kind>.last.pt       latest epoch with optimiser state: ``--resume`` continues from it
     <kind>.curve.csv     learning curve: epoch, train_loss, val_loss, val metrics, seconds
     <kind>.metrics.json  validation metrics, parameter count, wall time, seeds, threads
