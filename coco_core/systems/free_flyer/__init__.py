@@ -3,9 +3,11 @@
 
 ``config`` (:class:`FreeFlyerConfig`), ``problem`` (:class:`Scene`, the one
 :class:`Formulation`), ``micp`` (SCIP, the ground truth), ``pinned`` (Clarabel with the binaries
-pinned), ``verify`` (the independent checker), ``sampler``, ``render`` (the CNN's images),
-``strategies`` (per-obstacle strategy classes), ``predictors`` (CoCo and the baselines),
-``online`` (the online solver) and ``system`` (the adapter to :mod:`coco_core.systems.base`).
+pinned, and the position screen), ``verify`` (the independent checker), ``sampler``, ``render``
+(the CNN's images), ``strategies`` (per-obstacle strategy classes), ``features`` and
+``predictors`` (CoCo and the baselines, on :mod:`coco_core.learn`), ``online`` (the online
+solver) and ``system`` (the adapter to :mod:`coco_core.systems.base`). Its datasets are
+:mod:`coco_core.data`.
 """
 
 from coco_core.systems import register
