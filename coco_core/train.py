@@ -6,7 +6,7 @@ The validation split is carved from the training split only, by sampler group (p
 share a box set stay on one side, so validation never sees a training box set), seeded. Per
 model kind, ``--out`` receives:
 
-    <kind>.pt            best epoch by the primary validation metric (``models.load_predictor``)
+    <kind>.pt            best epoch by the primary validation metric (``load_predictor``)
     <kind>.last.pt       latest epoch with optimiser state: ``--resume`` continues from it
     <kind>.curve.csv     learning curve: epoch, train_loss, val_loss, val metrics, seconds
     <kind>.metrics.json  validation metrics, parameter count, wall time, seeds, threads
@@ -33,17 +33,16 @@ import numpy as np
 import torch
 
 from coco_core.data import Dataset, concat_datasets, fingerprint, load_dataset, read_manifest
-from coco_core.models import (
-    KINDS,
+from coco_core.learn.checkpoint import KINDS, from_checkpoint, read_checkpoint
+from coco_core.learn.protocols import ObstacleRanker
+from coco_core.learn.train_loop import FitState
+from coco_core.progress import progress
+from coco_core.systems.free_flyer.predictors import (
     AssignmentPredictor,
-    FitState,
     PerObstaclePredictor,
     Predictor,
     TorchPredictor,
-    from_checkpoint,
-    read_checkpoint,
 )
-from coco_core.progress import progress
 
 ORDER = ("coco", "fixed", "regression", "knn", "global")
 
@@ -103,11 +102,11 @@ def _finite(obj):
 
 def inference_ms(model: Predictor, data: Dataset, n: int = 100) -> float:
     """Median wall time (ms) of one scene's prediction: the online hot path."""
-    times = []
+    times, per_obstacle = [], isinstance(model, ObstacleRanker)
     for i in range(min(n, len(data))):
         scene = data.scene(i)
         t = time.perf_counter()
-        if isinstance(model, PerObstaclePredictor):
+        if per_obstacle:
             model.obstacle_log_probs(scene)
         else:
             model.candidates(scene, 3)
