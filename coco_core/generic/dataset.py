@@ -35,7 +35,7 @@ import pyarrow.parquet as pq
 
 from coco_core.generic.micp import OBJECTIVE_FORM, MicpResult, solve_micp
 from coco_core.generic.pinned import Relaxation
-from coco_core.micp import ScipSettings
+from coco_core.solvers import ScipSettings
 from coco_core.systems import System, get_system
 
 #: SCIP's settings for ground truth: a relative gap of 1e-4 (a tenth of the 1e-3 that the

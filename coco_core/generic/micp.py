@@ -3,8 +3,7 @@
 A diagonal P (the cart-pole's) is written as one epigraph per square term, any other P as
 one convex quadratic constraint (:data:`OBJECTIVE_FORM`). The model is rebuilt per θ from the
 same arrays the pinned problem reads (cached as Python row lists per form). One thread per
-solve, as for the free-flyer (:mod:`coco_core.micp`, whose tuned
-:class:`~coco_core.micp.ScipSettings` are used here too).
+solve, with the tuned :class:`~coco_core.solvers.ScipSettings` the free-flyer uses too.
 """
 
 from __future__ import annotations
@@ -17,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from coco_core.micp import ScipSettings
+from coco_core.solvers import ScipSettings
 from coco_core.systems.base import StandardForm, System, Theta
 
 #: how the quadratic objective reaches SCIP (recorded in every dataset manifest)

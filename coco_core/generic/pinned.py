@@ -17,8 +17,8 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
+from coco_core.solvers import ClarabelSettings
 from coco_core.systems.base import System, Theta, Vectors
-from coco_core.systems.free_flyer.pinned import ClarabelSettings
 
 _SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
 _INFEASIBLE = {clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible}

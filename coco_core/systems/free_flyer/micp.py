@@ -10,51 +10,14 @@ from __future__ import annotations
 import math
 import time
 import weakref
-from dataclasses import asdict, dataclass
 
 import numpy as np
 import scipy.sparse as sp
 
 from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT, Solution
+from coco_core.solvers import ScipSettings, set_limits  # noqa: F401 - re-exported
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.problem import N_FACES, Formulation, Scene, Structure
-
-
-def set_limits(model, time_limit: float, gap: float, threads: int, seed: int) -> None:
-    """Silence a SCIP model and set its time limit, relative gap, threads and random seed."""
-    model.hideOutput()
-    model.setParam("limits/time", float(time_limit))
-    model.setParam("limits/gap", float(gap))
-    model.setParam("parallel/maxnthreads", int(threads))
-    model.setParam("lp/threads", int(threads))
-    model.setParam("randomization/randomseedshift", int(seed))
-
-
-@dataclass(frozen=True)
-class ScipSettings:
-    """SCIP parameters. ``preset="tuned"`` keeps optima within 1e-4 of the defaults at ~5x the
-    speed (``make bench-micp`` measures both); ``"default"`` leaves SCIP's emphasis alone."""
-
-    preset: str = "tuned"
-    gap: float = 1e-6
-    time_limit: float = 60.0
-    threads: int = 1
-    seed: int = 0
-
-    def apply(self, model) -> None:
-        from pyscipopt import SCIP_PARAMSETTING
-
-        set_limits(model, self.time_limit, self.gap, self.threads, self.seed)
-        if self.preset == "tuned":
-            model.setPresolve(SCIP_PARAMSETTING.FAST)
-            model.setSeparating(SCIP_PARAMSETTING.OFF)
-            model.setHeuristics(SCIP_PARAMSETTING.FAST)
-        elif self.preset != "default":
-            raise ValueError(f"preset must be 'tuned' or 'default', got {self.preset!r}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
 
 _ROWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 

@@ -35,6 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, Solution
+from coco_core.solvers import ClarabelSettings
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.problem import (
     FACE_AXIS,
@@ -50,27 +51,6 @@ from coco_core.systems.free_flyer.problem import (
 
 _SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
 _INFEASIBLE = {clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible}
-
-
-@dataclass(frozen=True)
-class ClarabelSettings:
-    """Tolerances that keep optima within ~5e-6 of Clarabel's defaults at half the time."""
-
-    tol: float = 1e-7
-    tol_ktratio: float = 1e-6
-    max_iter: int = 50
-    iterative_refinement: bool = False
-
-    def make(self) -> clarabel.DefaultSettings:
-        s = clarabel.DefaultSettings()
-        s.verbose = False
-        s.presolve_enable = False
-        s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = self.tol
-        s.tol_ktratio = self.tol_ktratio
-        s.max_iter = self.max_iter
-        s.iterative_refinement_enable = self.iterative_refinement
-        s.max_threads = 1
-        return s
 
 
 class _Conic:

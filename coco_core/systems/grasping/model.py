@@ -79,7 +79,7 @@ class GraspScipSettings:
             raise ValueError(f"preset must be 'default' or 'fast', got {self.preset!r}")
 
     def apply(self, model) -> None:
-        from coco_core.systems.free_flyer.micp import set_limits
+        from coco_core.solvers import set_limits
 
         set_limits(model, self.time_limit, self.gap, self.threads, self.seed)
         model.setParam("numerics/feastol", float(self.feastol))
