@@ -15,7 +15,7 @@ from coco_core.generic.dataset import generate, load_problems, load_split
 from coco_core.generic.micp import solve_micp
 from coco_core.generic.online import OnlineSettings, OnlineSolver
 from coco_core.generic.pinned import PinnedProblem, Relaxation
-from coco_core.generic.predictors import Knn, TrainSettings, load_ranker, per_step_groups, train_kind
+from coco_core.generic.predictors import Knn, Ranker, TrainSettings, load_ranker, per_step_groups, train_kind
 from coco_core.systems import StandardForm, get_system, names, register
 from coco_core.systems.cartpole import CartPoleConfig
 from coco_core.systems.free_flyer.micp import ScipSettings
@@ -202,7 +202,7 @@ def _cartpole_optima(seed: int, n: int):
     return s, out
 
 
-class _Fixed:
+class _Fixed(Ranker):
     """A ranker that returns given candidates, whatever θ."""
 
     kind, meta = "fixed", {}
@@ -275,7 +275,7 @@ def test_chain_file_dedupes_and_carries_its_settings(tmp_path):
     assert np.array_equal(got, want)  # the second part adds only what the first did not give
     assert len(c.candidates(X[5], 4)) == 4
     st = settings_for(c, time_budget=0.5)
-    assert st.best_of == 2 and st.round_relaxation and st.time_budget == 0.5
+    assert st.best_of == 2 and st.round_relaxation and st.time_budget == 0.5 and st.max_solves == 9
     assert main(["chain", "--parts", "nope", "--out", str(tmp_path / "d.npz")]) == 2
     other = Knn.train(X, y, {"system": "cartpole", "config": {"a": 2}})
     with pytest.raises(ValueError, match="same system and config"):

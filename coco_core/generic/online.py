@@ -18,6 +18,7 @@ feasible, nothing was proved about it.
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from dataclasses import dataclass, field
@@ -95,7 +96,8 @@ class OnlineSolver:
         s, t0 = self.settings, time.perf_counter()
         deadline = t0 + s.time_budget
         try:
-            cands = list(self.ranker.candidates(self.system.features(theta), s.max_solves))
+            stream = self.ranker.iter_candidates(self.system.features(theta), s.max_solves)
+            first = next(stream, None)  # the forward pass (later candidates come lazily)
         except Exception as exc:  # noqa: BLE001 - a status, not a crash
             return OnlineAnswer(ERROR, time_s=time.perf_counter() - t0, reason=f"predictor failed: {exc!r}")
         t1 = time.perf_counter()
@@ -119,19 +121,24 @@ class OnlineSolver:
                 why = "verifier" if r.status == "optimal" else r.status
                 failures[why] = failures.get(why, 0) + 1
 
-        for y in cands:
-            if time.perf_counter() >= deadline:
-                out_of_time = True
-                break
-            attempt(y)
-            if best is not None and n >= s.best_of:
-                break
+        tried = []
+        try:
+            for y in itertools.chain([] if first is None else [first], stream):
+                if time.perf_counter() >= deadline:
+                    out_of_time = True
+                    break
+                tried.append(y)
+                attempt(y)
+                if best is not None and n >= s.best_of:
+                    break
+        except Exception as exc:  # noqa: BLE001
+            return OnlineAnswer(ERROR, time_s=time.perf_counter() - t0, reason=f"predictor failed: {exc!r}")
         if best is None and s.round_relaxation and not out_of_time:
             if time.perf_counter() >= deadline:
                 out_of_time = True
             elif self.relaxation.solve(theta) == "optimal":
                 y = self.system.rounding(theta, self.relaxation.z)
-                if y is not None and not any(np.array_equal(y, c) for c in cands):
+                if y is not None and not any(np.array_equal(y, c) for c in tried):
                     attempt(y)
             else:
                 failures["relaxation infeasible"] = 1

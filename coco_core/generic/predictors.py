@@ -29,6 +29,7 @@ import heapq
 import json
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,6 +47,11 @@ class Ranker:
 
     def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
         raise NotImplementedError
+
+    def iter_candidates(self, features: np.ndarray, k: int) -> Iterator[np.ndarray]:
+        """:meth:`candidates` one at a time; predictors whose later candidates cost more than
+        their first (the group enumeration, chains) compute them only when asked."""
+        yield from self.candidates(features, k)
 
     def arrays(self) -> dict[str, np.ndarray]:
         raise NotImplementedError
@@ -259,6 +265,9 @@ class GroupClassifier(Ranker):
         return cls(groups, dicts, net, meta, y.shape[1])
 
     def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
+        return np.stack(list(self.iter_candidates(features, k)))
+
+    def iter_candidates(self, features: np.ndarray, k: int) -> Iterator[np.ndarray]:
         out = self.net(features[None])[0]
         lps, orders = [], []
         for j in range(len(self.dicts)):
@@ -267,23 +276,23 @@ class GroupClassifier(Ranker):
             o = np.argsort(-lp, kind="stable")[:k]
             lps.append(lp[o])
             orders.append(o)
-        result = []
         start = (0,) * len(lps)
         heap = [(-sum(lp[0] for lp in lps), start)]
         seen = {start}
-        while heap and len(result) < k:
+        given = 0
+        while heap and given < k:
             neg, ranks = heapq.heappop(heap)
             y = np.zeros(self.n_y, np.int8)
             for j, r in enumerate(ranks):
                 y[self.groups.index[j]] = self.dicts[j].pins[orders[j][r]]
-            result.append(y)
+            given += 1
+            yield y
             for j in range(len(ranks)):
                 if ranks[j] + 1 < len(lps[j]):
                     nxt = ranks[:j] + (ranks[j] + 1,) + ranks[j + 1 :]
                     if nxt not in seen:
                         seen.add(nxt)
                         heapq.heappush(heap, (neg + lps[j][ranks[j]] - lps[j][ranks[j] + 1], nxt))
-        return np.stack(result)
 
     def arrays(self) -> dict:
         out = {f"g{j}_pins": d.pins for j, d in enumerate(self.dicts)}
@@ -372,8 +381,8 @@ class Knn(Ranker):
 class Chain(Ranker):
     """Several predictors' candidates in turn: the first ``k_1`` of the first, then the first
     ``k_2`` of the next that are new, ...; ``meta["online"]`` holds the online settings the
-    chain was made for (``best_of``, ``round_relaxation``), which the evaluation and the CLI
-    apply. One file, the parts' arrays under ``p<j>_`` prefixes."""
+    chain was made for (``max_solves`` = k_1 + k_2 + ..., ``best_of``, ``round_relaxation``),
+    which the evaluation and the CLI apply. One file, the parts' arrays under ``p<j>_`` prefixes."""
 
     kind = "chain"
 
@@ -400,16 +409,20 @@ class Chain(Ranker):
         return cls(parts, meta)
 
     def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
-        out, seen = [], set()
+        return np.stack(list(self.iter_candidates(features, k)))
+
+    def iter_candidates(self, features: np.ndarray, k: int) -> Iterator[np.ndarray]:
+        """Lazily: a later part runs only once the earlier ones' candidates are used up."""
+        seen, given = set(), 0
         for r, kj in self.parts:
-            for y in r.candidates(features, kj):
+            for y in r.iter_candidates(features, kj):
                 key = y.tobytes()
                 if key not in seen:
                     seen.add(key)
-                    out.append(y)
-                    if len(out) == k:
-                        return np.stack(out)
-        return np.stack(out)
+                    yield y
+                    given += 1
+                    if given == k:
+                        return
 
     def arrays(self) -> dict:
         return {f"p{j}_{name}": a for j, (r, _) in enumerate(self.parts) for name, a in r.arrays().items()}
@@ -533,7 +546,11 @@ def _chain_main(args) -> int:
             if not sep or not k.isdigit():
                 raise ValueError(f"--parts takes FILE:K (K a positive integer), got {spec!r}")
             parts.append((load_ranker(Path(path)), int(k)))
-        online = {"best_of": args.best_of, "round_relaxation": args.round_relaxation}
+        online = {
+            "max_solves": sum(k for _, k in parts),  # every part's candidates may be tried
+            "best_of": args.best_of,
+            "round_relaxation": args.round_relaxation,
+        }
         from coco_core.generic.online import OnlineSettings
 
         OnlineSettings(**online)  # validated before anything is written
