@@ -207,11 +207,15 @@ class _Fixed(Ranker):
 
     kind, meta = "fixed", {}
 
-    def __init__(self, ys):
+    def __init__(self, ys, probs=None):
         self.ys = np.asarray(ys, np.int8)
+        self.probs = [float("nan")] * len(self.ys) if probs is None else list(probs)
 
     def candidates(self, features, k):
         return self.ys[:k]
+
+    def iter_scored(self, features, k):
+        yield from zip(self.ys[:k], self.probs[:k])
 
 
 def test_cartpole_rounding_relaxation_and_best_of():
@@ -252,6 +256,20 @@ def test_cartpole_rounding_relaxation_and_best_of():
     best = OnlineSolver(s, _Fixed([worse, r.y]), OnlineSettings(time_budget=np.inf, best_of=2)).solve(th)
     assert first.n_solves == 1 and np.array_equal(first.y, worse)
     assert best.n_solves == 2 and np.array_equal(best.y, r.y) and best.cost < first.cost
+    # a confident first candidate that verifies ends the search; an unsure one does not
+    confident = OnlineSettings(time_budget=np.inf, best_of=2, stop_confidence=0.9)
+    a = OnlineSolver(s, _Fixed([worse, r.y], [0.95, 0.01]), confident).solve(th)
+    assert a.n_solves == 1 and np.array_equal(a.y, worse)
+    a = OnlineSolver(s, _Fixed([worse, r.y], [0.5, 0.3]), confident).solve(th)
+    assert a.n_solves == 2 and np.array_equal(a.y, r.y)
+    # the rounding goes in after round_after failed solves, before the rest of the ranking
+    hopeless = np.ones((6, s.form.n_y), np.int8)
+    hopeless[:, ::5] = 0  # six different assignments, all in contact with both walls somewhere
+    early = OnlineSettings(time_budget=np.inf, round_relaxation=True, round_after=2)
+    a = OnlineSolver(s, _Fixed([*hopeless, r.y]), early).solve(th)
+    assert a.feasible and a.n_solves <= 3 and not any(np.array_equal(a.y, h) for h in hopeless)
+    with pytest.raises(ValueError, match="stop_confidence"):
+        OnlineSettings(stop_confidence=1.5)
 
 
 def test_chain_file_dedupes_and_carries_its_settings(tmp_path):

@@ -35,16 +35,31 @@ FEASIBLE, TIME_LIMIT, NO_CANDIDATE, ERROR = "feasible", "time_limit", "no_candid
 
 @dataclass(frozen=True)
 class OnlineSettings:
+    """``best_of``: solve until that many candidates were solved and keep the cheapest verified
+    one (1: the first verified, the authors' rule), except that a verified candidate the
+    predictor gave probability >= ``stop_confidence`` is returned at once (None: never).
+    ``round_relaxation``: try the system's rounding of the relaxation once ``round_after``
+    solved candidates gave no verified point (None: only after every ranked candidate)."""
+
     max_solves: int = 10  # the authors' top 10
     time_budget: float = 0.010  # seconds
-    best_of: int = 1  # 1: the first verified candidate (the authors' rule)
+    best_of: int = 1
+    stop_confidence: float | None = None
     round_relaxation: bool = False
+    round_after: int | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "max_solves", checks.integer("max_solves", self.max_solves, 1))
         object.__setattr__(self, "best_of", checks.integer("best_of", self.best_of, 1))
         if not isinstance(self.round_relaxation, bool):
             raise ValueError(f"round_relaxation must be True or False, got {self.round_relaxation!r}")
+        if self.stop_confidence is not None:
+            c = checks.number("stop_confidence", self.stop_confidence, 0.0)
+            if c > 1.0:
+                raise ValueError(f"stop_confidence must be a probability in [0, 1] or None, got {c}")
+            object.__setattr__(self, "stop_confidence", c)
+        if self.round_after is not None:
+            object.__setattr__(self, "round_after", checks.integer("round_after", self.round_after, 0))
         object.__setattr__(
             self, "time_budget", checks.number("time_budget", self.time_budget, 0.0, allow_inf=True)
         )
@@ -96,19 +111,22 @@ class OnlineSolver:
         s, t0 = self.settings, time.perf_counter()
         deadline = t0 + s.time_budget
         try:
-            stream = self.ranker.iter_candidates(self.system.features(theta), s.max_solves)
+            stream = self.ranker.iter_scored(self.system.features(theta), s.max_solves)
             first = next(stream, None)  # the forward pass (later candidates come lazily)
         except Exception as exc:  # noqa: BLE001 - a status, not a crash
             return OnlineAnswer(ERROR, time_s=time.perf_counter() - t0, reason=f"predictor failed: {exc!r}")
         t1 = time.perf_counter()
         self.pinned.load(theta)
         n, t_solves, failures, best, out_of_time = 0, 0.0, {}, None, False
+        tried: list[np.ndarray] = []
 
-        def attempt(y) -> None:
+        def attempt(y) -> bool:
+            """Solve one candidate; True when it is the new best verified point."""
             nonlocal n, t_solves, best
+            tried.append(y)
             if self.system.screen(theta, y) is not None:
                 failures["screened"] = failures.get("screened", 0) + 1
-                return
+                return False
             ts = time.perf_counter()
             r = self.pinned.solve(y)
             n += 1
@@ -117,31 +135,42 @@ class OnlineSolver:
             if ok:
                 if best is None or r.cost < best[0]:
                     best = (r.cost, r.z, np.asarray(y, np.int8), time.perf_counter())
+                    return True
             else:
                 why = "verifier" if r.status == "optimal" else r.status
                 failures[why] = failures.get(why, 0) + 1
+            return False
 
-        tried = []
-        try:
-            for y in itertools.chain([] if first is None else [first], stream):
-                if time.perf_counter() >= deadline:
-                    out_of_time = True
-                    break
-                tried.append(y)
-                attempt(y)
-                if best is not None and n >= s.best_of:
-                    break
-        except Exception as exc:  # noqa: BLE001
-            return OnlineAnswer(ERROR, time_s=time.perf_counter() - t0, reason=f"predictor failed: {exc!r}")
-        if best is None and s.round_relaxation and not out_of_time:
-            if time.perf_counter() >= deadline:
-                out_of_time = True
-            elif self.relaxation.solve(theta) == "optimal":
+        def round_now() -> None:
+            if self.relaxation.solve(theta) == "optimal":
                 y = self.system.rounding(theta, self.relaxation.z)
                 if y is not None and not any(np.array_equal(y, c) for c in tried):
                     attempt(y)
             else:
                 failures["relaxation infeasible"] = 1
+
+        rounded = not s.round_relaxation
+        try:
+            for y, p in itertools.chain([] if first is None else [first], stream):
+                if time.perf_counter() >= deadline:
+                    out_of_time = True
+                    break
+                new_best = attempt(y)
+                if new_best and s.stop_confidence is not None and p >= s.stop_confidence:
+                    break  # a confident candidate that verifies
+                if best is None and not rounded and s.round_after is not None and n >= s.round_after:
+                    rounded = True
+                    if time.perf_counter() < deadline:
+                        round_now()
+                if best is not None and n >= s.best_of:
+                    break
+        except Exception as exc:  # noqa: BLE001
+            return OnlineAnswer(ERROR, time_s=time.perf_counter() - t0, reason=f"predictor failed: {exc!r}")
+        if best is None and not rounded:
+            if time.perf_counter() >= deadline:
+                out_of_time = True
+            else:
+                round_now()
         end = time.perf_counter()
         common = dict(n_solves=n, time_s=end - t0, time_predict=t1 - t0, time_solves=t_solves)
         if best is not None:

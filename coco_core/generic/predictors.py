@@ -53,6 +53,12 @@ class Ranker:
         their first (the group enumeration, chains) compute them only when asked."""
         yield from self.candidates(features, k)
 
+    def iter_scored(self, features: np.ndarray, k: int) -> Iterator[tuple[np.ndarray, float]]:
+        """(candidate, the predictor's probability that it is the optimal strategy); NaN where
+        the predictor has no such probability (regression, KNN)."""
+        for y in self.iter_candidates(features, k):
+            yield y, float("nan")
+
     def arrays(self) -> dict[str, np.ndarray]:
         raise NotImplementedError
 
@@ -213,11 +219,21 @@ class GlobalClassifier(Ranker):
         net, log = train_mlp(X, loss, len(d), acc, s)
         return cls(d, net, {**meta, "train": s.to_dict(), "log": log, "n_classes": len(d)})
 
-    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
+    def _top(self, features: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         logits = self.net(features[None])[0]
         k = min(k, len(logits))
         top = np.argpartition(-logits, k - 1)[:k]
-        return self.dictionary.pins[top[np.argsort(-logits[top], kind="stable")]]
+        return top[np.argsort(-logits[top], kind="stable")], logits
+
+    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
+        return self.dictionary.pins[self._top(features, k)[0]]
+
+    def iter_scored(self, features: np.ndarray, k: int) -> Iterator[tuple[np.ndarray, float]]:
+        top, logits = self._top(features, k)
+        e = np.exp(logits - logits.max())
+        p = e[top] / e.sum()
+        for c, pc in zip(top.tolist(), p.tolist()):
+            yield self.dictionary.pins[c], pc
 
     def arrays(self) -> dict:
         return {"pins": self.dictionary.pins, "counts": self.dictionary.counts, **self.net.arrays()}
@@ -268,6 +284,11 @@ class GroupClassifier(Ranker):
         return np.stack(list(self.iter_candidates(features, k)))
 
     def iter_candidates(self, features: np.ndarray, k: int) -> Iterator[np.ndarray]:
+        for y, _ in self.iter_scored(features, k):
+            yield y
+
+    def iter_scored(self, features: np.ndarray, k: int) -> Iterator[tuple[np.ndarray, float]]:
+        """Combinations by decreasing joint probability (the groups taken as independent)."""
         out = self.net(features[None])[0]
         lps, orders = [], []
         for j in range(len(self.dicts)):
@@ -286,7 +307,7 @@ class GroupClassifier(Ranker):
             for j, r in enumerate(ranks):
                 y[self.groups.index[j]] = self.dicts[j].pins[orders[j][r]]
             given += 1
-            yield y
+            yield y, float(np.exp(-neg))
             for j in range(len(ranks)):
                 if ranks[j] + 1 < len(lps[j]):
                     nxt = ranks[:j] + (ranks[j] + 1,) + ranks[j + 1 :]
@@ -381,8 +402,9 @@ class Knn(Ranker):
 class Chain(Ranker):
     """Several predictors' candidates in turn: the first ``k_1`` of the first, then the first
     ``k_2`` of the next that are new, ...; ``meta["online"]`` holds the online settings the
-    chain was made for (``max_solves`` = k_1 + k_2 + ..., ``best_of``, ``round_relaxation``),
-    which the evaluation and the CLI apply. One file, the parts' arrays under ``p<j>_`` prefixes."""
+    chain was made for (``max_solves`` = k_1 + k_2 + ..., ``best_of``, ``stop_confidence``,
+    ``round_relaxation``, ``round_after``), which the evaluation and the CLI apply. One file,
+    the parts' arrays under ``p<j>_`` prefixes."""
 
     kind = "chain"
 
@@ -412,14 +434,19 @@ class Chain(Ranker):
         return np.stack(list(self.iter_candidates(features, k)))
 
     def iter_candidates(self, features: np.ndarray, k: int) -> Iterator[np.ndarray]:
-        """Lazily: a later part runs only once the earlier ones' candidates are used up."""
+        for y, _ in self.iter_scored(features, k):
+            yield y
+
+    def iter_scored(self, features: np.ndarray, k: int) -> Iterator[tuple[np.ndarray, float]]:
+        """Lazily: a later part runs only once the earlier ones' candidates are used up. Each
+        candidate keeps the probability its own predictor gave it."""
         seen, given = set(), 0
         for r, kj in self.parts:
-            for y in r.iter_candidates(features, kj):
+            for y, p in r.iter_scored(features, kj):
                 key = y.tobytes()
                 if key not in seen:
                     seen.add(key)
-                    yield y
+                    yield y, p
                     given += 1
                     if given == k:
                         return
@@ -517,7 +544,9 @@ def main(argv: list[str] | None = None) -> int:
     c = sub.add_parser("chain", help="one file that tries several trained predictors in turn")
     c.add_argument("--parts", nargs="+", required=True, metavar="FILE:K", help="e.g. coco.npz:10")
     c.add_argument("--best-of", type=int, default=1)
+    c.add_argument("--stop-confidence", type=float, default=None)
     c.add_argument("--round-relaxation", action="store_true")
+    c.add_argument("--round-after", type=int, default=None)
     c.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     if args.cmd == "chain":
@@ -549,7 +578,9 @@ def _chain_main(args) -> int:
         online = {
             "max_solves": sum(k for _, k in parts),  # every part's candidates may be tried
             "best_of": args.best_of,
+            "stop_confidence": args.stop_confidence,
             "round_relaxation": args.round_relaxation,
+            "round_after": args.round_after,
         }
         from coco_core.generic.online import OnlineSettings
 
