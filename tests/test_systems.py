@@ -107,6 +107,10 @@ def test_example_end_to_end(tmp_path):
     assert summary.loc["scip_uncapped", "n"] == 3 and summary.loc["scip", "feasible_pct"] == 100
     assert summary.loc["scip_uncapped", "optimal_pct_of_feasible"] == 100  # the same optima again
     assert summary.loc["coco", "feasible_pct"] == 100 * found_first10 / 10
+    with pytest.raises(ValueError, match="caps must be finite"):
+        evaluate(tmp_path / "d", tmp_path, tmp_path / "ev", 10, 1.0, ("coco",), scip_caps=(-1.0,))
+    with pytest.raises(ValueError, match="--no-scip"):
+        evaluate(tmp_path / "d", tmp_path, tmp_path / "ev", 10, 1.0, ("coco",), scip=False, scip_caps=(0.5,))
 
 
 def test_dataset_same_with_workers_and_resumed(tmp_path):
@@ -118,12 +122,32 @@ def test_dataset_same_with_workers_and_resumed(tmp_path):
         df, _ = load_split(root, "test")
         return df.drop(columns=["solve_time"]).to_json()
 
-    generate(s, tmp_path / "a", "test", 6, seed=5, shard_size=8, progress=False)
-    generate(s, tmp_path / "b", "test", 6, seed=5, shard_size=8, progress=False, workers=2)
-    generate(s, tmp_path / "c", "test", 6, seed=5, shard_size=8, progress=False, max_index=8)
-    done = generate(s, tmp_path / "c", "test", 6, seed=5, shard_size=8, progress=False, workers=2)
-    assert done["complete"] and done["n_optimal"] == 6
+    serial = generate(s, tmp_path / "a", "test", 5, seed=5, shard_size=8, progress=False)
+    assert serial["shards"][-1]["n"] < 8  # the target is met mid-shard: rows past it are cut
+    generate(s, tmp_path / "b", "test", 5, seed=5, shard_size=8, progress=False, workers=2)
+    generate(s, tmp_path / "c", "test", 5, seed=5, shard_size=8, progress=False, max_index=8)
+    done = generate(s, tmp_path / "c", "test", 5, seed=5, shard_size=8, progress=False, workers=2)
+    assert done["complete"] and done["n_optimal"] == 5
     assert rows(tmp_path / "a") == rows(tmp_path / "b") == rows(tmp_path / "c")
+    # a journal left by a parallel run: out of order, holes before the cut, rows past it
+    last = len(serial["shards"]) - 1
+    more, _ = load_split(tmp_path / "a", "test")
+    generate(s, tmp_path / "e", "test", 9, seed=5, shard_size=8, progress=False)
+    extra, _ = load_split(tmp_path / "e", "test")
+    generate(s, tmp_path / "f", "test", 5, seed=5, shard_size=8, progress=False, max_index=8 * last)
+    first, cut = 8 * last, int(more["index"].max())
+    keep = [i for i in range(first, first + 8) if (i - first) % 2 == 1 or i > cut]
+    journal = tmp_path / "f" / f"test-{last:04d}.journal.jsonl"
+    recs = extra.set_index("index").loc[sorted(keep, reverse=True)].reset_index()
+    with open(journal, "w") as fh:
+        for r in recs.to_dict("records"):
+            r = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}
+            fh.write(
+                json.dumps({k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in r.items()})
+                + "\n"
+            )
+    generate(s, tmp_path / "f", "test", 5, seed=5, shard_size=8, progress=False, workers=2)
+    assert rows(tmp_path / "f") == rows(tmp_path / "a")
     with pytest.raises(ValueError, match="workers"):
         generate(s, tmp_path / "d", "test", 1, seed=5, workers=0)
 
@@ -270,6 +294,29 @@ def test_cartpole_rounding_relaxation_and_best_of():
     assert a.feasible and a.n_solves <= 3 and not any(np.array_equal(a.y, h) for h in hopeless)
     with pytest.raises(ValueError, match="stop_confidence"):
         OnlineSettings(stop_confidence=1.5)
+    with pytest.raises(ValueError, match="round_after"):
+        OnlineSettings(round_after=0)
+
+
+class _Broken(_Fixed):
+    def iter_scored(self, features, k):
+        yield self.ys[0], 0.5
+        raise RuntimeError("boom")
+
+
+def test_online_errors_say_whose_they_are():
+    s, opt = _cartpole_optima(11, 1)
+    th, r = opt[0]
+    hopeless = np.ones((1, s.form.n_y), np.int8)
+    a = OnlineSolver(s, _Broken([hopeless[0]]), OnlineSettings(time_budget=np.inf)).solve(th)
+    assert a.status == "error" and "predictor failed" in a.reason
+    solver = OnlineSolver(s, _Fixed([r.y]), OnlineSettings(time_budget=np.inf))
+    solver.pinned.solve = lambda y: (_ for _ in ()).throw(RuntimeError("kkt"))
+    a = solver.solve(th)
+    assert a.status == "error" and "convex solve or verification failed" in a.reason
+    # the rounding falls due after the budget: time_limit, not "every candidate was tried"
+    late = OnlineSettings(time_budget=0.0, round_relaxation=True, round_after=1)
+    assert OnlineSolver(s, _Fixed(hopeless), late).solve(th).status == "time_limit"
 
 
 def test_chain_file_dedupes_and_carries_its_settings(tmp_path):

@@ -199,7 +199,9 @@ _WORKER: tuple | None = None
 
 def _init_worker(system: System, seed: int, settings: ScipSettings) -> None:
     global _WORKER
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)  # numpy is loaded by now: the variable alone would come too late
     _WORKER = (system, Relaxation(system), seed, settings)
 
 
@@ -208,7 +210,9 @@ def _solve_in_worker(index: int) -> dict:
     return solve_row(system, relax, seed, index, settings)
 
 
-def _solved(system, relax, seed, settings, indices: list[int], pool) -> Iterator[tuple[int, dict]]:
+def _solved(
+    system, relax, seed, settings, indices: list[int], pool, workers: int
+) -> Iterator[tuple[int, dict]]:
     """(index, row) for every index: in order in this process, or as they finish in ``pool``
     (at most 4 per worker in flight; the rest is cancelled when the caller stops early)."""
     if pool is None:
@@ -216,7 +220,7 @@ def _solved(system, relax, seed, settings, indices: list[int], pool) -> Iterator
             yield i, solve_row(system, relax, seed, i, settings)
         return
     todo, pending = iter(indices), {}
-    window = 4 * pool._max_workers
+    window = 4 * workers
     try:
         while True:
             while len(pending) < window:
@@ -261,8 +265,9 @@ def generate(
 
     With ``workers > 1`` the problems are solved in that many processes; the dataset is the
     same (a shard ends at the first index where the count of optima reaches ``n``, whatever
-    finished beyond it). A worker that dies stops the run with an error; the journal keeps
-    every row that was solved, and a rerun resumes."""
+    finished beyond it), for solves well inside SCIP's wall-clock time limit. A worker that
+    dies stops the run with an error; the journal keeps every row that was solved, and a rerun
+    resumes."""
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
     store = Store(out, system, settings, shard_size)
@@ -290,7 +295,7 @@ def generate(
             nxt, have, cut = _advance(rows, first, end, optimal, n)
             with open(jpath, "a") as journal:
                 todo = [] if cut is not None else [i for i in range(first, end) if i not in rows]
-                stream = _solved(system, relax, seed, settings, todo, pool)
+                stream = _solved(system, relax, seed, settings, todo, pool, workers)
                 try:
                     for i, r in stream:
                         if cut is not None and i > cut:

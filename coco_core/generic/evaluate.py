@@ -153,6 +153,12 @@ def evaluate(
     """Every method on the first ``n`` test problems. SCIP capped at ``cap`` and at each of
     ``scip_caps`` (seconds); SCIP uncapped re-timed here on the first ``n_scip`` problems (the
     ``scip_uncapped`` row), beside the ground truth's own times from generation (``scip``)."""
+    bad = [c for c in scip_caps if not (np.isfinite(c) and c > 0)]
+    if bad or not (np.isfinite(cap) and cap > 0) or n_scip < 0:
+        raise ValueError("the caps must be finite numbers > 0 and --n-scip >= 0")
+    if scip_caps and not scip:
+        raise ValueError("--scip-caps-ms asks for SCIP rows that --no-scip leaves out")
+    scip_caps = tuple(sorted(set(scip_caps) - {cap}))  # each cap once; the main cap is its own row
     test, system = load_problems(data, "test")
     n = len(test) if n is None else min(n, len(test))
     frames = []

@@ -37,9 +37,10 @@ FEASIBLE, TIME_LIMIT, NO_CANDIDATE, ERROR = "feasible", "time_limit", "no_candid
 class OnlineSettings:
     """``best_of``: solve until that many candidates were solved and keep the cheapest verified
     one (1: the first verified, the authors' rule), except that a verified candidate the
-    predictor gave probability >= ``stop_confidence`` is returned at once (None: never).
-    ``round_relaxation``: try the system's rounding of the relaxation once ``round_after``
-    solved candidates gave no verified point (None: only after every ranked candidate)."""
+    predictor gave probability >= ``stop_confidence`` ends the search at once when it is the
+    cheapest so far (None: never). ``round_relaxation``: try the system's rounding of the
+    relaxation once ``round_after`` (>= 1) solved candidates gave no verified point (None: only
+    after every ranked candidate)."""
 
     max_solves: int = 10  # the authors' top 10
     time_budget: float = 0.010  # seconds
@@ -59,7 +60,7 @@ class OnlineSettings:
                 raise ValueError(f"stop_confidence must be a probability in [0, 1] or None, got {c}")
             object.__setattr__(self, "stop_confidence", c)
         if self.round_after is not None:
-            object.__setattr__(self, "round_after", checks.integer("round_after", self.round_after, 0))
+            object.__setattr__(self, "round_after", checks.integer("round_after", self.round_after, 1))
         object.__setattr__(
             self, "time_budget", checks.number("time_budget", self.time_budget, 0.0, allow_inf=True)
         )
@@ -142,35 +143,59 @@ class OnlineSolver:
             return False
 
         def round_now() -> None:
-            if self.relaxation.solve(theta) == "optimal":
+            status = self.relaxation.solve(theta)
+            if status == "optimal":
                 y = self.system.rounding(theta, self.relaxation.z)
                 if y is not None and not any(np.array_equal(y, c) for c in tried):
                     attempt(y)
             else:
-                failures["relaxation infeasible"] = 1
+                failures[f"relaxation {status}"] = 1
+
+        def stopped(why: str) -> OnlineAnswer:
+            return OnlineAnswer(
+                ERROR,
+                n_solves=n,
+                time_s=time.perf_counter() - t0,
+                time_predict=t1 - t0,
+                time_solves=t_solves,
+                reason=why,
+            )
 
         rounded = not s.round_relaxation
-        try:
-            for y, p in itertools.chain([] if first is None else [first], stream):
-                if time.perf_counter() >= deadline:
-                    out_of_time = True
-                    break
+        ranked = itertools.chain([] if first is None else [first], stream)
+        while True:
+            try:
+                y, p = next(ranked)
+            except StopIteration:
+                break
+            except Exception as exc:  # noqa: BLE001 - a status, not a crash
+                return stopped(f"predictor failed: {exc!r}")
+            if time.perf_counter() >= deadline:
+                out_of_time = True
+                break
+            try:
                 new_best = attempt(y)
-                if new_best and s.stop_confidence is not None and p >= s.stop_confidence:
-                    break  # a confident candidate that verifies
                 if best is None and not rounded and s.round_after is not None and n >= s.round_after:
                     rounded = True
                     if time.perf_counter() < deadline:
                         round_now()
-                if best is not None and n >= s.best_of:
-                    break
-        except Exception as exc:  # noqa: BLE001
-            return OnlineAnswer(ERROR, time_s=time.perf_counter() - t0, reason=f"predictor failed: {exc!r}")
+                    else:
+                        out_of_time = True  # the rounding was due and the budget was spent
+                        break
+            except Exception as exc:  # noqa: BLE001
+                return stopped(f"convex solve or verification failed: {exc!r}")
+            if new_best and s.stop_confidence is not None and p >= s.stop_confidence:
+                break  # a confident candidate that verified (and is the cheapest so far)
+            if best is not None and n >= s.best_of:
+                break
         if best is None and not rounded:
             if time.perf_counter() >= deadline:
                 out_of_time = True
             else:
-                round_now()
+                try:
+                    round_now()
+                except Exception as exc:  # noqa: BLE001
+                    return stopped(f"the relaxation's rounding failed: {exc!r}")
         end = time.perf_counter()
         common = dict(n_solves=n, time_s=end - t0, time_predict=t1 - t0, time_solves=t_solves)
         if best is not None:

@@ -272,8 +272,8 @@ class System(abc.ABC):
         """An assignment y for the continuous part ``z`` of a relaxed solution (0 <= y <= 1),
         from the system's own logic: for the cart-pole, the contact modes that a simulation of
         z's cart forces under the true contact law passes through. The online solver tries it
-        (``OnlineSettings.round_relaxation``) when every ranked candidate failed. None (the
-        default): no rounding, no extra candidate."""
+        (``OnlineSettings.round_relaxation``) once ``round_after`` ranked candidates failed, or
+        all of them. None (the default): no rounding, no extra candidate."""
         return None
 
     def config_dict(self) -> dict:
