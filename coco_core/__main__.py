@@ -76,10 +76,9 @@ def _vector(value, where: str, size: int) -> list[float]:
     return [_number(v, f"{where}[{i}]") for i, v in enumerate(value)]
 
 
-def parse_scene(line: str, config):
-    """The scene of one input line; raises :class:`LineError` (a ValueError) saying what to fix."""
-    from coco_core.systems.free_flyer.problem import Scene
-
+def load_line(line: str, nesting_hint: str = "") -> dict:
+    """One input line as a JSON object (length, nesting, integer size and NaN/inf literals
+    checked); raises :class:`LineError` saying what to fix."""
     if len(line) > MAX_LINE_CHARS:
         raise LineError(f"line is longer than {MAX_LINE_CHARS} characters")
     try:
@@ -87,11 +86,19 @@ def parse_scene(line: str, config):
     except LineError:
         raise
     except RecursionError:
-        raise LineError("JSON nested too deeply; a scene needs 3 levels (object, obstacles, box)") from None
+        raise LineError("JSON nested too deeply" + nesting_hint) from None
     except ValueError as exc:  # JSONDecodeError
         raise LineError(f"not valid JSON: {exc}") from None
     if not isinstance(data, dict):
         raise LineError("each line must be a JSON object")
+    return data
+
+
+def parse_scene(line: str, config):
+    """The scene of one input line; raises :class:`LineError` (a ValueError) saying what to fix."""
+    from coco_core.systems.free_flyer.problem import Scene
+
+    data = load_line(line, "; a scene needs 3 levels (object, obstacles, box)")
     unknown = set(data) - {"x0", "xg", "obstacles"}
     if unknown:
         raise LineError(f"unknown fields {sorted(unknown)}; allowed: x0, xg, obstacles")
@@ -309,18 +316,7 @@ SYSTEM_DEFAULT_MODEL = {"cartpole": "coco_plus.npz"}
 def parse_theta(line: str, system):
     """θ of one input line for a registered system: a JSON object of the system's parameters
     (by name; a parameter the system defaults may be left out), each a list of numbers."""
-    if len(line) > MAX_LINE_CHARS:
-        raise LineError(f"line is longer than {MAX_LINE_CHARS} characters")
-    try:
-        data = json.loads(line, parse_int=_parse_int, parse_constant=_reject_constant)
-    except LineError:
-        raise
-    except RecursionError:
-        raise LineError("JSON nested too deeply") from None
-    except ValueError as exc:
-        raise LineError(f"not valid JSON: {exc}") from None
-    if not isinstance(data, dict):
-        raise LineError("each line must be a JSON object")
+    data = load_line(line)
     names = [p.name for p in system.params]
     unknown = set(data) - set(names)
     if unknown:

@@ -4,7 +4,6 @@ manifest, each written atomically."""
 from __future__ import annotations
 
 import fcntl
-import hashlib
 import json
 import os
 from collections import Counter
@@ -15,6 +14,7 @@ import pyarrow.parquet as pq
 
 from coco_core import __version__
 from coco_core.data.profiles import SPLITS, Profile
+from coco_core.files import sha256_file as _sha256
 from coco_core.solution import ERROR, STATUSES, Solution
 from coco_core.systems.free_flyer.problem import Scene
 
@@ -62,14 +62,6 @@ def _row(index: int, scene: Scene, sol: Solution | None, error: str | None = Non
     }
     assert list(row) == SCHEMA.names
     return row
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _write_atomic(path: Path, write) -> None:

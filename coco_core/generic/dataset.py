@@ -33,6 +33,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from coco_core.files import sha256_file as _sha256
 from coco_core.generic.micp import OBJECTIVE_FORM, MicpResult, solve_micp
 from coco_core.generic.pinned import Relaxation
 from coco_core.solvers import ScipSettings
@@ -42,14 +43,6 @@ from coco_core.systems import System, get_system
 #: optimal share allows). At SCIP's default 1e-6 single cart-pole problems took seconds to
 #: minutes (the convex quadratic is outer-approximated by cuts); see the cart-pole notes.
 GROUND_TRUTH = ScipSettings(gap=1e-4, time_limit=30.0)
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def solve_row(system: System, relax: Relaxation, seed: int, index: int, settings: ScipSettings) -> dict:

@@ -71,6 +71,21 @@ class Ranker:
         tmp.replace(path)
 
 
+class ScoredRanker(Ranker):
+    """A predictor whose natural output is the lazy scored stream (:meth:`iter_scored`):
+    the plain candidates are derived from it."""
+
+    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
+        return np.stack(list(self.iter_candidates(features, k)))
+
+    def iter_candidates(self, features: np.ndarray, k: int) -> Iterator[np.ndarray]:
+        for y, _ in self.iter_scored(features, k):
+            yield y
+
+    def iter_scored(self, features: np.ndarray, k: int) -> Iterator[tuple[np.ndarray, float]]:
+        raise NotImplementedError
+
+
 # ---- numpy MLP (inference) and its torch training
 
 
@@ -243,7 +258,7 @@ class GlobalClassifier(Ranker):
         return cls(StrategyDictionary(a["pins"], a["counts"]), Mlp.from_arrays(a), meta)
 
 
-class GroupClassifier(Ranker):
+class GroupClassifier(ScoredRanker):
     kind = "groups"
 
     def __init__(self, groups: Groups, dicts: list[StrategyDictionary], net: Mlp, meta: dict, n_y: int):
@@ -279,13 +294,6 @@ class GroupClassifier(Ranker):
             "groups": groups.kind,
         }
         return cls(groups, dicts, net, meta, y.shape[1])
-
-    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
-        return np.stack(list(self.iter_candidates(features, k)))
-
-    def iter_candidates(self, features: np.ndarray, k: int) -> Iterator[np.ndarray]:
-        for y, _ in self.iter_scored(features, k):
-            yield y
 
     def iter_scored(self, features: np.ndarray, k: int) -> Iterator[tuple[np.ndarray, float]]:
         """Combinations by decreasing joint probability (the groups taken as independent)."""
@@ -399,7 +407,7 @@ class Knn(Ranker):
         return cls(a["X"], a["labels"], StrategyDictionary(a["pins"], a["counts"]), meta)
 
 
-class Chain(Ranker):
+class Chain(ScoredRanker):
     """Several predictors' candidates in turn: the first ``k_1`` of the first, then the first
     ``k_2`` of the next that are new, ...; ``meta["online"]`` holds the online settings the
     chain was made for (``max_solves`` = k_1 + k_2 + ..., ``best_of``, ``stop_confidence``,
@@ -429,13 +437,6 @@ class Chain(Ranker):
             "parts": [{"kind": r.kind, "k": int(k), "meta": r.meta} for r, k in parts],
         }
         return cls(parts, meta)
-
-    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
-        return np.stack(list(self.iter_candidates(features, k)))
-
-    def iter_candidates(self, features: np.ndarray, k: int) -> Iterator[np.ndarray]:
-        for y, _ in self.iter_scored(features, k):
-            yield y
 
     def iter_scored(self, features: np.ndarray, k: int) -> Iterator[tuple[np.ndarray, float]]:
         """Lazily: a later part runs only once the earlier ones' candidates are used up. Each

@@ -10,7 +10,6 @@ module never breaks a checkpoint. System-independent: the kind's class rebuilds 
 
 from __future__ import annotations
 
-import hashlib
 import importlib
 import os
 import sys
@@ -20,6 +19,8 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
+
+from coco_core.files import sha256_file as file_sha256
 
 FORMAT = "coco-predictor"
 FORMAT_VERSION = 1
@@ -97,14 +98,6 @@ def sha256_path(path: str | Path) -> Path:
     """The checksum sidecar of a checkpoint: ``<file>.sha256``, in ``sha256sum`` format."""
     path = Path(path)
     return path.with_name(path.name + ".sha256")
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def write_sha256(path: str | Path) -> Path:

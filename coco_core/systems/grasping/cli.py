@@ -18,7 +18,7 @@ import json
 import math
 from pathlib import Path
 
-from coco_core.__main__ import MAX_LINE_CHARS, LineError, _parse_int, _reject_constant
+from coco_core.__main__ import LineError, load_line
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[3] / "models" / "grasping" / "coco_randn.npz"
 #: largest accepted weight (w is normalised by nothing; huge values only risk overflow)
@@ -27,18 +27,7 @@ MAX_WEIGHT = 1e6
 
 def parse_w(line: str, cfg) -> list[float]:
     """w of one input line; raises :class:`LineError` saying what to fix."""
-    if len(line) > MAX_LINE_CHARS:
-        raise LineError(f"line is longer than {MAX_LINE_CHARS} characters")
-    try:
-        data = json.loads(line, parse_int=_parse_int, parse_constant=_reject_constant)
-    except LineError:
-        raise
-    except RecursionError:
-        raise LineError('JSON nested too deeply; a line is {"w": [...], "mu": 0.1}') from None
-    except ValueError as exc:
-        raise LineError(f"not valid JSON: {exc}") from None
-    if not isinstance(data, dict):
-        raise LineError("each line must be a JSON object")
+    data = load_line(line, '; a line is {"w": [...], "mu": 0.1}')
     unknown = set(data) - {"w", "mu"}
     if unknown:
         raise LineError(f"unknown fields {sorted(unknown)}; allowed: w, mu")
