@@ -54,6 +54,25 @@ def test_compatible_first_is_exact_order_without_clashes():
     assert list(compatible_first(np.zeros((0, 3)), np.zeros((0, 3, 0, 3), bool))) == [()]
 
 
+def test_compatible_first_wide_and_unsorted():
+    """More than 62 choices per obstacle (the masks are then Python big ints) and scores not
+    sorted by rank: still every clash-free combination, best first; a pair with no compatible
+    choices at all yields nothing."""
+    rng = np.random.default_rng(2)
+    n, k = 2, 70
+    ranked = -rng.exponential(size=(n, k))
+    clash = rng.random((n, k, n, k)) < 0.5
+    clash |= clash.transpose(2, 3, 0, 1)
+    clash[np.arange(n), :, np.arange(n), :] = False
+    got = list(compatible_first(ranked, clash, max_nodes=10**6))
+    want = {(a, b) for a in range(k) for b in range(k) if not clash[0, a, 1, b]}
+    scores = [ranked[0, a] + ranked[1, b] for a, b in got]
+    assert len(got) == len(set(got)) and set(got) == want
+    assert np.all(np.diff(scores) <= 1e-12)
+    clash[0, :, 1, :] = clash[1, :, 0, :] = True
+    assert list(compatible_first(ranked, clash)) == []
+
+
 class Oracle(ObstacleRanker):
     """Puts a problem's true class first and the classes of other problems after it."""
 

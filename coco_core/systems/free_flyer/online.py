@@ -207,16 +207,32 @@ def compatible_first(
     complete assignments come out in exactly decreasing score, and a clash prunes a whole
     subtree instead of being met once per combination. The search stops after ``max_nodes``
     expansions or at ``deadline`` (a ``time.perf_counter`` value), so it never outlives the budget.
+
+    Each obstacle's usable choices are one Python int (bit i: its i-th best choice), so the
+    best one still allowed is the lowest set bit and forward checking is an ``&`` per
+    obstacle: a node costs a few microseconds instead of a dozen numpy calls on tiny arrays.
     """
     n_obs, k = ranked.shape
     if n_obs == 0:
         yield ()
         return
-    allowed = np.isfinite(ranked)
-    best = np.where(allowed, ranked, -np.inf).max(axis=1)
-    if not np.isfinite(best).all():
+    # choices in decreasing score per obstacle (bit i = the i-th best), mapped back on output
+    by_score = np.argsort(-ranked, axis=1, kind="stable")
+    obs = np.arange(n_obs)[:, None]
+    scores = ranked[obs, by_score]
+    usable = np.isfinite(scores)
+    if not usable[:, 0].all():
         return
-    heap = [(-float(best.sum()), 0, 0.0, (), allowed)]
+    sorted_clash = clash[
+        obs[:, :, None, None], by_score[:, :, None, None], obs[None, None], by_score[None, None]
+    ]
+    # bits[j][a][o]: obstacle o's choices that clash with choice a of obstacle j
+    bits = _bitmasks(sorted_clash.reshape(n_obs * k * n_obs, k)).reshape(n_obs, k, n_obs).tolist()
+    masks = _arc_consistent(_bitmasks(usable).tolist(), bits)
+    if masks is None:
+        return
+    scores, names = scores.tolist(), by_score.tolist()
+    heap = [(-sum(s[0] for s in scores), 0, 0.0, (), tuple(masks))]
     tie = itertools.count(1)
     for _ in range(max_nodes):
         if not heap or time.perf_counter() > deadline:
@@ -224,15 +240,61 @@ def compatible_first(
         _, _, g, ranks, allowed = heapq.heappop(heap)
         j = len(ranks)
         if j == n_obs:
-            yield ranks
+            yield tuple(names[o][a] for o, a in enumerate(ranks))
             continue
-        choices = np.flatnonzero(allowed[j])
-        kids = allowed[None] & ~clash[j, choices]  # (choices, n_obs, k)
-        bound = np.where(kids[:, j + 1 :], ranked[None, j + 1 :], -np.inf).max(axis=2).sum(axis=1)
-        for a, kid, rest in zip(choices.tolist(), kids, bound.tolist()):
-            if rest > -np.inf:
-                g_kid = g + float(ranked[j, a])
-                heapq.heappush(heap, (-(g_kid + rest), next(tie), g_kid, (*ranks, a), kid))
+        mine, rest_masks = allowed[0], allowed[1:]
+        row_scores, row_bits = scores[j], bits[j]
+        while mine:
+            low = mine & -mine
+            mine ^= low
+            a = low.bit_length() - 1
+            kid = []
+            rest = 0.0
+            for o, m in enumerate(rest_masks, j + 1):
+                m &= ~row_bits[a][o]
+                if not m:
+                    break
+                kid.append(m)
+                rest += scores[o][(m & -m).bit_length() - 1]
+            else:
+                g_kid = g + row_scores[a]
+                heapq.heappush(heap, (-(g_kid + rest), next(tie), g_kid, (*ranks, a), tuple(kid)))
+
+
+def _arc_consistent(masks: list, bits: list) -> list | None:
+    """Each obstacle's usable choices (bit masks) less those that clash with every usable
+    choice of some other obstacle, repeated until nothing changes (arc consistency); None when
+    an obstacle is left with none, i.e. no clash-free combination exists. Only choices in no
+    clash-free combination are removed, so the search yields the same combinations."""
+    n = len(masks)
+    masks = list(masks)
+    changed = True
+    while changed:
+        changed = False
+        for o in range(n):
+            m, keep = masks[o], masks[o]
+            while m:
+                low = m & -m
+                m ^= low
+                row = bits[o][low.bit_length() - 1]
+                for p in range(n):
+                    if p != o and not masks[p] & ~row[p]:
+                        keep ^= low
+                        break
+            if keep != masks[o]:
+                if not keep:
+                    return None
+                masks[o], changed = keep, True
+    return masks
+
+
+def _bitmasks(flags: np.ndarray) -> np.ndarray:
+    """(..., k) booleans -> (...,) Python ints with bit i set where flags[..., i]."""
+    k = flags.shape[-1]
+    if k <= 62:
+        return flags.astype(np.int64) @ (np.int64(1) << np.arange(k, dtype=np.int64))
+    weights = np.array([1 << i for i in range(k)], dtype=object)
+    return flags.astype(object) @ weights
 
 
 def screen_classes(
