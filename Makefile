@@ -63,11 +63,12 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 FORCE:
 
 # ---- Environment: rebuilt only when the lock changes.
-$(STAMP): environment.lock pyproject.toml
+$(STAMP): environment.lock pyproject.toml coco_core/native/render.c
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) on PATH"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --require-hashes --no-deps -r environment.lock
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(PY) -m coco_core.native
 	touch $@
 
 env: $(STAMP)

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from coco_core import native as _native
+
 Size = int | tuple[int, int]
 
 
@@ -37,15 +39,21 @@ def image_shape(size: Size) -> tuple[int, int]:
 _EDGES: dict = {}
 
 
+def _edges(extent: float, n: int) -> np.ndarray:
+    """The edges of n equal cells of [0, extent], built once per (extent, n)."""
+    edges = _EDGES.get((extent, n))
+    if edges is None:
+        edges = _EDGES[extent, n] = np.linspace(0.0, extent, n + 1, dtype=np.float64)
+        edges.setflags(write=False)
+    return edges
+
+
 def axis_coverage(lo: np.ndarray, hi: np.ndarray, extent: float, n: int) -> np.ndarray:
     """Fraction of each of n equal cells of [0, extent] inside [lo, hi]: shape (*lo.shape, n).
 
     Intervals partly or wholly off [0, extent] are clipped; an empty overlap gives 0.
     """
-    edges = _EDGES.get((extent, n))
-    if edges is None:  # the cells' edges, built once per (extent, n)
-        edges = _EDGES[extent, n] = np.linspace(0.0, extent, n + 1, dtype=np.float64)
-        edges.setflags(write=False)
+    edges = _edges(extent, n)
     lo = np.asarray(lo, np.float64)[..., None]
     hi = np.asarray(hi, np.float64)[..., None]
     overlap = np.minimum(hi, edges[1:]) - np.maximum(lo, edges[:-1])
@@ -128,11 +136,12 @@ def _patch_order(h: int, w: int, levels: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 _ORDERS: dict = {}
+_NATIVE: dict = {}  # (layout, table) -> native.PatchRenderer, or None: numpy
 
 
 def render_patches(
-    boxes: np.ndarray, pos_max: tuple[float, float], size: Size = 32, levels: int = 3
-) -> tuple[np.ndarray, np.ndarray]:
+    boxes: np.ndarray, pos_max: tuple[float, float], size: Size = 32, levels: int = 3, native: bool = True
+) -> np.ndarray:
     """One scene's query images as the two numbers their colours are made of, the blue share
     and the queried box's coverage: (n_obs, H * W / 4, 8) float32, pixels in the order a
     stack of ``levels`` 2x2 stride-2 convolutions reads them, (I, J, d_L, e_L, ..., d_1, e_1)
@@ -142,6 +151,9 @@ def render_patches(
 
     The RGB pixel is ``(1 - blue, 1 - blue - query, 1 - query)`` (:func:`_compose`; its clip at
     0 never binds, since blue <= 1 - query): an affine map that a first layer absorbs.
+
+    ``native``: use the compiled renderer (:mod:`coco_core.native`, the same numbers bit for
+    bit) when it is available; False: always this numpy code, the reference.
     """
     h, w = image_shape(size)
     if h % 2**levels or w % 2**levels:
@@ -151,7 +163,18 @@ def render_patches(
         r_idx, c_idx = (a.reshape(-1, 4) for a in _patch_order(h, w, levels))
         flat = r_idx * w + c_idx  # (patch, 4): each patch's pixels in a row-major (H, W) image
         # read from [blue plane, query plane]: per patch 4 blue shares, then 4 coverages
-        _ORDERS[key] = np.concatenate([flat, flat + h * w], axis=1).ravel()
+        order = np.concatenate([flat, flat + h * w], axis=1).ravel()
+        _ORDERS[key] = order, order.astype(np.int32)  # for np.take, and for the native path
+    if native:
+        b = np.asarray(boxes, np.float64)
+        if b.ndim == 2 and b.shape[1] == 4:
+            ext = (float(pos_max[0]), float(pos_max[1]))
+            fast = _NATIVE.get((key, ext), False)
+            if fast is False:
+                ex, ey = _edges(ext[0], w), _edges(ext[1], h)
+                fast = _NATIVE[key, ext] = _native.patch_renderer(ex, ey, _ORDERS[key][1])
+            if fast is not None:
+                return fast(b).reshape(len(b), h * w // 4, 8)
     rows, cols = box_coverage(np.asarray(boxes)[None], pos_max, size)
     n = rows.shape[1]
     # both planes in image order (one outer product), then one gather into patch order: the
@@ -161,4 +184,4 @@ def render_patches(
     blue = np.minimum(query.sum(axis=0) - query, 1.0 - query, out=planes[:, 0])
     np.maximum(blue, 0.0, out=blue)
     # np.take: the result in C order (fancy indexing on the last axis is slower here)
-    return np.take(planes.reshape(n, 2 * h * w), _ORDERS[key], axis=1).reshape(n, h * w // 4, 8)
+    return np.take(planes.reshape(n, 2 * h * w), _ORDERS[key][0], axis=1).reshape(n, h * w // 4, 8)

@@ -1,0 +1,5 @@
+import sys
+
+from coco_core.native import main
+
+sys.exit(main())
