@@ -53,7 +53,7 @@ HORIZON_MODELS := $(HORIZONS:%=$(H_MODELS)/coco.metrics.json)
 NB_STAMPS := $(NB_NAMES:%=build/stamps/$(PROFILE)/%.done)
 HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
-.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-online agree-online bench-ab tune-widening \
+.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening \
 	data audit \
 	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
 	html check-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models grasping FORCE
@@ -179,6 +179,11 @@ bench-online-solve: env
 # The pinned solve: condensed against the conic Clarabel form, on the same 1,000 candidates.
 bench-pinned: env
 	$(PY) -m coco_core.bench pinned --n 1000 --out results/bench_pinned.csv
+
+# Other solvers for the condensed pinned problem (Clarabel defaults, QOCO, a qocogen-generated
+# solver compiled here) beside the current Clarabel path, on the same 1,000 candidates.
+bench-pinned-candidates: env
+	$(PY) -m coco_core.bench pinned-candidates --n 1000 --out results/bench_pinned_candidates.csv
 
 # CoCo and tuned, uncapped SCIP (one thread) on the same 1,000 Figure-2 test problems in one
 # run, with the ratio of medians; resumes from results/bench_online_per_problem.csv (delete it

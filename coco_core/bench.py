@@ -234,6 +234,91 @@ def bench_pinned(data_root: Path, n: int, progress: bool = True) -> pd.DataFrame
     )
 
 
+def bench_pinned_candidates(data_root: Path, n: int, progress: bool = True) -> pd.DataFrame:
+    """Other solvers for the condensed pinned problem beside the current Clarabel path, on the
+    same n candidates as ``bench pinned`` (each test problem's own strategy, then another
+    problem's), none screened, in rotating order. The current path (``PinnedProblem.solve``,
+    tuned Clarabel) is timed whole; each candidate solver is timed on the same cost and
+    right-hand side. Agreement with the current path: the same verdict (a candidate's
+    "failed" counts as a disagreement on a feasible candidate and as no verdict on an
+    infeasible one), costs within 1e-6 relative, every optimum verified."""
+    from coco_core.data import load_dataset
+    from coco_core.progress import progress as show
+    from coco_core.systems.free_flyer import solver_candidates as sc
+    from coco_core.systems.free_flyer.verify import verify
+    from coco_core.threads import limit_threads
+
+    limit_threads()
+    test = load_dataset(data_root, "test")
+    cfg, n_obs = test.config, test.obstacles.shape[1]
+    ref = PinnedProblem(cfg, n_obs, screen=False)
+    cond = ref._cond
+    from coco_core.systems.free_flyer.pinned import CondensedSettings
+
+    cands = [
+        sc.ClarabelCandidate(ref, CondensedSettings().make(), name="clarabel (tuned, solver call only)"),
+        sc.ClarabelCandidate(ref, name="clarabel (default settings)"),
+    ]
+    for make in (sc.QocoCandidate, sc.QocogenCandidate):
+        try:
+            cands.append(make(ref))
+        except (ImportError, RuntimeError) as exc:
+            print(f"bench pinned-candidates: {make.name} skipped ({exc})")
+    names = ["clarabel (tuned, current path)"] + [c.name for c in cands]
+    times = {k: [] for k in names}
+    verdict_t = {(k, v): [] for k in names for v in ("feasible", "infeasible")}
+    stats = {k: {"disagree": 0, "no_verdict": 0, "worst": 0.0, "unverified": 0, "solved": 0} for k in names}
+    rng = np.random.default_rng(0)
+    for i in show(range(n), desc="bench-pinned-candidates", disable=not progress):
+        scene = test.scene(i // 2)
+        y = test.y[i // 2] if i % 2 == 0 else test.y[int(rng.integers(len(test)))]
+        ref.load(scene)
+        t0 = time.perf_counter()
+        base = ref.solve(y)
+        t_ref = time.perf_counter() - t0
+        if "screened" in base.info:
+            continue  # both faces of an axis: no solve on any path
+        kind = "feasible" if base.optimal else "infeasible"
+        times[names[0]].append(t_ref)
+        verdict_t[names[0], kind].append(t_ref)
+        stats[names[0]]["solved"] += base.optimal
+        g, h = cond.g.copy(), cond.b.copy()  # the data the current path just solved
+        order = list(range(len(cands)))
+        k = i % len(order)
+        for j in order[k:] + order[:k]:
+            cand = cands[j]
+            t0 = time.perf_counter()
+            verdict, u = cand.solve(g, h)
+            dt = time.perf_counter() - t0
+            times[cand.name].append(dt)
+            verdict_t[cand.name, kind].append(dt)
+            st = stats[cand.name]
+            st["solved"] += verdict == sc.SOLVED
+            if verdict == sc.FAILED and not base.optimal:
+                st["no_verdict"] += 1
+            elif (verdict == sc.SOLVED) != base.optimal:
+                st["disagree"] += 1
+            elif verdict == sc.SOLVED:
+                cost = cond.const + float(g @ u) + 0.5 * float(u @ (cond.H @ u))
+                st["worst"] = max(st["worst"], abs(cost - base.cost) / max(1.0, abs(base.cost)))
+                x = np.vstack([scene.x0, (cond.S @ u + cond.f).reshape(-1, 4)])
+                st["unverified"] += bool(verify(cfg, scene, x, u.reshape(-1, 2)))
+
+    def extra(name, ms):
+        st = stats[name]
+        return {
+            "feasible_median_ms": float(np.median(verdict_t[name, "feasible"]) * 1e3),
+            "infeasible_median_ms": float(np.median(verdict_t[name, "infeasible"]) * 1e3),
+            "solved": st["solved"],
+            "verdict_disagreements": st["disagree"],
+            "infeasible_without_verdict": st["no_verdict"],
+            "max_rel_cost_diff": st["worst"],
+            "unverified": st["unverified"],
+        }
+
+    return _time_table("solver", times, extra)
+
+
 def bench_online(data_root: Path, model: Path, n: int, out: Path, progress: bool = True) -> pd.DataFrame:
     """CoCo and tuned SCIP (uncapped, one thread) on the same first n test problems in one run,
     block by block (:data:`BLOCK` CoCo answers, then SCIP on the same problems): per method the
@@ -447,7 +532,10 @@ def bench_ab(data_root: Path, model: Path, n: int, ref: str, progress: bool = Tr
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m coco_core.bench")
-    ap.add_argument("which", choices=["micp", "online-solve", "profile", "pinned", "online", "agree", "ab"])
+    ap.add_argument(
+        "which",
+        choices=["micp", "online-solve", "profile", "pinned", "pinned-candidates", "online", "agree", "ab"],
+    )
     ap.add_argument("--model", type=Path, default=Path("models/paper/coco.pt"))
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--seed", type=int, default=2024)
@@ -462,6 +550,8 @@ def main(argv: list[str] | None = None) -> int:
         df = bench_profile(args.data, args.model, args.n)
     elif args.which == "pinned":
         df = bench_pinned(args.data, args.n)
+    elif args.which == "pinned-candidates":
+        df = bench_pinned_candidates(args.data, args.n)
     elif args.which == "online":
         df = bench_online(args.data, args.model, args.n, args.out)
     elif args.which == "ab":
