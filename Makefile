@@ -328,7 +328,7 @@ $(CP_MODELS)/coco_plus.npz: $(CP_MODELS)/coco.npz $(CP_MODELS)/groups.npz | $(ST
 	$(PY) -m coco_core.generic.predictors chain --parts $(CP_MODELS)/coco.npz:10 \
 		$(CP_MODELS)/groups.npz:30 --best-of 2 --stop-confidence 0.9 --round-relaxation \
 		--round-after 3 --out build/coco_plus.npz
-	cmp -s build/coco_plus.npz $@ || cp build/coco_plus.npz $@
+	cmp -s build/coco_plus.npz $@ || { cp build/coco_plus.npz $@ && $(PY) -m coco_core.models checksum $@; }
 $(CP_RESULTS)/strategies.csv: $(CP_DATA)/manifest.json | $(STAMP)
 	$(PY) -m coco_core.generic.strategies --data $(CP_DATA) --out $@
 $(CP_SUMMARY): $(CP_KINDS:%=$(CP_MODELS)/%.npz) $(CP_MODELS)/coco_plus.npz $(CP_RESULTS)/strategies.csv | $(STAMP)
@@ -356,7 +356,7 @@ results/grasping/summary.csv:
 # sha256 sidecars (<file>.sha256) of the checkpoints under models/, checked at every load;
 # save() writes them for new checkpoints, this target for files put there by other means.
 checksums: env
-	$(PY) -m coco_core.models checksum $(wildcard models/*/*.pt)
+	$(PY) -m coco_core.models checksum $(wildcard models/*/*.pt models/*/*/*.pt models/*/*.npz)
 
 clean-env:
 	rm -rf $(VENV)

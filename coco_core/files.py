@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
+import os
+import warnings
 from pathlib import Path
 
 
@@ -13,3 +17,80 @@ def sha256_file(path: str | Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def sha256_path(path: str | Path) -> Path:
+    """The checksum sidecar of a checkpoint: ``<file>.sha256``, in ``sha256sum`` format."""
+    path = Path(path)
+    return path.with_name(path.name + ".sha256")
+
+
+def write_sha256(path: str | Path) -> Path:
+    """Write (atomically) the sidecar ``<path>.sha256`` of an existing checkpoint."""
+    path, side = Path(path), sha256_path(path)
+    tmp = side.with_name(side.name + ".tmp")
+    tmp.write_text(f"{sha256_file(path)}  {path.name}\n")
+    os.replace(tmp, side)
+    return side
+
+
+def check_sha256(path: str | Path) -> None:
+    """Raise if the checkpoint does not match its sidecar; warn if it has none."""
+    path, side = Path(path), sha256_path(path)
+    if not side.exists():
+        warnings.warn(
+            f"{path} has no {side.name}: its integrity cannot be checked "
+            f"(write one with `make checksums` once you trust the file)",
+            stacklevel=3,
+        )
+        return
+    parts = side.read_text().split()
+    want = parts[0].lower() if parts else ""
+    if len(want) != 64 or any(c not in "0123456789abcdef" for c in want):
+        raise ValueError(f"{side}: not a sha256 sidecar (expected '<64 hex digits>  {path.name}')")
+    got = sha256_file(path)
+    if got != want:
+        raise ValueError(
+            f"{path}: sha256 {got} does not match {side.name} ({want}); the checkpoint is corrupt "
+            "or was replaced: restore it (git checkout / retrain), or if you trust it, rewrite the "
+            "sidecar with `make checksums`"
+        )
+
+
+def acquire_writer_lock(root: str | Path):
+    """An exclusive flock on ``<root>/.lock`` (holding this process's pid), for the one run
+    writing a dataset: two writers on one folder would interleave shards and manifest. Returns
+    the open file (the lock is held until :func:`release_writer_lock` or the process's end);
+    RuntimeError, saying who holds it, when another run does."""
+    path = Path(root) / ".lock"
+    f = open(path, "a+")  # noqa: SIM115 - held open while writing
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "unknown"
+        f.close()
+        raise RuntimeError(
+            f"{root} is being written by another `generate` run (pid {holder}, lock {path}); "
+            "wait for it to finish (it resumes where it stands) or pass another --out"
+        ) from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
+
+
+def release_writer_lock(f) -> None:
+    fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+    f.close()
+
+
+@contextlib.contextmanager
+def writer_lock(root: str | Path):
+    """:func:`acquire_writer_lock` for the duration of a ``with`` block."""
+    f = acquire_writer_lock(root)
+    try:
+        yield
+    finally:
+        release_writer_lock(f)

@@ -53,6 +53,41 @@ def test_flipped_bytes_are_caught_at_load(tmp_path):
         read_checkpoint(path)
 
 
+@pytest.mark.parametrize("which", ["cartpole", "grasping"])
+def test_npz_models_carry_a_sidecar_checked_at_load(tmp_path, which):
+    """The cart-pole and grasping models (.npz) too: committed with a matching sidecar, a
+    flipped byte refused at load, save() writing the sidecar."""
+    from coco_core.files import check_sha256
+    from coco_core.generic.predictors import load_ranker
+    from coco_core.systems.grasping import learn
+
+    committed = sorted((DEFAULT_MODEL.parent.parent / which).glob("*.npz"))
+    if not committed:
+        pytest.skip(f"no committed {which} models")
+    for path in committed:
+        check_sha256(path)
+    load = load_ranker if which == "cartpole" else learn.load
+    src = committed[0]
+    path = tmp_path / src.name
+    shutil.copy(src, path)
+    shutil.copy(sha256_path(src), sha256_path(path))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        loaded = load(path)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="does not match"):
+        load(path)
+    again = tmp_path / "again.npz"
+    if which == "cartpole":
+        loaded.save(again)
+    else:
+        learn.save(loaded[0], again, {}, loaded[1])
+    check_sha256(again)
+    assert sha256_path(again).read_text().endswith("  again.npz\n")
+
+
 def test_save_writes_the_sidecar(tmp_path, model):
     model.save(tmp_path / "again.pt")
     with warnings.catch_warnings():

@@ -98,6 +98,14 @@ def test_example_end_to_end(tmp_path):
             found_first10 += i < 10
             assert s.verify(th, a.z, a.y).ok and a.cost >= test.cost[i] - 1e-6
     assert found >= 15  # 10 candidates over at most 11 assignments: nearly always one holds
+    from concurrent.futures import ThreadPoolExecutor  # one solver shared by threads: same answers
+
+    alone = [solver.solve(test.theta_at(i)) for i in range(len(test))]
+    with ThreadPoolExecutor(4) as pool:
+        shared = list(pool.map(lambda i: solver.solve(test.theta_at(i)), list(range(len(test))) * 2))
+    for i, a in enumerate(shared):
+        b = alone[i % len(test)]
+        assert a.status == b.status and (a.cost == b.cost or not a.feasible)
     from coco_core.generic.evaluate import evaluate
 
     summary = evaluate(
@@ -150,6 +158,19 @@ def test_dataset_same_with_workers_and_resumed(tmp_path):
     assert rows(tmp_path / "f") == rows(tmp_path / "a")
     with pytest.raises(ValueError, match="workers"):
         generate(s, tmp_path / "d", "test", 1, seed=5, workers=0)
+
+
+def test_dataset_has_one_writer(tmp_path):
+    """A second writer on the same folder is refused while the first holds it."""
+    from coco_core.files import acquire_writer_lock, release_writer_lock
+
+    s = get_system("example")
+    (tmp_path / "d").mkdir()
+    held = acquire_writer_lock(tmp_path / "d")
+    with pytest.raises(RuntimeError, match="being written by another `generate` run"):
+        generate(s, tmp_path / "d", "train", 5, seed=1, shard_size=50, progress=False)
+    release_writer_lock(held)
+    assert generate(s, tmp_path / "d", "train", 5, seed=1, shard_size=50, progress=False)["complete"]
 
 
 def test_dataset_refuses_another_seed(tmp_path):

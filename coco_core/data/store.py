@@ -3,7 +3,6 @@ manifest, each written atomically."""
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 from collections import Counter
@@ -14,6 +13,7 @@ import pyarrow.parquet as pq
 
 from coco_core import __version__
 from coco_core.data.profiles import SPLITS, Profile
+from coco_core.files import acquire_writer_lock, release_writer_lock
 from coco_core.files import sha256_file as _sha256
 from coco_core.solution import ERROR, STATUSES, Solution
 from coco_core.systems.free_flyer.problem import Scene
@@ -122,30 +122,13 @@ class Store:
         self.corrupt: list[str] = []
 
     def _acquire_lock(self):
-        """An exclusive flock on ``<root>/.lock``: two writers on one folder would interleave
-        shards and manifest. Held until :meth:`close` (or the process's end)."""
-        path = self.root / ".lock"
-        f = open(path, "a+")  # noqa: SIM115 - held open while writing
-        try:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            f.seek(0)
-            holder = f.read().strip() or "unknown"
-            f.close()
-            raise RuntimeError(
-                f"{self.root} is being written by another `generate` run (pid {holder}, lock {path}); "
-                "wait for it to finish (it resumes where it stands) or pass another --out"
-            ) from None
-        f.seek(0)
-        f.truncate()
-        f.write(f"{os.getpid()}\n")
-        f.flush()
-        return f
+        """An exclusive flock on ``<root>/.lock``, held until :meth:`close` (or the process's
+        end): see :func:`coco_core.files.acquire_writer_lock`."""
+        return acquire_writer_lock(self.root)
 
     def _release_lock(self) -> None:
         if self._lock is not None:
-            fcntl.flock(self._lock.fileno(), fcntl.LOCK_UN)
-            self._lock.close()
+            release_writer_lock(self._lock)
             self._lock = None
 
     def _load_manifest(self) -> dict:

@@ -34,6 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from coco_core.files import sha256_file as _sha256
+from coco_core.files import writer_lock
 from coco_core.generic.micp import OBJECTIVE_FORM, MicpResult, solve_micp
 from coco_core.generic.pinned import Relaxation
 from coco_core.solvers import ScipSettings
@@ -263,6 +264,12 @@ def generate(
     resumes."""
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
+    Path(out).mkdir(parents=True, exist_ok=True)
+    with writer_lock(out):  # one writer per dataset folder
+        return _generate(system, out, split, n, seed, shard_size, settings, progress, max_index, workers)
+
+
+def _generate(system, out, split, n, seed, shard_size, settings, progress, max_index, workers) -> dict:
     store = Store(out, system, settings, shard_size)
     before = json.dumps(store.manifest, sort_keys=True)
     d = store.split(Split(split, seed, n))

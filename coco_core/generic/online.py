@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -92,7 +93,11 @@ class OnlineAnswer:
 
 
 class OnlineSolver:
-    """Built once per (system, predictor); ``solve(theta)`` per problem."""
+    """Built once per (system, predictor); ``solve(theta)`` per problem.
+
+    Thread safety: :meth:`solve` holds a lock (the pinned problem is updated in place), so
+    threads sharing one solver take turns; give each thread its own solver to run in parallel.
+    """
 
     def __init__(self, system: System, ranker: Ranker, settings: OnlineSettings = OnlineSettings()):
         meta_system = ranker.meta.get("system")
@@ -103,12 +108,17 @@ class OnlineSolver:
         self.system, self.ranker, self.settings = system, ranker, settings
         self.pinned = PinnedProblem(system)
         self.relaxation = Relaxation(system) if settings.round_relaxation else None
+        self._lock = threading.RLock()
 
     def warm_up(self, theta: Theta) -> None:
         """One untimed solve (first-call costs: allocation, caches)."""
         self.solve(theta)
 
     def solve(self, theta: Theta) -> OnlineAnswer:
+        with self._lock:
+            return self._solve(theta)
+
+    def _solve(self, theta: Theta) -> OnlineAnswer:
         s, t0 = self.settings, time.perf_counter()
         deadline = t0 + s.time_budget
         try:

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from coco_core.files import check_sha256, write_sha256
 from coco_core.generic.strategies import StrategyDictionary
 from coco_core.systems.base import Groups
 
@@ -69,6 +70,7 @@ class Ranker:
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez(tmp, meta=np.array(json.dumps({"kind": self.kind, **self.meta})), **self.arrays())
         tmp.replace(path)
+        write_sha256(path)  # checked by load_ranker
 
 
 class ScoredRanker(Ranker):
@@ -479,6 +481,7 @@ def load_ranker(path: Path) -> Ranker:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"model {path} not found: train one with `make cartpole` or pass --model")
+    check_sha256(path)  # a corrupt or replaced file is refused before it is parsed
     with np.load(path, allow_pickle=False) as a:
         meta = json.loads(str(a["meta"]))
         arrays = {k: a[k] for k in a.files if k != "meta"}

@@ -13,14 +13,14 @@ from __future__ import annotations
 import importlib
 import os
 import sys
-import warnings
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 import torch
 
-from coco_core.files import sha256_file as file_sha256
+from coco_core.files import check_sha256, sha256_path, write_sha256  # noqa: F401 (re-exported)
+from coco_core.files import sha256_file as file_sha256  # noqa: F401 (re-exported)
 
 FORMAT = "coco-predictor"
 FORMAT_VERSION = 1
@@ -92,44 +92,6 @@ def save_atomic(obj: dict, path: str | Path) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
-
-
-def sha256_path(path: str | Path) -> Path:
-    """The checksum sidecar of a checkpoint: ``<file>.sha256``, in ``sha256sum`` format."""
-    path = Path(path)
-    return path.with_name(path.name + ".sha256")
-
-
-def write_sha256(path: str | Path) -> Path:
-    """Write (atomically) the sidecar ``<path>.sha256`` of an existing checkpoint."""
-    path, side = Path(path), sha256_path(path)
-    tmp = side.with_name(side.name + ".tmp")
-    tmp.write_text(f"{file_sha256(path)}  {path.name}\n")
-    os.replace(tmp, side)
-    return side
-
-
-def check_sha256(path: str | Path) -> None:
-    """Raise if the checkpoint does not match its sidecar; warn if it has none."""
-    path, side = Path(path), sha256_path(path)
-    if not side.exists():
-        warnings.warn(
-            f"{path} has no {side.name}: its integrity cannot be checked "
-            f"(write one with `make checksums` once you trust the file)",
-            stacklevel=3,
-        )
-        return
-    parts = side.read_text().split()
-    want = parts[0].lower() if parts else ""
-    if len(want) != 64 or any(c not in "0123456789abcdef" for c in want):
-        raise ValueError(f"{side}: not a sha256 sidecar (expected '<64 hex digits>  {path.name}')")
-    got = file_sha256(path)
-    if got != want:
-        raise ValueError(
-            f"{path}: sha256 {got} does not match {side.name} ({want}); the checkpoint is corrupt "
-            "or was replaced: restore it (git checkout / retrain), or if you trust it, rewrite the "
-            "sidecar with `make checksums`"
-        )
 
 
 def config_differences(a: Any, b: Any, ignore: tuple[str, ...] = ()) -> list[str]:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from coco_core.files import check_sha256, write_sha256
 from coco_core.systems.grasping.online import NumpyMLP, features
 
 
@@ -101,11 +102,13 @@ def save(net: NumpyMLP, path: Path, record: dict, extra: dict | None = None) -> 
     arrays |= {"mean": net.mean, "std": net.std} | (extra or {})
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, **arrays)
+    write_sha256(path)  # checked by load
     path.with_suffix(".json").write_text(json.dumps(record, indent=1) + "\n")
 
 
 def load(path: Path) -> tuple[NumpyMLP, dict]:
-    z = np.load(path)
+    check_sha256(path)  # a corrupt or replaced file is refused before it is parsed
+    z = np.load(path, allow_pickle=False)
     n = sum(1 for k in z.files if k.startswith("W"))
     net = NumpyMLP([z[f"W{k}"] for k in range(n)], [z[f"b{k}"] for k in range(n)], z["mean"], z["std"])
     return net, {k: z[k] for k in z.files if not k.startswith(("W", "b")) and k not in ("mean", "std")}
