@@ -114,11 +114,12 @@ def test_online_solver_with_oracle_finds_the_optimum(data):
         results = [flipped.solve(train.scene(i)) for i in range(30)]
         for i, r in enumerate(results):  # the truth is among the first two: feasible, never better
             assert r.feasible and r.cost >= train.cost[i] * (1 - 1e-5) - 1e-7
-        screened[depth] = sum(r.n_screened for r in results)
+        screened[depth] = [r.n_screened for r in results]
         if depth == 0:  # when the first guess fails (in a solve or in the screen), the next is tried
             assert max(r.n_solves + r.n_screened for r in results) >= 2
-    # the per-obstacle screen drops impossible first guesses before they become candidates
-    assert screened[32] < screened[0]
+    # only the first candidate goes out unscreened (the solve's screen rejects it without a
+    # solve); the rest come from the screened pairwise stream, which the screen never rejects
+    assert all(max(v) <= 1 for v in screened.values()) and sum(screened[32]) > 0
 
 
 def test_the_solver_dispatches_on_the_declared_ranking_protocol(data):
@@ -205,8 +206,9 @@ def test_pair_screen_solves_what_screening_each_combination_solves(data):
 
 
 def test_early_first_candidate_keeps_the_screened_stream(data):
-    """The first candidate, sent after screening only each obstacle's best class, and what
-    follows are the stream of the full per-obstacle screen then the pairwise search."""
+    """The first candidate is the all-top-1 combination, sent before any screening (the solve
+    screens it); what follows is the stream of the full per-obstacle screen then the pairwise
+    search."""
     from coco_core.systems.free_flyer.online import screen_classes
 
     train, sd = data
@@ -222,11 +224,12 @@ def test_early_first_candidate_keeps_the_screened_stream(data):
             sd.pins[c].tobytes()
             for c, _ in itertools.islice(solver._compatible(full, sd.pins, scene, screen, np.inf), 12)
         ]
-        want = list(dict.fromkeys(want))  # the caller drops repeats
+        first = sd.pins[lp.argmax(axis=1)].tobytes()
+        want = list(dict.fromkeys([first, *want]))  # the caller drops repeats
         got = [y.tobytes() for y, _ in itertools.islice(solver._assignments(scene, screen), len(want))]
         assert got == want
         early += np.isfinite(full[np.arange(len(lp)), lp.argmax(axis=1)]).all()
-    assert early > 0  # the early path was taken
+    assert early > 0  # scenes whose first candidate passes the per-obstacle screen occur
 
 
 def test_widening_goes_on_where_the_top_k_ran_out(data):

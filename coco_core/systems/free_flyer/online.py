@@ -452,16 +452,14 @@ class OnlineSolver:
                 yield y, False
 
     def _lazy_screen(self, lp, pins, scene: Scene, screen, deadline: float) -> Iterator[np.ndarray]:
-        """:func:`screen_classes` then :meth:`_compatible`, with the first candidate early: when
-        every obstacle's best class passes the per-obstacle screen on its own, that combination
-        is what the screened stream starts with, so it goes out after screening just those
-        n_obs strategies; the full screen (depth classes per obstacle) runs only if the stream
-        goes on (most scenes stop at the first candidate). The caller skips the repeat."""
+        """:func:`screen_classes` then :meth:`_compatible`, with the first candidate early: the
+        all-top-1 combination goes out unscreened (the solve screens it as a whole, which
+        rejects it whenever one of its strategies fails alone), and the full screen (depth
+        classes per obstacle) runs only if the stream goes on: most scenes stop at the first
+        candidate. The caller skips the repeat."""
         s, masks = self.settings, self._masks(screen, pins)
-        rows = np.arange(len(lp))
         best = lp.argmax(axis=1)
-        alone = screen.rejects_classes(scene.boxes, masks, rows, best)
-        if np.isfinite(lp[rows, best]).all() and not alone.any():
+        if np.isfinite(lp[np.arange(len(lp)), best]).all():
             yield best, False
         lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth, masks)
         yield from self._compatible(lp, pins, scene, screen, deadline)
