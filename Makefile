@@ -56,7 +56,7 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening \
 	data audit \
 	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
-	html check-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models grasping FORCE
+	html check-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune grasping FORCE
 # every file target is kept (none is an intermediate make may delete)
 .SECONDARY:
 .SECONDEXPANSION:
@@ -336,6 +336,14 @@ $(CP_SUMMARY): $(CP_KINDS:%=$(CP_MODELS)/%.npz) $(CP_MODELS)/coco_plus.npz $(CP_
 		--scip-caps-ms 28.7 --n-scip 500
 cartpole: cartpole-data
 	$(MAKE) --no-print-directory $(CP_SUMMARY)
+# CoCo+'s two choices (--best-of, --stop-confidence above) are made here, on a development
+# split of its own seed (2,000 problems, seed 3; ~5 min), never on the test split.
+CP_DEV := data/cartpole-dev
+cartpole-tune: | $(STAMP)
+	$(PY) -m coco_core.generic.dataset generate --system cartpole --out $(CP_DEV) --shard-size 250 \
+		--workers $(WORKERS) --split dev --n 2000 --seed 3
+	$(PY) -m coco_core.generic.tune --data $(CP_DEV) --split dev --chain $(CP_MODELS)/coco_plus.npz \
+		--out $(CP_RESULTS)/tuning.csv
 
 # ---- Task-oriented grasping (coco_core/systems/grasping): the reach table of all 27,405
 # four-contact sets (~2-5 min), both w distributions' splits, the CoCo classifier and the

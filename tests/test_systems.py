@@ -106,6 +106,17 @@ def test_example_end_to_end(tmp_path):
     for i, a in enumerate(shared):
         b = alone[i % len(test)]
         assert a.status == b.status and (a.cost == b.cost or not a.feasible)
+    from coco_core.generic.tune import main as tune_main
+    from coco_core.generic.tune import tune
+
+    generate(s, tmp_path / "dev", "dev", 12, seed=3, shard_size=50, progress=False)
+    grid = tune(tmp_path / "dev", "dev", tmp_path / "coco.npz", [1, 2], [None, 0.9], 1.0, 50.0, 1e3)
+    assert len(grid) == 4 and grid["chosen"].sum() == 1 and (grid["n"] == 12).all()
+    best = grid[grid["chosen"]].iloc[0]
+    ok = grid[grid["feasible_pct"] >= 50.0]
+    assert best["optimal_pct_of_feasible"] == ok["optimal_pct_of_feasible"].max()
+    with pytest.raises(SystemExit):  # never on the test split
+        tune_main(["--data", str(tmp_path / "d"), "--split", "test", "--chain", "x", "--out", "y"])
     from coco_core.generic.evaluate import evaluate
 
     summary = evaluate(
