@@ -429,10 +429,16 @@ class CocoCNN(PerObstaclePredictor):
         """One scene's inputs for :meth:`NumpyMirror.patches`: (blue, query) in conv-patch
         order (:func:`render_patches`) and the extra features."""
         pixels = render_patches(boxes, self.config.pos_max, self.hparams["image_size"])
-        states = np.broadcast_to(scaled_states(x0[None], self.config), (len(boxes), 4))
-        if not self.hparams["box_features"]:
-            return pixels, states
-        return pixels, np.concatenate([states, scaled_boxes(boxes, self.config)], axis=1)
+        # scaled_states and scaled_boxes written into one array (the same float64 divisions,
+        # then the cast to float32): a third of the numpy calls of building and joining them
+        px, py = self.config.pos_max
+        v = self.config.vel_max
+        box_features = self.hparams["box_features"]
+        extra = np.empty((len(boxes), 8 if box_features else 4), np.float32)
+        extra[:, :4] = np.asarray(x0) / np.array([px, py, v, v])
+        if box_features:
+            extra[:, 4:] = np.asarray(boxes) / np.array([px, px, py, py])
+        return pixels, extra
 
     def _scene_inputs(self, x0: np.ndarray, boxes: np.ndarray):
         B, n_obs = boxes.shape[:2]
