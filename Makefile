@@ -320,13 +320,14 @@ $(CP_MODELS)/%.npz: $(CP_DATA)/manifest.json | $(STAMP)
 	$(PY) -m coco_core.generic.predictors train --data $(CP_DATA) --kind $* --out $@ \
 		--minutes $(CP_MINUTES) $(if $(filter groups,$*),--groups step)
 # CoCo+ (the CLI's default): the classifier's top 10, then the per-step decomposition's top 30;
-# the cheaper of the first 2 solved unless the first verifies with probability >= 0.9; after 3
-# failed solves, the rounding of the relaxation. The file
+# the cheapest of the first 3 solved unless one verifies with probability >= 0.95 (both chosen
+# by `make cartpole-tune` on the development split); after 3 failed solves, the rounding of the
+# relaxation. The file
 # is replaced only when its bytes change (a fresh clone's checkout order leaves it older than
 # groups.npz, and an unchanged chain must not send the evaluation round again).
 $(CP_MODELS)/coco_plus.npz: $(CP_MODELS)/coco.npz $(CP_MODELS)/groups.npz | $(STAMP)
 	$(PY) -m coco_core.generic.predictors chain --parts $(CP_MODELS)/coco.npz:10 \
-		$(CP_MODELS)/groups.npz:30 --best-of 2 --stop-confidence 0.9 --round-relaxation \
+		$(CP_MODELS)/groups.npz:30 --best-of 3 --stop-confidence 0.95 --round-relaxation \
 		--round-after 3 --out build/coco_plus.npz
 	cmp -s build/coco_plus.npz $@ || { cp build/coco_plus.npz $@ && $(PY) -m coco_core.models checksum $@; }
 $(CP_RESULTS)/strategies.csv: $(CP_DATA)/manifest.json | $(STAMP)
