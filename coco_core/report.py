@@ -319,16 +319,33 @@ def model_metrics(models_dir: Path) -> pd.DataFrame:
 
 def clean_notebook(src: Path, dst: Path) -> None:
     """Copy an executed notebook without what changes on every run: papermill's timestamps and
-    durations (notebook and cell metadata) and stderr streams (warnings quote absolute paths).
-    Outputs, images and execution counts stay; the result is byte-identical across reruns."""
+    durations (notebook and cell metadata), stderr streams (warnings quote absolute paths), and
+    the random table ids and memory addresses of pandas Stylers (``T_<uuid>``, ``at 0x...``),
+    which become the cell's number. Outputs, images and execution counts stay; the result is
+    byte-identical across reruns."""
+    import re
+
     nb = json.loads(Path(src).read_text())
     nb["metadata"].pop("papermill", None)
-    for cell in nb["cells"]:
+    table_id = re.compile(r"(?<![0-9A-Za-z])T_[0-9a-f]{5}(?![0-9a-f])")
+    address = re.compile(r" at 0x[0-9a-f]+>")
+    for n, cell in enumerate(nb["cells"]):
         for key in ("papermill", "execution"):
             cell.get("metadata", {}).pop(key, None)
         if "outputs" in cell:
             stderr = ("stream", "stderr")
             cell["outputs"] = [o for o in cell["outputs"] if (o.get("output_type"), o.get("name")) != stderr]
+            for out in cell["outputs"]:
+                data = out.get("data", {})
+                for mime, pattern, repl in (
+                    ("text/html", table_id, f"T_cell{n}"),
+                    ("text/plain", address, ">"),
+                ):
+                    if mime in data:
+                        text = data[mime]
+                        lines = [text] if isinstance(text, str) else text
+                        lines = [pattern.sub(repl, line) for line in lines]
+                        data[mime] = lines[0] if isinstance(text, str) else lines
     errors = [o for c in nb["cells"] for o in c.get("outputs", []) if o.get("output_type") == "error"]
     if errors:
         raise ValueError(f"{src}: {len(errors)} cell(s) failed: {errors[0].get('ename')}")

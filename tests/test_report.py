@@ -10,6 +10,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
 from coco_core import htmlcheck, layout, report  # noqa: E402
@@ -97,6 +98,25 @@ def test_clean_notebook_drops_timestamps_and_stderr_and_refuses_errors(tmp_path)
     src.write_text(json.dumps(_notebook([{"output_type": "error", "ename": "KeyError"}])))
     with pytest.raises(ValueError, match="KeyError"):
         report.clean_notebook(src, dst)
+
+
+def test_clean_notebook_makes_styler_tables_stable(tmp_path):
+    """Two renders of the same Styler differ in their random table ids and the repr's address;
+    cleaned, they are the same bytes."""
+    style = pd.DataFrame({"a": [1.5, 2.5]}).style.format("{:.1f}")
+    outs = []
+    for k in range(2):
+        html = (
+            style._repr_html_() if k else pd.DataFrame({"a": [1.5, 2.5]}).style.format("{:.1f}")._repr_html_()
+        )
+        data = {"text/html": html.splitlines(keepends=True), "text/plain": f"<Styler at 0x7f{k}abc>"}
+        src, dst = tmp_path / f"s{k}.ipynb", tmp_path / f"d{k}.ipynb"
+        src.write_text(
+            json.dumps(_notebook([{"output_type": "execute_result", "data": data, "metadata": {}}]))
+        )
+        report.clean_notebook(src, dst)
+        outs.append(dst.read_bytes())
+    assert outs[0] == outs[1] and b"T_cell0" in outs[0] and b"0x7f" not in outs[0]
 
 
 def test_committed_notebooks_are_executed_on_paper_with_every_figure_inline():
