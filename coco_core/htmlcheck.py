@@ -2,7 +2,8 @@
 
 For each page: Chromium (headless) loads it with the network cut off (the pages must not need
 it: nbconvert embeds every figure as a data URI), a probe script counts the ``<img>`` elements
-and how many decoded to a non-empty bitmap, and a screenshot is taken. A page passes when it
+and how many decoded to a non-empty bitmap, and a screenshot is taken in the same load (the
+probe's report is a hidden element, so the screenshot is the page's). A page passes when it
 holds as many images as its notebook has image outputs, all of them loaded, and the screenshot
 is not blank. Without a Chromium on PATH (or in ``$CHROMIUM``) the check is skipped with a
 message saying so, and exits 0; ``--require-browser`` makes that an error.
@@ -25,13 +26,14 @@ BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stab
 IMAGE_TYPES = ("image/png", "image/jpeg", "image/svg+xml", "image/gif")
 MARK = "coco-image-check"
 #: after the load event (which waits for every image), writes {"images", "loaded", "broken"}
-#: into the DOM
+#: into the DOM, in a hidden element (it must not show in the screenshot)
 PROBE = f"""<script>
 window.addEventListener("load", () => {{
   const imgs = Array.from(document.images);
   const ok = imgs.filter(i => i.complete && i.naturalWidth > 0 && i.naturalHeight > 0);
   const out = document.createElement("pre");
   out.id = "{MARK}";
+  out.hidden = true;
   out.textContent = JSON.stringify({{images: imgs.length, loaded: ok.length,
     broken: imgs.filter(i => !ok.includes(i)).map(i => (i.src || "").slice(0, 60))}});
   document.body.appendChild(out);
@@ -76,22 +78,33 @@ def _chromium(browser: str, profile_dir: Path, *args: str, timeout: float = 120)
     return proc.stdout
 
 
-def image_probe(browser: str, page: Path, workdir: Path) -> dict:
-    """The probe's counts for ``page``, loaded from a copy with the probe appended."""
+WINDOW = "--window-size=1280,4000"
+
+
+def image_probe(browser: str, page: Path, workdir: Path, screenshot: Path | None = None) -> dict:
+    """The probe's counts for ``page``, loaded from a copy with the probe appended; with
+    ``screenshot``, that load also writes the screenshot (one Chromium start per page, not two;
+    a Chromium that does not write it in that run is started again for it)."""
     text = Path(page).read_text(encoding="utf-8")
     probe_page = workdir / f"probe-{Path(page).name}"
     cut = text.rfind("</body>")
     probe_page.write_text(text[:cut] + PROBE + text[cut:] if cut >= 0 else text + PROBE, encoding="utf-8")
+    shot = [] if screenshot is None else [f"--screenshot={Path(screenshot).resolve()}", WINDOW]
     for budget in (15_000, 60_000, 180_000):  # virtual ms; a loaded machine may need longer
+        if screenshot is not None:
+            Path(screenshot).unlink(missing_ok=True)
         dom = _chromium(
             browser,
             workdir / "profile",
             f"--virtual-time-budget={budget}",
             "--dump-dom",
+            *shot,
             probe_page.resolve().as_uri(),
         )
-        found = re.search(rf'<pre id="{MARK}">(.*?)</pre>', dom, re.S)
+        found = re.search(rf'<pre id="{MARK}"[^>]*>(.*?)</pre>', dom, re.S)
         if found:
+            if screenshot is not None and not Path(screenshot).is_file():
+                _chromium(browser, workdir / "profile", *shot, probe_page.resolve().as_uri())
             return json.loads(html_lib.unescape(found.group(1)))
     raise RuntimeError(f"{page}: the page never finished loading (no probe report after 3 tries)")
 
@@ -109,7 +122,8 @@ def blank_share(png: Path) -> float:
 def check_page(browser: str, page: Path, notebook: Path | None, screenshot: Path, workdir: Path) -> list[str]:
     """Problems found on one page (empty: it passes)."""
     problems = []
-    probe = image_probe(browser, page, workdir)
+    screenshot.parent.mkdir(parents=True, exist_ok=True)
+    probe = image_probe(browser, page, workdir, screenshot)
     want = expected_images(notebook) if notebook is not None and notebook.exists() else None
     if want is not None and probe["images"] != want:
         problems.append(f"{probe['images']} images on the page, its notebook has {want} image outputs")
@@ -117,14 +131,6 @@ def check_page(browser: str, page: Path, notebook: Path | None, screenshot: Path
         problems.append("no image on the page")
     if probe["loaded"] != probe["images"]:
         problems.append(f"{probe['images'] - probe['loaded']} image(s) did not load: {probe['broken']}")
-    screenshot.parent.mkdir(parents=True, exist_ok=True)
-    _chromium(
-        browser,
-        workdir / "profile",
-        f"--screenshot={screenshot.resolve()}",
-        "--window-size=1280,4000",
-        page.resolve().as_uri(),
-    )
     share = blank_share(screenshot)
     if share > 0.998:  # the notebook pages have 15-30 % non-background
         problems.append(f"the screenshot is blank ({share:.1%} of its pixels one colour)")

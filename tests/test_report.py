@@ -165,6 +165,29 @@ def test_html_check_fails_a_page_with_a_broken_image_and_passes_a_good_one(tmp_p
     assert any("blank" in p for p in problems) and any("no image" in p for p in problems)
 
 
+@pytest.mark.skipif(htmlcheck.find_browser() is None, reason="no Chromium on PATH (apt-get install chromium)")
+def test_html_check_takes_the_screenshot_again_when_the_probe_run_wrote_none(tmp_path, monkeypatch):
+    """The probe and the screenshot share one Chromium start; a Chromium that writes no
+    screenshot beside --dump-dom gets a second start for it, and the page is still checked."""
+    blank = tmp_path / "blank.html"
+    blank.write_text("<html><body></body></html>")
+    real, calls = htmlcheck._chromium, []
+
+    def no_shot_with_dom(browser, profile_dir, *args, **kw):
+        if "--dump-dom" in args:
+            args = tuple(a for a in args if not a.startswith("--screenshot="))
+        calls.append(args)
+        return real(browser, profile_dir, *args, **kw)
+
+    monkeypatch.setattr(htmlcheck, "_chromium", no_shot_with_dom)
+    work = tmp_path / "work"
+    work.mkdir()
+    problems = htmlcheck.check_page(htmlcheck.find_browser(), blank, None, tmp_path / "blank.png", work)
+    assert len(calls) == 2 and any(a.startswith("--screenshot=") for a in calls[1])
+    assert (tmp_path / "blank.png").is_file()
+    assert any("blank" in p for p in problems) and any("no image" in p for p in problems)
+
+
 def test_html_check_without_a_browser_skips_with_a_message(monkeypatch, capsys, tmp_path):
     monkeypatch.setattr(htmlcheck, "find_browser", lambda: None)
     assert htmlcheck.main([str(tmp_path / "x.html")]) == 0
