@@ -237,9 +237,15 @@ figures: notebooks
 
 # ---- HTML for readers: the executed notebooks (for the paper: the committed ones, nothing is
 # run) -> build/html/; check-html opens each page in a headless Chromium.
+# One nbconvert process for every page that is missing or older than its own notebook (~2 s
+# of start-up each saved); the pages are then touched, so none is older than any notebook.
 html: $(HTML_PAGES)
-$(HTML)/%.html: $(NOTEBOOKS)/%.ipynb | $(STAMP)
-	$(PY) -m nbconvert --to html --log-level WARN --output-dir $(HTML) $<
+$(HTML_PAGES) &: $(NB_NAMES:%=$(NOTEBOOKS)/%.ipynb) | $(STAMP)
+	@stale="$$(for n in $(NB_NAMES); do [ $(HTML)/$$n.html -nt $(NOTEBOOKS)/$$n.ipynb ] || echo $(NOTEBOOKS)/$$n.ipynb; done)"; \
+	if [ -n "$$stale" ]; then \
+		echo $(PY) -m nbconvert --to html --log-level WARN --output-dir $(HTML) $$stale; \
+		$(PY) -m nbconvert --to html --log-level WARN --output-dir $(HTML) $$stale || exit 1; \
+	fi; touch $(HTML_PAGES)
 
 check-html: html
 	$(PY) -m coco_core.htmlcheck --notebooks $(NOTEBOOKS) --screenshots $(HTML)/screenshots $(HTML_PAGES)
