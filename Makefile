@@ -56,7 +56,7 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening \
 	data audit \
 	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
-	html check-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune grasping FORCE
+	html check-html nbval test-notebooks test-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune grasping FORCE
 # every file target is kept (none is an intermediate make may delete)
 .SECONDARY:
 .SECONDEXPANSION:
@@ -88,14 +88,20 @@ format: env
 	$(PY) -m ruff format coco_core tests
 	$(PY) -m ruff check --fix coco_core tests
 
-# Unit tests; the notebooks executed on the ci profile (built first if absent) and run again
-# under nbval, which must see the ci profile (COCO_NOTEBOOK_PROFILE); the HTML pages of the
-# committed paper notebooks checked in a headless Chromium (skipped when there is none).
+# Ruff; the unit tests, alone (some hold a controller to its 10 ms budget); then TEST_JOBS jobs
+# at a time, each one's output printed when it ends: the ci-profile data, models and results the
+# notebooks read (built first if absent) and every notebook executed once, by nbval, on the ci
+# profile (`make nbval PROFILE=ci`), beside the HTML pages of the committed paper notebooks
+# checked in a headless Chromium (skipped when there is none).
+TEST_JOBS ?= 2
 test: lint
 	$(PY) -m pytest -q tests
-	$(MAKE) --no-print-directory notebooks PROFILE=ci
-	COCO_NOTEBOOK_PROFILE=ci $(PY) -m pytest -q --nbval-lax -p no:cacheprovider \
-		$(NB_NAMES:%=build/notebooks/ci/%.ipynb)
+	$(MAKE) --no-print-directory -j$(TEST_JOBS) --output-sync=target test-notebooks test-html
+
+test-notebooks: | $(STAMP)
+	$(MAKE) --no-print-directory nbval PROFILE=ci
+
+test-html: | $(STAMP)
 	$(MAKE) --no-print-directory check-html PROFILE=paper
 
 ci-artifacts: evaluate generalization closed-loop coverage
@@ -231,6 +237,24 @@ build/stamps/$(PROFILE)/%.done: notebooks/%.ipynb coco_core/report.py \
 ifeq ($(IS_PAPER),)
 $(NOTEBOOKS)/%.ipynb: build/stamps/$(PROFILE)/%.done ;
 endif
+
+# The notebooks under nbval on PROFILE, each executed once: copies in build/nbval/<profile>/
+# with papermill's parameter cell injected and no outputs (not executed), run by nbval with
+# COCO_NOTEBOOK_PROFILE set, which makes any other profile an error. Two groups, so that the
+# notebooks reading none of the profile's models run while those are trained (make -j).
+NBVAL_DIR = build/nbval/$(PROFILE)
+NBVAL_GROUPS := trained other
+NBVAL_trained := 01_dataset 02_training 03_figure2 04_figure3
+NBVAL_other := 05_closed_loop 06_cartpole 07_grasping 08_coverage
+nb_inputs_of = $(foreach n,$(1),$(nb_inputs_$(firstword $(subst _, ,$(n)))))
+nbval: $(NBVAL_GROUPS:%=nbval-%)
+$(NB_NAMES:%=$(NBVAL_DIR)/%.ipynb) &: $(NB_NAMES:%=notebooks/%.ipynb) coco_core/report.py | $(STAMP)
+	$(PY) -m coco_core.report prepare-notebooks $(NB_NAMES:%=notebooks/%.ipynb) --profile $(PROFILE) \
+		--out $(NBVAL_DIR)
+nbval-%: $$(addprefix $(NBVAL_DIR)/,$$(addsuffix .ipynb,$$(NBVAL_$$*))) $$(call nb_inputs_of,$$(NBVAL_$$*)) \
+		| $(STAMP)
+	COCO_NOTEBOOK_PROFILE=$(PROFILE) $(PY) -m pytest -q --nbval-lax -p no:cacheprovider \
+		$(addprefix $(NBVAL_DIR)/,$(addsuffix .ipynb,$(NBVAL_$*)))
 
 figures: notebooks
 	@echo "figures in $(FIGURES)/, tables in $(RESULTS)/, executed notebooks in $(NOTEBOOKS)/"

@@ -352,14 +352,53 @@ def clean_notebook(src: Path, dst: Path) -> None:
     Path(dst).write_text(json.dumps(nb, indent=1, ensure_ascii=False, sort_keys=True) + "\n")
 
 
+def prepare_notebooks(sources: list[Path], out_dir: Path, profile: str) -> list[Path]:
+    """Copies of ``sources`` in ``out_dir`` that run on ``profile``, not executed: papermill's
+    parameter cell (``profile = ...``, tagged ``injected-parameters``) after each notebook's
+    ``parameters`` cell, and every output and execution count cleared. ``make test`` hands them
+    to nbval, so each notebook is executed once there (``papermill --prepare-only`` would do the
+    same, one process per notebook)."""
+    import nbformat
+    from papermill.iorw import load_notebook_node
+    from papermill.parameterize import parameterize_notebook
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for src in map(Path, sources):
+        nb = parameterize_notebook(load_notebook_node(str(src)), {"profile": profile})
+        nb.metadata.pop("papermill", None)
+        for cell in nb.cells:
+            cell.metadata.pop("papermill", None)
+            if cell.cell_type == "code":
+                cell.outputs, cell.execution_count = [], None
+        dst = out_dir / src.name
+        nbformat.write(nb, dst)
+        written.append(dst)
+    return written
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m coco_core.report")
-    ap.add_argument("which", choices=["strategies", "dataset", "clean-notebook"])
-    ap.add_argument("root", type=Path, help="dataset folder (clean-notebook: the executed notebook)")
-    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("which", choices=["strategies", "dataset", "clean-notebook", "prepare-notebooks"])
+    ap.add_argument(
+        "root",
+        type=Path,
+        nargs="+",
+        help="dataset folder (clean-notebook: the executed notebook; prepare-notebooks: the notebooks)",
+    )
+    ap.add_argument("--out", type=Path, required=True, help="output file (prepare-notebooks: folder)")
+    ap.add_argument("--profile", default="ci", help="prepare-notebooks: the profile they run on")
     args = ap.parse_args(argv)
+    if args.which == "prepare-notebooks":
+        for path in prepare_notebooks(args.root, args.out, args.profile):
+            print(path)
+        return 0
+    if len(args.root) != 1:
+        ap.error(f"{args.which} takes one folder or notebook, got {len(args.root)}")
+    args.root = args.root[0]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.which == "clean-notebook":
         clean_notebook(args.root, args.out)

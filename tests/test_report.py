@@ -119,6 +119,26 @@ def test_clean_notebook_makes_styler_tables_stable(tmp_path):
     assert outs[0] == outs[1] and b"T_cell0" in outs[0] and b"0x7f" not in outs[0]
 
 
+def test_prepared_notebooks_run_on_the_profile_and_hold_no_outputs(tmp_path):
+    """What nbval executes in `make test`: the committed notebook with papermill's parameter
+    cell after its parameters cell, and no output of the paper run left in it."""
+    src = ROOT / "notebooks" / "01_dataset.ipynb"
+    (dst,) = report.prepare_notebooks([src], tmp_path / "nbval", "ci")
+    assert dst == tmp_path / "nbval" / src.name
+    before, after = json.loads(src.read_text()), json.loads(dst.read_text())
+    tags = [c["metadata"].get("tags", []) for c in after["cells"]]
+    i = next(k for k, t in enumerate(tags) if "parameters" in t)
+    assert "injected-parameters" in tags[i + 1] and 'profile = "ci"' in "".join(
+        after["cells"][i + 1]["source"]
+    )
+    assert len(after["cells"]) == len(before["cells"]) + 1
+    code = [c for c in after["cells"] if c["cell_type"] == "code"]
+    assert all(c["outputs"] == [] and c["execution_count"] is None for c in code)
+    assert [
+        c["source"] for c in after["cells"] if "injected-parameters" not in c["metadata"].get("tags", [])
+    ] == [c["source"] for c in before["cells"]]
+
+
 def test_committed_notebooks_are_executed_on_paper_with_every_figure_inline():
     for path in sorted((ROOT / "notebooks").glob("0*.ipynb")):
         nb = json.loads(path.read_text())
