@@ -50,10 +50,47 @@ def test_dataset_contents(reference):
     )
 
 
-def test_same_dataset_with_one_worker(reference, tmp_path):
+def _spy_spawns(monkeypatch) -> list:
+    """The worker processes every LocalExecutor starts from now on."""
+    from coco_core import data
+
+    spawned, real_spawn = [], data.LocalExecutor._spawn
+
+    def spy(self):
+        w = real_spawn(self)
+        spawned.append(w["proc"])
+        return w
+
+    monkeypatch.setattr(data.LocalExecutor, "_spawn", spy)
+    return spawned
+
+
+def test_same_dataset_with_one_worker(reference, tmp_path, monkeypatch):
+    spawned = _spy_spawns(monkeypatch)
     generate(PROFILE, tmp_path, workers=1, progress=False)
     pd.testing.assert_frame_equal(comparable(tmp_path), comparable(reference))
     assert manifest(tmp_path) == manifest(reference)
+    # one worker for both splits, ended with the run
+    assert len(spawned) == 1 and not spawned[0].is_alive()
+
+
+def test_workers_are_kept_between_runs_only_when_none_holds_a_task(monkeypatch):
+    """A finished run leaves its workers to the next; a run stopped with problems in flight
+    ends them (their replies must not reach the next run); close() ends what is left."""
+    from coco_core import data
+
+    spawned = _spy_spawns(monkeypatch)
+    executor = data.LocalExecutor(PROFILE, workers=1, prefetch=2)
+    first = list(executor.run(iter([("train", 0), ("train", 1)])))
+    assert [r["index"] for _, r in first] == [0, 1] and len(spawned) == 1 and spawned[0].is_alive()
+    rows = executor.run(iter([("test", 0), ("test", 1), ("test", 2)]))
+    assert next(rows)[1]["index"] == 0 and len(spawned) == 1  # the same worker
+    rows.close()  # test:1 is in flight
+    assert not spawned[0].is_alive()
+    again = list(executor.run(iter([("test", 1)])))
+    assert len(spawned) == 2 and [(s, r["index"]) for s, r in again] == [("test", 1)]
+    executor.close()
+    assert not any(p.is_alive() for p in spawned)
 
 
 def _lines(path) -> int:
@@ -131,15 +168,7 @@ def test_worker_found_dead_when_sending_is_retried(monkeypatch):
     count as a death (problem retried), not end the run."""
     from coco_core import data
 
-    spawned = []
-    real_spawn = data.LocalExecutor._spawn
-
-    def spy(self):
-        w = real_spawn(self)
-        spawned.append(w["proc"])
-        return w
-
-    monkeypatch.setattr(data.LocalExecutor, "_spawn", spy)
+    spawned = _spy_spawns(monkeypatch)
     executor = data.LocalExecutor(PROFILE, workers=1, prefetch=1)
     tasks = [("train", i) for i in range(3)]
     rows = executor.run(iter(tasks))

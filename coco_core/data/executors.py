@@ -66,13 +66,16 @@ def _test_crash_hook(split: str, index: int) -> None:
 
 class LocalExecutor:
     """K worker processes. A worker that dies is replaced; its problem is retried once, then
-    recorded with status ``error``."""
+    recorded with status ``error``. A run that ends with no problem in flight leaves its
+    workers to the next run (a run stopped early ends them); :meth:`close` ends them."""
 
     def __init__(self, profile: Profile, workers: int, prefetch: int = 2):
         if workers < 1:
             raise ValueError(f"--workers must be >= 1, got {workers}")
         self.profile, self.n, self.prefetch = profile, workers, prefetch
         self.ctx = mp.get_context("spawn")
+        self._idle: list[dict] = []  # workers of the last run, none of them holding a task
+        self._closed = False
 
     def _spawn(self):
         parent, child = self.ctx.Pipe()
@@ -81,8 +84,25 @@ class LocalExecutor:
         child.close()
         return {"proc": proc, "conn": parent, "tasks": []}
 
+    @staticmethod
+    def _stop(workers: list[dict]) -> None:
+        for w in workers:
+            with contextlib.suppress(OSError):
+                w["conn"].send(None)
+        for w in workers:
+            w["proc"].join(timeout=2)
+            if w["proc"].is_alive():
+                w["proc"].kill()
+
+    def close(self) -> None:
+        """End the workers a finished run left (and those of a run still open, when it ends)."""
+        self._closed = True
+        idle, self._idle = self._idle, []
+        self._stop(idle)
+
     def run(self, tasks: Iterator[tuple[str, int]]) -> Iterator[tuple[str, dict]]:
-        workers = [self._spawn() for _ in range(self.n)]
+        workers, self._idle = self._idle, []
+        workers += [self._spawn() for _ in range(self.n - len(workers))]
         retry: list[tuple[str, int]] = []
         attempts: Counter = Counter()
         exhausted = False
@@ -137,13 +157,12 @@ class LocalExecutor:
                     split, _ = w["tasks"].pop(0)
                     yield split, row
         finally:
-            for w in workers:
-                with contextlib.suppress(OSError):
-                    w["conn"].send(None)
-            for w in workers:
-                w["proc"].join(timeout=2)
-                if w["proc"].is_alive():
-                    w["proc"].kill()
+            # No reply is pending from a worker holding no task, so the next run can use it;
+            # a worker with tasks in flight (a run stopped early, an error) is ended.
+            if not self._closed and not retry and not any(w["tasks"] for w in workers):
+                self._idle = workers
+            else:
+                self._stop(workers)
 
 
 def _solve_chunk(profile: Profile, split: str, indices: list[int]) -> list[dict]:

@@ -128,8 +128,7 @@ def generate(
         store.manifest["complete"] = True
         store.save_manifest()
     finally:
-        if isinstance(executor, DaskExecutor):
-            executor.close()
+        executor.close()
         store.close()
     _summary(store.manifest, solved, time.perf_counter() - t_start, store.corrupt)
     return store.manifest
