@@ -89,11 +89,11 @@ format: env
 	$(PY) -m ruff check --fix coco_core tests
 
 # Ruff; the unit tests, alone (some hold a controller to its 10 ms budget); then TEST_JOBS jobs
-# at a time, each one's output printed when it ends: the ci-profile data, models and results the
-# notebooks read (built first if absent) and every notebook executed once, by nbval, on the ci
-# profile (`make nbval PROFILE=ci`), beside the HTML pages of the committed paper notebooks
-# checked in a headless Chromium (skipped when there is none).
-TEST_JOBS ?= 2
+# at a time (default: the CPUs this process may use), each one's output printed when it ends:
+# the ci-profile data, models and results the notebooks read (built first if absent) and every
+# notebook executed once, by nbval, on the ci profile (`make nbval PROFILE=ci`), beside the HTML
+# pages of the committed paper notebooks checked in a headless Chromium (skipped without one).
+TEST_JOBS ?= $(shell nproc 2>/dev/null || echo 2)
 test: lint
 	$(PY) -m pytest -q tests
 	$(MAKE) --no-print-directory -j$(TEST_JOBS) --output-sync=target test-notebooks test-html
