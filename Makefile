@@ -247,12 +247,16 @@ NBVAL_GROUPS := trained other
 NBVAL_trained := 01_dataset 02_training 03_figure2 04_figure3
 NBVAL_other := 05_closed_loop 06_cartpole 07_grasping 08_coverage
 nb_inputs_of = $(foreach n,$(1),$(nb_inputs_$(firstword $(subst _, ,$(n)))))
+ifneq ($(sort $(foreach g,$(NBVAL_GROUPS),$(NBVAL_$(g)))),$(sort $(NB_NAMES)))
+$(error the nbval groups (NBVAL_<group>) must hold exactly the notebooks of NB_NAMES)
+endif
+.PHONY: $(NBVAL_GROUPS:%=nbval-%)
 nbval: $(NBVAL_GROUPS:%=nbval-%)
 $(NB_NAMES:%=$(NBVAL_DIR)/%.ipynb) &: $(NB_NAMES:%=notebooks/%.ipynb) coco_core/report.py | $(STAMP)
 	$(PY) -m coco_core.report prepare-notebooks $(NB_NAMES:%=notebooks/%.ipynb) --profile $(PROFILE) \
 		--out $(NBVAL_DIR)
-nbval-%: $$(addprefix $(NBVAL_DIR)/,$$(addsuffix .ipynb,$$(NBVAL_$$*))) $$(call nb_inputs_of,$$(NBVAL_$$*)) \
-		| $(STAMP)
+$(NBVAL_GROUPS:%=nbval-%): nbval-%: $$(addprefix $(NBVAL_DIR)/,$$(addsuffix .ipynb,$$(NBVAL_$$*))) \
+		$$(call nb_inputs_of,$$(NBVAL_$$*)) | $(STAMP)
 	COCO_NOTEBOOK_PROFILE=$(PROFILE) $(PY) -m pytest -q --nbval-lax -p no:cacheprovider \
 		$(addprefix $(NBVAL_DIR)/,$(addsuffix .ipynb,$(NBVAL_$*)))
 
