@@ -4,22 +4,47 @@ included) divided by the table size, velocities by ``vel_max``. (The CNN's image
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.problem import Scene
 
 
+@functools.lru_cache(maxsize=32)
+def _scales(config: FreeFlyerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The divisors of a state [px, py, vx, vy] and of a box [x_min, x_max, y_min, y_max]."""
+    px, py = config.pos_max
+    states = np.array([px, py, config.vel_max, config.vel_max])
+    boxes = np.array([px, px, py, py])
+    states.setflags(write=False)
+    boxes.setflags(write=False)
+    return states, boxes
+
+
 def scaled_states(x0: np.ndarray, config: FreeFlyerConfig) -> np.ndarray:
     """Start states (..., 4) with positions / table size and velocities / vel_max."""
-    px, py = config.pos_max
-    return (np.asarray(x0) / np.array([px, py, config.vel_max, config.vel_max])).astype(np.float32)
+    return (np.asarray(x0) / _scales(config)[0]).astype(np.float32)
 
 
 def scaled_boxes(boxes: np.ndarray, config: FreeFlyerConfig) -> np.ndarray:
     """Boxes (..., 4) as fractions of the table: ``[x_min, x_max] / px``, ``[y_min, y_max] / py``."""
-    px, py = config.pos_max
-    return (np.asarray(boxes) / np.array([px, px, py, py])).astype(np.float32)
+    return (np.asarray(boxes) / _scales(config)[1]).astype(np.float32)
+
+
+def obstacle_extras(
+    x0: np.ndarray, boxes: np.ndarray, config: FreeFlyerConfig, with_boxes: bool
+) -> np.ndarray:
+    """One scene's per-obstacle extra inputs, (n_obs, 8) float32: :func:`scaled_states` of x0
+    (4,) on every row, then each box's :func:`scaled_boxes` (only the first 4 columns when not
+    ``with_boxes``). Written into one array: the same divisions and casts as calling both."""
+    states, box_scale = _scales(config)
+    out = np.empty((len(boxes), 8 if with_boxes else 4), np.float32)
+    out[:, :4] = np.asarray(x0) / states
+    if with_boxes:
+        out[:, 4:] = np.asarray(boxes) / box_scale
+    return out
 
 
 def problem_features(x0: np.ndarray, boxes: np.ndarray, config: FreeFlyerConfig) -> np.ndarray:

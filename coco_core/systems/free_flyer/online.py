@@ -223,9 +223,13 @@ def compatible_first(
     usable = np.isfinite(scores)
     if not usable[:, 0].all():
         return
-    sorted_clash = clash[
-        obs[:, :, None, None], by_score[:, :, None, None], obs[None, None], by_score[None, None]
-    ]
+    # the caller's ranks are already by score but for holes at -inf (the identity then)
+    identity = bool((by_score == np.arange(k)).all())
+    sorted_clash = (
+        clash
+        if identity
+        else clash[obs[:, :, None, None], by_score[:, :, None, None], obs[None, None], by_score[None, None]]
+    )
     # bits[j][a][o]: obstacle o's choices that clash with choice a of obstacle j
     bits = _bitmasks(sorted_clash.reshape(n_obs * k * n_obs, k)).reshape(n_obs, k, n_obs).tolist()
     masks = _arc_consistent(_bitmasks(usable).tolist(), bits)

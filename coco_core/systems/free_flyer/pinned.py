@@ -166,8 +166,8 @@ class _Condensed:
         self.b[self.up_v] = self.b[self.lo_v] = c.vel_max
         cone_t = ([clarabel.ZeroConeT(z)] if z else []) + [clarabel.NonnegativeConeT(4 * m2)]
         cone_t += [clarabel.SecondOrderConeT(3) for _ in range(n)]
-        #: the problem's matrices, for other solvers measured against this one (bench)
-        self.A_all, self.cone_dims = A_all, (z, 4 * m2, [3] * n)
+        #: the problem's rows and cones, for other solvers measured against this one (bench)
+        self.A_all, self.cones, self.cone_dims = A_all, cone_t, (z, 4 * m2, [3] * n)
         self.solver = clarabel.DefaultSolver(
             sp.triu(sp.csc_matrix(self.H)).tocsc(),
             np.zeros(2 * n),

@@ -47,7 +47,13 @@ from coco_core.learn.numpy_engine import NumpyMirror
 from coco_core.learn.protocols import AssignmentRanker, ObstacleRanker
 from coco_core.learn.train_loop import FitState, TorchFit, TrainSettings
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
-from coco_core.systems.free_flyer.features import problem_features, scaled_boxes, scaled_states, scene_arrays
+from coco_core.systems.free_flyer.features import (
+    obstacle_extras,
+    problem_features,
+    scaled_boxes,
+    scaled_states,
+    scene_arrays,
+)
 from coco_core.systems.free_flyer.problem import N_FACES, Scene
 from coco_core.systems.free_flyer.render import render_patches, render_queries, render_samples
 from coco_core.systems.free_flyer.strategies import StrategyDictionary, global_keys, strategy_masks
@@ -429,16 +435,7 @@ class CocoCNN(PerObstaclePredictor):
         """One scene's inputs for :meth:`NumpyMirror.patches`: (blue, query) in conv-patch
         order (:func:`render_patches`) and the extra features."""
         pixels = render_patches(boxes, self.config.pos_max, self.hparams["image_size"])
-        # scaled_states and scaled_boxes written into one array (the same float64 divisions,
-        # then the cast to float32): a third of the numpy calls of building and joining them
-        px, py = self.config.pos_max
-        v = self.config.vel_max
-        box_features = self.hparams["box_features"]
-        extra = np.empty((len(boxes), 8 if box_features else 4), np.float32)
-        extra[:, :4] = np.asarray(x0) / np.array([px, py, v, v])
-        if box_features:
-            extra[:, 4:] = np.asarray(boxes) / np.array([px, px, py, py])
-        return pixels, extra
+        return pixels, obstacle_extras(x0, boxes, self.config, self.hparams["box_features"])
 
     def _scene_inputs(self, x0: np.ndarray, boxes: np.ndarray):
         B, n_obs = boxes.shape[:2]

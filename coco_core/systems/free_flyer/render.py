@@ -163,8 +163,8 @@ def render_patches(
         r_idx, c_idx = (a.reshape(-1, 4) for a in _patch_order(h, w, levels))
         flat = r_idx * w + c_idx  # (patch, 4): each patch's pixels in a row-major (H, W) image
         # read from [blue plane, query plane]: per patch 4 blue shares, then 4 coverages
-        order = np.concatenate([flat, flat + h * w], axis=1).ravel()
-        _ORDERS[key] = order, order.astype(np.int32)  # for np.take, and for the native path
+        # int32: what the native path reads, and np.take takes it as well
+        _ORDERS[key] = np.concatenate([flat, flat + h * w], axis=1).ravel().astype(np.int32)
     if native:
         b = np.asarray(boxes, np.float64)
         if b.ndim == 2 and b.shape[1] == 4:
@@ -172,7 +172,7 @@ def render_patches(
             fast = _NATIVE.get((key, ext), False)
             if fast is False:
                 ex, ey = _edges(ext[0], w), _edges(ext[1], h)
-                fast = _NATIVE[key, ext] = _native.patch_renderer(ex, ey, _ORDERS[key][1])
+                fast = _NATIVE[key, ext] = _native.patch_renderer(ex, ey, _ORDERS[key])
             if fast is not None:
                 return fast(b).reshape(len(b), h * w // 4, 8)
     rows, cols = box_coverage(np.asarray(boxes)[None], pos_max, size)
@@ -184,4 +184,4 @@ def render_patches(
     blue = np.minimum(query.sum(axis=0) - query, 1.0 - query, out=planes[:, 0])
     np.maximum(blue, 0.0, out=blue)
     # np.take: the result in C order (fancy indexing on the last axis is slower here)
-    return np.take(planes.reshape(n, 2 * h * w), _ORDERS[key][0], axis=1).reshape(n, h * w // 4, 8)
+    return np.take(planes.reshape(n, 2 * h * w), _ORDERS[key], axis=1).reshape(n, h * w // 4, 8)

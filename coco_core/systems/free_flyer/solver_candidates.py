@@ -39,13 +39,12 @@ class ClarabelCandidate:
     """Clarabel on the same rows, with ``settings`` (default: Clarabel's own defaults)."""
 
     def __init__(self, pinned, settings: clarabel.DefaultSettings | None = None, name: str = "clarabel"):
-        P, A, (z, lin, socs) = _problem(pinned)
+        P, A, _ = _problem(pinned)
         if settings is None:
             settings = clarabel.DefaultSettings()
             settings.verbose, settings.presolve_enable, settings.max_threads = False, False, 1
-        cones = ([clarabel.ZeroConeT(z)] if z else []) + [clarabel.NonnegativeConeT(lin)]
-        cones += [clarabel.SecondOrderConeT(d) for d in socs]
         self.name = name
+        cones = pinned._cond.cones  # the condensed problem's own cone list
         self.solver = clarabel.DefaultSolver(
             P, np.zeros(P.shape[0]), sp.csc_matrix(A), np.ones(len(A)), cones, settings
         )
