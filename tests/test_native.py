@@ -1,12 +1,17 @@
-"""The compiled renderer against the numpy reference: the same float32 numbers, bit for bit."""
+"""The compiled pieces against their numpy references: the renderer's float32 numbers bit for
+bit, the position screen's verdicts and clash tables exactly."""
 
 import numpy as np
 import pytest
 
 from coco_core import native
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.pinned import PositionScreen
 from coco_core.systems.free_flyer.render import render_patches
+from tests.test_pinned import _random_scene
 
-needs_native = pytest.mark.skipif(native.library() is None, reason="no C compiler: numpy path only")
+# with a compiler the library must build (a broken source fails these tests, not skips them)
+needs_native = pytest.mark.skipif(native.compiler() is None, reason="no C compiler: numpy path only")
 
 
 def _scenes(rng):
@@ -41,3 +46,46 @@ def test_build_is_idempotent_and_falls_back(monkeypatch):
     monkeypatch.setattr(native, "_name", lambda: "render-missing-for-test.so")
     with pytest.raises(RuntimeError, match="no C compiler"):
         native.build()
+
+
+@needs_native
+@pytest.mark.parametrize("collision", ["knots", "path"])
+def test_native_screen_equals_numpy(collision):
+    """Single-box verdicts and the pairwise clash table, compiled and numpy, on random
+    dictionaries and scenes (both verdicts met, clashes within and across obstacles)."""
+    cfg = FreeFlyerConfig(n_steps=5, n_obstacles=4, collision=collision)
+    screen, rng = PositionScreen(cfg), np.random.default_rng(3)
+    held = rng.random((60, cfg.n_steps, 4)) < rng.uniform(0.1, 0.6, size=(60, 1, 1))
+    fast, slow = screen.class_masks(held), screen.class_masks(held, use_native=False)
+    assert fast.native is not None and slow.native is None
+    seen = set()
+    for _ in range(40):
+        scene = _random_scene(rng, cfg, 4)
+        screen.load(scene)
+        rows, cls = rng.integers(4, size=50), rng.integers(60, size=50)
+        want = screen.rejects_classes(scene.boxes, slow, rows, cls)
+        assert np.array_equal(screen.rejects_classes(scene.boxes, fast, rows, cls), want)
+        k = int(rng.integers(1, 7))
+        order = rng.integers(60, size=(4, k))
+        clash, alone = screen.clash_classes(scene.boxes, fast, order)
+        ref_clash, ref_alone = screen.clash_classes(scene.boxes, slow, order)
+        assert clash.shape == (4, k, 4, k) and alone.shape == (4, k)
+        np.testing.assert_array_equal(clash, ref_clash)
+        np.testing.assert_array_equal(alone, ref_alone)
+        across = clash.transpose(0, 2, 1, 3)[~np.eye(4, dtype=bool)]  # (pairs, k, k)
+        seen |= {("alone", v) for v in want.tolist() + alone.ravel().tolist()}
+        seen |= {("pair", v) for v in np.unique(across).tolist()}
+    assert seen == {(what, v) for what in ("alone", "pair") for v in (True, False)}
+
+
+@needs_native
+def test_native_screen_refuses_bad_indices():
+    cfg = FreeFlyerConfig(n_steps=5, n_obstacles=2)
+    screen = PositionScreen(cfg)
+    masks = screen.class_masks(np.zeros((3, 5, 4), bool))
+    scene = _random_scene(np.random.default_rng(0), cfg, 2)
+    screen.load(scene)
+    with pytest.raises(IndexError, match="out of range"):
+        screen.rejects_classes(scene.boxes, masks, np.array([0, 2]), np.array([0, 1]))
+    with pytest.raises(IndexError, match="out of range"):
+        screen.clash_classes(scene.boxes, masks, np.array([[0, 3], [1, 2]]))

@@ -29,9 +29,10 @@ def test_best_first_is_exact_order():
     assert list(best_first(np.zeros((0, 4)), 2))[0].size == 0
 
 
-def test_compatible_first_is_exact_order_without_clashes():
+@pytest.mark.parametrize("native", [True, False])
+def test_compatible_first_is_exact_order_without_clashes(native):
     """Against brute force: every clash-free combination of usable ranks, none other, in
-    decreasing joint score."""
+    decreasing joint score (the compiled search and the Python one)."""
     rng = np.random.default_rng(1)
     for _ in range(100):
         n, k = int(rng.integers(1, 6)), int(rng.integers(1, 5))
@@ -41,7 +42,7 @@ def test_compatible_first_is_exact_order_without_clashes():
         clash = rng.random((n, k, n, k)) < 0.15
         clash |= clash.transpose(2, 3, 0, 1)
         clash[np.arange(n), :, np.arange(n), :] = False
-        got = list(compatible_first(ranked, clash))
+        got = list(compatible_first(ranked, clash, native=native))
         want = {
             r
             for r in itertools.product(range(k), repeat=n)
@@ -52,6 +53,33 @@ def test_compatible_first_is_exact_order_without_clashes():
         assert len(got) == len(set(got)) and set(got) == want
         assert np.all(np.diff(scores) <= 1e-12)
     assert list(compatible_first(np.zeros((0, 3)), np.zeros((0, 3, 0, 3), bool))) == [()]
+
+
+def test_compatible_first_native_equals_python():
+    """The compiled search yields the Python search's rank vectors in the same order, ties
+    (integer scores) and node limits included, on instances with and without solutions."""
+    from coco_core import native
+
+    if native.library() is None:
+        pytest.skip("no native library: the Python search only")
+    rng = np.random.default_rng(5)
+    lengths = set()
+    for trial in range(300):
+        n, k = int(rng.integers(1, 9)), int(rng.integers(1, 9))
+        ties = -rng.integers(0, 4, size=(n, k)).astype(float)  # integer scores: many ties
+        ranked = ties if trial % 2 else -rng.exponential(size=(n, k))
+        ranked[rng.random((n, k)) < 0.1] = -np.inf
+        clash = rng.random((n, k, n, k)) < rng.uniform(0.0, 0.4)
+        clash |= clash.transpose(2, 3, 0, 1)
+        clash[np.arange(n), :, np.arange(n), :] = False
+        nodes = int(rng.choice([3, 20, 100_000]))
+        fast = list(compatible_first(ranked, clash, max_nodes=nodes))
+        slow = list(compatible_first(ranked, clash, max_nodes=nodes, native=False))
+        assert fast == slow
+        lengths.add(min(len(fast), 2))
+    assert lengths == {0, 1, 2}
+    gen = compatible_first(-np.ones((3, 2)), np.zeros((3, 2, 3, 2), bool), deadline=0.0)
+    assert list(gen) == []  # past the deadline: nothing
 
 
 def test_compatible_first_wide_and_unsorted():

@@ -2,9 +2,13 @@
 
 ``render.c`` renders the free-flyer's query images (see
 :func:`coco_core.systems.free_flyer.render.render_patches`) in one pass instead of a dozen numpy
-calls. It is compiled with the system C compiler into ``_build/`` beside this file (or the
-user cache directory when the package directory is read-only), by ``make env`` or on first use,
-named by a hash of its source and flags so an edited source is rebuilt. Without a compiler, or
+calls; ``screen.c`` runs the position screen's single-box checks and its pairwise clash table
+(:class:`coco_core.systems.free_flyer.pinned.PositionScreen`); ``search.c`` is the best-first
+search over clash-free combinations (:func:`coco_core.systems.free_flyer.online.
+compatible_first`). They are compiled with the
+system C compiler into one library in ``_build/`` beside this file (or the user cache directory
+when the package directory is read-only), by ``make env`` or on first use, named by a hash of
+the sources and flags so an edited source is rebuilt. Without a compiler, or
 with ``COCO_NATIVE=0``, everything runs on the numpy path (same numbers, slower), with one warning.
 """
 
@@ -23,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-SOURCE = Path(__file__).with_name("render.c")
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("render.c", "screen.c", "search.c"))
 #: no -ffast-math and no FMA contraction: the C code must round exactly as the numpy path does
 FLAGS = ("-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
 
@@ -33,8 +37,9 @@ _tried = False
 
 
 def _name() -> str:
-    digest = hashlib.sha256(SOURCE.read_bytes() + " ".join(FLAGS).encode()).hexdigest()[:16]
-    return f"render-{digest}.so"
+    digest = hashlib.sha256(b"".join(p.read_bytes() for p in SOURCES) + " ".join(FLAGS).encode())
+    digest = digest.hexdigest()[:16]
+    return f"coco-{digest}.so"
 
 
 def _dirs() -> list[Path]:
@@ -51,7 +56,7 @@ def compiler() -> str | None:
 
 
 def build(force: bool = False) -> Path:
-    """Compile ``render.c`` (if not already built) and return the library's path.
+    """Compile the sources (if not already built) and return the library's path.
     Raises RuntimeError with the compiler's message when it cannot be built."""
     cc = compiler()
     errors = []
@@ -65,7 +70,8 @@ def build(force: bool = False) -> Path:
             d.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(suffix=".so", dir=d)
             os.close(fd)
-            done = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", tmp], capture_output=True, text=True)
+            cmd = [cc, *FLAGS, *map(str, SOURCES), "-o", tmp, "-lm"]
+            done = subprocess.run(cmd, capture_output=True, text=True)
             if done.returncode:
                 os.unlink(tmp)
                 errors.append(f"{cc} failed: {done.stderr.strip()[:500]}")
@@ -76,7 +82,7 @@ def build(force: bool = False) -> Path:
             errors.append(f"{d}: {exc}")
     if cc is None:
         raise RuntimeError("no C compiler found (set CC, or install gcc); the numpy path is used")
-    raise RuntimeError("cannot build the native renderer: " + "; ".join(errors))
+    raise RuntimeError("cannot build the native library: " + "; ".join(errors))
 
 
 def library() -> ctypes.CDLL | None:
@@ -95,10 +101,20 @@ def library() -> ctypes.CDLL | None:
                 p, i, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
                 fn.argtypes = [p, i, p, i, d, p, i, d, p, i, p]
                 fn.restype = ctypes.c_int
+                lib.coco_screen_rejects.argtypes = [i, p, p, p, p, i, p, p, i, p, p, i, p, p, p]
+                lib.coco_screen_rejects.restype = ctypes.c_int
+                lib.coco_screen_clash.argtypes = [i, p, p, p, d, p, i, p, p, i, p, p, i, i, p, p, p, p, p]
+                lib.coco_screen_clash.restype = ctypes.c_int
+                lib.coco_search_new.argtypes = [i, i, p, p, p, ctypes.c_longlong, d, p]
+                lib.coco_search_new.restype = p
+                lib.coco_search_next.argtypes = [p, p]
+                lib.coco_search_next.restype = ctypes.c_int
+                lib.coco_search_free.argtypes = [p]
+                lib.coco_search_free.restype = None
                 _lib = lib
             except (RuntimeError, OSError, AttributeError) as exc:
                 warnings.warn(
-                    f"native renderer unavailable ({exc}); using numpy", RuntimeWarning, stacklevel=2
+                    f"native library unavailable ({exc}); using numpy", RuntimeWarning, stacklevel=2
                 )
         _tried = True
     return _lib
@@ -144,6 +160,123 @@ def patch_renderer(edges_x: np.ndarray, edges_y: np.ndarray, order: np.ndarray) 
     back to numpy)."""
     lib = library()
     return None if lib is None else PatchRenderer(lib, edges_x, edges_y, order)
+
+
+class ScreenKernel:
+    """The native position screen for one dictionary's masks, as
+    :meth:`~coco_core.systems.free_flyer.pinned.PositionScreen.class_masks` gives them: ``up``,
+    ``low`` (2, N, C) and ``seg0`` (C, 4) booleans, with the screen's step tables ``slack``,
+    ``travel`` (N, N). Per call: the reach ``lo``, ``hi`` (N, 2), the boxes as the screen sees
+    them (n_obs, 4), ``breaks`` (n_obs, 4) (faces the start breaks; None: no segment-0 check)
+    and the strategies (box ``rows[i]``, class ``cls[i]``). The arrays are kept."""
+
+    def __init__(self, lib: ctypes.CDLL, up, low, seg0, slack, travel, eps: float):
+        self._up, self._low, self._seg0 = (np.ascontiguousarray(a, np.bool_) for a in (up, low, seg0))
+        self._slack, self._travel = (np.ascontiguousarray(a, np.float64) for a in (slack, travel))
+        self.n, self.n_classes = self._up.shape[1], self._up.shape[2]
+        if self.n > 32 or self._slack.shape != (self.n, self.n) or self._seg0.shape != (self.n_classes, 4):
+            raise ValueError(f"native screen: at most 32 steps, (N, N) tables and (C, 4) seg0; N = {self.n}")
+        self.eps = float(eps)
+        self._rejects, self._clash = lib.coco_screen_rejects, lib.coco_screen_clash
+        self._masks = (self._up.ctypes.data, self._low.ctypes.data, self.n_classes)
+
+    def _args(self, lo, hi, boxes, breaks, rows, cls) -> tuple:
+        keep = [np.ascontiguousarray(a, np.float64) for a in (lo, hi, boxes)]
+        keep += [np.ascontiguousarray(a, np.int64) for a in (rows, cls)]
+        if keep[2].shape[1:] != (4,) or keep[0].shape != (self.n, 2) or keep[1].shape != (self.n, 2):
+            raise ValueError("native screen: boxes (n_obs, 4) and reach (N, 2) expected")
+        if keep[3].shape != keep[4].shape or keep[3].ndim != 1:
+            raise ValueError("native screen: rows and cls must be equal-length vectors")
+        seg0 = brk = None
+        if breaks is not None:
+            keep.append(np.ascontiguousarray(breaks, np.bool_))
+            if keep[5].shape != keep[2].shape:
+                raise ValueError("native screen: breaks must be (n_obs, 4) like the boxes")
+            seg0, brk = self._seg0.ctypes.data, keep[5].ctypes.data
+        head = (self.n, keep[0].ctypes.data, keep[1].ctypes.data)
+        box = (keep[2].ctypes.data, len(keep[2]), *self._masks, seg0, brk)
+        return keep, head, box, (keep[3].ctypes.data, keep[4].ctypes.data)
+
+    def rejects(self, lo, hi, boxes, breaks, rows, cls) -> np.ndarray:
+        """(M,) booleans: strategy (rows[i], cls[i]) fails alone."""
+        keep, head, box, strat = self._args(lo, hi, boxes, breaks, rows, cls)
+        m = len(keep[3])
+        fail = np.empty(m, np.bool_)
+        if m and self._rejects(*head, self._slack.ctypes.data, *box, m, *strat, fail.ctypes.data):
+            raise IndexError("native screen: a box or class id out of range")
+        return fail
+
+    def clash(self, lo, hi, boxes, breaks, rows, cls, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Strategies obstacle-major, k each: clash (M, M) booleans with each obstacle's own
+        k x k block False, and alone (M,) (the strategy fails alone)."""
+        keep, head, box, strat = self._args(lo, hi, boxes, breaks, rows, cls)
+        m = len(keep[3])
+        if k < 1 or m % k:
+            raise ValueError(f"native screen: {m} strategies are not a multiple of k = {k}")
+        clash, alone = np.empty((m, m), np.bool_), np.empty(m, np.bool_)
+        work = np.empty(4 * (m + 1) * self.n)
+        out = (work.ctypes.data, clash.ctypes.data, alone.ctypes.data)
+        if m and self._clash(*head, self._travel.ctypes.data, self.eps, *box, m, k, *strat, *out):
+            raise IndexError("native screen: a box or class id out of range")
+        return clash, alone
+
+
+def screen_kernel(up, low, seg0, slack, travel, eps: float) -> ScreenKernel | None:
+    """A :class:`ScreenKernel`, or None when the library is unavailable (numpy then)."""
+    lib = library()
+    return None if lib is None else ScreenKernel(lib, up, low, seg0, slack, travel, eps)
+
+
+class BestFirstSearch:
+    """The compiled search of :func:`~coco_core.systems.free_flyer.online.compatible_first`, an
+    iterator of rank vectors (lists of ints). ``scores`` (n, k) float64 in decreasing order per
+    obstacle (-inf: unusable), ``bits`` (n, k, n) int64 clash masks, ``usable`` (n,) int64
+    masks, k <= 62; ``max_nodes`` expansions at most, until ``deadline`` (perf_counter)."""
+
+    def __init__(self, lib: ctypes.CDLL, scores, bits, usable, max_nodes: int, deadline: float):
+        scores = np.ascontiguousarray(scores, np.float64)
+        n, k = scores.shape
+        bits = np.ascontiguousarray(bits, np.int64)
+        usable = np.ascontiguousarray(usable, np.int64)
+        if n < 1 or not 1 <= k <= 62 or bits.size != n * k * n or usable.shape != (n,):
+            raise ValueError("native search: want scores (n, k <= 62), bits (n, k, n), usable (n,)")
+        self._lib, self._ranks, self._n = lib, np.empty(n, np.int32), n
+        empty = ctypes.c_int(0)
+        self._state = lib.coco_search_new(
+            n, k, scores.ctypes.data, bits.ctypes.data, usable.ctypes.data, int(max_nodes),
+            float(deadline), ctypes.byref(empty),
+        )  # fmt: skip
+        if not self._state:
+            raise MemoryError("native search: out of memory")
+        if empty.value:
+            self.close()
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> list:
+        if not self._state:
+            raise StopIteration
+        got = self._lib.coco_search_next(self._state, self._ranks.ctypes.data)
+        if got == 1:
+            return self._ranks.tolist()
+        self.close()
+        if got < 0:
+            raise MemoryError("native search: out of memory")
+        raise StopIteration
+
+    def close(self) -> None:
+        if self._state:
+            self._lib.coco_search_free(self._state)
+            self._state = None
+
+    __del__ = close
+
+
+def best_first_search(scores, bits, usable, max_nodes: int, deadline: float) -> BestFirstSearch | None:
+    """A :class:`BestFirstSearch`, or None when the library is unavailable (Python then)."""
+    lib = library()
+    return None if lib is None else BestFirstSearch(lib, scores, bits, usable, max_nodes, deadline)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coco_core import checks
+from coco_core import native as _native
 from coco_core.learn.protocols import ObstacleRanker, ranking_protocol
 from coco_core.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
@@ -196,7 +197,11 @@ def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
 
 
 def compatible_first(
-    ranked: np.ndarray, clash: np.ndarray, max_nodes: int = 100_000, deadline: float = np.inf
+    ranked: np.ndarray,
+    clash: np.ndarray,
+    max_nodes: int = 100_000,
+    deadline: float = np.inf,
+    native: bool = True,
 ) -> Iterator[tuple]:
     """Rank vectors in decreasing joint score, skipping every combination with a clashing pair.
 
@@ -211,6 +216,8 @@ def compatible_first(
     Each obstacle's usable choices are one Python int (bit i: its i-th best choice), so the
     best one still allowed is the lowest set bit and forward checking is an ``&`` per
     obstacle: a node costs a few microseconds instead of a dozen numpy calls on tiny arrays.
+    ``native``: run the search compiled (:mod:`coco_core.native`; the same rank vectors in the
+    same order) when the library is available and k <= 62.
     """
     n_obs, k = ranked.shape
     if n_obs == 0:
@@ -231,11 +238,20 @@ def compatible_first(
         else clash[obs[:, :, None, None], by_score[:, :, None, None], obs[None, None], by_score[None, None]]
     )
     # bits[j][a][o]: obstacle o's choices that clash with choice a of obstacle j
-    bits = _bitmasks(sorted_clash.reshape(n_obs * k * n_obs, k)).reshape(n_obs, k, n_obs).tolist()
+    bits = _bitmasks(sorted_clash.reshape(n_obs * k * n_obs, k))
+    names = by_score.tolist()
+    search = None
+    if native and k <= 62:  # the same search compiled (coco_core.native)
+        search = _native.best_first_search(scores, bits, _bitmasks(usable), max_nodes, deadline)
+    if search is not None:
+        for ranks in search:
+            yield tuple(names[o][a] for o, a in enumerate(ranks))
+        return
+    bits = bits.reshape(n_obs, k, n_obs).tolist()
     masks = _arc_consistent(_bitmasks(usable).tolist(), bits)
     if masks is None:
         return
-    scores, names = scores.tolist(), by_score.tolist()
+    scores = scores.tolist()
     heap = [(-sum(s[0] for s in scores), 0, 0.0, (), tuple(masks))]
     tie = itertools.count(1)
     for _ in range(max_nodes):
@@ -474,7 +490,7 @@ class OnlineSolver:
         the clash table is built only if the stream goes on. When the clash-free combinations
         of the top_k classes run out, the search restarts with twice as many classes (up to
         ``widen_to``; combinations already tried are skipped by the caller)."""
-        s = self.settings
+        s, masks = self.settings, self._masks(screen, pins)
         order, ranked = _ranked_classes(lp, s.top_k)
         n_obs = len(order)
         if np.isfinite(ranked[:, 0]).all():
@@ -487,11 +503,8 @@ class OnlineSolver:
         order, ranked = order[:, :k_cap], ranked[:, :k_cap]
         while True:
             k = order.shape[1]
-            lo, hi = screen.closure(np.repeat(scene.boxes, k, axis=0), pins[order.ravel()] == 0)
-            clash = screen.conflicts(lo, hi).reshape(n_obs, k, n_obs, k)
-            alone = clash[same, :, same, :].diagonal(axis1=1, axis2=2)  # (n_obs, k): fails alone
+            clash, alone = screen.clash_classes(scene.boxes, masks, order)
             ranked = np.where(alone, -np.inf, ranked)
-            clash[same, :, same, :] = False
             # each search node holds an (n_obs, k) mask, and a node pushes up to k children
             nodes = int(min(100_000, MAX_SEARCH_BYTES // (n_obs * k * k)))
             for ranks in compatible_first(ranked, clash, max_nodes=max(nodes, 1), deadline=deadline):

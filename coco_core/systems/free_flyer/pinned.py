@@ -29,11 +29,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import clarabel
 import numpy as np
 import scipy.sparse as sp
 
+from coco_core import native
 from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, Solution
 from coco_core.solvers import ClarabelSettings
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
@@ -222,6 +224,19 @@ class _Condensed:
         return sol, x, u.reshape(-1, 2), cost
 
 
+class ClassMasks(NamedTuple):
+    """A dictionary's single-box strategies in the screen's terms (:meth:`PositionScreen.
+    class_masks`): enforced upper (faces 0, 2) and lower (faces 1, 3) bounds per (axis, knot
+    1..N, class), contiguous; the faces held on segment 0 (C, 4); the strategies' held faces
+    (C, step, 4); and the compiled screen for them (None: numpy)."""
+
+    up: np.ndarray
+    low: np.ndarray
+    seg0: np.ndarray
+    held: np.ndarray
+    native: native.ScreenKernel | None
+
+
 class PositionScreen:
     """Interval propagation on positions: True when the enforced faces cannot all hold.
 
@@ -309,25 +324,40 @@ class PositionScreen:
         gap = lo[:, :, None, :] - hi[:, None, :, :]  # (2, N, N, M)
         return (gap > self.slack[None]).reshape(-1, len(boxes)).any(axis=0)
 
-    def class_masks(self, held: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """A dictionary's single-box strategies (held (C, step, 4)) in the screen's terms, once:
-        the enforced upper (faces 0, 2) and lower (faces 1, 3) bounds per (axis, knot 1..N, C),
-        contiguous, and the faces held on segment 0 (C, 4). For :meth:`rejects_classes`."""
+    def class_masks(self, held: np.ndarray, use_native: bool = True) -> ClassMasks:
+        """A dictionary's single-box strategies (held (C, step, 4)) in the screen's terms, once,
+        for :meth:`rejects_classes` and :meth:`clash_classes`; ``use_native``: with the
+        compiled screen (:mod:`coco_core.native`) when it is available."""
+        held = np.asarray(held, bool)
         seg0 = held[:, 0, :].copy()
+        knot = held
         if self.path:  # a face held on segment t holds at knots t and t + 1
-            held = held.copy()
-            held[:, :-1, :] |= held[:, 1:, :].copy()
-        up = np.ascontiguousarray(held[..., 0::2].transpose(2, 1, 0))
-        low = np.ascontiguousarray(held[..., 1::2].transpose(2, 1, 0))
-        return up, low, seg0
+            knot = held.copy()
+            knot[:, :-1, :] |= held[:, 1:, :]
+        up = np.ascontiguousarray(knot[..., 0::2].transpose(2, 1, 0))
+        low = np.ascontiguousarray(knot[..., 1::2].transpose(2, 1, 0))
+        kernel = None
+        if use_native and held.shape[1] <= 32:
+            kernel = native.screen_kernel(up, low, seg0, self.slack[..., 0], self.travel[..., 0], self.eps)
+        return ClassMasks(up, low, seg0, held, kernel)
+
+    def _native_scene(self, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The boxes as the screen sees them and, path-safe, the faces the start breaks."""
+        if not self.path:
+            return boxes, None
+        b = boxes + self.push
+        return b, FACE_SIGN * self.x0[FACE_AXIS] > FACE_SIGN * b + START_TOL
 
     def rejects_classes(
-        self, boxes: np.ndarray, masks: tuple, rows: np.ndarray, cls: np.ndarray
+        self, boxes: np.ndarray, masks: ClassMasks, rows: np.ndarray, cls: np.ndarray
     ) -> np.ndarray:
         """:meth:`rejects` for the strategies (box rows[i], class cls[i]) of a dictionary whose
         :meth:`class_masks` are ``masks``; boxes (n_obs, 4). The same arithmetic, laid out as
-        (axis, knot, strategy) from the start."""
-        up, low, seg0 = masks
+        (axis, knot, strategy) from the start (compiled when ``masks.native`` is set)."""
+        if masks.native is not None:
+            b, breaks = self._native_scene(boxes)
+            return masks.native.rejects(self.lo, self.hi, b, breaks, rows, cls)
+        up, low, seg0 = masks.up, masks.low, masks.seg0
         b = boxes + self.push if self.path else boxes
         bt = b.T.take(rows, axis=1)[:, None, :]  # (face, 1, strategy)
         # np.take keeps (axis, knot, strategy) in C order (fancy indexing on the last axis would
@@ -343,6 +373,27 @@ class PositionScreen:
                 lo[:, :, broken] = np.inf
         gap = lo[:, :, None, :] - hi[:, None, :, :]  # (2, N, N, M)
         return (gap > self.slack[None]).reshape(-1, len(rows)).any(axis=0)
+
+    def clash_classes(
+        self, boxes: np.ndarray, masks: ClassMasks, order: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The pairwise screen of each obstacle's classes ``order`` (n_obs, k): clash
+        (n_obs, k, n_obs, k), True where two obstacles' choices cannot hold together (False
+        within one obstacle), and alone (n_obs, k), True where a choice fails by itself.
+        :meth:`closure` and :meth:`conflicts` on the gathered strategies (compiled when
+        ``masks.native`` is set)."""
+        n_obs, k = order.shape
+        if masks.native is not None:
+            b, breaks = self._native_scene(boxes)
+            rows = np.repeat(np.arange(n_obs), k)
+            clash, alone = masks.native.clash(self.lo, self.hi, b, breaks, rows, order.ravel(), k)
+            return clash.reshape(n_obs, k, n_obs, k), alone.reshape(n_obs, k)
+        lo, hi = self.closure(np.repeat(boxes, k, axis=0), masks.held[order.ravel()])
+        clash = self.conflicts(lo, hi).reshape(n_obs, k, n_obs, k)
+        same = np.arange(n_obs)
+        alone = clash[same, :, same, :].diagonal(axis1=1, axis2=2).copy()
+        clash[same, :, same, :] = False
+        return clash, alone
 
     def closure(self, boxes: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Single-box strategies' intervals closed under travel: boxes (M, 4), held (M, step, 4)
