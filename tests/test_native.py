@@ -1,6 +1,8 @@
 """The compiled pieces against their numpy references: the renderer's float32 numbers bit for
 bit, the position screen's verdicts and clash tables exactly."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -11,7 +13,10 @@ from coco_core.systems.free_flyer.render import render_patches
 from tests.test_pinned import _random_scene
 
 # with a compiler the library must build (a broken source fails these tests, not skips them)
-needs_native = pytest.mark.skipif(native.compiler() is None, reason="no C compiler: numpy path only")
+needs_native = pytest.mark.skipif(
+    native.compiler() is None or os.environ.get("COCO_NATIVE", "1") == "0",
+    reason="no C compiler, or COCO_NATIVE=0: numpy path only",
+)
 
 
 def _scenes(rng):
