@@ -84,6 +84,24 @@ def test_native_screen_equals_numpy(collision):
 
 
 @needs_native
+@pytest.mark.parametrize("collision", ["knots", "path"])
+def test_native_screen_propagates_nan_as_numpy(collision):
+    """Non-finite boxes (which Scene refuses) still get numpy's verdicts: NaN propagates."""
+    cfg = FreeFlyerConfig(n_steps=3, n_obstacles=2, collision=collision)
+    screen, rng = PositionScreen(cfg), np.random.default_rng(4)
+    held = rng.random((20, 3, 4)) < 0.5
+    fast, slow = screen.class_masks(held), screen.class_masks(held, use_native=False)
+    screen.load(_random_scene(rng, cfg, 2))
+    boxes = np.array([[np.nan, 3.0, 0.0, 1.0], [1.0, 2.0, np.inf, -np.inf]])
+    rows, cls = np.repeat([0, 1], 20), np.tile(np.arange(20), 2)
+    want = screen.rejects_classes(boxes, slow, rows, cls)
+    np.testing.assert_array_equal(screen.rejects_classes(boxes, fast, rows, cls), want)
+    order = np.arange(8).reshape(2, 4)
+    for got, ref in zip(screen.clash_classes(boxes, fast, order), screen.clash_classes(boxes, slow, order)):
+        np.testing.assert_array_equal(got, ref)
+
+
+@needs_native
 def test_native_screen_refuses_bad_indices():
     cfg = FreeFlyerConfig(n_steps=5, n_obstacles=2)
     screen = PositionScreen(cfg)

@@ -80,6 +80,10 @@ def test_compatible_first_native_equals_python():
     assert lengths == {0, 1, 2}
     gen = compatible_first(-np.ones((3, 2)), np.zeros((3, 2, 3, 2), bool), deadline=0.0)
     assert list(gen) == []  # past the deadline: nothing
+    one = (-np.ones((1, 2)), np.zeros((1, 2, 1, 2), bool))
+    assert list(compatible_first(*one, max_nodes=2**64)) == [(0,), (1,)]  # no wrap-around
+    with pytest.raises(ValueError, match="k <= 62"):
+        native.BestFirstSearch(native.library(), np.zeros((1, 63)), np.zeros(63, np.int64), [1], 9, np.inf)
 
 
 def test_compatible_first_wide_and_unsorted():

@@ -9,7 +9,8 @@ compatible_first`). They are compiled with the
 system C compiler into one library in ``_build/`` beside this file (or the user cache directory
 when the package directory is read-only), by ``make env`` or on first use, named by a hash of
 the sources and flags so an edited source is rebuilt. Without a compiler, or
-with ``COCO_NATIVE=0``, everything runs on the numpy path (same numbers, slower), with one warning.
+with ``COCO_NATIVE=0``, everything runs on the numpy path (same numbers, slower): without a
+compiler with one warning, under ``COCO_NATIVE=0`` silently (it was asked for).
 """
 
 from __future__ import annotations
@@ -86,7 +87,7 @@ def build(force: bool = False) -> Path:
 
 
 def library() -> ctypes.CDLL | None:
-    """The loaded library, built on first use; None (with one warning) when it cannot be built
+    """The loaded library, built on first use; None when it cannot be built (with one warning)
     or ``COCO_NATIVE=0`` is set."""
     global _lib, _tried
     if _tried:
@@ -231,9 +232,12 @@ class BestFirstSearch:
     """The compiled search of :func:`~coco_core.systems.free_flyer.online.compatible_first`, an
     iterator of rank vectors (lists of ints). ``scores`` (n, k) float64 in decreasing order per
     obstacle (-inf: unusable), ``bits`` (n, k, n) int64 clash masks, ``usable`` (n,) int64
-    masks, k <= 62; ``max_nodes`` expansions at most, until ``deadline`` (perf_counter)."""
+    masks, k <= 62; ``max_nodes`` expansions at most, until ``deadline`` (perf_counter).
+    Scores are log-probabilities (<= 0): finite scores whose sums overflow to inf - inf would
+    leave the order undefined, here and in the Python search alike."""
 
     def __init__(self, lib: ctypes.CDLL, scores, bits, usable, max_nodes: int, deadline: float):
+        self._state = None  # set first: __del__ runs even when the checks below raise
         scores = np.ascontiguousarray(scores, np.float64)
         n, k = scores.shape
         bits = np.ascontiguousarray(bits, np.int64)
@@ -243,8 +247,8 @@ class BestFirstSearch:
         self._lib, self._ranks, self._n = lib, np.empty(n, np.int32), n
         empty = ctypes.c_int(0)
         self._state = lib.coco_search_new(
-            n, k, scores.ctypes.data, bits.ctypes.data, usable.ctypes.data, int(max_nodes),
-            float(deadline), ctypes.byref(empty),
+            n, k, scores.ctypes.data, bits.ctypes.data, usable.ctypes.data,
+            max(0, min(int(max_nodes), 2**63 - 1)), float(deadline), ctypes.byref(empty),
         )  # fmt: skip
         if not self._state:
             raise MemoryError("native search: out of memory")

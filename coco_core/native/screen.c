@@ -31,8 +31,8 @@ static void intervals(int N, const double *reach_lo, const double *reach_hi, con
             double h = up[at] ? box[2 * a] : INFINITY;
             double l = low[at] ? box[2 * a + 1] : -INFINITY;
             double rh = reach_hi[2 * t + a], rl = reach_lo[2 * t + a];
-            h = h < rh ? h : rh; /* np.minimum: no NaN here (reach is finite) */
-            l = l > rl ? l : rl;
+            h = (h < rh || isnan(h)) ? h : rh; /* np.minimum / np.maximum: NaN propagates */
+            l = (l > rl || isnan(l)) ? l : rl;
             hi[2 * t + a] = h;
             lo[2 * t + a] = broken ? INFINITY : l;
         }
