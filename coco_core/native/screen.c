@@ -25,14 +25,20 @@ static void intervals(int N, const double *reach_lo, const double *reach_hi, con
                       const uint8_t *up, const uint8_t *low, int C, int64_t c, int broken,
                       double *lo, double *hi) {
     /* lo, hi (N, 2) of one strategy: the reach cut by its enforced faces */
+    int nan_box = isnan(box[0]) || isnan(box[1]) || isnan(box[2]) || isnan(box[3]);
     for (int a = 0; a < 2; a++) {
         for (int t = 0; t < N; t++) {
             size_t at = ((size_t)a * N + t) * C + c;
             double h = up[at] ? box[2 * a] : INFINITY;
             double l = low[at] ? box[2 * a + 1] : -INFINITY;
             double rh = reach_hi[2 * t + a], rl = reach_lo[2 * t + a];
-            h = (h < rh || isnan(h)) ? h : rh; /* np.minimum / np.maximum: NaN propagates */
-            l = (l > rl || isnan(l)) ? l : rl;
+            if (nan_box) { /* np.minimum / np.maximum: a NaN propagates (the reach is finite) */
+                h = (h < rh || isnan(h)) ? h : rh;
+                l = (l > rl || isnan(l)) ? l : rl;
+            } else {
+                h = h < rh ? h : rh;
+                l = l > rl ? l : rl;
+            }
             hi[2 * t + a] = h;
             lo[2 * t + a] = broken ? INFINITY : l;
         }
