@@ -63,7 +63,7 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 FORCE:
 
 # ---- Environment: rebuilt only when the lock changes.
-$(STAMP): environment.lock pyproject.toml coco_core/native/render.c coco_core/native/screen.c coco_core/native/search.c
+$(STAMP): environment.lock pyproject.toml coco_core/native/render.c coco_core/native/screen.c coco_core/native/search.c coco_core/native/pinned.c
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) on PATH"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --require-hashes --no-deps -r environment.lock

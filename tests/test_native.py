@@ -112,3 +112,42 @@ def test_native_screen_refuses_bad_indices():
         screen.rejects_classes(scene.boxes, masks, np.array([0, 2]), np.array([0, 1]))
     with pytest.raises(IndexError, match="out of range"):
         screen.clash_classes(scene.boxes, masks, np.array([[0, 3], [1, 2]]))
+
+
+@needs_native
+@pytest.mark.parametrize(
+    "collision,terminal,big_m",
+    [("knots", "free", 100.0), ("path", "rest", 100.0), ("path", "free", "tight"), ("knots", "rest", 0.3)],
+)
+def test_native_pinned_prepare_equals_numpy(collision, terminal, big_m):
+    """The compiled steps before the condensed solve against the numpy ones: the same verdicts
+    (screened and why, infeasible, optimal) and the same optima, bit for bit, on random scenes
+    and pins, screened and unscreened, with every verdict met."""
+    from coco_core.systems.free_flyer.pinned import PinnedProblem
+
+    cfg = FreeFlyerConfig(n_steps=4, n_obstacles=3, collision=collision, terminal=terminal, big_m=big_m)
+    fast, slow = PinnedProblem(cfg, 3), PinnedProblem(cfg, 3, native_prepare=False)
+    assert fast._prepare is not None and slow._prepare is None
+    rng = np.random.default_rng(6)
+    seen = set()
+    for trial in range(400):
+        scene = _random_scene(rng, cfg, 3)
+        fast.load(scene), slow.load(scene)
+        b, p = scene.boxes, scene.x0[:2]
+        ok = np.stack([p[0] <= b[:, 0], p[0] >= b[:, 1], p[1] <= b[:, 2], p[1] >= b[:, 3]], axis=1)
+        for _ in range(4):
+            y = (rng.random((3, cfg.n_steps, 4)) < rng.uniform(0.5, 0.95)).astype(float)
+            if trial % 2 and ok.any(axis=1).all():  # one face per (box, step) the start satisfies
+                y[:] = 1.0
+                for j in range(3):
+                    y[j, :, rng.choice(np.flatnonzero(ok[j]))] = 0.0
+            screened = bool(rng.random() < 0.3)
+            a, b = fast.solve(y, None, screened), slow.solve(y, None, screened)
+            assert (a.status, a.info.get("screened")) == (b.status, b.info.get("screened"))
+            if a.optimal:
+                assert a.cost == b.cost and np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u)
+            seen.add(a.info.get("screened", a.status))
+    want = {"infeasible", "position intervals"} | ({"optimal"} if big_m != 0.3 else set())  # M = 0.3 binds
+    want |= {"the start breaks a face enforced on segment 0"} if collision == "path" else set()
+    want |= {"opposite faces enforced"} if fast.compact else set()
+    assert want <= seen, seen

@@ -5,7 +5,9 @@
 calls; ``screen.c`` runs the position screen's single-box checks and its pairwise clash table
 (:class:`coco_core.systems.free_flyer.pinned.PositionScreen`); ``search.c`` is the best-first
 search over clash-free combinations (:func:`coco_core.systems.free_flyer.online.
-compatible_first`). They are compiled with the
+compatible_first`); ``pinned.c`` what the condensed pinned solve does before Clarabel (the
+candidate's screen, the face rows' bounds: :class:`coco_core.systems.free_flyer.pinned.
+PinnedProblem`). They are compiled with the
 system C compiler into one library in ``_build/`` beside this file (or the user cache directory
 when the package directory is read-only), by ``make env`` or on first use, named by a hash of
 the sources and flags so an edited source is rebuilt. Without a compiler, or
@@ -28,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-SOURCES = tuple(Path(__file__).with_name(name) for name in ("render.c", "screen.c", "search.c"))
+SOURCES = tuple(Path(__file__).with_name(n) for n in ("render.c", "screen.c", "search.c", "pinned.c"))
 #: no -ffast-math and no FMA contraction: the C code must round exactly as the numpy path does
 FLAGS = ("-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
 
@@ -112,6 +114,8 @@ def library() -> ctypes.CDLL | None:
                 lib.coco_search_next.restype = ctypes.c_int
                 lib.coco_search_free.argtypes = [p]
                 lib.coco_search_free.restype = None
+                lib.coco_pinned_prepare.argtypes = [i, i, p, p, p, i, i, d, p, p, p, p, p, p, p, p, p, p, p]
+                lib.coco_pinned_prepare.restype = ctypes.c_int
                 _lib = lib
             except (RuntimeError, OSError, AttributeError) as exc:
                 warnings.warn(
@@ -281,6 +285,13 @@ def best_first_search(scores, bits, usable, max_nodes: int, deadline: float) -> 
     """A :class:`BestFirstSearch`, or None when the library is unavailable (Python then)."""
     lib = library()
     return None if lib is None else BestFirstSearch(lib, scores, bits, usable, max_nodes, deadline)
+
+
+def pinned_prepare():
+    """The compiled ``coco_pinned_prepare`` (see ``pinned.c``; called with raw pointers by
+    :class:`~coco_core.systems.free_flyer.pinned.PinnedProblem`), or None (numpy then)."""
+    lib = library()
+    return None if lib is None else lib.coco_pinned_prepare
 
 
 def main(argv: list[str] | None = None) -> int:

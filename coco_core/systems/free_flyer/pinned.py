@@ -187,7 +187,7 @@ class _Condensed:
         self.f = f = self.F @ x0
         f4 = f.reshape(n, 4)
         dx = (f4 - scene.xg).ravel()  # F x0 - xg per knot
-        self.f_pos = f4[:, :2]
+        self.f_pos = np.ascontiguousarray(f4[:, :2])  # contiguous: the native bounds read it
         self.g = self.Sq2 @ dx
         d0 = x0 - scene.xg
         self.const = float(dx @ (self.q_tile * dx) + d0 @ (self.q_diag * d0))
@@ -210,6 +210,11 @@ class _Condensed:
         b = self.b
         b[self.up_p] = (np.minimum(cap[:, 0::2], self.p_max) - self.f_pos).ravel()
         b[self.lo_p] = (self.f_pos + np.minimum(cap[:, 1::2], 0.0)).ravel()
+        return self.run()
+
+    def run(self):
+        """Clarabel on the bounds now in ``b`` (see :meth:`solve`): solution, x, u, cost."""
+        b = self.b
         if self.pending:
             self.solver.update(q=self.g, b=b)
             self.pending = False
@@ -275,7 +280,7 @@ class PositionScreen:
         reach = np.cumsum(self._half_dt * (v[:-1] + v[1:]), axis=0)  # (N, 4), steps 1..N
         reach += x0[[0, 1, 0, 1]]
         np.minimum(np.maximum(reach, self._p_lo, out=reach), self._p_hi, out=reach)
-        self.hi, self.lo = reach[:, :2], reach[:, 2:]
+        self.hi, self.lo = np.ascontiguousarray(reach[:, :2]), np.ascontiguousarray(reach[:, 2:])
         self.x0, self.raw_boxes = scene.x0[:2], scene.boxes
         self.boxes = (scene.boxes + self.push)[:, None, :]  # (box, 1, 4), pushed out (path-safe)
 
@@ -432,6 +437,7 @@ class PinnedProblem:
         screen: bool = True,
         condensed: bool = True,
         condensed_settings: ClarabelSettings = CondensedSettings(),
+        native_prepare: bool = True,
     ):
         self.config = config
         self.structure = s = Structure(config, n_obstacles)
@@ -468,6 +474,11 @@ class PinnedProblem:
             if condensed and config.cost == "quadratic"
             else None
         )
+        #: the compiled steps before the condensed solve (coco_core.native); None: numpy
+        self._prepare = None
+        if self._cond is not None and native_prepare and config.n_steps <= 64:
+            self._prepare = native.pinned_prepare()
+        self._prepare_args: tuple | None = None
 
     @property
     def n_obstacles(self) -> int:
@@ -496,6 +507,31 @@ class PinnedProblem:
             (self._compact if self.compact else self._full).load(self.form)
         if self.screen is not None:
             self.screen.load(scene)
+        if self._prepare is not None:
+            self._prepare_args = self._native_args(h, m)
+
+    def _native_args(self, h: np.ndarray, m: np.ndarray) -> tuple:
+        """The per-scene arguments of the compiled preparation (see coco_core/native/pinned.c),
+        split around y; the arrays they point into are kept on ``self``."""
+        c, cond, scr = self.config, self._cond, self.screen
+        keep = [np.ascontiguousarray(h, float), np.ascontiguousarray(m, float), cond.x0[:2].copy()]
+        ptr = [a.ctypes.data for a in keep]
+        # every array pointed into stays alive with the pointers (even if one is replaced)
+        shown = None if scr is None else (scr.boxes, scr.lo, scr.hi, scr.slack)
+        self._keep = (keep, cond.p_max, cond.f_pos, cond.b, shown)
+        b, z, n2 = cond.b, cond.up_p.start, 2 * c.n_steps
+        if not b.flags.c_contiguous or cond.lo_p.start != z + 2 * n2:
+            raise RuntimeError("the condensed problem's rows are not laid out as pinned.c reads them")
+        head = (self.n_obstacles, c.n_steps)
+        tail = (*ptr[:2], int(self.compact), int(self.path), START_TOL, _FACE_SIGN.ctypes.data)
+        tail += (_FACE_AXIS.ctypes.data, ptr[2])
+        bounds = (cond.p_max.ctypes.data, cond.f_pos.ctypes.data, b.ctypes.data + 8 * z)
+        bounds += (b.ctypes.data + 8 * (z + 2 * n2),)
+        if scr is None:
+            no_screen = (None, None, None, None)
+            return head, tail + no_screen + bounds, tail + no_screen + bounds
+        screen = (scr.boxes.ctypes.data, scr.lo.ctypes.data, scr.hi.ctypes.data, scr.slack.ctypes.data)
+        return head, tail + screen + bounds, tail + (None, None, None, None) + bounds
 
     @property
     def form(self) -> Formulation | None:
@@ -517,6 +553,12 @@ class PinnedProblem:
         if y.size != self.structure.n_binaries:
             raise ValueError(f"y must have {self.structure.n_binaries} entries, got {y.size}")
         t0 = time.perf_counter()
+        if self._prepare_args is not None:
+            y = np.ascontiguousarray(y)
+            head, with_screen, without = self._prepare_args
+            code = self._prepare(*head, y.ctypes.data, *(without if screened else with_screen))
+            if code < 4:
+                return self._condensed_after(code, y.reshape(-1, self.config.n_steps, N_FACES), t0)
         y = y.reshape(-1, self.config.n_steps, N_FACES)
         held = y < 0.5  # enforced faces
         if self.screen is not None and not screened and self.screen.infeasible(held):
@@ -547,6 +589,15 @@ class PinnedProblem:
         out = self._cond.solve(self._h + self._m * y)  # h + M y per (box, step, face)
         if out is None:
             return _screened("the start breaks a face enforced on segment 0", t0)
+        return self._condensed_solution(out, y, t0)
+
+    def _condensed_after(self, code: int, y: np.ndarray, t0: float) -> Solution:
+        """After the compiled preparation: its verdict, or the solve on the bounds it wrote."""
+        if code:
+            return _screened(_PREPARE_VERDICTS[code], t0)
+        return self._condensed_solution(self._cond.run(), y, t0)
+
+    def _condensed_solution(self, out: tuple, y: np.ndarray, t0: float) -> Solution:
         sol, x, u, cost = out
         elapsed = time.perf_counter() - t0
         info = {"iterations": int(sol.iterations), "clarabel_status": str(sol.status)}
@@ -573,6 +624,16 @@ class PinnedProblem:
             return self._compact.solve(face_b)
         self._sign = sign
         return self._compact.solve(face_b, A=(self._sign_at[flip], sign[flip]))
+
+
+_FACE_SIGN = np.ascontiguousarray(FACE_SIGN, np.float64)
+_FACE_AXIS = np.ascontiguousarray(FACE_AXIS, np.int64)
+#: the compiled preparation's verdicts (coco_core/native/pinned.c), as the numpy path says them
+_PREPARE_VERDICTS = {
+    1: "position intervals",
+    2: "opposite faces enforced",
+    3: "the start breaks a face enforced on segment 0",
+}
 
 
 def _screened(reason: str, t0: float) -> Solution:
