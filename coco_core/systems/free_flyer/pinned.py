@@ -187,7 +187,7 @@ class _Condensed:
         self.f = f = self.F @ x0
         f4 = f.reshape(n, 4)
         dx = (f4 - scene.xg).ravel()  # F x0 - xg per knot
-        self.f_pos = np.ascontiguousarray(f4[:, :2])  # contiguous: the native bounds read it
+        self.f_pos = f4[:, :2]
         self.g = self.Sq2 @ dx
         d0 = x0 - scene.xg
         self.const = float(dx @ (self.q_tile * dx) + d0 @ (self.q_diag * d0))
@@ -280,7 +280,7 @@ class PositionScreen:
         reach = np.cumsum(self._half_dt * (v[:-1] + v[1:]), axis=0)  # (N, 4), steps 1..N
         reach += x0[[0, 1, 0, 1]]
         np.minimum(np.maximum(reach, self._p_lo, out=reach), self._p_hi, out=reach)
-        self.hi, self.lo = np.ascontiguousarray(reach[:, :2]), np.ascontiguousarray(reach[:, 2:])
+        self.hi, self.lo = reach[:, :2], reach[:, 2:]
         self.x0, self.raw_boxes = scene.x0[:2], scene.boxes
         self.boxes = (scene.boxes + self.push)[:, None, :]  # (box, 1, 4), pushed out (path-safe)
 
@@ -478,7 +478,7 @@ class PinnedProblem:
         self._prepare = None
         if self._cond is not None and native_prepare and config.n_steps <= 64:
             self._prepare = native.pinned_prepare()
-        self._prepare_args: tuple | None = None
+        self._prepare_args: dict | None = None  # built on the first load
 
     @property
     def n_obstacles(self) -> int:
@@ -508,30 +508,48 @@ class PinnedProblem:
         if self.screen is not None:
             self.screen.load(scene)
         if self._prepare is not None:
-            self._prepare_args = self._native_args(h, m)
+            if self._prepare_args is None:
+                self._native_setup()
+            self._native_load(h, m)
 
-    def _native_args(self, h: np.ndarray, m: np.ndarray) -> tuple:
-        """The per-scene arguments of the compiled preparation (see coco_core/native/pinned.c),
-        split around y; the arrays they point into are kept on ``self``."""
-        c, cond, scr = self.config, self._cond, self.screen
-        keep = [np.ascontiguousarray(h, float), np.ascontiguousarray(m, float), cond.x0[:2].copy()]
-        ptr = [a.ctypes.data for a in keep]
-        # every array pointed into stays alive with the pointers (even if one is replaced)
-        shown = None if scr is None else (scr.boxes, scr.lo, scr.hi, scr.slack)
-        self._keep = (keep, cond.p_max, cond.f_pos, cond.b, shown)
+    def _native_setup(self) -> None:
+        """The compiled preparation's arguments (see coco_core/native/pinned.c): the per-scene
+        arrays live in one buffer written at :meth:`load`, so every pointer is taken once."""
+        c, cond, scr, n = self.config, self._cond, self.screen, self.n_obstacles
+        sizes = {"h": (n, 4), "m": (n, 4), "x0": (2,), "box": (n, 4), "lo": (c.n_steps, 2)}
+        sizes |= {"hi": (c.n_steps, 2), "f_pos": (c.n_steps, 2)}
+        self._buf = np.zeros(sum(int(np.prod(v)) for v in sizes.values()))
+        self._views, at = {}, 0
+        for name, shape in sizes.items():
+            size = int(np.prod(shape))
+            self._views[name] = self._buf[at : at + size].reshape(shape)
+            at += size
+        ptr = {k: v.ctypes.data for k, v in self._views.items()}
         b, z, n2 = cond.b, cond.up_p.start, 2 * c.n_steps
         if not b.flags.c_contiguous or cond.lo_p.start != z + 2 * n2:
             raise RuntimeError("the condensed problem's rows are not laid out as pinned.c reads them")
-        head = (self.n_obstacles, c.n_steps)
-        tail = (*ptr[:2], int(self.compact), int(self.path), START_TOL, _FACE_SIGN.ctypes.data)
-        tail += (_FACE_AXIS.ctypes.data, ptr[2])
-        bounds = (cond.p_max.ctypes.data, cond.f_pos.ctypes.data, b.ctypes.data + 8 * z)
-        bounds += (b.ctypes.data + 8 * (z + 2 * n2),)
-        if scr is None:
-            no_screen = (None, None, None, None)
-            return head, tail + no_screen + bounds, tail + no_screen + bounds
-        screen = (scr.boxes.ctypes.data, scr.lo.ctypes.data, scr.hi.ctypes.data, scr.slack.ctypes.data)
-        return head, tail + screen + bounds, tail + (None, None, None, None) + bounds
+        # kept alive with the pointers: the buffer, and the persistent arrays pointed into
+        self._keep = (self._buf, b, cond.p_max, None if scr is None else scr.slack)
+        bounds = (
+            cond.p_max.ctypes.data,
+            ptr["f_pos"],
+            b.ctypes.data + 8 * z,
+            b.ctypes.data + 8 * (z + 2 * n2),
+        )
+        none = (None, None, None, None)
+        shown = none if scr is None else (ptr["box"], ptr["lo"], ptr["hi"], scr.slack.ctypes.data)
+        self._prepare_args = {}
+        for compact in (False, True):
+            tail = (ptr["h"], ptr["m"], int(compact), int(self.path), START_TOL, _FACE_SIGN.ctypes.data)
+            tail += (_FACE_AXIS.ctypes.data, ptr["x0"])
+            # (without the screen: the candidate was screened; with it)
+            self._prepare_args[compact] = (tail + none + bounds, tail + shown + bounds)
+
+    def _native_load(self, h: np.ndarray, m: np.ndarray) -> None:
+        v, cond, scr = self._views, self._cond, self.screen
+        v["h"][:], v["m"][:], v["x0"][:], v["f_pos"][:] = h, m, cond.x0[:2], cond.f_pos
+        if scr is not None:
+            v["box"][:], v["lo"][:], v["hi"][:] = scr.boxes[:, 0, :], scr.lo, scr.hi
 
     @property
     def form(self) -> Formulation | None:
@@ -553,10 +571,10 @@ class PinnedProblem:
         if y.size != self.structure.n_binaries:
             raise ValueError(f"y must have {self.structure.n_binaries} entries, got {y.size}")
         t0 = time.perf_counter()
-        if self._prepare_args is not None:
+        if self._prepare is not None:
             y = np.ascontiguousarray(y)
-            head, with_screen, without = self._prepare_args
-            code = self._prepare(*head, y.ctypes.data, *(without if screened else with_screen))
+            args = self._prepare_args[self.compact][self.screen is not None and not screened]
+            code = self._prepare(self.n_obstacles, self.config.n_steps, y.ctypes.data, *args)
             if code < 4:
                 return self._condensed_after(code, y.reshape(-1, self.config.n_steps, N_FACES), t0)
         y = y.reshape(-1, self.config.n_steps, N_FACES)
