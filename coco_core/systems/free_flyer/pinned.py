@@ -23,6 +23,10 @@ t + 1 with the boxes pushed out, and a face the given start already breaks rejec
 It is a necessary condition only (a relaxation: per-axis input bounds instead of the norm
 ball, and no terminal rest), so it never rejects a feasible candidate; what it rejects costs
 microseconds instead of a Clarabel solve.
+
+Compiled pieces (:mod:`coco_core.native`, with this module's numpy code as reference and
+fallback): the screen of a dictionary's strategies and its clash table (``screen.c``), and
+everything a condensed solve does before Clarabel (``pinned.c``).
 """
 
 from __future__ import annotations
