@@ -238,17 +238,17 @@ def compatible_first(
         else clash[obs[:, :, None, None], by_score[:, :, None, None], obs[None, None], by_score[None, None]]
     )
     # bits[j][a][o]: obstacle o's choices that clash with choice a of obstacle j
-    bits = _bitmasks(sorted_clash.reshape(n_obs * k * n_obs, k))
+    bits, usable = _bitmasks(sorted_clash.reshape(n_obs * k * n_obs, k)), _bitmasks(usable)
     names = by_score.tolist()
     search = None
     if native and k <= 62:  # the same search compiled (coco_core.native)
-        search = _native.best_first_search(scores, bits, _bitmasks(usable), max_nodes, deadline)
+        search = _native.best_first_search(scores, bits, usable, max_nodes, deadline)
     if search is not None:
         for ranks in search:
             yield tuple(names[o][a] for o, a in enumerate(ranks))
         return
     bits = bits.reshape(n_obs, k, n_obs).tolist()
-    masks = _arc_consistent(_bitmasks(usable).tolist(), bits)
+    masks = _arc_consistent(usable.tolist(), bits)
     if masks is None:
         return
     scores = scores.tolist()

@@ -264,7 +264,7 @@ class PositionScreen:
         # (N, N, 1): travel allowed between steps u and v, plus the tolerance
         self.travel = (np.abs(t[:, None] - t[None, :]) * config.dt * config.vel_max)[..., None]
         self.eps, self.slack = eps, self.travel + eps
-        self.lo = self.hi = self.boxes = None
+        self.lo = self.hi = self.boxes = self.raw_boxes = self._breaks = None
         tdv = np.arange(config.n_knots)[:, None] * (config.dt * config.umax)
         self._dv = np.hstack([tdv, tdv, -tdv, -tdv])  # +- t dt umax per knot t and axis
         vmax, inf = config.vel_max, np.inf
@@ -285,7 +285,7 @@ class PositionScreen:
         reach += x0[[0, 1, 0, 1]]
         np.minimum(np.maximum(reach, self._p_lo, out=reach), self._p_hi, out=reach)
         self.hi, self.lo = reach[:, :2], reach[:, 2:]
-        self.x0, self.raw_boxes = scene.x0[:2], scene.boxes
+        self.x0, self.raw_boxes, self._breaks = scene.x0[:2], scene.boxes, None
         self.boxes = (scene.boxes + self.push)[:, None, :]  # (box, 1, 4), pushed out (path-safe)
 
     def _per_knot(self, boxes: np.ndarray, held: np.ndarray):
@@ -351,11 +351,17 @@ class PositionScreen:
         return ClassMasks(up, low, seg0, held, kernel)
 
     def _native_scene(self, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """The boxes as the screen sees them and, path-safe, the faces the start breaks."""
+        """The boxes as the screen sees them and, path-safe, the faces the start breaks; for
+        the loaded scene's boxes, computed once per scene."""
         if not self.path:
             return boxes, None
+        if boxes is self.raw_boxes and self._breaks is not None:
+            return self._breaks
         b = boxes + self.push
-        return b, FACE_SIGN * self.x0[FACE_AXIS] > FACE_SIGN * b + START_TOL
+        out = b, FACE_SIGN * self.x0[FACE_AXIS] > FACE_SIGN * b + START_TOL
+        if boxes is self.raw_boxes:
+            self._breaks = out
+        return out
 
     def rejects_classes(
         self, boxes: np.ndarray, masks: ClassMasks, rows: np.ndarray, cls: np.ndarray
@@ -584,7 +590,7 @@ class PinnedProblem:
         y = y.reshape(-1, self.config.n_steps, N_FACES)
         held = y < 0.5  # enforced faces
         if self.screen is not None and not screened and self.screen.infeasible(held):
-            return _screened("position intervals", t0)
+            return _screened(_SCREENED[1], t0)
         if self._cond is not None:
             return self._solve_condensed(held, y, t0)
         f = self.form
@@ -594,7 +600,7 @@ class PinnedProblem:
             else self._full.solve(self.structure.face_rhs(f.h, f.m, y.ravel()))
         )
         if sol is None:
-            return _screened("opposite faces enforced", t0)
+            return _screened(_SCREENED[2], t0)
         elapsed = time.perf_counter() - t0
         info = {"iterations": int(sol.iterations), "clarabel_status": str(sol.status)}
         if sol.status in _SOLVED:
@@ -607,16 +613,16 @@ class PinnedProblem:
     def _solve_condensed(self, held: np.ndarray, y: np.ndarray, t0: float) -> Solution:
         """``held``, ``y``: (box, step, face)."""
         if self.compact and np.any(held[..., 0::2] & held[..., 1::2]):
-            return _screened("opposite faces enforced", t0)
+            return _screened(_SCREENED[2], t0)
         out = self._cond.solve(self._h + self._m * y)  # h + M y per (box, step, face)
         if out is None:
-            return _screened("the start breaks a face enforced on segment 0", t0)
+            return _screened(_SCREENED[3], t0)
         return self._condensed_solution(out, y, t0)
 
     def _condensed_after(self, code: int, y: np.ndarray, t0: float) -> Solution:
         """After the compiled preparation: its verdict, or the solve on the bounds it wrote."""
         if code:
-            return _screened(_PREPARE_VERDICTS[code], t0)
+            return _screened(_SCREENED[code], t0)
         return self._condensed_solution(self._cond.run(), y, t0)
 
     def _condensed_solution(self, out: tuple, y: np.ndarray, t0: float) -> Solution:
@@ -650,8 +656,8 @@ class PinnedProblem:
 
 _FACE_SIGN = np.ascontiguousarray(FACE_SIGN, np.float64)
 _FACE_AXIS = np.ascontiguousarray(FACE_AXIS, np.int64)
-#: the compiled preparation's verdicts (coco_core/native/pinned.c), as the numpy path says them
-_PREPARE_VERDICTS = {
+#: why a candidate is rejected without a solve; the keys are coco_core/native/pinned.c's codes
+_SCREENED = {
     1: "position intervals",
     2: "opposite faces enforced",
     3: "the start breaks a face enforced on segment 0",
