@@ -226,9 +226,11 @@ nb_inputs_05 := $(RESULTS)/closed_loop.csv
 nb_inputs_08 := $(RESULTS)/coverage/summary.csv
 nb_inputs_06 = $(if $(IS_PAPER),$(CP_SUMMARY),)  # ci: the committed cart-pole results, read only
 nb_inputs_07 = $(if $(IS_PAPER),results/grasping/summary.csv,)  # ci: the committed grasping results
+# what the notebooks named in $(1) read (their nb_inputs_<number>)
+nb_inputs_of = $(foreach n,$(1),$(nb_inputs_$(firstword $(subst _, ,$(n)))))
 notebooks: $(NB_STAMPS)
 build/stamps/$(PROFILE)/%.done: notebooks/%.ipynb coco_core/report.py \
-		$$(nb_inputs_$$(firstword $$(subst _, ,$$*))) | $(STAMP)
+		$$(call nb_inputs_of,$$*) | $(STAMP)
 	@mkdir -p $(@D) build/notebooks/$(PROFILE) $(NOTEBOOKS)
 	$(PY) -m papermill --no-progress-bar --cwd . $(if $(IS_PAPER),,-p profile $(PROFILE)) $< build/notebooks/$(PROFILE)/$*.ipynb
 	$(PY) -m coco_core.report clean-notebook build/notebooks/$(PROFILE)/$*.ipynb --out $(NOTEBOOKS)/$*.ipynb
@@ -246,7 +248,6 @@ NBVAL_DIR = build/nbval/$(PROFILE)
 NBVAL_GROUPS := trained other
 NBVAL_trained := 01_dataset 02_training 03_figure2 04_figure3
 NBVAL_other := 05_closed_loop 06_cartpole 07_grasping 08_coverage
-nb_inputs_of = $(foreach n,$(1),$(nb_inputs_$(firstword $(subst _, ,$(n)))))
 ifneq ($(sort $(foreach g,$(NBVAL_GROUPS),$(NBVAL_$(g)))),$(sort $(NB_NAMES)))
 $(error the nbval groups (NBVAL_<group>) must hold exactly the notebooks of NB_NAMES)
 endif

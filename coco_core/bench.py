@@ -265,7 +265,6 @@ def bench_pinned_candidates(data_root: Path, n: int, progress: bool = True) -> p
         except (ImportError, RuntimeError) as exc:
             print(f"bench pinned-candidates: {make.name} skipped ({exc})")
     names = ["clarabel (tuned, current path)"] + [c.name for c in cands]
-    times = {k: [] for k in names}
     verdict_t = {(k, v): [] for k in names for v in ("feasible", "infeasible")}
     stats = {k: {"disagree": 0, "no_verdict": 0, "worst": 0.0, "unverified": 0, "solved": 0} for k in names}
     rng = np.random.default_rng(0)
@@ -279,7 +278,6 @@ def bench_pinned_candidates(data_root: Path, n: int, progress: bool = True) -> p
         if "screened" in base.info:
             continue  # both faces of an axis: no solve on any path
         kind = "feasible" if base.optimal else "infeasible"
-        times[names[0]].append(t_ref)
         verdict_t[names[0], kind].append(t_ref)
         stats[names[0]]["solved"] += base.optimal
         g, h = cond.g.copy(), cond.b.copy()  # the data the current path just solved
@@ -290,7 +288,6 @@ def bench_pinned_candidates(data_root: Path, n: int, progress: bool = True) -> p
             t0 = time.perf_counter()
             verdict, u = cand.solve(g, h)
             dt = time.perf_counter() - t0
-            times[cand.name].append(dt)
             verdict_t[cand.name, kind].append(dt)
             st = stats[cand.name]
             st["solved"] += verdict == sc.SOLVED
@@ -299,23 +296,23 @@ def bench_pinned_candidates(data_root: Path, n: int, progress: bool = True) -> p
             elif (verdict == sc.SOLVED) != base.optimal:
                 st["disagree"] += 1
             elif verdict == sc.SOLVED:
-                cost = cond.const + float(g @ u) + 0.5 * float(u @ (cond.H @ u))
+                x, cost = cond.finish(u)
                 st["worst"] = max(st["worst"], abs(cost - base.cost) / max(1.0, abs(base.cost)))
-                x = np.vstack([scene.x0, (cond.S @ u + cond.f).reshape(-1, 4)])
                 st["unverified"] += bool(verify(cfg, scene, x, u.reshape(-1, 2)))
 
     def extra(name, ms):
-        st = stats[name]
+        st, ref_row = stats[name], name == names[0]  # the reference is not checked against itself
         return {
             "feasible_median_ms": float(np.median(verdict_t[name, "feasible"]) * 1e3),
             "infeasible_median_ms": float(np.median(verdict_t[name, "infeasible"]) * 1e3),
             "solved": st["solved"],
-            "verdict_disagreements": st["disagree"],
-            "infeasible_without_verdict": st["no_verdict"],
-            "max_rel_cost_diff": st["worst"],
-            "unverified": st["unverified"],
+            "verdict_disagreements": np.nan if ref_row else st["disagree"],
+            "infeasible_without_verdict": np.nan if ref_row else st["no_verdict"],
+            "max_rel_cost_diff": np.nan if ref_row else st["worst"],
+            "unverified": np.nan if ref_row else st["unverified"],
         }
 
+    times = {k: verdict_t[k, "feasible"] + verdict_t[k, "infeasible"] for k in names}
     return _time_table("solver", times, extra)
 
 

@@ -226,11 +226,15 @@ class _Condensed:
             self.solver.update(b=b)
         sol = self.solver.solve()
         u = np.asarray(sol.x)
+        x, cost = self.finish(u)
+        return sol, x, u.reshape(-1, 2), cost
+
+    def finish(self, u: np.ndarray) -> tuple[np.ndarray, float]:
+        """The trajectory (n_knots, 4) and the cost of the loaded scene for inputs u (2 N,)."""
         x = np.empty((self.config.n_knots, 4))
         x[0] = self.x0
         x[1:].flat = self.S @ u + self.f
-        cost = self.const + float(self.g @ u) + 0.5 * float(u @ (self.H @ u))
-        return sol, x, u.reshape(-1, 2), cost
+        return x, self.const + float(self.g @ u) + 0.5 * float(u @ (self.H @ u))
 
 
 class ClassMasks(NamedTuple):

@@ -58,9 +58,14 @@ class ClarabelCandidate:
         return (INFEASIBLE if sol.status in infeasible else FAILED), None
 
 
-def _split(A: np.ndarray, z: int) -> tuple:
-    """Clarabel's rows ``[zero; cones]`` as QOCO's equality (A, b rows) and cone rows (G)."""
-    return (sp.csc_matrix(A[:z]) if z else None), sp.csc_matrix(A[z:])
+def _qoco_data(P, A: np.ndarray, z: int, lin: int, socs: list) -> tuple:
+    """QOCO's positional problem data (``n, m, p, P, c, A, b, G, h, l, nsoc, q``) for
+    Clarabel's rows ``[zero; cones]``: the zero rows as equalities, the rest as cone rows; the
+    vectors are placeholders, updated per candidate."""
+    n, m = P.shape[0], len(A) - z
+    Aeq, G = (sp.csc_matrix(A[:z]) if z else None), sp.csc_matrix(A[z:])
+    socs = np.array(socs, np.int32)
+    return n, m, z, P, np.zeros(n), Aeq, np.zeros(z) if z else None, G, np.ones(m), lin, len(socs), socs
 
 
 class QocoCandidate:
@@ -73,13 +78,8 @@ class QocoCandidate:
 
         P, A, (z, lin, socs) = _problem(pinned)
         self.z = z
-        Aeq, G = _split(A, z)
-        n, m = P.shape[0], len(A) - z
         self.solver = qoco.QOCO()
-        self.solver.setup(
-            n, m, z, P, np.zeros(n), Aeq, np.zeros(z) if z else None, G, np.ones(m), lin, len(socs),
-            np.array(socs, np.int32), verbose=False, max_iters=max_iter,
-        )  # fmt: skip
+        self.solver.setup(*_qoco_data(P, A, z, lin, socs), verbose=False, max_iters=max_iter)
 
     def solve(self, g: np.ndarray, h: np.ndarray) -> tuple[str, np.ndarray | None]:
         z = self.z
@@ -139,13 +139,8 @@ class QocogenCandidate:
         if cc is None:
             raise RuntimeError("qocogen: no C compiler found")
         lib.parent.mkdir(parents=True, exist_ok=True)
-        Aeq, G = _split(A, z)
         with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
-            n, m = P.shape[0], len(A) - z
-            qocogen.generate_solver(
-                n, m, z, P, np.zeros(n), Aeq, np.zeros(z) if z else None, G, np.ones(m), lin, len(socs),
-                np.array(socs, np.int32), output_dir=tmp, name="gen",
-            )  # fmt: skip
+            qocogen.generate_solver(*_qoco_data(P, A, z, lin, socs), output_dir=tmp, name="gen")
             src = Path(tmp) / "gen"
             (src / "candidate_shim.c").write_text(_SHIM)
             files = [
