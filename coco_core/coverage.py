@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from coco_core.evaluate import OPTIMAL_RTOL, run_method, summarize
+from coco_core.evaluate import run_method, summarize
+from coco_core.status import OPTIMAL_RTOL
 
 ROOT = Path(__file__).resolve().parent.parent
 CAP = 0.010

@@ -32,7 +32,7 @@ import pyarrow.parquet as pq
 from coco_core.control import STATE_TOL
 from coco_core.data import SCHEMA, Profile, load_dataset, solver_info
 from coco_core.data.store import _row, _sha256, _write_atomic
-from coco_core.solution import ERROR, STATUSES
+from coco_core.solution import ERROR, SOLUTION_STATUSES
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.problem import Scene, Structure
 
@@ -154,7 +154,7 @@ def label_states(states: pd.DataFrame, config, out: Path, round_: int, workers: 
                     )
                     table = table.append_column(field, pa.array(values, field.type))
                 _write_atomic(path, lambda p, t=table: pq.write_table(t, p))
-            counts = {s: sum(r["status"] == s for r in rows) for s in STATUSES}
+            counts = {s: sum(r["status"] == s for r in rows) for s in SOLUTION_STATUSES}
             shards[name] = {
                 "file": path.name,
                 "split": "train",
@@ -184,7 +184,7 @@ def rollout_round(args: argparse.Namespace) -> dict:
         _write_atomic(states_path, lambda p: states.to_parquet(p, index=False))
     settings = ScipSettings()
     shards = label_states(states, config, out, args.round, args.workers, settings)
-    total = {s: sum(e["counts"][s] for e in shards.values()) for s in STATUSES}
+    total = {s: sum(e["counts"][s] for e in shards.values()) for s in SOLUTION_STATUSES}
     manifest = {
         "profile": f"dagger-round{args.round}",
         "source": "rollout",

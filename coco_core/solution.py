@@ -6,21 +6,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-OPTIMAL = "optimal"  # certified optimal (SCIP's MICP optimum, or a convex solve's optimum)
-#: a verified feasible answer that no solver certified optimal (the online solver's answers,
-#: SCIP's time-limited incumbents in :class:`coco_core.evaluate.ScipCapped`)
-FEASIBLE = "feasible"
-INFEASIBLE = "infeasible"
-TIME_LIMIT = "time_limit"
-ERROR = "error"
-STATUSES = (OPTIMAL, INFEASIBLE, TIME_LIMIT, ERROR)  # of a Solution (FEASIBLE is an OnlineResult's)
+from coco_core.status import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
+
+__all__ = ["ERROR", "FEASIBLE", "INFEASIBLE", "OPTIMAL", "SOLUTION_STATUSES", "TIME_LIMIT", "Solution"]
+
+#: the statuses of one solver call (a convex solve's ``optimal`` is its own problem's optimum)
+SOLUTION_STATUSES = (OPTIMAL, INFEASIBLE, TIME_LIMIT, ERROR)
 
 
 @dataclass(frozen=True, eq=False)
 class Solution:
     """A solver's answer. ``x``/``u``/``y`` are None when no point was found.
 
-    ``status`` is one of :data:`STATUSES`; a time-limited solve that holds an incumbent keeps
+    ``status`` is one of :data:`SOLUTION_STATUSES`; a time-limited solve that holds an incumbent keeps
     ``status="time_limit"`` with the incumbent in x, u, y. ``solve_time`` is wall-clock seconds
     around the solver call; ``build_time`` the model construction before it.
     """

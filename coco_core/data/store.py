@@ -15,7 +15,7 @@ from coco_core import __version__
 from coco_core.data.profiles import SPLITS, Profile
 from coco_core.files import acquire_writer_lock, release_writer_lock
 from coco_core.files import sha256_file as _sha256
-from coco_core.solution import ERROR, STATUSES, Solution
+from coco_core.solution import ERROR, SOLUTION_STATUSES, Solution
 from coco_core.systems.free_flyer.problem import Scene
 
 TIMING_COLUMNS = ("solve_time", "build_time")
@@ -208,7 +208,7 @@ class Store:
             "split": split,
             "first_index": rows[0]["index"],
             "rows": len(rows),
-            "counts": {s: counts.get(s, 0) for s in STATUSES},
+            "counts": {s: counts.get(s, 0) for s in SOLUTION_STATUSES},
             "sha256": _sha256(path),
         }
         self.manifest["shards"][name] = entry
@@ -238,7 +238,7 @@ class Store:
             for e in shards.values():
                 if e["split"] == split:
                     c.update(e["counts"])
-            totals[split] = {s: c.get(s, 0) for s in STATUSES}
+            totals[split] = {s: c.get(s, 0) for s in SOLUTION_STATUSES}
         self.manifest["counts"] = totals
         text = json.dumps(self.manifest, indent=1, sort_keys=False)
         _write_atomic(self.root / "manifest.json", lambda p: p.write_text(text))

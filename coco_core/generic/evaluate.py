@@ -31,10 +31,9 @@ from coco_core.generic.dataset import GROUND_TRUTH, Problems, load_problems
 from coco_core.generic.micp import solve_micp
 from coco_core.generic.online import OnlineSolver, settings_for
 from coco_core.generic.predictors import load_ranker
+from coco_core.status import OPTIMAL_RTOL
 from coco_core.systems.base import System
 
-#: J <= J*(1 + OPT_TOL) counts as globally optimal
-OPT_TOL = 1e-3
 METHODS = ("coco_plus", "coco", "groups", "regression", "knn")
 
 
@@ -122,7 +121,7 @@ def summarize(df: pd.DataFrame, test: Problems, cap: float, caps: dict | None = 
             ok &= g["time_s"].to_numpy() <= cap
         cost = g["cost"].to_numpy()
         ratio = cost[ok] / js[ok]
-        opt = cost[ok] <= js[ok] * (1 + OPT_TOL) + 1e-9
+        opt = cost[ok] <= js[ok] * (1 + OPTIMAL_RTOL) + 1e-9
         t = g["time_s"].to_numpy() * 1e3
         out.append(
             {
@@ -191,7 +190,7 @@ def evaluate(
         "cap_s": cap,
         "scip_caps_s": list(scip_caps),
         "n_scip_uncapped": min(n_scip, n),
-        "opt_tol": OPT_TOL,
+        "opt_tol": OPTIMAL_RTOL,
         "scip": "the ground truth: times recorded at dataset generation (SCIP, relative gap 1e-4)",
         "scip_uncapped": "SCIP at the ground truth's settings, re-timed in this run",
     }

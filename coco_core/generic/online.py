@@ -29,9 +29,8 @@ import numpy as np
 from coco_core import checks
 from coco_core.generic.pinned import PinnedProblem, Relaxation
 from coco_core.generic.predictors import Ranker
+from coco_core.status import ERROR, FEASIBLE, NO_CANDIDATE, TIME_LIMIT
 from coco_core.systems.base import System, Theta
-
-FEASIBLE, TIME_LIMIT, NO_CANDIDATE, ERROR = "feasible", "time_limit", "no_candidate", "error"
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
+from coco_core.status import OPTIMAL_RTOL
 from coco_core.systems.grasping.config import GraspConfig
 from coco_core.systems.grasping.geometry import Geometry, build_geometry
 
@@ -403,6 +404,6 @@ def quality_ratio(quality: float, optimum: float) -> float:
     return quality / optimum
 
 
-def success(quality: float, optimum: float, rel: float = 1e-3) -> bool:
+def success(quality: float, optimum: float, rel: float = OPTIMAL_RTOL) -> bool:
     """The benchmark's criterion: quality >= (1 - rel) optimum."""
     return quality >= (1.0 - rel) * optimum - 1e-12 if math.isfinite(quality) else False
