@@ -199,11 +199,14 @@ bench-online: env
 
 # CoCo's answers (no time budget) on the first 1,000 Figure-2 test problems against the
 # reference answers of the online path before the issue-16 cuts: same statuses, costs within
-# 1e-9 relative (fails otherwise). `bench-ab REF=<rev>`: the online path's stages, this tree
-# against git revision REF in one process, in thread CPU time.
+# 1e-9 relative (fails otherwise); then against the answers of e44fcbe (before the one-stack
+# refactor, issue 25), n_solves and n_screened included. `bench-ab REF=<rev>`: the online
+# path's stages, this tree against git revision REF in one process, in thread CPU time.
 agree-online: env
 	$(PY) -m coco_core.bench agree --n 1000 --against results/online_answers_ref.csv \
 		--out build/online_answers.csv
+	$(PY) -m coco_core.bench agree --n 1000 --against results/online_answers_e44fcbe.csv --counts \
+		--out build/online_answers_e44fcbe.csv
 REF ?= main
 bench-ab: env
 	$(PY) -m coco_core.bench ab --ref $(REF) --n 500 --out build/bench_ab.csv

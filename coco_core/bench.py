@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from coco_core.status import OPTIMAL_RTOL
+from coco_core.status import INFEASIBLE, NO_CANDIDATE, OPTIMAL_RTOL
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.pinned import PinnedProblem
@@ -409,9 +409,12 @@ def online_answers(data_root: Path, model: Path, n: int, progress: bool = True) 
 
 def compare_answers(new: pd.DataFrame, ref: pd.DataFrame, rtol: float = 1e-9) -> pd.DataFrame:
     """One summary row: problems compared, status and count mismatches, the largest relative
-    cost difference, and ``agree`` (same statuses, costs within ``rtol``)."""
+    cost difference, and ``agree`` (same statuses, costs within ``rtol``). A reference
+    ``infeasible`` answered ``no_candidate`` now is the status rename (every candidate failed,
+    nothing proved), counted in ``renamed_no_candidate`` and not as a mismatch."""
     both = new.merge(ref, on="i", suffixes=("", "_ref"))
-    status = int((both["status"] != both["status_ref"]).sum())
+    renamed = (both["status_ref"] == INFEASIBLE) & (both["status"] == NO_CANDIDATE)
+    status = int(((both["status"] != both["status_ref"]) & ~renamed).sum())
     counts = both["n_solves"] != both["n_solves_ref"]
     counts = int((counts | (both["n_screened"] != both["n_screened_ref"])).sum())
     feas = both["cost"].notna() & both["cost_ref"].notna()
@@ -423,6 +426,7 @@ def compare_answers(new: pd.DataFrame, ref: pd.DataFrame, rtol: float = 1e-9) ->
             {
                 "n": len(both),
                 "status_mismatches": status,
+                "renamed_no_candidate": int(renamed.sum()),
                 "count_mismatches": counts,
                 "cost_presence_mismatches": nan_mismatch,
                 "max_rel_cost_diff": worst,
@@ -540,6 +544,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--ref", default="main", help="ab: the git revision to compare with")
     ap.add_argument("--against", type=Path, help="agree: a reference answers CSV to compare with")
+    ap.add_argument(
+        "--counts", action="store_true", help="agree: n_solves and n_screened must match the reference too"
+    )
     args = ap.parse_args(argv)
     if args.which == "micp":
         df = bench_micp(args.n, args.seed, FreeFlyerConfig())
@@ -562,7 +569,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         df = compare_answers(df, pd.read_csv(args.against))
         args.out = args.out.with_name(args.out.stem + "_vs_reference.csv")
-        if not df["agree"].all():
+        if not df["agree"].all() or (args.counts and df["count_mismatches"].any()):
             print(df.T.to_string())
             return 1
     else:

@@ -48,7 +48,7 @@ import numpy as np
 from coco_core import checks
 from coco_core import native as _native
 from coco_core.learn.protocols import ObstacleRanker, ranking_protocol
-from coco_core.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
+from coco_core.status import ERROR, FEASIBLE, INFEASIBLE, NO_CANDIDATE, OPTIMAL, TIME_LIMIT
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.pinned import PinnedProblem
 from coco_core.systems.free_flyer.problem import Scene
@@ -64,7 +64,7 @@ MAX_CLASH_ROWS = 4096
 MAX_SEARCH_BYTES = 200_000_000
 
 #: an OnlineResult's statuses
-ONLINE_STATUSES = (FEASIBLE, OPTIMAL, INFEASIBLE, TIME_LIMIT, ERROR)
+ONLINE_STATUSES = (FEASIBLE, OPTIMAL, INFEASIBLE, NO_CANDIDATE, TIME_LIMIT, ERROR)
 
 
 @dataclass(frozen=True)
@@ -108,8 +108,10 @@ class OnlineResult:
     """What a control loop gets back. ``status``: feasible (a verified feasible trajectory: the
     optimum of its pinned problem, not certified globally optimal; every answer of
     :class:`OnlineSolver`), optimal (verified and certified globally optimal: only a global
-    solver such as :class:`coco_core.evaluate.ScipCapped` gives it), infeasible (every
-    candidate failed), time_limit (the budget ran out before any feasible answer) or error
+    solver such as :class:`coco_core.evaluate.ScipCapped` gives it), infeasible (proved: the
+    start breaks every face of a box, so no strategy can hold), no_candidate (every candidate
+    failed; nothing is proved about the MICP), time_limit (the budget ran out before any
+    feasible answer) or error
     (``info["error"]`` says why). ``late``: the answer (feasible or optimal) is reported,
     but it came after the time budget, i.e. too late for its control period."""
 
@@ -538,7 +540,7 @@ class OnlineSolver:
             _insert(self._assignments(scene, pinned.screen, deadline), extra, extra_at), s.max_candidates
         )
         t_net = t_solves = t_verify = solver = 0.0
-        n, screened, status, verdicts = 0, 0, INFEASIBLE, 0
+        n, screened, status, verdicts = 0, 0, NO_CANDIDATE, 0
         best, extra, slowest = None, s.extra_solves, 0.0
         t_mark = time.perf_counter()
         try:
@@ -577,13 +579,15 @@ class OnlineSolver:
                 ERROR, n_solves=n, time_total=time.perf_counter() - t0, info={"error": _reason(exc)}
             )
         counts = (n, screened)
-        if best is None and status == INFEASIBLE and time.perf_counter() - t0 > s.time_budget:
+        if best is None and status == NO_CANDIDATE and time.perf_counter() - t0 > s.time_budget:
             status = TIME_LIMIT  # the stream itself stopped at the deadline
         if best is not None:
             res = self._result(FEASIBLE, counts, t0, t_net, t_solves, t_verify, solver, *best)
             res.late = res.time_total > s.time_budget
             return res
-        if status == INFEASIBLE and n and not verdicts:
+        if status == NO_CANDIDATE and pinned.screen is not None and pinned.screen.proves_infeasible():
+            return self._result(INFEASIBLE, counts, t0, t_net, t_solves, t_verify, solver)
+        if status == NO_CANDIDATE and n and not verdicts:
             status = ERROR  # every candidate ended in a numerical failure: no verdict at all
             res = self._result(status, counts, t0, t_net, t_solves, t_verify, solver)
             res.info["error"] = f"all {n} convex solves failed numerically (no verdict)"

@@ -367,6 +367,15 @@ class PositionScreen:
             self._breaks = out
         return out
 
+    def proves_infeasible(self) -> bool:
+        """True when no strategy at all can hold for the loaded scene: path-safe, the start
+        breaks every face of some box, and every strategy holds at least one face of each box
+        on segment 0 (the formulation's "one face per box and step" rows). A proof about the
+        MICP, not about the candidates tried."""
+        if not self.path:
+            return False
+        return bool(self._native_scene(self.raw_boxes)[1].all(axis=1).any())
+
     def rejects_classes(
         self, boxes: np.ndarray, masks: ClassMasks, rows: np.ndarray, cls: np.ndarray
     ) -> np.ndarray:
