@@ -111,9 +111,9 @@ class CocoPlanner:
 class ScipPlanner:
     """SCIP in the loop: the whole call capped at ``budget`` (``capped``), or run to optimality
     (the ideal, not real-time). An incumbent found within the cap counts once verified. SCIP's
-    point is accurate to its feasibility tolerance (~1e-6), so its binaries are re-solved as the
-    pinned convex problem (Clarabel, ~0.5 ms: the same polish CoCo's answers get), and SCIP's
-    own point is kept only when that fails."""
+    point is accurate to its feasibility tolerance (SCIP's default, 1e-6), so its binaries are
+    re-solved as the pinned convex problem (Clarabel: the same polish CoCo's answers get), and
+    SCIP's own point is kept only when that fails."""
 
     def __init__(self, config: FreeFlyerConfig, capped: bool = True, time_limit: float = 60.0):
         from coco_core.systems.free_flyer.micp import ScipSettings

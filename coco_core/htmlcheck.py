@@ -132,7 +132,7 @@ def check_page(browser: str, page: Path, notebook: Path | None, screenshot: Path
     if probe["loaded"] != probe["images"]:
         problems.append(f"{probe['images'] - probe['loaded']} image(s) did not load: {probe['broken']}")
     share = blank_share(screenshot)
-    if share > 0.998:  # the notebook pages have 15-30 % non-background
+    if share > 0.998:  # a rendered notebook page is far from one colour
         problems.append(f"the screenshot is blank ({share:.1%} of its pixels one colour)")
     print(
         f"{page}: {probe['loaded']}/{probe['images']} images loaded, screenshot {screenshot} "

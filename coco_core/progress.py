@@ -1,8 +1,8 @@
 """Progress of long loops (data generation, training, evaluation, benchmarks).
 
 On a terminal this is tqdm. In a log (stderr is not a TTY: CI, ``make ... > log``) a bar's
-carriage-return updates pile up, ~1,500 per dataset, so there :class:`LogProgress` prints one
-plain line every ``interval`` seconds (30 by default) and one when the loop ends.
+carriage-return updates pile up (every update of a whole dataset), so there :class:`LogProgress`
+prints one plain line every ``interval`` seconds (30 by default) and one when the loop ends.
 """
 
 from __future__ import annotations

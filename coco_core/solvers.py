@@ -1,7 +1,7 @@
 """Solver settings every system shares: SCIP for ground truth, Clarabel for the convex solves.
 
-One thread each: parallelise across processes, never inside a solver (see
-``shared/reference/solvers.md``).
+One thread each: parallelise across processes, never inside a solver: SCIP's own concurrent
+solve (``solveConcurrent``) crashes, and a worker process that dies does not take the job with it.
 """
 
 from __future__ import annotations
@@ -23,8 +23,10 @@ def set_limits(model, time_limit: float, gap: float, threads: int, seed: int) ->
 
 @dataclass(frozen=True)
 class ScipSettings:
-    """SCIP parameters. ``preset="tuned"`` keeps optima within 1e-4 of the defaults at ~5x the
-    speed (``make bench-micp`` measures both); ``"default"`` leaves SCIP's emphasis alone."""
+    """SCIP parameters. ``preset="tuned"`` (presolve and heuristics fast, separating off) solves
+    faster than the defaults with optima that agree with theirs (``make bench-micp`` measures
+    both and their agreement: ``results/bench_micp.csv``); ``"default"`` leaves SCIP's emphasis
+    alone."""
 
     preset: str = "tuned"
     gap: float = 1e-6
@@ -49,7 +51,8 @@ class ScipSettings:
 
 @dataclass(frozen=True)
 class ClarabelSettings:
-    """Tolerances that keep optima within ~5e-6 of Clarabel's defaults at half the time."""
+    """Tolerances looser than Clarabel's defaults: faster, with optima that agree with the
+    defaults'."""
 
     tol: float = 1e-7
     tol_ktratio: float = 1e-6

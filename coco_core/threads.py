@@ -1,10 +1,10 @@
 """One thread for inference, whatever the environment says.
 
-On this project's 2-core machines a second BLAS or torch thread per forward pass stalls a call
-by ~100 ms about once in a hundred (the pool oversubscribes the cores). The online solver and
-the controller call :func:`limit_threads` when they are built, so their timing does not depend
-on ``OMP_NUM_THREADS``. It sets the process-wide pools (torch's intra-op threads and every BLAS
-library numpy or scipy loaded, through threadpoolctl) to one thread, once.
+On this project's 2-core machines a second BLAS or torch thread per forward pass now and then
+stalls a call for far longer than the call itself takes (the pool oversubscribes the cores).
+The online solver and the controller call :func:`limit_threads` when they are built, so their
+timing does not depend on ``OMP_NUM_THREADS``. It sets the process-wide pools (torch's intra-op
+threads and every BLAS library numpy or scipy loaded, through threadpoolctl) to one thread, once.
 """
 
 from __future__ import annotations

@@ -41,8 +41,8 @@ from coco_core.solvers import ScipSettings
 from coco_core.systems import System, get_system
 
 #: SCIP's settings for ground truth: a relative gap of 1e-4 (a tenth of the 1e-3 that the
-#: optimal share allows). At SCIP's default 1e-6 single cart-pole problems took seconds to
-#: minutes (the convex quadratic is outer-approximated by cuts); see the cart-pole notes.
+#: optimal share allows). At SCIP's default 1e-6 single cart-pole problems could take very
+#: long (the convex quadratic is outer-approximated by cuts); see the cart-pole notes.
 GROUND_TRUTH = ScipSettings(gap=1e-4, time_limit=30.0)
 
 

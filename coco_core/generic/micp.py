@@ -91,7 +91,7 @@ def build_scip(system: System, theta: Theta, settings: ScipSettings = ScipSettin
         model.addCons(head >= 0)
         if tail:
             # ||tail|| <= head as SCIP's sqrt expression: the squared form ||tail||^2 <= head^2
-            # left SCIP's answers outside the cone by up to 1e-4 (measured on the grasping MISOCP)
+            # left SCIP's answers measurably outside the cone (seen on the grasping MISOCP)
             model.addCons(sqrt(quicksum(e * e for e in tail)) <= head)
     lin = quicksum(float(v.q[i]) * z[i] for i in np.flatnonzero(v.q)) + quicksum(
         float(f.r[i]) * y[i] for i in np.flatnonzero(f.r)
@@ -100,7 +100,7 @@ def build_scip(system: System, theta: Theta, settings: ScipSettings = ScipSettin
     if P.nnz and np.all(P.row == P.col):
         # a diagonal P: one epigraph t_i >= p_i z_i^2 / 2 per term. SCIP outer-approximates each
         # square by its own tangents, a much tighter relaxation than tangents of the sum: on the
-        # cart-pole it halves the solve time (~0.2 -> ~0.1 s per feasible problem, same optima).
+        # cart-pole it solves markedly faster, with the same optima.
         ts = []
         for i, c in zip(P.row.tolist(), P.data.tolist()):
             t = model.addVar(f"t{i}", lb=0.0)

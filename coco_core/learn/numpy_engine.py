@@ -37,7 +37,7 @@ class NumpyMirror:
                 if m.kernel_size != m.stride or m.padding != (0, 0) or m.kernel_size != (2, 2):
                     raise ValueError("NumpyMirror handles 2x2 stride-2 convolutions without padding only")
             # float64 on purpose: weight decay leaves float32 subnormals in the weights, and
-            # float32 matmuls over subnormals run ~20x slower; in float64 they are normal numbers.
+            # float32 matmuls over subnormals run far slower; in float64 they are normal numbers.
             self.convs = [
                 (
                     m.weight.permute(2, 3, 1, 0).reshape(-1, m.out_channels).double().numpy(),
@@ -118,7 +118,7 @@ class NumpyMirror:
         h = h @ w
         h += b
         h -= h.max(axis=1, keepdims=True)
-        # exp of a shifted logit below -87 is a float32 subnormal (or 0), ~10x slower to
+        # exp of a shifted logit below -87 is a float32 subnormal (or 0), slower to
         # compute; such terms (< 2e-38 each, beside the max's 1) are summed as 0 instead
         e = np.maximum(h, -87.0)
         np.exp(e, out=e)

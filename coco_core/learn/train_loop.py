@@ -168,7 +168,7 @@ class TorchFit:
         :class:`FitState`. Batches are assembled (rendered) one ahead in a helper thread.
         """
         # Weight decay drives unused weights into float32 subnormals, and matmuls over those run
-        # ~60x slower on x86 (measured: 93 ms against 1.5 ms for a 256x512 @ 512x512 step);
+        # far slower on x86;
         # flushing them to zero costs nothing in accuracy. Restored after training.
         flushing = torch.set_flush_denormal(True)
         try:

@@ -1,5 +1,6 @@
 """Configuration of the cart-pole with soft walls: one frozen dataclass, the authors' values
-(``shared/reference/other_systems.md``) as defaults."""
+(their repository, StanfordASL/CoCo: ``cartpole/cartpole.py``, ``cartpole/config/default.p``)
+as defaults."""
 
 from __future__ import annotations
 

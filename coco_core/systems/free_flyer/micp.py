@@ -1,8 +1,9 @@
 """Ground truth: the MICP solved to global optimality with SCIP through PySCIPOpt.
 
 The model is built directly from :class:`.problem.Formulation` (cvxpy's SCIP
-interface costs ~15 ms per solve and rebuilds everything). One thread per solve: parallelise
-across processes, never inside SCIP (see ``shared/reference/solvers.md``).
+interface adds its own overhead to every solve and rebuilds everything). One thread per solve:
+parallelise across processes, never inside SCIP (its concurrent solve, ``solveConcurrent``,
+crashes; see :mod:`coco_core.solvers`).
 """
 
 from __future__ import annotations

@@ -56,7 +56,7 @@ from coco_core.systems.free_flyer.verify import verify
 from coco_core.threads import limit_threads
 
 #: most strategies (obstacles x classes) in one pairwise clash table: it takes about
-#: MAX_CLASH_ROWS^2 * 2 * n_steps bytes while built (4096: ~170 MB at 5 steps), so with many
+#: MAX_CLASH_ROWS^2 * 2 * n_steps bytes while built, so with many
 #: boxes fewer classes per obstacle enter the pairwise search (1,000 boxes: 4)
 MAX_CLASH_ROWS = 4096
 #: memory for compatible_first's open nodes (bytes, roughly): caps its expansions when the

@@ -106,8 +106,8 @@ class _Conic:
 
 @dataclass(frozen=True)
 class CondensedSettings(ClarabelSettings):
-    """The condensed problem is better conditioned: tighter tolerances cost about one
-    iteration and keep optima within ~1e-8 of a 1e-10 solve; equilibration does not pay."""
+    """The condensed problem is better conditioned: tighter tolerances cost few extra
+    iterations and keep optima close to those of a 1e-10 solve; equilibration does not pay."""
 
     tol: float = 1e-8
     tol_ktratio: float = 1e-7

@@ -60,7 +60,7 @@ from coco_core.systems.free_flyer.strategies import StrategyDictionary, global_k
 
 #: scenes per forward pass when scoring many scenes (bounds memory, not results)
 EVAL_SCENES = 512
-#: queries per distance matrix in the k-NN baseline (64 x 90k floats = 23 MB)
+#: queries per distance matrix in the k-NN baseline (a chunk holds 64 x n_train float32 distances)
 KNN_CHUNK = 64
 
 
@@ -330,7 +330,7 @@ class PerObstaclePredictor(_Classification, TorchPredictor, ObstacleRanker):
         """Log-probabilities (n_obs, n_classes) of every obstacle's strategy: one forward pass.
 
         The online hot path: the net runs as a few numpy matmuls (:class:`NumpyMirror`), which
-        for one scene is several times faster than torch's per-op dispatch; ``timings`` (if
+        for one scene is faster than torch's per-op dispatch; ``timings`` (if
         given) receives the seconds spent building inputs (``render``) and in the net.
         """
         t0 = time.perf_counter()
@@ -355,7 +355,7 @@ class PerObstaclePredictor(_Classification, TorchPredictor, ObstacleRanker):
     def mirror(self) -> NumpyMirror:
         """The numpy copy of the net, rebuilt when the net is replaced (load, build) or after
         :meth:`fit`; weights changed in place by other means need :meth:`refresh_mirror`.
-        (Summing the parameters' versions on every call cost ~30 us of the hot path.)"""
+        (Summing the parameters' versions on every call cost measurable time on the hot path.)"""
         if getattr(self, "_mirror", None) is None or self._mirror_net is not self.net:
             self._mirror, self._mirror_net = NumpyMirror(self.net), self.net
         return self._mirror
@@ -400,7 +400,8 @@ class CocoCNN(PerObstaclePredictor):
     Input: the query image (3 x 32 x 32, :mod:`.render`) through 3 conv layers of 16
     channels -> 256 features, concatenated with the scaled start state x0 (4) and, unlike the
     reference (``box_features=False`` restores it), the queried box's scaled coordinates (4):
-    a 32-pixel image resolves the table only to ~10 cm, the coordinates give the exact geometry.
+    a 32-pixel image resolves the table only to a 32nd of its side, the coordinates give the exact
+    geometry.
     Then 3 ReLU layers of 128 and one logit per strategy class.
     """
 
@@ -419,7 +420,7 @@ class CocoCNN(PerObstaclePredictor):
         h = self.hparams
         n_extra = 8 if h["box_features"] else 4
         net = _CocoNet(h["image_size"], h["channels"], n_extra, tuple(h["hidden"]), len(self.dictionary))
-        return net.to(memory_format=torch.channels_last)  # ~30 % faster on CPU; see render._compose
+        return net.to(memory_format=torch.channels_last)  # faster on CPU; see render._compose
 
     def _extra(self, states: np.ndarray, query_boxes: np.ndarray) -> torch.Tensor:
         parts = [states, query_boxes] if self.hparams["box_features"] else [states]

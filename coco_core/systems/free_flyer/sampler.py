@@ -4,8 +4,9 @@ Box sides are drawn in [0.25, 0.75] m and inflated by 0.025 m on every side (so 
 lower corners in [0.05, pos_max - 0.05 - 0.75]. Two generators are mixed: ``"random"`` spreads
 non-overlapping boxes over the table, ``"between"`` places them up-and-right of an anchor start
 (between the start and the goal). A box set is shared by ``group_size`` consecutive problems
-(the reference reuses ~7 sets per 15 problems). Start positions are uniform over the table,
-rejected while inside a box; start velocities uniform in [-vel_max, vel_max]^2.
+(the reference also reuses a box set for several consecutive problems). Start positions are
+uniform over the table, rejected while inside a box; start velocities uniform in
+[-vel_max, vel_max]^2.
 
 Two more generators follow the authors' older ones (``SamplerConfig.p_overlap``,
 ``p_find_obs``; both 0 by default, which keeps the paper distribution draw for draw):

@@ -1,7 +1,8 @@
 """Configuration of the task-oriented grasping MI-SOCP: one frozen dataclass, the authors' values.
 
-The defaults are the authors' constants (``shared/reference/other_systems.md``): 30 candidate
-contacts on a cylinder of height 2 and radius 1 (a 5 x 6 grid of heights and angles perturbed
+The defaults are the authors' constants (their repository, StanfordASL/CoCo:
+``manipulation/manipulation.py``, ``manipulation/config/default.p``): 30 candidate contacts
+on a cylinder of height 2 and radius 1 (a 5 x 6 grid of heights and angles perturbed
 by a Halton sequence), at most 4 contacts, unit normal force bound, friction 0.1, and the 12
 wrench directions V = [I_6, -I_6]. Smaller grids and fewer directions make the tiny instances
 the tests solve by brute force.

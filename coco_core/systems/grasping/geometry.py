@@ -1,6 +1,7 @@
 """The candidate contacts on the cylinder and their grasp maps G_j (6 x 3).
 
-The construction is the authors' (``shared/reference/other_systems.md``): heights
+The construction is the authors' (StanfordASL/CoCo, ``manipulation/utils.py`` and
+``manipulation/halton_sampling.py``), exactly, since every check compares qualities on it: heights
 u_m = 2 linspace(0.025, 0.975, M) - 1, angles 2πk/K; point i = M k + m takes height u_m for
 even k and u_{M-1-m} for odd k; its direction is perturbed by the Halton offsets of index
 i + 1 in bases 2, 3, 5 (scaled by ``halton_scale``), normalised, and projected along its ray

@@ -95,9 +95,9 @@ def solve_scip(
     cfg: GraspConfig, w, settings: GraspScipSettings = GraspScipSettings(), geom: Geometry | None = None
 ) -> Grasp:
     """The MI-SOCP solved by SCIP, the cones as ``sqrt(ft0^2 + ft1^2) <= mu fn`` (``cone="sqrt"``,
-    the default; ``"square"`` writes ``ft0^2 + ft1^2 <= mu^2 fn^2``, which SCIP left up to 1e-4
-    outside the cones). ``solve_time`` is the wall clock around
-    ``optimize`` (the model build, ~0.1 s, is in ``info["build_s"]``)."""
+    the default; ``"square"`` writes ``ft0^2 + ft1^2 <= mu^2 fn^2``, which left SCIP's answers
+    measurably outside the cones). ``solve_time`` is the wall clock around ``optimize`` (the
+    model build is timed apart, in ``info["build_s"]``)."""
     from pyscipopt import Model, quicksum, sqrt
 
     w = check_w(cfg, w)
