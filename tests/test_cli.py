@@ -112,7 +112,7 @@ def test_stdin_to_stdout(monkeypatch, capsys):
     assert _main("--scenes", "-", "--out", "-") == 0
     out = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
     assert [o["status"] for o in out][1] == "error" and len(out) == 3
-    assert out[0]["status"] in ("feasible", "infeasible", "time_limit") and out[0]["n_solves"] >= 1
+    assert out[0]["status"] in ("feasible", "no_candidate", "time_limit") and out[0]["n_solves"] >= 1
 
 
 def test_full_disk_keeps_the_whole_lines_written_before(monkeypatch):

@@ -434,3 +434,28 @@ def test_one_solver_shared_by_threads(data):
     for i, r in shared:
         assert r.status == alone[i].status, (i, r.status, r.info)
         assert r.cost == alone[i].cost or not r.feasible
+
+
+def test_no_candidate_unless_infeasibility_is_proved(data):
+    """Every candidate failing proves nothing about the MICP (no_candidate); infeasible is kept
+    for a proof: path-safe, a start that breaks every face of a box rules out every strategy."""
+    from coco_core.systems.free_flyer.micp import solve_micp
+    from coco_core.systems.free_flyer.problem import Scene
+
+    train, _ = data
+
+    class AllFacesHeld(AssignmentRanker):  # opposite faces enforced: always screened out
+        def candidates(self, scene, k=1):
+            return [np.zeros((scene.n_obstacles, train.config.n_steps, 4), dtype=np.int8)]
+
+    r = OnlineSolver(AllFacesHeld(), train.config).solve(train.scene(0))
+    assert r.status == "no_candidate" and not r.feasible and r.n_screened == 1
+    path = train.config.replace(collision="path", terminal="rest")
+    solver = OnlineSolver(AllFacesHeld(), path)
+    x0 = np.array([0.997, 0.5, 0.0, 0.0])  # outside the box, inside its path-safe push-out
+    inside = Scene(x0=x0, xg=path.goal, boxes=[[1.0, 1.5, 0.2, 0.9]], config=path)
+    outside = Scene(x0=x0, xg=path.goal, boxes=[[2.0, 2.5, 0.2, 0.9]], config=path)
+    assert solver.solve(inside).status == "infeasible"
+    assert solve_micp(path, inside).status == "infeasible"  # SCIP agrees: a proof, not a guess
+    assert solver.solve(outside).status == "no_candidate"
+    assert solve_micp(path, outside).status == "optimal"
