@@ -110,35 +110,35 @@ ci-artifacts: evaluate generalization closed-loop coverage
 data: $(DATA_DONE)
 $(DATA_DONE): $$(call incomplete,$(DATA)) | $(STAMP)
 	@echo "== data ($(PROFILE)): ci ~1 min, paper ~25-45 min on 2 cores; resumable, rerun to continue"
-	$(PY) -m coco_core.data generate --profile $(PROFILE) --out $(DATA) --workers $(WORKERS)
+	$(PY) -m coco_core.systems.free_flyer.data generate --profile $(PROFILE) --out $(DATA) --workers $(WORKERS)
 
 strategies: $(RESULTS)/strategies.json
 $(RESULTS)/strategies.json: $(DATA_DONE) | $(STAMP)
-	$(PY) -m coco_core.report strategies $(DATA) --out $@
+	$(PY) -m coco_core.systems.free_flyer.figures strategies $(DATA) --out $@
 
 audit: $(RESULTS)/audit.json
 $(RESULTS)/audit.json: $(DATA_DONE) | $(STAMP)
-	$(PY) -m coco_core.data audit $(DATA) --sample 200 --out $@
+	$(PY) -m coco_core.systems.free_flyer.data audit $(DATA) --sample 200 --out $@
 
 # Test cells <GEN>/steps<S>_obs<N>: GEN_N feasible problems per obstacle count.
 $(GEN)/steps%/manifest.json: $$(call incomplete,$$(@D)) | $(STAMP)
-	s=$*; $(PY) -m coco_core.data generate --profile gen --n $(GEN_N) --shard-size $(GEN_SHARD) \
+	s=$*; $(PY) -m coco_core.systems.free_flyer.data generate --profile gen --n $(GEN_N) --shard-size $(GEN_SHARD) \
 		--steps $${s%%_obs*} --obstacles $${s##*_obs} --out $(@D) --workers $(WORKERS) --no-progress
 
 gen-cells: $(call gen_cells,$(GEN_STEPS))
 
-# ---- Training. Each kind is skipped by coco_core.train itself when its checkpoint was trained
+# ---- Training. Each kind is skipped by coco_core.systems.free_flyer.train itself when its checkpoint was trained
 # on this dataset with these arguments; KNN stores its training set, so it is not committed and
 # is refit in seconds (its committed metrics stay as they are when the refit reproduces them).
 train: $(MODEL_FILES) $(if $(IS_PATH),,$(MODELS)/knn.pt)
 $(MODEL_FILES) &: $(DATA_DONE) | $(STAMP)
 	@echo "== train ($(PROFILE)): ci ~3 min; paper ~1 h, path ~35 min (CoCo CNN capped at $(TRAIN_MINUTES) min)"
-	$(PY) -m coco_core.train --data $(DATA) --model $(if $(IS_PATH),coco,all) --out $(MODELS) \
+	$(PY) -m coco_core.systems.free_flyer.train --data $(DATA) --model $(if $(IS_PATH),coco,all) --out $(MODELS) \
 		--max-minutes $(TRAIN_MINUTES) --skip-existing
-	$(if $(IS_PATH),$(PY) -m coco_core.train --data $(DATA) --model regression --out $(MODELS) \
+	$(if $(IS_PATH),$(PY) -m coco_core.systems.free_flyer.train --data $(DATA) --model regression --out $(MODELS) \
 		--max-minutes $(TRAIN_MINUTES) --skip-existing)
 $(MODELS)/knn.pt: | $(MODEL_FILES)
-	$(PY) -m coco_core.train --data $(DATA) --model knn --out $(MODELS) \
+	$(PY) -m coco_core.systems.free_flyer.train --data $(DATA) --model knn --out $(MODELS) \
 		--max-minutes $(TRAIN_MINUTES) --skip-existing
 
 # ---- Figure 2: every method on the test split (re-measures every timing when it runs).
@@ -146,14 +146,14 @@ evaluate: $(FIG2)
 $(FIG2) &: $(MODEL_FILES) $(DATA_DONE) | $(STAMP)
 	@echo "== evaluate ($(PROFILE)): every method on the test split; ci ~1 min, paper ~6 min"
 	$(if $(IS_PATH),,$(MAKE) --no-print-directory $(MODELS)/knn.pt)
-	$(PY) -m coco_core.evaluate --data $(DATA) --models $(MODELS) --out $(RESULTS)
+	$(PY) -m coco_core.systems.free_flyer.evaluate --data $(DATA) --models $(MODELS) --out $(RESULTS)
 
 # ---- Figure 3: the 5-step cells and every other horizon (paper only), every network on its
 # cells. With the committed data and models, only what is missing or older than its inputs runs.
 generalization: $(FIG3)
 $(FIG3) &: $(CELLS) $(HORIZON_DATA) $(HORIZON_MODELS) $(MODELS)/coco.metrics.json $(MODELS)/fixed.metrics.json | $(STAMP)
 	@echo "== generalization ($(PROFILE)): horizons 5 $(HORIZONS), every network on its cells"
-	$(PY) -m coco_core.evaluate --generalization $(GEN) --out $(RESULTS) \
+	$(PY) -m coco_core.systems.free_flyer.evaluate --generalization $(GEN) --out $(RESULTS) \
 		--model-dirs $(MODELS) $(foreach s,$(HORIZONS),$(subst %,$(s),$(H_MODELS)))
 
 # One more horizon: training data sized by throughput (33,000 problems: 12 min at 7 steps,
@@ -161,10 +161,10 @@ $(FIG3) &: $(CELLS) $(HORIZON_DATA) $(HORIZON_MODELS) $(MODELS)/coco.metrics.jso
 horizon: $(subst %,$(STEPS),$(H_DATA))/manifest.json $(subst %,$(STEPS),$(H_MODELS))/coco.metrics.json \
 	$(call gen_cells,$(STEPS))
 $(H_DATA)/manifest.json: $$(call incomplete,$$(@D)) | $(STAMP)
-	$(PY) -m coco_core.data generate --profile paper --n $(HORIZON_N) --steps $* --out $(@D) \
+	$(PY) -m coco_core.systems.free_flyer.data generate --profile paper --n $(HORIZON_N) --steps $* --out $(@D) \
 		--workers $(WORKERS) --no-progress
 $(H_MODELS)/coco.metrics.json: $(H_DATA)/manifest.json | $(STAMP)
-	$(PY) -m coco_core.train --data $(<D) --model coco --out $(@D) \
+	$(PY) -m coco_core.systems.free_flyer.train --data $(<D) --model coco --out $(@D) \
 		--max-minutes $(HORIZON_MINUTES) --skip-existing
 
 # How widen_to was chosen: the 11-step training set's own test split, 1,500 problems from
@@ -172,30 +172,30 @@ $(H_MODELS)/coco.metrics.json: $(H_DATA)/manifest.json | $(STAMP)
 # drawn with the same seed) -> results/widen_dev_steps11/widen<W>_summary.csv
 tune-widening: env
 	for w in 0 8 16 32; do \
-		$(PY) -m coco_core.evaluate --data data/steps11 --models models/steps11 --methods coco --start 1100 --n 1500 \
+		$(PY) -m coco_core.systems.free_flyer.evaluate --data data/steps11 --models models/steps11 --methods coco --start 1100 --n 1500 \
 			--extra-solves 0 --widen-to $$w --tag widen$$w --out results/widen_dev_steps11 || exit 1; \
 	done
 
 bench-micp: env
-	$(PY) -m coco_core.bench micp --n 200 --out results/bench_micp.csv
+	$(PY) -m coco_core.systems.free_flyer.bench micp --n 200 --out results/bench_micp.csv
 
 bench-online-solve: env
-	$(PY) -m coco_core.bench online-solve --n 500 --out results/bench_online_solve.csv
+	$(PY) -m coco_core.systems.free_flyer.bench online-solve --n 500 --out results/bench_online_solve.csv
 
 # The pinned solve: condensed against the conic Clarabel form, on the same 1,000 candidates.
 bench-pinned: env
-	$(PY) -m coco_core.bench pinned --n 1000 --out results/bench_pinned.csv
+	$(PY) -m coco_core.systems.free_flyer.bench pinned --n 1000 --out results/bench_pinned.csv
 
 # Other solvers for the condensed pinned problem (Clarabel defaults, QOCO, a qocogen-generated
 # solver compiled here) beside the current Clarabel path, on the same 1,000 candidates.
 bench-pinned-candidates: env
-	$(PY) -m coco_core.bench pinned-candidates --n 1000 --out results/bench_pinned_candidates.csv
+	$(PY) -m coco_core.systems.free_flyer.bench pinned-candidates --n 1000 --out results/bench_pinned_candidates.csv
 
 # CoCo and tuned, uncapped SCIP (one thread) on the same 1,000 Figure-2 test problems in one
 # run, with the ratio of medians; resumes from results/bench_online_per_problem.csv (delete it
 # for a fresh run).
 bench-online: env
-	$(PY) -m coco_core.bench online --n 1000 --out results/bench_online.csv
+	$(PY) -m coco_core.systems.free_flyer.bench online --n 1000 --out results/bench_online.csv
 
 # CoCo's answers (no time budget) on the first 1,000 Figure-2 test problems against the
 # reference answers of the online path before the issue-16 cuts: same statuses, costs within
@@ -203,20 +203,20 @@ bench-online: env
 # refactor, issue 25), n_solves and n_screened included. `bench-ab REF=<rev>`: the online
 # path's stages, this tree against git revision REF in one process, in thread CPU time.
 agree-online: env
-	$(PY) -m coco_core.bench agree --n 1000 --against results/online_answers_ref.csv \
+	$(PY) -m coco_core.systems.free_flyer.bench agree --n 1000 --against results/online_answers_ref.csv \
 		--out build/online_answers.csv
-	$(PY) -m coco_core.bench agree --n 1000 --against results/online_answers_e44fcbe.csv --counts \
+	$(PY) -m coco_core.systems.free_flyer.bench agree --n 1000 --against results/online_answers_e44fcbe.csv --counts \
 		--out build/online_answers_e44fcbe.csv
 REF ?= main
 bench-ab: env
-	$(PY) -m coco_core.bench ab --ref $(REF) --n 500 --out build/bench_ab.csv
+	$(PY) -m coco_core.systems.free_flyer.bench ab --ref $(REF) --n 500 --out build/bench_ab.csv
 
 # CoCo's answer split into stages (load, render, network, solves, verify), median and p99, on
 # 1,000 Figure-2 test problems; once as the Makefile runs it (OMP_NUM_THREADS=1) and once with
 # the variable unset, which the library's own thread limit must make no slower.
 profile: env
-	$(PY) -m coco_core.bench profile --n 1000 --out results/profile_online.csv
-	env -u OMP_NUM_THREADS -u MKL_NUM_THREADS $(PY) -m coco_core.bench profile --n 1000 \
+	$(PY) -m coco_core.systems.free_flyer.bench profile --n 1000 --out results/profile_online.csv
+	env -u OMP_NUM_THREADS -u MKL_NUM_THREADS $(PY) -m coco_core.systems.free_flyer.bench profile --n 1000 \
 		--out results/profile_online_no_omp.csv
 
 # ---- Notebooks: papermill into build/notebooks/<profile>/, then cleaned of run timestamps
@@ -232,7 +232,7 @@ nb_inputs_07 = $(if $(IS_PAPER),results/grasping/summary.csv,)  # ci: the commit
 # what the notebooks named in $(1) read (their nb_inputs_<number>)
 nb_inputs_of = $(foreach n,$(1),$(nb_inputs_$(firstword $(subst _, ,$(n)))))
 notebooks: $(NB_STAMPS)
-build/stamps/$(PROFILE)/%.done: notebooks/%.ipynb coco_core/report.py \
+build/stamps/$(PROFILE)/%.done: notebooks/%.ipynb coco_core/report.py coco_core/systems/free_flyer/figures.py \
 		$$(call nb_inputs_of,$$*) | $(STAMP)
 	@mkdir -p $(@D) build/notebooks/$(PROFILE) $(NOTEBOOKS)
 	$(PY) -m papermill --no-progress-bar --cwd . $(if $(IS_PAPER),,-p profile $(PROFILE)) $< build/notebooks/$(PROFILE)/$*.ipynb
@@ -256,7 +256,8 @@ $(error the nbval groups (NBVAL_<group>) must hold exactly the notebooks of NB_N
 endif
 .PHONY: $(NBVAL_GROUPS:%=nbval-%)
 nbval: $(NBVAL_GROUPS:%=nbval-%)
-$(NB_NAMES:%=$(NBVAL_DIR)/%.ipynb) &: $(NB_NAMES:%=notebooks/%.ipynb) coco_core/report.py | $(STAMP)
+$(NB_NAMES:%=$(NBVAL_DIR)/%.ipynb) &: $(NB_NAMES:%=notebooks/%.ipynb) coco_core/report.py \
+		coco_core/systems/free_flyer/figures.py | $(STAMP)
 	$(PY) -m coco_core.report prepare-notebooks $(NB_NAMES:%=notebooks/%.ipynb) --profile $(PROFILE) \
 		--out $(NBVAL_DIR)
 $(NBVAL_GROUPS:%=nbval-%): nbval-%: $$(addprefix $(NBVAL_DIR)/,$$(addsuffix .ipynb,$$(NBVAL_$$*))) \
@@ -282,7 +283,7 @@ $(HTML_PAGES) &: $(NB_NAMES:%=$(NOTEBOOKS)/%.ipynb) | $(STAMP)
 check-html: html
 	$(PY) -m coco_core.htmlcheck --notebooks $(NOTEBOOKS) --screenshots $(HTML)/screenshots $(HTML_PAGES)
 
-# ---- The controller in closed loop (python -m coco_core.closed_loop): paper = 300 test scenes
+# ---- The controller in closed loop (python -m coco_core.systems.free_flyer.closed_loop): paper = 300 test scenes
 # of data/path x 40 steps for every controller (~25 min on 2 cores); ci = 3 scenes x 6 steps.
 # Both use the committed path-safe data and the committed models; a controller whose per-step
 # file is complete is skipped, so an interrupted run resumes.
@@ -290,9 +291,9 @@ LOOP_INPUTS := data/path/manifest.json models/path/coco.metrics.json models/path
 	models/paper/coco.metrics.json
 closed-loop: $(RESULTS)/closed_loop.csv
 $(RESULTS)/closed_loop.csv: $(LOOP_INPUTS) | $(STAMP)
-	$(PY) -m coco_core.closed_loop --profile $(if $(IS_PAPER),paper,ci) --out $(RESULTS)
+	$(PY) -m coco_core.systems.free_flyer.closed_loop --profile $(if $(IS_PAPER),paper,ci) --out $(RESULTS)
 
-# ---- Coverage (issue 13; python -m coco_core.dagger, coco_core.coverage). Coverage data:
+# ---- Coverage (issue 13; python -m coco_core.systems.free_flyer.dagger, coco_core.systems.free_flyer.coverage). Coverage data:
 # profiles cover / path-cover (box sets from the reference's older generators: overlapping
 # boxes, boxes past the table edge); their train splits are added to the paper's, their test
 # splits are the overlap-heavy test sets. The paper-formulation CNN is retrained on paper +
@@ -303,35 +304,35 @@ DAGGER_SCENES := --data data/path --data data/path-cover
 COVER_MODELS := models/path-cover/r0/coco.metrics.json models/path-cover/r1/coco.metrics.json \
 	models/path-cover/r2/coco.metrics.json models/paper-cover/coco.metrics.json
 data/cover/manifest.json data/path-cover/manifest.json: data/%/manifest.json: $$(call incomplete,data/$$*) | $(STAMP)
-	$(PY) -m coco_core.data generate --profile $* --out data/$* --workers $(WORKERS)
+	$(PY) -m coco_core.systems.free_flyer.data generate --profile $* --out data/$* --workers $(WORKERS)
 models/paper-cover/coco.metrics.json: data/paper/manifest.json data/cover/manifest.json | $(STAMP)
-	$(PY) -m coco_core.train --data data/paper --extra data/cover --model coco --out $(@D) \
+	$(PY) -m coco_core.systems.free_flyer.train --data data/paper --extra data/cover --model coco --out $(@D) \
 		--max-minutes 28 --skip-existing
 models/path-cover/r0/coco.metrics.json: data/path/manifest.json data/path-cover/manifest.json | $(STAMP)
-	$(PY) -m coco_core.train --data data/path --extra data/path-cover --model coco --out $(@D) \
+	$(PY) -m coco_core.systems.free_flyer.train --data data/path --extra data/path-cover --model coco --out $(@D) \
 		--max-minutes 14 --skip-existing
 data/dagger/path-r1/manifest.json: models/path-cover/r0/coco.metrics.json
-	$(PY) -m coco_core.dagger rollout --model models/path-cover/r0/coco.pt $(DAGGER_SCENES) --round 1 \
+	$(PY) -m coco_core.systems.free_flyer.dagger rollout --model models/path-cover/r0/coco.pt $(DAGGER_SCENES) --round 1 \
 		--out $(@D) --workers $(WORKERS)
 data/dagger/path-r2/manifest.json: models/path-cover/r1/coco.metrics.json
-	$(PY) -m coco_core.dagger rollout --model models/path-cover/r1/coco.pt $(DAGGER_SCENES) --round 2 \
+	$(PY) -m coco_core.systems.free_flyer.dagger rollout --model models/path-cover/r1/coco.pt $(DAGGER_SCENES) --round 2 \
 		--out $(@D) --workers $(WORKERS)
 models/path-cover/r1/coco.metrics.json: data/dagger/path-r1/manifest.json
-	$(PY) -m coco_core.train --data data/path --extra data/path-cover --extra data/dagger/path-r1 \
+	$(PY) -m coco_core.systems.free_flyer.train --data data/path --extra data/path-cover --extra data/dagger/path-r1 \
 		--init models/path-cover/r0/coco.pt --lr 3e-4 --model coco --out $(@D) --max-minutes 7 --skip-existing
 models/path-cover/r2/coco.metrics.json: data/dagger/path-r2/manifest.json
-	$(PY) -m coco_core.train --data data/path --extra data/path-cover --extra data/dagger/path-r1 \
+	$(PY) -m coco_core.systems.free_flyer.train --data data/path --extra data/path-cover --extra data/dagger/path-r1 \
 		--extra data/dagger/path-r2 --init models/path-cover/r1/coco.pt --lr 3e-4 --model coco --out $(@D) \
 		--max-minutes 7 --skip-existing
 coverage: $(RESULTS)/coverage/summary.csv
 ifeq ($(IS_PAPER),)
 # ci: the committed models on the first 20 problems of each test split, 2 episodes x 4 steps
 $(RESULTS)/coverage/summary.csv: data/cover/manifest.json data/path-cover/manifest.json | $(STAMP)
-	$(PY) -m coco_core.coverage --out $(@D) --n 20 --scenes 2 --steps 4 \
+	$(PY) -m coco_core.systems.free_flyer.coverage --out $(@D) --n 20 --scenes 2 --steps 4 \
 		--models paper paper-cover path path-cover-r2
 else
 $(RESULTS)/coverage/summary.csv: $(COVER_MODELS) | $(STAMP)
-	$(PY) -m coco_core.coverage --out $(@D)
+	$(PY) -m coco_core.systems.free_flyer.coverage --out $(@D)
 endif
 # ---- The cart-pole with soft walls on the problem interface (coco_core/systems/cartpole,
 # coco_core/generic). `make cartpole` = data (resumable, continues the committed splits up to
@@ -367,7 +368,7 @@ $(CP_MODELS)/coco_plus.npz: $(CP_MODELS)/coco.npz $(CP_MODELS)/groups.npz | $(ST
 	$(PY) -m coco_core.generic.predictors chain --parts $(CP_MODELS)/coco.npz:10 \
 		$(CP_MODELS)/groups.npz:30 --best-of 3 --stop-confidence 0.95 --round-relaxation \
 		--round-after 3 --out build/coco_plus.npz
-	cmp -s build/coco_plus.npz $@ || { cp build/coco_plus.npz $@ && $(PY) -m coco_core.models checksum $@; }
+	cmp -s build/coco_plus.npz $@ || { cp build/coco_plus.npz $@ && $(PY) -m coco_core.learn.checkpoint checksum $@; }
 $(CP_RESULTS)/strategies.csv: $(CP_DATA)/manifest.json | $(STAMP)
 	$(PY) -m coco_core.generic.strategies --data $(CP_DATA) --out $@
 $(CP_SUMMARY): $(CP_KINDS:%=$(CP_MODELS)/%.npz) $(CP_MODELS)/coco_plus.npz $(CP_RESULTS)/strategies.csv | $(STAMP)
@@ -403,7 +404,7 @@ results/grasping/summary.csv:
 # sha256 sidecars (<file>.sha256) of the checkpoints under models/, checked at every load;
 # save() writes them for new checkpoints, this target for files put there by other means.
 checksums: env
-	$(PY) -m coco_core.models checksum $(wildcard models/*/*.pt models/*/*/*.pt models/*/*.npz)
+	$(PY) -m coco_core.learn.checkpoint checksum $(wildcard models/*/*.pt models/*/*/*.pt models/*/*.npz)
 
 clean-env:
 	rm -rf $(VENV)

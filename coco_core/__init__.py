@@ -1,16 +1,30 @@
 """coco: learned strategies for online mixed-integer control (CoCo), with open-source solvers.
 
-Layout: each system is a package under :mod:`coco_core.systems` (the paper's free-flyer in
-:mod:`coco_core.systems.free_flyer`), the system-independent learning machinery is
-:mod:`coco_core.learn`, CoCo for any system :mod:`coco_core.generic`, the free-flyer's datasets
-:mod:`coco_core.data`; the modules here run the artifact (training, evaluation, control,
-benchmarks, reports). The free-flyer's old module paths (``coco_core.problem``,
-``coco_core.models``...) still import.
+What each folder and root module is:
+
+- :mod:`coco_core.systems`: the problem interface (``systems/base.py``: the ``System`` ABC and
+  its standard form) and the registry; one package per system under it, holding everything
+  that belongs to that system: ``free_flyer/`` (the paper's benchmark: its formulation, SCIP
+  model, pinned problem and screen, verifier, sampler, renderer, predictors, online solver,
+  datasets, training, evaluation, controller internals, closed loop, DAgger, coverage,
+  figures and benchmarks), ``cartpole/``, ``grasping/`` and ``example/`` (the smallest one).
+- :mod:`coco_core.generic`: CoCo for any system on the interface: SCIP on the standard form,
+  the pinned convex problem, strategies, rankers, dataset store, online solver, evaluation.
+- :mod:`coco_core.learn`: the system-independent learning machinery (checkpoints and their
+  kind registry, the training loop, numpy inference).
+- :mod:`coco_core.native`: compiled pieces of the online path, each with a numpy fallback.
+- ``status`` (the one status vocabulary and optimality tolerance), ``solvers`` (solver
+  settings), ``checks``, ``files``, ``progress``, ``threads``, ``layout``: small shared helpers.
+- ``control`` (the controller's public face: ``from coco_core.control import Controller``),
+  ``__main__`` (``python -m coco_core solve``), ``report`` (the notebooks' tooling) and
+  ``htmlcheck`` (the HTML pages' check) sit on top.
+
+Generic layers never import a system; systems are found through the registry.
 """
 
-from coco_core.solution import Solution
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.problem import Formulation, Scene
+from coco_core.systems.free_flyer.solution import Solution
 
 __version__ = "0.1.0"
 __all__ = ["FreeFlyerConfig", "Formulation", "Scene", "Solution", "__version__"]

@@ -1,8 +1,7 @@
-"""Tables and figures of the artifact. The notebooks call these; so do the tests.
-
-Numbers quoted from the paper and from the original authors' results live in
-:data:`PAPER` and :data:`REFERENCE_GENERALIZATION` (facts to compare against, never results).
-"""
+"""The notebooks' shared tooling: the profile a notebook runs on, showing and saving figures,
+and the notebook commands of the Makefile (``python -m coco_core.report clean-notebook|
+prepare-notebooks``). Each system's own tables and figures live with it
+(:mod:`coco_core.systems.free_flyer.figures`)."""
 
 from __future__ import annotations
 
@@ -10,46 +9,7 @@ import json
 import os
 from pathlib import Path
 
-import numpy as np
-import pandas as pd
-
-from coco_core.data import Dataset, load_dataset, read_manifest
 from coco_core.layout import artifact_paths
-from coco_core.systems.free_flyer.strategies import StrategyDictionary, global_keys, strategy_masks
-
-#: Workshop paper, Figure 2 / text (10,000 test problems, 5 steps, 8 obstacles, 10 ms cap).
-PAPER = pd.DataFrame(
-    [
-        {
-            "method": "MICP solver (Mosek, 10 ms cap)",
-            "feasible_within_cap": 0.58,
-            "optimal_share_of_feasible": 0.69,
-        },
-        {"method": "CoCo (CNN)", "feasible_within_cap": 0.87, "optimal_share_of_feasible": 0.80},
-        {"method": "Regression", "feasible_within_cap": 0.49, "optimal_share_of_feasible": 0.57},
-        {"method": "KNN", "feasible_within_cap": 0.29, "optimal_share_of_feasible": 0.53},
-    ]
-)
-
-#: Our method labels -> the paper's rows.
-PAPER_ROW = {
-    "SCIP (10 ms cap)": "MICP solver (Mosek, 10 ms cap)",
-    "SCIP (10 ms solver-time cap)": "MICP solver (Mosek, 10 ms cap)",
-    "CoCo (CNN)": "CoCo (CNN)",
-    "Regression": "Regression",
-    "KNN": "KNN",
-}
-
-#: Original authors' notebook: success per (steps, obstacles), 500 problems per cell.
-REFERENCE_GENERALIZATION = pd.DataFrame(
-    [[0.928, 0.904, 0.920, 0.860, 0.848, 0.850, 0.858],
-     [0.856, 0.864, 0.806, 0.790, 0.768, 0.724, 0.742],
-     [0.806, 0.802, 0.726, 0.736, 0.718, 0.628, 0.652],
-     [0.708, 0.666, 0.614, 0.622, 0.610, 0.564, 0.498]],
-    index=pd.Index([5, 7, 9, 11], name="steps"),
-    columns=pd.Index(range(6, 13), name="obstacles"),
-)  # fmt: skip
-
 
 #: set by `make test`: notebooks executed under nbval must run on this profile (CI runs ci data)
 PROFILE_ENV = "COCO_NOTEBOOK_PROFILE"
@@ -132,191 +92,6 @@ def show_image(path: Path) -> None:
         display(Image(filename=str(path)))
 
 
-def dataset_summary(root: Path) -> pd.DataFrame:
-    """Counts by split and status, with solve-time quantiles, from the manifest and shards."""
-    from coco_core.data import load_rows
-
-    rows = load_rows(root)
-    out = []
-    for split, g in rows.groupby("split"):
-        t = g["solve_time"].dropna() * 1e3
-        out.append(
-            {
-                "split": split,
-                "attempted": len(g),
-                **{
-                    f"n_{s}": int((g["status"] == s).sum())
-                    for s in ("optimal", "infeasible", "time_limit", "error")
-                },
-                "infeasible_share": float((g["status"] == "infeasible").mean()),
-                "solve_ms_median": float(t.median()),
-                "solve_ms_p90": float(t.quantile(0.9)),
-                "solve_ms_max": float(t.max()),
-                "nodes_median": float(g["nodes"].median()),
-            }
-        )
-    return pd.DataFrame(out)
-
-
-def strategy_report(train: Dataset, test: Dataset) -> dict:
-    """Per-obstacle and global class counts, unseen test strategies, Good-Turing mass."""
-    masks = strategy_masks(train.x, train.obstacles, config=train.config)
-    sd = StrategyDictionary.fit(masks, train.y)
-    test_labels = sd.labels(strategy_masks(test.x, test.obstacles, config=test.config))
-    train_global = set(global_keys(train.y))
-    test_global = global_keys(test.y)
-    return {
-        "train_problems": len(train),
-        "test_problems": len(test),
-        "per_obstacle_classes": len(sd),
-        "global_classes": len(train_global),
-        "test_pairs_unseen_share": float(np.mean(test_labels < 0)),
-        "test_problems_with_unseen_obstacle_share": float(np.mean((test_labels < 0).any(axis=1))),
-        "test_global_unseen_share": float(np.mean([k not in train_global for k in test_global])),
-        "good_turing_unseen_mass": sd.good_turing_unseen(),
-        "classes_covering_90pct": int(np.searchsorted(np.cumsum(sd.counts) / sd.counts.sum(), 0.9) + 1),
-    }
-
-
-def paper_comparison(summary: pd.DataFrame) -> pd.DataFrame:
-    """Our Figure-2 metrics beside the paper's."""
-    ours = summary.set_index("method")
-    paper = PAPER.set_index("method")
-    rows = []
-    for method in ours.index:
-        p = PAPER_ROW.get(method)
-        rows.append(
-            {
-                "method": method,
-                "ours_feasible_within_10ms": ours.loc[method, "feasible_within_cap"],
-                "ours_feasible_within_10ms_solver_time": ours.loc[method, "feasible_within_cap_solver_time"],
-                "paper_feasible_within_10ms": paper.loc[p, "feasible_within_cap"] if p else np.nan,
-                "ours_optimal_share": ours.loc[method, "optimal_share_of_feasible"],
-                "paper_optimal_share": paper.loc[p, "optimal_share_of_feasible"] if p else np.nan,
-                "ours_median_ms": ours.loc[method, "time_median_ms"],
-            }
-        )
-    return pd.DataFrame(rows)
-
-
-def figure2(per_problem: pd.DataFrame, cap_ms: float = 10.0):
-    """(a) share feasible within the cap, (b) time distributions, (c) relative cost."""
-    import matplotlib.pyplot as plt
-    import seaborn as sns
-
-    df = per_problem.copy()
-    df["time_ms"] = df["time_total"] * 1e3
-    df["within_cap"] = df["feasible"] & (df["time_ms"] <= cap_ms)
-    order = list(dict.fromkeys(df["method"]))
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
-    share = df.groupby("method", sort=False)["within_cap"].mean().reindex(order)
-    sns.barplot(x=share.values * 100, y=share.index, ax=axes[0], color="tab:blue")
-    axes[0].set(
-        xlabel=f"feasible within {cap_ms:g} ms [%]", ylabel="", xlim=(0, 100), title="(a) feasibility"
-    )
-    for i, v in enumerate(share.values):
-        axes[0].text(v * 100 + 1, i, f"{v:.1%}", va="center")
-    sns.boxplot(
-        data=df, x="time_ms", y="method", order=order, ax=axes[1], showfliers=False, color="tab:orange"
-    )
-    axes[1].axvline(cap_ms, color="k", ls="--", lw=1)
-    axes[1].set(xscale="log", xlabel="wall time, end to end [ms]", ylabel="", title="(b) solve time")
-    feas = df[df["feasible"]].copy()
-    feas["ratio"] = feas["cost"] / feas["cost_opt"]
-    sns.boxplot(
-        data=feas,
-        x="ratio",
-        y="method",
-        order=order,
-        ax=axes[2],
-        showfliers=True,
-        color="tab:green",
-        flierprops={"markersize": 2},
-    )
-    axes[2].set(xscale="log", xlabel="J / J* of the first feasible solution", ylabel="", title="(c) cost")
-    for ax in axes[1:]:
-        ax.set_yticklabels([])
-    fig.tight_layout()
-    return fig
-
-
-def figure3(table: pd.DataFrame):
-    """Share feasible within the cap against the number of obstacles, ours (solid) and the
-    reference (dashed), per horizon; and a heat map of ours."""
-    import matplotlib.pyplot as plt
-    import seaborn as sns
-
-    cnn = table[table["method"] == "CoCo (CNN)"]
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
-    for i, (steps, g) in enumerate(cnn.groupby("steps")):
-        color = f"C{i}"
-        g = g.sort_values("obstacles")
-        axes[0].plot(g["obstacles"], g["feasible_within_cap"], "o-", color=color, label=f"ours, N = {steps}")
-        if steps in REFERENCE_GENERALIZATION.index:
-            ref = REFERENCE_GENERALIZATION.loc[steps]
-            axes[0].plot(
-                ref.index, ref.values, "s--", color=color, alpha=0.6, label=f"reference, N = {steps}"
-            )
-    fixed = table[table["method"] == "CoCo (fixed-size)"]
-    if len(fixed):
-        axes[0].plot(fixed["obstacles"], fixed["feasible_within_cap"], "k*", ms=12, label="fixed-size CoCo")
-    axes[0].set(
-        xlabel="obstacles", ylabel="feasible within the cap", ylim=(0, 1.02), title="trained on 8 obstacles"
-    )
-    axes[0].legend(fontsize=8)
-    grid = cnn.pivot(index="steps", columns="obstacles", values="feasible_within_cap")
-    sns.heatmap(grid, annot=True, fmt=".3f", vmin=0.5, vmax=1.0, cmap="viridis", ax=axes[1])
-    axes[1].set(title="CoCo (CNN): share feasible within 10 ms")
-    fig.tight_layout()
-    return fig
-
-
-def generalization_vs_reference(table: pd.DataFrame) -> pd.DataFrame:
-    """Ours and the reference side by side, one row per horizon, ``ours / reference`` columns."""
-    cnn = table[table["method"] == "CoCo (CNN)"].pivot(
-        index="steps", columns="obstacles", values="feasible_within_cap"
-    )
-    ref = REFERENCE_GENERALIZATION.reindex(index=cnn.index, columns=cnn.columns)
-    return cnn.round(3).astype(str) + " / " + ref.astype(str)
-
-
-def plot_scene(ax, scene, x=None, config=None, title: str | None = None):
-    """A scene with its boxes, start, goal and (optionally) a trajectory."""
-    from matplotlib.patches import Rectangle
-
-    for j, (x0, x1, y0, y1) in enumerate(scene.boxes):
-        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="tab:blue", alpha=0.6))
-        ax.text((x0 + x1) / 2, (y0 + y1) / 2, str(j), ha="center", va="center", color="w", fontsize=8)
-    ax.plot(*scene.x0[:2], "go", label="start")
-    ax.plot(*scene.xg[:2], "r*", ms=12, label="goal")
-    if x is not None:
-        ax.plot(x[:, 0], x[:, 1], "k.-", label="trajectory")
-    if config is not None:
-        ax.set(xlim=(0, config.pos_max[0]), ylim=(0, config.pos_max[1]))
-    ax.set_aspect("equal")
-    if title:
-        ax.set_title(title)
-
-
-def learning_curves(models_dir: Path) -> pd.DataFrame:
-    frames = []
-    for path in sorted(Path(models_dir).glob("*.csv")):
-        df = pd.read_csv(path)
-        df["model"] = path.stem.split(".")[0]
-        frames.append(df)
-    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
-
-
-def model_metrics(models_dir: Path) -> pd.DataFrame:
-    rows = []
-    for path in sorted(Path(models_dir).glob("*.metrics.json")):
-        m = json.loads(path.read_text())
-        rows.append(
-            {"model": path.name.split(".")[0], **{k: v for k, v in m.items() if not isinstance(v, dict)}}
-        )
-    return pd.DataFrame(rows)
-
-
 def clean_notebook(src: Path, dst: Path) -> None:
     """Copy an executed notebook without what changes on every run: papermill's timestamps and
     durations (notebook and cell metadata), stderr streams (warnings quote absolute paths), and
@@ -382,12 +157,12 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m coco_core.report")
-    ap.add_argument("which", choices=["strategies", "dataset", "clean-notebook", "prepare-notebooks"])
+    ap.add_argument("which", choices=["clean-notebook", "prepare-notebooks"])
     ap.add_argument(
         "root",
         type=Path,
         nargs="+",
-        help="dataset folder (clean-notebook: the executed notebook; prepare-notebooks: the notebooks)",
+        help="the executed notebook (clean-notebook) or the notebooks",
     )
     ap.add_argument("--out", type=Path, required=True, help="output file (prepare-notebooks: folder)")
     ap.add_argument("--profile", default="ci", help="prepare-notebooks: the profile they run on")
@@ -397,21 +172,9 @@ def main(argv: list[str] | None = None) -> int:
             print(path)
         return 0
     if len(args.root) != 1:
-        ap.error(f"{args.which} takes one folder or notebook, got {len(args.root)}")
-    args.root = args.root[0]
+        ap.error(f"clean-notebook takes one notebook, got {len(args.root)}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    if args.which == "clean-notebook":
-        clean_notebook(args.root, args.out)
-    elif args.which == "strategies":
-        rep = strategy_report(load_dataset(args.root, "train"), load_dataset(args.root, "test"))
-        rep["dataset"] = str(args.root)
-        rep["seed"] = read_manifest(args.root)["seed"]
-        args.out.write_text(json.dumps(rep, indent=1) + "\n")
-        print(json.dumps(rep, indent=1))
-    else:
-        df = dataset_summary(args.root)
-        df.to_csv(args.out, index=False)
-        print(df.T.to_string())
+    clean_notebook(args.root[0], args.out)
     return 0
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from coco_core.data import generate
+from coco_core.systems.free_flyer.data import generate
 from tests.datasets import DATASETS
 
 

@@ -2,7 +2,7 @@
 
 import dataclasses
 
-from coco_core.data import make_profile
+from coco_core.systems.free_flyer.data import make_profile
 
 #: the data tests' profile; ``reference_root`` is it, generated with two workers
 REFERENCE_PROFILE = make_profile("ci", n=60, seed=3, shard_size=20)

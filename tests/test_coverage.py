@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from coco_core import train as train_mod
-from coco_core.coverage import overlap_pairs
-from coco_core.dagger import main as dagger_main
-from coco_core.data import load_dataset, load_rows, make_profile
 from coco_core.learn.checkpoint import load_predictor
+from coco_core.systems.free_flyer import train as train_mod
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.coverage import overlap_pairs
+from coco_core.systems.free_flyer.dagger import main as dagger_main
+from coco_core.systems.free_flyer.data import load_dataset, load_rows, make_profile
 from coco_core.systems.free_flyer.sampler import SamplerConfig, group_mode, sample_scene
 from coco_core.systems.free_flyer.strategies import StrategyDictionary
 
@@ -91,7 +91,7 @@ def test_extra_data_and_warm_start(tiny_root, tmp_path):
     first = load_predictor(a / "coco.pt")
     # warm start on a dataset with strategies the first model never saw: ids kept, classes added
     other = tmp_path / "other"
-    from coco_core.data import generate
+    from coco_core.systems.free_flyer.data import generate
 
     generate(make_profile("ci", n=40, seed=77, shard_size=50), other, workers=1, progress=False)
     assert train_mod.main(["--data", str(other), "--init", str(a / "coco.pt"), "--out", str(b), *common]) == 0

@@ -11,7 +11,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
-from coco_core.data import TIMING_COLUMNS, generate, load_dataset, load_rows, make_profile
+from coco_core.systems.free_flyer.data import TIMING_COLUMNS, generate, load_dataset, load_rows, make_profile
 from coco_core.systems.free_flyer.verify import is_feasible
 from tests.datasets import REFERENCE_PROFILE as PROFILE
 
@@ -52,7 +52,7 @@ def test_dataset_contents(reference):
 
 def _spy_spawns(monkeypatch) -> list:
     """The worker processes every LocalExecutor starts from now on."""
-    from coco_core import data
+    from coco_core.systems.free_flyer import data
 
     spawned, real_spawn = [], data.LocalExecutor._spawn
 
@@ -77,7 +77,7 @@ def test_same_dataset_with_one_worker(reference, tmp_path, monkeypatch):
 def test_workers_are_kept_between_runs_only_when_none_holds_a_task(monkeypatch):
     """A finished run leaves its workers to the next; a run stopped with problems in flight
     ends them (their replies must not reach the next run); close() ends what is left."""
-    from coco_core import data
+    from coco_core.systems.free_flyer import data
 
     spawned = _spy_spawns(monkeypatch)
     executor = data.LocalExecutor(PROFILE, workers=1, prefetch=2)
@@ -105,7 +105,7 @@ def test_resume_after_kill_equals_uninterrupted_run(reference, tmp_path):
     cmd = [
         sys.executable,
         "-m",
-        "coco_core.data",
+        "coco_core.systems.free_flyer.data",
         "generate",
         "--profile",
         "ci",
@@ -166,7 +166,7 @@ def test_dead_worker_is_retried_then_recorded(reference, tmp_path, monkeypatch):
 def test_worker_found_dead_when_sending_is_retried(monkeypatch):
     """A worker can die between two replies; the next send then hits a broken pipe. That must
     count as a death (problem retried), not end the run."""
-    from coco_core import data
+    from coco_core.systems.free_flyer import data
 
     spawned = _spy_spawns(monkeypatch)
     executor = data.LocalExecutor(PROFILE, workers=1, prefetch=1)
@@ -299,7 +299,7 @@ def test_generate_detects_and_resolves_a_corrupt_shard(reference, tmp_path, caps
 def test_audit_warns_on_an_unfinished_dataset(reference, tmp_path):
     import shutil
 
-    from coco_core.data import audit
+    from coco_core.systems.free_flyer.data import audit
 
     root = tmp_path / "d"
     shutil.copytree(reference, root)

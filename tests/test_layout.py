@@ -1,10 +1,10 @@
-"""The old module paths (before the free-flyer moved under coco_core/systems/free_flyer/) are
-the new modules under their old names: imports written for either layout get the same objects."""
+"""The package's shape, read from its imports with ``ast``: no import circle, the generic layers
+import no system, and no module at the package root serves one system only (documented
+public faces aside); and the committed checkpoints load by their registered kind."""
 
 from __future__ import annotations
 
-import importlib
-import pickle
+import ast
 import subprocess
 import sys
 from pathlib import Path
@@ -12,80 +12,124 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-MOVED = {
-    "config": "coco_core.systems.free_flyer.config",
-    "problem": "coco_core.systems.free_flyer.problem",
-    "micp": "coco_core.systems.free_flyer.micp",
-    "pinned": "coco_core.systems.free_flyer.pinned",
-    "sampler": "coco_core.systems.free_flyer.sampler",
-    "render": "coco_core.systems.free_flyer.render",
-    "verify": "coco_core.systems.free_flyer.verify",
-    "strategies": "coco_core.systems.free_flyer.strategies",
-    "online": "coco_core.systems.free_flyer.online",
-}
+PACKAGE = ROOT / "coco_core"
+#: the layers every system builds on: they may reach a system only through the registry
+GENERIC = ("generic", "learn", "native", "systems.base", "systems", "status", "solvers", "checks", "files")
+GENERIC += ("progress", "threads", "layout")
+#: documented public faces at the root that may serve one system (README: `from coco_core import
+#: FreeFlyerConfig, Scene`, `from coco_core.control import Controller`)
+FACES = ("coco_core", "coco_core.control")
 
 
-@pytest.mark.parametrize("old", sorted(MOVED))
-def test_an_old_module_path_is_the_moved_module(old):
-    import coco_core
-
-    module = importlib.import_module(f"coco_core.{old}")
-    assert module is importlib.import_module(MOVED[old])
-    assert getattr(coco_core, old) is module  # `from coco_core import verify` too
-
-
-def test_old_and_new_names_are_the_same_objects():
-    from coco_core.config import FreeFlyerConfig as OldConfig
-    from coco_core.learn.checkpoint import load_predictor
-    from coco_core.models import CocoCNN as OldCNN
-    from coco_core.models import load_predictor as old_load
-    from coco_core.online import OnlineSolver as OldSolver
-    from coco_core.problem import Scene as OldScene
-    from coco_core.systems.free_flyer.config import FreeFlyerConfig
-    from coco_core.systems.free_flyer.online import OnlineSolver
-    from coco_core.systems.free_flyer.predictors import CocoCNN
-    from coco_core.systems.free_flyer.problem import Scene
-
-    assert OldConfig is FreeFlyerConfig and OldScene is Scene and OldSolver is OnlineSolver
-    assert OldCNN is CocoCNN and old_load is load_predictor
+def _modules() -> dict[str, Path]:
+    out = {}
+    for path in PACKAGE.rglob("*.py"):
+        parts = list(path.relative_to(ROOT).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        out[".".join(parts)] = path
+    return out
 
 
-def test_every_name_of_the_old_models_module_is_its_new_home():
-    import coco_core.models as models
-    from coco_core.learn import checkpoint, numpy_engine, train_loop
-    from coco_core.systems.free_flyer import features, predictors
-
-    homes = [
-        (checkpoint, ("FORMAT", "KINDS", "load_predictor", "read_checkpoint", "from_checkpoint", "main")),
-        (checkpoint, ("save_atomic", "sha256_path", "write_sha256", "check_sha256", "config_differences")),
-        (train_loop, ("TrainSettings", "FitState", "EpochHook", "BatchHook", "_lr_at")),
-        (numpy_engine, ("NumpyMirror",)),
-        (features, ("scaled_states", "scaled_boxes", "problem_features")),
-        (predictors, ("Predictor", "TorchPredictor", "PerObstaclePredictor", "AssignmentPredictor", "mlp")),
-        (predictors, ("CocoCNN", "FixedSizeCoco", "RegressionBaseline", "KnnBaseline", "GlobalClassifier")),
-    ]
-    for module, names in homes:
-        for name in names:
-            assert getattr(models, name) is getattr(module, name), name
-    assert models._scene_arrays is features.scene_arrays
-    assert list(models.KINDS) == ["coco", "fixed", "regression", "knn", "global"]  # the old order
+def _imports(name: str, path: Path, modules: dict) -> set[str]:
+    """Every coco_core module ``name`` imports, at module level or inside a function."""
+    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join(up + ([base] if base else []))
+            found.add(base)
+            found |= {f"{base}.{a.name}" for a in node.names}
+    return {m for m in found if m in modules and m != name}
 
 
-def test_a_pickle_naming_an_old_path_loads():
-    from coco_core.systems.free_flyer.config import FreeFlyerConfig
-
-    config = FreeFlyerConfig(n_steps=4)
-    # protocol 0 names the class as text ("c<module>\n<name>\n"), so the module can be swapped
-    old = pickle.dumps(config, protocol=0).replace(
-        b"coco_core.systems.free_flyer.config", b"coco_core.config"
-    )
-    assert b"coco_core.config" in old and pickle.loads(old) == config
+def _graph() -> dict[str, set[str]]:
+    modules = _modules()
+    return {name: _imports(name, path, modules) for name, path in modules.items()}
 
 
-def test_the_old_checksum_command_writes_a_sidecar(tmp_path):
+def _circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    sys.setrecursionlimit(max(sys.getrecursionlimit(), 10_000))
+    for v in graph:
+        if v not in index:
+            visit(v)
+    return out
+
+
+def _system_of(module: str) -> str | None:
+    parts = module.split(".")
+    return parts[2] if len(parts) > 2 and parts[1] == "systems" and parts[2] != "base" else None
+
+
+def test_the_import_graph_reads_what_it_should():
+    """The reader finds known edges (so the checks below can fail)."""
+    graph = _graph()
+    assert "coco_core.systems.free_flyer.online" in graph["coco_core.control"]
+    assert "coco_core.systems.base" in graph["coco_core.generic.online"]
+    assert _circles({"a": {"b"}, "b": {"a"}, "c": {"a"}}) == [["a", "b"]]
+
+
+def test_no_import_circle():
+    assert _circles(_graph()) == []
+
+
+def test_the_generic_layers_import_no_system():
+    bad = {}
+    for name, deps in _graph().items():
+        short = name.removeprefix("coco_core.")
+        if short in GENERIC or any(short.startswith(f"{g}.") for g in GENERIC if g != "systems"):
+            systems = sorted(d for d in deps if _system_of(d))
+            if systems:
+                bad[name] = systems
+    assert bad == {}
+
+
+def test_no_root_module_serves_one_system_only():
+    """A module at the package root that imports exactly one system belongs under that system."""
+    bad = {}
+    for name, deps in _graph().items():
+        if name.count(".") != 1 or name in FACES:
+            continue
+        systems = {_system_of(d) for d in deps} - {None}
+        if len(systems) == 1:
+            bad[name] = systems
+    assert bad == {}
+
+
+def test_the_checksum_command_writes_a_sidecar(tmp_path):
     path = tmp_path / "file.pt"
     path.write_bytes(b"not a checkpoint, only bytes to hash")
-    subprocess.run([sys.executable, "-m", "coco_core.models", "checksum", str(path)], cwd=ROOT, check=True)
+    cmd = [sys.executable, "-m", "coco_core.learn.checkpoint", "checksum", str(path)]
+    subprocess.run(cmd, cwd=ROOT, check=True)
     assert (tmp_path / "file.pt.sha256").read_text().endswith("  file.pt\n")
 
 

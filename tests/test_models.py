@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 import torch
 
-from coco_core.data import load_dataset
 from coco_core.learn.checkpoint import KINDS, load_predictor, read_checkpoint
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.data import load_dataset
 from coco_core.systems.free_flyer.predictors import CocoCNN, FixedSizeCoco
 from coco_core.systems.free_flyer.problem import N_FACES
 from coco_core.systems.free_flyer.sampler import sample_scene

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from coco_core.__main__ import solve_lines
-from coco_core.data import load_dataset
-from coco_core.evaluate import ScipCapped, run_method, summarize
 from coco_core.learn.protocols import AssignmentRanker, ObstacleRanker
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.data import load_dataset
+from coco_core.systems.free_flyer.evaluate import ScipCapped, run_method, summarize
 from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver, best_first, compatible_first
 from coco_core.systems.free_flyer.strategies import StrategyDictionary, strategy_masks
 from coco_core.systems.free_flyer.verify import verify

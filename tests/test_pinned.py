@@ -61,7 +61,7 @@ def test_condensed_known_answers():
     root = Path("data/paper")
     if not (root / "manifest.json").exists():
         pytest.skip("the paper's data set is not here")
-    from coco_core.data import load_dataset
+    from coco_core.systems.free_flyer.data import load_dataset
 
     test = load_dataset(root, "test")
     n_obs = test.obstacles.shape[1]

@@ -14,7 +14,7 @@ import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
 from coco_core import htmlcheck, layout, report  # noqa: E402
-from coco_core.train import same_outcome  # noqa: E402
+from coco_core.systems.free_flyer.train import same_outcome  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from coco_core.data import load_dataset
+from coco_core.systems.free_flyer.data import load_dataset
 from coco_core.systems.free_flyer.pinned import PinnedProblem
 from coco_core.systems.free_flyer.strategies import (
     StrategyDictionary,

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from coco_core import train as train_mod
-from coco_core.data import load_dataset
 from coco_core.learn.checkpoint import load_predictor, read_checkpoint
+from coco_core.systems.free_flyer import train as train_mod
+from coco_core.systems.free_flyer.data import load_dataset
 
 torch.set_num_threads(1)
 
@@ -127,7 +127,7 @@ def test_interruption_keeps_the_best_checkpoint(root, tmp_path, monkeypatch):
     ],
 )
 def test_bad_train_arguments_are_clear_errors(extra, match, capsys):
-    from coco_core.train import parse_args
+    from coco_core.systems.free_flyer.train import parse_args
 
     with pytest.raises(SystemExit) as exc:
         parse_args(["--data", "d", "--out", "o", *extra])

@@ -135,7 +135,7 @@ def load_predictor(path: str | Path, config: Any = None) -> Any:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m coco_core.models checksum FILE...``: write each checkpoint's sha256 sidecar."""
+    """``python -m coco_core.learn.checkpoint checksum FILE...``: write each checkpoint's sha256 sidecar."""
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m coco_core.models")
@@ -149,3 +149,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         print(write_sha256(path))
     return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

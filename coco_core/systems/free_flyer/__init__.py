@@ -3,11 +3,14 @@
 
 ``config`` (:class:`FreeFlyerConfig`), ``problem`` (:class:`Scene`, the one
 :class:`Formulation`), ``micp`` (SCIP, the ground truth), ``pinned`` (Clarabel with the binaries
-pinned, and the position screen), ``verify`` (the independent checker), ``sampler``, ``render``
-(the CNN's images), ``strategies`` (per-obstacle strategy classes), ``features`` and
-``predictors`` (CoCo and the baselines, on :mod:`coco_core.learn`), ``online`` (the online
-solver) and ``system`` (the adapter to :mod:`coco_core.systems.base`). Its datasets are
-:mod:`coco_core.data`.
+pinned, and the position screen), ``verify`` (the independent checker), ``solution`` (the
+result record), ``sampler``, ``render`` (the CNN's images), ``strategies`` (per-obstacle
+strategy classes), ``features`` and ``predictors`` (CoCo and the baselines, on
+:mod:`coco_core.learn`), ``online`` (the online solver), ``system`` (the adapter to
+:mod:`coco_core.systems.base`), ``data/`` (its datasets), ``train``, ``evaluate`` (Figures 2
+and 3), ``closed_loop``, ``dagger``, ``coverage``, ``figures`` (the notebooks' tables and
+figures), ``bench`` and ``solver_candidates`` (benchmarks). The controller's public face is
+:mod:`coco_core.control`.
 """
 
 from coco_core.systems import register

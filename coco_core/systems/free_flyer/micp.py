@@ -15,10 +15,10 @@ import weakref
 import numpy as np
 import scipy.sparse as sp
 
-from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT, Solution
 from coco_core.solvers import ScipSettings, set_limits  # noqa: F401 - re-exported
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.problem import N_FACES, Formulation, Scene, Structure
+from coco_core.systems.free_flyer.solution import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT, Solution
 
 _ROWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 

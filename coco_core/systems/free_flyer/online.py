@@ -108,10 +108,10 @@ class OnlineResult:
     """What a control loop gets back. ``status``: feasible (a verified feasible trajectory: the
     optimum of its pinned problem, not certified globally optimal; every answer of
     :class:`OnlineSolver`), optimal (verified and certified globally optimal: only a global
-    solver such as :class:`coco_core.evaluate.ScipCapped` gives it), infeasible (proved: the
-    start breaks every face of a box, so no strategy can hold), no_candidate (every candidate
-    failed; nothing is proved about the MICP), time_limit (the budget ran out before any
-    feasible answer) or error
+    solver such as :class:`coco_core.systems.free_flyer.evaluate.ScipCapped` gives it),
+    infeasible (proved: the start breaks every face of a box, so no strategy can hold),
+    no_candidate (every candidate failed; nothing is proved about the MICP), time_limit (the
+    budget ran out before any feasible answer) or error
     (``info["error"]`` says why). ``late``: the answer (feasible or optimal) is reported,
     but it came after the time budget, i.e. too late for its control period."""
 

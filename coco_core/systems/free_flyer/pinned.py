@@ -40,7 +40,6 @@ import numpy as np
 import scipy.sparse as sp
 
 from coco_core import native
-from coco_core.solution import ERROR, INFEASIBLE, OPTIMAL, Solution
 from coco_core.solvers import ClarabelSettings
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.problem import (
@@ -54,6 +53,7 @@ from coco_core.systems.free_flyer.problem import (
     dynamics,
     face_table,
 )
+from coco_core.systems.free_flyer.solution import ERROR, INFEASIBLE, OPTIMAL, Solution
 
 _SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
 _INFEASIBLE = {clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible}

@@ -1,8 +1,8 @@
 """Strategy predictors: CoCo (the CNN and the fixed-size MLP) and three baselines, one interface.
 
 Every predictor is built from a :class:`FreeFlyerConfig`, learns from a training
-:class:`~coco_core.data.Dataset` with ``fit``, scores itself on held-out data with ``evaluate``
-and travels as one checkpoint file (``save`` /
+:class:`~coco_core.systems.free_flyer.data.Dataset` with ``fit``, scores itself on held-out data with
+``evaluate`` and travels as one checkpoint file (``save`` /
 :func:`~coco_core.learn.checkpoint.load_predictor`, which finds the class by its registered
 ``kind``). Two kinds of output feed the online solver:
 
@@ -33,7 +33,6 @@ from torch import nn
 from torch.nn import functional as F
 
 from coco_core import __version__
-from coco_core.data import Dataset
 from coco_core.learn.checkpoint import (
     FORMAT,
     FORMAT_VERSION,
@@ -47,6 +46,7 @@ from coco_core.learn.numpy_engine import NumpyMirror
 from coco_core.learn.protocols import AssignmentRanker, ObstacleRanker
 from coco_core.learn.train_loop import FitState, TorchFit, TrainSettings
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.data import Dataset
 from coco_core.systems.free_flyer.features import (
     obstacle_extras,
     problem_features,

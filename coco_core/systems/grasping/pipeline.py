@@ -469,9 +469,7 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--n-scip", type=int, default=30, help="uncapped SCIP on the first N test problems per distribution"
     )
-    ap.add_argument(
-        "--n-scip-rand", type=int, default=10, help="the same for softmax(rand)"
-    )
+    ap.add_argument("--n-scip-rand", type=int, default=10, help="the same for softmax(rand)")
     ap.add_argument("--n-scip-capped", type=int, default=200)
     ap.add_argument("--scip-cap", type=float, default=0.1, help="seconds")
     ap.add_argument("--epochs", type=int, default=40)

@@ -1,5 +1,5 @@
 """Benchmarks behind the README's tables:
-``python -m coco_core.bench {micp,online-solve,profile,pinned,online,agree,stages}``.
+``python -m coco_core.systems.free_flyer.bench {micp,online-solve,profile,pinned,online,agree,stages}``.
 
 Timings are wall-clock, one thread, on whatever machine runs them; each CSV row carries the
 machine description so tables from different machines are never mixed silently.
@@ -103,8 +103,8 @@ def bench_online_solve(data_root: Path, n: int, progress: bool = True) -> pd.Dat
     """Pinned solves of the problems' own strategies (feasible) and of other problems'
     strategies that turn out infeasible, timed directly and through cvxpy; and, for those
     infeasible ones, the position screen: how many it rejects without a solve, and how fast."""
-    from coco_core.data import load_dataset
     from coco_core.progress import progress as show
+    from coco_core.systems.free_flyer.data import load_dataset
 
     test = load_dataset(data_root, "test")
     cfg, n_obs = test.config, test.obstacles.shape[1]
@@ -161,9 +161,9 @@ def bench_profile(data_root: Path, model: Path, n: int, progress: bool = True) -
     """CoCo's answer split into stages, per problem, on the first n test problems: the scene
     load (pinned problem and screen), rendering, the forward pass with screening and
     enumeration, the convex solves, the verification (one row per stage, median and p99)."""
-    from coco_core.data import load_dataset
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
+    from coco_core.systems.free_flyer.data import load_dataset
     from coco_core.systems.free_flyer.online import OnlineSolver
 
     test = load_dataset(data_root, "test")
@@ -192,8 +192,8 @@ def bench_pinned(data_root: Path, n: int, progress: bool = True) -> pd.DataFrame
     side by side on the same n candidates: each test problem's own strategy and another
     problem's (often infeasible), neither screened, in alternating order. Agreement: the same
     verdict, and costs within 1e-6 relative; every condensed optimum is verified."""
-    from coco_core.data import load_dataset
     from coco_core.progress import progress as show
+    from coco_core.systems.free_flyer.data import load_dataset
     from coco_core.systems.free_flyer.verify import verify
     from coco_core.threads import limit_threads
 
@@ -242,9 +242,9 @@ def bench_pinned_candidates(data_root: Path, n: int, progress: bool = True) -> p
     right-hand side. Agreement with the current path: the same verdict (a candidate's
     "failed" counts as a disagreement on a feasible candidate and as no verdict on an
     infeasible one), costs within 1e-6 relative, every optimum verified."""
-    from coco_core.data import load_dataset
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer import solver_candidates as sc
+    from coco_core.systems.free_flyer.data import load_dataset
     from coco_core.systems.free_flyer.verify import verify
     from coco_core.threads import limit_threads
 
@@ -322,9 +322,9 @@ def bench_online(data_root: Path, model: Path, n: int, out: Path, progress: bool
     time per answer (median, p99), feasible share, and the ratio of SCIP's median to CoCo's.
     Each block's rows are appended to ``<out stem>_per_problem.csv`` as it is done, so an
     interrupted run resumes there."""
-    from coco_core.data import load_dataset
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
+    from coco_core.systems.free_flyer.data import load_dataset
     from coco_core.systems.free_flyer.online import OnlineSolver
 
     test = load_dataset(data_root, "test")
@@ -391,9 +391,9 @@ def online_answers(data_root: Path, model: Path, n: int, progress: bool = True) 
     """CoCo's answer on the first n test problems with no wall-clock budget (so the answers do
     not depend on the machine's speed): status, cost and counts per problem. Two runs of this
     (before and after a change to the online path) must agree: see :func:`compare_answers`."""
-    from coco_core.data import load_dataset
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
+    from coco_core.systems.free_flyer.data import load_dataset
     from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
 
     test = load_dataset(data_root, "test")
@@ -437,11 +437,41 @@ def compare_answers(new: pd.DataFrame, ref: pd.DataFrame, rtol: float = 1e-9) ->
     )
 
 
+#: the modules of the online path by role, each under the paths it has had (newest first), so
+#: that bench-ab can import a tree from before or after a move
+ONLINE_MODULES = {
+    "data": ("coco_core.systems.free_flyer.data", "coco_core.data"),
+    "models": ("coco_core.learn.checkpoint", "coco_core.models"),
+    "online": ("coco_core.systems.free_flyer.online", "coco_core.online"),
+    "pinned": ("coco_core.systems.free_flyer.pinned", "coco_core.pinned"),
+    "problem": ("coco_core.systems.free_flyer.problem", "coco_core.problem"),
+    "verify": ("coco_core.systems.free_flyer.verify", "coco_core.verify"),
+    "render": ("coco_core.systems.free_flyer.render", "coco_core.render"),
+}
+
+
+def _online_modules() -> dict:
+    """Role -> module, for the tree that is ``coco_core`` now (the first path that imports)."""
+    import importlib
+
+    mods = {}
+    for role, paths in ONLINE_MODULES.items():
+        for path in paths:
+            try:
+                mods[role] = importlib.import_module(path)
+                break
+            except ModuleNotFoundError as exc:
+                if not path.startswith(str(exc.name)):
+                    raise
+        else:
+            raise ModuleNotFoundError(f"none of {paths} imports in this tree")
+    return mods
+
+
 def _tree_at(rev: str) -> dict:
     """The modules of ``coco_core`` as of git revision ``rev``, imported beside the current ones
     (extracted to build/ab/<rev>; every module the online path uses is imported while that tree
     is ``coco_core``, then renamed, so its functions keep their own tree's globals)."""
-    import importlib
     import subprocess
     import sys
 
@@ -456,8 +486,7 @@ def _tree_at(rev: str) -> dict:
         del sys.modules[k]
     sys.path.insert(0, str(root))
     try:
-        names = ("data", "models", "online", "pinned", "problem", "verify", "render")
-        mods = {name: importlib.import_module(f"coco_core.{name}") for name in names}
+        mods = _online_modules()
     finally:
         sys.path.remove(str(root))
         for k in [k for k in sys.modules if k == "coco_core" or k.startswith("coco_core.")]:
@@ -473,14 +502,12 @@ def bench_ab(data_root: Path, model: Path, n: int, ref: str, progress: bool = Tr
     the first candidate (forward pass, screen, enumeration), the first candidate's pinned
     solve, the verification of its answer, and the whole ``OnlineSolver.solve``. Medians
     and p99 in microseconds, one row per (stage, tree)."""
-    import importlib
 
     from coco_core.progress import progress as show
     from coco_core.threads import limit_threads
 
     limit_threads()
-    names = ("data", "models", "online", "verify")
-    trees = {"ref": _tree_at(ref), "new": {k: importlib.import_module(f"coco_core.{k}") for k in names}}
+    trees = {"ref": _tree_at(ref), "new": _online_modules()}
     sides = {}
     for name, m in trees.items():
         test = m["data"].load_dataset(data_root, "test")
@@ -532,7 +559,7 @@ def bench_ab(data_root: Path, model: Path, n: int, ref: str, progress: bool = Tr
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m coco_core.bench")
+    ap = argparse.ArgumentParser(prog="python -m coco_core.systems.free_flyer.bench")
     ap.add_argument(
         "which",
         choices=["micp", "online-solve", "profile", "pinned", "pinned-candidates", "online", "agree", "ab"],

@@ -1,7 +1,8 @@
 """Closed-loop data (DAgger): roll the controller out on training scenes, label the states it
 visits with SCIP, store them as a dataset that training can add (``train --extra``).
 
-``python -m coco_core.dagger rollout --model M --round R --data D [--data D2] --out data/dagger/...``
+``python -m coco_core.systems.free_flyer.dagger rollout --model M --round R --data D [--data D2]
+--out data/dagger/...``
 
 Each round rolls the controller (:class:`coco_core.control.Controller` with the CoCo planner of
 checkpoint ``M``) out for ``--steps`` steps from the starts of ``--episodes`` training scenes,
@@ -30,11 +31,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from coco_core.control import STATE_TOL
-from coco_core.data import SCHEMA, Profile, load_dataset, solver_info
-from coco_core.data.store import _row, _sha256, _write_atomic
-from coco_core.solution import ERROR, SOLUTION_STATUSES
+from coco_core.systems.free_flyer.data import SCHEMA, Profile, load_dataset, solver_info
+from coco_core.systems.free_flyer.data.store import _row, _sha256, _write_atomic
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.problem import Scene, Structure
+from coco_core.systems.free_flyer.solution import ERROR, SOLUTION_STATUSES
 
 GOAL_POS, GOAL_SPEED = 0.05, 0.02
 SHARD = 2000
@@ -63,9 +64,9 @@ def pick_scenes(roots: list[Path], episodes: int, seed: int, round_: int) -> lis
 
 def collect_states(model: Path, roots: list[Path], episodes: int, steps: int, seed: int, round_: int):
     """Roll the controller out; one row per visited state (DataFrame)."""
-    from coco_core.closed_loop import run_episode
     from coco_core.control import CocoPlanner, Controller
     from coco_core.learn.checkpoint import load_predictor
+    from coco_core.systems.free_flyer.closed_loop import run_episode
 
     ctl = Controller(CocoPlanner(load_predictor(model)))
     data = {root: load_dataset(root, "train") for root in roots}
@@ -211,7 +212,9 @@ def rollout_round(args: argparse.Namespace) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m coco_core.dagger", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m coco_core.systems.free_flyer.dagger", description=__doc__.split("\n")[0]
+    )
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("rollout", help="one DAgger round: roll out, label with SCIP, write a dataset")
     r.add_argument("--model", type=Path, required=True, help="the CoCo checkpoint that drives")

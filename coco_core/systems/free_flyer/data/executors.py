@@ -11,8 +11,8 @@ from collections.abc import Iterator
 from multiprocessing.connection import wait
 from pathlib import Path
 
-from coco_core.data.profiles import SPLITS, Profile
-from coco_core.data.store import _row
+from coco_core.systems.free_flyer.data.profiles import SPLITS, Profile
+from coco_core.systems.free_flyer.data.store import _row
 from coco_core.systems.free_flyer.micp import solve_micp
 from coco_core.systems.free_flyer.problem import Scene, Structure
 from coco_core.systems.free_flyer.sampler import sample_scene

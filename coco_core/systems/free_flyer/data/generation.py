@@ -1,4 +1,4 @@
-"""Generation: deterministic, sharded, resumable (see :mod:`coco_core.data`)."""
+"""Generation: deterministic, sharded, resumable (see :mod:`coco_core.systems.free_flyer.data`)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from coco_core.data.executors import DaskExecutor, LocalExecutor
-from coco_core.data.profiles import SPLITS, Profile
-from coco_core.data.store import Store
-from coco_core.solution import OPTIMAL
+from coco_core.systems.free_flyer.data.executors import DaskExecutor, LocalExecutor
+from coco_core.systems.free_flyer.data.profiles import SPLITS, Profile
+from coco_core.systems.free_flyer.data.store import Store
+from coco_core.systems.free_flyer.solution import OPTIMAL
 
 
 class _Plan:

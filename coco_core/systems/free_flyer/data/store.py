@@ -12,11 +12,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from coco_core import __version__
-from coco_core.data.profiles import SPLITS, Profile
 from coco_core.files import acquire_writer_lock, release_writer_lock
 from coco_core.files import sha256_file as _sha256
-from coco_core.solution import ERROR, SOLUTION_STATUSES, Solution
+from coco_core.systems.free_flyer.data.profiles import SPLITS, Profile
 from coco_core.systems.free_flyer.problem import Scene
+from coco_core.systems.free_flyer.solution import ERROR, SOLUTION_STATUSES, Solution
 
 TIMING_COLUMNS = ("solve_time", "build_time")
 

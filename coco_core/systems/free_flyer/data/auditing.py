@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from coco_core.data.load import load_rows, read_manifest
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.data.load import load_rows, read_manifest
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.problem import Scene
 
@@ -22,7 +22,7 @@ def audit(root: Path, sample: int = 200, seed: int = 0, progress: bool = True) -
     if not manifest.get("complete"):
         warnings.warn(
             f"{root}: the dataset is unfinished (manifest not complete): auditing only the shards "
-            "written so far; run `python -m coco_core.data generate` again to finish it",
+            "written so far; run `python -m coco_core.systems.free_flyer.data generate` again to finish it",
             stacklevel=2,
         )
     cfg = FreeFlyerConfig.from_dict(manifest["config"])

@@ -1,6 +1,6 @@
 """Train strategy predictors on a generated dataset; keep the best checkpoint by validation.
 
-``python -m coco_core.train --data data/<profile> --model coco --out models/<profile>``
+``python -m coco_core.systems.free_flyer.train --data data/<profile> --model coco --out models/<profile>``
 
 The validation split is carved from the training split only, by sampler group (problems that
 share a box set stay on one side, so validation never sees a training box set), seeded. Per
@@ -32,11 +32,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from coco_core.data import Dataset, concat_datasets, fingerprint, load_dataset, read_manifest
 from coco_core.learn.checkpoint import KINDS, from_checkpoint, read_checkpoint
 from coco_core.learn.protocols import ObstacleRanker
 from coco_core.learn.train_loop import FitState
 from coco_core.progress import progress
+from coco_core.systems.free_flyer.data import (
+    Dataset,
+    concat_datasets,
+    fingerprint,
+    load_dataset,
+    read_manifest,
+)
 from coco_core.systems.free_flyer.predictors import (
     AssignmentPredictor,
     PerObstaclePredictor,
@@ -324,7 +330,9 @@ def trained_on(out: Path, kind: str, args: argparse.Namespace) -> bool:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m coco_core.train", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m coco_core.systems.free_flyer.train", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("--data", type=Path, required=True, help="dataset directory (data/<profile>)")
     ap.add_argument("--model", choices=[*ORDER, "all"], default="coco")
     ap.add_argument("--out", type=Path, required=True, help="output directory (models/<profile>)")

@@ -18,12 +18,13 @@ moment they arrive; a killed run loses only what was in flight.
 By concept: :mod:`.profiles` (what a dataset is), :mod:`.executors` (solving: local worker
 processes or dask), :mod:`.store` (the row schema, journal, shards and manifest),
 :mod:`.generation`, :mod:`.load` (:class:`Dataset` and the checked loaders), :mod:`.auditing`
-and :mod:`.cli` (``python -m coco_core.data generate|audit``). Every name is re-exported here.
+and :mod:`.cli` (``python -m coco_core.systems.free_flyer.data generate|audit``). Every name is
+re-exported here.
 """
 
-from coco_core.data.auditing import audit
-from coco_core.data.cli import main
-from coco_core.data.executors import (
+from coco_core.systems.free_flyer.data.auditing import audit
+from coco_core.systems.free_flyer.data.cli import main
+from coco_core.systems.free_flyer.data.executors import (
     _STRUCTURES,
     DaskExecutor,
     LocalExecutor,
@@ -34,8 +35,8 @@ from coco_core.data.executors import (
     error_row,
     solve_problem,
 )
-from coco_core.data.generation import _Plan, _summary, generate
-from coco_core.data.load import (
+from coco_core.systems.free_flyer.data.generation import _Plan, _summary, generate
+from coco_core.systems.free_flyer.data.load import (
     Dataset,
     _shard_tables,
     _stack,
@@ -45,8 +46,8 @@ from coco_core.data.load import (
     load_rows,
     read_manifest,
 )
-from coco_core.data.profiles import PROFILES, SPLITS, Profile, make_profile
-from coco_core.data.store import (
+from coco_core.systems.free_flyer.data.profiles import PROFILES, SPLITS, Profile, make_profile
+from coco_core.systems.free_flyer.data.store import (
     SCHEMA,
     TIMING_COLUMNS,
     Store,

@@ -2,7 +2,7 @@
 overlap-heavy split (the ``cover`` profiles' test split: boxes from the reference's older
 generators, overlapping and past the table edge, its own seed), and the closed loop.
 
-``python -m coco_core.coverage --out results/coverage`` writes, per (model, test set), a
+``python -m coco_core.systems.free_flyer.coverage --out results/coverage`` writes, per (model, test set), a
 per-problem (or per-step) Parquet file under ``<out>/`` (a finished one is skipped: the run
 resumes) and the tables ``<out>/summary.csv`` (one row per model and test set) and
 ``<out>/by_overlap.csv`` (the single-solve splits, by whether a scene holds an overlapping box
@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from coco_core.evaluate import run_method, summarize
 from coco_core.status import OPTIMAL_RTOL
+from coco_core.systems.free_flyer.evaluate import run_method, summarize
 
 ROOT = Path(__file__).resolve().parent.parent
 CAP = 0.010
@@ -72,8 +72,8 @@ def _write(df: pd.DataFrame, path: Path) -> None:
 
 def single_solve(model: Model, set_name: str, root: str, out: Path, n: int | None) -> pd.DataFrame:
     """Per-problem records of the online solver with this model on a test split."""
-    from coco_core.data import load_dataset
     from coco_core.learn.checkpoint import load_predictor
+    from coco_core.systems.free_flyer.data import load_dataset
     from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
 
     path = out / f"{model.name}__{set_name}.parquet"
@@ -95,10 +95,10 @@ def single_solve(model: Model, set_name: str, root: str, out: Path, n: int | Non
 
 def closed_loop(model: Model, set_name: str, root: str, out: Path, scenes: int, steps: int) -> pd.DataFrame:
     """Per-step records of the controller with this model on the first test scenes."""
-    from coco_core.closed_loop import run_episodes
     from coco_core.control import CocoPlanner, Controller
-    from coco_core.data import load_dataset
     from coco_core.learn.checkpoint import load_predictor
+    from coco_core.systems.free_flyer.closed_loop import run_episodes
+    from coco_core.systems.free_flyer.data import load_dataset
 
     path = out / f"{model.name}__loop_{set_name}.parquet"
     if path.exists():
@@ -127,7 +127,7 @@ def single_row(model: Model, set_name: str, df: pd.DataFrame) -> dict:
 
 
 def loop_row(model: Model, set_name: str, steps: pd.DataFrame, xg_of: dict, config) -> dict:
-    from coco_core.closed_loop import episodes_of
+    from coco_core.systems.free_flyer.closed_loop import episodes_of
 
     run = steps[steps["status"] != "end"]
     eps = episodes_of(steps, config, xg_of)
@@ -177,7 +177,9 @@ def by_overlap(df: pd.DataFrame) -> list[dict]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m coco_core.coverage", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m coco_core.systems.free_flyer.coverage", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "coverage")
     ap.add_argument("--models", nargs="*", default=None, help="default: every model whose checkpoint exists")
     ap.add_argument("--n", type=int, default=None, help="test problems per split (default: all)")
@@ -185,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=40, help="closed-loop steps per episode")
     ap.add_argument("--no-loop", action="store_true", help="skip the closed loop")
     args = ap.parse_args(argv)
-    from coco_core.data import load_dataset
+    from coco_core.systems.free_flyer.data import load_dataset
     from coco_core.threads import limit_threads
 
     known = {m.name: m for m in MODELS}

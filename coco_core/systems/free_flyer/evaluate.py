@@ -20,12 +20,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from coco_core.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.status import OPTIMAL_RTOL
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.online import OnlineResult, OnlineSettings, OnlineSolver
 from coco_core.systems.free_flyer.problem import Scene, Structure
+from coco_core.systems.free_flyer.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.systems.free_flyer.verify import verify
 
 #: A feasible solution counts as globally optimal within this relative cost.
@@ -181,9 +181,9 @@ def generalization(
 
     Returns (one row per cell and method, per-problem records).
     """
-    from coco_core.data import load_dataset
     from coco_core.learn.checkpoint import load_predictor
-    from coco_core.report import REFERENCE_GENERALIZATION
+    from coco_core.systems.free_flyer.data import load_dataset
+    from coco_core.systems.free_flyer.figures import REFERENCE_GENERALIZATION
 
     models = [load_predictor(p) for p in model_paths]
     rows, frames = [], []
@@ -223,9 +223,11 @@ def generalization(
 
 
 def main(argv: list[str] | None = None) -> int:
-    from coco_core.data import load_dataset
+    from coco_core.systems.free_flyer.data import load_dataset
 
-    ap = argparse.ArgumentParser(prog="python -m coco_core.evaluate", description="Figure 2 benchmark")
+    ap = argparse.ArgumentParser(
+        prog="python -m coco_core.systems.free_flyer.evaluate", description="Figure 2 benchmark"
+    )
     ap.add_argument("--data", type=Path, default=Path("data/paper"))
     ap.add_argument("--models", type=Path, default=None, help="default: models/<data dir name>")
     ap.add_argument("--n", type=int, default=None, help="test problems (default: all)")
@@ -325,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
         "n": int(summary["n"].max()),
         "settings": settings.__dict__,
     }
-    from coco_core.bench import machine
+    from coco_core.systems.free_flyer.bench import machine
 
     meta["machine"] = machine()
     (args.out / f"{args.tag}_meta.json").write_text(json.dumps(meta, indent=1) + "\n")

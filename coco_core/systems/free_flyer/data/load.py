@@ -14,11 +14,11 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from coco_core.data.profiles import SPLITS
-from coco_core.data.store import _sha256
-from coco_core.solution import OPTIMAL
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.data.profiles import SPLITS
+from coco_core.systems.free_flyer.data.store import _sha256
 from coco_core.systems.free_flyer.problem import Scene
+from coco_core.systems.free_flyer.solution import OPTIMAL
 
 
 @dataclass
@@ -128,7 +128,10 @@ def load_dataset(root: Path, split: str = "train", config: FreeFlyerConfig | Non
     if config is not None and stored != config:
         raise ValueError(f"{root} was solved under config {stored}, not {config}")
     if not manifest.get("complete"):
-        raise ValueError(f"{root}: generation has not finished; rerun `python -m coco_core.data generate`")
+        raise ValueError(
+            f"{root}: generation has not finished; rerun "
+            "`python -m coco_core.systems.free_flyer.data generate`"
+        )
     t = pa.concat_tables(_shard_tables(root, manifest, split))
     mask = pa.compute.equal(t["status"], OPTIMAL)
     t = t.filter(mask).sort_by("index").slice(0, manifest["targets"][split])

@@ -1,6 +1,6 @@
 """Closed-loop benchmark: controllers driving the free-flyer through test scenes, step by step.
 
-``python -m coco_core.closed_loop --profile paper`` runs every controller on the first
+``python -m coco_core.systems.free_flyer.closed_loop --profile paper`` runs every controller on the first
 ``--scenes`` feasible problems of the path-safe test split (``data/path``), ``--steps`` steps
 each, on the exact zero-order-hold plant, and writes ``<out>/closed_loop.csv`` (one row per
 controller) and ``<out>/closed_loop/<controller>.parquet`` (one row per step). A controller
@@ -221,7 +221,9 @@ def summarize(
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m coco_core.closed_loop", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m coco_core.systems.free_flyer.closed_loop", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("--profile", choices=sorted(PROFILES), default="ci")
     ap.add_argument(
         "--data", type=Path, default=ROOT / "data" / "path", help="path-safe dataset (test split)"
@@ -233,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--force", action="store_true", help="rerun controllers already done")
     args = ap.parse_args(argv)
 
-    from coco_core.data import load_dataset, read_manifest
+    from coco_core.systems.free_flyer.data import load_dataset, read_manifest
 
     prof = PROFILES[args.profile]
     n_scenes = args.scenes or prof.scenes

@@ -1,4 +1,4 @@
-"""``python -m coco_core.data generate|audit``: the dataset command line."""
+"""``python -m coco_core.systems.free_flyer.data generate|audit``: the dataset command line."""
 
 from __future__ import annotations
 
@@ -6,14 +6,16 @@ import argparse
 import json
 from pathlib import Path
 
-from coco_core import data
-from coco_core.data.auditing import audit
-from coco_core.data.generation import generate
-from coco_core.data.profiles import PROFILES, make_profile
+from coco_core.systems.free_flyer.data.auditing import audit
+from coco_core.systems.free_flyer.data.generation import generate
+from coco_core.systems.free_flyer.data.profiles import PROFILES, make_profile
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m coco_core.data", description=data.__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m coco_core.systems.free_flyer.data",
+        description="Datasets of solved MICPs: generate (resumable) or audit.",
+    )
     sub = ap.add_subparsers(dest="cmd", required=True)
     g = sub.add_parser("generate", help="generate or resume a dataset")
     g.add_argument("--profile", choices=sorted(PROFILES), default="ci")

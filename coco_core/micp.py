@@ -1,8 +1,0 @@
-"""Moved to :mod:`coco_core.systems.free_flyer.micp`: this module is that one under its old name
-(an alias in ``sys.modules``), so old imports, monkeypatches and pickles keep working."""
-
-import sys
-
-from coco_core.systems.free_flyer import micp as _moved
-
-sys.modules[__name__] = _moved
