@@ -6,10 +6,11 @@ import pytest
 
 from coco_core.__main__ import solve_lines
 from coco_core.learn.protocols import AssignmentRanker, ObstacleRanker
+from coco_core.online.candidates import best_first, compatible_first, screen_classes
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.data import load_dataset
 from coco_core.systems.free_flyer.evaluate import ScipCapped, run_method, summarize
-from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver, best_first, compatible_first
+from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
 from coco_core.systems.free_flyer.strategies import StrategyDictionary, strategy_masks
 from coco_core.systems.free_flyer.verify import verify
 
@@ -186,7 +187,6 @@ def test_the_solver_dispatches_on_the_declared_ranking_protocol(data):
 def test_screen_keeps_the_truth_and_drops_impossible_classes(data):
     """The per-obstacle screen never drops a problem's own class (it is feasible), and on other
     problems' classes it drops some: otherwise it would be doing nothing."""
-    from coco_core.systems.free_flyer.online import screen_classes
     from coco_core.systems.free_flyer.pinned import PositionScreen
 
     train, sd = data
@@ -241,8 +241,6 @@ def test_early_first_candidate_keeps_the_screened_stream(data):
     """The first candidate is the all-top-1 combination, sent before any screening (the solve
     screens it); what follows is the stream of the full per-obstacle screen then the pairwise
     search."""
-    from coco_core.systems.free_flyer.online import screen_classes
-
     train, sd = data
     solver = OnlineSolver(Noisy(train, sd, 5), train.config, OnlineSettings(time_budget=1.0))
     early = 0
@@ -251,10 +249,12 @@ def test_early_first_candidate_keeps_the_screened_stream(data):
         screen = solver.pinned(scene.n_obstacles).screen
         screen.load(scene)
         lp = solver.predictor.obstacle_log_probs(scene)
-        full = screen_classes(lp, sd.pins, scene.boxes, screen, 32, solver._masks(screen, sd.pins))
+        full = screen_classes(lp, sd.pins, scene.boxes, screen, 32, solver.candidates.masks(screen, sd.pins))
         want = [
             sd.pins[c].tobytes()
-            for c, _ in itertools.islice(solver._compatible(full, sd.pins, scene, screen, np.inf), 12)
+            for c, _ in itertools.islice(
+                solver.candidates._compatible(full, sd.pins, screen, scene.boxes, solver.settings, np.inf), 12
+            )
         ]
         first = sd.pins[lp.argmax(axis=1)].tobytes()
         want = list(dict.fromkeys([first, *want]))  # the caller drops repeats

@@ -4,7 +4,7 @@
 :func:`coco_core.systems.free_flyer.render.render_patches`) in one pass instead of a dozen numpy
 calls; ``screen.c`` runs the position screen's single-box checks and its pairwise clash table
 (:class:`coco_core.systems.free_flyer.pinned.PositionScreen`); ``search.c`` is the best-first
-search over clash-free combinations (:func:`coco_core.systems.free_flyer.online.
+search over clash-free combinations (:func:`coco_core.online.candidates.
 compatible_first`); ``pinned.c`` what the condensed pinned solve does before Clarabel (the
 candidate's screen, the face rows' bounds: :class:`coco_core.systems.free_flyer.pinned.
 PinnedProblem`). They are compiled with the
@@ -233,7 +233,7 @@ def screen_kernel(up, low, seg0, slack, travel, eps: float) -> ScreenKernel | No
 
 
 class BestFirstSearch:
-    """The compiled search of :func:`~coco_core.systems.free_flyer.online.compatible_first`, an
+    """The compiled search of :func:`~coco_core.online.candidates.compatible_first`, an
     iterator of rank vectors (lists of ints). ``scores`` (n, k) float64 in decreasing order per
     obstacle (-inf: unusable), ``bits`` (n, k, n) int64 clash masks, ``usable`` (n,) int64
     masks, k <= 62; ``max_nodes`` expansions at most, until ``deadline`` (perf_counter).

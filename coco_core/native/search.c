@@ -1,4 +1,4 @@
-/* compatible_first's best-first search (coco_core.systems.free_flyer.online.compatible_first)
+/* compatible_first's best-first search (coco_core.online.candidates.compatible_first)
  * over bit masks, compiled: the same nodes, bounds, tie order and node limit, so it yields the
  * same rank vectors in the same order as the Python search.
  *

@@ -1,42 +1,28 @@
-"""The online CoCo solver: parameters in, verified trajectory out, within a control period.
+"""The online CoCo solver of the free-flyer: a scene in, a verified trajectory out, within a
+control period.
 
 scene -> one batched forward pass over all obstacles -> combinations of per-obstacle strategies
-enumerated best-first by joint score -> pinned convex solves until the first feasible one that
-the independent verifier accepts, within a solve budget and a wall-clock budget.
+enumerated best-first by joint score (:class:`coco_core.online.candidates.GroupCandidates`,
+with the position screen as its screen hook) -> pinned convex solves until the first feasible
+one that the independent verifier accepts, within a solve budget and a wall-clock budget.
 
-Screening (:class:`.pinned.PositionScreen`, a necessary condition: it never rejects a
-feasible strategy). Each obstacle's ``screen_depth`` best classes are checked alone against the
-positions reachable from the start; the impossible ones are dropped before enumeration, so
-``top_k`` counts only classes that could hold. Each combination is checked again before its
-solve; a rejected one costs microseconds and no solve, so the budget goes to candidates that
-could hold.
+The screen (:class:`.pinned.PositionScreen`, a necessary condition: it never rejects a
+feasible strategy) checks each obstacle's ``screen_depth`` best classes alone against the
+positions reachable from the start; with each strategy's intervals closed under travel it is
+pairwise, so the enumeration walks only clash-free combinations (``pair_screen``). At long
+horizons most combinations clash; generating and screening them one by one had used up the
+candidate stream (and the budget) on combinations sharing one bad pair.
 
-Pairwise enumeration (``pair_screen``). With each strategy's intervals closed under travel,
-the screen is pairwise: a combination fails it exactly when two of its obstacles' choices
-clash. So if the all-top-1 combination does not hold, one (n_obs * top_k)^2 clash table is
-built and :func:`compatible_first` enumerates only clash-free combinations, best first. At
-long horizons most combinations clash; generating and screening them one by one had used up
-the candidate stream (and the budget) on combinations sharing one bad pair. When no untried
-clash-free combination of the top_k classes is left, the search restarts with twice as many
-classes per obstacle, up to ``widen_to`` (long horizons, many boxes: the top few classes of
-every obstacle often hold no clash-free combination at all).
-
-Candidate rule. Each obstacle j gets log-probabilities ``l_j(c)`` over the shared classes. A
-combination (c_1..c_n) scores ``sum_j l_j(c_j)``, the log-probability of the joint strategy
-if the obstacles' strategies were independent given θ. Combinations are visited in exactly
-decreasing score (a heap over rank vectors, starting from all top-1 and stepping one
-obstacle's rank at a time), limited to each obstacle's ``top_k`` classes. The reference instead
-takes all top-1 first and then samples combinations of top-2 choices with weights
-1 / (1 + number of second choices), at most 3 solves: it never looks past second choices and
-ignores how close the second choice is. Best-first visits the same all-top-1 first, and then
-spends the next solves where the network is least sure.
+The reference implementation instead takes all top-1 first and then samples combinations of
+top-2 choices with weights 1 / (1 + number of second choices), at most 3 solves: it never
+looks past second choices and ignores how close the second choice is. Best-first visits the
+same all-top-1 first, and then spends the next solves where the network is least sure.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import heapq
 import itertools
 import threading
 import time
@@ -46,22 +32,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coco_core import checks
-from coco_core import native as _native
 from coco_core.learn.protocols import ObstacleRanker, ranking_protocol
+from coco_core.online.candidates import GroupCandidates, check_log_probs, insert_after
 from coco_core.status import ERROR, FEASIBLE, INFEASIBLE, NO_CANDIDATE, OPTIMAL, TIME_LIMIT
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.pinned import PinnedProblem
 from coco_core.systems.free_flyer.problem import Scene
 from coco_core.systems.free_flyer.verify import verify
 from coco_core.threads import limit_threads
-
-#: most strategies (obstacles x classes) in one pairwise clash table: it takes about
-#: MAX_CLASH_ROWS^2 * 2 * n_steps bytes while built, so with many
-#: boxes fewer classes per obstacle enter the pairwise search (1,000 boxes: 4)
-MAX_CLASH_ROWS = 4096
-#: memory for compatible_first's open nodes (bytes, roughly): caps its expansions when the
-#: masks are large (many boxes); 12 boxes x 16 classes keep the full 100,000
-MAX_SEARCH_BYTES = 200_000_000
 
 #: an OnlineResult's statuses
 ONLINE_STATUSES = (FEASIBLE, OPTIMAL, INFEASIBLE, NO_CANDIDATE, TIME_LIMIT, ERROR)
@@ -153,227 +131,6 @@ def _reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
-def _top_classes(log_probs: np.ndarray, k: int) -> np.ndarray:
-    """(n_obs, k) ids of each obstacle's k best classes, unordered; 1 <= k <= n_classes."""
-    n_obs, n_cls = log_probs.shape
-    if k < n_cls:
-        return np.argpartition(-log_probs, k - 1, axis=1)[:, :k]
-    return np.tile(np.arange(n_cls), (n_obs, 1))
-
-
-def _ranked_classes(log_probs: np.ndarray, top_k: int) -> tuple[np.ndarray, np.ndarray]:
-    """(n_obs, k) class ids of each obstacle's top_k classes by rank, and their scores."""
-    top = _top_classes(log_probs, min(top_k, log_probs.shape[1]))
-    obs = np.arange(len(top))[:, None]  # plain indexing: what take_along_axis does, fewer calls
-    by_rank = np.argsort(-log_probs[obs, top], axis=1, kind="stable")
-    order = top[obs, by_rank]
-    return order, log_probs[obs, order]
-
-
-def best_first(log_probs: np.ndarray, top_k: int) -> Iterator[np.ndarray]:
-    """Class combinations in decreasing joint log-probability, each obstacle within its top_k.
-
-    Classes at -inf (ruled out) are never used; an obstacle with none left ends the stream.
-    """
-    n_obs, n_cls = log_probs.shape
-    if n_obs == 0:
-        yield np.zeros(0, dtype=np.int64)
-        return
-    order, ranked = _ranked_classes(log_probs, top_k)
-    limit = np.isfinite(ranked).sum(axis=1).tolist()  # usable ranks per obstacle
-    if min(limit) == 0:
-        return
-    start = (0,) * n_obs
-    heap = [(-float(ranked[:, 0].sum()), start)]
-    seen = {start}
-    while heap:
-        neg, ranks = heapq.heappop(heap)
-        yield order[np.arange(n_obs), ranks]
-        for j in range(n_obs):
-            if ranks[j] + 1 < limit[j]:
-                nxt = ranks[:j] + (ranks[j] + 1,) + ranks[j + 1 :]
-                if nxt not in seen:
-                    seen.add(nxt)
-                    score = neg + float(ranked[j, ranks[j]] - ranked[j, ranks[j] + 1])
-                    heapq.heappush(heap, (score, nxt))
-
-
-def compatible_first(
-    ranked: np.ndarray,
-    clash: np.ndarray,
-    max_nodes: int = 100_000,
-    deadline: float = np.inf,
-    native: bool = True,
-) -> Iterator[tuple]:
-    """Rank vectors in decreasing joint score, skipping every combination with a clashing pair.
-
-    ``ranked`` (n_obs, k): each obstacle's scores by rank (-inf: unusable); ``clash``
-    (n_obs, k, n_obs, k): True where two obstacles' choices cannot hold together. A best-first
-    search over partial assignments, obstacle by obstacle: a node's bound is its score so far
-    plus each remaining obstacle's best choice still compatible with it (forward checking), so
-    complete assignments come out in exactly decreasing score, and a clash prunes a whole
-    subtree instead of being met once per combination. The search stops after ``max_nodes``
-    expansions or at ``deadline`` (a ``time.perf_counter`` value), so it never outlives the budget.
-
-    Each obstacle's usable choices are one Python int (bit i: its i-th best choice), so the
-    best one still allowed is the lowest set bit and forward checking is an ``&`` per
-    obstacle: a node costs a few microseconds instead of a dozen numpy calls on tiny arrays.
-    ``native``: run the search compiled (:mod:`coco_core.native`; the same rank vectors in the
-    same order) when the library is available and k <= 62.
-    """
-    n_obs, k = ranked.shape
-    if n_obs == 0:
-        yield ()
-        return
-    # choices in decreasing score per obstacle (bit i = the i-th best), mapped back on output
-    by_score = np.argsort(-ranked, axis=1, kind="stable")
-    obs = np.arange(n_obs)[:, None]
-    scores = ranked[obs, by_score]
-    usable = np.isfinite(scores)
-    if not usable[:, 0].all():
-        return
-    # the caller's ranks are already by score but for holes at -inf (the identity then)
-    identity = bool((by_score == np.arange(k)).all())
-    sorted_clash = (
-        clash
-        if identity
-        else clash[obs[:, :, None, None], by_score[:, :, None, None], obs[None, None], by_score[None, None]]
-    )
-    # bits[j][a][o]: obstacle o's choices that clash with choice a of obstacle j
-    bits, usable = _bitmasks(sorted_clash.reshape(n_obs * k * n_obs, k)), _bitmasks(usable)
-    names = by_score.tolist()
-    search = None
-    if native and k <= 62:  # the same search compiled (coco_core.native)
-        search = _native.best_first_search(scores, bits, usable, max_nodes, deadline)
-    if search is not None:
-        for ranks in search:
-            yield tuple(names[o][a] for o, a in enumerate(ranks))
-        return
-    bits = bits.reshape(n_obs, k, n_obs).tolist()
-    masks = _arc_consistent(usable.tolist(), bits)
-    if masks is None:
-        return
-    scores = scores.tolist()
-    heap = [(-sum(s[0] for s in scores), 0, 0.0, (), tuple(masks))]
-    tie = itertools.count(1)
-    for _ in range(max_nodes):
-        if not heap or time.perf_counter() > deadline:
-            return
-        _, _, g, ranks, allowed = heapq.heappop(heap)
-        j = len(ranks)
-        if j == n_obs:
-            yield tuple(names[o][a] for o, a in enumerate(ranks))
-            continue
-        mine, rest_masks = allowed[0], allowed[1:]
-        row_scores, row_bits = scores[j], bits[j]
-        while mine:
-            low = mine & -mine
-            mine ^= low
-            a = low.bit_length() - 1
-            kid = []
-            rest = 0.0
-            for o, m in enumerate(rest_masks, j + 1):
-                m &= ~row_bits[a][o]
-                if not m:
-                    break
-                kid.append(m)
-                rest += scores[o][(m & -m).bit_length() - 1]
-            else:
-                g_kid = g + row_scores[a]
-                heapq.heappush(heap, (-(g_kid + rest), next(tie), g_kid, (*ranks, a), tuple(kid)))
-
-
-def _arc_consistent(masks: list, bits: list) -> list | None:
-    """Each obstacle's usable choices (bit masks) less those that clash with every usable
-    choice of some other obstacle, repeated until nothing changes (arc consistency); None when
-    an obstacle is left with none, i.e. no clash-free combination exists. Only choices in no
-    clash-free combination are removed, so the search yields the same combinations."""
-    n = len(masks)
-    masks = list(masks)
-    changed = True
-    while changed:
-        changed = False
-        for o in range(n):
-            m, keep = masks[o], masks[o]
-            while m:
-                low = m & -m
-                m ^= low
-                row = bits[o][low.bit_length() - 1]
-                for p in range(n):
-                    if p != o and not masks[p] & ~row[p]:
-                        keep ^= low
-                        break
-            if keep != masks[o]:
-                if not keep:
-                    return None
-                masks[o], changed = keep, True
-    return masks
-
-
-def _bitmasks(flags: np.ndarray) -> np.ndarray:
-    """(..., k) booleans -> (...,) Python ints with bit i set where flags[..., i]."""
-    k = flags.shape[-1]
-    if k <= 62:
-        return flags.astype(np.int64) @ (np.int64(1) << np.arange(k, dtype=np.int64))
-    weights = np.array([1 << i for i in range(k)], dtype=object)
-    return flags.astype(object) @ weights
-
-
-def screen_classes(
-    log_probs: np.ndarray, pins: np.ndarray, boxes: np.ndarray, screen, depth: int, masks=None
-) -> np.ndarray:
-    """log_probs with -inf where an obstacle's own class (among its ``depth`` best) cannot hold.
-
-    A class whose pin alone, for its box, empties the position intervals rules out every
-    combination that uses it, so it is dropped before enumeration instead of after.
-    ``masks``: ``screen.class_masks(pins == 0)``, computed once per dictionary (the same
-    verdicts, without rebuilding the masks per scene).
-    """
-    n_obs, n_cls = log_probs.shape
-    d = min(depth, n_cls)
-    if d == 0 or n_obs == 0:
-        return log_probs
-    top = _top_classes(log_probs, d)
-    out = np.full_like(log_probs, -np.inf)
-    rows = np.repeat(np.arange(n_obs), d)
-    cls = top.ravel()
-    if masks is None:
-        keep = ~screen.rejects(boxes[rows], pins[cls] == 0)
-    else:
-        keep = ~screen.rejects_classes(boxes, masks, rows, cls)
-    rows, cls = rows[keep], cls[keep]
-    out[rows, cls] = log_probs[rows, cls]
-    return out
-
-
-class NonFiniteOutput(ValueError):
-    """The predictor gave NaN or +inf: a corrupt model or an input far outside its training."""
-
-
-def check_log_probs(lp: np.ndarray, n_obstacles: int) -> None:
-    """Raise :class:`NonFiniteOutput` unless ``lp`` is (n_obstacles, n) log-probabilities
-    (finite or -inf: a class ruled out)."""
-    lp = np.asarray(lp)
-    if lp.ndim != 2 or lp.shape[0] != n_obstacles:
-        raise ValueError(f"predictor gave log-probabilities of shape {lp.shape} for {n_obstacles} obstacles")
-    if lp.dtype.kind == "f" and lp.max(initial=-np.inf) < np.inf:  # one pass: NaN, +inf fail it
-        return
-    bad = np.isnan(lp) | np.isposinf(lp)
-    if bad.any():
-        rows = np.flatnonzero(bad.any(axis=1))
-        raise NonFiniteOutput(
-            f"network output is not finite (NaN or +inf) for obstacles {rows[:10].tolist()}: the model "
-            "weights may be corrupt, or the scene far outside the training range"
-        )
-
-
-def _insert(stream: Iterator, extra: tuple, at: int) -> Iterator:
-    """``stream`` with ``extra`` inserted after its first ``at`` items (at the end if shorter)."""
-    yield from itertools.islice(stream, at)
-    yield from extra
-    yield from stream
-
-
 def check_predictor_config(predictor, config: FreeFlyerConfig) -> None:
     """Raise ValueError if the predictor was built for another problem than ``config`` (another
     horizon, dt, table, cost...): its strategies would not fit the solver's problem. The
@@ -425,7 +182,7 @@ class OnlineSolver:
         self._pinned: dict[int, PinnedProblem] = {}
         self.per_obstacle = ranking_protocol(predictor) is ObstacleRanker
         self._timings: dict = {}
-        self._class_masks: dict = {}  # id(screen) -> (pins, the screen's masks of them)
+        self.candidates = GroupCandidates()
         limit_threads()  # the timed path runs on one thread, whatever OMP_NUM_THREADS says
         self._lock = threading.RLock()
 
@@ -433,13 +190,6 @@ class OnlineSolver:
         if n_obstacles not in self._pinned:
             self._pinned[n_obstacles] = PinnedProblem(self.config, n_obstacles)
         return self._pinned[n_obstacles]
-
-    def _masks(self, screen, pins: np.ndarray) -> tuple:
-        """The screen's per-class masks of the dictionary's pins, built once per pins array."""
-        cached = self._class_masks.get(id(screen))
-        if cached is None or cached[0] is not pins:
-            cached = self._class_masks[id(screen)] = (pins, screen.class_masks(pins == 0))
-        return cached[1]
 
     def warm_up(self, scene: Scene) -> None:
         """Build the per-size problem and run the network once, outside any timed call."""
@@ -451,69 +201,12 @@ class OnlineSolver:
             self._timings.clear()
             lp = self.predictor.obstacle_log_probs(scene, self._timings)
             check_log_probs(lp, scene.n_obstacles)
-            pins = self.predictor.dictionary.pins
-            if screen is not None and s.screen_depth and s.pair_screen and scene.n_obstacles:
-                stream = self._lazy_screen(lp, pins, scene, screen, deadline)
-            else:
-                if screen is not None and s.screen_depth:
-                    masks = self._masks(screen, pins)
-                    lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth, masks)
-                if screen is not None and s.pair_screen:
-                    stream = self._compatible(lp, pins, scene, screen, deadline)
-                else:
-                    stream = ((classes, False) for classes in best_first(lp, s.top_k))
-            seen: set[bytes] = set()
-            for classes, checked in stream:
-                y = pins[classes]
-                key = y.tobytes()
-                if key not in seen:  # two classes can share a pin
-                    seen.add(key)
-                    yield y, checked
+            yield from self.candidates.stream(
+                lp, self.predictor.dictionary.pins, screen, scene.boxes, s, deadline
+            )
         else:
             for y in self.predictor.candidates(scene, s.max_solves):
                 yield y, False
-
-    def _lazy_screen(self, lp, pins, scene: Scene, screen, deadline: float) -> Iterator[np.ndarray]:
-        """:func:`screen_classes` then :meth:`_compatible`, with the first candidate early: the
-        all-top-1 combination goes out unscreened (the solve screens it as a whole, which
-        rejects it whenever one of its strategies fails alone), and the full screen (depth
-        classes per obstacle) runs only if the stream goes on: most scenes stop at the first
-        candidate. The caller skips the repeat."""
-        s, masks = self.settings, self._masks(screen, pins)
-        best = lp.argmax(axis=1)
-        if np.isfinite(lp[np.arange(len(lp)), best]).all():
-            yield best, False
-        lp = screen_classes(lp, pins, scene.boxes, screen, s.screen_depth, masks)
-        yield from self._compatible(lp, pins, scene, screen, deadline)
-
-    def _compatible(self, lp, pins, scene: Scene, screen, deadline: float) -> Iterator[np.ndarray]:
-        """Class combinations that pass the position screen, best first. The all-top-1
-        combination goes first unchecked (most scenes stop there, and the solve screens it);
-        the clash table is built only if the stream goes on. When the clash-free combinations
-        of the top_k classes run out, the search restarts with twice as many classes (up to
-        ``widen_to``; combinations already tried are skipped by the caller)."""
-        s, masks = self.settings, self._masks(screen, pins)
-        order, ranked = _ranked_classes(lp, s.top_k)
-        n_obs = len(order)
-        if np.isfinite(ranked[:, 0]).all():
-            yield order[:, 0], False
-        if n_obs == 0:
-            return
-        usable = int(np.isfinite(lp).sum(axis=1).max())
-        same = np.arange(n_obs)
-        k_cap = max(1, MAX_CLASH_ROWS // n_obs)  # the clash table's memory grows as (n_obs k)^2
-        order, ranked = order[:, :k_cap], ranked[:, :k_cap]
-        while True:
-            k = order.shape[1]
-            clash, alone = screen.clash_classes(scene.boxes, masks, order)
-            ranked = np.where(alone, -np.inf, ranked)
-            # each search node holds an (n_obs, k) mask, and a node pushes up to k children
-            nodes = int(min(100_000, MAX_SEARCH_BYTES // (n_obs * k * k)))
-            for ranks in compatible_first(ranked, clash, max_nodes=max(nodes, 1), deadline=deadline):
-                yield order[same, list(ranks)], True  # clash-free: it passes the position screen
-            if k >= min(s.widen_to, usable, k_cap) or time.perf_counter() > deadline:
-                return
-            order, ranked = _ranked_classes(lp, min(2 * k, s.widen_to, k_cap))
 
     @_locked
     def solve(self, scene: Scene, extra: tuple = (), extra_at: int = 0) -> OnlineResult:
@@ -537,7 +230,7 @@ class OnlineSolver:
         deadline = t0 + s.time_budget
         extra = tuple((y, False) for y in extra)
         stream = itertools.islice(
-            _insert(self._assignments(scene, pinned.screen, deadline), extra, extra_at), s.max_candidates
+            insert_after(self._assignments(scene, pinned.screen, deadline), extra, extra_at), s.max_candidates
         )
         t_net = t_solves = t_verify = solver = 0.0
         n, screened, status, verdicts = 0, 0, NO_CANDIDATE, 0

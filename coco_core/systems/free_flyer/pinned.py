@@ -337,6 +337,11 @@ class PositionScreen:
         gap = lo[:, :, None, :] - hi[:, None, :, :]  # (2, N, N, M)
         return (gap > self.slack[None]).reshape(-1, len(boxes)).any(axis=0)
 
+    def group_masks(self, pins: np.ndarray) -> ClassMasks:
+        """:meth:`class_masks` of a dictionary's pins (0: face enforced): the screen hook of
+        :class:`coco_core.online.candidates.GroupScreen`."""
+        return self.class_masks(pins == 0)
+
     def class_masks(self, held: np.ndarray, use_native: bool = True) -> ClassMasks:
         """A dictionary's single-box strategies (held (C, step, 4)) in the screen's terms, once,
         for :meth:`rejects_classes` and :meth:`clash_classes`; ``use_native``: with the

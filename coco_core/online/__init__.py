@@ -1,0 +1,1 @@
+"""The online side of CoCo for any system: candidate enumeration (:mod:`.candidates`)."""
