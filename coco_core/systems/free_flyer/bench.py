@@ -442,6 +442,8 @@ def compare_answers(new: pd.DataFrame, ref: pd.DataFrame, rtol: float = 1e-9) ->
 ONLINE_MODULES = {
     "data": ("coco_core.systems.free_flyer.data", "coco_core.data"),
     "models": ("coco_core.learn.checkpoint", "coco_core.models"),
+    # imported for its registration of the predictor kinds in that tree's registry
+    "predictors": ("coco_core.systems.free_flyer.predictors",),
     "online": ("coco_core.systems.free_flyer.online", "coco_core.online"),
     "pinned": ("coco_core.systems.free_flyer.pinned", "coco_core.pinned"),
     "problem": ("coco_core.systems.free_flyer.problem", "coco_core.problem"),
