@@ -5,7 +5,8 @@ bounds (nonnegative cone), cones (second-order)], in Clarabel's ``b - A z in K``
 and loading θ change only b and q, which are updated in place (``solver.update``), so no
 modelling layer runs per solve. Rows with no continuous variable (constraints on the
 binaries alone) are not given to Clarabel: they are checked against y directly, and a y
-that breaks one is infeasible without a solve.
+that breaks one is infeasible without a solve; so is a y the system proves infeasible
+(:meth:`~coco_core.systems.base.System.certify_infeasible`; ``certify=False`` leaves it out).
 """
 
 from __future__ import annotations
@@ -41,8 +42,8 @@ class PinnedResult:
 class PinnedProblem:
     """``load(theta)`` once per problem, then ``solve(y)`` per candidate assignment."""
 
-    def __init__(self, system: System, settings: ClarabelSettings = ClarabelSettings()):
-        self.system = system
+    def __init__(self, system: System, settings: ClarabelSettings = ClarabelSettings(), certify: bool = True):
+        self.system, self.certify = system, certify
         f = self.form = system.form
         nz = f.n_z
         eq_has_z = np.diff(f.A_eq.indptr) > 0
@@ -106,6 +107,10 @@ class PinnedProblem:
                 return PinnedResult(
                     "infeasible", solve_time=time.perf_counter() - t0, info={"screened": "binary rows"}
                 )
+        if self.certify:
+            why = self.system.certify_infeasible(self.theta, y)
+            if why is not None:
+                return PinnedResult("infeasible", solve_time=time.perf_counter() - t0, info={"screened": why})
         b = self.b
         b[self._sl_eq] = v.b_eq[self._eq_z] - self._Beq_z @ y
         b[self._sl_in] = v.b_in[self._in_z] - self._Bin_z @ y

@@ -7,7 +7,8 @@ calls; ``screen.c`` runs the position screen's single-box checks and its pairwis
 search over clash-free combinations (:func:`coco_core.systems.free_flyer.online.
 compatible_first`); ``pinned.c`` what the condensed pinned solve does before Clarabel (the
 candidate's screen, the face rows' bounds: :class:`coco_core.systems.free_flyer.pinned.
-PinnedProblem`). They are compiled with the
+PinnedProblem`); ``cartpole.c`` the cart-pole's reach screen
+(:class:`coco_core.systems.cartpole.screen.ReachScreen`). They are compiled with the
 system C compiler into one library in ``_build/`` beside this file (or the user cache directory
 when the package directory is read-only), by ``make env`` or on first use, named by a hash of
 the sources and flags so an edited source is rebuilt. Without a compiler, or
@@ -30,7 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-SOURCES = tuple(Path(__file__).with_name(n) for n in ("render.c", "screen.c", "search.c", "pinned.c"))
+SOURCES = tuple(
+    Path(__file__).with_name(n) for n in ("render.c", "screen.c", "search.c", "pinned.c", "cartpole.c")
+)
 #: no -ffast-math and no FMA contraction: the C code must round exactly as the numpy path does
 FLAGS = ("-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
 
@@ -116,6 +119,8 @@ def library() -> ctypes.CDLL | None:
                 lib.coco_search_free.restype = None
                 lib.coco_pinned_prepare.argtypes = [i, i, p, p, p, i, i, d, p, p, p, p, p, p, p, p, p, p, p]
                 lib.coco_pinned_prepare.restype = ctypes.c_int
+                lib.coco_cartpole_reach.argtypes = [i, p, p, p, p, p, p, p, d, p, d, p, d, d, d, d]
+                lib.coco_cartpole_reach.restype = ctypes.c_int
                 _lib = lib
             except (RuntimeError, OSError, AttributeError) as exc:
                 warnings.warn(

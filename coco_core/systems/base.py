@@ -264,6 +264,14 @@ class System(abc.ABC):
         rejects nothing)."""
         return None
 
+    def certify_infeasible(self, theta: Theta, y: np.ndarray) -> str | None:
+        """A proof that y's pinned problem has no point the verifier could accept: a reason, or
+        None (the default proves nothing). Unlike :meth:`screen`, what it rejects stands for
+        the pinned solve it replaces: the pinned problem answers "infeasible" without Clarabel
+        and the online solver counts the candidate as solved, so the search (``best_of``,
+        ``round_after``) and its answer are those of the solves themselves."""
+        return None
+
     def groups(self) -> Groups | None:
         """A decomposition of the binaries, or None for a global classifier."""
         return None

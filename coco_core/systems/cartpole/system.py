@@ -13,7 +13,8 @@ import scipy.sparse as sp
 
 from coco_core.systems.base import Param, StandardForm, System, Theta, Vectors, Verdict, rng_for
 from coco_core.systems.cartpole.config import CartPoleConfig
-from coco_core.systems.cartpole.verify import penetration, trajectory_cost, verify_trajectory
+from coco_core.systems.cartpole.screen import ReachScreen
+from coco_core.systems.cartpole.verify import trajectory_cost, verify_trajectory
 
 WALLS = ("left", "right")
 #: a start must lie this far inside the state box (the verifier's tolerance is 1e-5)
@@ -37,6 +38,12 @@ class CartPole(System):
         self.iu = self.n_x + np.arange(self.n_u).reshape(n, 3)
         self._params = (Param("x0", (4,)), Param("xg", (4,)))
         self._form = self._build()
+        self._reach = None  # the reach screen, built on first use (it may compile)
+        A, B = config.continuous()
+        self._step = (np.eye(4) + config.dt * A, config.dt * B)  # forward Euler, for rounding
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_reach": None}  # the screen's compiled entry point stays here
 
     # ---- interface
     @property
@@ -186,23 +193,38 @@ class CartPole(System):
                     return f"step 0 contact bits of the {WALLS[j]} wall disagree with x0"
         return None
 
+    def certify_infeasible(self, theta: Theta, y: np.ndarray) -> str | None:
+        """The reach screen (:class:`~coco_core.systems.cartpole.screen.ReachScreen`): a mode
+        condition or a state bound that no cart force within its bound lets hold."""
+        if self._reach is None:
+            self._reach = ReachScreen(self.config)
+        code = self._reach(theta["x0"], y)
+        return None if code < 0 else self._reach.reason(code)
+
     def rounding(self, theta: Theta, z: np.ndarray) -> np.ndarray:
         """The contact modes of a simulation: z's cart forces applied from x0 under the true
         contact law (a wall pushes with max(0, κδ + νδ̇) while penetrated), each step's bits
         read off the simulated state. A relaxed solution cheats on contact; its cart forces
         mostly do not, and the simulated modes are then a strategy of the MIQP."""
         c = self.config
-        A, B = c.continuous()
-        Ad, Bd = np.eye(4) + c.dt * A, c.dt * B
-        _, u = self.split(z)
+        Ad, Bd = self._step
+        uc = np.asarray(z, float)[self.iu[:, 0]].tolist()
         x = np.asarray(theta["x0"], float)
+        ell, d, kap, nu = c.pole_length, c.wall_distance, c.stiffness, c.damping
         y = np.zeros((c.n_steps, 4), np.int8)
+        f = np.zeros(3)
         for k in range(c.n_steps):
-            delta, ddelta = penetration(c, x[None])
-            phi = c.stiffness * delta[0] + c.damping * ddelta[0]
-            pen, push = delta[0] > 0, phi > 0
-            y[k, 0::2], y[k, 1::2] = pen, push
-            x = Ad @ x + Bd @ np.r_[u[k, 0], np.where(pen & push, phi, 0.0)]
+            # verify.penetration's δ, δ̇ of the one knot, in the same float operations
+            p, th, v, om = x.tolist()
+            tip, tip_v = p - ell * th, v - ell * om
+            pen_l, pen_r = -tip - d > 0, tip - d > 0
+            phi_l, phi_r = kap * (-tip - d) + nu * -tip_v, kap * (tip - d) + nu * tip_v
+            push_l, push_r = phi_l > 0, phi_r > 0
+            y[k] = pen_l, push_l, pen_r, push_r
+            f[0] = uc[k]
+            f[1] = phi_l if pen_l and push_l else 0.0
+            f[2] = phi_r if pen_r and push_r else 0.0
+            x = Ad @ x + Bd @ f
         return y.ravel()
 
     def decode(self, z: np.ndarray, y: np.ndarray) -> dict[str, np.ndarray]:
