@@ -56,14 +56,14 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening \
 	data audit \
 	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
-	html check-html nbval test-notebooks test-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune grasping FORCE
+	html check-html nbval test-notebooks test-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping FORCE
 # every file target is kept (none is an intermediate make may delete)
 .SECONDARY:
 .SECONDEXPANSION:
 FORCE:
 
 # ---- Environment: rebuilt only when the lock changes.
-$(STAMP): environment.lock pyproject.toml coco_core/native/render.c coco_core/native/screen.c coco_core/native/search.c coco_core/native/pinned.c
+$(STAMP): environment.lock pyproject.toml $(wildcard coco_core/native/*.c)
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) on PATH"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --require-hashes --no-deps -r environment.lock
@@ -376,6 +376,11 @@ $(CP_SUMMARY): $(CP_KINDS:%=$(CP_MODELS)/%.npz) $(CP_MODELS)/coco_plus.npz $(CP_
 		--scip-caps-ms 28.7 --n-scip 500
 cartpole: cartpole-data
 	$(MAKE) --no-print-directory $(CP_SUMMARY)
+# CoCo+ with and without the cart-pole's reach screen, alternating per problem, on the test
+# split and on fresh draws (seed 11), answers compared with an unbounded budget ->
+# results/cartpole/tail.csv (the tail: median, p99, share within 10 ms).
+cartpole-tail: | $(STAMP)
+	$(PY) -m coco_core.systems.cartpole.tail --fresh-seed 11 --n-fresh 4000 --out $(CP_RESULTS)/tail.csv
 # CoCo+'s two choices (--best-of, --stop-confidence above) are made here, on a development
 # split of its own seed (2,000 problems, seed 3; ~5 min), never on the test split.
 CP_DEV := data/cartpole-dev
