@@ -426,7 +426,7 @@ def run_solve_system(args) -> int:
     try:
         system = get_system(args.system)
         ranker = load_ranker(model)
-        solver = OnlineSolver(system, ranker, settings_for(ranker, **changes))
+        solver = OnlineSolver(system, ranker, settings_for(ranker, system, **changes))
     except (ValueError, OSError, RuntimeError) as exc:
         return fail(str(exc))
     fallback = scip_fallback(system) if args.fallback == "scip" else None

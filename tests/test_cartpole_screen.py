@@ -133,8 +133,8 @@ def test_coco_plus_answers_are_the_same_with_and_without_the_screen():
 
     test, system = load_problems(TEST_DATA, "test")
     ranker = load_ranker(COCO_PLUS)
-    with_screen = OnlineSolver(system, ranker, settings_for(ranker, time_budget=np.inf))
-    without = OnlineSolver(system, ranker, settings_for(ranker, time_budget=np.inf))
+    with_screen = OnlineSolver(system, ranker, settings_for(ranker, system, time_budget=np.inf))
+    without = OnlineSolver(system, ranker, settings_for(ranker, system, time_budget=np.inf))
     without.pinned = PinnedProblem(system, certify=False)
     # the first 150 test problems hold ones that go to the rounding (three failed solves)
     for i in range(150):

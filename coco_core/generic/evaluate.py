@@ -167,7 +167,7 @@ def evaluate(
             print(f"skipping {m}: {path} not found", file=sys.stderr)
             continue
         ranker = load_ranker(path)
-        solver = OnlineSolver(system, ranker, settings_for(ranker, time_budget=cap))
+        solver = OnlineSolver(system, ranker, settings_for(ranker, system, time_budget=cap))
         frames.append(run_online(m, solver, test, n))
     caps = {}
     if scip:

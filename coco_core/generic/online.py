@@ -26,50 +26,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from coco_core import checks
 from coco_core.generic.pinned import PinnedProblem, Relaxation
 from coco_core.generic.predictors import Ranker
+from coco_core.online.search import OnlineSettings, Tried, search
 from coco_core.status import ERROR, FEASIBLE, NO_CANDIDATE, TIME_LIMIT
 from coco_core.systems.base import System, Theta
 
 
-@dataclass(frozen=True)
-class OnlineSettings:
-    """``best_of``: solve until that many candidates were solved and keep the cheapest verified
-    one (1: the first verified, the authors' rule), except that a verified candidate the
-    predictor gave probability >= ``stop_confidence`` ends the search at once when it is the
-    cheapest so far (None: never). ``round_relaxation``: try the system's rounding of the
-    relaxation once ``round_after`` (>= 1) solved candidates gave no verified point (None: only
-    after every ranked candidate)."""
-
-    max_solves: int = 10  # the authors' top 10
-    time_budget: float = 0.010  # seconds
-    best_of: int = 1
-    stop_confidence: float | None = None
-    round_relaxation: bool = False
-    round_after: int | None = None
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "max_solves", checks.integer("max_solves", self.max_solves, 1))
-        object.__setattr__(self, "best_of", checks.integer("best_of", self.best_of, 1))
-        if not isinstance(self.round_relaxation, bool):
-            raise ValueError(f"round_relaxation must be True or False, got {self.round_relaxation!r}")
-        if self.stop_confidence is not None:
-            c = checks.number("stop_confidence", self.stop_confidence, 0.0)
-            if c > 1.0:
-                raise ValueError(f"stop_confidence must be a probability in [0, 1] or None, got {c}")
-            object.__setattr__(self, "stop_confidence", c)
-        if self.round_after is not None:
-            object.__setattr__(self, "round_after", checks.integer("round_after", self.round_after, 1))
-        object.__setattr__(
-            self, "time_budget", checks.number("time_budget", self.time_budget, 0.0, allow_inf=True)
-        )
-
-
-def settings_for(ranker: Ranker, **changes) -> OnlineSettings:
-    """The online settings a predictor file was made for (a chain's ``meta["online"]``; the
-    defaults otherwise), with ``changes`` on top."""
-    return OnlineSettings(**{**ranker.meta.get("online", {}), **changes})
+def settings_for(ranker: Ranker, system: System | None = None, **changes) -> OnlineSettings:
+    """The online settings a predictor file was made for (a chain's ``meta["online"]``; else
+    the system's own defaults, :meth:`~coco_core.systems.base.System.online_defaults`), with
+    ``changes`` on top."""
+    defaults = {} if system is None else system.online_defaults()
+    return OnlineSettings(**{**defaults, **ranker.meta.get("online", {}), **changes})
 
 
 @dataclass
@@ -98,12 +67,13 @@ class OnlineSolver:
     threads sharing one solver take turns; give each thread its own solver to run in parallel.
     """
 
-    def __init__(self, system: System, ranker: Ranker, settings: OnlineSettings = OnlineSettings()):
+    def __init__(self, system: System, ranker: Ranker, settings: OnlineSettings | None = None):
         meta_system = ranker.meta.get("system")
         if meta_system is not None and meta_system != system.name:
             raise ValueError(f"the predictor was trained for {meta_system!r}, not {system.name!r}")
         if ranker.meta.get("config") not in (None, json.loads(json.dumps(system.config_dict()))):
             raise ValueError("the predictor was trained for another configuration of the system; retrain it")
+        settings = settings_for(ranker, system) if settings is None else settings
         self.system, self.ranker, self.settings = system, ranker, settings
         self.pinned = PinnedProblem(system)
         self.relaxation = Relaxation(system) if settings.round_relaxation else None
@@ -119,7 +89,6 @@ class OnlineSolver:
 
     def _solve(self, theta: Theta) -> OnlineAnswer:
         s, t0 = self.settings, time.perf_counter()
-        deadline = t0 + s.time_budget
         try:
             stream = self.ranker.iter_scored(self.system.features(theta), s.max_solves)
             first = next(stream, None)  # the forward pass (later candidates come lazily)
@@ -127,93 +96,46 @@ class OnlineSolver:
             return OnlineAnswer(ERROR, time_s=time.perf_counter() - t0, reason=f"predictor failed: {exc!r}")
         t1 = time.perf_counter()
         self.pinned.load(theta)
-        n, t_solves, failures, best, out_of_time = 0, 0.0, {}, None, False
-        tried: list[np.ndarray] = []
-
-        def attempt(y) -> bool:
-            """Solve one candidate; True when it is the new best verified point."""
-            nonlocal n, t_solves, best
-            tried.append(y)
-            if self.system.screen(theta, y) is not None:
-                failures["screened"] = failures.get("screened", 0) + 1
-                return False
-            ts = time.perf_counter()
-            r = self.pinned.solve(y)
-            n += 1
-            ok = r.status == "optimal" and self.system.verify(theta, r.z, y).ok
-            t_solves += time.perf_counter() - ts
-            if ok:
-                if best is None or r.cost < best[0]:
-                    best = (r.cost, r.z, np.asarray(y, np.int8), time.perf_counter())
-                    return True
-            else:
-                why = "verifier" if r.status == "optimal" else r.status
-                failures[why] = failures.get(why, 0) + 1
-            return False
-
-        def round_now() -> None:
-            status = self.relaxation.solve(theta)
-            if status == "optimal":
-                y = self.system.rounding(theta, self.relaxation.z)
-                if y is not None and not any(np.array_equal(y, c) for c in tried):
-                    attempt(y)
-            else:
-                failures[f"relaxation {status}"] = 1
-
-        def stopped(why: str) -> OnlineAnswer:
-            return OnlineAnswer(
-                ERROR,
-                n_solves=n,
-                time_s=time.perf_counter() - t0,
-                time_predict=t1 - t0,
-                time_solves=t_solves,
-                reason=why,
-            )
-
-        rounded = not s.round_relaxation
+        system, pinned, relaxation = self.system, self.pinned, self.relaxation
         ranked = itertools.chain([] if first is None else [first], stream)
-        while True:
-            try:
-                y, p = next(ranked)
-            except StopIteration:
-                break
-            except Exception as exc:  # noqa: BLE001 - a status, not a crash
-                return stopped(f"predictor failed: {exc!r}")
-            if time.perf_counter() >= deadline:
-                out_of_time = True
-                break
-            try:
-                new_best = attempt(y)
-                if best is None and not rounded and s.round_after is not None and n >= s.round_after:
-                    rounded = True
-                    if time.perf_counter() < deadline:
-                        round_now()
-                    else:
-                        out_of_time = True  # the rounding was due and the budget was spent
-                        break
-            except Exception as exc:  # noqa: BLE001
-                return stopped(f"convex solve or verification failed: {exc!r}")
-            if new_best and s.stop_confidence is not None and p >= s.stop_confidence:
-                break  # a confident candidate that verified (and is the cheapest so far)
-            if best is not None and n >= s.best_of:
-                break
-        if best is None and not rounded:
-            if time.perf_counter() >= deadline:
-                out_of_time = True
-            else:
-                try:
-                    round_now()
-                except Exception as exc:  # noqa: BLE001
-                    return stopped(f"the relaxation's rounding failed: {exc!r}")
-        end = time.perf_counter()
-        common = dict(n_solves=n, time_s=end - t0, time_predict=t1 - t0, time_solves=t_solves)
-        if best is not None:
-            return OnlineAnswer(FEASIBLE, best[0], best[1], best[2], late=best[3] > deadline, **common)
-        if out_of_time:
-            return OnlineAnswer(
-                TIME_LIMIT, reason=f"budget of {s.time_budget * 1e3:g} ms spent on {n} candidates", **common
-            )
-        what = ", ".join(f"{v} {k}" for k, v in sorted(failures.items()))
-        return OnlineAnswer(
-            NO_CANDIDATE, reason=f"none of {n} candidate strategies gave a verified point ({what})", **common
+        triples = ((y, p, False) for y, p in itertools.islice(ranked, s.max_candidates))
+
+        def attempt(y, checked: bool) -> Tried:
+            if system.screen(theta, y) is not None:
+                return Tried(True)
+            ts = time.perf_counter()
+            r = pinned.solve(y)
+            ok = r.status == "optimal" and system.verify(theta, r.z, y).ok
+            why = "" if ok else ("verifier" if r.status == "optimal" else r.status)
+            decided = r.status in ("optimal", "infeasible")
+            return Tried(False, ok, r.cost, r.z, why, decided, time.perf_counter() - ts)
+
+        def rounding(failures: dict):
+            status = relaxation.solve(theta)
+            if status == "optimal":
+                return system.rounding(theta, relaxation.z)
+            failures[f"relaxation {status}"] = 1
+            return None
+
+        out = search(triples, attempt, s, t0, rounding if s.round_relaxation else None)
+        common = dict(
+            n_solves=out.n_solves,
+            time_s=time.perf_counter() - t0,
+            time_predict=t1 - t0,
+            time_solves=out.time_solves,
         )
+        if out.error is not None:
+            stage, exc = out.error
+            what = {"predictor": "predictor failed", "rounding": "the relaxation's rounding failed"}
+            why = f"{what.get(stage, 'convex solve or verification failed')}: {exc!r}"
+            return OnlineAnswer(ERROR, reason=why, **common)
+        if out.best is not None:
+            cost, z, y, found = out.best
+            late = found > t0 + s.time_budget
+            return OnlineAnswer(FEASIBLE, cost, z, np.asarray(y, np.int8), late=late, **common)
+        if out.out_of_time:
+            why = f"budget of {s.time_budget * 1e3:g} ms spent on {out.n_solves} candidates"
+            return OnlineAnswer(TIME_LIMIT, reason=why, **common)
+        what = ", ".join(f"{v} {k}" for k, v in sorted(out.failures.items()))
+        why = f"none of {out.n_solves} candidate strategies gave a verified point ({what})"
+        return OnlineAnswer(NO_CANDIDATE, reason=why, **common)

@@ -586,7 +586,7 @@ def _chain_main(args) -> int:
             "round_relaxation": args.round_relaxation,
             "round_after": args.round_after,
         }
-        from coco_core.generic.online import OnlineSettings
+        from coco_core.online.search import OnlineSettings
 
         OnlineSettings(**online)  # validated before anything is written
         Chain.of(parts, online).save(args.out)

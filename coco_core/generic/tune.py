@@ -45,7 +45,7 @@ def tune(
     for b, c in itertools.product(best_of, stop_confidence):
         name = f"best_of={b} stop_confidence={c}"
         solver = OnlineSolver(
-            system, ranker, settings_for(ranker, best_of=b, stop_confidence=c, time_budget=cap)
+            system, ranker, settings_for(ranker, system, best_of=b, stop_confidence=c, time_budget=cap)
         )
         row = summarize(run_online(name, solver, problems, n, progress=False), problems, cap).iloc[0]
         rows.append({"best_of": b, "stop_confidence": c, **row.drop("method").to_dict()})

@@ -284,6 +284,11 @@ class System(abc.ABC):
         all of them. None (the default): no rounding, no extra candidate."""
         return None
 
+    def online_defaults(self) -> dict:
+        """The system's own defaults for :class:`coco_core.online.search.OnlineSettings` (for
+        example the authors' ``max_solves`` for its benchmark); {}: the common defaults."""
+        return {}
+
     def config_dict(self) -> dict:
         """The configuration a dataset or checkpoint records (rebuilds the system)."""
         return {}

@@ -26,6 +26,10 @@ class CartPole(System):
 
     name = "cartpole"
 
+    def online_defaults(self) -> dict:
+        """The authors' rule for this benchmark: their top 10 candidates."""
+        return {"max_solves": 10}
+
     def __init__(self, config: CartPoleConfig | None = None, **changes):
         if config is None:
             config = CartPoleConfig(**changes)

@@ -35,7 +35,7 @@ VARIANTS = ("without_screen", "with_screen")
 def _solvers(system, ranker, budget: float) -> dict[str, OnlineSolver]:
     out = {}
     for name in VARIANTS:
-        s = OnlineSolver(system, ranker, settings_for(ranker, time_budget=budget))
+        s = OnlineSolver(system, ranker, settings_for(ranker, system, time_budget=budget))
         s.pinned = PinnedProblem(system, certify=name == "with_screen")
         out[name] = s
     return out

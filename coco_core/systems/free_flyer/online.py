@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from coco_core import checks
 from coco_core.learn.protocols import ObstacleRanker, ranking_protocol
 from coco_core.online.candidates import GroupCandidates, check_log_probs, insert_after
+from coco_core.online.search import OnlineSettings, Tried, search
 from coco_core.status import ERROR, FEASIBLE, INFEASIBLE, NO_CANDIDATE, OPTIMAL, TIME_LIMIT
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.pinned import PinnedProblem
@@ -43,42 +43,6 @@ from coco_core.threads import limit_threads
 
 #: an OnlineResult's statuses
 ONLINE_STATUSES = (FEASIBLE, OPTIMAL, INFEASIBLE, NO_CANDIDATE, TIME_LIMIT, ERROR)
-
-
-@dataclass(frozen=True)
-class OnlineSettings:
-    max_solves: int = 16  # convex solves; candidates the screen rejects do not count
-    time_budget: float = 0.010  # seconds, the 100 Hz control period
-    top_k: int = 4  # classes kept per obstacle
-    #: after the first verified feasible candidate, try this many more and keep the cheapest
-    #: (0: stop at the first feasible one, the paper's rule)
-    extra_solves: int = 0
-    #: candidates looked at in all, screened or solved: the stop when the budget is unbounded
-    max_candidates: int = 256
-    #: per obstacle, this many best classes go through the position screen on their own, and
-    #: top_k is taken among the survivors (0: no per-obstacle screen)
-    screen_depth: int = 32
-    #: enumerate only the combinations that pass the position screen (its pairwise form: see
-    #: PositionScreen.closure) instead of generating every combination and screening each
-    pair_screen: bool = True
-    #: with pair_screen, once no untried clash-free combination of the top_k classes is left,
-    #: top_k doubles up to this many classes per obstacle (<= top_k: never)
-    widen_to: int = 16
-
-    def __post_init__(self) -> None:
-        # numpy integers are accepted (stored as int); True, floats and None are refused
-        for name, minimum in (
-            ("max_solves", 1),
-            ("top_k", 1),
-            ("max_candidates", 1),
-            ("screen_depth", 0),
-            ("widen_to", 0),
-            ("extra_solves", 0),
-        ):
-            object.__setattr__(self, name, checks.integer(name, getattr(self, name), minimum))
-        budget = checks.number("time_budget", self.time_budget, 0.0, allow_inf=True)
-        object.__setattr__(self, "time_budget", budget)  # seconds; inf: no wall-clock budget
-        object.__setattr__(self, "pair_screen", checks.flag("pair_screen", self.pair_screen))
 
 
 @dataclass
@@ -229,63 +193,50 @@ class OnlineSolver:
             return OnlineResult(ERROR, time_total=time.perf_counter() - t0, info={"error": _reason(exc)})
         deadline = t0 + s.time_budget
         extra = tuple((y, False) for y in extra)
-        stream = itertools.islice(
-            insert_after(self._assignments(scene, pinned.screen, deadline), extra, extra_at), s.max_candidates
-        )
-        t_net = t_solves = t_verify = solver = 0.0
-        n, screened, status, verdicts = 0, 0, NO_CANDIDATE, 0
-        best, extra, slowest = None, s.extra_solves, 0.0
-        t_mark = time.perf_counter()
-        try:
-            for y, checked in stream:
-                t_now = time.perf_counter()
-                t_net += t_now - t_mark  # the forward pass runs lazily, before the first candidate
-                if t_now - t0 > s.time_budget:
-                    status = TIME_LIMIT
-                    break
-                if n == s.max_solves:
-                    break
-                # an extra solve must not push the answer past the budget
-                if best is not None and (extra == 0 or t_now - t0 + 2 * slowest > s.time_budget):
-                    break
-                sol = pinned.solve(y, None, checked)
-                t_mark = time.perf_counter()
-                t_solves += t_mark - t_now
-                solver += sol.solve_time
-                verdicts += sol.status in (OPTIMAL, INFEASIBLE)
-                if "screened" in sol.info:
-                    screened += 1
-                    continue
-                n += 1
-                extra -= best is not None
-                slowest = max(slowest, t_mark - t_now)
-                if sol.optimal:
-                    ok = not verify(self.config, scene, sol.x, sol.u)
-                    t_verify += time.perf_counter() - t_mark
-                    t_mark = time.perf_counter()
-                    if ok and (best is None or sol.cost < best[0].cost):
-                        best = (sol, y)
-                    if best is not None and extra == 0:
-                        break
-        except Exception as exc:  # noqa: BLE001 - a controller gets a status, not a traceback
-            return OnlineResult(
-                ERROR, n_solves=n, time_total=time.perf_counter() - t0, info={"error": _reason(exc)}
+        ranked = insert_after(self._assignments(scene, pinned.screen, deadline), extra, extra_at)
+        nan = float("nan")
+        stream = ((y, nan, checked) for y, checked in itertools.islice(ranked, s.max_candidates))
+        config = self.config
+
+        def attempt(y, checked: bool) -> Tried:
+            ts = time.perf_counter()
+            sol = pinned.solve(y, None, checked)
+            tm = time.perf_counter()
+            decided = sol.status in (OPTIMAL, INFEASIBLE)
+            if "screened" in sol.info:
+                return Tried(True, decided=decided, solve_s=tm - ts, solver_s=sol.solve_time)
+            if not sol.optimal:
+                return Tried(False, why=sol.status, decided=decided, solve_s=tm - ts, solver_s=sol.solve_time)
+            ok = not verify(config, scene, sol.x, sol.u)
+            tv = time.perf_counter() - tm
+            return Tried(
+                False, ok, sol.cost, sol, "" if ok else "verifier", decided, tm - ts, tv, sol.solve_time
             )
-        counts = (n, screened)
-        if best is None and status == NO_CANDIDATE and time.perf_counter() - t0 > s.time_budget:
-            status = TIME_LIMIT  # the stream itself stopped at the deadline
-        if best is not None:
-            res = self._result(FEASIBLE, counts, t0, t_net, t_solves, t_verify, solver, *best)
+
+        out = search(stream, attempt, s, t0)
+        times = (out.time_stream, out.time_solves, out.time_verify, out.solver_time)
+        counts = (out.n_solves, out.screened)
+        if out.error is not None:
+            return OnlineResult(
+                ERROR,
+                n_solves=out.n_solves,
+                time_total=time.perf_counter() - t0,
+                info={"error": _reason(out.error[1])},
+            )
+        if out.best is not None:
+            res = self._result(FEASIBLE, counts, t0, *times, out.best[1], out.best[2])
             res.late = res.time_total > s.time_budget
             return res
-        if status == NO_CANDIDATE and pinned.screen is not None and pinned.screen.proves_infeasible():
-            return self._result(INFEASIBLE, counts, t0, t_net, t_solves, t_verify, solver)
-        if status == NO_CANDIDATE and n and not verdicts:
-            status = ERROR  # every candidate ended in a numerical failure: no verdict at all
-            res = self._result(status, counts, t0, t_net, t_solves, t_verify, solver)
-            res.info["error"] = f"all {n} convex solves failed numerically (no verdict)"
+        if out.out_of_time or time.perf_counter() - t0 > s.time_budget:
+            # the budget ran out, or the stream itself stopped at the deadline
+            return self._result(TIME_LIMIT, counts, t0, *times)
+        if pinned.screen is not None and pinned.screen.proves_infeasible():
+            return self._result(INFEASIBLE, counts, t0, *times)
+        if out.n_solves and not out.decided:
+            res = self._result(ERROR, counts, t0, *times)  # no verdict at all
+            res.info["error"] = f"all {out.n_solves} convex solves failed numerically (no verdict)"
             return res
-        return self._result(status, counts, t0, t_net, t_solves, t_verify, solver)
+        return self._result(NO_CANDIDATE, counts, t0, *times)
 
     def _result(
         self, status, counts, t0, t_net, t_solves, t_verify, solver, sol=None, y=None

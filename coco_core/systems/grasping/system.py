@@ -41,6 +41,10 @@ class GraspingSystem(System):
 
     name = "grasping"
 
+    def online_defaults(self) -> dict:
+        """The authors' rule for this benchmark: their top 10 candidates."""
+        return {"max_solves": 10}
+
     def __init__(self, config: GraspConfig | dict | None = None, w_dist: str = "randn"):
         cfg = config if isinstance(config, GraspConfig) else GraspConfig.from_dict(config or {})
         if w_dist not in W_DISTS:
