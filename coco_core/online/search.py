@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -112,24 +112,22 @@ class Tried(NamedTuple):
     solver_s: float = 0.0
 
 
-@dataclass
 class Outcome:
     """What :func:`search` found: the best verified point (``best``: cost, point, candidate,
     the clock when it was found), the counts and times, whether the budget ran out
     (``out_of_time``), the failures by reason, and ``error`` (the stage and the exception)
     when something raised."""
 
-    best: tuple | None = None
-    n_solves: int = 0
-    screened: int = 0
-    decided: int = 0
-    out_of_time: bool = False
-    failures: dict = field(default_factory=dict)
-    time_stream: float = 0.0
-    time_solves: float = 0.0
-    time_verify: float = 0.0
-    solver_time: float = 0.0
-    error: tuple[str, BaseException] | None = None
+    __slots__ = ("best", "n_solves", "screened", "decided", "out_of_time", "failures", "time_stream")
+    __slots__ += ("time_solves", "time_verify", "solver_time", "error")
+
+    def __init__(self) -> None:
+        self.best: tuple | None = None
+        self.n_solves = self.screened = self.decided = 0
+        self.out_of_time = False
+        self.failures: dict = {}
+        self.time_stream = self.time_solves = self.time_verify = self.solver_time = 0.0
+        self.error: tuple[str, BaseException] | None = None
 
 
 def search(

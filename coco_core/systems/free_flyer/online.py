@@ -204,9 +204,9 @@ class OnlineSolver:
             tm = time.perf_counter()
             decided = sol.status in (OPTIMAL, INFEASIBLE)
             if "screened" in sol.info:
-                return Tried(True, decided=decided, solve_s=tm - ts, solver_s=sol.solve_time)
+                return Tried(True, False, nan, None, "", decided, tm - ts, 0.0, sol.solve_time)
             if not sol.optimal:
-                return Tried(False, why=sol.status, decided=decided, solve_s=tm - ts, solver_s=sol.solve_time)
+                return Tried(False, False, nan, None, sol.status, decided, tm - ts, 0.0, sol.solve_time)
             ok = not verify(config, scene, sol.x, sol.u)
             tv = time.perf_counter() - tm
             return Tried(
