@@ -7,10 +7,15 @@ input order and written (and flushed) as soon as it is solved: ``{"status", "cos
 "line N: reason"}`` on its own output line and the others are still solved. ``-`` for
 ``--scenes`` or ``--out`` reads stdin or writes stdout.
 
-``--system cartpole`` (any registered system other than the default free-flyer): input
-lines ``{"x0": [4]}`` with an optional ``"xg"``; output lines ``{"status", "cost", "x", "u",
-"y", "time_s", "n_solves"}`` (status feasible, late, or with ``--fallback scip`` optimal or
-infeasible when SCIP certified it, error with a reason otherwise).
+``--system cartpole``, ``--system grasping`` (any registered system other than the default
+free-flyer; one code path, the generic online solver): input lines hold the system's
+parameters by name (cart-pole ``{"x0": [4]}`` with an optional ``"xg"``; grasping ``{"w":
+[12 weights >= 0]}`` with an optional ``"mu"``, fixed at 0.1); output lines ``{"status",
+<the system's answer fields>, "time_s", "n_solves"}`` (cart-pole ``"cost", "x", "u", "y"``;
+grasping ``"quality", "y", "a"`` and, with ``--forces``, ``"forces"``). The status is
+feasible (verified), with ``--fallback scip`` optimal or infeasible when SCIP certified it,
+error or time_limit with a reason otherwise; ``"late": true`` beside it marks a verified
+answer that came after ``--budget-ms``.
 
 Limits, per line (each breach is that line's error, never the batch's): at most
 :data:`MAX_LINE_CHARS` characters and :data:`MAX_BOXES` boxes; every value a JSON number
@@ -60,20 +65,21 @@ def _reject_constant(name: str):
     raise LineError(f"{name} is not a number; give finite values")
 
 
-def _number(value, where: str) -> float:
+def _number(value, where: str, bound: float = MAX_COORD) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise LineError(f"{where} must be a JSON number, got {json.dumps(value)[:40]}")
     value = float(value)
-    if not math.isfinite(value) or abs(value) > MAX_COORD:
-        raise LineError(f"{where} = {value} is outside the accepted range |value| <= {MAX_COORD:g} (metres)")
+    if not math.isfinite(value) or abs(value) > bound:
+        unit = " (metres)" if bound == MAX_COORD else ""
+        raise LineError(f"{where} = {value} is outside the accepted range |value| <= {bound:g}{unit}")
     return value
 
 
-def _vector(value, where: str, size: int) -> list[float]:
+def _vector(value, where: str, size: int, bound: float = MAX_COORD) -> list[float]:
     if not isinstance(value, list) or len(value) != size:
         got = f"a list of {len(value)}" if isinstance(value, list) else type(value).__name__
         raise LineError(f"{where} must be a list of {size} numbers, got {got}")
-    return [_number(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    return [_number(v, f"{where}[{i}]", bound) for i, v in enumerate(value)]
 
 
 def load_line(line: str, nesting_hint: str = "") -> dict:
@@ -310,49 +316,61 @@ def run_solve(args) -> int:
 
 SYSTEM_MODELS = Path(__file__).resolve().parent.parent / "models"
 #: each system's default predictor under models/<system>/ (coco.npz where not listed)
-SYSTEM_DEFAULT_MODEL = {"cartpole": "coco_plus.npz"}
+SYSTEM_DEFAULT_MODEL = {"cartpole": "coco_plus.npz", "grasping": "coco_randn.npz"}
+
+
+def default_model(system: str) -> Path:
+    return SYSTEM_MODELS / system / SYSTEM_DEFAULT_MODEL.get(system, "coco.npz")
 
 
 def parse_theta(line: str, system):
     """θ of one input line for a registered system: a JSON object of the system's parameters
-    (by name; a parameter the system defaults may be left out), each a list of numbers."""
+    (by name; a parameter the system defaults may be left out), each a list of numbers, and
+    the extra fields the system's :meth:`~coco_core.systems.base.System.check_theta` checks
+    itself (:meth:`~coco_core.systems.base.System.input_extras`)."""
     data = load_line(line)
-    names = [p.name for p in system.params]
+    names = [p.name for p in system.params] + list(system.input_extras())
     unknown = set(data) - set(names)
     if unknown:
         raise LineError(f"unknown fields {sorted(unknown)}; allowed: {', '.join(names)}")
     import numpy as np
 
-    theta = {}
+    theta = {k: data[k] for k in system.input_extras() if k in data}
     for p in system.params:
         if p.name in data:
             value = data[p.name]
             flat = value if isinstance(value, list) else [value]
             if any(isinstance(v, list) for v in flat):
                 raise LineError(f"{p.name} must be a flat list of {p.size} numbers")
-            theta[p.name] = np.reshape(_vector(flat, p.name, p.size), p.shape)
+            bound = MAX_COORD if p.bound is None else p.bound
+            theta[p.name] = np.reshape(_vector(flat, p.name, p.size, bound), p.shape)
     try:
         return system.check_theta(theta)
     except ValueError as exc:
         raise LineError(str(exc)) from None
 
 
-def system_record(system, answer, budget: float, fallback_used: bool = False) -> dict:
-    """The output line of one answer: status, cost, the system's named arrays, time."""
+def system_record(system, answer, budget: float, theta=None, detail: bool = False) -> dict:
+    """The output line of one answer: status, the system's answer fields
+    (:meth:`~coco_core.systems.base.System.answer_fields`), time, solves; ``"late": true``
+    beside the status when a verified point came after the budget."""
     point = answer.z is not None
-    named = system.decode(answer.z, answer.y) if point else {}
     late = point and answer.time_s > budget
-    status = "late" if late else answer.status
-    rec = {"status": status, "cost": answer.cost if point else None}
-    rec.update({k: v.tolist() for k, v in named.items()})
+    rec = {"status": answer.status}
+    if point:
+        rec.update(system.answer_fields(theta, answer.z, answer.y, answer.cost, detail))
+    else:
+        rec["cost"] = None
     rec.update({"time_s": answer.time_s, "n_solves": answer.n_solves})
+    if late:
+        rec["late"] = True
     if answer.reason or late:
         certified = " (certified optimal)" if answer.status == "optimal" else ""
         rec["reason"] = answer.reason or f"verified answer{certified} after the {budget * 1e3:g} ms budget"
     return rec
 
 
-def solve_system_line(n: int, line: str, solver, fallback, warmed: list) -> dict:
+def solve_system_line(n: int, line: str, solver, fallback, warmed: list, detail: bool = False) -> dict:
     """The output record of input line n for a registered system; never raises."""
     system = solver.system
     try:
@@ -370,7 +388,7 @@ def solve_system_line(n: int, line: str, solver, fallback, warmed: list) -> dict
         a = solver.solve(theta)
         if a.status != "feasible" and fallback is not None:
             a = fallback(theta, a)
-        out = system_record(system, a, solver.settings.time_budget)
+        out = system_record(system, a, solver.settings.time_budget, theta, detail)
     except Exception as exc:  # noqa: BLE001 - one line's failure is that line's error
         return _error(n, f"{type(exc).__name__}: {exc}")
     if out["status"] in ("error", "no_candidate", "time_limit"):
@@ -415,7 +433,7 @@ def run_solve_system(args) -> int:
     bad = path_error(args)
     if bad:
         return fail(bad)
-    model = args.model or SYSTEM_MODELS / args.system / SYSTEM_DEFAULT_MODEL.get(args.system, "coco.npz")
+    model = args.model or default_model(args.system)
     changes = {}
     if args.max_solves is not None:
         changes["max_solves"] = args.max_solves
@@ -433,7 +451,10 @@ def run_solve_system(args) -> int:
     warmed: list = []
 
     def solve(lines):
-        return (solve_system_line(n, line, solver, fallback, warmed) for n, line in enumerate(lines, 1))
+        return (
+            solve_system_line(n, line, solver, fallback, warmed, args.forces)
+            for n, line in enumerate(lines, 1)
+        )
 
     return stream(args, solve, "problems solved feasibly")
 
@@ -452,17 +473,17 @@ def main(argv: list[str] | None = None) -> int:
         default="none",
         help="other systems: when CoCo finds no verified point, solve with SCIP (late if over budget)",
     )
-    s.add_argument("--forces", action="store_true", help="grasping: add the contact forces to each line")
+    s.add_argument(
+        "--forces",
+        action="store_true",
+        help="other systems: add the bulky answer fields (grasping: the forces)",
+    )
     s.add_argument("--max-solves", type=int, default=None)
     s.add_argument("--budget-ms", type=float, default=None)
     s.add_argument(
         "--extra-solves", type=int, default=0, help="after the first feasible, try more; keep the best"
     )
     args = ap.parse_args(argv)
-    if args.system == "grasping":  # its own lines: {"w", "mu"} in, {"status", "quality", "y", "a", ...} out
-        from coco_core.systems.grasping.cli import run
-
-        return run(args)
     if args.system != "free_flyer":
         return run_solve_system(args)
     if args.model is None:

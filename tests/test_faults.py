@@ -59,14 +59,13 @@ def test_npz_models_carry_a_sidecar_checked_at_load(tmp_path, which):
     flipped byte refused at load, save() writing the sidecar."""
     from coco_core.files import check_sha256
     from coco_core.generic.predictors import load_ranker
-    from coco_core.systems.grasping import learn
 
     committed = sorted((DEFAULT_MODEL.parent.parent / which).glob("*.npz"))
     if not committed:
         pytest.skip(f"no committed {which} models")
     for path in committed:
         check_sha256(path)
-    load = load_ranker if which == "cartpole" else learn.load
+    load = load_ranker
     src = committed[0]
     path = tmp_path / src.name
     shutil.copy(src, path)
@@ -80,10 +79,7 @@ def test_npz_models_carry_a_sidecar_checked_at_load(tmp_path, which):
     with pytest.raises(ValueError, match="does not match"):
         load(path)
     again = tmp_path / "again.npz"
-    if which == "cartpole":
-        loaded.save(again)
-    else:
-        learn.save(loaded[0], again, {}, loaded[1])
+    loaded.save(again)
     check_sha256(again)
     assert sha256_path(again).read_text().endswith("  again.npz\n")
 

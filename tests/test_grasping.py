@@ -141,39 +141,61 @@ def test_sampler_is_index_deterministic():
     assert r.max() < np.e / 11  # softmax(rand) weights are within a factor e of each other
 
 
-def _tiny_solver():
-    """CoCo over three hand-picked strategies with a random network (for the CLI's plumbing)."""
-    from coco_core.systems.grasping.online import Coco, NumpyMLP
+def _tiny_ranker(net=None):
+    """CoCo over three hand-picked strategies with a random network, ranked by a*(S)."""
+    from coco_core.generic.predictors import Mlp
+    from coco_core.systems.grasping import learn
+    from coco_core.systems.grasping.system import GraspingSystem
 
     rng = np.random.default_rng(0)
     sets = np.array([(0, 5, 19, 25), (2, 7, 17, 22), (11, 16, 17, 21)])
     reach = np.array([M.PinnedGrasp(REFERENCE, s).solve(np.ones(12)).a for s in sets])
-    net = NumpyMLP(
-        [rng.standard_normal((8, 24)), rng.standard_normal((3, 8))],
+    net = net or Mlp(
+        [rng.standard_normal((24, 8)), rng.standard_normal((8, 3))],
         [np.zeros(8), np.zeros(3)],
         np.zeros(24),
         np.ones(24),
     )
-    return Coco(REFERENCE, net, sets, reach, top_k=3, rank=True), sets, reach
+    return learn.coco(GraspingSystem(), net, sets, reach, np.zeros(3), {}), sets, reach
+
+
+def _tiny_solver(**settings):
+    from coco_core.generic.online import OnlineSolver, settings_for
+    from coco_core.systems.grasping.system import GraspingSystem
+
+    ranker, sets, reach = _tiny_ranker()
+    return OnlineSolver(GraspingSystem(), ranker, settings_for(ranker, **settings)), sets, reach
 
 
 def test_cli_lines_are_verified_and_errors_say_what_to_fix():
+    """Grasping's lines go through the generic CLI path: {"w", "mu"} in, quality/y/a out (the
+    forces with ``detail``), every answer verified; late is a flag beside the status."""
     import json
 
-    from coco_core.systems.grasping.cli import solve_line
+    from coco_core.__main__ import solve_system_line
 
     solver, sets, reach = _tiny_solver()
+
+    def solve_line(n, line, forces=False):
+        return solve_system_line(n, line, solver, None, [], forces)
+
     w = sample_w("randn", 12, 9, 0)
-    out = solve_line(1, json.dumps({"w": w.tolist(), "mu": 0.1}), solver, forces=True, budget_s=None)
+    out = solve_line(1, json.dumps({"w": w.tolist(), "mu": 0.1}), forces=True)
     assert out["status"] == "feasible" and len(out["y"]) == 30 and len(out["a"]) == 12
     assert abs(out["quality"] - (reach @ w).max()) < 1e-6  # the ranked best of its three sets
+    assert out["n_solves"] == 1 and "late" not in out
     f = np.array(out["forces"])
     assert M.verify(REFERENCE, w, np.array(out["y"], float), np.array(out["a"]), f).ok
-    assert "forces" not in solve_line(1, json.dumps({"w": w.tolist()}), solver, False, None)
-    assert solve_line(1, json.dumps({"w": w.tolist()}), solver, False, 0.0)["status"] == "late"
+    assert "forces" not in solve_line(1, json.dumps({"w": w.tolist()}))
+    late, _, _ = _tiny_solver(time_budget=2e-3)
+    assert solve_system_line(1, json.dumps({"w": w.tolist()}), late, None, [])["status"] == "feasible"
+    late.pinned.solve = _slow(late.pinned.solve, 5e-3)  # the solve outlasts the budget
+    r = solve_system_line(1, json.dumps({"w": w.tolist()}), late, None, [True])
+    assert r["status"] == "feasible" and r["late"] is True and "budget" in r["reason"]
     for line, msg in [
         ('{"w": [1, 2]}', "12 numbers"),
         ('{"w": ' + json.dumps([1.0] * 11 + [-1.0]) + "}", "non-negative"),
+        ('{"w": ' + json.dumps([1.0] * 11 + [2e6]) + "}", "|value| <= 1e+06"),
         ('{"w": ' + json.dumps([1.0] * 12) + ', "mu": 0.3}', "mu is fixed"),
         ('{"w": ' + json.dumps([1.0] * 11 + ["a"]) + "}", "JSON number"),
         ('{"x": 1}', "unknown fields"),
@@ -181,8 +203,44 @@ def test_cli_lines_are_verified_and_errors_say_what_to_fix():
         ("{", "not valid JSON"),
         ("", "empty line"),
     ]:
-        r = solve_line(4, line, solver, False, None)
+        r = solve_line(4, line)
         assert r["status"] == "error" and r["error"].startswith("line 4:") and msg in r["error"], (line, r)
+
+
+def _slow(f, seconds):
+    import time
+
+    def g(*a):
+        t = time.perf_counter() + seconds
+        out = f(*a)
+        while time.perf_counter() < t:
+            pass
+        return out
+
+    return g
+
+
+def test_reduced_pinned_solve_agrees_with_the_generic_one():
+    """The system's pinned-solve reduction (selected contacts only) and the generic problem on
+    the full standard form reach the same optimum for each y, the reduction answering in the
+    standard form's z; y = 0 is the no-grasp answer, more than K contacts infeasible."""
+    from coco_core.generic.pinned import PinnedProblem
+
+    sysm = get_system("grasping")
+    full, red = PinnedProblem(sysm), sysm.pinned_solver()
+    th = sysm.check_theta(sysm.sample(5, 0))
+    full.load(th)
+    red.load(th)
+    for S in [(0, 5, 19, 25), (2, 7, 17, 22), (3, 9), ()]:
+        y = np.zeros(30)
+        y[list(S)] = 1
+        a, b = full.solve(y), red.solve(y)
+        assert a.status == b.status == "optimal" and abs(a.cost - b.cost) < 1e-6 * (1 + abs(a.cost))
+        assert b.z.shape == (sysm.form.n_z,) and sysm.verify(th, b.z, y).ok
+        assert abs(sysm.cost(th, b.z, y) - b.cost) < 1e-12
+    y = np.zeros(30)
+    y[:5] = 1
+    assert red.solve(y).status == "infeasible"
 
 
 def test_generic_pinned_problem_agrees_with_the_grasping_one():
@@ -230,8 +288,9 @@ def test_cli_entry_point_with_the_committed_model():
     import sys
     from pathlib import Path
 
-    from coco_core.systems.grasping.cli import DEFAULT_MODEL
+    from coco_core.__main__ import default_model
 
+    DEFAULT_MODEL = default_model("grasping")
     if not DEFAULT_MODEL.exists():
         pytest.skip("models/grasping/coco_randn.npz not trained yet (make grasping)")
     w = sample_w("randn", 12, 4, 2).tolist()
@@ -248,6 +307,68 @@ def test_cli_entry_point_with_the_committed_model():
     )
     recs = [json.loads(r) for r in out.stdout.splitlines()]
     assert [r["status"] for r in recs] == ["feasible", "error"]
-    assert set(recs[0]) == {"status", "quality", "y", "a", "time_s"} and sum(recs[0]["y"]) <= 4
+    assert set(recs[0]) == {"status", "quality", "y", "a", "time_s", "n_solves"} and sum(recs[0]["y"]) <= 4
     assert recs[1]["error"].startswith("line 2:")
-    assert "1/2 grasps verified" in out.stderr
+    assert "1/2 problems solved feasibly" in out.stderr
+
+
+def test_former_checkpoints_convert_to_generic_files(tmp_path):
+    """A checkpoint of the former format (W (out, in), b, mean, std, the strategy table; no
+    metadata) is rewritten once as a generic file whose network gives the former outputs bit
+    for bit; CoCo's ranked top 10 and top 1 pick what the former code picked."""
+    import json
+
+    from coco_core.files import write_sha256
+    from coco_core.generic.predictors import load_ranker
+    from coco_core.systems.grasping import learn
+    from coco_core.systems.grasping.system import GraspingSystem
+
+    rng = np.random.default_rng(2)
+    Ws = [rng.standard_normal((16, 24)), rng.standard_normal((40, 16))]
+    bs = [rng.standard_normal(16), rng.standard_normal(40)]
+    mean, std = rng.standard_normal(24), rng.random(24) + 0.5
+    sets = np.array([np.sort(rng.choice(30, 4, replace=False)) for _ in range(40)], dtype=np.int8)
+    reach = rng.random((40, 12))
+    path = tmp_path / "coco_randn.npz"
+    arrays = {"W0": Ws[0], "W1": Ws[1], "b0": bs[0], "b1": bs[1], "mean": mean, "std": std}
+    np.savez_compressed(path, **arrays, set_index=np.arange(40), sets=sets, reach=reach)
+    write_sha256(path)
+    path.with_suffix(".json").write_text(json.dumps({"dist": "randn", "seed": 11}))
+    reg = tmp_path / "regression_randn.npz"
+    np.savez_compressed(reg, **arrays | {"W1": Ws[1][:30], "b1": bs[1][:30]})
+    write_sha256(reg)
+    assert learn.convert(path) and learn.convert(reg) and not learn.convert(path)  # once
+    system = GraspingSystem()
+    ranked, regr = load_ranker(path), load_ranker(reg)
+    assert ranked.meta["record"]["seed"] == 11 and ranked.meta["config"] == system.config_dict()
+
+    def former(W, b, x):
+        h = (x - mean) / std
+        h = np.maximum(h @ W[0].T + b[0], 0.0)
+        return h @ W[1].T + b[1]
+
+    for i in range(20):
+        w = sample_w("randn", 12, 8, i)
+        x = system.features({"w": w})
+        s = former(Ws, bs, x[None])[0]
+        assert np.array_equal(ranked.net(x[None])[0], s)  # bit for bit
+        cand = np.argpartition(-s, 9)[:10]
+        want = sets[cand[np.argmax(reach[cand] @ w)]]
+        assert np.flatnonzero(next(ranked.iter_scored(x, 10))[0]).tolist() == sorted(want.tolist())
+        assert np.flatnonzero(learn.top1(ranked).candidates(x, 1)[0]).tolist() == sets[np.argmax(s)].tolist()
+        r = former([Ws[0], Ws[1][:30]], [bs[0], bs[1][:30]], x[None])[0]
+        top = [int(j) for j in np.argsort(-r)[:4] if r[j] > 0]
+        assert np.flatnonzero(regr.candidates(x, 1)[0]).tolist() == sorted(top)
+
+
+def test_committed_models_load_as_generic_predictors():
+    from coco_core.__main__ import SYSTEM_MODELS
+    from coco_core.generic.predictors import Regression, ValueRanked, load_ranker
+
+    files = sorted((SYSTEM_MODELS / "grasping").glob("*.npz"))
+    if not files:
+        pytest.skip("no committed grasping models (make grasping)")
+    for f in files:
+        r = load_ranker(f)
+        assert isinstance(r, ValueRanked if f.stem.startswith("coco") else Regression)
+        assert r.meta["system"] == "grasping" and r.meta["config"]["w_dist"] == f.stem.rpartition("_")[2]

@@ -488,3 +488,71 @@ def test_free_flyer_on_the_interface_matches_its_own_scip():
         pinned.load(th)
         assert abs(pinned.solve(r.y).cost - ref.cost) <= 1e-5 * (1 + ref.cost)
     assert len(s.groups().index) == 2
+
+
+def test_value_ranked_constant_and_capped_regression(tmp_path):
+    """The kinds grasping runs on: strategies ranked by a cached linear value (over a
+    classifier's top pool, or the whole dictionary), a constant candidate, and a regression
+    capped at its most likely ones; each survives save and load."""
+    from coco_core.generic.predictors import Constant, Mlp, Regression, ValueRanked
+    from coco_core.generic.strategies import StrategyDictionary
+
+    rng = np.random.default_rng(3)
+    pins = np.eye(5, dtype=np.int8)
+    d = StrategyDictionary(pins, np.zeros(5, np.int64))
+    values = rng.random((5, 2))
+    net = Mlp([rng.standard_normal((3, 5))], [np.zeros(5)], np.zeros(3), np.ones(3))
+    x = np.array([0.3, 0.7, -1.0])
+    table = ValueRanked(d, values, {})
+    order = np.argsort(-(values @ x[:2]))
+    assert np.array_equal(table.candidates(x, 3), pins[order[:3]])
+    assert np.array_equal(table.candidates(x, 1), pins[order[:1]])
+    pooled = ValueRanked(d, values, {"pool": 2}, net)
+    top2 = np.argsort(-net(x[None])[0])[:2]
+    best = top2[np.argsort(-(values[top2] @ x[:2]))]
+    got = list(pooled.iter_scored(x, 10))
+    assert len(got) == 2 and all(np.array_equal(y, pins[c]) for (y, _), c in zip(got, best))
+    assert 0 < got[0][1] < 1  # the classifier's probability goes with each candidate
+    zero = Constant(np.zeros((1, 5)), {})
+    assert np.array_equal(zero.candidates(x, 3), np.zeros((1, 5)))
+    reg = Regression(Mlp([np.eye(3, 5)], [np.array([0, 0, 0, 1.0, 2.0])], np.zeros(3), np.ones(3)), {})
+    capped = Regression(reg.net, {"max_ones": 2})
+    assert reg.candidates(x, 1)[0].tolist() == [1, 1, 0, 1, 1]
+    assert capped.candidates(x, 1)[0].tolist() == [0, 0, 0, 1, 1]  # the two most likely
+    for r in (table, pooled, zero, capped):
+        r.save(tmp_path / f"{r.kind}.npz")
+        again = load_ranker(tmp_path / f"{r.kind}.npz")
+        assert type(again) is type(r) and np.array_equal(again.candidates(x, 3), r.candidates(x, 3))
+
+
+def test_trainer_recipes():
+    """The trainer's options: val_share 0 trains on every row, select="last" keeps the final
+    epoch, the cosine schedule and an own generator run; each recipe is deterministic."""
+    import torch
+
+    from coco_core.generic.predictors import _ce_fns, train_mlp
+
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((40, 3))
+    lab = (X[:, 0] > 0).astype(int)
+    loss, acc = _ce_fns(lab, 2)
+    s = TrainSettings(
+        hidden=(8,),
+        max_epochs=3,
+        val_share=0.0,
+        schedule="cosine",
+        select="last",
+        own_generator=True,
+        patience=9,
+    )
+    a, log = train_mlp(X, loss, 2, acc, s)
+    b, _ = train_mlp(X, loss, 2, acc, s)
+    assert log["epochs"] == 3 and log["n_val"] == 0 and log["n_train"] == 40 and log["final_loss"] > 0
+    assert all(np.array_equal(u, v) for u, v in zip(a.W, b.W))
+    assert np.array_equal(a.mean, X.mean(0))
+    torch.manual_seed(0)  # the own generator ignores torch's global stream
+    c, _ = train_mlp(X, loss, 2, acc, s)
+    assert all(np.array_equal(u, v) for u, v in zip(a.W, c.W))
+    for bad in ({"schedule": "step"}, {"select": "first"}, {"val_share": 1.0}):
+        with pytest.raises(ValueError):
+            TrainSettings(**bad)

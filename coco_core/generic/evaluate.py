@@ -19,6 +19,7 @@ the same solver re-timed in this run on the first ``--n-scip`` problems.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -37,13 +38,24 @@ from coco_core.systems.base import System
 METHODS = ("coco_plus", "coco", "groups", "regression", "knn")
 
 
+def timed_answers(solver: OnlineSolver, thetas, repeats: int = 1):
+    """The answer to each θ in turn, after one untimed solve of the first (first-call costs
+    stay out of the times); with ``repeats`` > 1, the fastest of that many solves (they give
+    the same answer, only the time varies)."""
+    thetas = iter(thetas)
+    first = next(thetas, None)
+    if first is None:
+        return
+    solver.warm_up(first)
+    for theta in itertools.chain([first], thetas):
+        yield min((solver.solve(theta) for _ in range(repeats)), key=lambda a: a.time_s)
+
+
 def run_online(
     name: str, solver: OnlineSolver, test: Problems, n: int, progress: bool = True
 ) -> pd.DataFrame:
-    solver.warm_up(test.theta_at(0))
     rows, last = [], time.monotonic()
-    for i in range(n):
-        a = solver.solve(test.theta_at(i))
+    for i, a in enumerate(timed_answers(solver, (test.theta_at(i) for i in range(n)))):
         rows.append(
             {
                 "method": name,

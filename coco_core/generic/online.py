@@ -105,7 +105,7 @@ class OnlineSolver:
         if ranker.meta.get("config") not in (None, json.loads(json.dumps(system.config_dict()))):
             raise ValueError("the predictor was trained for another configuration of the system; retrain it")
         self.system, self.ranker, self.settings = system, ranker, settings
-        self.pinned = PinnedProblem(system)
+        self.pinned = system.pinned_solver() or PinnedProblem(system)
         self.relaxation = Relaxation(system) if settings.round_relaxation else None
         self._lock = threading.RLock()
 

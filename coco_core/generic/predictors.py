@@ -10,9 +10,14 @@ numpy (a few matrix products; no torch on the online path).
   binaries and one softmax head per group on a shared trunk; combinations of the groups'
   classes are visited in decreasing joint log-probability (the groups taken as independent
   given θ), each combination one candidate.
-- :class:`Regression` (the authors' baseline): a sigmoid per binary, rounded: one candidate.
+- :class:`Regression` (the authors' baseline): a sigmoid per binary, rounded (at most
+  ``meta["max_ones"]`` ones, the most likely first, where the system caps them): one candidate.
 - :class:`Knn`: the strategies of the nearest training problems, nearest first, repeats
   dropped.
+- :class:`ValueRanked`: strategies ordered by a cached value each, linear in the leading
+  features: a classifier's top ``pool`` (grasping's CoCo top 10 ranked by w'a*(S)), or every
+  strategy of the dictionary with no classifier (grasping's exhaustive table).
+- :class:`Constant`: the same assignments for every θ (grasping's no-grasp baseline, y = 0).
 
 - :class:`Chain`: several of the above in turn (new candidates only), with the online
   settings it was made for.
@@ -136,6 +141,21 @@ class TrainSettings:
     seed: int = 0
     val_share: float = 0.1
     patience: int = 200
+    #: "constant" learning rate, or "cosine" annealing over ``max_epochs``
+    schedule: str = "constant"
+    #: keep the "best" validation epoch's weights, or the "last" epoch's
+    select: str = "best"
+    #: shuffle from a generator of its own seeded by ``seed`` (grasping's recipe) instead of
+    #: torch's global stream (the cart-pole's)
+    own_generator: bool = False
+
+    def __post_init__(self) -> None:
+        if self.schedule not in ("constant", "cosine"):
+            raise ValueError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
+        if self.select not in ("best", "last"):
+            raise ValueError(f"select must be 'best' or 'last', got {self.select!r}")
+        if not 0 <= self.val_share < 1:
+            raise ValueError(f"val_share must be in [0, 1), got {self.val_share!r}")
 
     def to_dict(self) -> dict:
         return {**self.__dict__, "hidden": list(self.hidden)}
@@ -143,17 +163,22 @@ class TrainSettings:
 
 def train_mlp(X: np.ndarray, loss_fn, n_out: int, metric_fn, s: TrainSettings) -> tuple[Mlp, dict]:
     """Adam on minibatches until the time budget, ``max_epochs`` or ``patience`` epochs without
-    a better validation metric; returns the best-validation weights and a training log.
-    ``loss_fn(out, idx)`` and ``metric_fn(out, idx)`` index the targets themselves."""
+    a better validation metric; returns the best-validation (or, ``select="last"``, the final)
+    weights and a training log. ``loss_fn(out, idx)`` and ``metric_fn(out, idx)`` index the
+    targets themselves. ``val_share = 0`` trains on every row in order (the metric is then the
+    training one)."""
     import torch
     from torch import nn
 
     torch.manual_seed(s.seed)
     rng = np.random.default_rng(s.seed)
     n = len(X)
-    perm = rng.permutation(n)
-    n_val = max(1, int(round(s.val_share * n))) if n > 10 else 0
-    val, tr = perm[:n_val], perm[n_val:]
+    if s.val_share > 0:
+        perm = rng.permutation(n)
+        n_val = max(1, int(round(s.val_share * n))) if n > 10 else 0
+        val, tr = perm[:n_val], perm[n_val:]
+    else:
+        n_val, val, tr = 0, np.zeros(0, int), np.arange(n)
     mean, std = X[tr].mean(0), X[tr].std(0) + 1e-8
     Xt = torch.tensor((X - mean) / std, dtype=torch.float32)
     layers, width = [], X.shape[1]
@@ -163,32 +188,40 @@ def train_mlp(X: np.ndarray, loss_fn, n_out: int, metric_fn, s: TrainSettings) -
     layers.append(nn.Linear(width, n_out))
     net = nn.Sequential(*layers)
     opt = torch.optim.Adam(net.parameters(), lr=s.lr, weight_decay=s.weight_decay)
-    t0, best, best_state, since, epoch = time.monotonic(), -np.inf, None, 0, 0
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, s.max_epochs) if s.schedule == "cosine" else None
+    gen = torch.Generator().manual_seed(s.seed) if s.own_generator else None
+    t0, best, best_state, since, epoch, loss_sum = time.monotonic(), -np.inf, None, 0, 0, 0.0
     tr_t = torch.tensor(tr)
     while epoch < s.max_epochs:
         epoch += 1
         net.train()
-        order = tr_t[torch.randperm(len(tr_t))]
+        order = tr_t[torch.randperm(len(tr_t), generator=gen)]
+        loss_sum = 0.0
         for i in range(0, len(order), s.batch_size):
             idx = order[i : i + s.batch_size]
             opt.zero_grad()
             loss = loss_fn(net(Xt[idx]), idx)
             loss.backward()
             opt.step()
+            loss_sum += float(loss.detach()) * len(idx)
+        if sched is not None:
+            sched.step()
         net.eval()
         with torch.no_grad():
             ev = val if n_val else tr
             score = float(metric_fn(net(Xt[torch.tensor(ev)]), torch.tensor(ev)))
         if score > best:
             best, since = score, 0
-            best_state = [p.detach().clone() for p in net.parameters()]
+            if s.select == "best":
+                best_state = [p.detach().clone() for p in net.parameters()]
         else:
             since += 1
         if since >= s.patience or time.monotonic() - t0 > 60 * s.minutes:
             break
-    with torch.no_grad():
-        for p, b in zip(net.parameters(), best_state):
-            p.copy_(b)
+    if best_state is not None:
+        with torch.no_grad():
+            for p, b in zip(net.parameters(), best_state):
+                p.copy_(b)
     lin = [m for m in net if isinstance(m, nn.Linear)]
     mlp = Mlp(
         [m.weight.detach().numpy().T.astype(float).copy() for m in lin],
@@ -200,6 +233,7 @@ def train_mlp(X: np.ndarray, loss_fn, n_out: int, metric_fn, s: TrainSettings) -
         "epochs": epoch,
         "seconds": round(time.monotonic() - t0, 1),
         "val_metric": best,
+        "final_loss": loss_sum / max(1, len(tr)),
         "n_train": len(tr),
         "n_val": n_val,
     }
@@ -341,6 +375,10 @@ class GroupClassifier(ScoredRanker):
 
 
 class Regression(Ranker):
+    """A sigmoid per binary; the candidate is every binary with logit > 0, or, where
+    ``meta["max_ones"]`` caps them (grasping's at most K contacts), the most likely of those
+    up to the cap."""
+
     kind = "regression"
 
     def __init__(self, net: Mlp, meta: dict):
@@ -362,7 +400,15 @@ class Regression(Ranker):
         return cls(net, {**meta, "train": s.to_dict(), "log": log})
 
     def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
-        return (self.net(features[None]) > 0).astype(np.int8)
+        out = self.net(features[None])
+        cap = self.meta.get("max_ones")
+        if cap is None:
+            return (out > 0).astype(np.int8)
+        s = out[0]
+        top = np.argsort(-s)[: int(cap)]
+        y = np.zeros((1, len(s)), np.int8)
+        y[0, top[s[top] > 0.0]] = 1
+        return y
 
     def arrays(self) -> dict:
         return self.net.arrays()
@@ -380,6 +426,7 @@ class Knn(Ranker):
     ):
         self.mean, self.std = X.mean(0), X.std(0) + 1e-8
         self.X = (X - self.mean) / self.std
+        self.sq = np.einsum("ij,ij->i", self.X, self.X)
         self.labels, self.dictionary, self.meta, self.n_near = labels, dictionary, meta, n_near
 
     @classmethod
@@ -388,10 +435,14 @@ class Knn(Ranker):
         return cls(np.asarray(X, float), d.labels(y), d, meta)
 
     def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
-        d2 = np.sum((self.X - (features - self.mean) / self.std) ** 2, axis=1)
-        m = min(self.n_near, len(d2))
-        near = np.argpartition(d2, m - 1)[:m]
-        near = near[np.argsort(d2[near], kind="stable")]
+        """The ``n_near`` nearest are shortlisted by |x|^2 - 2 x'q (one matrix-vector product)
+        and ordered by their exact squared distance."""
+        q = (features - self.mean) / self.std
+        approx = self.sq - 2.0 * (self.X @ q)
+        m = min(self.n_near, len(approx))
+        near = np.argpartition(approx, m - 1)[:m]
+        d2 = np.sum((self.X[near] - q) ** 2, axis=1)
+        near = near[np.argsort(d2, kind="stable")]
         _, first = np.unique(self.labels[near], return_index=True)
         classes = self.labels[near][np.sort(first)][:k]
         return self.dictionary.pins[classes]
@@ -407,6 +458,80 @@ class Knn(Ranker):
     @classmethod
     def from_arrays(cls, a, meta) -> Knn:
         return cls(a["X"], a["labels"], StrategyDictionary(a["pins"], a["counts"]), meta)
+
+
+class ValueRanked(Ranker):
+    """Strategies ordered by a cached value of each, largest first: ``values[c] @ x[:m]`` for
+    the features x (m = ``values.shape[1]``), exact where a strategy's pinned optimum is linear
+    in the leading features (grasping: w'a*(S), a*(S) from the reach table). With a classifier
+    (``net``), the pool is its top ``meta["pool"]`` classes by logit; without, every class of
+    the dictionary. The probability given with each candidate is the classifier's (NaN without
+    one)."""
+
+    kind = "ranked"
+
+    def __init__(
+        self, dictionary: StrategyDictionary, values: np.ndarray, meta: dict, net: Mlp | None = None
+    ):
+        if values.ndim != 2 or len(values) != len(dictionary):
+            raise ValueError(f"values must be (n_classes = {len(dictionary)}, m), got {values.shape}")
+        self.dictionary, self.values, self.meta, self.net = dictionary, values, meta, net
+        self.pool = len(dictionary) if net is None else min(int(meta.get("pool", 1)), len(dictionary))
+
+    def _order(self, features: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray | None]:
+        x = features[: self.values.shape[1]]
+        if self.net is None:
+            v = self.values @ x
+            if k == 1:
+                return np.array([int(np.argmax(v))]), None
+            k = min(k, len(v))
+            top = np.argpartition(-v, k - 1)[:k]
+            return top[np.argsort(-v[top], kind="stable")], None
+        logits = self.net(features[None])[0]
+        pool = np.argpartition(-logits, self.pool - 1)[: self.pool]
+        v = self.values[pool] @ x
+        return pool[np.argsort(-v, kind="stable")][:k], logits
+
+    def iter_scored(self, features: np.ndarray, k: int) -> Iterator[tuple[np.ndarray, float]]:
+        order, logits = self._order(features, k)
+        if logits is None:
+            p = [float("nan")] * len(order)
+        else:
+            e = np.exp(logits - logits.max())
+            p = (e[order] / e.sum()).tolist()
+        for c, pc in zip(order.tolist(), p):
+            yield self.dictionary.pins[c], pc
+
+    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
+        return self.dictionary.pins[self._order(features, k)[0]]
+
+    def arrays(self) -> dict:
+        out = {"pins": self.dictionary.pins, "counts": self.dictionary.counts, "values": self.values}
+        return out | ({} if self.net is None else self.net.arrays())
+
+    @classmethod
+    def from_arrays(cls, a, meta) -> ValueRanked:
+        net = Mlp.from_arrays(a) if "W0" in a else None
+        return cls(StrategyDictionary(a["pins"], a["counts"]), a["values"], meta, net)
+
+
+class Constant(Ranker):
+    """The same assignments, in order, for every θ (a baseline; grasping's no-grasp, y = 0)."""
+
+    kind = "constant"
+
+    def __init__(self, pins: np.ndarray, meta: dict):
+        self.pins, self.meta = np.asarray(pins, np.int8).reshape(len(pins), -1), meta
+
+    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
+        return self.pins[:k]
+
+    def arrays(self) -> dict:
+        return {"pins": self.pins}
+
+    @classmethod
+    def from_arrays(cls, a, meta) -> Constant:
+        return cls(a["pins"], meta)
 
 
 class Chain(ScoredRanker):
@@ -472,8 +597,14 @@ KINDS = {
     "groups": GroupClassifier,
     "regression": Regression,
     "knn": Knn,
+    "ranked": ValueRanked,
+    "constant": Constant,
     "chain": Chain,
 }
+
+
+#: the kinds :func:`train_kind` trains from a dataset alone
+TRAINABLE = ("coco", "groups", "regression", "knn")
 
 
 def load_ranker(path: Path) -> Ranker:
@@ -522,7 +653,7 @@ def train_kind(
     elif kind == "knn":
         r = Knn.train(train.features, train.y, meta)
     else:
-        raise ValueError(f"unknown kind {kind!r}; one of {sorted(KINDS)}")
+        raise ValueError(f"unknown kind {kind!r}; one of {sorted(TRAINABLE)}")
     r.save(out)
     return r
 
@@ -534,7 +665,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("train")
     t.add_argument("--data", type=Path, required=True)
-    t.add_argument("--kind", required=True, choices=sorted(set(KINDS) - {"chain"}))
+    t.add_argument("--kind", required=True, choices=sorted(TRAINABLE))
     t.add_argument("--out", type=Path, required=True)
     t.add_argument("--minutes", type=float, default=2.0)
     t.add_argument("--hidden", type=int, nargs="+", default=[32, 32, 32])

@@ -42,10 +42,12 @@ Theta = dict[str, np.ndarray]
 
 @dataclass(frozen=True)
 class Param:
-    """One named parameter of θ and its shape (``()`` for a scalar)."""
+    """One named parameter of θ and its shape (``()`` for a scalar). ``bound``: the largest
+    |value| an input line may give it (None: the CLI's default, in metres)."""
 
     name: str
     shape: tuple[int, ...]
+    bound: float | None = None
 
     @property
     def size(self) -> int:
@@ -279,6 +281,25 @@ class System(abc.ABC):
     def config_dict(self) -> dict:
         """The configuration a dataset or checkpoint records (rebuilds the system)."""
         return {}
+
+    def pinned_solver(self):
+        """The solver of the pinned convex problem the online solver uses: an object with
+        ``load(theta)`` and ``solve(y) -> coco_core.generic.pinned.PinnedResult``, whose z is
+        in the standard form's layout. None (the default): the generic problem built from the
+        standard form. A system whose pinned problem reduces (grasping: contacts left out
+        carry no force, so they need no variables) returns its reduced solver."""
+        return None
+
+    def input_extras(self) -> tuple[str, ...]:
+        """Fields an input line may carry beyond :attr:`params`, passed to :meth:`check_theta`
+        as given (which checks them); none by default."""
+        return ()
+
+    def answer_fields(self, theta: Theta, z: np.ndarray, y: np.ndarray, cost: float, detail: bool) -> dict:
+        """The fields of a verified point on an output line: the cost and the arrays of
+        :meth:`decode` (the default). ``detail`` asks for the bulky ones a system leaves out
+        otherwise (the CLI's ``--forces``)."""
+        return {"cost": cost, **{k: np.asarray(v).tolist() for k, v in self.decode(z, y).items()}}
 
     # ---- helpers every system gets
     @property

@@ -11,9 +11,14 @@ row per problem to a CSV and continue where it stopped):
   dictionary (the distinct optimal sets of the training split).
 - ``scip``: SCIP uncapped on the first ``--n-scip`` test problems of each distribution, and
   capped at ``--scip-cap`` seconds on the first ``--n-scip-capped``; every answer verified.
-- ``train``: the CoCo classifier over strategies and the regression baseline (MLPs, torch).
-- ``evaluate``: every method on the test split through :class:`OnlineGrasp`-style solvers,
-  each answer checked by the independent verifier; per-problem CSVs and a summary.
+- ``train``: the CoCo classifier over strategies and the regression baseline (the generic
+  trainer, :mod:`coco_core.systems.grasping.learn`'s recipe).
+- ``evaluate``: every method on the test split, each a generic ranker run by the generic
+  online solver (:func:`solvers`), each answer checked by the independent verifier;
+  per-problem CSVs and a summary.
+
+``python -m coco_core.systems.grasping.pipeline evaluate`` reruns only the evaluation (it
+needs the table and the data splits: ``table`` and ``data`` rebuild them in minutes).
 """
 
 from __future__ import annotations
@@ -27,9 +32,15 @@ from pathlib import Path
 
 import numpy as np
 
+from coco_core.generic.evaluate import timed_answers
+from coco_core.generic.online import OnlineSolver, settings_for
+from coco_core.generic.predictors import Constant, Knn, Regression, ValueRanked, load_ranker
+from coco_core.generic.strategies import StrategyDictionary
+from coco_core.status import FEASIBLE
+from coco_core.systems.grasping import learn
 from coco_core.systems.grasping import model as M
 from coco_core.systems.grasping.config import REFERENCE, GraspConfig
-from coco_core.systems.grasping.system import W_DISTS, sample_w
+from coco_core.systems.grasping.system import W_DISTS, GraspingSystem, sample_w
 
 DATA = Path("data/grasping")
 MODELS = Path("models/grasping")
@@ -146,79 +157,84 @@ def strategies_of(data: Path = DATA, dist: str = "randn") -> tuple[np.ndarray, n
 
 
 def build_models(data: Path = DATA, models: Path = MODELS, epochs: int = 40) -> None:
-    from coco_core.systems.grasping import learn
-    from coco_core.systems.grasping.online import features
+    import torch
 
+    torch.set_num_threads(1)
     sets, reach = load_table(data)
     for dist in W_DISTS:
+        system = GraspingSystem(w_dist=dist)
         tr, va = load_split(dist, "train", data), load_split(dist, "val", data)
         order, cls = strategies_of(data, dist)
         pos = {int(s): k for k, s in enumerate(order)}
         vcls = np.array([pos.get(int(s), -1) for s in va["set_index"]])
+        X, Xv = learn.features(system, tr["w"]), learn.features(system, va["w"])
         out = models / f"coco_{dist}.npz"
         if not out.exists():
             log(f"train: CoCo classifier {dist}, {len(order)} strategies, {len(cls)} problems")
-            net, rec = learn.train_mlp(
-                features(tr["w"]),
-                cls,
-                "classify",
-                len(order),
-                seed=11,
-                epochs=epochs,
-                Xval=features(va["w"]),
-                tval=vcls,
-            )
-            rec |= {
+            r = learn.train_coco(system, X, cls, sets[order], reach[order], 11, epochs, Xv, vcls)
+            r.meta["record"] |= {
                 "dist": dist,
                 "n_strategies": int(len(order)),
                 "val_in_dictionary": float((vcls >= 0).mean()),
             }
-            learn.save(net, out, rec, {"set_index": order, "sets": sets[order], "reach": reach[order]})
-            log(f"train: {out} val accuracy {rec['val_accuracy']:.4f} ({rec['train_s']:.0f} s)")
+            _save(r, out)
+            log(f"train: {out} val accuracy {r.meta['record']['val_accuracy']:.4f}")
         out = models / f"regression_{dist}.npz"
         if not out.exists():
-            Y = np.zeros((len(cls), REFERENCE.n_points))
-            for r, s in enumerate(tr["set_index"]):
-                Y[r, sets[s]] = 1.0
-            Yv = np.zeros((len(vcls), REFERENCE.n_points))
-            for r, s in enumerate(va["set_index"]):
-                Yv[r, sets[s]] = 1.0
+            Y = learn.pins_of(sets[tr["set_index"]], REFERENCE.n_points).astype(float)
+            Yv = learn.pins_of(sets[va["set_index"]], REFERENCE.n_points).astype(float)
             log(f"train: regression {dist}")
-            net, rec = learn.train_mlp(
-                features(tr["w"]),
-                Y,
-                "multilabel",
-                REFERENCE.n_points,
-                seed=12,
-                epochs=epochs,
-                Xval=features(va["w"]),
-                tval=Yv,
-            )
-            rec |= {"dist": dist}
-            learn.save(net, out, rec)
-            log(f"train: {out} val exact-y accuracy {rec['val_accuracy']:.4f} ({rec['train_s']:.0f} s)")
+            r = learn.train_regression(system, X, Y, 12, epochs, Xv, Yv)
+            r.meta["record"] |= {"dist": dist}
+            _save(r, out)
+            log(f"train: {out} val exact-y accuracy {r.meta['record']['val_accuracy']:.4f}")
 
 
-def methods(dist: str, data: Path = DATA, models: Path = MODELS) -> dict:
-    """Every online method of the benchmark for one w distribution."""
-    from coco_core.systems.grasping import learn
-    from coco_core.systems.grasping.online import Coco, Exhaustive, Knn, NoGrasp, Regression
+def _save(ranker, path: Path) -> None:
+    """The predictor file and its training record beside it (``.json``)."""
+    ranker.save(path)
+    path.with_suffix(".json").write_text(json.dumps(ranker.meta["record"], indent=1) + "\n")
 
+
+def solvers(dist: str, data: Path = DATA, models: Path = MODELS) -> dict[str, OnlineSolver]:
+    """Every online method of the benchmark for one w distribution: each a generic ranker run
+    by the generic online solver, with the system's reduced pinned solve."""
+    system = GraspingSystem(w_dist=dist)
     sets, reach = load_table(data)
-    net, extra = learn.load(models / f"coco_{dist}.npz")
-    order = extra["set_index"]
-    reg, _ = learn.load(models / f"regression_{dist}.npz")
+    ranked = load_ranker(models / f"coco_{dist}.npz")
+    reg = load_ranker(models / f"regression_{dist}.npz")
     tr = load_split(dist, "train", data)
-    cfg = REFERENCE
-    ms = [
-        Coco(cfg, net, sets[order], reach[order], top_k=1),
-        Coco(cfg, net, sets[order], reach[order], top_k=10, rank=True),
-        Regression(cfg, reg),
-        Knn(cfg, tr["w"], sets[tr["set_index"]]),
-        NoGrasp(cfg),
-        Exhaustive(cfg, sets, reach),
-    ]
-    return {m.name: m for m in ms}
+    n = REFERENCE.n_points
+    meta = learn.meta_of(system, learn.ONLINE_ONE, {})
+    table = StrategyDictionary(learn.pins_of(sets, n), np.zeros(len(sets), np.int64))
+    knn = Knn.train(learn.features(system, tr["w"]), learn.pins_of(sets[tr["set_index"]], n), meta)
+    rankers = {
+        "coco_top1": learn.top1(ranked),
+        "coco_top10_ranked": ranked,
+        "regression": reg,
+        "knn": knn,
+        "no_grasp": Constant(np.zeros((1, n)), meta),
+        "exhaustive_table": ValueRanked(table, reach, meta),
+    }
+    return {name: OnlineSolver(system, r, settings_for(r)) for name, r in rankers.items()}
+
+
+def _by_score(ranker: Regression, system: GraspingSystem, theta, y) -> list[int]:
+    """The contacts of y, the regression's most likely first (how its rows list them)."""
+    s = ranker.net(system.features(theta)[None])[0]
+    return [int(j) for j in np.argsort(-s) if y[j]]
+
+
+def answer_row(system: GraspingSystem, a) -> dict:
+    """The verified quality (the pinned optimum's w'a) and contacts of an online answer."""
+    ok = a.status == FEASIBLE
+    return {
+        "status": a.status,
+        "quality": -a.cost if ok else float("nan"),
+        "time_s": a.time_s,
+        "contacts": " ".join(map(str, np.flatnonzero(a.y))) if ok else "",
+        "reason": a.reason,
+    }
 
 
 # ---- SCIP (resumable: one CSV row per problem)
@@ -276,10 +292,12 @@ def run_scip(n: int | dict, cap: float | None, data: Path = DATA, results: Path 
         todo = [i for i in range(min(n, len(te["w"]))) if i not in done]
         if not todo:
             continue
-        ms = methods(dist, data)
+        ms = solvers(dist, data)
         coco, ranked = ms["coco_top1"], ms["coco_top10_ranked"]
-        coco.solve(te["w"][0])  # first-call setup (the pinned solver's build) stays out of the timings
-        ranked.solve(te["w"][0])
+        system = coco.system
+        theta0 = system.check_theta({"w": te["w"][0]})
+        coco.warm_up(theta0)  # first-call setup (the pinned solver's build) stays out of the timings
+        ranked.warm_up(theta0)
         new = not path.exists()
         with path.open("a", newline="") as fh:
             wr = csv.DictWriter(fh, SCIP_FIELDS)
@@ -311,13 +329,10 @@ def run_scip(n: int | dict, cap: float | None, data: Path = DATA, results: Path 
                     }
                 else:
                     row |= {"verified": False, "quality": float("nan"), "ratio": 0.0, "success": False}
-                c = coco.solve(w)
-                c2 = ranked.solve(w)
-                row |= {"coco_time_s": c["time_s"], "coco_quality": c.get("quality", float("nan"))}
-                row |= {
-                    "coco_ranked_time_s": c2["time_s"],
-                    "coco_ranked_quality": c2.get("quality", float("nan")),
-                }
+                theta = system.check_theta({"w": w})
+                c, c2 = answer_row(system, coco.solve(theta)), answer_row(system, ranked.solve(theta))
+                row |= {"coco_time_s": c["time_s"], "coco_quality": c["quality"]}
+                row |= {"coco_ranked_time_s": c2["time_s"], "coco_ranked_quality": c2["quality"]}
                 wr.writerow(row)
                 fh.flush()
                 log(
@@ -348,15 +363,17 @@ def evaluate(data: Path = DATA, results: Path = RESULTS, repeats: int = 1) -> No
     results.mkdir(parents=True, exist_ok=True)
     for dist in W_DISTS:
         te = load_split(dist, "test", data)
-        ms = methods(dist, data)
+        ms = solvers(dist, data)
         rows = []
-        for name, m in ms.items():
-            m.solve(te["w"][0])  # warm: first-call setup (solver build) is not per-problem time
+        for name, solver in ms.items():
+            system = solver.system
+            thetas = [system.check_theta({"w": w}) for w in te["w"]]
             t0 = time.perf_counter()
-            for i, (w, opt) in enumerate(zip(te["w"], te["optimum"])):
-                r = min((m.solve(w) for _ in range(repeats)), key=lambda r: r["time_s"])
-                ok = r["status"] == "feasible"
-                q = r.get("quality", float("nan"))
+            for i, (a, opt) in enumerate(zip(timed_answers(solver, thetas, repeats), te["optimum"])):
+                r = answer_row(system, a)
+                ok, q = r["status"] == FEASIBLE, r["quality"]
+                if ok and isinstance(solver.ranker, Regression):  # listed most likely first
+                    r["contacts"] = " ".join(map(str, _by_score(solver.ranker, system, thetas[i], a.y)))
                 rows.append(
                     {
                         "method": name,
@@ -367,8 +384,8 @@ def evaluate(data: Path = DATA, results: Path = RESULTS, repeats: int = 1) -> No
                         "ratio": M.quality_ratio(q, float(opt)) if ok else 0.0,
                         "success": ok and M.success(q, float(opt)),
                         "time_s": r["time_s"],
-                        "contacts": " ".join(map(str, r.get("contacts", ()))),
-                        "reason": r.get("reason", ""),
+                        "contacts": r["contacts"],
+                        "reason": r["reason"],
                     }
                 )
             log(f"evaluate {dist}: {name} on {len(te['w'])} problems in {time.perf_counter() - t0:.1f} s")

@@ -6,17 +6,30 @@ q = [-w, 0]; A_eq: sum_j G_j f[j, i] - a_i V[:, i] = 0; A_in/B_in: f_n - F_max y
 sum y <= K; lb: a >= 0, f_n >= 0; one cone (mu f_n, f_t0, f_t1) per (contact, direction).
 θ = w enters q only. The verifier re-derives everything from the geometry
 (:func:`coco_core.systems.grasping.model.verify`), never from these matrices.
+
+The pinned problem reduces: contacts outside the selected set carry no force, so
+:class:`ReducedPinned` solves the SOCP over the selected contacts' forces alone (one
+:class:`~coco_core.systems.grasping.model.PinnedGrasp` per set size, rewired in place) and
+answers in this standard form's z; :meth:`GraspingSystem.pinned_solver` hands it to the
+generic online solver.
 """
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import scipy.sparse as sp
 
+from coco_core.generic.pinned import PinnedResult
 from coco_core.systems.base import Param, SocBlock, StandardForm, System, Theta, Vectors, Verdict, rng_for
 from coco_core.systems.grasping import model
 from coco_core.systems.grasping.config import GraspConfig
 from coco_core.systems.grasping.geometry import build_geometry
+
+#: largest accepted weight on an input line (w is normalised by nothing; huge values only
+#: risk overflow)
+MAX_WEIGHT = 1e6
 
 #: the authors' two distributions of w: softmax(rand(d)) (their Python) and
 #: softmax(10 randn(d)) (their Julia, behind the 2020 numbers)
@@ -34,6 +47,44 @@ def sample_w(dist: str, d: int, seed: int, index: int) -> np.ndarray:
         raise ValueError(f"w_dist must be one of {W_DISTS}, got {dist!r}")
     e = np.exp(x - x.max())
     return e / e.sum()
+
+
+class ReducedPinned:
+    """The pinned solve over the selected contacts only: ``load(theta)`` then ``solve(y)``,
+    as :class:`coco_core.generic.pinned.PinnedProblem` does on the full standard form (same
+    optimum, far fewer variables). y = 0 is the no-grasp answer (a = 0, no force, no solve);
+    more than K contacts are infeasible without a solve."""
+
+    def __init__(self, system: GraspingSystem):
+        self.system, self.cfg = system, system.cfg
+        self._by_size: dict[int, model.PinnedGrasp] = {}
+        self.w: np.ndarray | None = None
+
+    def load(self, theta: Theta) -> None:
+        self.w = np.asarray(theta["w"], dtype=float)
+
+    def solve(self, y: np.ndarray) -> PinnedResult:
+        if self.w is None:
+            raise RuntimeError("load(theta) before solve(y)")
+        t0 = time.perf_counter()
+        contacts = tuple(int(j) for j in np.flatnonzero(y))
+        if len(contacts) > self.cfg.max_contacts:
+            return PinnedResult(
+                "infeasible", info={"screened": f"more than {self.cfg.max_contacts} contacts"}
+            )
+        if not contacts:
+            g = model.no_grasp(self.cfg)
+        else:
+            p = self._by_size.get(len(contacts))
+            if p is None:
+                p = self._by_size[len(contacts)] = model.PinnedGrasp(self.cfg, contacts, self.system.geom)
+            elif p.contacts != contacts:
+                p.set_contacts(contacts)
+            g = p.solve(self.w)
+            if g.status != model.OPTIMAL:
+                return PinnedResult("error", solve_time=time.perf_counter() - t0, info=g.info)
+        z = self.system.encode(g.a, g.forces)
+        return PinnedResult("optimal", -g.quality, z, time.perf_counter() - t0)
 
 
 class GraspingSystem(System):
@@ -103,7 +154,7 @@ class GraspingSystem(System):
     # ---- the interface
     @property
     def params(self) -> tuple[Param, ...]:
-        return (Param("w", (self.cfg.n_dir,)),)
+        return (Param("w", (self.cfg.n_dir,), bound=MAX_WEIGHT),)
 
     @property
     def form(self) -> StandardForm:
@@ -129,11 +180,11 @@ class GraspingSystem(System):
                 or abs(float(mu) - self.cfg.mu) > 1e-12
             ):
                 raise ValueError(
-                    f"mu is fixed at {self.cfg.mu} for this system (got {mu!r}); omit it or pass it as is"
+                    f"mu is fixed at {self.cfg.mu} (the model was trained for it), got {mu!r}; omit it"
                 )
         out = self.check_shapes(theta, allowed_extra=("mu",))
         if np.any(out["w"] < 0):
-            raise ValueError("w must be >= 0 (one quality weight per wrench direction)")
+            raise ValueError("w must be non-negative (one quality weight >= 0 per wrench direction)")
         return out
 
     def decode(self, z: np.ndarray, y: np.ndarray) -> dict[str, np.ndarray]:
@@ -160,3 +211,18 @@ class GraspingSystem(System):
 
     def config_dict(self) -> dict:
         return {"config": self.cfg.to_dict(), "w_dist": self.w_dist}
+
+    def pinned_solver(self) -> ReducedPinned:
+        return ReducedPinned(self)
+
+    def input_extras(self) -> tuple[str, ...]:
+        return ("mu",)
+
+    def answer_fields(self, theta: Theta, z: np.ndarray, y: np.ndarray, cost: float, detail: bool) -> dict:
+        """quality = w'a (the cost's negative), y, a; the contact forces ([n][d][3], contact
+        frame: t0, t1, normal) with ``detail``."""
+        s = self.decode(z, y)
+        out = {"quality": -cost, "y": [int(v) for v in s["y"]], "a": s["a"].tolist()}
+        if detail:
+            out["forces"] = s["forces"].tolist()
+        return out
