@@ -3,5 +3,6 @@
 :mod:`.micp` (SCIP ground truth), :mod:`.pinned` (the Clarabel problem with y pinned, built
 once), :mod:`.strategies` (strategy keys and the dictionary), :mod:`.dataset` (parquet shards
 and a manifest), :mod:`.predictors` (global classifier, per-group classifier, regression,
-KNN), :mod:`.online` (the online solver), :mod:`.evaluate` (the evaluation table).
+KNN, value-ranked strategies, a constant baseline), :mod:`.online` (the online solver),
+:mod:`.evaluate` (the evaluation table).
 """

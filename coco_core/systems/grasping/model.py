@@ -379,7 +379,8 @@ def verify(cfg: GraspConfig, w, y, a, forces, tol: float = 1e-6, geom: Geometry 
         reasons.append(f"{int(y.sum())} contacts selected, at most {cfg.max_contacts} allowed")
     if a.min() < -tol:
         reasons.append(f"a has a negative entry {a.min():.3g}")
-    wrench = np.einsum("jrc,jic->ri", g.G, f)  # (6, d)
+    # sum_j G_j f[j, i] for every direction at once: (6, 3n) @ (3n, d)
+    wrench = g.G.transpose(1, 0, 2).reshape(6, -1) @ f.transpose(0, 2, 1).reshape(-1, d)
     res = float(np.abs(wrench - g.V * a[None, :]).max())
     if res > tol:
         reasons.append(f"wrench equality residual {res:.3g} > {tol:g}")

@@ -67,7 +67,7 @@ class ReducedPinned:
         if self.w is None:
             raise RuntimeError("load(theta) before solve(y)")
         t0 = time.perf_counter()
-        contacts = tuple(int(j) for j in np.flatnonzero(y))
+        contacts = tuple(np.flatnonzero(y).tolist())
         if len(contacts) > self.cfg.max_contacts:
             return PinnedResult(
                 "infeasible", info={"screened": f"more than {self.cfg.max_contacts} contacts"}
