@@ -75,7 +75,7 @@ class OnlineSolver:
             raise ValueError("the predictor was trained for another configuration of the system; retrain it")
         settings = settings_for(ranker, system) if settings is None else settings
         self.system, self.ranker, self.settings = system, ranker, settings
-        self.pinned = PinnedProblem(system)
+        self.pinned = system.pinned_solver() or PinnedProblem(system)
         self.relaxation = Relaxation(system) if settings.round_relaxation else None
         self._lock = threading.RLock()
 
