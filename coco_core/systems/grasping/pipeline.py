@@ -216,7 +216,7 @@ def solvers(dist: str, data: Path = DATA, models: Path = MODELS) -> dict[str, On
         "no_grasp": Constant(np.zeros((1, n)), meta),
         "exhaustive_table": ValueRanked(table, reach, meta),
     }
-    return {name: OnlineSolver(system, r, settings_for(r)) for name, r in rankers.items()}
+    return {name: OnlineSolver(system, r, settings_for(r, system)) for name, r in rankers.items()}
 
 
 def _by_score(ranker: Regression, system: GraspingSystem, theta, y) -> list[int]:

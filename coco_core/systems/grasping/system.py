@@ -21,9 +21,9 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
+import coco_core.systems.grasping.model as model
 from coco_core.generic.pinned import PinnedResult
 from coco_core.systems.base import Param, SocBlock, StandardForm, System, Theta, Vectors, Verdict, rng_for
-from coco_core.systems.grasping import model
 from coco_core.systems.grasping.config import GraspConfig
 from coco_core.systems.grasping.geometry import build_geometry
 
