@@ -17,8 +17,9 @@ PACKAGE = ROOT / "coco_core"
 GENERIC = ("generic", "learn", "native", "systems.base", "systems", "status", "solvers", "checks", "files")
 GENERIC += ("progress", "threads", "layout")
 #: documented public faces at the root that may serve one system (README: `from coco_core import
-#: FreeFlyerConfig, Scene`, `from coco_core.control import Controller`)
-FACES = ("coco_core", "coco_core.control")
+#: FreeFlyerConfig, Scene`, `from coco_core.control import Controller`, `python -m coco_core solve`,
+#: whose default system is the free-flyer)
+FACES = ("coco_core", "coco_core.control", "coco_core.__main__")
 
 
 def _modules() -> dict[str, Path]:
