@@ -258,7 +258,7 @@ def test_early_first_candidate_keeps_the_screened_stream(data):
         ]
         first = sd.pins[lp.argmax(axis=1)].tobytes()
         want = list(dict.fromkeys([first, *want]))  # the caller drops repeats
-        got = [y.tobytes() for y, _ in itertools.islice(solver._assignments(scene, screen), len(want))]
+        got = [y.tobytes() for y, *_ in itertools.islice(solver._assignments(scene, screen), len(want))]
         assert got == want
         early += np.isfinite(full[np.arange(len(lp)), lp.argmax(axis=1)]).all()
     assert early > 0  # scenes whose first candidate passes the per-obstacle screen occur

@@ -303,8 +303,10 @@ class GroupCandidates:
 
     def stream(
         self, lp: np.ndarray, pins: np.ndarray, screen: GroupScreen | None, where, s, deadline: float = np.inf
-    ) -> Iterator[tuple[np.ndarray, bool]]:
-        """(assignment, passed the screen already) pairs, best first, each assignment once."""
+    ) -> Iterator[tuple[np.ndarray, float, bool]]:
+        """(assignment, NaN, passed the screen already) triples, best first, each assignment
+        once: the candidate stream of :func:`coco_core.online.search.search` (the joint score
+        is not a calibrated probability, so none is given)."""
         if screen is not None and s.screen_depth and s.pair_screen and len(lp):
             classes = self._lazy_screen(lp, pins, screen, where, s, deadline)
         else:
@@ -316,12 +318,13 @@ class GroupCandidates:
             else:
                 classes = ((c, False) for c in best_first(lp, s.top_k))
         seen: set[bytes] = set()
+        nan = float("nan")
         for c, checked in classes:
             y = pins[c]
             key = y.tobytes()
             if key not in seen:  # two classes can share a pin
                 seen.add(key)
-                yield y, checked
+                yield y, nan, checked
 
     def _lazy_screen(self, lp, pins, screen: GroupScreen, where, s, deadline: float) -> Iterator:
         """:func:`screen_classes` then :meth:`_compatible`, with the first candidate early: the

@@ -532,7 +532,8 @@ def bench_ab(data_root: Path, model: Path, n: int, ref: str, progress: bool = Tr
             predictor.obstacle_log_probs(scene)
             times["forward", name].append(tt() - t)
             t = tt()
-            y, checked = next(solver._assignments(scene, pinned.screen))
+            first = next(solver._assignments(scene, pinned.screen))
+            y, checked = first[0], first[-1]  # (y, checked), or (y, p, checked) since issue 25
             times["first_candidate", name].append(tt() - t)
             t = tt()
             sol = pinned.solve(y, None, checked)

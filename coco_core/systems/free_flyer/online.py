@@ -169,8 +169,9 @@ class OnlineSolver:
                 lp, self.predictor.dictionary.pins, screen, scene.boxes, s, deadline
             )
         else:
+            nan = float("nan")
             for y in self.predictor.candidates(scene, s.max_solves):
-                yield y, False
+                yield y, nan, False
 
     @_locked
     def solve(self, scene: Scene, extra: tuple = (), extra_at: int = 0) -> OnlineResult:
@@ -192,10 +193,10 @@ class OnlineSolver:
         except Exception as exc:  # noqa: BLE001
             return OnlineResult(ERROR, time_total=time.perf_counter() - t0, info={"error": _reason(exc)})
         deadline = t0 + s.time_budget
-        extra = tuple((y, False) for y in extra)
-        ranked = insert_after(self._assignments(scene, pinned.screen, deadline), extra, extra_at)
         nan = float("nan")
-        stream = ((y, nan, checked) for y, checked in itertools.islice(ranked, s.max_candidates))
+        extra = tuple((y, nan, False) for y in extra)
+        ranked = insert_after(self._assignments(scene, pinned.screen, deadline), extra, extra_at)
+        stream = itertools.islice(ranked, s.max_candidates)
         config = self.config
 
         def attempt(y, checked: bool) -> Tried:
