@@ -1,12 +1,8 @@
-"""The online solver for any system: θ -> ranked candidate assignments -> pinned convex
-solves, in order, until one is verified feasible by the system's own checker.
-
-Budget: candidates are tried while the wall-clock budget (``time_budget``, end to end from
-the call) lasts and at most ``max_solves`` of them. ``best_of = m`` keeps solving until m
-candidates have been solved (screened ones do not count) and returns the cheapest verified
-one, or, when none of those m holds, the first that does after them. ``round_relaxation``
-adds one last candidate when every ranked one failed: the system's rounding of the convex
-relaxation's solution (:meth:`~coco_core.systems.base.System.rounding`).
+"""The online solver for any system on the problem interface: θ -> the ranker's candidate
+assignments -> pinned convex solves, in order, until one is verified feasible by the system's
+own checker. The stopping rules (budget, ``max_solves``, ``best_of``, ``stop_confidence``, the
+relaxation's rounding) are the one candidate loop's (:mod:`coco_core.online.search`); the
+system's hooks give the screen, the pinned-solve reduction and the rounding.
 
 The answer says no more than is known: ``feasible`` (a verified point; the optimum of its
 pinned problem, never certified globally optimal), ``late`` is set when that point came
