@@ -1,14 +1,10 @@
 import numpy as np
 import pytest
 
+from coco_core.generic.strategies import keys as strategy_keys
 from coco_core.systems.free_flyer.data import load_dataset
 from coco_core.systems.free_flyer.pinned import PinnedProblem
-from coco_core.systems.free_flyer.strategies import (
-    StrategyDictionary,
-    faces_from_mask,
-    global_keys,
-    strategy_masks,
-)
+from coco_core.systems.free_flyer.strategies import StrategyDictionary, faces_from_mask, strategy_masks
 from coco_core.systems.free_flyer.verify import verify
 
 
@@ -35,7 +31,7 @@ def test_dictionary_is_deterministic_and_consistent(data):
     assert 0 <= sd.good_turing_unseen() <= 1
     restored = StrategyDictionary.from_dict(sd.to_dict())
     assert np.array_equal(restored.pins, sd.pins)
-    assert len(set(global_keys(train.y))) <= len(train)
+    assert len(set(strategy_keys(train.y))) <= len(train)
 
 
 def test_own_strategy_reproduces_the_optimum(data):

@@ -63,37 +63,53 @@ def growth(keys_in_order: list, sizes) -> list[dict]:
 
 @dataclass
 class StrategyDictionary:
-    """Classes of assignments over ``n_bits`` binaries, sorted by training frequency
-    (descending; ties by key), so class ids are deterministic. ``pins[c]`` is class c's y."""
+    """Classes of strategies sorted by training frequency (descending; ties by key), so class
+    ids are deterministic. ``pins[c]`` is class c's binaries (the first training row with its
+    key); ``keys[c]`` its key: by default the bits of the pin, or whatever key a system gives
+    its strategies (the free-flyer: the mask of faces a per-obstacle strategy relaxes)."""
 
-    pins: np.ndarray  # (n_classes, n_bits) int8
+    pins: np.ndarray  # (n_classes, ...) int8
     counts: np.ndarray  # (n_classes,)
+    keys: list | None = None
 
     def __post_init__(self) -> None:
-        self.pins = np.asarray(self.pins, dtype=np.int8).reshape(len(self.counts), -1)
-        self._lookup = {k: c for c, k in enumerate(keys(self.pins))}
+        pins = np.asarray(self.pins, dtype=np.int8)
+        self.pins = pins.reshape(len(self.counts), -1) if pins.ndim < 2 else pins
+        if self.keys is None:
+            self.keys = keys(self.pins)
+        self._lookup = {k: c for c, k in enumerate(self.keys)}
 
     def __len__(self) -> int:
         return len(self.counts)
 
     @classmethod
-    def fit(cls, y: np.ndarray) -> StrategyDictionary:
+    def fit(cls, y: np.ndarray, row_keys: list | None = None) -> StrategyDictionary:
+        """From training rows y (n, ...) and, optionally, each row's strategy key."""
         y = np.asarray(y, dtype=np.int8)
-        ks = keys(y)
+        ks = keys(y) if row_keys is None else list(row_keys)
         counts = Counter(ks)
         first = {}
         for i, k in enumerate(ks):
             first.setdefault(k, i)
         order = sorted(counts, key=lambda k: (-counts[k], k))
-        pins = np.stack([y[first[k]] for k in order]) if order else np.zeros((0, y.shape[1]), np.int8)
-        return cls(pins, np.array([counts[k] for k in order]))
+        pins = np.stack([y[first[k]] for k in order]) if order else np.zeros((0, *y.shape[1:]), np.int8)
+        return cls(pins, np.array([counts[k] for k in order]), None if row_keys is None else order)
+
+    def label_keys(self, ks) -> np.ndarray:
+        """Class ids of strategy keys; -1 where the strategy was never seen in training."""
+        return np.array([self._lookup.get(k, -1) for k in ks], dtype=np.int64)
 
     def labels(self, y: np.ndarray) -> np.ndarray:
         """Class ids of assignments; -1 where the assignment was never seen in training."""
-        return np.array([self._lookup.get(k, -1) for k in keys(y)], dtype=np.int64)
+        return self.label_keys(keys(y))
+
+    def assignment(self, classes: np.ndarray) -> np.ndarray:
+        """The pins of the given classes (one per group)."""
+        return self.pins[np.asarray(classes)]
 
     def good_turing_unseen(self) -> float:
-        return float(np.sum(self.counts == 1) / max(1, self.counts.sum()))
+        """Good-Turing estimate of the probability mass of strategies absent from training."""
+        return float(np.sum(self.counts == 1) / max(1, np.sum(self.counts)))
 
     def to_dict(self) -> dict:
         return {"pins": self.pins.tolist(), "counts": self.counts.tolist()}
@@ -105,6 +121,11 @@ class StrategyDictionary:
     def save(self, path) -> None:
         with open(path, "w") as f:
             json.dump(self.to_dict(), f)
+
+    @classmethod
+    def load(cls, path) -> StrategyDictionary:
+        with open(path) as f:
+            return cls.from_dict(json.load(f))
 
 
 def growth_table(data, split: str = "train", steps: int = 12):

@@ -15,8 +15,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from coco_core.generic.strategies import keys as strategy_keys
 from coco_core.systems.free_flyer.data import Dataset, load_dataset, read_manifest
-from coco_core.systems.free_flyer.strategies import StrategyDictionary, global_keys, strategy_masks
+from coco_core.systems.free_flyer.strategies import StrategyDictionary, strategy_masks
 
 #: Workshop paper, Figure 2 / text (10,000 test problems, 5 steps, 8 obstacles, 10 ms cap).
 PAPER = pd.DataFrame(
@@ -85,8 +86,8 @@ def strategy_report(train: Dataset, test: Dataset) -> dict:
     masks = strategy_masks(train.x, train.obstacles, config=train.config)
     sd = StrategyDictionary.fit(masks, train.y)
     test_labels = sd.labels(strategy_masks(test.x, test.obstacles, config=test.config))
-    train_global = set(global_keys(train.y))
-    test_global = global_keys(test.y)
+    train_global = set(strategy_keys(train.y))
+    test_global = strategy_keys(test.y)
     return {
         "train_problems": len(train),
         "test_problems": len(test),

@@ -33,6 +33,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from coco_core import __version__
+from coco_core.generic.strategies import keys as strategy_keys
 from coco_core.learn.checkpoint import (
     FORMAT,
     FORMAT_VERSION,
@@ -56,7 +57,7 @@ from coco_core.systems.free_flyer.features import (
 )
 from coco_core.systems.free_flyer.problem import N_FACES, Scene
 from coco_core.systems.free_flyer.render import render_patches, render_queries, render_samples
-from coco_core.systems.free_flyer.strategies import StrategyDictionary, global_keys, strategy_masks
+from coco_core.systems.free_flyer.strategies import StrategyDictionary, strategy_masks
 
 #: scenes per forward pass when scoring many scenes (bounds memory, not results)
 EVAL_SCENES = 512
@@ -515,12 +516,12 @@ class AssignmentPredictor(Predictor, AssignmentRanker):
     def hit_rates(self, data: Dataset, k: int) -> dict[str, float]:
         """Share of problems whose exact MICP assignment is the first / among the first k."""
         self.check_obstacles(data.obstacles.shape[1])
-        truth = global_keys(data.y)
+        truth = strategy_keys(data.y)
         hits1 = hitsk = 0
         for start in range(0, len(data), EVAL_SCENES):
             part = slice(start, start + EVAL_SCENES)
             for cands, key in zip(self.candidates_batch(data.x0[part], data.obstacles[part], k), truth[part]):
-                keys = global_keys(np.stack(cands)) if cands else []
+                keys = strategy_keys(np.stack(cands)) if cands else []
                 hits1 += bool(keys) and keys[0] == key
                 hitsk += key in keys
         n = max(len(data), 1)
@@ -660,7 +661,7 @@ class KnnBaseline(AssignmentPredictor):
         self.mean = raw.mean(axis=0) if self.hparams["standardize"] else np.zeros(raw.shape[1])
         self.scale = np.where(std > 0, std, 1.0) if self.hparams["standardize"] else np.ones(raw.shape[1])
         ids: dict[bytes, int] = {}
-        inverse = np.array([ids.setdefault(key, len(ids)) for key in global_keys(train.y)], np.int64)
+        inverse = np.array([ids.setdefault(key, len(ids)) for key in strategy_keys(train.y)], np.int64)
         first = np.unique(inverse, return_index=True)[1]
         self.assignments = train.y[first].astype(np.int8)
         feats = self._features(train.x0, train.obstacles)
@@ -736,7 +737,7 @@ class GlobalClassifier(_Classification, _ProblemTorchPredictor):
 
     def prepare(self, train: Dataset) -> None:
         super().prepare(train)
-        keys = global_keys(train.y)
+        keys = strategy_keys(train.y)
         counts = Counter(keys)
         first = {}
         for i, key in enumerate(keys):
@@ -757,7 +758,7 @@ class GlobalClassifier(_Classification, _ProblemTorchPredictor):
         return {"n": len(keep), "features": samples["features"][keep], "targets": samples["targets"][keep]}
 
     def _targets(self, data: Dataset) -> torch.Tensor:
-        return torch.tensor([self._lookup.get(key, -1) for key in global_keys(data.y)], dtype=torch.int64)
+        return torch.tensor([self._lookup.get(key, -1) for key in strategy_keys(data.y)], dtype=torch.int64)
 
     def candidates_batch(self, x0: np.ndarray, boxes: np.ndarray, k: int) -> list[list[np.ndarray]]:
         logits = self._logits(x0, boxes)
@@ -769,5 +770,5 @@ class GlobalClassifier(_Classification, _ProblemTorchPredictor):
 
     def _set_state(self, state: dict) -> None:
         self.assignments = state["assignments"].numpy().astype(np.int8)
-        self._lookup = {key: c for c, key in enumerate(global_keys(self.assignments))}
+        self._lookup = {key: c for c, key in enumerate(strategy_keys(self.assignments))}
         super()._set_state(state)

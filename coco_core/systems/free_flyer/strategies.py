@@ -11,12 +11,9 @@ relaxes every violated face and enforces only faces the optimum satisfies.
 
 from __future__ import annotations
 
-import json
-from collections import Counter
-from dataclasses import dataclass
-
 import numpy as np
 
+from coco_core.generic.strategies import StrategyDictionary as Dictionary
 from coco_core.systems.free_flyer.problem import FACE_AXIS, FACE_SIGN, N_FACES
 
 #: A face counts as violated when the knot is more than this far (m) on its wrong side.
@@ -60,43 +57,25 @@ def strategy_masks(x: np.ndarray, boxes: np.ndarray, tol: float = VIOLATION_TOL,
     return masks_from_faces(violated_faces(x, boxes, tol, config))
 
 
-def global_keys(y: np.ndarray) -> list[bytes]:
-    """The full binary assignment of each problem as a hashable key (global strategy)."""
-    y = np.asarray(y, dtype=np.uint8).reshape(len(y), -1)
-    return [row.tobytes() for row in np.packbits(y, axis=1)]
-
-
-@dataclass
-class StrategyDictionary:
-    """Class ids for per-obstacle strategies, shared by all obstacles.
+class StrategyDictionary(Dictionary):
+    """Class ids for per-obstacle strategies, shared by all obstacles: the one
+    :class:`coco_core.generic.strategies.StrategyDictionary` keyed by each strategy's face mask.
 
     Ids are deterministic: classes sorted by training frequency (descending), ties by mask.
     ``pins[c]`` is the (N, 4) binary block to pin for class c.
     """
 
-    n_steps: int
-    masks: np.ndarray  # (n_classes,) int64
-    pins: np.ndarray  # (n_classes, N, 4) int8
-    counts: np.ndarray  # (n_classes,) training frequency
-
-    def __post_init__(self) -> None:
-        self._lookup = {int(m): c for c, m in enumerate(self.masks)}
-
-    def __len__(self) -> int:
-        return len(self.masks)
+    def __init__(self, n_steps: int, masks: np.ndarray, pins: np.ndarray, counts: np.ndarray):
+        self.n_steps = int(n_steps)
+        self.masks = np.asarray(masks, dtype=np.int64)  # (n_classes,)
+        super().__init__(np.asarray(pins, dtype=np.int8), np.asarray(counts), self.masks.tolist())
 
     @classmethod
     def fit(cls, masks: np.ndarray, y: np.ndarray) -> StrategyDictionary:
         """From training masks (n, n_obs) and the MICP's binaries (n, n_obs, N, 4)."""
         n, n_obs = masks.shape
-        flat_masks = masks.ravel()
-        flat_y = y.reshape(n * n_obs, *y.shape[2:])
-        counts = Counter(flat_masks.tolist())
-        order = sorted(counts, key=lambda m: (-counts[m], m))
-        uniq, first = np.unique(flat_masks, return_index=True)
-        first_of = dict(zip(uniq.tolist(), first.tolist()))
-        pins = np.stack([flat_y[first_of[m]] for m in order]).astype(np.int8)
-        return cls(y.shape[2], np.array(order, dtype=np.int64), pins, np.array([counts[m] for m in order]))
+        rows = Dictionary.fit(y.reshape(n * n_obs, *y.shape[2:]), masks.ravel().tolist())
+        return cls(y.shape[2], rows.keys, rows.pins, rows.counts)
 
     def extended(self, masks: np.ndarray, y: np.ndarray) -> StrategyDictionary:
         """This dictionary with the strategies of (masks, y) it lacks appended (by frequency,
@@ -115,16 +94,7 @@ class StrategyDictionary:
 
     def labels(self, masks: np.ndarray) -> np.ndarray:
         """Class ids for masks; -1 where the strategy was never seen in training."""
-        flat = np.asarray(masks).ravel().tolist()
-        return np.array([self._lookup.get(m, -1) for m in flat], dtype=np.int64).reshape(np.shape(masks))
-
-    def assignment(self, classes: np.ndarray) -> np.ndarray:
-        """The full pinned y (n_obs, N, 4) for one class per obstacle."""
-        return self.pins[np.asarray(classes)]
-
-    def good_turing_unseen(self) -> float:
-        """Good-Turing estimate of the probability mass of strategies absent from training."""
-        return float(np.sum(self.counts == 1) / max(1, np.sum(self.counts)))
+        return self.label_keys(np.asarray(masks).ravel().tolist()).reshape(np.shape(masks))
 
     def to_dict(self) -> dict:
         return {
@@ -139,12 +109,3 @@ class StrategyDictionary:
         n = d["n_steps"]
         pins = np.array(d["pins"], dtype=np.int8).reshape(-1, n, N_FACES)
         return cls(n, np.array(d["masks"], dtype=np.int64), pins, np.array(d["counts"]))
-
-    def save(self, path) -> None:
-        with open(path, "w") as f:
-            json.dump(self.to_dict(), f)
-
-    @classmethod
-    def load(cls, path) -> StrategyDictionary:
-        with open(path) as f:
-            return cls.from_dict(json.load(f))
