@@ -95,7 +95,8 @@ class OnlineSettings:
 
 
 class Tried(NamedTuple):
-    """One candidate's verdict. ``screened``: rejected without a solve; else ``solved`` with
+    """One candidate's verdict (an attempt on the hot path may return a plain tuple of the
+    same fields, in this order). ``screened``: rejected without a solve; else ``solved`` with
     ``ok`` (the verifier accepted ``point``, of cost ``cost``) or the failure ``why``;
     ``decided``: the convex solver reached a verdict (optimal or infeasible), as opposed to a
     numerical failure; ``solve_s``/``verify_s``/``solver_s``: the seconds of the solve, the
@@ -152,24 +153,24 @@ def search(
         nonlocal best, extra, slowest, ranked
         if rounding is not None:
             tried.append(y)
-        r = attempt(y, checked)
-        out.time_solves += r.solve_s
-        out.time_verify += r.verify_s
-        out.solver_time += r.solver_s
-        out.decided += r.decided
-        if r.screened:
+        screened, ok, cost, point, why, decided, solve_s, verify_s, solver_s = attempt(y, checked)
+        out.time_solves += solve_s
+        out.time_verify += verify_s
+        out.solver_time += solver_s
+        out.decided += decided
+        if screened:
             out.screened += 1
             out.failures["screened"] = out.failures.get("screened", 0) + 1
             return False
         out.n_solves += 1
         ranked += from_ranker
         extra -= best is not None
-        slowest = max(slowest, r.solve_s)
-        if r.ok and (best is None or r.cost < best[0]):
-            best = (r.cost, r.point, y, time.perf_counter())
+        slowest = max(slowest, solve_s)
+        if ok and (best is None or cost < best[0]):
+            best = (cost, point, y, time.perf_counter())
             return True
-        if not r.ok:
-            out.failures[r.why] = out.failures.get(r.why, 0) + 1
+        if not ok:
+            out.failures[why] = out.failures.get(why, 0) + 1
         return False
 
     def round_now() -> None:

@@ -204,15 +204,14 @@ class OnlineSolver:
             sol = pinned.solve(y, None, checked)
             tm = time.perf_counter()
             decided = sol.status in (OPTIMAL, INFEASIBLE)
+            # the fields of Tried, as a plain tuple (this runs per candidate)
             if "screened" in sol.info:
-                return Tried(True, False, nan, None, "", decided, tm - ts, 0.0, sol.solve_time)
+                return True, False, nan, None, "", decided, tm - ts, 0.0, sol.solve_time
             if not sol.optimal:
-                return Tried(False, False, nan, None, sol.status, decided, tm - ts, 0.0, sol.solve_time)
+                return False, False, nan, None, sol.status, decided, tm - ts, 0.0, sol.solve_time
             ok = not verify(config, scene, sol.x, sol.u)
             tv = time.perf_counter() - tm
-            return Tried(
-                False, ok, sol.cost, sol, "" if ok else "verifier", decided, tm - ts, tv, sol.solve_time
-            )
+            return False, ok, sol.cost, sol, "" if ok else "verifier", decided, tm - ts, tv, sol.solve_time
 
         out = search(stream, attempt, s, t0)
         times = (out.time_stream, out.time_solves, out.time_verify, out.solver_time)
