@@ -169,3 +169,14 @@ def test_a_checkpoint_loads_with_only_the_checkpoint_module_imported():
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["coco_core.systems.free_flyer.predictors", "FixedSizeCoco"]
+
+
+def test_paths_anchored_at_the_repository_point_at_it():
+    """Modules that find the repository from their own file still do after a move."""
+    import coco_core.__main__ as cli
+    import coco_core.control as control
+    from coco_core.systems.free_flyer import closed_loop, coverage
+
+    assert closed_loop.ROOT == ROOT and coverage.ROOT == ROOT
+    for path in (cli.DEFAULT_MODEL, cli.SYSTEM_MODELS, control.DEFAULT_MODEL):
+        assert path.is_relative_to(ROOT / "models") and path.exists(), path

@@ -31,7 +31,7 @@ from coco_core.systems.free_flyer.verify import face_distances, path_depth
 COLLISION_TOL = 1e-6
 GOAL_POS, GOAL_SPEED = 0.05, 0.02  # "at the goal": within 5 cm, slower than 2 cm/s
 SAMPLES = 30  # path samples per step (besides the exact check)
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[3]  # the repository (this file: coco_core/systems/free_flyer/)
 
 
 @dataclass(frozen=True)

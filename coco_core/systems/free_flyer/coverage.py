@@ -23,7 +23,7 @@ import pandas as pd
 from coco_core.status import OPTIMAL_RTOL
 from coco_core.systems.free_flyer.evaluate import run_method, summarize
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[3]  # the repository (this file: coco_core/systems/free_flyer/)
 CAP = 0.010
 
 
