@@ -41,9 +41,6 @@ from coco_core.systems.free_flyer.problem import Scene
 from coco_core.systems.free_flyer.verify import verify
 from coco_core.threads import limit_threads
 
-#: an OnlineResult's statuses
-ONLINE_STATUSES = (FEASIBLE, OPTIMAL, INFEASIBLE, NO_CANDIDATE, TIME_LIMIT, ERROR)
-
 
 @dataclass
 class OnlineResult:
