@@ -204,6 +204,35 @@ def _solve_in_worker(index: int) -> dict:
     return solve_row(system, relax, seed, index, settings)
 
 
+class _DaskPool:
+    """A dask.distributed cluster behind the two calls :func:`_solved` makes of a pool."""
+
+    def __init__(self, address: str, system: System, seed: int, settings: ScipSettings):
+        try:
+            from distributed import Client
+        except ImportError:  # pragma: no cover - distributed is in the lock
+            raise ValueError("scheduler= needs the distributed package (dask.distributed)") from None
+        self.client = Client(address)
+        self.args = (system, seed, settings)
+
+    def submit(self, _fn, index: int):
+        return self.client.submit(_solve_remote, *self.args, index, pure=False)
+
+    @staticmethod
+    def wait(pending):
+        from distributed import wait as dask_wait
+
+        done = dask_wait(list(pending), return_when="FIRST_COMPLETED").done
+        return done, None
+
+    def shutdown(self, wait: bool = False, cancel_futures: bool = True) -> None:
+        self.client.close()
+
+
+def _solve_remote(system: System, seed: int, settings: ScipSettings, index: int) -> dict:
+    return solve_row(system, Relaxation(system), seed, index, settings)
+
+
 def _solved(
     system, relax, seed, settings, indices: list[int], pool, workers: int
 ) -> Iterator[tuple[int, dict]]:
@@ -215,6 +244,7 @@ def _solved(
         return
     todo, pending = iter(indices), {}
     window = 4 * workers
+    waiter = getattr(pool, "wait", None) or (lambda fs: wait(fs, return_when=FIRST_COMPLETED))
     try:
         while True:
             while len(pending) < window:
@@ -224,7 +254,7 @@ def _solved(
                 pending[pool.submit(_solve_in_worker, i)] = i
             if not pending:
                 return
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            done, _ = waiter(pending)
             for fut in done:
                 yield pending.pop(fut), fut.result()
     finally:
@@ -254,6 +284,7 @@ def generate(
     progress: bool = True,
     max_index: int | None = None,
     workers: int = 1,
+    scheduler: str | None = None,
 ) -> dict:
     """Solve problems of ``split`` until ``n`` have a certified optimum (or ``max_index``).
 
@@ -261,15 +292,16 @@ def generate(
     same (a shard ends at the first index where the count of optima reaches ``n``, whatever
     finished beyond it), for solves well inside SCIP's wall-clock time limit. A worker that
     dies stops the run with an error; the journal keeps every row that was solved, and a rerun
-    resumes."""
+    resumes. ``scheduler``: the address of a dask.distributed scheduler whose workers solve
+    instead (4 x ``workers`` problems in flight)."""
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
     Path(out).mkdir(parents=True, exist_ok=True)
     with writer_lock(out):  # one writer per dataset folder
-        return _generate(system, out, split, n, seed, shard_size, settings, progress, max_index, workers)
+        return _generate(system, out, split, n, seed, shard_size, settings, progress, max_index, workers, scheduler)
 
 
-def _generate(system, out, split, n, seed, shard_size, settings, progress, max_index, workers) -> dict:
+def _generate(system, out, split, n, seed, shard_size, settings, progress, max_index, workers, scheduler) -> dict:
     store = Store(out, system, settings, shard_size)
     before = json.dumps(store.manifest, sort_keys=True)
     d = store.split(Split(split, seed, n))
@@ -278,7 +310,9 @@ def _generate(system, out, split, n, seed, shard_size, settings, progress, max_i
     k = len(d["shards"])
     t0, last, solved = time.monotonic(), 0.0, 0
     pool = (
-        None
+        _DaskPool(scheduler, system, seed, settings)
+        if scheduler is not None
+        else None
         if workers == 1
         else ProcessPoolExecutor(
             workers,
@@ -292,6 +326,8 @@ def _generate(system, out, split, n, seed, shard_size, settings, progress, max_i
             rows = store.read_journal(split, k)
             jpath = store.journal(split, k)
             first, end = k * shard_size, (k + 1) * shard_size
+            if max_index is not None:
+                end = min(end, max_index)  # the last shard stops at max_index
             nxt, have, cut = _advance(rows, first, end, optimal, n)
             with open(jpath, "a") as journal:
                 todo = [] if cut is not None else [i for i in range(first, end) if i not in rows]

@@ -42,7 +42,7 @@ import numpy as np
 
 from coco_core.files import check_sha256, write_sha256
 from coco_core.generic.strategies import StrategyDictionary
-from coco_core.systems.base import Groups
+from coco_core.systems.base import Groups, System
 
 
 class Ranker:
@@ -628,12 +628,18 @@ def per_step_groups(n_steps: int, per: int) -> Groups:
 
 
 def train_kind(
-    kind: str, data: Path, out: Path, settings: TrainSettings, groups: Groups | None = None
+    kind: str,
+    data: Path,
+    out: Path,
+    settings: TrainSettings,
+    groups: Groups | None = None,
+    system: System | None = None,
 ) -> Ranker:
-    """Train one predictor on the train split of a dataset and save it."""
+    """Train one predictor on the train split of a dataset and save it (``system``: the one
+    the data was made with, for a system the registry cannot rebuild)."""
     from coco_core.generic.dataset import fingerprint, load_problems
 
-    train, system = load_problems(data, "train")
+    train, system = load_problems(data, "train", system)
     meta = {
         "system": system.name,
         "config": system.config_dict(),

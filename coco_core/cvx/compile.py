@@ -1,0 +1,433 @@
+"""A cvxpy problem compiled once into the standard form of :mod:`coco_core.systems.base`.
+
+cvxpy's own reductions (``Dcp2Cone`` with the quadratic objective kept, ``CvxAttr2Constr``,
+``ConeMatrixStuffing``) turn the problem into ``minimise 1/2 x'Px + q(θ)'x + d(θ) s.t.
+A x + b(θ) in K``, K a product of zero, nonnegative and second-order cones. Everything that
+multiplies a variable must be fixed: θ may enter only q, d and b. The maps θ -> q, d, b are
+affine (that is what DPP means) and are read off once, at θ = 0 and at each unit vector, so
+solving needs numpy alone. The columns of x split into the continuous z and the binaries y;
+rows with one continuous entry, no binary and a fixed right-hand side become bounds.
+
+Whatever the standard form cannot take is a ValueError that names the constraint or term.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from coco_core.systems.base import SocBlock, StandardForm
+
+#: the largest violation (cvxpy's ``violation()``, in the problem's own units) of any
+#: constraint at a point the front door calls feasible
+VIOLATION_TOL = 1e-5
+
+
+@dataclass(frozen=True)
+class ParamMap:
+    """θ as one flat vector: each Parameter's value raveled in C order, in ``names`` order."""
+
+    names: tuple[str, ...]
+    shapes: tuple[tuple[int, ...], ...]
+
+    @property
+    def sizes(self) -> tuple[int, ...]:
+        return tuple(int(np.prod(s, dtype=int)) for s in self.shapes)
+
+    @property
+    def size(self) -> int:
+        return int(sum(self.sizes))
+
+
+@dataclass(frozen=True, eq=False)
+class Affine:
+    """``v(θ) = v0 + M @ θ`` (M sparse, None when v is fixed)."""
+
+    v0: np.ndarray
+    M: sp.csr_matrix | None
+
+    def __call__(self, th: np.ndarray) -> np.ndarray:
+        return self.v0.copy() if self.M is None else self.v0 + self.M @ th
+
+
+@dataclass(frozen=True, eq=False)
+class Compiled:
+    """The standard form of a cvxpy problem and the maps around it."""
+
+    form: StandardForm
+    params: ParamMap
+    q: Affine  # cost on z
+    c: Affine  # constant (one entry)
+    b_eq: Affine
+    b_in: Affine
+    soc_g: tuple[Affine, ...]
+    z_cols: np.ndarray  # columns of cvxpy's x that are z, in z order
+    y_cols: np.ndarray  # columns of cvxpy's x that are y, in y order
+    n_x: int
+    #: per user Variable (by name): its shape and the x column of each entry (C order)
+    variables: dict[str, tuple[tuple[int, ...], np.ndarray]]
+    sign: float  # +1 for Minimize, -1 for Maximize (the standard form minimises sign * objective)
+    sha256: str  # of the standard form and the maps: a model names the problem it was trained for
+
+    def x_of(self, z: np.ndarray, y: np.ndarray) -> np.ndarray:
+        x = np.empty(self.n_x)
+        x[self.z_cols] = z
+        x[self.y_cols] = y
+        return x
+
+
+def _reductions(problem):
+    import cvxpy as cp
+    from cvxpy.reductions.chain import Chain
+    from cvxpy.reductions.cvx_attr2constr import CvxAttr2Constr
+    from cvxpy.reductions.dcp2cone.cone_matrix_stuffing import ConeMatrixStuffing
+    from cvxpy.reductions.dcp2cone.dcp2cone import Dcp2Cone
+    from cvxpy.reductions.flip_objective import FlipObjective
+
+    steps = [] if isinstance(problem.objective, cp.Minimize) else [FlipObjective()]
+    steps += [Dcp2Cone(quad_obj=True), CvxAttr2Constr(reduce_bounds=True), ConeMatrixStuffing(quad_obj=True)]
+    return Chain(problem, steps)
+
+
+def _label(c) -> str:
+    text = str(c)
+    return text if len(text) <= 120 else text[:117] + "..."
+
+
+def check_problem(problem) -> None:
+    """Raise ValueError naming what the standard form cannot take (before compiling)."""
+    import cvxpy as cp
+
+    if not isinstance(problem, cp.Problem):
+        raise ValueError(f"CoCo takes a cvxpy.Problem, got {type(problem).__name__}")
+    names: dict[str, object] = {}
+    for p in problem.parameters():
+        if getattr(p, "_name", None) is None:
+            raise ValueError(
+                f"a Parameter of shape {p.shape} has no name: give every Parameter a unique name, "
+                "e.g. cp.Parameter(4, name='x0') (θ values are passed by name)"
+            )
+        if p.name() in names and names[p.name()] is not p:
+            raise ValueError(f"two Parameters are named {p.name()!r}: Parameter names must be unique")
+        names[p.name()] = p
+    if not problem.parameters():
+        raise ValueError("the problem has no Parameter: CoCo learns a map from parameter values to strategies")
+    seen: dict[str, object] = {}
+    for v in problem.variables():
+        if v.attributes.get("integer"):
+            raise ValueError(
+                f"variable {v.name()!r} is integer: the standard form takes binaries only "
+                "(boolean=True); write a bounded integer as a sum of weighted binaries"
+            )
+        if v.name() in seen and seen[v.name()] is not v:
+            raise ValueError(f"two Variables are named {v.name()!r}: Variable names must be unique")
+        seen[v.name()] = v
+        for attr in ("PSD", "NSD", "symmetric", "diag", "hermitian", "complex", "imag", "sparsity"):
+            if v.attributes.get(attr):
+                raise ValueError(f"variable {v.name()!r} has attribute {attr}, which the front door does not take")
+    if not any(v.attributes.get("boolean") for v in problem.variables()):
+        raise ValueError("the problem has no boolean Variable: it is convex, solve it with cvxpy directly")
+    if not problem.objective.is_dcp():
+        raise ValueError(f"the objective {_label(problem.objective)} is not convex (DCP)")
+    for c in problem.constraints:
+        if not c.is_dcp():
+            raise ValueError(f"constraint {_label(c)} is not convex (DCP)")
+    if not problem.objective.is_dcp(dpp=True):
+        raise ValueError(f"the objective {_label(problem.objective)} is not DPP: parameters must enter affinely")
+    for c in problem.constraints:
+        if not c.is_dcp(dpp=True):
+            raise ValueError(f"constraint {_label(c)} is not DPP: parameters must enter affinely")
+
+
+def _set_params(params: list, th: np.ndarray, pmap: ParamMap) -> None:
+    k = 0
+    for p, shape, n in zip(params, pmap.shapes, pmap.sizes):
+        p.value = th[k : k + n].reshape(shape)
+        k += n
+
+
+def _evaluate(pp, params, pmap: ParamMap, th: np.ndarray):
+    _set_params(params, th, pmap)
+    P, q, d, A, b = pp.apply_parameters(quad_obj=True, keep_zeros=True)
+    return sp.csc_matrix(P), np.asarray(q, float), float(d), sp.csc_matrix(A), np.asarray(b, float)
+
+
+def _probe(params, pmap: ParamMap):
+    """Unit θ values that each Parameter's attributes accept (a nonneg parameter takes +1; a
+    nonpos one -1): the probes of the affine maps."""
+    signs = []
+    for p in params:
+        neg = bool(p.attributes.get("nonpos") or p.attributes.get("neg"))
+        signs.append(-1.0 if neg else 1.0)
+    return signs
+
+
+def _sparse_diff(a, b) -> sp.csr_matrix:
+    d = sp.csr_matrix(a - b)
+    d.eliminate_zeros()
+    return d
+
+
+def _culprit(problem, param, pmap_names) -> str:
+    """The constraint (or the objective) in which ``param`` multiplies a variable."""
+    import cvxpy as cp
+
+    for c in problem.constraints:
+        if param in c.parameters():
+            sub = cp.Problem(cp.Minimize(0), [c])
+            if _multiplies(sub, param):
+                return f"constraint {_label(c)}"
+    return f"the objective {_label(problem.objective)}"
+
+
+def _multiplies(problem, param) -> bool:
+    """Whether ``param`` changes a matrix entry of ``problem``'s conic form."""
+    pp, _ = _reductions(problem).apply(problem)
+    params = problem.parameters()
+    saved = {p: p.value for p in params}
+    try:
+        for p in params:
+            p.value = np.zeros(p.shape)
+        A0 = sp.csc_matrix(pp.apply_parameters(quad_obj=True, keep_zeros=True)[3])
+        param.value = np.full(param.shape, -1.0 if param.attributes.get("nonpos") else 1.0)
+        A1 = sp.csc_matrix(pp.apply_parameters(quad_obj=True, keep_zeros=True)[3])
+        return _sparse_diff(A1, A0).nnz > 0
+    finally:
+        for p, v in saved.items():
+            p.value = v
+
+
+def compile_problem(problem) -> Compiled:
+    """The standard form of ``problem`` (see the module docstring); raises ValueError naming
+    what it cannot take. Parameter values already set on the problem are restored."""
+    check_problem(problem)
+    params = sorted(problem.parameters(), key=lambda p: p.name())
+    pmap = ParamMap(tuple(p.name() for p in params), tuple(tuple(p.shape) for p in params))
+    saved = [p.value for p in params]
+    try:
+        return _compile(problem, params, pmap)
+    finally:
+        for p, v in zip(params, saved):
+            p.value = v
+
+
+def _compile(problem, params, pmap: ParamMap) -> Compiled:
+    import cvxpy as cp
+    import cvxpy.settings as cps
+    from cvxpy.constraints import SOC, NonNeg, Zero
+    from cvxpy.reductions.solution import Solution
+
+    chain = _reductions(problem)
+    try:
+        pp, inverse = chain.apply(problem)
+    except Exception as exc:  # noqa: BLE001 - cvxpy's reason, as a ValueError
+        raise ValueError(f"cvxpy could not reduce the problem to conic form: {exc}") from None
+    n_th, n_x = pmap.size, pp.x.size
+
+    # ---- the affine maps, probed at θ = 0 and each unit vector
+    th0 = np.zeros(n_th)
+    P0, q0, d0, A0, b0 = _evaluate(pp, params, pmap, th0)
+    signs = _probe(params, pmap)
+    Q, D, B = [], [], []
+    k = 0
+    for i, (p, n) in enumerate(zip(params, pmap.sizes)):
+        for _ in range(n):
+            e = th0.copy()
+            e[k] = signs[i]
+            P1, q1, d1, A1, b1 = _evaluate(pp, params, pmap, e)
+            if _sparse_diff(A1, A0).nnz or _sparse_diff(P1, P0).nnz:
+                raise ValueError(
+                    f"parameter {p.name()!r} multiplies a variable in {_culprit(problem, p, pmap.names)}: "
+                    "parameters may enter only right-hand sides, linear costs and constants"
+                )
+            Q.append((q1 - q0) * signs[i])
+            D.append((d1 - d0) * signs[i])
+            B.append((b1 - b0) * signs[i])
+            k += 1
+    Qm = np.stack(Q, axis=1) if Q else np.zeros((n_x, 0))
+    Bm = np.stack(B, axis=1) if B else np.zeros((len(b0), 0))
+    Dm = np.array(D).reshape(1, -1)
+
+    # ---- columns: binaries and continuous
+    boolean = np.zeros(n_x, bool)
+    for (i,) in pp.x.boolean_idx:
+        boolean[int(i)] = True
+    y_cols, z_cols = np.flatnonzero(boolean), np.flatnonzero(~boolean)
+    A = sp.csr_matrix(A0)
+    P = sp.csr_matrix(P0)
+    Pyz = sp.csr_matrix(P[y_cols][:, z_cols])
+    Pyz.eliminate_zeros()
+    if Pyz.nnz:
+        raise ValueError("the objective multiplies a binary by a continuous variable (a nonconvex term)")
+    Pyy = P[y_cols][:, y_cols].toarray()
+    if np.any(Pyy - np.diag(np.diag(Pyy))):
+        raise ValueError("the objective multiplies two binaries (y_i y_j): write the product with a new binary")
+    if np.any(Qm[y_cols]):
+        j = int(np.flatnonzero(np.any(Qm[y_cols] != 0, axis=0))[0])
+        raise ValueError(
+            f"the cost of a binary depends on parameter {_param_of(pmap, j)!r}: the standard form "
+            "needs fixed binary costs (move the term onto a continuous copy z = y)"
+        )
+    r = q0[y_cols] + 0.5 * np.diag(Pyy)  # y_i^2 = y_i for binaries
+    Pz = P[z_cols][:, z_cols]
+
+    # ---- rows by cone
+    eq_rows, in_rows, socs = [], [], []
+    row = 0
+    for con in pp.constraints:
+        size = int(con.size)
+        rows = np.arange(row, row + size)
+        if isinstance(con, Zero):
+            eq_rows.append(rows)
+        elif isinstance(con, NonNeg):
+            in_rows.append(rows)
+        elif isinstance(con, SOC):
+            socs.extend(_soc_rows(con, row))
+        else:
+            raise ValueError(
+                f"the problem needs a {type(con).__name__} cone: the standard form takes linear, "
+                "quadratic and second-order-cone constraints"
+            )
+        row += size
+    if row != A.shape[0]:
+        raise ValueError(f"internal: {row} cone rows for {A.shape[0]} matrix rows")
+    eq = np.concatenate(eq_rows) if eq_rows else np.zeros(0, int)
+    ineq = np.concatenate(in_rows) if in_rows else np.zeros(0, int)
+
+    # inequality rows that are simple bounds: one continuous entry, no binary, fixed rhs
+    lb, ub = np.full(len(z_cols), -np.inf), np.full(len(z_cols), np.inf)
+    zpos = np.full(n_x, -1)
+    zpos[z_cols] = np.arange(len(z_cols))
+    Ain = A[ineq]
+    keep = []
+    for k_row, i in enumerate(ineq):
+        lo, hi = Ain.indptr[k_row], Ain.indptr[k_row + 1]
+        cols, vals = Ain.indices[lo:hi], Ain.data[lo:hi]
+        nz = vals != 0
+        cols, vals = cols[nz], vals[nz]
+        if len(cols) == 1 and not boolean[cols[0]] and not np.any(Bm[i]):
+            j, a = zpos[cols[0]], vals[0]
+            bound = -b0[i] / a  # a x + b >= 0
+            if a > 0:
+                lb[j] = max(lb[j], bound)
+            else:
+                ub[j] = min(ub[j], bound)
+        else:
+            keep.append(i)
+    ineq = np.array(keep, int)
+    if np.any(lb > ub + 1e-9 * np.maximum(1.0, np.abs(lb))):
+        j = int(np.flatnonzero(lb > ub)[0])
+        raise ValueError(f"the bounds of a variable contradict each other ({lb[j]} > {ub[j]}): no θ is feasible")
+    ub = np.maximum(ub, lb)
+
+    def part(rows, cols, sign=1.0):
+        return sp.csr_matrix(sign * A[rows][:, cols])
+
+    form = StandardForm(
+        n_z=len(z_cols),
+        n_y=len(y_cols),
+        P=Pz,
+        A_eq=part(eq, z_cols),
+        B_eq=part(eq, y_cols),
+        A_in=part(ineq, z_cols, -1.0),
+        B_in=part(ineq, y_cols, -1.0),
+        lb=lb,
+        ub=ub,
+        socs=tuple(SocBlock(part(rs, z_cols), part(rs, y_cols) if len(y_cols) else None) for rs in socs),
+        r=r,
+    )
+
+    def affine(v0, M, sign=1.0):
+        M = sp.csr_matrix(sign * M)
+        M.eliminate_zeros()
+        return Affine(np.asarray(sign * v0, float), M if M.nnz else None)
+
+    compiled_maps = dict(
+        q=affine(q0[z_cols], Qm[z_cols]),
+        c=affine(np.array([d0]), Dm),
+        b_eq=affine(b0[eq], Bm[eq], -1.0),  # A x + b = 0  ->  A x = -b
+        b_in=affine(b0[ineq], Bm[ineq]),  # A x + b >= 0  ->  -A x <= b
+        soc_g=tuple(affine(b0[rs], Bm[rs]) for rs in socs),
+    )
+
+    # ---- each user variable's entries in x: trace column indices through cvxpy's inverse
+    sol = Solution(cps.OPTIMAL, 0.0, {pp.x.id: np.arange(n_x, dtype=float)}, {}, {})
+    traced = chain.invert(sol, inverse).primal_vars
+    variables = {}
+    for v in problem.variables():
+        if v.id in pp.var_id_to_col and v.attributes.get("boolean"):
+            cols = pp.var_id_to_col[v.id] + np.arange(v.size)  # x is column-major per variable
+            cols = cols.reshape(v.shape, order="F") if v.shape else cols.reshape(())
+        else:
+            cols = np.asarray(traced.get(v.id), float)
+            if cols is None or cols.shape != v.shape or np.any(cols != np.rint(cols)):
+                raise ValueError(f"variable {v.name()!r}: cvxpy's reductions do not map it to columns")
+        variables[v.name()] = (tuple(v.shape), np.asarray(cols, int).ravel())
+    maps = Compiled(
+        form=form,
+        params=pmap,
+        **compiled_maps,
+        z_cols=z_cols,
+        y_cols=y_cols,
+        n_x=n_x,
+        variables=variables,
+        sign=1.0 if isinstance(problem.objective, cp.Minimize) else -1.0,
+        sha256="",
+    )
+    object.__setattr__(maps, "sha256", _digest(maps))
+    return maps
+
+
+def _param_of(pmap: ParamMap, j: int) -> str:
+    k = 0
+    for name, n in zip(pmap.names, pmap.sizes):
+        if j < k + n:
+            return name
+        k += n
+    return "?"
+
+
+def _soc_rows(con, first: int) -> list[np.ndarray]:
+    """The matrix rows of each cone in an SOC(t, X) constraint: cvxpy stacks t's entries, then
+    X's column-major; cone i is t_i with X's column i (axis 0) or row i (axis 1)."""
+    t_size = int(np.prod(con.args[0].shape, dtype=int)) if con.args[0].shape else 1
+    X_shape = con.args[1].shape
+    if len(X_shape) <= 1:  # one cone: t scalar, X a vector
+        n = int(np.prod(X_shape, dtype=int)) if X_shape else 1
+        return [first + np.arange(1 + n)]
+    m, k = X_shape
+    cones = []
+    for i in range(t_size):
+        if con.axis == 0:  # X is (n, k): cone i holds column i
+            xs = first + t_size + i * m + np.arange(m)
+        else:  # X is (k, n): cone i holds row i
+            xs = first + t_size + i + np.arange(k) * m
+        cones.append(np.concatenate([[first + i], xs]))
+    return cones
+
+
+def _digest(c: Compiled) -> str:
+    h = hashlib.sha256()
+    f = c.form
+
+    def put(a) -> None:
+        if a is None:
+            h.update(b"-")
+        elif sp.issparse(a):
+            a = sp.csr_matrix(a)
+            for part in (a.indptr, a.indices, a.data, np.array(a.shape)):
+                h.update(np.ascontiguousarray(part).tobytes())
+        else:
+            h.update(np.ascontiguousarray(np.asarray(a, float)).tobytes())
+
+    for a in (f.P, f.A_eq, f.B_eq, f.A_in, f.B_in, f.lb, f.ub, f.r, c.z_cols, c.y_cols):
+        put(a)
+    for s in f.socs:
+        put(s.F), put(s.H)
+    for m in (c.q, c.c, c.b_eq, c.b_in, *c.soc_g):
+        put(m.v0), put(m.M)
+    h.update(repr((c.params.names, c.params.shapes, sorted((k, v[0]) for k, v in c.variables.items()))).encode())
+    return h.hexdigest()

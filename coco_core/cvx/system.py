@@ -1,0 +1,163 @@
+"""A compiled cvxpy problem as a :class:`~coco_core.systems.base.System`.
+
+θ is the problem's Parameters by name. The standard form and the θ maps come from
+:func:`coco_core.cvx.compile.compile_problem`; the verifier does not read them: it puts the
+point into the user's own Variables and asks cvxpy for every constraint's ``violation()``
+(and for each Variable's attributes, the distance to its projection), so a mistake in the
+extracted matrices cannot pass the check. The cost is cvxpy's value of the objective.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from coco_core.cvx.compile import VIOLATION_TOL, Compiled, compile_problem
+from coco_core.systems.base import Param, StandardForm, System, Theta, Vectors, Verdict
+
+
+class CvxpySystem(System):
+    """``CvxpySystem(problem)``: compiles ``problem`` once. ``features`` are θ flattened and
+    standardised by ``feature_shift`` / ``feature_scale`` (set from the training θ)."""
+
+    name = "cvxpy"
+
+    def __init__(self, problem, compiled: Compiled | None = None, tol: float = VIOLATION_TOL):
+        if not (np.isfinite(tol) and tol > 0):
+            raise ValueError(f"tol must be a positive number, got {tol!r}")
+        self.problem = problem
+        self.compiled = c = compile_problem(problem) if compiled is None else compiled
+        self.tol = float(tol)
+        self._params = tuple(Param(n, s) for n, s in zip(c.params.names, c.params.shapes))
+        by_name = {p.name(): p for p in problem.parameters()}
+        self._cp_params = [by_name[n] for n in c.params.names]
+        self._cp_vars = {v.name(): v for v in problem.variables()}
+        # Variables whose attributes restrict their values (binaries are checked as 0/1)
+        self._projected = {
+            n for n, v in self._cp_vars.items() if any(on for k, on in v.attributes.items() if k != "boolean")
+        }
+        self._assigned, self._assigned_gap = None, (0.0, "")
+        self.feature_shift = np.zeros(c.params.size)
+        self.feature_scale = np.ones(c.params.size)
+
+    # ---- interface
+    @property
+    def params(self) -> tuple[Param, ...]:
+        return self._params
+
+    @property
+    def form(self) -> StandardForm:
+        return self.compiled.form
+
+    def config_dict(self) -> dict:
+        return {"problem_sha256": self.compiled.sha256}
+
+    def flat(self, theta: Theta) -> np.ndarray:
+        """θ as one vector (each Parameter raveled in C order, in :attr:`params` order)."""
+        return np.concatenate([np.asarray(theta[p.name], float).ravel() for p in self._params])
+
+    def vectors(self, theta: Theta) -> Vectors:
+        c, th = self.compiled, self.flat(theta)
+        return Vectors(
+            q=c.q(th),
+            b_eq=c.b_eq(th),
+            b_in=c.b_in(th),
+            soc_g=tuple(g(th) for g in c.soc_g),
+            c=float(c.c(th)[0]),
+        )
+
+    def sample(self, seed: int, index: int) -> Theta:
+        raise ValueError("a cvxpy problem has no sampler of its own: pass θ values to CoCo.train")
+
+    def check_theta(self, theta: dict) -> Theta:
+        """θ of the declared shapes, each value one its Parameter's attributes accept."""
+        out = self.check_shapes(theta)
+        for p, cp_p in zip(self._params, self._cp_params):
+            v = out[p.name]
+            proj = np.asarray(cp_p.project(v), float)
+            if np.any(np.abs(proj - v) > 1e-12 * np.maximum(1.0, np.abs(v))):
+                raise ValueError(f"{p.name} = {v.tolist()} breaks the Parameter's attributes {cp_p.attributes}")
+        return out
+
+    def features(self, theta: Theta) -> np.ndarray:
+        return (self.flat(theta) - self.feature_shift) / self.feature_scale
+
+    def decode(self, z: np.ndarray, y: np.ndarray) -> dict[str, np.ndarray]:
+        x = self.compiled.x_of(z, y)
+        return {name: x[cols].reshape(shape) for name, (shape, cols) in self.compiled.variables.items()}
+
+    def _assign(self, theta: Theta, z: np.ndarray, y: np.ndarray) -> tuple[float, str]:
+        """Put θ into the Parameters and (z, y) into the Variables, each Variable with
+        attributes (nonneg, bounds, ...) projected onto them; the largest distance to a
+        projection and the variable it belongs to. θ was checked by :meth:`check_theta` and y
+        is 0/1, so values are stored without cvxpy's re-validation."""
+        key = (self.flat(theta).tobytes(), np.asarray(z, float).tobytes(), np.asarray(y, float).tobytes())
+        if key == self._assigned:
+            return self._assigned_gap
+        for p, cp_p in zip(self._params, self._cp_params):
+            cp_p.save_value(np.asarray(theta[p.name], float).reshape(p.shape))
+        worst, where = 0.0, ""
+        for name, value in self.decode(z, y).items():
+            v = self._cp_vars[name]
+            if name in self._projected:
+                proj = np.asarray(v.project(value), float)
+                gap = float(np.max(np.abs(proj - value))) if value.size else 0.0
+                if gap > worst:
+                    worst, where = gap, f"variable {name!r}'s attributes"
+                value = proj
+            v.save_value(value)
+        self._assigned, self._assigned_gap = key, (worst, where)
+        return worst, where
+
+    def verify(self, theta: Theta, z: np.ndarray, y: np.ndarray) -> Verdict:
+        y = np.asarray(y, float)
+        if y.size and np.any((y != 0) & (y != 1)):
+            return Verdict(False, float(np.max(np.minimum(np.abs(y), np.abs(y - 1)))), "a binary is not 0 or 1")
+        if not np.all(np.isfinite(z)):
+            return Verdict(False, float("inf"), "the point has NaN or inf entries")
+        worst, where = self._assign(theta, z, y)
+        for i, con in enumerate(self.problem.constraints):
+            viol = con.violation()
+            v = float(np.max(viol)) if np.size(viol) else 0.0
+            if not np.isfinite(v):
+                v = float("inf")
+            if v > worst:
+                worst, where = v, f"constraint {i} ({_short(con)})"
+        ok = worst <= self.tol
+        return Verdict(ok, worst, "" if ok else f"{where} violated by {worst:.3g} (tolerance {self.tol:g})")
+
+    def cost(self, theta: Theta, z: np.ndarray, y: np.ndarray) -> float:
+        self._assign(theta, z, y)
+        return float(self.problem.objective.value)
+
+    def answer_fields(self, theta: Theta, z: np.ndarray, y: np.ndarray, cost: float, detail: bool) -> dict:
+        """The objective (cvxpy's value) and every Variable by name."""
+        value = self.cost(theta, z, y)
+        return {"cost": value, **{k: np.asarray(v).tolist() for k, v in self.decode(z, y).items()}}
+
+
+class ListedSystem(CvxpySystem):
+    """The same problem whose sampler walks a fixed list of θ (``sample(seed, i)`` is θ_i):
+    what the dataset store needs to label the θ a user passes to ``train``."""
+
+    def __init__(self, base: CvxpySystem, thetas: list[Theta]):
+        self.__dict__.update(base.__dict__)
+        self.thetas = list(thetas)
+        h = hashlib.sha256()
+        for t in self.thetas:
+            h.update(self.flat(t).tobytes())
+        self.thetas_sha256 = h.hexdigest()
+
+    def config_dict(self) -> dict:
+        return {**super().config_dict(), "thetas_sha256": self.thetas_sha256, "n_thetas": len(self.thetas)}
+
+    def sample(self, seed: int, index: int) -> Theta:
+        if not 0 <= index < len(self.thetas):
+            raise ValueError(f"θ index {index} is outside the {len(self.thetas)} θ given to train")
+        return self.thetas[index]
+
+
+def _short(con) -> str:
+    text = str(con)
+    return text if len(text) <= 80 else text[:77] + "..."
