@@ -10,6 +10,9 @@ What each folder and root module is:
   figures and benchmarks), ``cartpole/``, ``grasping/`` and ``example/`` (the smallest one).
 - :mod:`coco_core.generic`: CoCo for any system on the interface: SCIP on the standard form,
   the pinned convex problem, strategies, rankers, dataset store, online solver, evaluation.
+- :mod:`coco_core.cvx`: the front door for a problem stated in cvxpy (``CoCo(problem)``,
+  ``.train(thetas)``, ``.solve(θ)``): the problem compiled once into the standard form, a
+  verifier that evaluates the user's own constraints with cvxpy.
 - :mod:`coco_core.learn`: the system-independent learning machinery (checkpoints and their
   kind registry, the training loop, numpy inference).
 - :mod:`coco_core.native`: compiled pieces of the online path, each with a numpy fallback.
@@ -27,4 +30,13 @@ from coco_core.systems.free_flyer.problem import Formulation, Scene
 from coco_core.systems.free_flyer.solution import Solution
 
 __version__ = "0.1.0"
-__all__ = ["FreeFlyerConfig", "Formulation", "Scene", "Solution", "__version__"]
+__all__ = ["CoCo", "CoCoResult", "FreeFlyerConfig", "Formulation", "Scene", "Solution", "__version__"]
+
+
+def __getattr__(name: str):
+    """``from coco_core import CoCo`` imports cvxpy only when asked for."""
+    if name in ("CoCo", "CoCoResult"):
+        from coco_core.cvx import coco
+
+        return getattr(coco, name)
+    raise AttributeError(f"module 'coco_core' has no attribute {name!r}")

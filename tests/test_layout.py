@@ -14,7 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "coco_core"
 #: the layers every system builds on: they may reach a system only through the registry
-GENERIC = ("generic", "learn", "native", "systems.base", "systems", "status", "solvers", "checks", "files")
+GENERIC = ("generic", "cvx", "learn", "native", "systems.base", "systems", "status", "solvers", "checks", "files")
 GENERIC += ("progress", "threads", "layout")
 #: documented public faces at the root that may serve one system (README: `from coco_core import
 #: FreeFlyerConfig, Scene`, `from coco_core.control import Controller`, `python -m coco_core solve`,
@@ -44,8 +44,10 @@ def _imports(name: str, path: Path, modules: dict) -> set[str]:
             if node.level:
                 up = package.split(".")[: len(package.split(".")) - node.level + 1]
                 base = ".".join(up + ([base] if base else []))
-            found.add(base)
-            found |= {f"{base}.{a.name}" for a in node.names}
+            subs = {f"{base}.{a.name}" for a in node.names}
+            found |= subs
+            if not subs <= set(modules):  # names from the package itself, not only its submodules
+                found.add(base)
     return {m for m in found if m in modules and m != name}
 
 

@@ -221,7 +221,8 @@ class CoCo:
         if a.z is None:
             return CoCoResult(a.status, time_s=time.perf_counter() - t0, n_solves=a.n_solves, reason=a.reason)
         value = self.system.cost(th, a.z, a.y)
-        variables = self.system.decode(a.z, a.y)
+        _, variables, _, _ = self.system._point(th, a.z, a.y)
+        self.system.store_point(variables, th)
         return CoCoResult(
             a.status, value, variables, time.perf_counter() - t0, a.n_solves, bool(a.late), a.reason
         )

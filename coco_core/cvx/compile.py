@@ -60,7 +60,7 @@ class Compiled:
     form: StandardForm
     params: ParamMap
     q: Affine  # cost on z
-    c: Affine  # constant (one entry)
+    c: Quadratic  # the constant
     b_eq: Affine
     b_in: Affine
     soc_g: tuple[Affine, ...]
@@ -247,44 +247,27 @@ def _compile(problem, params, pmap: ParamMap) -> Compiled:
             D.append((d1 - d0) * signs[i])
             B.append((b1 - b0) * signs[i])
             k += 1
-    Qm = np.stack(Q, axis=1) if Q else np.zeros((n_x, 0))
-    Bm = np.stack(B, axis=1) if B else np.zeros((len(b0), 0))
-    Dm = np.array(D).reshape(1, -1)
-
-    # ---- columns: binaries and continuous
-    boolean = np.zeros(n_x, bool)
-    for (i,) in pp.x.boolean_idx:
-        boolean[int(i)] = True
-    y_cols, z_cols = np.flatnonzero(boolean), np.flatnonzero(~boolean)
-    A = sp.csr_matrix(A0)
-    P = sp.csr_matrix(P0)
-    Pyz = sp.csr_matrix(P[y_cols][:, z_cols])
-    Pyz.eliminate_zeros()
-    if Pyz.nnz:
-        raise ValueError("the objective multiplies a binary by a continuous variable (a nonconvex term)")
-    Pyy = P[y_cols][:, y_cols].toarray()
-    if np.any(Pyy - np.diag(np.diag(Pyy))):
-        raise ValueError("the objective multiplies two binaries (y_i y_j): write the product with a new binary")
-    if np.any(Qm[y_cols]):
-        j = int(np.flatnonzero(np.any(Qm[y_cols] != 0, axis=0))[0])
-        raise ValueError(
-            f"the cost of a binary depends on parameter {_param_of(pmap, j)!r}: the standard form "
-            "needs fixed binary costs (move the term onto a continuous copy z = y)"
-        )
-    r = q0[y_cols] + 0.5 * np.diag(Pyy)  # y_i^2 = y_i for binaries
-    Pz = P[z_cols][:, z_cols]
+    conic = _Conic(
+        P=P0.toarray(),
+        q0=q0,
+        Q=np.stack(Q, axis=1) if Q else np.zeros((n_x, 0)),
+        d0=d0,
+        D=np.array(D, float),
+        H=np.zeros((n_th, n_th)),
+        A=A0.toarray(),
+        b0=b0,
+        B=np.stack(B, axis=1) if B else np.zeros((len(b0), 0)),
+        kind=np.empty(len(b0), object),
+    )
 
     # ---- rows by cone
-    eq_rows, in_rows, socs = [], [], []
-    row = 0
+    socs, row = [], 0
     for con in pp.constraints:
         size = int(con.size)
-        rows = np.arange(row, row + size)
-        if isinstance(con, Zero):
-            eq_rows.append(rows)
-        elif isinstance(con, NonNeg):
-            in_rows.append(rows)
+        if isinstance(con, (Zero, NonNeg)):
+            conic.kind[row : row + size] = "zero" if isinstance(con, Zero) else "nonneg"
         elif isinstance(con, SOC):
+            conic.kind[row : row + size] = "soc"
             socs.extend(_soc_rows(con, row))
         else:
             raise ValueError(
@@ -292,24 +275,67 @@ def _compile(problem, params, pmap: ParamMap) -> Compiled:
                 "quadratic and second-order-cone constraints"
             )
         row += size
-    if row != A.shape[0]:
-        raise ValueError(f"internal: {row} cone rows for {A.shape[0]} matrix rows")
-    eq = np.concatenate(eq_rows) if eq_rows else np.zeros(0, int)
-    ineq = np.concatenate(in_rows) if in_rows else np.zeros(0, int)
+    if row != len(b0):
+        raise ValueError(f"internal: {row} cone rows for {len(b0)} matrix rows")
+
+    # ---- each user variable's entries in x: trace column indices through cvxpy's inverse
+    boolean = np.zeros(n_x, bool)
+    for (i,) in pp.x.boolean_idx:
+        boolean[int(i)] = True
+    sol = Solution(cps.OPTIMAL, 0.0, {pp.x.id: np.arange(n_x, dtype=float)}, {}, {})
+    traced = chain.invert(sol, inverse).primal_vars
+    variables = {}
+    for v in problem.variables():
+        if v.id in pp.var_id_to_col and v.attributes.get("boolean"):
+            cols = pp.var_id_to_col[v.id] + np.arange(v.size)  # x is column-major per variable
+            cols = cols.reshape(v.shape, order="F") if v.shape else cols.reshape(())
+        else:
+            cols = traced.get(v.id)
+            cols = None if cols is None else np.asarray(cols, float)
+            if cols is None or cols.shape != v.shape or np.any(cols != np.rint(cols)):
+                raise ValueError(f"variable {v.name()!r}: cvxpy's reductions do not map it to columns")
+        variables[v.name()] = (tuple(v.shape), np.asarray(cols, int).ravel())
+
+    # ---- presolve: cvxpy's auxiliary columns that the standard form does not need
+    user = np.zeros(n_x, bool)
+    for _, cols in variables.values():
+        user[cols] = True
+    alive_cols = _presolve(conic, protected=user | boolean, boolean=boolean)
+    alive_rows = np.flatnonzero(conic.alive_rows)
+    remap = np.full(len(conic.b0), -1)
+    remap[alive_rows] = np.arange(len(alive_rows))
+    socs = [remap[rs] for rs in socs]
+    P, A = conic.P, conic.A[alive_rows]
+    b0, Bm, kind = conic.b0[alive_rows], conic.B[alive_rows], conic.kind[alive_rows]
+    q0, Qm = conic.q0, conic.Q
+
+    # ---- columns: binaries and continuous
+    y_cols = np.flatnonzero(boolean)
+    z_cols = np.array([c for c in alive_cols if not boolean[c]], int)
+    if np.any(P[np.ix_(y_cols, z_cols)]):
+        raise ValueError("the objective multiplies a binary by a continuous variable (a nonconvex term)")
+    Pyy = P[np.ix_(y_cols, y_cols)]
+    if np.any(Pyy - np.diag(np.diag(Pyy))):
+        raise ValueError("the objective multiplies two binaries (y_i y_j): write the product with a new binary")
+    if np.any(Qm[y_cols]) or np.any(conic.H):
+        j = int(np.flatnonzero(np.any(Qm[y_cols] != 0, axis=0))[0]) if np.any(Qm[y_cols]) else 0
+        raise ValueError(
+            f"the cost of a binary depends on parameter {_param_of(pmap, j)!r}: the standard form "
+            "needs fixed binary costs (move the term onto a continuous copy z = y)"
+        )
+    r = q0[y_cols] + 0.5 * np.diag(Pyy)  # y_i^2 = y_i for binaries
+    eq = np.flatnonzero(kind == "zero")
+    ineq = np.flatnonzero(kind == "nonneg")
 
     # inequality rows that are simple bounds: one continuous entry, no binary, fixed rhs
     lb, ub = np.full(len(z_cols), -np.inf), np.full(len(z_cols), np.inf)
     zpos = np.full(n_x, -1)
     zpos[z_cols] = np.arange(len(z_cols))
-    Ain = A[ineq]
     keep = []
-    for k_row, i in enumerate(ineq):
-        lo, hi = Ain.indptr[k_row], Ain.indptr[k_row + 1]
-        cols, vals = Ain.indices[lo:hi], Ain.data[lo:hi]
-        nz = vals != 0
-        cols, vals = cols[nz], vals[nz]
+    for i in ineq:
+        cols = np.flatnonzero(A[i])
         if len(cols) == 1 and not boolean[cols[0]] and not np.any(Bm[i]):
-            j, a = zpos[cols[0]], vals[0]
+            j, a = zpos[cols[0]], A[i, cols[0]]
             bound = -b0[i] / a  # a x + b >= 0
             if a > 0:
                 lb[j] = max(lb[j], bound)
@@ -324,12 +350,12 @@ def _compile(problem, params, pmap: ParamMap) -> Compiled:
     ub = np.maximum(ub, lb)
 
     def part(rows, cols, sign=1.0):
-        return sp.csr_matrix(sign * A[rows][:, cols])
+        return sp.csr_matrix(sign * A[np.ix_(rows, cols)]) if len(rows) else None
 
     form = StandardForm(
         n_z=len(z_cols),
         n_y=len(y_cols),
-        P=Pz,
+        P=sp.csr_matrix(P[np.ix_(z_cols, z_cols)]),
         A_eq=part(eq, z_cols),
         B_eq=part(eq, y_cols),
         A_in=part(ineq, z_cols, -1.0),
@@ -339,37 +365,21 @@ def _compile(problem, params, pmap: ParamMap) -> Compiled:
         socs=tuple(SocBlock(part(rs, z_cols), part(rs, y_cols) if len(y_cols) else None) for rs in socs),
         r=r,
     )
+    form_eq = form.n_eq
 
     def affine(v0, M, sign=1.0):
-        M = sp.csr_matrix(sign * M)
+        M = sp.csr_matrix(sign * np.asarray(M, float).reshape(len(v0), n_th))
         M.eliminate_zeros()
         return Affine(np.asarray(sign * v0, float), M if M.nnz else None)
 
-    compiled_maps = dict(
-        q=affine(q0[z_cols], Qm[z_cols]),
-        c=affine(np.array([d0]), Dm),
-        b_eq=affine(b0[eq], Bm[eq], -1.0),  # A x + b = 0  ->  A x = -b
-        b_in=affine(b0[ineq], Bm[ineq]),  # A x + b >= 0  ->  -A x <= b
-        soc_g=tuple(affine(b0[rs], Bm[rs]) for rs in socs),
-    )
-
-    # ---- each user variable's entries in x: trace column indices through cvxpy's inverse
-    sol = Solution(cps.OPTIMAL, 0.0, {pp.x.id: np.arange(n_x, dtype=float)}, {}, {})
-    traced = chain.invert(sol, inverse).primal_vars
-    variables = {}
-    for v in problem.variables():
-        if v.id in pp.var_id_to_col and v.attributes.get("boolean"):
-            cols = pp.var_id_to_col[v.id] + np.arange(v.size)  # x is column-major per variable
-            cols = cols.reshape(v.shape, order="F") if v.shape else cols.reshape(())
-        else:
-            cols = np.asarray(traced.get(v.id), float)
-            if cols is None or cols.shape != v.shape or np.any(cols != np.rint(cols)):
-                raise ValueError(f"variable {v.name()!r}: cvxpy's reductions do not map it to columns")
-        variables[v.name()] = (tuple(v.shape), np.asarray(cols, int).ravel())
     maps = Compiled(
         form=form,
         params=pmap,
-        **compiled_maps,
+        q=affine(q0[z_cols], Qm[z_cols]),
+        c=Quadratic(float(conic.d0), conic.D.copy(), conic.H.copy()),
+        b_eq=affine(b0[eq], Bm[eq], -1.0) if form_eq else Affine(np.zeros(0), None),  # A x + b = 0
+        b_in=affine(b0[ineq], Bm[ineq]) if len(ineq) else Affine(np.zeros(0), None),  # -A x <= b
+        soc_g=tuple(affine(b0[rs], Bm[rs]) for rs in socs),
         z_cols=z_cols,
         y_cols=y_cols,
         n_x=n_x,
@@ -379,6 +389,128 @@ def _compile(problem, params, pmap: ParamMap) -> Compiled:
     )
     object.__setattr__(maps, "sha256", _digest(maps))
     return maps
+
+
+@dataclass(frozen=True, eq=False)
+class Quadratic:
+    """``c(θ) = c0 + g'θ + 1/2 θ'Hθ``: the objective's constant once auxiliary columns are
+    substituted out (a substituted column's offset may carry θ into a squared term)."""
+
+    c0: float
+    g: np.ndarray
+    H: np.ndarray
+
+    def __call__(self, th: np.ndarray) -> np.ndarray:
+        v = self.c0 + self.g @ th
+        if self.H.any():
+            v = v + 0.5 * th @ self.H @ th
+        return np.array([v])
+
+
+@dataclass(eq=False)
+class _Conic:
+    """cvxpy's conic form in x's full column space, dense: 1/2 x'Px + (q0 + Qθ)'x + d(θ),
+    rows A x + b0 + Bθ in the cone ``kind``; d(θ) = d0 + D'θ + 1/2 θ'Hθ."""
+
+    P: np.ndarray
+    q0: np.ndarray
+    Q: np.ndarray
+    d0: float
+    D: np.ndarray
+    H: np.ndarray
+    A: np.ndarray
+    b0: np.ndarray
+    B: np.ndarray
+    kind: np.ndarray
+    alive_rows: np.ndarray | None = None
+
+
+#: presolve only forms this small (rows x columns); a larger one is kept as cvxpy made it
+PRESOLVE_MAX_ENTRIES = 4_000_000
+
+
+def _presolve(c: _Conic, protected: np.ndarray, boolean: np.ndarray) -> np.ndarray:
+    """Remove cvxpy's auxiliary columns (neither a user's variable nor a binary) where that
+    is exact: a column defined by one equality row and in no other row is substituted out of
+    the objective (sum_squares(x - θ) -> a quadratic in x); a column without cost that sits in
+    inequality rows only is eliminated by Fourier-Motzkin when that adds no rows (|x| <= u ->
+    -u <= x <= u). Returns the columns left, in order; ``c.alive_rows`` marks the rows left."""
+    m, n = c.A.shape
+    c.alive_rows = np.ones(m, bool)
+    alive = np.ones(n, bool)
+    if m * n > PRESOLVE_MAX_ENTRIES:
+        return np.flatnonzero(alive)
+    changed = True
+    while changed:
+        changed = False
+        for t in np.flatnonzero(alive & ~protected):
+            rows = np.flatnonzero(c.alive_rows & (c.A[:, t] != 0))
+            kinds = set(c.kind[rows])
+            costly = c.q0[t] != 0 or np.any(c.Q[t]) or np.any(c.P[:, t])
+            if len(rows) == 1 and kinds == {"zero"} and not np.any(c.A[rows[0]] * boolean):
+                _substitute(c, t, rows[0])
+            elif kinds <= {"nonneg"} and not costly:
+                if not _eliminate(c, t, rows):
+                    continue
+            elif not len(rows) and not costly:
+                pass  # a column in nothing: dropped
+            else:
+                continue
+            alive[t] = False
+            changed = True
+    return np.flatnonzero(alive)
+
+
+def _substitute(c: _Conic, t: int, r: int) -> None:
+    """x_t = w'x + s0 + S'θ from row r (a x_t + rest + b = 0), put into the objective."""
+    a = c.A[r, t]
+    w = -c.A[r] / a
+    w[t] = 0.0
+    s0, S = -c.b0[r] / a, -c.B[r] / a
+    Pt, Ptt, qt0, Qt = c.P[:, t].copy(), c.P[t, t], c.q0[t], c.Q[t].copy()
+    Pt[t] = 0.0
+    # x = T x' + e_t s with T = I - e_t e_t' + e_t w': P' = T'PT, q' = T'(q + P e_t s)
+    Pw = np.outer(Pt, w)
+    P = c.P.copy()
+    P[:, t] = 0.0
+    P[t, :] = 0.0
+    P += Pw + Pw.T + Ptt * np.outer(w, w)
+    c.P = P
+    c.q0 = c.q0 + qt0 * w + s0 * (Pt + Ptt * w)
+    c.q0[t] = 0.0
+    c.Q = c.Q + np.outer(w, Qt) + np.outer(Pt + Ptt * w, S)
+    c.Q[t] = 0.0
+    # constant: d + q_t(θ) s(θ) + 1/2 P_tt s(θ)^2
+    c.d0 = c.d0 + qt0 * s0 + 0.5 * Ptt * s0 * s0
+    c.D = c.D + qt0 * S + s0 * Qt + Ptt * s0 * S
+    c.H = c.H + np.outer(Qt, S) + np.outer(S, Qt) + Ptt * np.outer(S, S)
+    c.alive_rows[r] = False
+    c.A[:, t] = 0.0
+
+
+def _eliminate(c: _Conic, t: int, rows: np.ndarray) -> bool:
+    """Fourier-Motzkin on column t over its inequality rows (a x + b >= 0), if that adds no
+    rows; False when it would."""
+    lo = rows[c.A[rows, t] > 0]  # x_t >= ...
+    hi = rows[c.A[rows, t] < 0]  # x_t <= ...
+    if len(lo) * len(hi) > len(lo) + len(hi):
+        return False
+    new = []
+    for i in lo:
+        for j in hi:
+            wi, wj = 1.0 / c.A[i, t], -1.0 / c.A[j, t]
+            new.append((wi * c.A[i] + wj * c.A[j], wi * c.b0[i] + wj * c.b0[j], wi * c.B[i] + wj * c.B[j]))
+    c.alive_rows[rows] = False
+    if new:
+        A = np.array([a for a, _, _ in new])
+        A[:, t] = 0.0
+        c.A = np.vstack([c.A, A])
+        c.b0 = np.concatenate([c.b0, [b for _, b, _ in new]])
+        c.B = np.vstack([c.B, np.array([B for _, _, B in new]).reshape(len(new), -1)])
+        c.kind = np.concatenate([c.kind, np.array(["nonneg"] * len(new), object)])
+        c.alive_rows = np.concatenate([c.alive_rows, np.ones(len(new), bool)])
+    c.A[:, t] = 0.0
+    return True
 
 
 def _param_of(pmap: ParamMap, j: int) -> str:
@@ -427,7 +559,8 @@ def _digest(c: Compiled) -> str:
         put(a)
     for s in f.socs:
         put(s.F), put(s.H)
-    for m in (c.q, c.c, c.b_eq, c.b_in, *c.soc_g):
+    for m in (c.q, c.b_eq, c.b_in, *c.soc_g):
         put(m.v0), put(m.M)
+    put(np.array([c.c.c0])), put(c.c.g), put(c.c.H)
     h.update(repr((c.params.names, c.params.shapes, sorted((k, v[0]) for k, v in c.variables.items()))).encode())
     return h.hexdigest()

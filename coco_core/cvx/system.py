@@ -2,9 +2,10 @@
 
 θ is the problem's Parameters by name. The standard form and the θ maps come from
 :func:`coco_core.cvx.compile.compile_problem`; the verifier does not read them: it puts the
-point into the user's own Variables and asks cvxpy for every constraint's ``violation()``
-(and for each Variable's attributes, the distance to its projection), so a mistake in the
-extracted matrices cannot pass the check. The cost is cvxpy's value of the objective.
+point into the user's own Variables and evaluates every constraint's residual as cvxpy's ``violation()`` defines it,
+with cvxpy's own atoms (:mod:`coco_core.cvx.evaluate`), and for each Variable's attributes
+the distance to its projection: a mistake in the extracted matrices cannot pass the check.
+The cost is the user's objective expression at the point.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import hashlib
 import numpy as np
 
 from coco_core.cvx.compile import VIOLATION_TOL, Compiled, compile_problem
+from coco_core.cvx.evaluate import Evaluator
 from coco_core.systems.base import Param, StandardForm, System, Theta, Vectors, Verdict
 
 
@@ -37,7 +39,8 @@ class CvxpySystem(System):
         self._projected = {
             n for n, v in self._cp_vars.items() if any(on for k, on in v.attributes.items() if k != "boolean")
         }
-        self._assigned, self._assigned_gap = None, (0.0, "")
+        self.evaluator = Evaluator(problem)
+        self._last_key, self._last = None, None
         self.feature_shift = np.zeros(c.params.size)
         self.feature_scale = np.ones(c.params.size)
 
@@ -87,28 +90,36 @@ class CvxpySystem(System):
         x = self.compiled.x_of(z, y)
         return {name: x[cols].reshape(shape) for name, (shape, cols) in self.compiled.variables.items()}
 
-    def _assign(self, theta: Theta, z: np.ndarray, y: np.ndarray) -> tuple[float, str]:
-        """Put θ into the Parameters and (z, y) into the Variables, each Variable with
-        attributes (nonneg, bounds, ...) projected onto them; the largest distance to a
-        projection and the variable it belongs to. θ was checked by :meth:`check_theta` and y
-        is 0/1, so values are stored without cvxpy's re-validation."""
+    def _point(self, theta: Theta, z: np.ndarray, y: np.ndarray):
+        """The plan's values at (θ, z, y), each Variable with attributes (nonneg, bounds, ...)
+        projected onto them, and the largest distance to a projection with the variable it
+        belongs to. Cached for the last point (the verifier and the cost ask for the same)."""
         key = (self.flat(theta).tobytes(), np.asarray(z, float).tobytes(), np.asarray(y, float).tobytes())
-        if key == self._assigned:
-            return self._assigned_gap
-        for p, cp_p in zip(self._params, self._cp_params):
-            cp_p.save_value(np.asarray(theta[p.name], float).reshape(p.shape))
+        if key == self._last_key:
+            return self._last
         worst, where = 0.0, ""
-        for name, value in self.decode(z, y).items():
-            v = self._cp_vars[name]
-            if name in self._projected:
-                proj = np.asarray(v.project(value), float)
-                gap = float(np.max(np.abs(proj - value))) if value.size else 0.0
-                if gap > worst:
-                    worst, where = gap, f"variable {name!r}'s attributes"
-                value = proj
-            v.save_value(value)
-        self._assigned, self._assigned_gap = key, (worst, where)
-        return worst, where
+        variables = self.decode(z, y)
+        for name in self._projected:
+            value = variables[name]
+            proj = np.asarray(self._cp_vars[name].project(value), float)
+            gap = float(np.max(np.abs(proj - value))) if value.size else 0.0
+            if gap > worst:
+                worst, where = gap, f"variable {name!r}'s attributes"
+            variables[name] = proj
+        params = {p.name: np.asarray(theta[p.name], float).reshape(p.shape) for p in self._params}
+        if self.evaluator.needs_cvxpy_values:
+            self.store_point(variables, params)
+        vals = self.evaluator.run(variables, params)
+        self._last_key, self._last = key, (vals, variables, worst, where)
+        return self._last
+
+    def store_point(self, variables: dict, params: dict) -> None:
+        """Leave the point in the problem's Parameters and Variables (``x.value``); values were
+        checked (θ by :meth:`check_theta`, Variables projected), so cvxpy does not recheck."""
+        for p in self._cp_params:
+            p.save_value(params[p.name()])
+        for name, value in variables.items():
+            self._cp_vars[name].save_value(value)
 
     def verify(self, theta: Theta, z: np.ndarray, y: np.ndarray) -> Verdict:
         y = np.asarray(y, float)
@@ -116,20 +127,18 @@ class CvxpySystem(System):
             return Verdict(False, float(np.max(np.minimum(np.abs(y), np.abs(y - 1)))), "a binary is not 0 or 1")
         if not np.all(np.isfinite(z)):
             return Verdict(False, float("inf"), "the point has NaN or inf entries")
-        worst, where = self._assign(theta, z, y)
-        for i, con in enumerate(self.problem.constraints):
-            viol = con.violation()
-            v = float(np.max(viol)) if np.size(viol) else 0.0
-            if not np.isfinite(v):
-                v = float("inf")
-            if v > worst:
-                worst, where = v, f"constraint {i} ({_short(con)})"
+        vals, _, worst, where = self._point(theta, z, y)
+        viol = self.evaluator.violations(vals)
+        viol = np.where(np.isfinite(viol), viol, np.inf)
+        if viol.size and viol.max() > worst:
+            i = int(np.argmax(viol))
+            worst, where = float(viol[i]), f"constraint {i} ({_short(self.problem.constraints[i])})"
         ok = worst <= self.tol
         return Verdict(ok, worst, "" if ok else f"{where} violated by {worst:.3g} (tolerance {self.tol:g})")
 
     def cost(self, theta: Theta, z: np.ndarray, y: np.ndarray) -> float:
-        self._assign(theta, z, y)
-        return float(self.problem.objective.value)
+        """The objective's value at (z, y), from the user's expression."""
+        return self.evaluator.objective(self._point(theta, z, y)[0])
 
     def answer_fields(self, theta: Theta, z: np.ndarray, y: np.ndarray, cost: float, detail: bool) -> dict:
         """The objective (cvxpy's value) and every Variable by name."""
