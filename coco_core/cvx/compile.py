@@ -105,7 +105,7 @@ def check_problem(problem) -> None:
         raise ValueError(f"CoCo takes a cvxpy.Problem, got {type(problem).__name__}")
     names: dict[str, object] = {}
     for p in problem.parameters():
-        if getattr(p, "_name", None) is None:
+        if getattr(p, "_name", None) in (None, f"param{p.id}"):  # cvxpy names unnamed ones param<id>
             raise ValueError(
                 f"a Parameter of shape {p.shape} has no name: give every Parameter a unique name, "
                 "e.g. cp.Parameter(4, name='x0') (θ values are passed by name)"
@@ -216,9 +216,7 @@ def compile_problem(problem) -> Compiled:
 
 def _compile(problem, params, pmap: ParamMap) -> Compiled:
     import cvxpy as cp
-    import cvxpy.settings as cps
     from cvxpy.constraints import SOC, NonNeg, Zero
-    from cvxpy.reductions.solution import Solution
 
     chain = _reductions(problem)
     try:
@@ -278,22 +276,24 @@ def _compile(problem, params, pmap: ParamMap) -> Compiled:
     if row != len(b0):
         raise ValueError(f"internal: {row} cone rows for {len(b0)} matrix rows")
 
-    # ---- each user variable's entries in x: trace column indices through cvxpy's inverse
+    # ---- each user variable's entries in x: its own columns, or those of the variable that
+    # CvxAttr2Constr put in its place (same shape, same values, its attributes as rows)
+    from cvxpy.reductions.cvx_attr2constr import CvxAttr2Constr
+
     boolean = np.zeros(n_x, bool)
     for (i,) in pp.x.boolean_idx:
         boolean[int(i)] = True
-    sol = Solution(cps.OPTIMAL, 0.0, {pp.x.id: np.arange(n_x, dtype=float)}, {}, {})
-    traced = chain.invert(sol, inverse).primal_vars
+    id2new: dict = {}
+    for reduction, data in zip(chain.reductions, inverse):
+        if isinstance(reduction, CvxAttr2Constr) and data:
+            id2new = data[0]
     variables = {}
     for v in problem.variables():
-        if v.id in pp.var_id_to_col and v.attributes.get("boolean"):
-            cols = pp.var_id_to_col[v.id] + np.arange(v.size)  # x is column-major per variable
-            cols = cols.reshape(v.shape, order="F") if v.shape else cols.reshape(())
-        else:
-            cols = traced.get(v.id)
-            cols = None if cols is None else np.asarray(cols, float)
-            if cols is None or cols.shape != v.shape or np.any(cols != np.rint(cols)):
-                raise ValueError(f"variable {v.name()!r}: cvxpy's reductions do not map it to columns")
+        new = id2new.get(v.id, v)
+        if new.id not in pp.var_id_to_col or tuple(new.shape) != tuple(v.shape):
+            raise ValueError(f"variable {v.name()!r}: cvxpy's reductions do not map it to columns")
+        cols = pp.var_id_to_col[new.id] + np.arange(v.size)  # x is column-major per variable
+        cols = cols.reshape(v.shape, order="F") if v.shape else cols.reshape(())
         variables[v.name()] = (tuple(v.shape), np.asarray(cols, int).ravel())
 
     # ---- presolve: cvxpy's auxiliary columns that the standard form does not need
@@ -317,8 +317,8 @@ def _compile(problem, params, pmap: ParamMap) -> Compiled:
     Pyy = P[np.ix_(y_cols, y_cols)]
     if np.any(Pyy - np.diag(np.diag(Pyy))):
         raise ValueError("the objective multiplies two binaries (y_i y_j): write the product with a new binary")
-    if np.any(Qm[y_cols]) or np.any(conic.H):
-        j = int(np.flatnonzero(np.any(Qm[y_cols] != 0, axis=0))[0]) if np.any(Qm[y_cols]) else 0
+    if np.any(Qm[y_cols]):
+        j = int(np.flatnonzero(np.any(Qm[y_cols] != 0, axis=0))[0])
         raise ValueError(
             f"the cost of a binary depends on parameter {_param_of(pmap, j)!r}: the standard form "
             "needs fixed binary costs (move the term onto a continuous copy z = y)"
