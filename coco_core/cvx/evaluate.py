@@ -41,7 +41,7 @@ class Plan:
         else:
             args = [self.add(a) for a in expr.args]
             slot = self._new(None)
-            self.steps.append((slot, expr, args))
+            self.steps.append((slot, _numeric(expr), args))
         self._slot_of[key] = slot
         return slot
 
@@ -53,9 +53,44 @@ class Plan:
         vals = list(self.slots)
         for slot, kind, name in self.leaves:
             vals[slot] = variables[name] if kind == "var" else params[name]
-        for slot, atom, args in self.steps:
-            vals[slot] = atom.numeric([vals[a] for a in args])
+        for slot, (fn, n), args in self.steps:
+            if n == 1:
+                vals[slot] = fn(vals[args[0]])
+            elif n == 2:
+                vals[slot] = fn(vals[args[0]], vals[args[1]])
+            else:
+                vals[slot] = fn([vals[a] for a in args])
         return vals
+
+
+def _numeric(atom) -> tuple:
+    """(function, arity) computing ``atom.numeric``: cvxpy's own arithmetic for the affine
+    atoms that make up most of a model (the same numpy operation their ``numeric`` applies,
+    called directly), ``atom.numeric`` on the list of values for every other atom (arity 0)."""
+    import operator
+
+    import scipy.sparse as sp
+    from cvxpy.atoms.affine.add_expr import AddExpression
+    from cvxpy.atoms.affine.binary_operators import MulExpression, multiply
+    from cvxpy.atoms.affine.index import index
+    from cvxpy.atoms.affine.unary_operators import NegExpression
+
+    kind = type(atom)
+    consts = [a.value for a in atom.args if not (a.variables() or a.parameters())]
+    sparse = any(sp.issparse(v) for v in consts)
+    if kind is AddExpression and len(atom.args) == 2 and not sparse:
+        return operator.add, 2
+    if kind is NegExpression:
+        return operator.neg, 1
+    if kind is index:
+        key = atom._orig_key
+        return (lambda v: v[key]), 1
+    if kind is multiply and not sparse:
+        return np.multiply, 2
+    if kind is MulExpression and not sparse:
+        scalar = atom.args[0].shape == () or atom.args[1].shape == ()
+        return (operator.mul if scalar else operator.matmul), 2
+    return atom.numeric, 0
 
 
 class Evaluator:
@@ -87,15 +122,24 @@ class Evaluator:
     def violations(self, vals) -> np.ndarray:
         """Per constraint, its largest violation (cvxpy's ``violation()`` for the cones; the
         Variables and Parameters must hold the point for those)."""
-        out = np.zeros(len(self.kinds))
+        out = [0.0] * len(self.kinds)
         for i, (kind, slot) in enumerate(self.kinds):
             if kind == "cvxpy":
-                v = self.problem.constraints[i].violation()
+                v = np.asarray(self.problem.constraints[i].violation(), float)
+                out[i] = float(v.max()) if v.size else 0.0
+                continue
+            r = vals[slot]
+            if not isinstance(r, np.ndarray) or r.dtype != float:
+                r = np.asarray(r, float)
+            if not r.size:
+                continue
+            if kind == "abs":
+                out[i] = max(float(r.max()), -float(r.min()))
+            elif kind == "pos":
+                out[i] = max(float(r.max()), 0.0)
             else:
-                r = np.asarray(vals[slot], float)
-                v = np.abs(r) if kind == "abs" else np.maximum(r if kind == "pos" else -r, 0.0)
-            out[i] = float(np.max(v)) if np.size(v) else 0.0
-        return out
+                out[i] = max(-float(r.min()), 0.0)
+        return np.array(out)
 
     def objective(self, vals) -> float:
         return float(np.asarray(vals[self.objective_slot], float).sum())

@@ -1,0 +1,243 @@
+"""The cvxpy front door checked on a known problem: the cart-pole restated in cvxpy
+(:mod:`coco_core.systems.cartpole.cvxpy_model`) against the hand-written system.
+
+``python -m coco_core.systems.cartpole.roundtrip --out results/cvxpy`` runs three stages, each
+resumable (the labels live in a dataset store, the models in ``--work``):
+
+1. **SCIP.** The first ``--n-scip`` draws of the test stream, each solved by SCIP on both
+   standard forms at a tight gap; statuses compared, costs compared, and each optimum checked
+   by the other system's verifier and cost (the same point, the same problem).
+2. **Training.** The first ``--n-train`` draws of the hand-written training stream, labelled
+   again through ``CoCo.train`` (SCIP on the cvxpy form); the hand-written classifier is
+   trained on the committed labels of the same draws, with the same settings.
+3. **Online.** Both on the first ``--n-test`` problems of the committed test split, one after
+   the other per problem in one process, one thread, the same budget and ``max_solves``:
+   feasible share, optimal share (J <= (1 + 1e-3) J*), median and p99 of the wall time.
+
+Writes ``<out>/roundtrip_scip.csv`` (per draw), ``<out>/roundtrip.csv`` (the online summary)
+and ``<out>/roundtrip.json`` (settings, seeds, sizes, the SCIP comparison).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from coco_core.status import OPTIMAL_RTOL
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def _scip_stage(hand, mine, n: int, seed: int, gap: float, time_limit: float) -> pd.DataFrame:
+    from coco_core.generic.micp import solve_micp
+    from coco_core.solvers import ScipSettings
+
+    settings = ScipSettings(gap=gap, time_limit=time_limit)
+    rows = []
+    for i in range(n):
+        th = hand.check_theta(hand.sample(seed, i))
+        a = solve_micp(hand, th, settings)
+        b = solve_micp(mine, {"x0": th["x0"]}, settings)
+        row = {"index": i, "status_hand": a.status, "status_cvxpy": b.status, "cost_hand": a.cost, "cost_cvxpy": b.cost}
+        if a.z is not None and b.z is not None:
+            # each optimum through the other system: its verifier and its cost
+            row["hand_point_ok_in_cvxpy"] = mine.verify({"x0": th["x0"]}, a.z, a.y).ok
+            row["cvxpy_point_ok_in_hand"] = hand.verify(th, b.z, b.y).ok
+            row["cost_of_cvxpy_point_in_hand"] = hand.cost(th, b.z, b.y)
+        rows.append(row)
+        if (i + 1) % 50 == 0:
+            print(f"[scip] {i + 1}/{n}", file=sys.stderr, flush=True)
+    return pd.DataFrame(rows)
+
+
+def _hand_ranker(hand, data: Path, n_train: int, settings, path: Path):
+    from coco_core.generic.dataset import fingerprint, load_problems
+    from coco_core.generic.predictors import GlobalClassifier, load_ranker
+
+    if path.exists():
+        return load_ranker(path)
+    train, _ = load_problems(data, "train", hand)
+    train = train.subset(np.flatnonzero(train.index < n_train))
+    meta = {
+        "system": hand.name,
+        "config": hand.config_dict(),
+        "data": str(data),
+        "data_fingerprint": fingerprint(data, "train"),
+        "n_problems": len(train),
+        "draws": n_train,
+    }
+    r = GlobalClassifier.train(train.features, train.y, settings, meta)
+    r.save(path)
+    return r
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m coco_core.systems.cartpole.roundtrip", description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=Path, default=ROOT / "results" / "cvxpy")
+    ap.add_argument("--work", type=Path, default=ROOT / "build" / "roundtrip")
+    ap.add_argument("--data", type=Path, default=ROOT / "data" / "cartpole")
+    ap.add_argument("--n-scip", type=int, default=200)
+    ap.add_argument("--scip-gap", type=float, default=1e-6)
+    ap.add_argument("--scip-time-limit", type=float, default=20.0)
+    ap.add_argument("--n-train", type=int, default=8000, help="draws of the training stream (seed 1)")
+    ap.add_argument("--n-test", type=int, default=1000)
+    ap.add_argument("--minutes", type=float, default=2.0)
+    ap.add_argument("--max-solves", type=int, default=10)
+    ap.add_argument("--budget-ms", type=float, default=10.0)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--stages", nargs="+", default=["scip", "train", "online"], choices=["scip", "train", "online"])
+    args = ap.parse_args(argv)
+
+    from coco_core.threads import limit_threads
+
+    limit_threads()
+    from coco_core import CoCo
+    from coco_core.cvx.system import CvxpySystem
+    from coco_core.generic.dataset import load_problems, read_manifest
+    from coco_core.generic.online import OnlineSolver, settings_for
+    from coco_core.generic.predictors import TrainSettings
+    from coco_core.systems.cartpole.cvxpy_model import cartpole_problem
+    from coco_core.systems.cartpole.system import CartPole
+
+    hand = CartPole()
+    problem = cartpole_problem(hand.config)
+    args.out.mkdir(parents=True, exist_ok=True)
+    args.work.mkdir(parents=True, exist_ok=True)
+    manifest = read_manifest(args.data)
+    seeds = {k: v["seed"] for k, v in manifest["splits"].items()}
+    meta_path = args.out / "roundtrip.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    meta.update({"command": "python -m coco_core.systems.cartpole.roundtrip " + " ".join(argv or sys.argv[1:])})
+
+    if "scip" in args.stages:
+        mine = CvxpySystem(problem)
+        df = _scip_stage(hand, mine, args.n_scip, seeds["test"], args.scip_gap, args.scip_time_limit)
+        df.to_csv(args.out / "roundtrip_scip.csv", index=False)
+        both = df[(df.status_hand == "optimal") & (df.status_cvxpy == "optimal")]
+        rel = (both.cost_cvxpy - both.cost_hand).abs() / both.cost_hand.abs().clip(lower=1e-9)
+        meta["scip"] = {
+            "draws": args.n_scip,
+            "seed": seeds["test"],
+            "gap": args.scip_gap,
+            "time_limit_s": args.scip_time_limit,
+            "statuses_equal": int((df.status_hand == df.status_cvxpy).sum()),
+            "both_optimal": len(both),
+            "rel_cost_diff_max": float(rel.max()) if len(rel) else None,
+            "rel_cost_diff_median": float(rel.median()) if len(rel) else None,
+            "within_1e-6": int((rel <= 1e-6).sum()),
+            "hand_points_verified_by_cvxpy": int(both.hand_point_ok_in_cvxpy.sum()),
+            "cvxpy_points_verified_by_hand": int(both.cvxpy_point_ok_in_hand.sum()),
+            "status_pairs": df.groupby(["status_hand", "status_cvxpy"]).size().rename("n").reset_index().to_dict("records"),
+        }
+        meta_path.write_text(json.dumps(meta, indent=1))
+
+    settings = TrainSettings(minutes=args.minutes, seed=0)
+    model_dir = args.work / f"cvxpy-{args.n_train}"
+    hand_path = args.work / f"hand-{args.n_train}.npz"
+    if "train" in args.stages:
+        thetas = [{"x0": hand.sample(seeds["train"], i)["x0"]} for i in range(args.n_train)]
+        coco = CoCo(problem)
+        report = coco.train(
+            thetas, data=args.work / f"data-{args.n_train}", workers=args.workers, minutes=args.minutes, seed=0
+        )
+        coco.save(model_dir)
+        r = _hand_ranker(hand, args.data, args.n_train, settings, hand_path)
+        meta["train"] = {
+            "draws": args.n_train,
+            "seed": seeds["train"],
+            "cvxpy": {k: report[k] for k in ("n_optimal", "n_infeasible", "n_skipped", "n_strategies")},
+            "hand_n_optimal": r.meta["n_problems"],
+            "settings": settings.to_dict(),
+        }
+        meta_path.write_text(json.dumps(meta, indent=1))
+
+    if "online" in args.stages:
+        from coco_core.generic.predictors import load_ranker
+
+        coco = CoCo.load(model_dir, problem)
+        hand_solver = OnlineSolver(
+            hand,
+            load_ranker(hand_path),
+            settings_for(load_ranker(hand_path), hand, max_solves=args.max_solves, time_budget=args.budget_ms / 1e3),
+        )
+        test, _ = load_problems(args.data, "test", hand)
+        n = min(args.n_test, len(test))
+        budget = args.budget_ms / 1e3
+        rows = []
+        warm = test.theta_at(0)
+        hand_solver.solve(warm), coco.solve({"x0": warm["x0"]}, budget=budget, max_solves=args.max_solves)
+        for i in range(n):
+            th = test.theta_at(i)
+            order = ("hand", "cvxpy") if i % 2 == 0 else ("cvxpy", "hand")
+            for who in order:
+                t0 = time.perf_counter()
+                if who == "hand":
+                    a = hand_solver.solve(th)
+                    status, cost = a.status, a.cost
+                else:
+                    a = coco.solve({"x0": th["x0"]}, budget=budget, max_solves=args.max_solves)
+                    status, cost = a.status, a.value
+                wall = time.perf_counter() - t0
+                ok = status == "feasible" and not a.late
+                rows.append(
+                    {
+                        "i": i,
+                        "method": who,
+                        "status": status,
+                        "within_budget": ok and wall <= budget,
+                        "optimal": ok and wall <= budget and cost <= (1 + OPTIMAL_RTOL) * test.cost[i] + 1e-9,
+                        "time_s": wall,
+                        "n_solves": a.n_solves,
+                    }
+                )
+            if (i + 1) % 200 == 0:
+                print(f"[online] {i + 1}/{n}", file=sys.stderr, flush=True)
+        per = pd.DataFrame(rows)
+        per.to_csv(args.work / "roundtrip_online.csv", index=False)
+        summary = (
+            per.groupby("method")
+            .agg(
+                n=("i", "size"),
+                feasible_pct=("within_budget", lambda s: 100 * s.mean()),
+                optimal_pct_of_feasible=("optimal", "sum"),
+                median_ms=("time_s", lambda s: 1e3 * s.median()),
+                p99_ms=("time_s", lambda s: 1e3 * s.quantile(0.99)),
+                mean_solves=("n_solves", "mean"),
+            )
+            .reset_index()
+        )
+        feas = per.groupby("method").within_budget.sum()
+        summary["optimal_pct_of_feasible"] = 100 * summary.optimal_pct_of_feasible / summary.method.map(feas)
+        summary.to_csv(args.out / "roundtrip.csv", index=False, float_format="%.4f")
+        med = summary.set_index("method").median_ms
+        meta["online"] = {
+            "n_test": n,
+            "budget_ms": args.budget_ms,
+            "max_solves": args.max_solves,
+            "median_ratio_cvxpy_over_hand": float(med["cvxpy"] / med["hand"]),
+            "machine": _machine(),
+        }
+        meta_path.write_text(json.dumps(meta, indent=1))
+        print(summary.to_string(index=False))
+    return 0
+
+
+def _machine() -> dict:
+    import platform
+
+    cpu = ""
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "python": platform.python_version()}
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
