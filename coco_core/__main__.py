@@ -17,6 +17,11 @@ feasible (verified), with ``--fallback scip`` optimal or infeasible when SCIP ce
 error or time_limit with a reason otherwise; ``"late": true`` beside it marks a verified
 answer that came after ``--budget-ms``.
 
+``--system path/to/module.py:NAME``: a problem of your own, stated in cvxpy (NAME is a trained
+``coco_core.CoCo``, or a cvxpy problem with ``--model`` the folder ``CoCo.save`` wrote); input
+lines hold its Parameters by name, output lines ``{"status", "cost", <every Variable by
+name>, "time_s", "n_solves"}``, the cost being the problem's objective at the answer.
+
 Limits, per line (each breach is that line's error, never the batch's): at most
 :data:`MAX_LINE_CHARS` characters and :data:`MAX_BOXES` boxes; every value a JSON number
 (no strings, booleans or NaN) with ``|value| <= MAX_COORD``; and the scene must pass
@@ -425,6 +430,50 @@ def scip_fallback(system):
     return run
 
 
+def is_user_system(spec: str) -> bool:
+    return ":" in spec or spec.endswith(".py")
+
+
+def user_coco(spec: str, model: Path | None):
+    """``--system path/to/module.py:NAME``: NAME in that file is a trained
+    :class:`~coco_core.cvx.coco.CoCo`, a cvxpy Problem (then ``--model`` is the folder
+    ``CoCo.save`` wrote), or a function of no arguments returning either."""
+    import importlib.util
+
+    path, _, name = spec.rpartition(":")
+    if not path.endswith(".py") or not name.isidentifier():
+        raise ValueError(f"--system takes a registered name or path/to/module.py:NAME, got {spec!r}")
+    file = Path(path)
+    if not file.is_file():
+        raise ValueError(f"--system {spec}: {path} is not a file")
+    try:
+        mod_spec = importlib.util.spec_from_file_location(f"coco_user_{file.stem}", file)
+        module = importlib.util.module_from_spec(mod_spec)
+        mod_spec.loader.exec_module(module)
+    except Exception as exc:  # noqa: BLE001 - the user's file failed: say so
+        raise ValueError(f"--system {spec}: running {path} failed: {type(exc).__name__}: {exc}") from None
+    if not hasattr(module, name):
+        raise ValueError(f"--system {spec}: {path} defines no {name!r}")
+    import cvxpy as cp
+
+    from coco_core.cvx.coco import CoCo
+
+    obj = getattr(module, name)
+    if callable(obj) and not isinstance(obj, (CoCo, cp.Problem)):
+        obj = obj()
+    if isinstance(obj, cp.Problem):
+        if model is None:
+            raise ValueError(f"--system {spec} is a cvxpy problem: pass --model, the folder CoCo.save wrote")
+        return CoCo.load(model, obj)
+    if isinstance(obj, CoCo):
+        if model is not None:
+            return CoCo.load(model, obj.problem)
+        if obj.ranker is None:
+            raise ValueError(f"--system {spec} is an untrained CoCo: train it in the file or pass --model")
+        return obj
+    raise ValueError(f"--system {spec}: {name} is a {type(obj).__name__}, not a CoCo or a cvxpy Problem")
+
+
 def run_solve_system(args) -> int:
     from coco_core.generic.online import OnlineSolver, settings_for
     from coco_core.generic.predictors import load_ranker
@@ -433,7 +482,7 @@ def run_solve_system(args) -> int:
     bad = path_error(args)
     if bad:
         return fail(bad)
-    model = args.model or default_model(args.system)
+    model = args.model or (None if is_user_system(args.system) else default_model(args.system))
     changes = {}
     if args.max_solves is not None:
         changes["max_solves"] = args.max_solves
@@ -442,9 +491,14 @@ def run_solve_system(args) -> int:
             return fail(f"--budget-ms must be a finite number >= 0, got {args.budget_ms}")
         changes["time_budget"] = args.budget_ms / 1e3
     try:
-        system = get_system(args.system)
-        ranker = load_ranker(model)
-        solver = OnlineSolver(system, ranker, settings_for(ranker, system, **changes))
+        if is_user_system(args.system):
+            coco = user_coco(args.system, args.model)
+            system = coco.system
+            solver = coco.solver(changes.get("time_budget", 0.010), changes.get("max_solves"))
+        else:
+            system = get_system(args.system)
+            ranker = load_ranker(model)
+            solver = OnlineSolver(system, ranker, settings_for(ranker, system, **changes))
     except (ValueError, OSError, RuntimeError) as exc:
         return fail(str(exc))
     fallback = scip_fallback(system) if args.fallback == "scip" else None
@@ -465,7 +519,11 @@ def main(argv: list[str] | None = None) -> int:
     s = sub.add_parser("solve", help="solve scenes with CoCo online")
     s.add_argument("--scenes", type=Path, required=True, help="JSON lines in; - for stdin")
     s.add_argument("--out", type=Path, required=True, help="JSON lines out; - for stdout")
-    s.add_argument("--system", default="free_flyer", help="a registered system (default: the free-flyer)")
+    s.add_argument(
+        "--system",
+        default="free_flyer",
+        help="a registered system (default: the free-flyer), or path/to/module.py:NAME (a CoCo or a cvxpy problem)",
+    )
     s.add_argument("--model", type=Path, default=None, help="default: the system's committed CoCo model")
     s.add_argument(
         "--fallback",

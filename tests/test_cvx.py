@@ -238,3 +238,25 @@ def test_save_load_and_a_dataframe(trained, tmp_path):
         CoCo(problem)._thetas([thetas[0], {"x0": [1, 2, 3], "ref": 0.0}])
     with pytest.raises(ValueError, match="train"):
         CoCo(problem).solve(thetas[0])
+
+
+def test_the_cli_solves_a_problem_from_a_file(trained, tmp_path):
+    from coco_core.__main__ import main
+
+    coco, problem, thetas, _, _ = trained
+    coco.save(tmp_path / "model")
+    mod = tmp_path / "mine.py"
+    mod.write_text("from tests.test_cvx import hybrid\nproblem, _ = hybrid(n=4)\n")
+    lines = [json.dumps({"x0": list(map(float, thetas[i]["x0"])), "ref": thetas[i]["ref"]}) for i in (0, 1)]
+    lines.insert(1, json.dumps({"x0": [0.1], "ref": 0.0}))
+    (tmp_path / "in.jsonl").write_text("\n".join(lines) + "\n")
+    args = ["solve", "--scenes", str(tmp_path / "in.jsonl"), "--out", str(tmp_path / "out.jsonl")]
+    assert main(args + ["--system", f"{mod}:problem", "--model", str(tmp_path / "model")]) == 0
+    out = [json.loads(x) for x in (tmp_path / "out.jsonl").read_text().splitlines()]
+    assert [o["status"] for o in out] == ["feasible", "error", "feasible"]
+    assert "x0" in out[1]["error"] and set(out[0]) >= {"cost", "x", "u", "d", "slack", "w", "time_s", "n_solves"}
+    assert out[0]["cost"] == pytest.approx(coco.solve(thetas[0]).value, rel=1e-9)
+    # the errors name what to fix, before anything is solved
+    assert main(args + ["--system", f"{mod}:problem"]) == 2  # no --model
+    assert main(args + ["--system", f"{mod}:nothing", "--model", str(tmp_path / "model")]) == 2
+    assert main(args + ["--system", "nofile.py:problem"]) == 2

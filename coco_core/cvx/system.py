@@ -31,7 +31,7 @@ class CvxpySystem(System):
         self.problem = problem
         self.compiled = c = compile_problem(problem) if compiled is None else compiled
         self.tol = float(tol)
-        self._params = tuple(Param(n, s) for n, s in zip(c.params.names, c.params.shapes))
+        self._params = tuple(Param(n, s, bound=1e12) for n, s in zip(c.params.names, c.params.shapes))
         by_name = {p.name(): p for p in problem.parameters()}
         self._cp_params = [by_name[n] for n in c.params.names]
         self._cp_vars = {v.name(): v for v in problem.variables()}
