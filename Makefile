@@ -36,7 +36,8 @@ HORIZONS := $(if $(IS_PAPER),7 9 11,)
 STEPS ?= 7
 HORIZON_N ?= 33000
 HORIZON_MINUTES ?= 15
-NB_NAMES := 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop 06_cartpole 07_grasping 08_coverage
+NB_NAMES := 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop 06_cartpole 07_grasping 08_coverage \
+	09_bring_your_own
 
 # ---- File targets. A dataset is current when its manifest says complete (an interrupted
 # run is resumed); everything else when it is newer than its inputs.
@@ -56,7 +57,8 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening \
 	data audit \
 	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
-	html check-html nbval test-notebooks test-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping FORCE
+	html check-html nbval test-notebooks test-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping \
+	cvxpy-bench cvxpy-roundtrip cvxpy-pwa FORCE
 # every file target is kept (none is an intermediate make may delete)
 .SECONDARY:
 .SECONDEXPANSION:
@@ -227,6 +229,7 @@ nb_inputs_03 := $(FIG2)
 nb_inputs_04 := $(FIG3)
 nb_inputs_05 := $(RESULTS)/closed_loop.csv
 nb_inputs_08 := $(RESULTS)/coverage/summary.csv
+nb_inputs_09 := $(wildcard results/cvxpy/roundtrip.csv results/cvxpy/pwa.csv)  # read only; trains itself
 nb_inputs_06 = $(if $(IS_PAPER),$(CP_SUMMARY),)  # ci: the committed cart-pole results, read only
 nb_inputs_07 = $(if $(IS_PAPER),results/grasping/summary.csv,)  # ci: the committed grasping results
 # what the notebooks named in $(1) read (their nb_inputs_<number>)
@@ -250,7 +253,7 @@ endif
 NBVAL_DIR = build/nbval/$(PROFILE)
 NBVAL_GROUPS := trained other
 NBVAL_trained := 01_dataset 02_training 03_figure2 04_figure3
-NBVAL_other := 05_closed_loop 06_cartpole 07_grasping 08_coverage
+NBVAL_other := 05_closed_loop 06_cartpole 07_grasping 08_coverage 09_bring_your_own
 ifneq ($(sort $(foreach g,$(NBVAL_GROUPS),$(NBVAL_$(g)))),$(sort $(NB_NAMES)))
 $(error the nbval groups (NBVAL_<group>) must hold exactly the notebooks of NB_NAMES)
 endif
@@ -405,6 +408,18 @@ grasping: | $(STAMP)
 		--n-scip-capped $(GRASP_N_SCIP_CAPPED) --scip-cap $(GRASP_SCIP_CAP)
 results/grasping/summary.csv:
 	$(MAKE) --no-print-directory grasping
+
+# ---- The cvxpy front door (coco_core/cvx): the cart-pole restated in cvxpy against the
+# hand-written system (SCIP on 200 draws at a 1e-6 gap; both trained on the same 8,000 draws of
+# the training stream, the cvxpy one labelled again by SCIP through CoCo.train (~30 min on one
+# core); both timed on 1,000 test problems in one run), and the PWA hybrid MPC (3,000 training
+# draws, 1,000 held out, SCIP timed on 300) -> results/cvxpy/. Labels and models live under
+# build/ (resumable); a rerun re-measures the timings.
+cvxpy-bench: cvxpy-roundtrip cvxpy-pwa
+cvxpy-roundtrip: | $(STAMP)
+	$(PY) -m coco_core.systems.cartpole.roundtrip --out results/cvxpy --workers $(WORKERS)
+cvxpy-pwa: | $(STAMP)
+	$(PY) -m coco_core.systems.pwa.bench --out results/cvxpy --workers $(WORKERS)
 
 # sha256 sidecars (<file>.sha256) of the checkpoints under models/, checked at every load;
 # save() writes them for new checkpoints, this target for files put there by other means.

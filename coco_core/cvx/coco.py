@@ -106,6 +106,7 @@ class CoCo:
         workers: int = 1,
         scheduler: str | None = None,
         minutes: float = 2.0,
+        max_epochs: int = 2000,
         hidden: tuple[int, ...] = (32, 32, 32),
         seed: int = 0,
         progress: bool = True,
@@ -116,7 +117,9 @@ class CoCo:
         ``data``: the dataset folder (default: a folder under the system's temporary directory
         named by the problem's and the θ's sha256, so a rerun after an interruption resumes
         and a finished one is not solved again). ``workers`` processes solve in parallel, or
-        ``scheduler`` (a dask.distributed address) sends the solves to a cluster.
+        ``scheduler`` (a dask.distributed address) sends the solves to a cluster. Training
+        stops at ``minutes``, ``max_epochs`` or when the validation accuracy stalls; with
+        ``minutes`` out of reach it is deterministic (seeded by ``seed``).
         Returns (and keeps as :attr:`report`) what was done."""
         from coco_core.generic.dataset import GROUND_TRUTH, generate, load_problems
         from coco_core.generic.predictors import TrainSettings, train_kind
@@ -127,7 +130,11 @@ class CoCo:
             raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
         if not (isinstance(minutes, (int, float)) and math.isfinite(minutes) and minutes > 0):
             raise ValueError(f"minutes must be a positive number, got {minutes!r}")
-        settings = TrainSettings(hidden=tuple(int(h) for h in hidden), minutes=float(minutes), seed=int(seed))
+        if not (isinstance(max_epochs, int) and max_epochs >= 1):
+            raise ValueError(f"max_epochs must be an integer >= 1, got {max_epochs!r}")
+        settings = TrainSettings(
+            hidden=tuple(int(h) for h in hidden), minutes=float(minutes), max_epochs=max_epochs, seed=int(seed)
+        )
         listed_thetas = self._thetas(thetas)  # every θ checked before anything is written
         X = np.stack([self.system.flat(t) for t in listed_thetas])
         shift, scale = X.mean(axis=0), X.std(axis=0)

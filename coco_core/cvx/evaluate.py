@@ -64,9 +64,10 @@ class Plan:
 
 
 def _numeric(atom) -> tuple:
-    """(function, arity) computing ``atom.numeric``: cvxpy's own arithmetic for the affine
-    atoms that make up most of a model (the same numpy operation their ``numeric`` applies,
-    called directly), ``atom.numeric`` on the list of values for every other atom (arity 0)."""
+    """(function, arity) computing ``atom.numeric``: for the atoms that make up most of a model
+    (sums, negation, products, indexing, abs, sum of squares) the numpy operation their
+    ``numeric`` applies, called directly on dense values; ``atom.numeric`` on the list of
+    values for every other atom (arity 0)."""
     import operator
 
     import scipy.sparse as sp
@@ -74,6 +75,8 @@ def _numeric(atom) -> tuple:
     from cvxpy.atoms.affine.binary_operators import MulExpression, multiply
     from cvxpy.atoms.affine.index import index
     from cvxpy.atoms.affine.unary_operators import NegExpression
+    from cvxpy.atoms.elementwise.abs import abs as cp_abs
+    from cvxpy.atoms.quad_over_lin import quad_over_lin
 
     kind = type(atom)
     consts = [a.value for a in atom.args if not (a.variables() or a.parameters())]
@@ -90,6 +93,10 @@ def _numeric(atom) -> tuple:
     if kind is MulExpression and not sparse:
         scalar = atom.args[0].shape == () or atom.args[1].shape == ()
         return (operator.mul if scalar else operator.matmul), 2
+    if kind is cp_abs and not sparse and not atom.args[0].is_complex():
+        return np.absolute, 1
+    if kind is quad_over_lin and not sparse and not atom.args[0].is_complex() and atom.axis is None:
+        return (lambda x, y: np.square(x).sum() / np.asarray(y).item()), 2
     return atom.numeric, 0
 
 
