@@ -44,6 +44,15 @@ class CvxpySystem(System):
         self.feature_shift = np.zeros(c.params.size)
         self.feature_scale = np.ones(c.params.size)
 
+    def __getstate__(self) -> dict:
+        # the evaluator's plan holds closures: rebuilt from the problem in the new process
+        return {k: v for k, v in self.__dict__.items() if k not in ("evaluator", "_last", "_last_key")}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.evaluator = Evaluator(self.problem)
+        self._last_key, self._last = None, None
+
     # ---- interface
     @property
     def params(self) -> tuple[Param, ...]:
