@@ -53,7 +53,7 @@ HORIZON_MODELS := $(HORIZONS:%=$(H_MODELS)/coco.metrics.json)
 NB_STAMPS := $(NB_NAMES:%=build/stamps/$(PROFILE)/%.done)
 HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
-.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening \
+.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening gurobi gurobi-tune fig2-gurobi \
 	data audit \
 	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
 	html check-html nbval test-notebooks test-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping FORCE
@@ -191,11 +191,33 @@ bench-pinned: env
 bench-pinned-candidates: env
 	$(PY) -m coco_core.systems.free_flyer.bench pinned-candidates --n 1000 --out results/bench_pinned_candidates.csv
 
-# CoCo and tuned, uncapped SCIP (one thread) on the same 1,000 Figure-2 test problems in one
-# run, with the ratio of medians; resumes from results/bench_online_per_problem.csv (delete it
-# for a fresh run).
+# CoCo (hot loop; cold caches, 16 MiB written before each solve; through `python -m coco_core
+# solve`), tuned Gurobi (optional: `make gurobi`; skipped with the reason when absent) and tuned
+# SCIP, uncapped, one thread, on the same 1,000 Figure-2 test problems in one run, with the
+# ratios of medians and p99s; resumes from results/bench_online_per_problem.csv (delete it for
+# a fresh run).
 bench-online: env
 	$(PY) -m coco_core.systems.free_flyer.bench online --n 1000 --out results/bench_online.csv
+
+# ---- Optional: Gurobi, never in environment.lock (CI and `make test` do not need it; its
+# tests skip without it). The pip package's size-limited licence holds the Figure-2 MICP
+# (5 steps, 8 boxes) as one compact model (coco_core/systems/free_flyer/gurobi.py). Without
+# gurobipy, gurobi-tune and fig2-gurobi print why and do nothing.
+GUROBI_CHECK = $(PY) -m coco_core.systems.free_flyer.gurobi check
+gurobi: env
+	$(PY) -m pip install --quiet gurobipy==$$($(PY) -c \
+		'from coco_core.systems.free_flyer.gurobi import GUROBI_VERSION; print(GUROBI_VERSION)')
+	$(GUROBI_CHECK)
+# Gurobi's parameters, compared on 300 training problems (not the test problems the rows report)
+gurobi-tune: env
+	if $(GUROBI_CHECK); then \
+		$(PY) -m coco_core.systems.free_flyer.bench gurobi-tune --n 300 --out results/gurobi_tuning.csv; fi
+# Figure 2's table with the Gurobi rows (10 ms cap, and uncapped) beside CoCo (CNN), one run on
+# the 10,000 test problems -> results/fig2_gurobi_summary.csv (results/fig2_summary.csv stays)
+fig2-gurobi: env
+	if $(GUROBI_CHECK); then \
+		$(PY) -m coco_core.systems.free_flyer.evaluate --data data/paper --models models/paper \
+			--methods coco gurobi --extra-solves 0 --tag fig2_gurobi --out $(RESULTS); fi
 
 # CoCo's answers (no time budget) on the first 1,000 Figure-2 test problems against the
 # reference answers of the online path before the issue-16 cuts: same statuses, costs within

@@ -1,5 +1,6 @@
 """Benchmarks behind the README's tables:
-``python -m coco_core.systems.free_flyer.bench {micp,online-solve,profile,pinned,online,agree,stages}``.
+``python -m coco_core.systems.free_flyer.bench
+{micp,online-solve,profile,pinned,pinned-candidates,online,agree,ab,gurobi-tune}``.
 
 Timings are wall-clock, one thread, on whatever machine runs them; each CSV row carries the
 machine description so tables from different machines are never mixed silently.
@@ -160,7 +161,9 @@ BLOCK = 50
 def bench_profile(data_root: Path, model: Path, n: int, progress: bool = True) -> pd.DataFrame:
     """CoCo's answer split into stages, per problem, on the first n test problems: the scene
     load (pinned problem and screen), rendering, the forward pass with screening and
-    enumeration, the convex solves, the verification (one row per stage, median and p99)."""
+    enumeration, the convex solves, the verification (one row per stage and cache case,
+    median and p99). Each problem is solved twice: in the hot loop (right after the last
+    problem's cold solve), then with cold caches (:class:`CacheFlush` just before it)."""
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer.data import load_dataset
@@ -170,21 +173,37 @@ def bench_profile(data_root: Path, model: Path, n: int, progress: bool = True) -
     predictor = load_predictor(model)
     solver = OnlineSolver(predictor, test.config)
     solver.warm_up(test.scene(0))
-    per = {k: [] for k in ("total", *STAGES)}
+    flush = CacheFlush()
+    per = {(k, c): [] for c in ("hot", "cold") for k in ("total", *STAGES)}
     for i in show(range(min(n, len(test))), desc="bench-profile", disable=not progress):
-        r = solver.solve(test.scene(i))
-        parts = {
-            "render": r.time_render,
-            "network": r.time_network,
-            "solves": r.time_solves,
-            "verify": r.time_verify,
-        }
-        per["total"].append(r.time_total)
-        per["load"].append(r.time_total - sum(parts.values()))
-        for k, v in parts.items():
-            per[k].append(v)
+        scene = test.scene(i)
+        for cache in ("hot", "cold"):
+            if cache == "cold":
+                flush()
+            r = solver.solve(scene)
+            parts = {
+                "render": r.time_render,
+                "network": r.time_network,
+                "solves": r.time_solves,
+                "verify": r.time_verify,
+            }
+            per["total", cache].append(r.time_total)
+            per["load", cache].append(r.time_total - sum(parts.values()))
+            for k, v in parts.items():
+                per[k, cache].append(v)
     env = os.environ.get("OMP_NUM_THREADS")
-    return _time_table("stage", per, lambda name, ms: {"mean_ms": float(ms.mean()), "omp_num_threads": env})
+    table = _time_table(
+        "stage",
+        {f"{k} ({c})" if c == "cold" else k: v for (k, c), v in per.items()},
+        lambda name, ms: {"mean_ms": float(ms.mean()), "omp_num_threads": env},
+    )
+    table.insert(1, "cache", ["cold" if s.endswith("(cold)") else "hot" for s in table["stage"]])
+    table["stage"] = table["stage"].str.replace(" (cold)", "", regex=False)
+    hot = table[table["cache"] == "hot"].set_index("stage")["time_median_ms"]
+    table.insert(
+        table.columns.get_loc("mean_ms"), "median_over_hot", table["time_median_ms"] / table["stage"].map(hot)
+    )
+    return table
 
 
 def bench_pinned(data_root: Path, n: int, progress: bool = True) -> pd.DataFrame:
@@ -316,75 +335,256 @@ def bench_pinned_candidates(data_root: Path, n: int, progress: bool = True) -> p
     return _time_table("solver", times, extra)
 
 
-def bench_online(data_root: Path, model: Path, n: int, out: Path, progress: bool = True) -> pd.DataFrame:
-    """CoCo and tuned SCIP (uncapped, one thread) on the same first n test problems in one run,
-    block by block (:data:`BLOCK` CoCo answers, then SCIP on the same problems): per method the
-    time per answer (median, p99), feasible share, and the ratio of SCIP's median to CoCo's.
-    Each block's rows are appended to ``<out stem>_per_problem.csv`` as it is done, so an
-    interrupted run resumes there."""
+#: the cold-cache case: this many bytes written between solves (a control loop's other work,
+#: or the line I/O of ``python -m coco_core solve``, leaves the caches cold the same way)
+COLD_BYTES = 16 * 2**20
+
+
+class CacheFlush:
+    """Writes :data:`COLD_BYTES` of its own memory on each call (every cache line, so the
+    solver's working set is evicted from the caches that are smaller than it)."""
+
+    def __init__(self, n_bytes: int = COLD_BYTES):
+        self.buf = np.zeros(n_bytes // 8)
+
+    def __call__(self) -> None:
+        np.add(self.buf, 1.0, out=self.buf)
+
+
+class SolveLines:
+    """``python -m coco_core solve`` as a subprocess, one scene per line: :meth:`__call__`
+    writes one scene's line and reads its record (``time_s``, ``status``, ``cost``), so its
+    solves can be interleaved with the library's. The child inherits the environment (and
+    this process's CPU affinity)."""
+
+    def __init__(self, model: Path):
+        import subprocess
+        import sys
+
+        cmd = [
+            sys.executable,
+            "-m",
+            "coco_core",
+            "solve",
+            "--scenes",
+            "-",
+            "--out",
+            "-",
+            "--model",
+            str(model),
+        ]
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+
+    def __call__(self, scene) -> dict:
+        import json
+
+        self.proc.stdin.write(json.dumps(scene.to_dict()) + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"python -m coco_core solve exited (status {self.proc.poll()})")
+        return json.loads(line)
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.stdout.read()
+        self.proc.wait(timeout=60)
+
+
+#: bench-online's per-problem columns (a journal with other columns is from an older version of
+#: the benchmark: delete it for a fresh run)
+ONLINE_COLUMNS = (
+    "i",
+    "coco_s",
+    "coco_total_s",
+    "coco_feasible",
+    "coco_cost",
+    "cold_s",
+    "cold_total_s",
+    "cold_cost",
+    "cli_time_s",
+    "cli_status",
+    "cli_cost",
+    "gurobi_s",
+    "gurobi_status",
+    "gurobi_verified",
+    "gurobi_cost",
+    "label_cost",
+    "scip_s",
+    "scip_optimal",
+    "scip_cost",
+)
+
+
+def bench_online(
+    data_root: Path, model: Path, n: int, out: Path, progress: bool = True, gurobi: bool = True
+) -> pd.DataFrame:
+    """CoCo, tuned Gurobi and tuned SCIP (both uncapped, one thread) on the same first n test
+    problems in one run, block by block (:data:`BLOCK` problems): first CoCo on the block in
+    a hot loop; then per problem, in rotating order, CoCo with cold caches (:class:`CacheFlush`
+    just before the timed solve), CoCo through ``python -m coco_core solve`` (its ``time_s``,
+    :class:`SolveLines`) and Gurobi (:class:`.gurobi.GurobiMicp`, skipped with the reason
+    printed when gurobipy is absent: ``make gurobi``); then SCIP on the block. Every Gurobi
+    solution is checked by the verifier and its cost compared with the SCIP label. Per method:
+    time per answer (median, p99), feasible share, and its median and p99 over CoCo's hot
+    loop's. Each block's rows are appended to ``<out stem>_per_problem.csv`` as it is done, so
+    an interrupted run resumes there."""
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
+    from coco_core.systems.free_flyer import gurobi as grb
     from coco_core.systems.free_flyer.data import load_dataset
     from coco_core.systems.free_flyer.online import OnlineSolver
+    from coco_core.systems.free_flyer.verify import verify
 
     test = load_dataset(data_root, "test")
     solver = OnlineSolver(load_predictor(model), test.config)  # limits the threads to one
     solver.warm_up(test.scene(0))
     structure = Structure(test.config, test.obstacles.shape[1])
     scip = ScipSettings()
+    gur = None
+    if gurobi:
+        ok, why = grb.available()
+        if ok:
+            gur = grb.GurobiMicp(test.config, test.obstacles.shape[1])
+            gur.solve(test.scene(0))
+        else:
+            print(f"bench-online: the Gurobi row is skipped: {why}")
+    flush = CacheFlush()
     journal = out.with_name(out.stem + "_per_problem.csv")
     journal.parent.mkdir(parents=True, exist_ok=True)
-    done = pd.read_csv(journal) if journal.exists() else pd.DataFrame(columns=["i"])
+    done = pd.read_csv(journal) if journal.exists() else pd.DataFrame(columns=list(ONLINE_COLUMNS))
+    if tuple(done.columns) != ONLINE_COLUMNS:
+        raise ValueError(
+            f"{journal} holds other columns than this benchmark writes: delete it for a fresh run"
+        )
     todo = [i for i in range(min(n, len(test))) if i not in set(done["i"])]
+    cli = SolveLines(model) if todo else None
+    if cli is not None:
+        cli(test.scene(0))  # its first line warms it up (untimed in its time_s) and loads torch
+    nan = float("nan")
     bar = show(total=len(todo), desc="bench-online", disable=not progress)
     for start in range(0, len(todo), BLOCK):
-        # a block of CoCo answers, then SCIP on the same block: both see the same drift, and
-        # CoCo does not run each time on caches SCIP's last solve just evicted
+        # a block of CoCo answers in a hot loop, then the cold cases, the CLI and Gurobi per
+        # problem, then SCIP on the same block: all see the same drift, and the hot loop does
+        # not run each time on caches another solver's last solve just evicted
         block = todo[start : start + BLOCK]
-        coco = []
+        rows = []
         for i in block:
             scene = test.scene(i)
             t0 = time.perf_counter()
             r = solver.solve(scene)
-            coco.append((time.perf_counter() - t0, r))
-        rows = []
-        for i, (t_coco, r) in zip(block, coco):
-            scene = test.scene(i)
-            t0 = time.perf_counter()
-            sol = solve_micp(test.config, scene, scip, structure)
-            t_scip = time.perf_counter() - t0
+            t = time.perf_counter() - t0
             rows.append(
                 {
                     "i": i,
-                    "coco_s": t_coco,
+                    "coco_s": t,
+                    "coco_total_s": r.time_total,
                     "coco_feasible": r.feasible,
                     "coco_cost": r.cost,
-                    "scip_s": t_scip,
-                    "scip_optimal": sol.optimal,
-                    "scip_cost": sol.cost,
                 }
             )
-        pd.DataFrame(rows).to_csv(journal, mode="a", header=not journal.exists(), index=False)
+        for k, (i, row) in enumerate(zip(block, rows)):
+            scene = test.scene(i)
+            steps = ["cold", "cli", "gurobi"]
+            for step in steps[k % 3 :] + steps[: k % 3]:
+                if step == "cold":
+                    flush()
+                    t0 = time.perf_counter()
+                    r = solver.solve(scene)
+                    row.update(cold_s=time.perf_counter() - t0, cold_total_s=r.time_total, cold_cost=r.cost)
+                elif step == "cli":
+                    rec = cli(scene)
+                    row.update(cli_time_s=rec.get("time_s", nan), cli_status=rec["status"])
+                    row["cli_cost"] = nan if rec.get("cost") is None else rec["cost"]
+                elif gur is not None:
+                    t0 = time.perf_counter()
+                    sol = gur.solve(scene)
+                    row.update(gurobi_s=time.perf_counter() - t0, gurobi_status=sol.status)
+                    row["gurobi_verified"] = sol.has_point and not verify(test.config, scene, sol.x, sol.u)
+                    row["gurobi_cost"] = sol.cost
+                else:
+                    row.update(gurobi_s=nan, gurobi_status="", gurobi_verified=False, gurobi_cost=nan)
+        for i, row in zip(block, rows):
+            t0 = time.perf_counter()
+            sol = solve_micp(test.config, test.scene(i), scip, structure)
+            row.update(scip_s=time.perf_counter() - t0, scip_optimal=sol.optimal, scip_cost=sol.cost)
+            row["label_cost"] = float(test.cost[i])
+        pd.DataFrame(rows, columns=list(ONLINE_COLUMNS)).to_csv(
+            journal, mode="a", header=not journal.exists(), index=False
+        )
         bar.update(len(block))
     bar.close()
-    rows = pd.read_csv(journal)
+    if cli is not None:
+        cli.close()
+    if gur is not None:
+        gur.close()
+    return online_table(pd.read_csv(journal), n)
+
+
+def online_table(rows: pd.DataFrame, n: int) -> pd.DataFrame:
+    """bench-online's table from its per-problem journal (the first n problems): one row per
+    method, with its median and p99 over CoCo's hot loop's (wall time around
+    ``OnlineSolver.solve``; the rows of ``time_total`` / ``time_s`` compare with the hot
+    loop's ``time_total``), the feasible and optimal shares, and for Gurobi the solutions
+    the verifier rejected and its cost against the SCIP labels."""
     rows = rows[rows["i"] < n]
-    both = rows["coco_feasible"].astype(bool) & rows["scip_optimal"].astype(bool)
+    feas = rows["coco_feasible"].astype(bool)
+    both = feas & rows["scip_optimal"].astype(bool)
     gap = (rows["coco_cost"] - rows["scip_cost"]) / rows["scip_cost"].abs().clip(lower=1.0)
-    times = {"CoCo": rows["coco_s"].to_numpy(), "SCIP (tuned, uncapped)": rows["scip_s"].to_numpy()}
-    med = {k: float(np.median(v)) for k, v in times.items()}
-    return _time_table(
-        "method",
-        times,
-        lambda name, ms: {
-            "feasible_share": float(
-                rows["coco_feasible"].astype(bool).mean() if name == "CoCo" else rows["scip_optimal"].mean()
-            ),
-            "optimal_share_of_feasible": float((gap[both] <= OPTIMAL_RTOL).mean()) if name == "CoCo" else 1.0,
-            "scip_median_over_coco_median": med["SCIP (tuned, uncapped)"] / med["CoCo"],
+    g_ok = rows["gurobi_status"].eq("optimal") & rows["gurobi_verified"].astype(bool)
+    g_rel = (rows["gurobi_cost"] - rows["label_cost"]) / rows["label_cost"].abs().clip(lower=1.0)
+    cli_ok = rows["cli_status"].isin(["feasible", "optimal"])
+    same = lambda a, b: float(((a - b).abs() <= 1e-9 * b.abs().clip(lower=1.0)).mean())  # noqa: E731
+    methods = {
+        "CoCo (hot loop)": ("coco_s", feas, "hot"),
+        "CoCo (hot loop, time_total)": ("coco_total_s", feas, "hot_total"),
+        f"CoCo (cold cache: {COLD_BYTES >> 20} MiB written before each solve)": ("cold_s", feas, "hot"),
+        "CoCo (cold cache, time_total)": ("cold_total_s", feas, "hot_total"),
+        "CoCo via python -m coco_core solve (time_s)": ("cli_time_s", cli_ok, "hot_total"),
+        "Gurobi (tuned, uncapped)": ("gurobi_s", g_ok, "hot"),
+        "SCIP (tuned, uncapped)": ("scip_s", rows["scip_optimal"].astype(bool), "hot"),
+    }
+    if rows["gurobi_s"].isna().all():
+        del methods["Gurobi (tuned, uncapped)"]
+    base = {"hot": rows["coco_s"].to_numpy() * 1e3, "hot_total": rows["coco_total_s"].to_numpy() * 1e3}
+    times = {k: rows[col].to_numpy() for k, (col, _, _) in methods.items()}
+
+    def extra(name, ms):
+        col, ok, against = methods[name]
+        b = base[against]
+        out = {
+            "feasible_share": float(ok.mean()),
+            "median_over_coco": float(np.median(ms) / np.median(b)),
+            "p99_over_coco": float(np.percentile(ms, 99) / np.percentile(b, 99)),
+            "against": "CoCo hot loop, " + ("wall time" if against == "hot" else "time_total"),
+            "optimal_share_of_feasible": float((gap[both] <= OPTIMAL_RTOL).mean())
+            if name.startswith("CoCo (hot")
+            else np.nan,
+            "same_answer_as_hot": np.nan,
+            "unverified": np.nan,
+            "max_rel_cost_above_label": np.nan,
+            "min_rel_cost_above_label": np.nan,
             "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
-        },
-    )
+        }
+        if col.startswith("cold"):
+            out["same_answer_as_hot"] = same(rows["cold_cost"], rows["coco_cost"])
+        elif col.startswith("cli"):
+            out["same_answer_as_hot"] = same(rows["cli_cost"], rows["coco_cost"])
+        elif col == "gurobi_s":
+            has = rows["gurobi_status"].eq("optimal")
+            out["unverified"] = int((has & ~rows["gurobi_verified"].astype(bool)).sum())
+            out["max_rel_cost_above_label"] = float(g_rel[g_ok].max())
+            out["min_rel_cost_above_label"] = float(g_rel[g_ok].min())
+            out["gurobi_settings"] = repr(grb_settings())
+        return out
+
+    return _time_table("method", times, extra)
+
+
+def grb_settings() -> dict:
+    from coco_core.systems.free_flyer.gurobi import GurobiSettings
+
+    return GurobiSettings().to_dict()
 
 
 def online_answers(data_root: Path, model: Path, n: int, progress: bool = True) -> pd.DataFrame:
@@ -565,8 +765,19 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m coco_core.systems.free_flyer.bench")
     ap.add_argument(
         "which",
-        choices=["micp", "online-solve", "profile", "pinned", "pinned-candidates", "online", "agree", "ab"],
+        choices=[
+            "micp",
+            "online-solve",
+            "profile",
+            "pinned",
+            "pinned-candidates",
+            "online",
+            "agree",
+            "ab",
+            "gurobi-tune",
+        ],
     )
+    ap.add_argument("--no-gurobi", action="store_true", help="online: leave the optional Gurobi row out")
     ap.add_argument("--model", type=Path, default=Path("models/paper/coco.pt"))
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--seed", type=int, default=2024)
@@ -587,7 +798,15 @@ def main(argv: list[str] | None = None) -> int:
     elif args.which == "pinned-candidates":
         df = bench_pinned_candidates(args.data, args.n)
     elif args.which == "online":
-        df = bench_online(args.data, args.model, args.n, args.out)
+        df = bench_online(args.data, args.model, args.n, args.out, gurobi=not args.no_gurobi)
+    elif args.which == "gurobi-tune":
+        from coco_core.systems.free_flyer import gurobi
+
+        ok, why = gurobi.available()
+        if not ok:
+            print(f"gurobi-tune skipped: {why}")
+            return 0
+        df = gurobi.tune(args.data, args.n)
     elif args.which == "ab":
         df = bench_ab(args.data, args.model, args.n, args.ref)
     elif args.which == "agree":

@@ -162,6 +162,15 @@ def build_methods(
     if kinds is None or "scip" in kinds:
         methods[f"SCIP ({cap} cap)"] = ScipCapped(config, settings.time_budget, end_to_end=True)
         methods[f"SCIP ({cap} solver-time cap)"] = ScipCapped(config, settings.time_budget, end_to_end=False)
+    if kinds is not None and "gurobi" in kinds:  # optional (`make gurobi`), only when asked for
+        from coco_core.systems.free_flyer import gurobi
+
+        ok, why = gurobi.available()
+        if ok:
+            methods[f"Gurobi ({cap} cap)"] = gurobi.GurobiCapped(config, settings.time_budget)
+            methods["Gurobi (tuned, uncapped)"] = gurobi.GurobiCapped(config, None)
+        else:
+            print(f"Gurobi rows skipped: {why}", file=sys.stderr)
     for kind, label in names.items():
         path = Path(models_dir) / f"{kind}.pt"
         if (kinds is None or kind in kinds) and path.exists():
@@ -237,7 +246,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-solves", type=int, default=OnlineSettings.max_solves)
     ap.add_argument("--cap-ms", type=float, default=10.0)
     ap.add_argument(
-        "--methods", nargs="*", default=None, help="scip and/or predictor kinds (default: scip and all found)"
+        "--methods",
+        nargs="*",
+        default=None,
+        help="scip, gurobi (optional, only when named) and/or predictor kinds (default: scip and all found)",
     )
     ap.add_argument("--extra-solves", type=int, default=2, help="for the CoCo variant that keeps the best")
     ap.add_argument(
