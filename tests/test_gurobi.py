@@ -52,6 +52,8 @@ def test_bench_online_table_without_and_with_gurobi_rows():
     for col, scale in (("coco_s", 1.0), ("coco_total_s", 0.9), ("cold_s", 1.5), ("cold_total_s", 1.4)):
         rows[col] = rng.uniform(0.5, 1.5, n) * scale * 1e-3
     rows["cli_time_s"] = rng.uniform(1, 2, n) * 1e-3
+    rows["cli_each_time_s"] = rng.uniform(1, 3, n) * 1e-3
+    rows["cli_each_cost"], rows["cli_each_status"] = 5.0, "feasible"
     rows["coco_feasible"], rows["scip_optimal"] = True, True
     rows["coco_cost"] = rows["scip_cost"] = rows["label_cost"] = rows["cold_cost"] = rows["cli_cost"] = 5.0
     rows["cli_status"], rows["gurobi_status"], rows["gurobi_verified"] = "feasible", "", False
@@ -60,8 +62,8 @@ def test_bench_online_table_without_and_with_gurobi_rows():
     assert not any(m.startswith("Gurobi") for m in table.index)
     cold = table.loc[next(m for m in table.index if m.startswith("CoCo (cold cache: "))]
     assert np.isclose(cold["median_over_coco"], np.median(rows["cold_s"]) / np.median(rows["coco_s"]))
-    cli = table.loc["CoCo via python -m coco_core solve (time_s)"]
-    ratio = np.percentile(rows["cli_time_s"], 99) / np.percentile(rows["coco_total_s"], 99)
+    cli = table.loc["CoCo via python -m coco_core solve, one line per request (time_s)"]
+    ratio = np.percentile(rows["cli_each_time_s"], 99) / np.percentile(rows["coco_total_s"], 99)
     assert np.isclose(cli["p99_over_coco"], ratio) and cli["same_answer_as_hot"] == 1.0
 
     rows["gurobi_s"] = rng.uniform(3, 9, n) * 1e-3

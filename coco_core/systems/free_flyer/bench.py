@@ -353,9 +353,10 @@ class CacheFlush:
 
 class SolveLines:
     """``python -m coco_core solve`` as a subprocess, one scene per line: :meth:`__call__`
-    writes one scene's line and reads its record (``time_s``, ``status``, ``cost``), so its
-    solves can be interleaved with the library's. The child inherits the environment (and
-    this process's CPU affinity)."""
+    writes a block of scenes' lines and reads their records (``time_s``, ``status``,
+    ``cost``), so the child solves them back to back with only its own line I/O between
+    solves, while this process waits. The child inherits the environment (and this
+    process's CPU affinity)."""
 
     def __init__(self, model: Path):
         import subprocess
@@ -375,15 +376,20 @@ class SolveLines:
         ]
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
 
-    def __call__(self, scene) -> dict:
+    def __call__(self, scenes) -> list[dict]:
         import json
 
-        self.proc.stdin.write(json.dumps(scene.to_dict()) + "\n")
+        # a block's lines fit in the pipe's buffer, so writing them all before reading the
+        # records cannot deadlock
+        self.proc.stdin.write("".join(json.dumps(sc.to_dict()) + "\n" for sc in scenes))
         self.proc.stdin.flush()
-        line = self.proc.stdout.readline()
-        if not line:
-            raise RuntimeError(f"python -m coco_core solve exited (status {self.proc.poll()})")
-        return json.loads(line)
+        out = []
+        for _ in scenes:
+            line = self.proc.stdout.readline()
+            if not line:
+                raise RuntimeError(f"python -m coco_core solve exited (status {self.proc.poll()})")
+            out.append(json.loads(line))
+        return out
 
     def close(self) -> None:
         self.proc.stdin.close()
@@ -405,6 +411,9 @@ ONLINE_COLUMNS = (
     "cli_time_s",
     "cli_status",
     "cli_cost",
+    "cli_each_time_s",
+    "cli_each_status",
+    "cli_each_cost",
     "gurobi_s",
     "gurobi_status",
     "gurobi_verified",
@@ -421,10 +430,13 @@ def bench_online(
 ) -> pd.DataFrame:
     """CoCo, tuned Gurobi and tuned SCIP (both uncapped, one thread) on the same first n test
     problems in one run, block by block (:data:`BLOCK` problems): first CoCo on the block in
-    a hot loop; then per problem, in rotating order, CoCo with cold caches (:class:`CacheFlush`
-    just before the timed solve), CoCo through ``python -m coco_core solve`` (its ``time_s``,
-    :class:`SolveLines`) and Gurobi (:class:`.gurobi.GurobiMicp`, skipped with the reason
-    printed when gurobipy is absent: ``make gurobi``); then SCIP on the block. Every Gurobi
+    a hot loop; then per problem, in rotating order, CoCo with cold caches
+    (:class:`CacheFlush` just before the timed solve), one line sent to ``python -m coco_core
+    solve`` and its answer awaited (its ``time_s``, :class:`SolveLines`: a controller's
+    request, with this process's other work between requests), and Gurobi
+    (:class:`.gurobi.GurobiMicp`, skipped with the reason printed when gurobipy is absent:
+    ``make gurobi``); then the block's lines sent at once to another ``solve`` process (solved
+    back to back, only its own line I/O between solves); then SCIP on the block. Every Gurobi
     solution is checked by the verifier and its cost compared with the SCIP label. Per method:
     time per answer (median, p99), feasible share, and its median and p99 over CoCo's hot
     loop's. Each block's rows are appended to ``<out stem>_per_problem.csv`` as it is done, so
@@ -458,15 +470,16 @@ def bench_online(
             f"{journal} holds other columns than this benchmark writes: delete it for a fresh run"
         )
     todo = [i for i in range(min(n, len(test))) if i not in set(done["i"])]
-    cli = SolveLines(model) if todo else None
-    if cli is not None:
-        cli(test.scene(0))  # its first line warms it up (untimed in its time_s) and loads torch
+    # the CLI fed a block of lines at once (back to back), and one line per request
+    cli, cli_each = (SolveLines(model), SolveLines(model)) if todo else (None, None)
+    for child in (cli, cli_each) if todo else ():
+        child([test.scene(0)])  # its first line warms it up (untimed in its time_s) and loads torch
     nan = float("nan")
     bar = show(total=len(todo), desc="bench-online", disable=not progress)
     for start in range(0, len(todo), BLOCK):
-        # a block of CoCo answers in a hot loop, then the cold cases, the CLI and Gurobi per
-        # problem, then SCIP on the same block: all see the same drift, and the hot loop does
-        # not run each time on caches another solver's last solve just evicted
+        # a block of CoCo answers in a hot loop, then the cold case, the CLI per request and
+        # Gurobi per problem, the CLI on the block's lines and SCIP: all see the same drift,
+        # and the hot loop does not run each time on caches another solver's last solve evicted
         block = todo[start : start + BLOCK]
         rows = []
         for i in block:
@@ -493,9 +506,9 @@ def bench_online(
                     r = solver.solve(scene)
                     row.update(cold_s=time.perf_counter() - t0, cold_total_s=r.time_total, cold_cost=r.cost)
                 elif step == "cli":
-                    rec = cli(scene)
-                    row.update(cli_time_s=rec.get("time_s", nan), cli_status=rec["status"])
-                    row["cli_cost"] = nan if rec.get("cost") is None else rec["cost"]
+                    (rec,) = cli_each([scene])
+                    row.update(cli_each_time_s=rec.get("time_s", nan), cli_each_status=rec["status"])
+                    row["cli_each_cost"] = nan if rec.get("cost") is None else rec["cost"]
                 elif gur is not None:
                     t0 = time.perf_counter()
                     sol = gur.solve(scene)
@@ -504,6 +517,9 @@ def bench_online(
                     row["gurobi_cost"] = sol.cost
                 else:
                     row.update(gurobi_s=nan, gurobi_status="", gurobi_verified=False, gurobi_cost=nan)
+        for row, rec in zip(rows, cli([test.scene(i) for i in block])):
+            row.update(cli_time_s=rec.get("time_s", nan), cli_status=rec["status"])
+            row["cli_cost"] = nan if rec.get("cost") is None else rec["cost"]
         for i, row in zip(block, rows):
             t0 = time.perf_counter()
             sol = solve_micp(test.config, test.scene(i), scip, structure)
@@ -514,8 +530,8 @@ def bench_online(
         )
         bar.update(len(block))
     bar.close()
-    if cli is not None:
-        cli.close()
+    for child in (cli, cli_each) if todo else ():
+        child.close()
     if gur is not None:
         gur.close()
     return online_table(pd.read_csv(journal), n)
@@ -540,7 +556,16 @@ def online_table(rows: pd.DataFrame, n: int) -> pd.DataFrame:
         "CoCo (hot loop, time_total)": ("coco_total_s", feas, "hot_total"),
         f"CoCo (cold cache: {COLD_BYTES >> 20} MiB written before each solve)": ("cold_s", feas, "hot"),
         "CoCo (cold cache, time_total)": ("cold_total_s", feas, "hot_total"),
-        "CoCo via python -m coco_core solve (time_s)": ("cli_time_s", cli_ok, "hot_total"),
+        "CoCo via python -m coco_core solve, one line per request (time_s)": (
+            "cli_each_time_s",
+            rows["cli_each_status"].isin(["feasible", "optimal"]),
+            "hot_total",
+        ),
+        "CoCo via python -m coco_core solve, lines back to back (time_s)": (
+            "cli_time_s",
+            cli_ok,
+            "hot_total",
+        ),
         "Gurobi (tuned, uncapped)": ("gurobi_s", g_ok, "hot"),
         "SCIP (tuned, uncapped)": ("scip_s", rows["scip_optimal"].astype(bool), "hot"),
     }
@@ -569,7 +594,7 @@ def online_table(rows: pd.DataFrame, n: int) -> pd.DataFrame:
         if col.startswith("cold"):
             out["same_answer_as_hot"] = same(rows["cold_cost"], rows["coco_cost"])
         elif col.startswith("cli"):
-            out["same_answer_as_hot"] = same(rows["cli_cost"], rows["coco_cost"])
+            out["same_answer_as_hot"] = same(rows[col.replace("time_s", "cost")], rows["coco_cost"])
         elif col == "gurobi_s":
             has = rows["gurobi_status"].eq("optimal")
             out["unverified"] = int((has & ~rows["gurobi_verified"].astype(bool)).sum())
