@@ -330,16 +330,31 @@ def tune(data_root, n: int, split: str = "train", progress: bool = True):
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m coco_core.systems.free_flyer.gurobi check``: exit 0 and print the version
-    when gurobipy imports; otherwise print why (and how to install it) and exit 3, so that a
-    Makefile recipe can skip its Gurobi step with that message."""
+    and the size of the Figure-2 model when gurobipy imports and its licence solves that
+    model; otherwise print why (and how to install it) and exit 3, so that a Makefile recipe
+    can skip its Gurobi step with that message."""
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m coco_core.systems.free_flyer.gurobi")
     ap.add_argument("which", choices=["check"])
     ap.parse_args(argv)
     ok, why = available()
-    print(f"gurobipy {why}" if ok else f"Gurobi skipped: {why}")
-    return 0 if ok else 3
+    if not ok:
+        print(f"Gurobi skipped: {why}")
+        return 3
+    config = FreeFlyerConfig()  # the paper's problem (Figure 2)
+    model = GurobiMicp(config, config.n_obstacles)
+    try:
+        model.model.optimize()  # a licence too small for the model fails here, not at build
+    except model.gp.GurobiError as exc:
+        print(f"Gurobi skipped: the licence does not hold the Figure-2 model ({exc})")
+        return 3
+    print(
+        f"gurobipy {why}; the Figure-2 model ({config.n_steps} steps, {config.n_obstacles} boxes): "
+        f"{model.n_vars} variables, {model.n_constrs} constraints"
+    )
+    model.close()
+    return 0
 
 
 if __name__ == "__main__":
