@@ -67,6 +67,7 @@ def test_bench_online_table_without_and_with_gurobi_rows():
     assert np.isclose(cli["p99_over_coco"], ratio) and cli["same_answer_as_hot"] == 1.0
 
     rows["gurobi_s"] = rng.uniform(3, 9, n) * 1e-3
+    rows["coco_cpu_s"], rows["gurobi_cpu_s"] = rows["coco_s"] * 0.9, rows["gurobi_s"] * 0.8
     rows["gurobi_status"], rows["gurobi_verified"] = "optimal", True
     rows["gurobi_cost"] = 5.0 + np.where(np.arange(n) == 7, 1e-4, 0.0)
     rows.loc[3, "gurobi_verified"] = False  # one solution the verifier rejected: not counted
@@ -74,6 +75,8 @@ def test_bench_online_table_without_and_with_gurobi_rows():
     assert g["unverified"] == 1 and np.isclose(g["feasible_share"], (n - 1) / n)
     assert np.isclose(g["max_rel_cost_above_label"], 1e-4 / 5.0)
     assert np.isclose(g["median_over_coco"], np.median(rows["gurobi_s"]) / np.median(rows["coco_s"]))
+    cpu = np.median(rows["gurobi_cpu_s"]) / np.median(rows["coco_cpu_s"])
+    assert np.isclose(g["cpu_median_over_coco"], cpu) and not np.isclose(cpu, g["median_over_coco"])
 
 
 def _wall_scene(config):

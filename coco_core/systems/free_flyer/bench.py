@@ -402,10 +402,12 @@ class SolveLines:
 ONLINE_COLUMNS = (
     "i",
     "coco_s",
+    "coco_cpu_s",
     "coco_total_s",
     "coco_feasible",
     "coco_cost",
     "cold_s",
+    "cold_cpu_s",
     "cold_total_s",
     "cold_cost",
     "cli_time_s",
@@ -415,11 +417,13 @@ ONLINE_COLUMNS = (
     "cli_each_status",
     "cli_each_cost",
     "gurobi_s",
+    "gurobi_cpu_s",
     "gurobi_status",
     "gurobi_verified",
     "gurobi_cost",
     "label_cost",
     "scip_s",
+    "scip_cpu_s",
     "scip_optimal",
     "scip_cost",
 )
@@ -439,8 +443,10 @@ def bench_online(
     back to back, only its own line I/O between solves); then SCIP on the block. Every Gurobi
     solution is checked by the verifier and its cost compared with the SCIP label. Per method:
     time per answer (median, p99), feasible share, and its median and p99 over CoCo's hot
-    loop's. Each block's rows are appended to ``<out stem>_per_problem.csv`` as it is done, so
-    an interrupted run resumes there."""
+    loop's; beside the wall times, the process's CPU time of the same calls (what the solver
+    itself costs, without other jobs' preemptions) where this process made them. Each block's
+    rows are appended to ``<out stem>_per_problem.csv`` as it is done, so an interrupted run
+    resumes there."""
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer import gurobi as grb
@@ -462,6 +468,7 @@ def bench_online(
         else:
             print(f"bench-online: the Gurobi row is skipped: {why}")
     flush = CacheFlush()
+    cpu = time.process_time  # CPU time of every thread of this process: no preemption in it
     journal = out.with_name(out.stem + "_per_problem.csv")
     journal.parent.mkdir(parents=True, exist_ok=True)
     done = pd.read_csv(journal) if journal.exists() else pd.DataFrame(columns=list(ONLINE_COLUMNS))
@@ -484,13 +491,14 @@ def bench_online(
         rows = []
         for i in block:
             scene = test.scene(i)
-            t0 = time.perf_counter()
+            c0, t0 = cpu(), time.perf_counter()
             r = solver.solve(scene)
-            t = time.perf_counter() - t0
+            t, c = time.perf_counter() - t0, cpu() - c0
             rows.append(
                 {
                     "i": i,
                     "coco_s": t,
+                    "coco_cpu_s": c,
                     "coco_total_s": r.time_total,
                     "coco_feasible": r.feasible,
                     "coco_cost": r.cost,
@@ -502,28 +510,32 @@ def bench_online(
             for step in steps[k % 3 :] + steps[: k % 3]:
                 if step == "cold":
                     flush()
-                    t0 = time.perf_counter()
+                    c0, t0 = cpu(), time.perf_counter()
                     r = solver.solve(scene)
-                    row.update(cold_s=time.perf_counter() - t0, cold_total_s=r.time_total, cold_cost=r.cost)
+                    row.update(cold_s=time.perf_counter() - t0, cold_cpu_s=cpu() - c0)
+                    row.update(cold_total_s=r.time_total, cold_cost=r.cost)
                 elif step == "cli":
                     (rec,) = cli_each([scene])
                     row.update(cli_each_time_s=rec.get("time_s", nan), cli_each_status=rec["status"])
                     row["cli_each_cost"] = nan if rec.get("cost") is None else rec["cost"]
                 elif gur is not None:
-                    t0 = time.perf_counter()
+                    c0, t0 = cpu(), time.perf_counter()
                     sol = gur.solve(scene)
-                    row.update(gurobi_s=time.perf_counter() - t0, gurobi_status=sol.status)
+                    row.update(gurobi_s=time.perf_counter() - t0, gurobi_cpu_s=cpu() - c0)
+                    row["gurobi_status"] = sol.status
                     row["gurobi_verified"] = sol.has_point and not verify(test.config, scene, sol.x, sol.u)
                     row["gurobi_cost"] = sol.cost
                 else:
-                    row.update(gurobi_s=nan, gurobi_status="", gurobi_verified=False, gurobi_cost=nan)
+                    row.update(gurobi_s=nan, gurobi_cpu_s=nan, gurobi_status="", gurobi_verified=False)
+                    row["gurobi_cost"] = nan
         for row, rec in zip(rows, cli([test.scene(i) for i in block])):
             row.update(cli_time_s=rec.get("time_s", nan), cli_status=rec["status"])
             row["cli_cost"] = nan if rec.get("cost") is None else rec["cost"]
         for i, row in zip(block, rows):
-            t0 = time.perf_counter()
+            c0, t0 = cpu(), time.perf_counter()
             sol = solve_micp(test.config, test.scene(i), scip, structure)
-            row.update(scip_s=time.perf_counter() - t0, scip_optimal=sol.optimal, scip_cost=sol.cost)
+            row.update(scip_s=time.perf_counter() - t0, scip_cpu_s=cpu() - c0)
+            row.update(scip_optimal=sol.optimal, scip_cost=sol.cost)
             row["label_cost"] = float(test.cost[i])
         pd.DataFrame(rows, columns=list(ONLINE_COLUMNS)).to_csv(
             journal, mode="a", header=not journal.exists(), index=False
@@ -591,6 +603,13 @@ def online_table(rows: pd.DataFrame, n: int) -> pd.DataFrame:
             "min_rel_cost_above_label": np.nan,
             "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
         }
+        cpu_col = {"coco_s": "coco_cpu_s", "cold_s": "cold_cpu_s", "gurobi_s": "gurobi_cpu_s"}
+        cpu_col["scip_s"] = "scip_cpu_s"
+        if col in cpu_col and cpu_col[col] in rows and rows[cpu_col[col]].notna().any():
+            c, c_base = rows[cpu_col[col]].to_numpy() * 1e3, rows["coco_cpu_s"].to_numpy() * 1e3
+            out["cpu_median_ms"], out["cpu_p99_ms"] = float(np.median(c)), float(np.percentile(c, 99))
+            out["cpu_median_over_coco"] = float(np.median(c) / np.median(c_base))
+            out["cpu_p99_over_coco"] = float(np.percentile(c, 99) / np.percentile(c_base, 99))
         if col.startswith("cold"):
             out["same_answer_as_hot"] = same(rows["cold_cost"], rows["coco_cost"])
         elif col.startswith("cli"):
