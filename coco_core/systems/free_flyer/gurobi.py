@@ -30,7 +30,8 @@ INSTALL_HINT = "install it with `make gurobi` (pip gurobipy==" + GUROBI_VERSION 
 
 
 class GurobiUnavailable(RuntimeError):
-    """gurobipy is not installed, or its licence does not hold the model."""
+    """gurobipy is not installed (a licence too small for a model fails at the solve instead:
+    :meth:`GurobiMicp.solve` answers ``error`` with Gurobi's message)."""
 
 
 def _import():
@@ -110,7 +111,6 @@ class GurobiMicp:
         # face rows: G z - m * y[row_bin] <= h, as one matrix over [z, y]
         self._m_row = None
         self.face = None
-        self._face_matrix_m = None
         self._set_faces(np.full(s.G.shape[0], np.nan))
         m.addMConstr(s.C, self.y, "<", np.full(s.C.shape[0], s.c_max), name="card")
         for k, c in enumerate(s.socs):
@@ -182,6 +182,8 @@ class GurobiMicp:
         raw = self.model.Status
         info = {"gurobi_status": int(raw), "runtime": float(self.model.Runtime)}
         nodes = int(self.model.NodeCount)
+        # the objective is bounded below (a convex quadratic in bounded states and inputs), so
+        # "infeasible or unbounded" is infeasible
         if raw in (GRB.INFEASIBLE, GRB.INF_OR_UNBD):
             return Solution(INFEASIBLE, solve_time=time.perf_counter() - t0, nodes=nodes, info=info)
         status = {GRB.OPTIMAL: OPTIMAL, GRB.TIME_LIMIT: TIME_LIMIT}.get(raw, ERROR)
@@ -238,7 +240,10 @@ class GurobiCapped:
         if sol.has_point:
             common["info"]["error"] = "the verifier rejected Gurobi's solution"
             return OnlineResult(ERROR, **common)
-        return OnlineResult(sol.status if sol.status in (TIME_LIMIT, INFEASIBLE) else ERROR, **common)
+        if sol.status not in (TIME_LIMIT, INFEASIBLE):
+            common["info"]["error"] = sol.info.get("error", f"Gurobi status {sol.info.get('gurobi_status')}")
+            return OnlineResult(ERROR, **common)
+        return OnlineResult(sol.status, **common)
 
 
 #: the parameter sets ``make gurobi-tune`` compares, by name (each on top of GurobiSettings'
