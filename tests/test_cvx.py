@@ -260,3 +260,19 @@ def test_the_cli_solves_a_problem_from_a_file(trained, tmp_path):
     assert main(args + ["--system", f"{mod}:problem"]) == 2  # no --model
     assert main(args + ["--system", f"{mod}:nothing", "--model", str(tmp_path / "model")]) == 2
     assert main(args + ["--system", "nofile.py:problem"]) == 2
+
+
+def test_a_dask_cluster_labels_what_one_process_labels(tmp_path):
+    import pandas as pd
+    from distributed import LocalCluster
+
+    problem, _ = hybrid(n=3)
+    rng = np.random.default_rng(7)
+    thetas = [{"x0": rng.uniform(-1.5, 1.5, 2), "ref": float(rng.uniform(-1, 1))} for _ in range(12)]
+    CoCo(problem).train(thetas, data=tmp_path / "one", minutes=0.02, progress=False)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        CoCo(problem).train(
+            thetas, data=tmp_path / "dask", scheduler=cluster.scheduler_address, minutes=0.02, progress=False
+        )
+    a, b = (pd.read_parquet(tmp_path / d / "train-0000.parquet") for d in ("one", "dask"))
+    assert (a.status == b.status).all() and np.allclose(a.cost.fillna(0), b.cost.fillna(0), rtol=1e-12)
