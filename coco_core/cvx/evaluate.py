@@ -45,6 +45,26 @@ class Plan:
         self._slot_of[key] = slot
         return slot
 
+    def fuse(self, keep: set[int]) -> None:
+        """``a + (-b)`` -> ``a - b`` where the negation feeds nothing else (the same numbers:
+        numpy's subtraction is the addition of the negation); ``keep``: slots read outside the
+        plan's steps."""
+        import operator
+
+        uses: dict[int, int] = {}
+        for _, _, args in self.steps:
+            for a in args:
+                uses[a] = uses.get(a, 0) + 1
+        neg_of = {slot: args[0] for slot, (fn, _), args in self.steps if fn is operator.neg}
+        dropped, steps = set(), []
+        for slot, (fn, n), args in self.steps:
+            if fn is operator.add and n == 2 and args[1] in neg_of and uses.get(args[1]) == 1 and args[1] not in keep:
+                dropped.add(args[1])
+                steps.append((slot, (operator.sub, 2), [args[0], neg_of[args[1]]]))
+            else:
+                steps.append((slot, (fn, n), args))
+        self.steps = [st for st in steps if st[0] not in dropped]
+
     def _new(self, value) -> int:
         self.slots.append(value)
         return len(self.slots) - 1
@@ -122,6 +142,8 @@ class Evaluator:
             else:
                 self.kinds.append(("cvxpy", None))
         self.objective_slot = self.plan.add(problem.objective.expr)
+        self._by_kind = {k: [slot for kind, slot in self.kinds if kind == k] for k in ("abs", "pos", "neg")}
+        self.plan.fuse({slot for _, slot in self.kinds if slot is not None} | {self.objective_slot})
 
     def run(self, variables, params) -> list:
         return self.plan.run(variables, params)
@@ -147,6 +169,31 @@ class Evaluator:
             else:
                 out[i] = max(-float(r.min()), 0.0)
         return np.array(out)
+
+    def worst(self, vals) -> float:
+        """The largest violation over all constraints (one reduction per residual kind; the
+        per-constraint :meth:`violations` say which, when it matters)."""
+        out = 0.0
+        for kind, slots in self._by_kind.items():
+            if not slots:
+                continue
+            parts = [vals[i] for i in slots]
+            r = np.concatenate([v.ravel() if isinstance(v, np.ndarray) else np.ravel(v) for v in parts])
+            if not r.size:
+                continue
+            if kind == "abs":
+                m = max(float(r.max()), -float(r.min()))
+            elif kind == "pos":
+                m = float(r.max())
+            else:
+                m = -float(r.min())
+            if not np.isfinite(m):
+                return float("inf")
+            out = max(out, m)
+        if self.needs_cvxpy_values:
+            v = self.violations(vals)
+            out = max(out, float(v.max()) if v.size else 0.0)
+        return out
 
     def objective(self, vals) -> float:
         return float(np.asarray(vals[self.objective_slot], float).sum())

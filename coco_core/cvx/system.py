@@ -86,6 +86,8 @@ class CvxpySystem(System):
         """θ of the declared shapes, each value one its Parameter's attributes accept."""
         out = self.check_shapes(theta)
         for p, cp_p in zip(self._params, self._cp_params):
+            if not any(cp_p.attributes.values()):
+                continue  # no attribute restricts its values
             v = out[p.name]
             proj = np.asarray(cp_p.project(v), float)
             if np.any(np.abs(proj - v) > 1e-12 * np.maximum(1.0, np.abs(v))):
@@ -136,14 +138,16 @@ class CvxpySystem(System):
             return Verdict(False, float(np.max(np.minimum(np.abs(y), np.abs(y - 1)))), "a binary is not 0 or 1")
         if not np.all(np.isfinite(z)):
             return Verdict(False, float("inf"), "the point has NaN or inf entries")
-        vals, _, worst, where = self._point(theta, z, y)
-        viol = self.evaluator.violations(vals)
+        vals, _, gap, where = self._point(theta, z, y)
+        worst = max(gap, self.evaluator.worst(vals))
+        if worst <= self.tol:
+            return Verdict(True, worst)
+        viol = self.evaluator.violations(vals)  # which constraint: only for a failed point
         viol = np.where(np.isfinite(viol), viol, np.inf)
-        if viol.size and viol.max() > worst:
+        if viol.size and viol.max() > gap:
             i = int(np.argmax(viol))
-            worst, where = float(viol[i]), f"constraint {i} ({_short(self.problem.constraints[i])})"
-        ok = worst <= self.tol
-        return Verdict(ok, worst, "" if ok else f"{where} violated by {worst:.3g} (tolerance {self.tol:g})")
+            where = f"constraint {i} ({_short(self.problem.constraints[i])})"
+        return Verdict(False, worst, f"{where} violated by {worst:.3g} (tolerance {self.tol:g})")
 
     def cost(self, theta: Theta, z: np.ndarray, y: np.ndarray) -> float:
         """The objective's value at (z, y), from the user's expression."""
