@@ -276,3 +276,13 @@ def test_a_dask_cluster_labels_what_one_process_labels(tmp_path):
         )
     a, b = (pd.read_parquet(tmp_path / d / "train-0000.parquet") for d in ("one", "dask"))
     assert (a.status == b.status).all() and np.allclose(a.cost.fillna(0), b.cost.fillna(0), rtol=1e-12)
+
+
+def test_a_parameters_attributes_are_checked():
+    x = cp.Variable(2, name="x")
+    b = cp.Variable(2, boolean=True, name="b")
+    cap = cp.Parameter(2, nonneg=True, name="cap")
+    coco = CoCo(cp.Problem(cp.Minimize(cp.sum(x) - cp.sum(b)), [x >= -cap, x <= 3 * b]))
+    assert coco.check_theta({"cap": [1.0, 2.0]})["cap"].tolist() == [1.0, 2.0]
+    with pytest.raises(ValueError, match="cap.*attributes"):
+        coco.check_theta({"cap": [-1.0, 2.0]})
