@@ -522,7 +522,8 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument(
         "--system",
         default="free_flyer",
-        help="a registered system (default: the free-flyer), or path/to/module.py:NAME (a CoCo or a cvxpy problem)",
+        help="a registered system (default: the free-flyer), or path/to/module.py:NAME "
+        "(a CoCo or a cvxpy problem)",
     )
     s.add_argument("--model", type=Path, default=None, help="default: the system's committed CoCo model")
     s.add_argument(

@@ -12,7 +12,6 @@ import pytest
 cp = pytest.importorskip("cvxpy")
 
 from coco_core import CoCo  # noqa: E402
-from coco_core.cvx.compile import compile_problem  # noqa: E402
 from coco_core.cvx.evaluate import Evaluator  # noqa: E402
 from coco_core.cvx.system import CvxpySystem  # noqa: E402
 from coco_core.generic.micp import solve_micp  # noqa: E402
@@ -147,13 +146,18 @@ def test_what_the_standard_form_cannot_take_is_a_clear_error():
     p = cp.Parameter(3, name="p")
     q = cp.Parameter(name="q")
     _bad(lambda: cp.Problem(cp.Minimize(cp.sum(x)), [x >= cp.Parameter(3), x <= b]), "no name")
-    _bad(lambda: cp.Problem(cp.Minimize(cp.sum(x) + cp.sum(b)), [cp.multiply(p, x) <= 1, x >= -1]), "multiplies a variable")
+    _bad(
+        lambda: cp.Problem(cp.Minimize(cp.sum(x) + cp.sum(b)), [cp.multiply(p, x) <= 1, x >= -1]),
+        "multiplies a variable",
+    )
     _bad(lambda: cp.Problem(cp.Minimize(cp.sum(b)), [x == q * p, x <= b]), "not DPP")
     _bad(lambda: cp.Problem(cp.Minimize(cp.sum(x)), [x >= p, x <= cp.Variable(3, integer=True)]), "integer")
     _bad(lambda: cp.Problem(cp.Minimize(cp.sum(b)), [cp.square(x) >= p, x <= b]), "not convex")
     _bad(lambda: cp.Problem(cp.Minimize(cp.sum(x)), [x >= p]), "no boolean")
     _bad(lambda: cp.Problem(cp.Minimize(p @ b + cp.sum(x)), [x >= -1, x <= b]), "cost of a binary depends")
-    _bad(lambda: cp.Problem(cp.Minimize(cp.sum(x)), [x >= p, x <= b, x >= cp.Parameter(3, name="p")]), "unique")
+    _bad(
+        lambda: cp.Problem(cp.Minimize(cp.sum(x)), [x >= p, x <= b, x >= cp.Parameter(3, name="p")]), "unique"
+    )
     with pytest.raises(ValueError, match="cvxpy.Problem"):
         CoCo("minimise x")
     # a parameter in a matrix entry is named with its constraint
@@ -254,7 +258,16 @@ def test_the_cli_solves_a_problem_from_a_file(trained, tmp_path):
     assert main(args + ["--system", f"{mod}:problem", "--model", str(tmp_path / "model")]) == 0
     out = [json.loads(x) for x in (tmp_path / "out.jsonl").read_text().splitlines()]
     assert [o["status"] for o in out] == ["feasible", "error", "feasible"]
-    assert "x0" in out[1]["error"] and set(out[0]) >= {"cost", "x", "u", "d", "slack", "w", "time_s", "n_solves"}
+    assert "x0" in out[1]["error"] and set(out[0]) >= {
+        "cost",
+        "x",
+        "u",
+        "d",
+        "slack",
+        "w",
+        "time_s",
+        "n_solves",
+    }
     assert out[0]["cost"] == pytest.approx(coco.solve(thetas[0]).value, rel=1e-9)
     # the errors name what to fix, before anything is solved
     assert main(args + ["--system", f"{mod}:problem"]) == 2  # no --model

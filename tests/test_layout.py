@@ -14,7 +14,18 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "coco_core"
 #: the layers every system builds on: they may reach a system only through the registry
-GENERIC = ("generic", "cvx", "learn", "native", "systems.base", "systems", "status", "solvers", "checks", "files")
+GENERIC = (
+    "generic",
+    "cvx",
+    "learn",
+    "native",
+    "systems.base",
+    "systems",
+    "status",
+    "solvers",
+    "checks",
+    "files",
+)
 GENERIC += ("progress", "threads", "layout")
 #: documented public faces at the root that may serve one system (README: `from coco_core import
 #: FreeFlyerConfig, Scene`, `from coco_core.control import Controller`, `python -m coco_core solve`,

@@ -25,26 +25,44 @@ def label(coco, thetas: list[dict], data: Path, workers: int = 1) -> pd.DataFram
     from coco_core.generic.dataset import GROUND_TRUTH, generate, load_split
 
     listed = ListedSystem(coco.system, [coco.check_theta(t) for t in thetas])
-    generate(listed, data, "test", len(thetas), seed=0, shard_size=1000, settings=GROUND_TRUTH,
-             max_index=len(thetas), workers=workers)
+    generate(
+        listed,
+        data,
+        "test",
+        len(thetas),
+        seed=0,
+        shard_size=1000,
+        settings=GROUND_TRUTH,
+        max_index=len(thetas),
+        workers=workers,
+    )
     df, _ = load_split(data, "test")
     return df[["index", "status", "cost", "solve_time"]].sort_values("index").reset_index(drop=True)
 
 
-def run(coco, thetas: list[dict], truth: pd.DataFrame, budget: float, max_solves: int | None,
-        n_scip: int) -> pd.DataFrame:
-    """Per feasible θ: CoCo's answer and wall time; SCIP's wall time on the first ``n_scip``."""
+def run(
+    coco,
+    thetas: list[dict],
+    truth: pd.DataFrame,
+    budget: float,
+    max_solves: int | None,
+    n_scip: int,
+    settings: dict | None = None,
+) -> pd.DataFrame:
+    """Per feasible θ: CoCo's answer and wall time; SCIP's wall time on the first ``n_scip``
+    (``settings``: more online settings, see :meth:`coco_core.cvx.coco.CoCo.solver`)."""
+    settings = settings or {}
     from coco_core.generic.dataset import GROUND_TRUTH
     from coco_core.generic.micp import solve_micp
 
     feasible = truth[truth.status == "optimal"]
     rows = []
     first = coco.check_theta(thetas[int(feasible["index"].iloc[0])])
-    coco.solve(first, budget=budget, max_solves=max_solves)  # first-call costs, untimed
+    coco.solve(first, budget=budget, max_solves=max_solves, **settings)  # first-call costs, untimed
     for k, (i, j_star) in enumerate(zip(feasible["index"], feasible["cost"])):
         th = thetas[int(i)]
         t0 = time.perf_counter()
-        r = coco.solve(th, budget=budget, max_solves=max_solves)
+        r = coco.solve(th, budget=budget, max_solves=max_solves, **settings)
         wall = time.perf_counter() - t0
         ok = r.status == "feasible" and not r.late and wall <= budget
         row = {

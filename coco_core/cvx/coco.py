@@ -133,7 +133,10 @@ class CoCo:
         if not (isinstance(max_epochs, int) and max_epochs >= 1):
             raise ValueError(f"max_epochs must be an integer >= 1, got {max_epochs!r}")
         settings = TrainSettings(
-            hidden=tuple(int(h) for h in hidden), minutes=float(minutes), max_epochs=max_epochs, seed=int(seed)
+            hidden=tuple(int(h) for h in hidden),
+            minutes=float(minutes),
+            max_epochs=max_epochs,
+            seed=int(seed),
         )
         listed_thetas = self._thetas(thetas)  # every θ checked before anything is written
         X = np.stack([self.system.flat(t) for t in listed_thetas])
@@ -200,8 +203,10 @@ class CoCo:
         return self.report
 
     # ---- online
-    def solver(self, budget: float = 0.010, max_solves: int | None = None):
-        """The online solver for these settings (built once, then cached)."""
+    def solver(self, budget: float = 0.010, max_solves: int | None = None, **settings):
+        """The online solver for these settings (built once, then cached); ``settings``: more
+        fields of :class:`coco_core.online.search.OnlineSettings` (``best_of``,
+        ``stop_confidence``, ``extra_solves``, ...)."""
         from coco_core.generic.online import OnlineSolver, settings_for
 
         if self.ranker is None:
@@ -210,19 +215,25 @@ class CoCo:
             raise ValueError(f"budget must be a positive number of seconds, got {budget!r}")
         if max_solves is not None and not (isinstance(max_solves, int) and max_solves >= 1):
             raise ValueError(f"max_solves must be an integer >= 1, got {max_solves!r}")
-        key = (float(budget), max_solves)
+        key = (float(budget), max_solves, tuple(sorted(settings.items())))
         if key not in self._solvers:
-            changes = {"time_budget": float(budget)}
+            changes = {"time_budget": float(budget), **settings}
             if max_solves is not None:
                 changes["max_solves"] = max_solves
-            self._solvers[key] = OnlineSolver(self.system, self.ranker, settings_for(self.ranker, self.system, **changes))
+            self._solvers[key] = OnlineSolver(
+                self.system, self.ranker, settings_for(self.ranker, self.system, **changes)
+            )
         return self._solvers[key]
 
-    def solve(self, theta, budget: float = 0.010, max_solves: int | None = None) -> CoCoResult:
+    def solve(self, theta, budget: float = 0.010, max_solves: int | None = None, **settings) -> CoCoResult:
         """CoCo on one θ (a dict of parameter name -> value). A feasible answer is also left in
-        the problem's Variables (``x.value``), as ``problem.solve`` would."""
+        the problem's Variables (``x.value``), as ``problem.solve`` would. ``settings``: see
+        :meth:`solver`."""
         t0 = time.perf_counter()
-        solver = self.solver(budget, max_solves)
+        try:
+            solver = self.solver(budget, max_solves, **settings)
+        except TypeError as exc:  # an unknown setting
+            raise ValueError(f"unknown online setting: {exc}") from None
         th = self.check_theta(theta)
         a = solver.solve(th)
         if a.z is None:
@@ -276,4 +287,3 @@ class CoCo:
         coco.ranker = load_ranker(path / MODEL_FILE)
         coco.report = meta.get("report")
         return coco
-

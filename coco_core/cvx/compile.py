@@ -114,7 +114,9 @@ def check_problem(problem) -> None:
             raise ValueError(f"two Parameters are named {p.name()!r}: Parameter names must be unique")
         names[p.name()] = p
     if not problem.parameters():
-        raise ValueError("the problem has no Parameter: CoCo learns a map from parameter values to strategies")
+        raise ValueError(
+            "the problem has no Parameter: CoCo learns a map from parameter values to strategies"
+        )
     seen: dict[str, object] = {}
     for v in problem.variables():
         if v.attributes.get("integer"):
@@ -127,7 +129,9 @@ def check_problem(problem) -> None:
         seen[v.name()] = v
         for attr in ("PSD", "NSD", "symmetric", "diag", "hermitian", "complex", "imag", "sparsity"):
             if v.attributes.get(attr):
-                raise ValueError(f"variable {v.name()!r} has attribute {attr}, which the front door does not take")
+                raise ValueError(
+                    f"variable {v.name()!r} has attribute {attr}, which the front door does not take"
+                )
     if not any(v.attributes.get("boolean") for v in problem.variables()):
         raise ValueError("the problem has no boolean Variable: it is convex, solve it with cvxpy directly")
     if not problem.objective.is_dcp():
@@ -136,7 +140,9 @@ def check_problem(problem) -> None:
         if not c.is_dcp():
             raise ValueError(f"constraint {_label(c)} is not convex (DCP)")
     if not problem.objective.is_dcp(dpp=True):
-        raise ValueError(f"the objective {_label(problem.objective)} is not DPP: parameters must enter affinely")
+        raise ValueError(
+            f"the objective {_label(problem.objective)} is not DPP: parameters must enter affinely"
+        )
     for c in problem.constraints:
         if not c.is_dcp(dpp=True):
             raise ValueError(f"constraint {_label(c)} is not DPP: parameters must enter affinely")
@@ -316,7 +322,9 @@ def _compile(problem, params, pmap: ParamMap) -> Compiled:
         raise ValueError("the objective multiplies a binary by a continuous variable (a nonconvex term)")
     Pyy = P[np.ix_(y_cols, y_cols)]
     if np.any(Pyy - np.diag(np.diag(Pyy))):
-        raise ValueError("the objective multiplies two binaries (y_i y_j): write the product with a new binary")
+        raise ValueError(
+            "the objective multiplies two binaries (y_i y_j): write the product with a new binary"
+        )
     if np.any(Qm[y_cols]):
         j = int(np.flatnonzero(np.any(Qm[y_cols] != 0, axis=0))[0])
         raise ValueError(
@@ -346,7 +354,9 @@ def _compile(problem, params, pmap: ParamMap) -> Compiled:
     ineq = np.array(keep, int)
     if np.any(lb > ub + 1e-9 * np.maximum(1.0, np.abs(lb))):
         j = int(np.flatnonzero(lb > ub)[0])
-        raise ValueError(f"the bounds of a variable contradict each other ({lb[j]} > {ub[j]}): no θ is feasible")
+        raise ValueError(
+            f"the bounds of a variable contradict each other ({lb[j]} > {ub[j]}): no θ is feasible"
+        )
     ub = np.maximum(ub, lb)
 
     def part(rows, cols, sign=1.0):
@@ -533,10 +543,8 @@ def _soc_rows(con, first: int) -> list[np.ndarray]:
     m, k = X_shape
     cones = []
     for i in range(t_size):
-        if con.axis == 0:  # X is (n, k): cone i holds column i
-            xs = first + t_size + i * m + np.arange(m)
-        else:  # X is (k, n): cone i holds row i
-            xs = first + t_size + i + np.arange(k) * m
+        # axis 0: X is (n, k) and cone i holds column i; axis 1: X is (k, n), cone i row i
+        xs = first + t_size + (i * m + np.arange(m) if con.axis == 0 else i + np.arange(k) * m)
         cones.append(np.concatenate([[first + i], xs]))
     return cones
 
@@ -562,5 +570,7 @@ def _digest(c: Compiled) -> str:
     for m in (c.q, c.b_eq, c.b_in, *c.soc_g):
         put(m.v0), put(m.M)
     put(np.array([c.c.c0])), put(c.c.g), put(c.c.H)
-    h.update(repr((c.params.names, c.params.shapes, sorted((k, v[0]) for k, v in c.variables.items()))).encode())
+    h.update(
+        repr((c.params.names, c.params.shapes, sorted((k, v[0]) for k, v in c.variables.items()))).encode()
+    )
     return h.hexdigest()

@@ -58,7 +58,13 @@ class Plan:
         neg_of = {slot: args[0] for slot, (fn, _), args in self.steps if fn is operator.neg}
         dropped, steps = set(), []
         for slot, (fn, n), args in self.steps:
-            if fn is operator.add and n == 2 and args[1] in neg_of and uses.get(args[1]) == 1 and args[1] not in keep:
+            if (
+                fn is operator.add
+                and n == 2
+                and args[1] in neg_of
+                and uses.get(args[1]) == 1
+                and args[1] not in keep
+            ):
                 dropped.add(args[1])
                 steps.append((slot, (operator.sub, 2), [args[0], neg_of[args[1]]]))
             else:

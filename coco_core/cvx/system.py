@@ -2,9 +2,10 @@
 
 θ is the problem's Parameters by name. The standard form and the θ maps come from
 :func:`coco_core.cvx.compile.compile_problem`; the verifier does not read them: it puts the
-point into the user's own Variables and evaluates every constraint's residual as cvxpy's ``violation()`` defines it,
-with cvxpy's own atoms (:mod:`coco_core.cvx.evaluate`), and for each Variable's attributes
-the distance to its projection: a mistake in the extracted matrices cannot pass the check.
+point into the user's own Variables and evaluates every constraint's residual as cvxpy's
+``violation()`` defines it, with cvxpy's own atoms (:mod:`coco_core.cvx.evaluate`), and for
+each Variable's attributes the distance to its projection: a mistake in the extracted
+matrices cannot pass the check.
 The cost is the user's objective expression at the point.
 """
 
@@ -91,7 +92,9 @@ class CvxpySystem(System):
             v = out[p.name]
             proj = np.asarray(cp_p.project(v), float)
             if np.any(np.abs(proj - v) > 1e-12 * np.maximum(1.0, np.abs(v))):
-                raise ValueError(f"{p.name} = {v.tolist()} breaks the Parameter's attributes {cp_p.attributes}")
+                raise ValueError(
+                    f"{p.name} = {v.tolist()} breaks the Parameter's attributes {cp_p.attributes}"
+                )
         return out
 
     def features(self, theta: Theta) -> np.ndarray:
@@ -135,7 +138,9 @@ class CvxpySystem(System):
     def verify(self, theta: Theta, z: np.ndarray, y: np.ndarray) -> Verdict:
         y = np.asarray(y, float)
         if y.size and np.any((y != 0) & (y != 1)):
-            return Verdict(False, float(np.max(np.minimum(np.abs(y), np.abs(y - 1)))), "a binary is not 0 or 1")
+            return Verdict(
+                False, float(np.max(np.minimum(np.abs(y), np.abs(y - 1)))), "a binary is not 0 or 1"
+            )
         if not np.all(np.isfinite(z)):
             return Verdict(False, float("inf"), "the point has NaN or inf entries")
         vals, _, gap, where = self._point(theta, z, y)

@@ -298,10 +298,14 @@ def generate(
         raise ValueError(f"--workers must be >= 1, got {workers}")
     Path(out).mkdir(parents=True, exist_ok=True)
     with writer_lock(out):  # one writer per dataset folder
-        return _generate(system, out, split, n, seed, shard_size, settings, progress, max_index, workers, scheduler)
+        return _generate(
+            system, out, split, n, seed, shard_size, settings, progress, max_index, workers, scheduler
+        )
 
 
-def _generate(system, out, split, n, seed, shard_size, settings, progress, max_index, workers, scheduler) -> dict:
+def _generate(
+    system, out, split, n, seed, shard_size, settings, progress, max_index, workers, scheduler
+) -> dict:
     store = Store(out, system, settings, shard_size)
     before = json.dumps(store.manifest, sort_keys=True)
     d = store.split(Split(split, seed, n))

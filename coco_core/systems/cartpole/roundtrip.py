@@ -44,7 +44,13 @@ def _scip_stage(hand, mine, n: int, seed: int, gap: float, time_limit: float) ->
         th = hand.check_theta(hand.sample(seed, i))
         a = solve_micp(hand, th, settings)
         b = solve_micp(mine, {"x0": th["x0"]}, settings)
-        row = {"index": i, "status_hand": a.status, "status_cvxpy": b.status, "cost_hand": a.cost, "cost_cvxpy": b.cost}
+        row = {
+            "index": i,
+            "status_hand": a.status,
+            "status_cvxpy": b.status,
+            "cost_hand": a.cost,
+            "cost_cvxpy": b.cost,
+        }
         if a.z is not None and b.z is not None:
             # each optimum through the other system: its verifier and its cost
             row["hand_point_ok_in_cvxpy"] = mine.verify({"x0": th["x0"]}, a.z, a.y).ok
@@ -78,7 +84,9 @@ def _hand_ranker(hand, data: Path, n_train: int, settings, path: Path):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m coco_core.systems.cartpole.roundtrip", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m coco_core.systems.cartpole.roundtrip", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "cvxpy")
     ap.add_argument("--work", type=Path, default=ROOT / "build" / "roundtrip")
     ap.add_argument("--data", type=Path, default=ROOT / "data" / "cartpole")
@@ -91,7 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-solves", type=int, default=10)
     ap.add_argument("--budget-ms", type=float, default=10.0)
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--stages", nargs="+", default=["scip", "train", "online"], choices=["scip", "train", "online"])
+    ap.add_argument(
+        "--stages", nargs="+", default=["scip", "train", "online"], choices=["scip", "train", "online"]
+    )
     args = ap.parse_args(argv)
 
     from coco_core.threads import limit_threads
@@ -113,7 +123,9 @@ def main(argv: list[str] | None = None) -> int:
     seeds = {k: v["seed"] for k, v in manifest["splits"].items()}
     meta_path = args.out / "roundtrip.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    meta.update({"command": "python -m coco_core.systems.cartpole.roundtrip " + " ".join(argv or sys.argv[1:])})
+    meta.update(
+        {"command": "python -m coco_core.systems.cartpole.roundtrip " + " ".join(argv or sys.argv[1:])}
+    )
 
     if "scip" in args.stages:
         mine = CvxpySystem(problem)
@@ -133,7 +145,11 @@ def main(argv: list[str] | None = None) -> int:
             "within_1e-6": int((rel <= 1e-6).sum()),
             "hand_points_verified_by_cvxpy": int(both.hand_point_ok_in_cvxpy.sum()),
             "cvxpy_points_verified_by_hand": int(both.cvxpy_point_ok_in_hand.sum()),
-            "status_pairs": df.groupby(["status_hand", "status_cvxpy"]).size().rename("n").reset_index().to_dict("records"),
+            "status_pairs": df.groupby(["status_hand", "status_cvxpy"])
+            .size()
+            .rename("n")
+            .reset_index()
+            .to_dict("records"),
         }
         meta_path.write_text(json.dumps(meta, indent=1))
 
@@ -144,7 +160,11 @@ def main(argv: list[str] | None = None) -> int:
         thetas = [{"x0": hand.sample(seeds["train"], i)["x0"]} for i in range(args.n_train)]
         coco = CoCo(problem)
         report = coco.train(
-            thetas, data=args.work / f"data-{args.n_train}", workers=args.workers, minutes=args.minutes, seed=0
+            thetas,
+            data=args.work / f"data-{args.n_train}",
+            workers=args.workers,
+            minutes=args.minutes,
+            seed=0,
         )
         coco.save(model_dir)
         r = _hand_ranker(hand, args.data, args.n_train, settings, hand_path)
@@ -164,7 +184,9 @@ def main(argv: list[str] | None = None) -> int:
         hand_solver = OnlineSolver(
             hand,
             load_ranker(hand_path),
-            settings_for(load_ranker(hand_path), hand, max_solves=args.max_solves, time_budget=args.budget_ms / 1e3),
+            settings_for(
+                load_ranker(hand_path), hand, max_solves=args.max_solves, time_budget=args.budget_ms / 1e3
+            ),
         )
         test, _ = load_problems(args.data, "test", hand)
         n = min(args.n_test, len(test))
@@ -231,11 +253,11 @@ def main(argv: list[str] | None = None) -> int:
 def _machine() -> dict:
     import platform
 
-    cpu = ""
     try:
-        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        info = ""
+    cpu = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "")
     return {"cpu": cpu, "python": platform.python_version()}
 
 

@@ -1,11 +1,11 @@
 """The PWA hybrid MPC in cvxpy.
 
 x_{t+1} = A_1 x_t + B u_t when the first coordinate of x_t is >= 0, A_2 x_t + B u_t when it is
-<= 0, with A_i = 0.8 R(±π/3) (a contracting rotation by +60° or -60° degrees) and B = [0, 1]'.
+<= 0, with A_i = 0.8 R(±π/3) (a contracting rotation by +60° or -60°) and B = [0, 1]'.
 |u| <= 1 and |x_i| <= 10 at every knot; the cost is the sum of |x_{t+1}|² + ρ u_t² over the
-horizon, plus ``tie_break`` per step in mode 1. The mode of each step is a binary δ_t, written in mixed logical dynamical form: the
-jump w_t = δ_t (A_1 - A_2) x_t through four big-M rows, and the sign condition on x_t through
-two more. θ is the start x0.
+horizon, plus ``tie_break`` per step in mode 1. The mode of each step is a binary δ_t, written
+in mixed logical dynamical form: the jump w_t = δ_t (A_1 - A_2) x_t through four big-M rows,
+and the sign condition on x_t through two more. θ is the start x0.
 """
 
 from __future__ import annotations
