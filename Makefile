@@ -272,12 +272,17 @@ figures: notebooks
 # run) -> build/html/; check-html opens each page in a headless Chromium.
 # One nbconvert process for every page that is missing or older than its own notebook (~2 s
 # of start-up each saved); the pages are then touched, so none is older than any notebook.
+# The template coco_core/templates/coco is nbconvert's lab page with each figure's alternative
+# text on its <img> (the lab template drops it).
+NBCONVERT_HTML := $(PY) -m nbconvert --to html --log-level WARN \
+	--TemplateExporter.extra_template_basedirs=coco_core/templates --template coco
 html: $(HTML_PAGES)
-$(HTML_PAGES) &: $(NB_NAMES:%=$(NOTEBOOKS)/%.ipynb) | $(STAMP)
-	@stale="$$(for n in $(NB_NAMES); do [ $(HTML)/$$n.html -nt $(NOTEBOOKS)/$$n.ipynb ] || echo $(NOTEBOOKS)/$$n.ipynb; done)"; \
+$(HTML_PAGES) &: $(NB_NAMES:%=$(NOTEBOOKS)/%.ipynb) $(wildcard coco_core/templates/coco/*) | $(STAMP)
+	@stale="$$(for n in $(NB_NAMES); do [ $(HTML)/$$n.html -nt $(NOTEBOOKS)/$$n.ipynb ] \
+		&& [ $(HTML)/$$n.html -nt coco_core/templates/coco/index.html.j2 ] || echo $(NOTEBOOKS)/$$n.ipynb; done)"; \
 	if [ -n "$$stale" ]; then \
-		echo $(PY) -m nbconvert --to html --log-level WARN --output-dir $(HTML) $$stale; \
-		$(PY) -m nbconvert --to html --log-level WARN --output-dir $(HTML) $$stale || exit 1; \
+		echo $(NBCONVERT_HTML) --output-dir $(HTML) $$stale; \
+		$(NBCONVERT_HTML) --output-dir $(HTML) $$stale || exit 1; \
 	fi; touch $(HTML_PAGES)
 
 check-html: html

@@ -4,8 +4,10 @@ For each page: Chromium (headless) loads it with the network cut off (the pages 
 it: nbconvert embeds every figure as a data URI), a probe script counts the ``<img>`` elements
 and how many decoded to a non-empty bitmap, and a screenshot is taken in the same load (the
 probe's report is a hidden element, so the screenshot is the page's). A page passes when it
-holds as many images as its notebook has image outputs, all of them loaded, and the screenshot
-is not blank. Without a Chromium on PATH (or in ``$CHROMIUM``) the check is skipped with a
+holds as many images as its notebook has image outputs, all of them loaded, each with an
+alternative text that describes it (what ``coco_core.report.show`` writes; nbconvert's "No
+description has been provided" stand-in, an empty one or a file name fails), and the
+screenshot is not blank; the notebook's own image outputs must each carry that text too. Without a Chromium on PATH (or in ``$CHROMIUM``) the check is skipped with a
 message saying so, and exits 0; ``--require-browser`` makes that an error.
 """
 
@@ -22,6 +24,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+#: what nbconvert writes into an <img> that has no alternative text
+NBCONVERT_NO_ALT = "No description has been provided for this image"
 BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 IMAGE_TYPES = ("image/png", "image/jpeg", "image/svg+xml", "image/gif")
 MARK = "coco-image-check"
@@ -35,7 +39,8 @@ window.addEventListener("load", () => {{
   out.id = "{MARK}";
   out.hidden = true;
   out.textContent = JSON.stringify({{images: imgs.length, loaded: ok.length,
-    broken: imgs.filter(i => !ok.includes(i)).map(i => (i.src || "").slice(0, 60))}});
+    broken: imgs.filter(i => !ok.includes(i)).map(i => (i.src || "").slice(0, 60)),
+    alts: imgs.map(i => i.getAttribute("alt"))}});
   document.body.appendChild(out);
 }});
 </script>"""
@@ -109,6 +114,22 @@ def image_probe(browser: str, page: Path, workdir: Path, screenshot: Path | None
     raise RuntimeError(f"{page}: the page never finished loading (no probe report after 3 tries)")
 
 
+def alt_problems(alts: list[str | None], where: str) -> list[str]:
+    """One problem per image whose alternative text is missing or says nothing (``alts``: the
+    page's ``alt`` attributes, or a notebook's image outputs' texts, in order)."""
+    from coco_core.report import check_alt
+
+    problems = []
+    for k, alt in enumerate(alts):
+        try:
+            if alt is None or NBCONVERT_NO_ALT in alt:
+                raise ValueError("missing")
+            check_alt(alt)
+        except ValueError:
+            problems.append(f"image {k + 1} {where} has no alternative text describing it (alt={alt!r})")
+    return problems
+
+
 def blank_share(png: Path) -> float:
     """Share of the screenshot's pixels equal to its most common colour (1.0: blank)."""
     from PIL import Image
@@ -129,6 +150,11 @@ def check_page(browser: str, page: Path, notebook: Path | None, screenshot: Path
         problems.append(f"{probe['images']} images on the page, its notebook has {want} image outputs")
     if probe["images"] == 0:
         problems.append("no image on the page")
+    problems += alt_problems(probe.get("alts", []), "on the page")
+    if notebook is not None and notebook.exists():
+        from coco_core.report import image_alts
+
+        problems += alt_problems(image_alts(notebook), "in the notebook")
     if probe["loaded"] != probe["images"]:
         problems.append(f"{probe['images'] - probe['loaded']} image(s) did not load: {probe['broken']}")
     share = blank_share(screenshot)

@@ -58,38 +58,89 @@ def notebook_setup(profile: str) -> dict[str, Path]:
     return paths
 
 
-def show(fig, path: Path, dpi: int = 130, **savefig_kw) -> None:
+#: the shortest alternative text a figure may carry (a few words saying what it shows)
+MIN_ALT_WORDS = 6
+
+
+def check_alt(alt: str) -> str:
+    """``alt`` stripped, if it reads as a description (at least :data:`MIN_ALT_WORDS` words,
+    not a file name); a figure without one is an error, so none reaches the HTML pages bare."""
+    text = " ".join(str(alt or "").split())
+    if len(text.split()) < MIN_ALT_WORDS or text.lower().endswith((".png", ".gif", ".jpg", ".svg")):
+        raise ValueError(f"alternative text must describe the figure in words, got {alt!r}")
+    return text
+
+
+def show(fig, path: Path, alt: str, dpi: int = 130, **savefig_kw) -> None:
     """Save ``fig`` (a matplotlib figure, or anything with ``.figure``, e.g. a seaborn grid) to
-    ``path`` and display that very file inline when running in a kernel, so an executed notebook
-    holds the image the figures folder holds. The figure is closed afterwards (the inline
-    backend would otherwise show it a second time)."""
+    ``path`` and display that very file inline when running in a kernel, with ``alt`` (what the
+    figure shows, in words) as its alternative text, so an executed notebook holds the image the
+    figures folder holds. The figure is closed afterwards (the inline backend would otherwise
+    show it a second time)."""
     import matplotlib.pyplot as plt
 
+    alt = check_alt(alt)
     fig = getattr(fig, "figure", fig)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     savefig_kw.setdefault("bbox_inches", "tight")
     fig.savefig(path, dpi=dpi, **savefig_kw)
     plt.close(fig)
-    show_image(path)
+    show_image(path, alt)
 
 
-def show_image(path: Path) -> None:
-    """Display an image file (a PNG, or a GIF animation a notebook wrote) inline when running
-    in a kernel, so the executed notebook holds it. A GIF goes in as an HTML ``<img>`` (nbconvert's
+def image_bundle(path: Path, alt: str) -> tuple[dict, dict]:
+    """The display data and metadata of an image file with its alternative text. A PNG is an
+    ``image/png`` output whose metadata carries ``alt`` (the HTML template
+    ``coco_core/templates/coco`` writes it into the ``<img>``; Jupyter's own readers get it as
+    the output's ``text/plain``). A GIF goes in as an HTML ``<img>`` with its ``alt`` (nbconvert's
     HTML pages drop ``image/gif`` outputs)."""
+    import base64
+    import html
+
+    alt = check_alt(alt)
+    path = Path(path)
+    data = base64.b64encode(path.read_bytes()).decode()
+    if path.suffix.lower() == ".gif":
+        tag = f'<img src="data:image/gif;base64,{data}" alt="{html.escape(alt, quote=True)}">'
+        return {"text/html": tag, "text/plain": alt}, {}
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"{path}: only PNG and GIF figures are shown")
+    return {"image/png": data, "text/plain": alt}, {"image/png": {"alt": alt}}
+
+
+def show_image(path: Path, alt: str) -> None:
+    """Display an image file (a PNG, or a GIF animation a notebook wrote) inline, with ``alt``
+    as its alternative text, when running in a kernel, so the executed notebook holds it."""
+    alt = check_alt(alt)
     if _kernel() is None:
         return
-    from IPython.display import HTML, Image, display
+    from IPython.display import display
 
-    path = Path(path)
-    if path.suffix.lower() == ".gif":
-        import base64
+    data, metadata = image_bundle(path, alt)
+    display(data, raw=True, metadata=metadata)
 
-        data = base64.b64encode(path.read_bytes()).decode()
-        display(HTML(f'<img src="data:image/gif;base64,{data}" alt="{path.name}">'))
-    else:
-        display(Image(filename=str(path)))
+
+def image_alts(notebook: Path) -> list[str | None]:
+    """The alternative text of every image output of a notebook, in order (None: it has none).
+    An ``<img>`` in an HTML output (an animation) counts with its ``alt`` attribute."""
+    import re
+
+    nb = json.loads(Path(notebook).read_text())
+    alts = []
+    for cell in nb["cells"]:
+        for out in cell.get("outputs", []):
+            data = out.get("data", {})
+            for mime in ("image/png", "image/jpeg", "image/svg+xml", "image/gif"):
+                if mime in data:
+                    alts.append(out.get("metadata", {}).get(mime, {}).get("alt"))
+                    break
+            else:
+                html_text = "".join(data.get("text/html", ""))
+                for tag in re.findall(r"<img\b[^>]*>", html_text):
+                    found = re.search(r'\balt="([^"]*)"', tag)
+                    alts.append(found.group(1) if found else None)
+    return alts
 
 
 def clean_notebook(src: Path, dst: Path) -> None:

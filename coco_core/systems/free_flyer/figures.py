@@ -163,6 +163,22 @@ def figure2(per_problem: pd.DataFrame, cap_ms: float = 10.0):
     return fig
 
 
+def figure2_alt(per_problem: pd.DataFrame, cap_ms: float = 10.0) -> str:
+    """Alternative text of :func:`figure2`: what each panel shows, with panel (a)'s shares
+    read from the same per-problem table."""
+    df = per_problem
+    within = df["feasible"] & (df["time_total"] * 1e3 <= cap_ms)
+    share = within.groupby(df["method"], sort=False).mean()
+    bars = "; ".join(f"{m} {v:.1%}" for m, v in share.items())
+    return (
+        f"Figure 2, three panels, one row per method. (a) Bar chart of the share of the "
+        f"{df.groupby('method').size().max():,} test problems solved feasibly within {cap_ms:g} ms "
+        f"end to end: {bars}. (b) Box plots of the end-to-end wall time per problem on a log axis, "
+        f"with the {cap_ms:g} ms cap as a dashed line. (c) Box plots, on a log axis, of the cost "
+        "of each method's feasible solutions relative to the global optimum J/J* (1 is optimal)."
+    )
+
+
 def figure3(table: pd.DataFrame):
     """Share feasible within the cap against the number of obstacles, ours (solid) and the
     reference (dashed), per horizon; and a heat map of ours."""
@@ -192,6 +208,30 @@ def figure3(table: pd.DataFrame):
     axes[1].set(title="CoCo (CNN): share feasible within 10 ms")
     fig.tight_layout()
     return fig
+
+
+def figure3_alt(table: pd.DataFrame) -> str:
+    """Alternative text of :func:`figure3`, with each horizon's range read from ``table``."""
+    cnn = table[table["method"] == "CoCo (CNN)"]
+    lines = []
+    for steps, g in cnn.groupby("steps"):
+        g = g.sort_values("obstacles")
+        ref = ""
+        if steps in REFERENCE_GENERALIZATION.index:
+            r = REFERENCE_GENERALIZATION.loc[steps]
+            ref = f" (reference {r.iloc[0]:.3f} to {r.iloc[-1]:.3f})"
+        lines.append(
+            f"{steps} steps from {g['feasible_within_cap'].iloc[0]:.3f} at {g['obstacles'].iloc[0]} "
+            f"obstacles to {g['feasible_within_cap'].iloc[-1]:.3f} at {g['obstacles'].iloc[-1]}{ref}"
+        )
+    return (
+        "Figure 3, two panels. Left: line plot of the share of test problems CoCo's CNN, trained "
+        "on 8 obstacles, solves feasibly within 10 ms against the number of obstacles, one solid "
+        "line per horizon and the original authors' results dashed in the same colour: "
+        + "; ".join(lines)
+        + ". Right: the same shares of ours as an annotated heat map, horizons as rows and "
+        "obstacle counts as columns."
+    )
 
 
 def generalization_vs_reference(table: pd.DataFrame) -> pd.DataFrame:
