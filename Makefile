@@ -36,7 +36,7 @@ HORIZONS := $(if $(IS_PAPER),7 9 11,)
 STEPS ?= 7
 HORIZON_N ?= 33000
 HORIZON_MINUTES ?= 15
-NB_NAMES := 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop 06_cartpole 07_grasping 08_coverage
+NB_NAMES := 00_coco_on_one_problem 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop 06_cartpole 07_grasping 08_coverage
 
 # ---- File targets. A dataset is current when its manifest says complete (an interrupted
 # run is resumed); everything else when it is newer than its inputs.
@@ -55,7 +55,7 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening \
 	data audit \
-	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
+	train evaluate generalization horizon gen-cells notebooks walkthrough figures strategies ci-artifacts \
 	html check-html nbval test-notebooks test-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping FORCE
 # every file target is kept (none is an intermediate make may delete)
 .SECONDARY:
@@ -221,6 +221,8 @@ profile: env
 
 # ---- Notebooks: papermill into build/notebooks/<profile>/, then cleaned of run timestamps
 # into NOTEBOOKS (the paper's are executed in place under notebooks/ and committed).
+# 00 reads the committed paper data and CNN on every profile, and its stage times
+nb_inputs_00 := $(RESULTS)/walkthrough.json coco_core/systems/free_flyer/walkthrough.py
 nb_inputs_01 := $(DATA_DONE)
 nb_inputs_02 := $(MODEL_FILES)
 nb_inputs_03 := $(FIG2)
@@ -250,7 +252,7 @@ endif
 NBVAL_DIR = build/nbval/$(PROFILE)
 NBVAL_GROUPS := trained other
 NBVAL_trained := 01_dataset 02_training 03_figure2 04_figure3
-NBVAL_other := 05_closed_loop 06_cartpole 07_grasping 08_coverage
+NBVAL_other := 00_coco_on_one_problem 05_closed_loop 06_cartpole 07_grasping 08_coverage
 ifneq ($(sort $(foreach g,$(NBVAL_GROUPS),$(NBVAL_$(g)))),$(sort $(NB_NAMES)))
 $(error the nbval groups (NBVAL_<group>) must hold exactly the notebooks of NB_NAMES)
 endif
@@ -264,6 +266,14 @@ $(NBVAL_GROUPS:%=nbval-%): nbval-%: $$(addprefix $(NBVAL_DIR)/,$$(addsuffix .ipy
 		$$(call nb_inputs_of,$$(NBVAL_$$*)) | $(STAMP)
 	COCO_NOTEBOOK_PROFILE=$(PROFILE) $(PY) -m pytest -q --nbval-lax -p no:cacheprovider \
 		$(addprefix $(NBVAL_DIR)/,$(addsuffix .ipynb,$(NBVAL_$*)))
+
+# One Figure-2 test problem through every stage (notebook 00): which problem, and the median
+# time of each stage of CoCo's answer and of SCIP's (a few seconds; ci: fewer repeats).
+walkthrough: $(RESULTS)/walkthrough.json
+$(RESULTS)/walkthrough.json: data/paper/manifest.json models/paper/coco.metrics.json \
+		coco_core/systems/free_flyer/walkthrough.py | $(STAMP)
+	$(PY) -m coco_core.systems.free_flyer.walkthrough --data data/paper --model models/paper/coco.pt \
+		--repeats $(if $(IS_PAPER),200,20) --out $@
 
 figures: notebooks
 	@echo "figures in $(FIGURES)/, tables in $(RESULTS)/, executed notebooks in $(NOTEBOOKS)/"

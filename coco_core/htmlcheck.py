@@ -7,8 +7,9 @@ probe's report is a hidden element, so the screenshot is the page's). A page pas
 holds as many images as its notebook has image outputs, all of them loaded, each with an
 alternative text that describes it (what ``coco_core.report.show`` writes; nbconvert's "No
 description has been provided" stand-in, an empty one or a file name fails), and the
-screenshot is not blank; the notebook's own image outputs must each carry that text too. Without a Chromium on PATH (or in ``$CHROMIUM``) the check is skipped with a
-message saying so, and exits 0; ``--require-browser`` makes that an error.
+screenshot is not blank; the notebook's own image outputs must each carry that text too.
+Without a Chromium on PATH (or in ``$CHROMIUM``) the check is skipped with a message saying
+so, and exits 0; ``--require-browser`` makes that an error.
 """
 
 from __future__ import annotations

@@ -55,6 +55,51 @@ REFERENCE_GENERALIZATION = pd.DataFrame(
 )  # fmt: skip
 
 
+#: Original authors' Python notebook, the same benchmark (10,000 test problems): success share
+#: per method (their MICP solver capped at about 25 ms; their "success" is a feasible answer,
+#: timed as network plus solver-reported time).
+REFERENCE_FIGURE2 = pd.DataFrame(
+    [
+        {
+            "method": "SCIP (10 ms cap)",
+            "reference_method": "MICP solver (capped ~25 ms)",
+            "reference_success": 0.987,
+        },
+        {"method": "CoCo (CNN)", "reference_method": "CoCo", "reference_success": 0.919},
+        {"method": "Regression", "reference_method": "regression", "reference_success": 0.493},
+        {"method": "KNN", "reference_method": "KNN", "reference_success": 0.486},
+        {
+            "method": "Global classifier",
+            "reference_method": "global classifier (MLOPT)",
+            "reference_success": 0.082,
+        },
+    ]
+)
+
+#: Original authors' dataset (90,000 training problems): per-obstacle strategy classes (Python
+#: port; the Julia version had 516), distinct full 160-bit assignments, infeasible share of draws.
+REFERENCE_DATASET = {"per_obstacle_classes": 458, "global_classes": 67217, "infeasible_share": 0.10}
+
+
+def dataset_vs_reference(strategies: dict, summary: pd.DataFrame) -> pd.DataFrame:
+    """Our strategy counts and infeasible share (from :func:`strategy_report` and
+    :func:`dataset_summary`) beside the original authors'."""
+    train = summary.set_index("split").loc["train"]
+    ours = {
+        "per_obstacle_classes": strategies["per_obstacle_classes"],
+        "global_classes": strategies["global_classes"],
+        "infeasible_share": float(train["infeasible_share"]),
+    }
+    return pd.DataFrame({"ours": ours, "reference": REFERENCE_DATASET})
+
+
+def figure2_vs_reference(summary: pd.DataFrame) -> pd.DataFrame:
+    """Our share feasible within 10 ms beside the original authors' notebook's success share."""
+    ours = summary.set_index("method")["feasible_within_cap"]
+    ref = REFERENCE_FIGURE2.set_index("method")
+    return ref.assign(ours_feasible_within_10ms=ours.reindex(ref.index)).reset_index()
+
+
 def dataset_summary(root: Path) -> pd.DataFrame:
     """Counts by split and status, with solve-time quantiles, from the manifest and shards."""
     from coco_core.systems.free_flyer.data import load_rows
