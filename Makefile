@@ -55,7 +55,7 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening \
 	data audit \
-	train evaluate generalization horizon gen-cells notebooks walkthrough figures strategies ci-artifacts \
+	train evaluate generalization horizon gen-cells notebooks walkthrough check-reproduction reproduce-from-scratch figures strategies ci-artifacts \
 	html check-html nbval test-notebooks test-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping FORCE
 # every file target is kept (none is an intermediate make may delete)
 .SECONDARY:
@@ -266,6 +266,15 @@ $(NBVAL_GROUPS:%=nbval-%): nbval-%: $$(addprefix $(NBVAL_DIR)/,$$(addsuffix .ipy
 		$$(call nb_inputs_of,$$(NBVAL_$$*)) | $(STAMP)
 	COCO_NOTEBOOK_PROFILE=$(PROFILE) $(PY) -m pytest -q --nbval-lax -p no:cacheprovider \
 		$(addprefix $(NBVAL_DIR)/,$(addsuffix .ipynb,$(NBVAL_$*)))
+
+# ---- Reproduction on this machine. check-reproduction: REPRO_SAMPLE rows of every committed
+# dataset re-drawn from their seeds and re-solved with SCIP as generated, compared with the
+# committed labels -> results/reproduction/<cpu>.json (exit 1 on a status difference, a cost
+# beyond SCIP's gap + 1e-5, a strategy difference that is no tie, a problem that re-draws
+# differently).
+REPRO_SAMPLE ?= 20
+check-reproduction: | $(STAMP)
+	$(PY) -m coco_core.systems.free_flyer.reproduce --sample $(REPRO_SAMPLE) --seed 0 --out-dir results/reproduction
 
 # One Figure-2 test problem through every stage (notebook 00): which problem, and the median
 # time of each stage of CoCo's answer and of SCIP's (a few seconds; ci: fewer repeats).
