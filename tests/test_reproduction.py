@@ -1,0 +1,61 @@
+"""make check-reproduction: the comparison rules, and one committed dataset re-solved, as it is
+and with a solver that returns other costs (the check must catch that)."""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coco_core import reproduction as rep
+from coco_core.systems.free_flyer import reproduce
+
+ROOT = Path(__file__).resolve().parents[1]
+CELL = ROOT / "data" / "gen" / "steps5_obs6"
+
+
+def test_compare_row_rules():
+    same = rep.compare_row("optimal", 10.0, "optimal", 10.0 * (1 + 5e-7), gap=1e-6)
+    assert same["status_same"] and same["within_gap"] and same["within_tolerance"]
+    moved = rep.compare_row("optimal", 10.0, "optimal", 10.0 * (1 + 5e-6), gap=1e-6)
+    assert not moved["within_gap"] and moved["within_tolerance"]
+    far = rep.compare_row("optimal", 10.0, "optimal", 10.01, gap=1e-6)
+    assert not far["within_tolerance"]
+    flipped = rep.compare_row("optimal", 10.0, "infeasible", None, gap=1e-6)
+    assert not flipped["status_same"] and "cost_rel_diff" not in flipped
+    stale = rep.compare_row("error", None, "optimal", 3.0, gap=1e-6)
+    assert stale["stale_error"]
+    report = rep.summarize("x", [same, far, flipped, stale], gap=1e-6)
+    assert not report["ok"] and report["status_differences"] == [flipped]
+    assert report["costs_beyond_tolerance"] == [far] and report["stale_errors"] == [stale]
+    assert rep.summarize("x", [same, moved, stale], gap=1e-6)["ok"]
+
+
+def test_machine_slug_and_description():
+    assert rep.machine_slug("Intel(R) Xeon(R) Processor @ 2.20GHz") == "intel-xeon"
+    assert rep.machine_slug("AMD EPYC 7763 64-Core Processor") == "amd-epyc-7763-64-core"
+    m = rep.machine()
+    assert m["cpu"] and m["python"] and "pyscipopt" in m["libraries"]
+
+
+def test_sample_positions_are_seeded():
+    a, b = rep.sample_positions(1000, 20, 3), rep.sample_positions(1000, 20, 3)
+    assert np.array_equal(a, b) and len(set(a)) == 20
+    assert not np.array_equal(a, rep.sample_positions(1000, 20, 4))
+
+
+@pytest.mark.skipif(not CELL.is_dir(), reason="the committed Figure-3 cells are not here")
+def test_a_committed_cell_reproduces_and_a_changed_solver_is_caught(monkeypatch):
+    part = reproduce.check_dataset(CELL, sample=4, seed=0)
+    assert part["ok"] and part["problems_identical"] == part["problems_redrawn"] == 4
+    assert part["optimal_compared"] >= 1 and part["cost_rel_diff_max"] <= part["tolerance"]
+    real = reproduce.solve_micp
+
+    def off(config, scene, settings):
+        sol = real(config, scene, settings)
+        return dataclasses.replace(sol, cost=sol.cost * 1.001)  # 0.1 % away: far beyond the gap
+
+    monkeypatch.setattr(reproduce, "solve_micp", off)
+    bad = reproduce.check_dataset(CELL, sample=4, seed=0)
+    assert not bad["ok"] and len(bad["costs_beyond_tolerance"]) == part["optimal_compared"]
+    assert reproduce.failures({"datasets": [bad]})
