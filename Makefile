@@ -274,7 +274,16 @@ $(NBVAL_GROUPS:%=nbval-%): nbval-%: $$(addprefix $(NBVAL_DIR)/,$$(addsuffix .ipy
 # differently).
 REPRO_SAMPLE ?= 20
 check-reproduction: | $(STAMP)
-	$(PY) -m coco_core.systems.free_flyer.reproduce --sample $(REPRO_SAMPLE) --seed 0 --out-dir results/reproduction
+	$(PY) -m coco_core.systems.free_flyer.reproduce check --sample $(REPRO_SAMPLE) --seed 0 --out-dir results/reproduction
+# reproduce-from-scratch: data, every predictor, Figure 2 and the 5-step Figure-3 cells
+# regenerated into build/from-scratch/<SCALE>/ (the committed files are only read), then
+# results/reproduction/from_scratch.csv: each headline number committed beside regenerated, and
+# each stage's seconds. SCALE=ci (default): a smoke run of ~10 min; SCALE=paper: the paper's sizes
+# (~1.5 h on 2 cores: data ~26 min, training ~50 min, evaluation ~6 min, cells ~10 min).
+SCALE ?= ci
+reproduce-from-scratch: | $(STAMP)
+	$(PY) -m coco_core.systems.free_flyer.reproduce from-scratch --scale $(SCALE) --workers $(WORKERS) \
+		--out results/reproduction/from_scratch.csv
 
 # One Figure-2 test problem through every stage (notebook 00): which problem, and the median
 # time of each stage of CoCo's answer and of SCIP's (a few seconds; ci: fewer repeats).

@@ -189,17 +189,244 @@ def failures(report: dict) -> list[str]:
     return lines
 
 
+#: the sizes of a from-scratch run per scale: the profile of the training data, the CNN's and
+#: every predictor's training cap (minutes), the Figure-3 test cells (5 steps: feasible problems
+#: per cell, obstacle counts), as the Makefile's paper and ci profiles set them
+SCALES = {
+    "paper": {
+        "profile": "paper",
+        "train_minutes": 28,
+        "gen_n": 1000,
+        "gen_obstacles": (6, 7, 8, 9, 10, 11, 12),
+    },
+    "ci": {"profile": "ci", "train_minutes": 1, "gen_n": 40, "gen_obstacles": (6, 8, 12)},
+}
+#: Figure 2's headline columns, per method
+FIG2_COLUMNS = ("feasible_within_cap", "optimal_share_of_feasible", "cost_ratio_mean", "time_median_ms")
+
+
+def from_scratch_steps(scale: str, tree: Path, workers: int) -> list[tuple[str, list[str]]]:
+    """The commands of a from-scratch run, named by stage: the same module CLIs the Makefile
+    runs, every output under ``tree`` (data, models, cells, results)."""
+    s = SCALES[scale]
+    py = [sys.executable, "-m"]
+    data, models, gen, res = tree / "data", tree / "models", tree / "gen", tree / "results"
+    steps = [
+        (
+            "data",
+            [
+                *py,
+                "coco_core.systems.free_flyer.data",
+                "generate",
+                "--profile",
+                s["profile"],
+                "--out",
+                str(data),
+                "--workers",
+                str(workers),
+                "--no-progress",
+            ],
+        ),
+        (
+            "training",
+            [
+                *py,
+                "coco_core.systems.free_flyer.train",
+                "--data",
+                str(data),
+                "--model",
+                "all",
+                "--out",
+                str(models),
+                "--max-minutes",
+                str(s["train_minutes"]),
+                "--skip-existing",
+            ],
+        ),
+        (
+            "training (knn)",
+            [
+                *py,
+                "coco_core.systems.free_flyer.train",
+                "--data",
+                str(data),
+                "--model",
+                "knn",
+                "--out",
+                str(models),
+                "--max-minutes",
+                str(s["train_minutes"]),
+                "--skip-existing",
+            ],
+        ),
+        (
+            "figure 2",
+            [
+                *py,
+                "coco_core.systems.free_flyer.evaluate",
+                "--data",
+                str(data),
+                "--models",
+                str(models),
+                "--out",
+                str(res),
+            ],
+        ),
+    ]
+    for n in s["gen_obstacles"]:
+        steps.append(
+            (
+                f"cells ({n} obstacles)",
+                [
+                    *py,
+                    "coco_core.systems.free_flyer.data",
+                    "generate",
+                    "--profile",
+                    "gen",
+                    "--n",
+                    str(s["gen_n"]),
+                    "--steps",
+                    "5",
+                    "--obstacles",
+                    str(n),
+                    "--out",
+                    str(gen / f"steps5_obs{n}"),
+                    "--workers",
+                    str(workers),
+                    "--no-progress",
+                ],
+            )
+        )
+    steps.append(
+        (
+            "figure 3 (5 steps)",
+            [
+                *py,
+                "coco_core.systems.free_flyer.evaluate",
+                "--generalization",
+                str(gen),
+                "--out",
+                str(res),
+                "--model-dirs",
+                str(models),
+            ],
+        )
+    )
+    return steps
+
+
+def headline(results: Path, models: Path, data: Path) -> dict[str, float]:
+    """The headline numbers of one tree: Figure 2 per method, the 5-step Figure-3 cells, the
+    dataset's infeasible share and the CNN's validation top-1."""
+    import pandas as pd
+
+    from coco_core.systems.free_flyer.figures import dataset_summary
+
+    out = {}
+    fig2 = pd.read_csv(results / "fig2_summary.csv").set_index("method")
+    for method, row in fig2.iterrows():
+        for col in FIG2_COLUMNS:
+            out[f"figure 2 / {method} / {col}"] = float(row[col])
+    fig3 = pd.read_csv(results / "fig3_generalization.csv")
+    for _, row in fig3[(fig3["steps"] == 5) & (fig3["method"] == "CoCo (CNN)")].iterrows():
+        out[f"figure 3 / 5 steps, {int(row['obstacles'])} obstacles / feasible_within_cap"] = float(
+            row["feasible_within_cap"]
+        )
+    train = dataset_summary(data).set_index("split").loc["train"]
+    out["dataset / train / infeasible_share"] = float(train["infeasible_share"])
+    out["training / coco / val_top1"] = float(
+        json.loads((models / "coco.metrics.json").read_text())["val_top1"]
+    )
+    return out
+
+
+def from_scratch(scale: str, tree: Path, out_csv: Path, workers: int = 2):
+    """Regenerate data, models and Figures 2 and 3 (5 steps) into ``tree`` (never the committed
+    folders), then write ``out_csv``: every headline number committed beside regenerated, and the
+    seconds each stage took. The rows of other scales already in ``out_csv`` are kept."""
+    import subprocess
+
+    import pandas as pd
+
+    tree.mkdir(parents=True, exist_ok=True)
+    seconds = {}
+    for name, cmd in from_scratch_steps(scale, tree, workers):
+        print(f"== from scratch ({scale}): {name}: {' '.join(cmd[2:])}", flush=True)
+        t = time.perf_counter()
+        subprocess.run(cmd, check=True)
+        seconds[name] = time.perf_counter() - t
+    committed = headline(Path("results"), Path("models/paper"), Path("data/paper"))
+    regenerated = headline(tree / "results", tree / "models", tree / "data")
+    rows = [
+        {
+            "scale": scale,
+            "quantity": k,
+            "committed": committed.get(k),
+            "regenerated": v,
+            "difference": v - committed[k] if k in committed else None,
+            "seconds": None,
+        }
+        for k, v in regenerated.items()
+    ]
+    rows += [
+        {
+            "scale": scale,
+            "quantity": f"seconds / {k}",
+            "committed": None,
+            "regenerated": None,
+            "difference": None,
+            "seconds": v,
+        }
+        for k, v in seconds.items()
+    ]
+    rows.append(
+        {
+            "scale": scale,
+            "quantity": "seconds / total",
+            "committed": None,
+            "regenerated": None,
+            "difference": None,
+            "seconds": sum(seconds.values()),
+        }
+    )
+    table = pd.DataFrame(rows)
+    if out_csv.exists():
+        old = pd.read_csv(out_csv)
+        table = pd.concat([old[old["scale"] != scale], table], ignore_index=True)
+    out_csv.parent.mkdir(parents=True, exist_ok=True)
+    table.to_csv(out_csv, index=False)
+    return table
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
     ap = argparse.ArgumentParser(
         prog="python -m coco_core.systems.free_flyer.reproduce", description=__doc__.split("\n")[0]
     )
-    ap.add_argument("--data", type=Path, default=Path("data"))
-    ap.add_argument("--sample", type=int, default=20, help="rows re-solved per dataset (all splits together)")
-    ap.add_argument("--seed", type=int, default=0, help="the seed of the sample")
-    ap.add_argument("--out-dir", type=Path, default=Path("results/reproduction"))
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("check", help="re-solve a seeded sample of every committed dataset")
+    c.add_argument("--data", type=Path, default=Path("data"))
+    c.add_argument("--sample", type=int, default=20, help="rows re-solved per dataset (all splits together)")
+    c.add_argument("--seed", type=int, default=0, help="the seed of the sample")
+    c.add_argument("--out-dir", type=Path, default=Path("results/reproduction"))
+    f = sub.add_parser("from-scratch", help="data, training, Figures 2 and 3 (5 steps) in a separate tree")
+    f.add_argument("--scale", choices=sorted(SCALES), default="ci")
+    f.add_argument("--tree", type=Path, default=None, help="default: build/from-scratch/<scale>")
+    f.add_argument("--out", type=Path, default=Path("results/reproduction/from_scratch.csv"))
+    f.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
+    if args.cmd == "from-scratch":
+        tree = args.tree or Path("build/from-scratch") / args.scale
+        if tree.resolve() in {Path(p).resolve() for p in ("data", "models", "results", "figures", ".")}:
+            ap.error(f"--tree {tree} is a committed folder: a from-scratch run writes elsewhere")
+        table = from_scratch(args.scale, tree, args.out, args.workers)
+        print(table[table["scale"] == args.scale].to_string(index=False))
+        return 0
+    return check_main(args)
+
+
+def check_main(args) -> int:
     report = check_all(args.data, args.sample, args.seed)
     args.out_dir.mkdir(parents=True, exist_ok=True)
     out = args.out_dir / f"{rep.machine_slug(report['machine']['cpu'])}.json"
