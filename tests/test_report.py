@@ -61,9 +61,51 @@ def test_notebook_setup_refuses_another_profile_than_ci_asks(monkeypatch):
 def test_show_saves_and_closes(tmp_path):
     fig, ax = plt.subplots()
     ax.plot([0, 1], [1, 0])
-    report.show(fig, tmp_path / "sub" / "f.png", dpi=50)
+    report.show(
+        fig, tmp_path / "sub" / "f.png", "A falling line from the top left to the bottom right", dpi=50
+    )
     assert (tmp_path / "sub" / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not plt.fignum_exists(fig.number)
+
+
+@pytest.mark.parametrize("alt", [None, "", "a plot", "figures/fig2.png", "   "])
+def test_a_figure_without_a_description_is_refused(tmp_path, alt):
+    fig, _ = plt.subplots()
+    with pytest.raises(ValueError, match="alternative text"):
+        report.show(fig, tmp_path / "f.png", alt)
+    plt.close(fig)
+
+
+def test_image_bundle_carries_the_alt_text_for_png_and_gif(tmp_path):
+    from PIL import Image
+
+    alt = 'Two bars, "a" taller than b, on a white ground'
+    Image.new("RGB", (4, 4), "white").save(tmp_path / "a.png")
+    Image.new("RGB", (4, 4), "white").save(tmp_path / "a.gif")
+    data, meta = report.image_bundle(tmp_path / "a.png", alt)
+    assert meta == {"image/png": {"alt": alt}} and data["text/plain"] == alt
+    data, meta = report.image_bundle(tmp_path / "a.gif", alt)
+    assert 'alt="Two bars, &quot;a&quot; taller' in data["text/html"] and meta == {}
+
+
+def test_image_alts_reads_png_metadata_and_html_img(tmp_path):
+    outputs = [
+        {
+            "output_type": "display_data",
+            "data": {"image/png": "AAAA"},
+            "metadata": {"image/png": {"alt": "x y"}},
+        },
+        {"output_type": "display_data", "data": {"image/png": "AAAA"}, "metadata": {}},
+        {
+            "output_type": "display_data",
+            "data": {"text/html": '<img src="data:," alt="a robot moving between grey boxes to a star">'},
+        },
+    ]
+    path = tmp_path / "n.ipynb"
+    path.write_text(json.dumps(_notebook(outputs)))
+    assert report.image_alts(path) == ["x y", None, "a robot moving between grey boxes to a star"]
+    problems = htmlcheck.alt_problems(report.image_alts(path), "in the notebook")
+    assert len(problems) == 2  # "x y" is too short to describe anything, None is missing
 
 
 def _notebook(outputs):
@@ -160,7 +202,7 @@ def test_refit_outcome_ignores_only_wall_clock_measurements():
 
 
 @pytest.mark.skipif(htmlcheck.find_browser() is None, reason="no Chromium on PATH (apt-get install chromium)")
-def test_html_check_fails_a_page_with_a_broken_image_and_passes_a_good_one(tmp_path):
+def test_html_check_fails_a_broken_image_or_a_missing_alt_and_passes_a_good_page(tmp_path):
     import base64
     import io
 
@@ -171,7 +213,17 @@ def test_html_check_fails_a_page_with_a_broken_image_and_passes_a_good_one(tmp_p
     plt.close(fig)
     png = base64.b64encode(buf.getvalue()).decode()
     good, bad = tmp_path / "good.html", tmp_path / "bad.html"
-    good.write_text(f'<html><body><h1>title</h1><img src="data:image/png;base64,{png}"></body></html>')
+    alt = "A blue square with one diagonal line from corner to corner"
+    good.write_text(
+        f'<html><body><h1>title</h1><img src="data:image/png;base64,{png}" alt="{alt}"></body></html>'
+    )
+    no_alt = tmp_path / "no_alt.html"
+    no_alt.write_text(f'<html><body><h1>title</h1><img src="data:image/png;base64,{png}"></body></html>')
+    stand_in = tmp_path / "stand_in.html"
+    stand_in.write_text(
+        f'<html><body><img src="data:image/png;base64,{png}" '
+        f'alt="{htmlcheck.NBCONVERT_NO_ALT}"></body></html>'
+    )
     bad.write_text('<html><body><h1>title</h1><img src="data:image/png;base64,AAAA"></body></html>')
     blank = tmp_path / "blank.html"
     blank.write_text("<html><body></body></html>")
@@ -179,6 +231,9 @@ def test_html_check_fails_a_page_with_a_broken_image_and_passes_a_good_one(tmp_p
     work = tmp_path / "work"
     work.mkdir()
     assert htmlcheck.check_page(browser, good, None, tmp_path / "good.png", work) == []
+    for page in (no_alt, stand_in):
+        problems = htmlcheck.check_page(browser, page, None, tmp_path / "alt.png", work)
+        assert any("alternative text" in p for p in problems), page.name
     problems = htmlcheck.check_page(browser, bad, None, tmp_path / "bad.png", work)
     assert any("did not load" in p for p in problems)
     problems = htmlcheck.check_page(browser, blank, None, tmp_path / "blank.png", work)
