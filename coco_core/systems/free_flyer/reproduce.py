@@ -191,15 +191,16 @@ def failures(report: dict) -> list[str]:
 
 #: the sizes of a from-scratch run per scale: the profile of the training data, the CNN's and
 #: every predictor's training cap (minutes), the Figure-3 test cells (5 steps: feasible problems
-#: per cell, obstacle counts), as the Makefile's paper and ci profiles set them
+#: per cell, problems per shard, obstacle counts), as the Makefile's paper and ci profiles set them
 SCALES = {
     "paper": {
         "profile": "paper",
         "train_minutes": 28,
         "gen_n": 1000,
+        "gen_shard": 500,
         "gen_obstacles": (6, 7, 8, 9, 10, 11, 12),
     },
-    "ci": {"profile": "ci", "train_minutes": 1, "gen_n": 40, "gen_obstacles": (6, 8, 12)},
+    "ci": {"profile": "ci", "train_minutes": 1, "gen_n": 40, "gen_shard": 50, "gen_obstacles": (6, 8, 12)},
 }
 #: Figure 2's headline columns, per method
 FIG2_COLUMNS = ("feasible_within_cap", "optimal_share_of_feasible", "cost_ratio_mean", "time_median_ms")
@@ -285,6 +286,8 @@ def from_scratch_steps(scale: str, tree: Path, workers: int) -> list[tuple[str, 
                     "gen",
                     "--n",
                     str(s["gen_n"]),
+                    "--shard-size",
+                    str(s["gen_shard"]),
                     "--steps",
                     "5",
                     "--obstacles",
