@@ -36,7 +36,8 @@ HORIZONS := $(if $(IS_PAPER),7 9 11,)
 STEPS ?= 7
 HORIZON_N ?= 33000
 HORIZON_MINUTES ?= 15
-NB_NAMES := 00_coco_on_one_problem 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop 06_cartpole 07_grasping 08_coverage
+NB_NAMES := 00_coco_on_one_problem 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop 06_cartpole \
+	07_grasping 08_coverage 09_bring_your_own
 
 # ---- File targets. A dataset is current when its manifest says complete (an interrupted
 # run is resumed); everything else when it is newer than its inputs.
@@ -53,10 +54,11 @@ HORIZON_MODELS := $(HORIZONS:%=$(H_MODELS)/coco.metrics.json)
 NB_STAMPS := $(NB_NAMES:%=build/stamps/$(PROFILE)/%.done)
 HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
-.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening \
+.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening gurobi gurobi-tune fig2-gurobi \
 	data audit \
 	train evaluate generalization horizon gen-cells notebooks walkthrough check-reproduction reproduce-from-scratch figures strategies ci-artifacts \
-	html check-html nbval test-notebooks test-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping FORCE
+	html check-html nbval test-notebooks test-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping \
+	cvxpy-bench cvxpy-roundtrip cvxpy-pwa FORCE
 # every file target is kept (none is an intermediate make may delete)
 .SECONDARY:
 .SECONDEXPANSION:
@@ -191,11 +193,33 @@ bench-pinned: env
 bench-pinned-candidates: env
 	$(PY) -m coco_core.systems.free_flyer.bench pinned-candidates --n 1000 --out results/bench_pinned_candidates.csv
 
-# CoCo and tuned, uncapped SCIP (one thread) on the same 1,000 Figure-2 test problems in one
-# run, with the ratio of medians; resumes from results/bench_online_per_problem.csv (delete it
-# for a fresh run).
+# CoCo (hot loop; cold caches, 16 MiB written before each solve; through `python -m coco_core
+# solve`), tuned Gurobi (optional: `make gurobi`; skipped with the reason when absent) and tuned
+# SCIP, uncapped, one thread, on the same 1,000 Figure-2 test problems in one run, with the
+# ratios of medians and p99s; resumes from results/bench_online_per_problem.csv (delete it for
+# a fresh run).
 bench-online: env
 	$(PY) -m coco_core.systems.free_flyer.bench online --n 1000 --out results/bench_online.csv
+
+# ---- Optional: Gurobi, never in environment.lock (CI and `make test` do not need it; its
+# tests skip without it). The pip package's size-limited licence holds the Figure-2 MICP
+# (5 steps, 8 boxes) as one compact model (coco_core/systems/free_flyer/gurobi.py). Without
+# gurobipy, gurobi-tune and fig2-gurobi print why and do nothing.
+GUROBI_CHECK = $(PY) -m coco_core.systems.free_flyer.gurobi check
+gurobi: env
+	$(PY) -m pip install --quiet gurobipy==$$($(PY) -c \
+		'from coco_core.systems.free_flyer.gurobi import GUROBI_VERSION; print(GUROBI_VERSION)')
+	$(GUROBI_CHECK)
+# Gurobi's parameters, compared on 300 training problems (not the test problems the rows report)
+gurobi-tune: env
+	if $(GUROBI_CHECK); then \
+		$(PY) -m coco_core.systems.free_flyer.bench gurobi-tune --n 300 --out results/gurobi_tuning.csv; fi
+# Figure 2's table with the Gurobi rows (10 ms cap, and uncapped) beside CoCo (CNN), one run on
+# the 10,000 test problems -> results/fig2_gurobi_summary.csv (results/fig2_summary.csv stays)
+fig2-gurobi: env
+	if $(GUROBI_CHECK); then \
+		$(PY) -m coco_core.systems.free_flyer.evaluate --data data/paper --models models/paper \
+			--methods coco gurobi --extra-solves 0 --tag fig2_gurobi --out $(RESULTS); fi
 
 # CoCo's answers (no time budget) on the first 1,000 Figure-2 test problems against the
 # reference answers of the online path before the issue-16 cuts: same statuses, costs within
@@ -212,8 +236,9 @@ bench-ab: env
 	$(PY) -m coco_core.systems.free_flyer.bench ab --ref $(REF) --n 500 --out build/bench_ab.csv
 
 # CoCo's answer split into stages (load, render, network, solves, verify), median and p99, on
-# 1,000 Figure-2 test problems; once as the Makefile runs it (OMP_NUM_THREADS=1) and once with
-# the variable unset, which the library's own thread limit must make no slower.
+# 1,000 Figure-2 test problems, each solved in the hot loop and again with cold caches (16 MiB
+# written just before it); once as the Makefile runs it (OMP_NUM_THREADS=1) and once with the
+# variable unset, which the library's own thread limit must make no slower.
 profile: env
 	$(PY) -m coco_core.systems.free_flyer.bench profile --n 1000 --out results/profile_online.csv
 	env -u OMP_NUM_THREADS -u MKL_NUM_THREADS $(PY) -m coco_core.systems.free_flyer.bench profile --n 1000 \
@@ -229,6 +254,7 @@ nb_inputs_03 := $(FIG2)
 nb_inputs_04 := $(FIG3)
 nb_inputs_05 := $(RESULTS)/closed_loop.csv
 nb_inputs_08 := $(RESULTS)/coverage/summary.csv
+nb_inputs_09 := $(wildcard results/cvxpy/roundtrip.csv results/cvxpy/pwa.csv)  # read only; trains itself
 nb_inputs_06 = $(if $(IS_PAPER),$(CP_SUMMARY),)  # ci: the committed cart-pole results, read only
 nb_inputs_07 = $(if $(IS_PAPER),results/grasping/summary.csv,)  # ci: the committed grasping results
 # what the notebooks named in $(1) read (their nb_inputs_<number>)
@@ -252,7 +278,7 @@ endif
 NBVAL_DIR = build/nbval/$(PROFILE)
 NBVAL_GROUPS := trained other
 NBVAL_trained := 01_dataset 02_training 03_figure2 04_figure3
-NBVAL_other := 00_coco_on_one_problem 05_closed_loop 06_cartpole 07_grasping 08_coverage
+NBVAL_other := 00_coco_on_one_problem 05_closed_loop 06_cartpole 07_grasping 08_coverage 09_bring_your_own
 ifneq ($(sort $(foreach g,$(NBVAL_GROUPS),$(NBVAL_$(g)))),$(sort $(NB_NAMES)))
 $(error the nbval groups (NBVAL_<group>) must hold exactly the notebooks of NB_NAMES)
 endif
@@ -438,6 +464,18 @@ grasping: | $(STAMP)
 		--n-scip-capped $(GRASP_N_SCIP_CAPPED) --scip-cap $(GRASP_SCIP_CAP)
 results/grasping/summary.csv:
 	$(MAKE) --no-print-directory grasping
+
+# ---- The cvxpy front door (coco_core/cvx): the cart-pole restated in cvxpy against the
+# hand-written system (SCIP on 200 draws at a 1e-6 gap; both trained on the same 8,000 draws of
+# the training stream, the cvxpy one labelled again by SCIP through CoCo.train (~30 min on one
+# core); both timed on 1,000 test problems in one run), and the PWA hybrid MPC (3,000 training
+# draws, 1,000 held out, SCIP timed on 300) -> results/cvxpy/. Labels and models live under
+# build/ (resumable); a rerun re-measures the timings.
+cvxpy-bench: cvxpy-roundtrip cvxpy-pwa
+cvxpy-roundtrip: | $(STAMP)
+	$(PY) -m coco_core.systems.cartpole.roundtrip --out results/cvxpy --workers $(WORKERS)
+cvxpy-pwa: | $(STAMP)
+	$(PY) -m coco_core.systems.pwa.bench --out results/cvxpy --workers $(WORKERS)
 
 # sha256 sidecars (<file>.sha256) of the checkpoints under models/, checked at every load;
 # save() writes them for new checkpoints, this target for files put there by other means.
