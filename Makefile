@@ -36,8 +36,8 @@ HORIZONS := $(if $(IS_PAPER),7 9 11,)
 STEPS ?= 7
 HORIZON_N ?= 33000
 HORIZON_MINUTES ?= 15
-NB_NAMES := 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop 06_cartpole 07_grasping 08_coverage \
-	09_bring_your_own
+NB_NAMES := 00_coco_on_one_problem 01_dataset 02_training 03_figure2 04_figure3 05_closed_loop 06_cartpole \
+	07_grasping 08_coverage 09_bring_your_own
 
 # ---- File targets. A dataset is current when its manifest says complete (an interrupted
 # run is resumed); everything else when it is newer than its inputs.
@@ -56,7 +56,7 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening gurobi gurobi-tune fig2-gurobi \
 	data audit \
-	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
+	train evaluate generalization horizon gen-cells notebooks walkthrough check-reproduction reproduce-from-scratch figures strategies ci-artifacts \
 	html check-html nbval test-notebooks test-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping \
 	cvxpy-bench cvxpy-roundtrip cvxpy-pwa FORCE
 # every file target is kept (none is an intermediate make may delete)
@@ -246,6 +246,8 @@ profile: env
 
 # ---- Notebooks: papermill into build/notebooks/<profile>/, then cleaned of run timestamps
 # into NOTEBOOKS (the paper's are executed in place under notebooks/ and committed).
+# 00 reads the committed paper data and CNN on every profile, and its stage times
+nb_inputs_00 := $(RESULTS)/walkthrough.json coco_core/systems/free_flyer/walkthrough.py
 nb_inputs_01 := $(DATA_DONE)
 nb_inputs_02 := $(MODEL_FILES)
 nb_inputs_03 := $(FIG2)
@@ -276,7 +278,7 @@ endif
 NBVAL_DIR = build/nbval/$(PROFILE)
 NBVAL_GROUPS := trained other
 NBVAL_trained := 01_dataset 02_training 03_figure2 04_figure3
-NBVAL_other := 05_closed_loop 06_cartpole 07_grasping 08_coverage 09_bring_your_own
+NBVAL_other := 00_coco_on_one_problem 05_closed_loop 06_cartpole 07_grasping 08_coverage 09_bring_your_own
 ifneq ($(sort $(foreach g,$(NBVAL_GROUPS),$(NBVAL_$(g)))),$(sort $(NB_NAMES)))
 $(error the nbval groups (NBVAL_<group>) must hold exactly the notebooks of NB_NAMES)
 endif
@@ -291,6 +293,32 @@ $(NBVAL_GROUPS:%=nbval-%): nbval-%: $$(addprefix $(NBVAL_DIR)/,$$(addsuffix .ipy
 	COCO_NOTEBOOK_PROFILE=$(PROFILE) $(PY) -m pytest -q --nbval-lax -p no:cacheprovider \
 		$(addprefix $(NBVAL_DIR)/,$(addsuffix .ipynb,$(NBVAL_$*)))
 
+# ---- Reproduction on this machine. check-reproduction: REPRO_SAMPLE rows of every committed
+# dataset re-drawn from their seeds and re-solved with SCIP as generated, compared with the
+# committed labels -> results/reproduction/<cpu>.json (exit 1 on a status difference, a cost
+# beyond SCIP's gap + 1e-5, a strategy difference that is no tie, a problem that re-draws
+# differently).
+REPRO_SAMPLE ?= 20
+check-reproduction: | $(STAMP)
+	$(PY) -m coco_core.systems.free_flyer.reproduce check --sample $(REPRO_SAMPLE) --seed 0 --out-dir results/reproduction
+# reproduce-from-scratch: data, every predictor, Figure 2 and the 5-step Figure-3 cells
+# regenerated into build/from-scratch/<SCALE>/ (the committed files are only read), then
+# results/reproduction/from_scratch.csv: each headline number committed beside regenerated, and
+# each stage's seconds. SCALE=ci (default): a smoke run of ~10 min; SCALE=paper: the paper's sizes
+# (~1.5 h on 2 cores: data ~26 min, training ~50 min, evaluation ~6 min, cells ~10 min).
+SCALE ?= ci
+reproduce-from-scratch: | $(STAMP)
+	$(PY) -m coco_core.systems.free_flyer.reproduce from-scratch --scale $(SCALE) --workers $(WORKERS) \
+		--out results/reproduction/from_scratch.csv
+
+# One Figure-2 test problem through every stage (notebook 00): which problem, and the median
+# time of each stage of CoCo's answer and of SCIP's (a few seconds; ci: fewer repeats).
+walkthrough: $(RESULTS)/walkthrough.json
+$(RESULTS)/walkthrough.json: data/paper/manifest.json models/paper/coco.metrics.json \
+		coco_core/systems/free_flyer/walkthrough.py | $(STAMP)
+	$(PY) -m coco_core.systems.free_flyer.walkthrough --data data/paper --model models/paper/coco.pt \
+		--repeats $(if $(IS_PAPER),200,20) --out $@
+
 figures: notebooks
 	@echo "figures in $(FIGURES)/, tables in $(RESULTS)/, executed notebooks in $(NOTEBOOKS)/"
 
@@ -298,12 +326,17 @@ figures: notebooks
 # run) -> build/html/; check-html opens each page in a headless Chromium.
 # One nbconvert process for every page that is missing or older than its own notebook (~2 s
 # of start-up each saved); the pages are then touched, so none is older than any notebook.
+# The template coco_core/templates/coco is nbconvert's lab page with each figure's alternative
+# text on its <img> (the lab template drops it).
+NBCONVERT_HTML := $(PY) -m nbconvert --to html --log-level WARN \
+	--TemplateExporter.extra_template_basedirs=coco_core/templates --template coco
 html: $(HTML_PAGES)
-$(HTML_PAGES) &: $(NB_NAMES:%=$(NOTEBOOKS)/%.ipynb) | $(STAMP)
-	@stale="$$(for n in $(NB_NAMES); do [ $(HTML)/$$n.html -nt $(NOTEBOOKS)/$$n.ipynb ] || echo $(NOTEBOOKS)/$$n.ipynb; done)"; \
+$(HTML_PAGES) &: $(NB_NAMES:%=$(NOTEBOOKS)/%.ipynb) $(wildcard coco_core/templates/coco/*) | $(STAMP)
+	@stale="$$(for n in $(NB_NAMES); do [ $(HTML)/$$n.html -nt $(NOTEBOOKS)/$$n.ipynb ] \
+		&& [ $(HTML)/$$n.html -nt coco_core/templates/coco/index.html.j2 ] || echo $(NOTEBOOKS)/$$n.ipynb; done)"; \
 	if [ -n "$$stale" ]; then \
-		echo $(PY) -m nbconvert --to html --log-level WARN --output-dir $(HTML) $$stale; \
-		$(PY) -m nbconvert --to html --log-level WARN --output-dir $(HTML) $$stale || exit 1; \
+		echo $(NBCONVERT_HTML) --output-dir $(HTML) $$stale; \
+		$(NBCONVERT_HTML) --output-dir $(HTML) $$stale || exit 1; \
 	fi; touch $(HTML_PAGES)
 
 check-html: html
