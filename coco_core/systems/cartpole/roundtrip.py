@@ -9,7 +9,8 @@ resumable (the labels live in a dataset store, the models in ``--work``):
    by the other system's verifier and cost (the same point, the same problem).
 2. **Training.** The first ``--n-train`` draws of the hand-written training stream, labelled
    again through ``CoCo.train`` (SCIP on the cvxpy form); the hand-written classifier is
-   trained on the committed labels of the same draws, with the same settings.
+   trained on the committed labels of the same draws, with the same settings (bounded by
+   ``--max-epochs``, not by time, so that a busy machine trains both alike).
 3. **Online.** Both on the first ``--n-test`` problems of the committed test split, one after
    the other per problem in one process, one thread, the same budget and ``max_solves``:
    feasible share, optimal share (J <= (1 + 1e-3) J*), median and p99 of the wall time.
@@ -95,7 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scip-time-limit", type=float, default=20.0)
     ap.add_argument("--n-train", type=int, default=8000, help="draws of the training stream (seed 1)")
     ap.add_argument("--n-test", type=int, default=1000)
-    ap.add_argument("--minutes", type=float, default=2.0)
+    ap.add_argument("--minutes", type=float, default=60.0, help="a time limit out of reach: epochs bound it")
+    ap.add_argument("--max-epochs", type=int, default=400)
     ap.add_argument("--max-solves", type=int, default=10)
     ap.add_argument("--budget-ms", type=float, default=10.0)
     ap.add_argument("--workers", type=int, default=1)
@@ -153,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         }
         meta_path.write_text(json.dumps(meta, indent=1))
 
-    settings = TrainSettings(minutes=args.minutes, seed=0)
+    settings = TrainSettings(minutes=args.minutes, max_epochs=args.max_epochs, seed=0)
     model_dir = args.work / f"cvxpy-{args.n_train}"
     hand_path = args.work / f"hand-{args.n_train}.npz"
     if "train" in args.stages:
@@ -164,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
             data=args.work / f"data-{args.n_train}",
             workers=args.workers,
             minutes=args.minutes,
+            max_epochs=args.max_epochs,
             seed=0,
         )
         coco.save(model_dir)
