@@ -275,8 +275,8 @@ def _compile(problem, params, pmap: ParamMap) -> Compiled:
             socs.extend(_soc_rows(con, row))
         else:
             raise ValueError(
-                f"the problem needs a {type(con).__name__} cone: the standard form takes linear, "
-                "quadratic and second-order-cone constraints"
+                f"the problem needs a cone of type {type(con).__name__} (from a PSD, exponential or "
+                "power atom): the standard form takes linear, quadratic and second-order-cone constraints"
             )
         row += size
     if row != len(b0):

@@ -20,6 +20,7 @@ class Plan:
         self.steps: list[tuple] = []  # (out_slot, atom, arg_slots)
         self.leaves: list[tuple[int, str, str]] = []  # (slot, "var"|"param", name)
         self._slot_of: dict[int, int] = {}
+        self._compiled: list | None = None  # the steps flattened for run (after fuse)
 
     def add(self, expr) -> int:
         """The slot that will hold ``expr``'s value (built once per distinct node)."""
@@ -70,6 +71,7 @@ class Plan:
             else:
                 steps.append((slot, (fn, n), args))
         self.steps = [st for st in steps if st[0] not in dropped]
+        self._compiled = None
 
     def _new(self, value) -> int:
         self.slots.append(value)
@@ -79,11 +81,16 @@ class Plan:
         vals = list(self.slots)
         for slot, kind, name in self.leaves:
             vals[slot] = variables[name] if kind == "var" else params[name]
-        for slot, (fn, n), args in self.steps:
-            if n == 1:
-                vals[slot] = fn(vals[args[0]])
-            elif n == 2:
-                vals[slot] = fn(vals[args[0]], vals[args[1]])
+        if self._compiled is None:
+            self._compiled = [
+                (slot, fn, n, args[0] if args else 0, args[1] if n == 2 else 0, args)
+                for slot, (fn, n), args in self.steps
+            ]
+        for slot, fn, n, a0, a1, args in self._compiled:
+            if n == 2:
+                vals[slot] = fn(vals[a0], vals[a1])
+            elif n == 1:
+                vals[slot] = fn(vals[a0])
             else:
                 vals[slot] = fn([vals[a] for a in args])
         return vals
