@@ -21,8 +21,33 @@ state truly inside a box or beyond a bound): the input brakes toward rest (or, w
 straight is not verified safe, follows the first verified evasive manoeuvre), and
 ``info["safe"]`` says whether that continuation was verified.
 
+Status ``"recover"``: the measured state cannot be planned from (inside a box by at most
+``recovery_depth``, inside a face's path margin or the disturbance tightening, or a little beyond
+a bound); the controller picks a first input toward the nearest way out and plans from the
+state it leads to. The continuation is verified like any other, except that on its first
+segment the boxes the robot starts inside are *relaxed*: the path may stay inside them there,
+never deeper than it starts (``info["relaxed"]`` lists them). Deeper than ``recovery_depth``, or
+when no such exit exists: ``"stop"``.
+
+Goals: a goal inside a box or off the table is a ValueError. A goal-blind network (no goal
+input) was trained for one goal; :meth:`Controller.reset` and :meth:`Controller.update` refuse
+another unless ``allow_untrained_goal=True`` (the plans stay verified, their cost is not what
+the network learnt). :meth:`Controller.update` passes new boxes or a new goal mid-episode and
+keeps the last plan while it is still verified against the new boxes.
+
+Disturbance (``disturbance=(sigma_p, sigma_v)``, per-axis bounds): every box is grown by
+``sigma_p + sigma_v * dt`` for planning and for every check (constraint tightening, as in tube
+MPC). Guaranteed: if the true state differs from the measured one by at most the bound per axis
+(measurement error, or a disturbance added to the state before it is measured), the true path of
+every step whose input came from a ``planned`` or ``fallback`` continuation stays out of every
+box given by the user (the first segment's path moves by at most ``sigma_p + sigma_v * s`` over
+the step, s <= dt). Not guaranteed: that a verified continuation exists at the next step (the
+robot may need ``recover``, and ``stop`` remains possible), a ``recover`` step's true path (it
+starts inside the tightening), anything under a disturbance larger than declared, or reaching
+the goal.
+
 Tolerance: a measured state within :data:`STATE_TOL` (1e-6 m, m/s) of a face or a bound is
-accepted and projected onto it; further in is "stop". Threads: the forward pass runs on one
+accepted and projected onto it. Threads: the forward pass runs on one
 BLAS/torch thread (set here, whatever ``OMP_NUM_THREADS`` says). A Controller holds one
 episode's state: use one per thread (``step`` takes a lock, so sharing one is safe but serial).
 """
@@ -56,6 +81,23 @@ SNAP = 2e-3
 #: the path-safe CNN trained with coverage data and two DAgger rounds (``make coverage``)
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "path-cover" / "r2" / "coco.pt"
 STATE_FIELDS = ("p_x", "p_y", "v_x", "v_y")
+#: how deep inside a box (m) a measured position is still recovered from: the sampler's
+#: inflation of every box, so a state this deep is still outside the box it inflates
+RECOVERY_DEPTH = 0.025
+#: a recovery's first input aims this far (m) beyond the margin's face it exits through
+RECOVERY_CLEAR = 5e-4
+#: a plan's start may lie this far inside a pushed-out face (the solvers' START_TOL)
+START_SLACK = 1e-6
+#: the keyword arguments of :class:`Controller` (the rest of ``load``'s go to the online solver)
+CONTROLLER_OPTIONS = (
+    "budget",
+    "shift_strategy",
+    "guard",
+    "shift_at",
+    "recovery_depth",
+    "disturbance",
+    "allow_untrained_goal",
+)
 
 
 @dataclass
@@ -90,6 +132,7 @@ class CocoPlanner:
         self.predictor = predictor
         self.settings = OnlineSettings(**settings)
         self.solver = OnlineSolver(predictor, self.config, self.settings)
+        self.source: Path | None = None  # the checkpoint, when loaded from one
 
     def plan(self, scene: Scene, extra: tuple, budget: float, extra_at: int = 1) -> Plan:
         if budget != self.solver.settings.time_budget:
@@ -237,6 +280,158 @@ def _onto_faces(x: np.ndarray, boxes: np.ndarray, limit: float, rounds: int = 4)
     return (x, int(inside[0]), float(depth[inside[0]])) if inside.size else (x, None, 0.0)
 
 
+@dataclass(frozen=True)
+class Disturbance:
+    """A declared per-axis bound on how far the true state may differ from the measured one
+    (``sigma_p`` m on each position, ``sigma_v`` m/s on each velocity, per step). The boxes grow
+    by :meth:`margin` for planning and checking (see the module docstring for what it buys)."""
+
+    sigma_p: float = 0.0
+    sigma_v: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("sigma_p", "sigma_v"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"disturbance {name} must be a finite number >= 0, got {v!r}")
+
+    @classmethod
+    def of(cls, value) -> Disturbance:
+        """None, a Disturbance, or a pair (sigma_p, sigma_v)."""
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        try:
+            sigma_p, sigma_v = value
+        except (TypeError, ValueError) as exc:
+            raise ValueError(
+                f"disturbance must be (sigma_p [m], sigma_v [m/s]) or a Disturbance, got {value!r}"
+            ) from exc
+        return cls(float(sigma_p), float(sigma_v))
+
+    def margin(self, dt: float) -> float:
+        """How far the true path of one step can lie from the measured one, per axis (m)."""
+        return self.sigma_p + self.sigma_v * dt
+
+
+def grow(boxes: np.ndarray, by: float) -> np.ndarray:
+    """Boxes grown by ``by`` (m) on every side."""
+    return np.asarray(boxes, float).reshape(-1, 4) + by * np.array([-1.0, 1.0, -1.0, 1.0])
+
+
+def check_first_segment(
+    config: FreeFlyerConfig, boxes: np.ndarray, x0: np.ndarray, u0: np.ndarray, tol: float = SAFE_TOL
+) -> tuple[bool, str, list[int]]:
+    """A recovery's first step: input u0 from x0 (which may lie inside boxes or a little beyond
+    a bound). Checked: the input bound; the next knot within the table and velocity bounds; the
+    exact path out of every box x0 is not inside, and, for each box x0 *is* inside (relaxed),
+    never deeper than x0. Returns (ok, reason, relaxed boxes)."""
+    u0 = np.asarray(u0, float).reshape(1, 2)
+    if math.hypot(*u0[0]) > config.umax * (1 + 1e-9):
+        return False, "input beyond umax", []
+    x = rollout(config, x0, u0)
+    if np.any(x[1] < config.x_min - tol) or np.any(x[1] > config.x_max + tol):
+        return False, "next state beyond the table or velocity bounds", []
+    boxes = np.asarray(boxes, float).reshape(-1, 4)
+    if not len(boxes):
+        return True, "", []
+    start = face_distances(x0[:2], boxes).min(axis=1)
+    relaxed = np.flatnonzero(start > tol)
+    allowed = np.where(start > tol, start, 0.0) + tol
+    depth = path_depth(x, u0, config.dt, boxes)[0]
+    bad = np.flatnonzero(depth > allowed)
+    if bad.size:
+        j = int(bad[0])
+        return False, f"first segment enters box {j} by {depth[j]:.3g} m", []
+    return True, "", [int(j) for j in relaxed]
+
+
+def exit_inputs(config: FreeFlyerConfig, x: np.ndarray, zones: np.ndarray, clear: float) -> list[np.ndarray]:
+    """Candidate first inputs of a recovery, nearest way out first: for each face of each zone
+    (boxes, already pushed out by the planner's margin) the position lies inside, the input that
+    puts the next knot ``clear`` beyond that face, the other axis braked (or coasting); for a
+    velocity beyond its bound, the input that brings it back within, the other axis braked."""
+    c, dt = config, config.dt
+    out: list[np.ndarray] = []
+
+    def fit(a: int, ua: float) -> None:
+        b = 1 - a
+        if abs(ua) > c.umax:
+            return
+        room = math.sqrt(max(c.umax**2 - ua * ua, 0.0))
+        for ub in (float(np.clip(-x[2 + b] / dt, -room, room)), 0.0):
+            u = np.zeros(2)
+            u[a], u[b] = ua, ub
+            if not any(np.allclose(u, w) for w in out):
+                out.append(u)
+
+    zones = np.asarray(zones, float).reshape(-1, 4)
+    if len(zones):
+        d = face_distances(x[:2], zones)  # (n, 4)
+        order = np.argsort(d, axis=None)
+        for flat in order:
+            j, f = divmod(int(flat), 4)
+            if d[j].min() <= 0:
+                continue  # not inside this zone
+            a, sign = f // 2, (-1.0 if f % 2 == 0 else 1.0)  # left/below: move down the axis
+            target = zones[j, f] + sign * clear
+            fit(a, 2.0 * (target - x[a] - x[2 + a] * dt) / (dt * dt))
+    for a in (0, 1):
+        over = abs(x[2 + a]) - c.vel_max
+        if over > 0:
+            fit(a, (math.copysign(c.vel_max * (1 - 1e-3), x[2 + a]) - x[2 + a]) / dt)
+    return out
+
+
+def trained_goal(planner) -> tuple[np.ndarray | None, str]:
+    """The one goal a planner's network was trained for, or None when it takes any goal (a
+    solver, a network with a goal input, or a ranker without trained hyperparameters), and where
+    that comes from (for error messages).
+
+    A goal-blind network (the predictors' ``goal_input`` hyperparameter absent or false) was
+    trained on the goals of its training data: the sampler fixes them at the config's goal
+    unless ``SamplerConfig.random_goal``. The training datasets are read from the checkpoint's
+    metrics file, when there is one; a goal-blind model trained on random goals has no trained
+    goal (every goal is untrained)."""
+    predictor = getattr(planner, "predictor", None)
+    if predictor is None:
+        return None, ""
+    hparams = getattr(predictor, "hparams", None)
+    if not isinstance(hparams, dict) or hparams.get("goal_input"):
+        return None, ""  # goal-aware, or not a trained predictor (a test oracle: taken on trust)
+    source = getattr(planner, "source", None)
+    goal = np.asarray(predictor.config.goal, float)
+    how = f"its network has no goal input: it was trained for the fixed goal {goal.tolist()}"
+    if source is not None:
+        metrics = Path(source).with_name(Path(source).name.replace(".pt", ".metrics.json"))
+        random = _training_random_goal(metrics)
+        if random:
+            return np.full(
+                4, np.nan
+            ), f"its network has no goal input, and its data ({metrics}) had random goals"
+        if random is False:
+            how += " (its training data: SamplerConfig.random_goal = False)"
+    return goal, how
+
+
+def _training_random_goal(metrics: Path) -> bool | None:
+    """Whether any training dataset of a checkpoint had random goals (None: unknown)."""
+    import json
+
+    try:
+        meta = json.loads(metrics.read_text())
+        root = metrics.resolve().parents[len(Path(meta["checkpoint"]).parts) - 1]
+        datas = {meta["data"], *(m["data"] for m in meta.get("mix") or [])}
+        flags = []
+        for d in datas:
+            manifest = json.loads((root / d / "manifest.json").read_text())
+            flags.append(bool(manifest.get("sampler", {}).get("random_goal", False)))
+    except (OSError, KeyError, ValueError, TypeError, IndexError):
+        return None
+    return any(flags)
+
+
 class Controller:
     """The receding-horizon controller; see the module docstring for statuses and guarantees.
 
@@ -246,7 +441,11 @@ class Controller:
     and the robot keeps an old plan's faces (measured in closed loop: far fewer episodes reach
     the goal), so by default it comes after the network's top candidate. ``guard``: "path"
     checks every continuation along the continuous path, "knots" at the knots only (the paper's
-    formulation, for comparisons).
+    formulation, for comparisons). ``recovery_depth``: how deep (m) inside a box a measured
+    position may be and still be recovered from (None: never recover, stop as before the
+    recovery existed). ``disturbance``: a declared bound (sigma_p, sigma_v), see
+    :class:`Disturbance`. ``allow_untrained_goal``: accept goals a goal-blind network was not
+    trained for.
     """
 
     def __init__(
@@ -256,6 +455,9 @@ class Controller:
         shift_strategy: bool = True,
         guard: str = "path",
         shift_at: int = 1,
+        recovery_depth: float | None = RECOVERY_DEPTH,
+        disturbance=None,
+        allow_untrained_goal: bool = False,
     ):
         if not (isinstance(shift_at, (int, np.integer)) and not isinstance(shift_at, bool) and shift_at >= 0):
             raise ValueError(f"shift_at must be an integer >= 0, got {shift_at!r}")
@@ -266,8 +468,23 @@ class Controller:
             )
         if not (isinstance(budget, (int, float)) and math.isfinite(budget) and budget > 0):
             raise ValueError(f"budget must be a positive number of seconds, got {budget!r}")
+        if recovery_depth is not None and (
+            isinstance(recovery_depth, bool)
+            or not isinstance(recovery_depth, (int, float))
+            or not (math.isfinite(recovery_depth) and recovery_depth >= 0)
+        ):
+            raise ValueError(
+                f"recovery_depth must be None or a number of metres >= 0, got {recovery_depth!r}"
+            )
+        if not isinstance(allow_untrained_goal, bool):
+            raise ValueError(f"allow_untrained_goal must be True or False, got {allow_untrained_goal!r}")
         self.planner, self.config = planner, planner.config
         self.budget, self.shift_strategy, self.guard = float(budget), bool(shift_strategy), guard
+        self.recovery_depth = None if recovery_depth is None else float(recovery_depth)
+        self.disturbance = Disturbance.of(disturbance)
+        self.tightening = self.disturbance.margin(self.config.dt)
+        self.allow_untrained_goal = allow_untrained_goal
+        self.trained_goal, self._trained_how = trained_goal(planner)
         self._lock = threading.Lock()
         self._boxes: np.ndarray | None = None
         self._warmed: set[int] = set()
@@ -284,30 +501,121 @@ class Controller:
                 f"model {path} not found: pass the path of a checkpoint (models/*/coco.pt)"
             )
         predictor = load_predictor(path)
-        settings = {
-            k: options.pop(k)
-            for k in list(options)
-            if k not in ("budget", "shift_strategy", "guard", "shift_at")
-        }
-        return cls(CocoPlanner(predictor, **settings), **options)
+        settings = {k: options.pop(k) for k in list(options) if k not in CONTROLLER_OPTIONS}
+        planner = CocoPlanner(predictor, **settings)
+        planner.source = path
+        return cls(planner, **options)
 
-    def reset(self, obstacles, goal=None) -> None:
-        """A new episode: boxes ``[[x_min, x_max, y_min, y_max], ...]`` and the goal state (4,)
-        (default: the config's goal)."""
+    # -- the episode -----------------------------------------------------------------------------
+
+    def _goal_of(self, goal, boxes: np.ndarray, allow: bool | None) -> np.ndarray:
+        """A validated goal state (4,): on the table, within the velocity bounds, in no box, and
+        one the network was trained for (unless allowed)."""
         c = self.config
         goal = c.goal if goal is None else np.asarray(goal, dtype=float)
         if goal.shape == (2,):  # a position: at rest there
             goal = np.r_[goal, 0.0, 0.0]
-        probe = Scene(np.r_[-1e6, -1e6, 0.0, 0.0], goal, obstacles)  # validates shapes and boxes
-        if np.any(probe.xg < c.x_min - STATE_TOL) or np.any(probe.xg > c.x_max + STATE_TOL):
-            raise ValueError(f"goal {probe.xg.tolist()} is outside the table or velocity bounds")
+        probe = Scene(np.r_[-1e6, -1e6, 0.0, 0.0], goal, boxes)  # validates shapes and boxes
+        xg = probe.xg
+        if np.any(xg < c.x_min - STATE_TOL) or np.any(xg > c.x_max + STATE_TOL):
+            raise ValueError(
+                f"goal {xg.tolist()} is outside the table [0, {c.pos_max[0]}] x [0, {c.pos_max[1]}] "
+                f"or the velocity bounds (|v| <= {c.vel_max}): pass a goal on the table"
+            )
+        if len(probe.boxes):
+            depth = face_distances(xg[:2], probe.boxes).min(axis=1)
+            j = int(np.argmax(depth))
+            if depth[j] > STATE_TOL:
+                raise ValueError(
+                    f"goal position {xg[:2].tolist()} is inside box {j} {probe.boxes[j].tolist()} by "
+                    f"{depth[j]:.3g} m: pass a goal outside every box"
+                )
+        xg = np.clip(xg, c.x_min, c.x_max)
+        allow = self.allow_untrained_goal if allow is None else allow
+        if (
+            self.trained_goal is not None
+            and not allow
+            and not np.allclose(xg, self.trained_goal, rtol=0.0, atol=STATE_TOL)
+        ):
+            raise ValueError(
+                f"goal {xg.tolist()} is not the goal this model was trained for: {self._trained_how}. "
+                "Its plans toward another goal are verified but not what it learnt: pass "
+                "allow_untrained_goal=True to accept that, or load a model trained with random goals"
+            )
+        return xg
+
+    def _boxes_of(self, obstacles) -> np.ndarray:
+        return Scene(np.r_[-1e6, -1e6, 0.0, 0.0], np.zeros(4), obstacles).boxes
+
+    def reset(self, obstacles, goal=None, allow_untrained_goal: bool | None = None) -> None:
+        """A new episode: boxes ``[[x_min, x_max, y_min, y_max], ...]`` and the goal state (4,)
+        or position (2,) (default: the config's goal). The last plan is dropped."""
+        boxes = self._boxes_of(obstacles)
+        xg = self._goal_of(goal, boxes, allow_untrained_goal)
         with self._lock:
-            self._boxes, self._goal = probe.boxes, np.clip(probe.xg, c.x_min, c.x_max)
+            self._set_boxes(boxes)
+            self._goal = xg
             self._plan_x = self._plan_u = self._plan_y = None
             self._k = 0  # steps of the current plan already applied
-            n = len(self._boxes)
-            if n not in self._warmed:
-                self._warm(n)
+            self._y_at = 0  # the plan step the strategy's first segment belongs to
+
+    def update(self, obstacles=None, goal=None, allow_untrained_goal: bool | None = None) -> dict:
+        """Mid-episode: new boxes and/or a new goal (None keeps the current ones). The last plan
+        is kept while its remaining continuation, from where it expects the robot next, is
+        still verified against the new boxes; its strategy is re-derived for them. Returns
+        ``{"plan_kept": bool, "reason": str}``."""
+        if self._boxes is None:
+            raise RuntimeError("call reset(obstacles=..., goal=...) before update(...)")
+        boxes = self._boxes if obstacles is None else self._boxes_of(obstacles)
+        xg = self._goal_of(self._goal if goal is None else goal, boxes, allow_untrained_goal)
+        with self._lock:
+            same = obstacles is None or (
+                boxes.shape == self._boxes.shape and np.array_equal(boxes, self._boxes)
+            )
+            self._goal = xg
+            if same:
+                return {"plan_kept": self._plan_u is not None, "reason": ""}
+            self._set_boxes(boxes)
+            if self._plan_u is None:
+                return {"plan_kept": False, "reason": "no plan to keep"}
+            k = self._k + 1  # the knot the robot is expected at when the next step comes
+            if k >= len(self._plan_x):
+                k = len(self._plan_x) - 1
+            ok, why, x_all, _ = check_continuation(
+                self.config, self._pboxes, self._plan_x[k], self._plan_u[k:], continuous=self.guard == "path"
+            )
+            if not ok:
+                self._plan_x = self._plan_u = self._plan_y = None
+                self._k = self._y_at = 0
+                return {
+                    "plan_kept": False,
+                    "reason": f"the last plan is not safe against the new boxes: {why}",
+                }
+            self._plan_y, self._y_at = self._strategy_of(x_all), k
+            return {"plan_kept": True, "reason": ""}
+
+    def _strategy_of(self, x: np.ndarray) -> np.ndarray | None:
+        """The pinned binaries a trajectory's knots (from its first) satisfy against the
+        planning boxes: per box and segment the faces it breaks are relaxed; None when some
+        segment breaks all four (no strategy of the path-safe problem holds it)."""
+        from coco_core.systems.free_flyer.strategies import violated_faces
+
+        c = self.config
+        x = np.asarray(x, float)
+        if len(x) < 2 or not len(self._pboxes):
+            return None
+        knots = np.vstack([x, np.repeat(x[-1:], max(c.n_knots - len(x), 0), axis=0)])[: c.n_knots]
+        y = violated_faces(knots, self._pboxes, config=c)  # (n_boxes, N, 4)
+        if y.all(axis=-1).any():
+            return None
+        return y.astype(np.int8)
+
+    def _set_boxes(self, boxes: np.ndarray) -> None:
+        self._boxes = boxes
+        self._pboxes = grow(boxes, self.tightening) if self.tightening else boxes
+        n = len(boxes)
+        if n not in self._warmed:
+            self._warm(n)
 
     def _warm(self, n: int) -> None:
         """Build the per-size problems and run the network once, outside any timed step."""
@@ -334,27 +642,55 @@ class Controller:
             )
         return arr
 
-    def _accept(self, x: np.ndarray) -> tuple[np.ndarray | None, str]:
-        """Project a state within STATE_TOL of a bound or face onto it; None if truly outside."""
+    def _accept(self, x: np.ndarray) -> tuple[np.ndarray | None, str, str]:
+        """Classify a measured state: (state, reason, kind). ``kind``: "plan" (within
+        STATE_TOL of the bounds and of every box, projected onto them), "recover" (recoverable:
+        inside a box by at most recovery_depth, or beyond a bound by at most what one step's
+        thrust undoes), "stop" (state None)."""
         c = self.config
         off = np.maximum(c.x_min - x, x - c.x_max)
         if np.any(off > STATE_TOL):
             i = int(np.argmax(off))
-            return None, f"{STATE_FIELDS[i]} = {x[i]} is beyond its bound by {off[i]:.3g}"
-        x, j, depth = _onto_faces(np.clip(x, c.x_min, c.x_max), self._boxes, STATE_TOL)
+            why = f"{STATE_FIELDS[i]} = {x[i]} is beyond its bound by {off[i]:.3g}"
+            depth_ok = self.recovery_depth is not None and np.all(off[:2] <= self.recovery_depth + STATE_TOL)
+            if not (depth_ok and np.all(off[2:] <= c.umax * c.dt)):
+                return None, why, "stop"
+            kind, xs = "recover", x
+        else:
+            kind, xs = "plan", np.clip(x, c.x_min, c.x_max)
+        xs, j, depth = _onto_faces(xs, self._boxes, STATE_TOL)
         if j is not None:
-            return None, f"the position {x[:2].tolist()} is inside box {j} by {depth:.3g} m"
-        return x, ""
+            why = f"the position {xs[:2].tolist()} is inside box {j} by {depth:.3g} m"
+            deepest = face_distances(xs[:2], self._boxes).min(axis=1).max()
+            if self.recovery_depth is None or deepest > self.recovery_depth:
+                return None, why, "stop"
+            return xs, why, "recover"
+        if kind == "recover":
+            return xs, why, kind
+        return xs, "", "plan"
+
+    def _zones(self) -> np.ndarray:
+        """The planning boxes pushed out by the path-safe margin: a plan's start must be outside."""
+        return grow(self._pboxes, self.config.path_margin)
 
     def _snapped(self, x: np.ndarray) -> np.ndarray:
         """The state to plan from: for the path-safe problem, a position up to SNAP inside a
         box's pushed-out margin moves onto the margin's nearest face (the first segment could
         not hold any face of that box otherwise)."""
         m = self.config.path_margin
-        if not m or not len(self._boxes):
+        if (not m and not self.tightening) or not len(self._boxes):
             return x
-        pushed = self._boxes + m * np.array([-1.0, 1.0, -1.0, 1.0])
-        return np.clip(_onto_faces(x, pushed, SNAP)[0], self.config.x_min, self.config.x_max)
+        return np.clip(_onto_faces(x, self._zones(), SNAP)[0], self.config.x_min, self.config.x_max)
+
+    def _plannable(self, x: np.ndarray) -> bool:
+        """Can the planner start from x (after snapping)? Outside every zone, within bounds."""
+        c = self.config
+        if np.any(x < c.x_min - STATE_TOL) or np.any(x > c.x_max + STATE_TOL):
+            return False
+        if not len(self._boxes):
+            return True
+        p = self._snapped(np.clip(x, c.x_min, c.x_max))
+        return bool(face_distances(p[:2], self._zones()).min(axis=1).max() <= START_SLACK)
 
     def step(self, x) -> tuple[np.ndarray, dict]:
         """The input for measured state x, and ``info``: status, time_s, plan, n_solves, ..."""
@@ -377,7 +713,7 @@ class Controller:
         if np.all(np.isfinite(x)):
             xc = np.clip(x, c.x_min, c.x_max)
             path = self.guard == "path"
-            ok, why, x_all, u_all = check_continuation(c, self._boxes, xc, tail, continuous=path)
+            ok, why, x_all, u_all = check_continuation(c, self._pboxes, xc, tail, continuous=path)
             if ok:
                 plan = (x_all, u_all)
             elif len(tail):
@@ -386,7 +722,7 @@ class Controller:
                 for k, turn in itertools.product((1, 2), turns):
                     a = back + math.pi * turn
                     seq = np.tile([c.umax * math.cos(a), c.umax * math.sin(a)], (k, 1))
-                    good, _, x_all, u_all = check_continuation(c, self._boxes, xc, seq, continuous=path)
+                    good, _, x_all, u_all = check_continuation(c, self._pboxes, xc, seq, continuous=path)
                     if good:
                         u, how, ok, plan = u_all[0], "evade", True, (x_all, u_all)
                         break
@@ -394,56 +730,141 @@ class Controller:
                 reason = f"{reason}; braking not verified: {why}"
         # a verified stop is followed like a plan while no new plan comes (no strategy to shift)
         self._plan_x, self._plan_u = plan if plan is not None else (None, None)
-        self._plan_y, self._k = None, 0
+        self._plan_y, self._k, self._y_at = None, 0, 0
         info = {"status": "stop", "reason": reason, "safe": bool(ok), "manoeuvre": how, "plan": plan}
         return np.array(u, float), {**info, "n_solves": 0}
 
+    def _shifted(self, ahead: int = 1) -> np.ndarray | None:
+        """The last plan's strategy moved to start ``ahead`` steps after the step now due."""
+        if not self.shift_strategy or self._plan_y is None:
+            return None
+        c = self.config
+        y = np.asarray(self._plan_y).reshape(len(self._pboxes), c.n_steps, -1)
+        k = min(max(self._k + ahead - self._y_at, 0), c.n_steps)
+        return np.concatenate([y[:, k:], np.repeat(y[:, -1:], k, axis=1)], axis=1).astype(np.int8)
+
+    def _follow(self, xa: np.ndarray, info: dict) -> tuple[np.ndarray, dict] | None:
+        """The rest of the last verified plan, re-checked from the measured state, or None."""
+        if self._plan_u is None:
+            return None
+        rest = self._plan_u[self._k + 1 :]
+        ok, why, x_all, u_all = check_continuation(
+            self.config, self._pboxes, xa, rest, continuous=self.guard == "path"
+        )
+        if not ok:
+            info["fallback_rejected"] = why
+            return None
+        self._k += 1
+        u = u_all[0] if len(u_all) else np.zeros(2)
+        info.update(status="fallback", plan=(x_all, u_all), safe=True)
+        return np.array(u, float), info
+
     def _step(self, x: np.ndarray, t0: float) -> tuple[np.ndarray, dict]:
         c = self.config
-        xa, why = self._accept(x)
+        xa, why, kind = self._accept(x)
         if xa is None:
             return self._brake(x, why, t0)
-        scene = Scene(self._snapped(xa), self._goal, self._boxes, c)
-        extra = ()
-        shifted = None
-        if self.shift_strategy and self._plan_y is not None:
-            y = np.asarray(self._plan_y).reshape(len(self._boxes), c.n_steps, -1)
-            k = min(self._k + 1, c.n_steps)
-            shifted = np.concatenate([y[:, k:], np.repeat(y[:, -1:], k, axis=1)], axis=1)
-            extra = (shifted.astype(np.int8),)
-        left = self.budget - (time.perf_counter() - t0)
-        plan = self.planner.plan(scene, extra, max(left, 1e-6), self.shift_at) if left > 0 else Plan(False)
-        late = time.perf_counter() - t0 > self.budget
-        info = {"n_solves": plan.n_solves, "planner": plan.info, "late": late}
-        if plan.ok and not late:
-            ok, why = True, ""
-            ok, why, x_all, u_all = check_continuation(
-                c, self._boxes, xa, plan.u, continuous=self.guard == "path"
+        info: dict = {"n_solves": 0, "late": False}
+        if kind == "plan" and self._plannable(xa):
+            scene = Scene(self._snapped(xa), self._goal, self._pboxes, c)
+            shifted = self._shifted()
+            extra = () if shifted is None else (shifted,)
+            left = self.budget - (time.perf_counter() - t0)
+            plan = (
+                self.planner.plan(scene, extra, max(left, 1e-6), self.shift_at) if left > 0 else Plan(False)
             )
-            if ok:
-                n = len(plan.u)
-                self._plan_x, self._plan_u, self._plan_y, self._k = x_all[: n + 1], u_all[:n], plan.y, 0
-                info.update(status="planned", plan=(self._plan_x, self._plan_u), safe=True)
-                info["shifted"] = (
-                    shifted is not None
-                    and plan.y is not None
-                    and np.array_equal(np.asarray(plan.y).ravel(), shifted.ravel())
+            late = time.perf_counter() - t0 > self.budget
+            info = {"n_solves": plan.n_solves, "planner": plan.info, "late": late}
+            if plan.ok and not late:
+                ok, why_not, x_all, u_all = check_continuation(
+                    c, self._pboxes, xa, plan.u, continuous=self.guard == "path"
                 )
-                return np.array(u_all[0], float), info
-            info["rejected"] = why
+                if ok:
+                    n = len(plan.u)
+                    self._plan_x, self._plan_u, self._plan_y = x_all[: n + 1], u_all[:n], plan.y
+                    self._k = self._y_at = 0
+                    info.update(status="planned", plan=(self._plan_x, self._plan_u), safe=True)
+                    info["shifted"] = (
+                        shifted is not None
+                        and plan.y is not None
+                        and np.array_equal(np.asarray(plan.y).ravel(), shifted.ravel())
+                    )
+                    return np.array(u_all[0], float), info
+                info["rejected"] = why_not
+        elif kind == "plan":
+            why = "the position lies within a box's planning margin"
+            kind = "recover"
         # no new plan: follow the last verified one from where the robot is
-        if self._plan_u is not None:
-            rest = self._plan_u[self._k + 1 :]
-            ok, why, x_all, u_all = check_continuation(
-                c, self._boxes, xa, rest, continuous=self.guard == "path"
-            )
-            if ok:
-                self._k += 1
-                u = u_all[0] if len(u_all) else np.zeros(2)
-                info.update(status="fallback", plan=(x_all, u_all), safe=True)
-                return np.array(u, float), info
-            u, stop = self._brake(xa, f"the last plan is no longer safe: {why}", t0)
-        else:
-            u, stop = self._brake(xa, "no verified plan yet", t0)
+        followed = self._follow(xa, info)
+        if followed is not None:
+            return followed
+        if kind == "recover" and self.recovery_depth is not None:
+            got = self._recover(xa, why, t0, info)
+            if got is not None:
+                return got
+        reason = "no verified plan yet" if self._plan_u is None else "the last plan is no longer safe"
+        if "fallback_rejected" in info:
+            reason += f": {info['fallback_rejected']}"
+        if kind == "recover" and self.recovery_depth is not None:
+            reason = f"{why}; no verified way out"
+        u, stop = self._brake(xa, reason, t0)
         stop.update({k: v for k, v in info.items() if k not in stop})
         return u, stop
+
+    def _recover(self, x: np.ndarray, why: str, t0: float, info: dict) -> tuple[np.ndarray, dict] | None:
+        """Plan from a state that cannot be planned from: a first input toward the nearest way
+        out (see :func:`exit_inputs`), checked by :func:`check_first_segment`, then the
+        planner's plan from where it leads (or, failing that, braking), verified as any
+        continuation. None when no candidate passes."""
+        c = self.config
+        path = self.guard == "path"
+        first = None  # the first exit whose "exit, then brake" is verified
+        for u0 in exit_inputs(c, x, self._zones(), RECOVERY_CLEAR):
+            ok, _, relaxed = check_first_segment(c, self._pboxes, x, u0)
+            if not ok:
+                continue
+            x1 = rollout(c, x, u0[None])[-1]
+            if not self._plannable(x1):
+                continue
+            left = self.budget - (time.perf_counter() - t0)
+            if left <= 0:
+                break
+            shifted = self._shifted(ahead=2)
+            extra = () if shifted is None else (shifted,)
+            x1s = np.clip(x1, c.x_min, c.x_max)
+            plan = self.planner.plan(
+                Scene(self._snapped(x1s), self._goal, self._pboxes, c), extra, left, self.shift_at
+            )
+            info["n_solves"] = info.get("n_solves", 0) + plan.n_solves
+            late = time.perf_counter() - t0 > self.budget
+            if plan.ok and not late:
+                ok, _, x_all, u_all = check_continuation(c, self._pboxes, x1s, plan.u, continuous=path)
+                if ok and np.allclose(x1s, x1, rtol=0, atol=SAFE_TOL):
+                    n = len(plan.u)
+                    self._plan_x = np.vstack([x[None], x_all[: n + 1]])
+                    self._plan_u = np.vstack([u0[None], u_all[:n]])
+                    self._plan_y, self._k, self._y_at = plan.y, 0, 1
+                    return self._recovered(u0, why, relaxed, info, True)
+            if first is None:
+                ok, _, x_all, u_all = check_continuation(
+                    c, self._pboxes, x1s, np.zeros((0, 2)), continuous=path
+                )
+                if ok and np.allclose(x1s, x1, rtol=0, atol=SAFE_TOL):
+                    first = (u0, relaxed, x_all, u_all)
+        if first is None:
+            return None
+        u0, relaxed, x_all, u_all = first
+        self._plan_x, self._plan_u = np.vstack([x[None], x_all]), np.vstack([u0[None], u_all])
+        self._plan_y, self._k, self._y_at = None, 0, 0
+        return self._recovered(u0, why, relaxed, info, False)
+
+    def _recovered(self, u0, why: str, relaxed: list[int], info: dict, planned: bool):
+        info.update(
+            status="recover",
+            reason=why,
+            relaxed=relaxed,
+            safe=True,
+            planned=planned,
+            plan=(self._plan_x, self._plan_u),
+        )
+        return np.array(u0, float), info

@@ -284,7 +284,7 @@ def test_noise_and_tolerances():
     for x in ([box[0] + 1e-9, 0.8, -0.05, 0.0], [0.5, 0.3, REST.vel_max + 1e-8, 0.0]):
         ctl.reset(obstacles=scene.boxes, goal=scene.xg)
         u, info = ctl.step(x)
-        assert info["status"] in ("planned", "stop") and np.all(np.isfinite(u))
+        assert info["status"] in ("planned", "recover", "stop") and np.all(np.isfinite(u))
         assert "inside" not in info.get("reason", "") and "beyond its bound" not in info.get("reason", "")
 
 
@@ -372,9 +372,10 @@ def test_a_start_inside_the_path_margin_is_planned_from_its_face(monkeypatch):
 
     scene = small_scene()
     x0 = np.array([scene.boxes[0, 0] - REST.path_margin + 1e-3, 0.8, 0.0, 0.05])
-    for snap, want in ((0.0, "stop"), (control.SNAP, "planned")):
+    cases = ((0.0, None, "stop"), (0.0, control.RECOVERY_DEPTH, "recover"), (control.SNAP, 0.0, "planned"))
+    for snap, depth, want in cases:
         monkeypatch.setattr(control, "SNAP", snap)
-        ctl = Controller(ScipPlanner(REST, capped=False), budget=60.0)
+        ctl = Controller(ScipPlanner(REST, capped=False), budget=60.0, recovery_depth=depth)
         ctl.reset(obstacles=scene.boxes, goal=scene.xg)
         u, info = ctl.step(x0)
         assert info["status"] == want
