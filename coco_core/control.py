@@ -321,12 +321,18 @@ def grow(boxes: np.ndarray, by: float) -> np.ndarray:
 
 
 def check_first_segment(
-    config: FreeFlyerConfig, boxes: np.ndarray, x0: np.ndarray, u0: np.ndarray, tol: float = SAFE_TOL
+    config: FreeFlyerConfig,
+    boxes: np.ndarray,
+    x0: np.ndarray,
+    u0: np.ndarray,
+    depth_limit: float = 0.0,
+    tol: float = SAFE_TOL,
 ) -> tuple[bool, str, list[int]]:
     """A recovery's first step: input u0 from x0 (which may lie inside boxes or a little beyond
     a bound). Checked: the input bound; the next knot within the table and velocity bounds; the
     exact path out of every box x0 is not inside, and, for each box x0 *is* inside (relaxed),
-    never deeper than x0. Returns (ok, reason, relaxed boxes)."""
+    never deeper than x0 or ``depth_limit``, whichever is deeper (a robot moving inward
+    cannot help going deeper first). Returns (ok, reason, relaxed boxes)."""
     u0 = np.asarray(u0, float).reshape(1, 2)
     if math.hypot(*u0[0]) > config.umax * (1 + 1e-9):
         return False, "input beyond umax", []
@@ -338,7 +344,7 @@ def check_first_segment(
         return True, "", []
     start = face_distances(x0[:2], boxes).min(axis=1)
     relaxed = np.flatnonzero(start > tol)
-    allowed = np.where(start > tol, start, 0.0) + tol
+    allowed = np.where(start > tol, np.maximum(start, depth_limit), 0.0) + tol
     depth = path_depth(x, u0, config.dt, boxes)[0]
     bad = np.flatnonzero(depth > allowed)
     if bad.size:
@@ -351,7 +357,8 @@ def exit_inputs(config: FreeFlyerConfig, x: np.ndarray, zones: np.ndarray, clear
     """Candidate first inputs of a recovery, nearest way out first: for each face of each zone
     (boxes, already pushed out by the planner's margin) the position lies inside, the input that
     puts the next knot ``clear`` beyond that face, the other axis braked (or coasting); for a
-    velocity beyond its bound, the input that brings it back within, the other axis braked."""
+    velocity beyond its bound, the input that brings it back within, the other axis braked;
+    last, full thrust out through each face (exits that take more than one step)."""
     c, dt = config, config.dt
     out: list[np.ndarray] = []
 
@@ -366,6 +373,7 @@ def exit_inputs(config: FreeFlyerConfig, x: np.ndarray, zones: np.ndarray, clear
             if not any(np.allclose(u, w) for w in out):
                 out.append(u)
 
+    full: list[np.ndarray] = []  # full thrust out through each face, for exits over several steps
     zones = np.asarray(zones, float).reshape(-1, 4)
     if len(zones):
         d = face_distances(x[:2], zones)  # (n, 4)
@@ -377,11 +385,12 @@ def exit_inputs(config: FreeFlyerConfig, x: np.ndarray, zones: np.ndarray, clear
             a, sign = f // 2, (-1.0 if f % 2 == 0 else 1.0)  # left/below: move down the axis
             target = zones[j, f] + sign * clear
             fit(a, 2.0 * (target - x[a] - x[2 + a] * dt) / (dt * dt))
+            full.append(np.eye(2)[a] * sign * c.umax)
     for a in (0, 1):
         over = abs(x[2 + a]) - c.vel_max
         if over > 0:
             fit(a, (math.copysign(c.vel_max * (1 - 1e-3), x[2 + a]) - x[2 + a]) / dt)
-    return out
+    return out + [u for u in full if not any(np.allclose(u, w) for w in out)]
 
 
 def trained_goal(planner) -> tuple[np.ndarray | None, str]:
@@ -508,9 +517,9 @@ class Controller:
 
     # -- the episode -----------------------------------------------------------------------------
 
-    def _goal_of(self, goal, boxes: np.ndarray, allow: bool | None) -> np.ndarray:
-        """A validated goal state (4,): on the table, within the velocity bounds, in no box, and
-        one the network was trained for (unless allowed)."""
+    def _goal_of(self, goal, boxes: np.ndarray, allow: bool | None, in_box: bool = False) -> np.ndarray:
+        """A validated goal state (4,): on the table, within the velocity bounds, in no box
+        (unless ``in_box``), and one the network was trained for (unless allowed)."""
         c = self.config
         goal = c.goal if goal is None else np.asarray(goal, dtype=float)
         if goal.shape == (2,):  # a position: at rest there
@@ -522,7 +531,7 @@ class Controller:
                 f"goal {xg.tolist()} is outside the table [0, {c.pos_max[0]}] x [0, {c.pos_max[1]}] "
                 f"or the velocity bounds (|v| <= {c.vel_max}): pass a goal on the table"
             )
-        if len(probe.boxes):
+        if len(probe.boxes) and not in_box:
             depth = face_distances(xg[:2], probe.boxes).min(axis=1)
             j = int(np.argmax(depth))
             if depth[j] > STATE_TOL:
@@ -547,11 +556,19 @@ class Controller:
     def _boxes_of(self, obstacles) -> np.ndarray:
         return Scene(np.r_[-1e6, -1e6, 0.0, 0.0], np.zeros(4), obstacles).boxes
 
-    def reset(self, obstacles, goal=None, allow_untrained_goal: bool | None = None) -> None:
+    def reset(
+        self,
+        obstacles,
+        goal=None,
+        allow_untrained_goal: bool | None = None,
+        allow_goal_in_box: bool = False,
+    ) -> None:
         """A new episode: boxes ``[[x_min, x_max, y_min, y_max], ...]`` and the goal state (4,)
-        or position (2,) (default: the config's goal). The last plan is dropped."""
+        or position (2,) (default: the config's goal). The last plan is dropped.
+        ``allow_goal_in_box``: accept a goal inside a box (the robot then only gets as near as
+        the boxes let it; the paper's scenes sometimes put the fixed goal in one)."""
         boxes = self._boxes_of(obstacles)
-        xg = self._goal_of(goal, boxes, allow_untrained_goal)
+        xg = self._goal_of(goal, boxes, allow_untrained_goal, allow_goal_in_box)
         with self._lock:
             self._set_boxes(boxes)
             self._goal = xg
@@ -559,7 +576,13 @@ class Controller:
             self._k = 0  # steps of the current plan already applied
             self._y_at = 0  # the plan step the strategy's first segment belongs to
 
-    def update(self, obstacles=None, goal=None, allow_untrained_goal: bool | None = None) -> dict:
+    def update(
+        self,
+        obstacles=None,
+        goal=None,
+        allow_untrained_goal: bool | None = None,
+        allow_goal_in_box: bool = False,
+    ) -> dict:
         """Mid-episode: new boxes and/or a new goal (None keeps the current ones). The last plan
         is kept while its remaining continuation, from where it expects the robot next, is
         still verified against the new boxes; its strategy is re-derived for them. Returns
@@ -567,7 +590,9 @@ class Controller:
         if self._boxes is None:
             raise RuntimeError("call reset(obstacles=..., goal=...) before update(...)")
         boxes = self._boxes if obstacles is None else self._boxes_of(obstacles)
-        xg = self._goal_of(self._goal if goal is None else goal, boxes, allow_untrained_goal)
+        xg = self._goal_of(
+            self._goal if goal is None else goal, boxes, allow_untrained_goal, allow_goal_in_box
+        )
         with self._lock:
             same = obstacles is None or (
                 boxes.shape == self._boxes.shape and np.array_equal(boxes, self._boxes)
@@ -819,12 +844,22 @@ class Controller:
         c = self.config
         path = self.guard == "path"
         first = None  # the first exit whose "exit, then brake" is verified
+        onward = None  # else the first exit still inside a box but no deeper than recovery_depth
+        limit = self.recovery_depth + self.tightening
         for u0 in exit_inputs(c, x, self._zones(), RECOVERY_CLEAR):
-            ok, _, relaxed = check_first_segment(c, self._pboxes, x, u0)
+            ok, _, relaxed = check_first_segment(c, self._pboxes, x, u0, limit)
             if not ok:
                 continue
             x1 = rollout(c, x, u0[None])[-1]
             if not self._plannable(x1):
+                if onward is None and len(self._pboxes):
+                    deep = face_distances(x1[:2], self._pboxes).min(axis=1).max()
+                    if (
+                        deep <= limit
+                        and np.all(x1 >= c.x_min - STATE_TOL)
+                        and np.all(x1 <= c.x_max + STATE_TOL)
+                    ):
+                        onward = (u0, relaxed)
                 continue
             left = self.budget - (time.perf_counter() - t0)
             if left <= 0:
@@ -851,6 +886,15 @@ class Controller:
                 )
                 if ok and np.allclose(x1s, x1, rtol=0, atol=SAFE_TOL):
                     first = (u0, relaxed, x_all, u_all)
+        if first is None and onward is not None:
+            # an exit over several steps: only its first segment is checked (safe: False)
+            u0, relaxed = onward
+            self._plan_x = self._plan_u = self._plan_y = None
+            self._k = self._y_at = 0
+            info["plan"] = None
+            got = self._recovered(u0, why, relaxed, info, False)
+            got[1].update(safe=False, plan=None)
+            return got
         if first is None:
             return None
         u0, relaxed, x_all, u_all = first

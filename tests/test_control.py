@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from coco_core.control import (
+    RECOVERY_DEPTH,
     STATE_TOL,
     CocoPlanner,
     Controller,
@@ -434,3 +435,213 @@ def test_without_a_plan_an_evasive_manoeuvre_replaces_an_unsafe_braking():
     x1 = xs[1]
     u1, info1 = ctl.step(x1)
     assert info1["status"] == "fallback" and np.allclose(u1, u_plan[1])
+
+
+# -- goals, updates, recovery, disturbance ------------------------------------------------------
+
+
+def scip_controller(**kw):
+    return Controller(ScipPlanner(REST, capped=False), budget=60.0, **kw)
+
+
+def test_goals_inside_a_box_or_off_the_table_are_refused():
+    scene = small_scene()
+    ctl = scip_controller()
+    with pytest.raises(ValueError, match="inside box 0"):
+        ctl.reset(obstacles=scene.boxes, goal=[1.4, 0.8])
+    with pytest.raises(ValueError, match="outside the table"):
+        ctl.reset(obstacles=scene.boxes, goal=[REST.pos_max[0] + 0.1, 1.0])
+    ctl.reset(obstacles=scene.boxes, goal=[1.4, 0.8], allow_goal_in_box=True)  # asked for
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    with pytest.raises(ValueError, match="inside box 0"):  # a new box over the goal
+        ctl.update(obstacles=[[1.9, 2.1, 1.3, 1.5]])
+    with pytest.raises(RuntimeError, match="reset"):
+        scip_controller().update(goal=scene.xg)
+
+
+class GoalBlind:
+    """A planner whose trained predictor has no goal input (as every committed model)."""
+
+    def __init__(self, config, goal_input=False):
+        self.config, self.inner = config, ScipPlanner(config, capped=False)
+        self.predictor = type("P", (), {"hparams": {"goal_input": goal_input}, "config": config})()
+
+    def plan(self, scene, extra, budget, extra_at=1):
+        return self.inner.plan(scene, extra, budget)
+
+    def warm_up(self, scene):
+        pass
+
+
+def test_a_goal_blind_model_refuses_a_goal_it_was_not_trained_for():
+    boxes = [[1.2, 1.6, 0.5, 1.1]]
+    ctl = Controller(GoalBlind(REST), budget=60.0)
+    ctl.reset(obstacles=boxes)  # the trained goal: the config's
+    ctl.reset(obstacles=boxes, goal=REST.goal[:2])
+    with pytest.raises(ValueError, match="allow_untrained_goal"):
+        ctl.reset(obstacles=boxes, goal=[2.0, 1.4])
+    with pytest.raises(ValueError, match="allow_untrained_goal"):
+        ctl.update(goal=[2.0, 1.4])
+    ctl.reset(obstacles=boxes, goal=[2.0, 1.4], allow_untrained_goal=True)
+    assert Controller(GoalBlind(REST), allow_untrained_goal=True).update is not None
+    Controller(GoalBlind(REST), allow_untrained_goal=True).reset(obstacles=boxes, goal=[2.0, 1.4])
+    Controller(GoalBlind(REST, goal_input=True)).reset(obstacles=boxes, goal=[2.0, 1.4])  # goal-aware
+    scip_controller().reset(obstacles=boxes, goal=[2.0, 1.4])  # a solver takes any goal
+    with pytest.raises(ValueError, match="allow_untrained_goal must be"):
+        Controller(GoalBlind(REST), allow_untrained_goal="yes")
+
+
+def test_the_committed_model_says_it_was_trained_for_a_fixed_goal():
+    from coco_core.control import DEFAULT_MODEL
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip(f"{DEFAULT_MODEL} not trained yet (make coverage)")
+    ctl = Controller.load()
+    assert np.allclose(ctl.trained_goal, ctl.config.goal)
+    with pytest.raises(ValueError, match="random_goal = False"):  # read from its training data
+        ctl.reset(obstacles=[[1.0, 1.5, 0.2, 0.9]], goal=[2.0, 1.4, 0.0, 0.0])
+    ok = Controller.load(allow_untrained_goal=True)
+    ok.reset(obstacles=[[1.0, 1.5, 0.2, 0.9]], goal=[2.0, 1.4, 0.0, 0.0])
+
+
+class OnePlan:
+    """SCIP's plan on the first call, then nothing: only a kept plan carries the loop."""
+
+    def __init__(self, config):
+        self.config, self.inner, self.calls = config, ScipPlanner(config, capped=False), 0
+
+    def plan(self, scene, extra, budget, extra_at=1):
+        self.calls += 1
+        return self.inner.plan(scene, extra, budget) if self.calls == 1 else Plan(False)
+
+    def warm_up(self, scene):
+        pass
+
+
+def test_update_keeps_the_plan_while_it_is_safe_against_the_new_boxes():
+    scene = small_scene()
+    ctl = Controller(OnePlan(REST), budget=60.0)
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    x = np.asarray(scene.x0)
+    u, info = ctl.step(x)
+    assert info["status"] == "planned"
+    x_plan = info["plan"][0]
+    x = rollout(REST, x, u[None])[-1]
+    far = np.vstack([scene.boxes, [[0.1, 0.3, 2.3, 2.6]]])  # a box nowhere near the plan
+    assert ctl.update(obstacles=far) == {"plan_kept": True, "reason": ""}
+    u, info = ctl.step(x)
+    assert info["status"] == "fallback"  # the kept plan, re-checked against the new boxes
+    assert ctl.update(goal=[2.2, 1.5]) == {"plan_kept": True, "reason": ""}  # a goal changes no face
+    # a box over the plan's next knot: the plan is dropped (no fallback), the robot stops
+    mid = x_plan[3, :2]
+    ahead = np.vstack([far, [[mid[0] - 0.02, mid[0] + 0.02, mid[1] - 0.02, mid[1] + 0.02]]])
+    kept = ctl.update(obstacles=ahead)
+    assert not kept["plan_kept"] and "box 2" in kept["reason"]
+    x = rollout(REST, x, u[None])[-1]
+    u, info = ctl.step(x)
+    assert info["status"] == "stop"
+
+
+def test_update_keeps_planning_with_the_rederived_strategy():
+    scene = small_scene()
+    ctl = scip_controller()
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    x, _ = run(ctl, REST, scene.x0, 2)
+    kept = ctl.update(obstacles=np.vstack([scene.boxes, [[0.1, 0.3, 2.3, 2.6]]]))
+    assert kept["plan_kept"] and ctl._plan_y is not None and ctl._plan_y.shape == (2, REST.n_steps, 4)
+    x, out = run(ctl, REST, x, 12)
+    assert all(info["status"] == "planned" for info, _ in out) and max(d for _, d in out) <= 1e-6
+    assert np.hypot(*(x[:2] - scene.xg[:2])) < 0.05
+
+
+def drive(ctl, x, steps, boxes, config=REST):
+    x, out = np.asarray(x, float), []
+    for _ in range(steps):
+        u, info = ctl.step(x)
+        x_next = rollout(config, x, u[None])[-1]
+        out.append((info, path_depth(np.stack([x, x_next]), u[None], config.dt, boxes).max(), x))
+        x = x_next
+    return x, out
+
+
+@pytest.mark.parametrize(
+    "x0, steps_out",
+    [
+        ([1.22, 0.8, -0.05, 0.0], 1),  # 2 cm inside, moving out: one step
+        ([1.21, 0.8, 0.05, 0.0], 2),  # 1 cm inside, moving in: it goes deeper first
+        ([1.4, 1.08, 0.0, 0.02], 1),  # 2 cm below the top face
+    ],
+)
+def test_recovery_leaves_a_box_it_is_a_little_inside(x0, steps_out):
+    scene = small_scene()
+    ctl = scip_controller()
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    x, out = drive(ctl, x0, 10, scene.boxes)
+    statuses = [info["status"] for info, _, _ in out]
+    assert statuses[:steps_out] == ["recover"] * steps_out and statuses[steps_out:] == ["planned"] * (
+        10 - steps_out
+    )
+    assert out[0][0]["relaxed"] == [0] and out[steps_out - 1][0]["safe"]
+    assert max(d for _, d, _ in out) <= RECOVERY_DEPTH + 1e-9  # never deeper than allowed
+    assert max(d for _, d, _ in out[steps_out:]) <= 1e-6  # out, and it stays out
+    assert np.hypot(*(x[:2] - scene.xg[:2])) < np.hypot(*(np.asarray(x0[:2]) - scene.xg[:2])) - 0.3
+
+
+def test_too_deep_or_recovery_off_stops_as_before():
+    scene = small_scene()
+    for depth, x0 in ((RECOVERY_DEPTH, [1.4, 0.8, 0.0, 0.0]), (None, [1.22, 0.8, -0.05, 0.0])):
+        ctl = scip_controller(recovery_depth=depth)
+        ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+        _, out = drive(ctl, x0, 3, scene.boxes)
+        assert all(info["status"] == "stop" and "inside box 0" in info["reason"] for info, _, _ in out)
+    with pytest.raises(ValueError, match="recovery_depth"):
+        scip_controller(recovery_depth=-0.01)
+
+
+def test_recovery_from_a_velocity_a_little_beyond_its_bound():
+    ctl = scip_controller()
+    ctl.reset(obstacles=small_scene().boxes, goal=small_scene().xg)
+    u, info = ctl.step([0.5, 0.3, REST.vel_max + 0.005, 0.0])
+    assert info["status"] == "recover" and info["safe"] and "v_x" in info["reason"]
+    x1 = rollout(REST, [0.5, 0.3, REST.vel_max + 0.005, 0.0], u[None])[-1]
+    assert abs(x1[2]) <= REST.vel_max and ctl.step(x1)[1]["status"] == "planned"
+
+
+def adversarial(x, boxes, sigma_p, sigma_v):
+    """The measured state: the true one moved away from the nearest box by the full bound."""
+    centre = 0.5 * np.array([boxes[:, 0] + boxes[:, 1], boxes[:, 2] + boxes[:, 3]]).T
+    away = np.sign(x[:2] - centre[np.argmin(np.hypot(*(x[:2] - centre).T))])
+    return x + np.r_[sigma_p * away, sigma_v * away]
+
+
+@pytest.mark.parametrize("declared", [True, False])
+def test_a_declared_measurement_error_bound_keeps_the_true_path_out(declared):
+    """The guarantee of the tightening, against the worst measurement error within the bound;
+    without it declared, the same errors put the true path inside the box."""
+    scene = small_scene()
+    sigma = (0.006, 0.006)  # beyond what the path margin's slack absorbs by chance
+    ctl = scip_controller(disturbance=sigma if declared else None)
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    x, worst, n_verified = np.asarray(scene.x0, float), -np.inf, 0
+    for _ in range(14):
+        u, info = ctl.step(adversarial(x, scene.boxes, *sigma))
+        x_next = rollout(REST, x, u[None])[-1]
+        if info["status"] in ("planned", "fallback"):
+            n_verified += 1
+            worst = max(worst, path_depth(np.stack([x, x_next]), u[None], REST.dt, scene.boxes).max())
+        x = x_next
+    assert n_verified >= 10
+    if declared:
+        assert worst <= 1e-6
+    else:
+        assert worst > 1e-3
+
+
+def test_disturbance_is_validated():
+    from coco_core.control import Disturbance
+
+    assert Disturbance.of((0.002, 0.003)).margin(0.75) == pytest.approx(0.002 + 0.003 * 0.75)
+    assert Disturbance.of(None).margin(0.75) == 0.0
+    for bad in ((-0.001, 0.0), (0.001,), (0.001, float("nan")), "big"):
+        with pytest.raises(ValueError, match="disturbance"):
+            scip_controller(disturbance=bad)

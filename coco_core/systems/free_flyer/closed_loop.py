@@ -31,6 +31,10 @@ from coco_core.systems.free_flyer.verify import face_distances, path_depth
 COLLISION_TOL = 1e-6
 GOAL_POS, GOAL_SPEED = 0.05, 0.02  # "at the goal": within 5 cm, slower than 2 cm/s
 SAMPLES = 30  # path samples per step (besides the exact check)
+#: The benchmark's controllers stop, as they did when it was run, where the controller now
+#: recovers (``recovery_depth=None``): the default model's row never reaches such a state, so it
+#: is the default controller's; the recovery is measured by ``closed_loop_scenarios``.
+BENCH = {"recovery_depth": None}
 ROOT = Path(__file__).resolve().parents[3]  # the repository (this file: coco_core/systems/free_flyer/)
 
 
@@ -54,7 +58,7 @@ def controller_specs(path_config: FreeFlyerConfig) -> dict:
     free = path_config.replace(terminal="free")
 
     def coco(model: str, **kw):
-        return lambda: Controller(CocoPlanner(load_predictor(_model(model))), **kw)
+        return lambda: Controller(CocoPlanner(load_predictor(_model(model))), **{**BENCH, **kw})
 
     return {
         "coco_path": (
@@ -78,15 +82,15 @@ def controller_specs(path_config: FreeFlyerConfig) -> dict:
         "regression": ("Regression, path-safe", coco("path/regression.pt")),
         "scip_capped": (
             "SCIP in the loop, capped at 10 ms",
-            lambda: Controller(ScipPlanner(path_config, capped=True)),
+            lambda: Controller(ScipPlanner(path_config, capped=True), **BENCH),
         ),
         "scip_uncapped": (
             "SCIP uncapped (the ideal, not real-time)",
-            lambda: Controller(ScipPlanner(path_config, capped=False), budget=3600.0),
+            lambda: Controller(ScipPlanner(path_config, capped=False), budget=3600.0, **BENCH),
         ),
         "scip_uncapped_free": (
             "SCIP uncapped, no terminal rest",
-            lambda: Controller(ScipPlanner(free, capped=False), budget=3600.0),
+            lambda: Controller(ScipPlanner(free, capped=False), budget=3600.0, **BENCH),
         ),
     }
 
@@ -114,7 +118,7 @@ def _depth_sampled(config: FreeFlyerConfig, boxes: np.ndarray, x: np.ndarray, u:
 def run_episode(ctl: Controller, config: FreeFlyerConfig, x0, xg, boxes, steps: int) -> list[dict]:
     """One episode on the exact plant; one row per step."""
     boxes = np.asarray(boxes, float).reshape(-1, 4)
-    ctl.reset(obstacles=boxes, goal=xg)
+    ctl.reset(obstacles=boxes, goal=xg, allow_goal_in_box=True)  # a few paper scenes have it in a box
     x, rows = np.asarray(x0, float), []
     for k in range(steps):
         u, info = ctl.step(x)
