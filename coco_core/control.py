@@ -843,6 +843,9 @@ class Controller:
         continuation. None when no candidate passes."""
         c = self.config
         path = self.guard == "path"
+        got = self._recover_velocity(x, why, t0, info)
+        if got is not None:
+            return got
         first = None  # the first exit whose "exit, then brake" is verified
         onward = None  # else the first exit still inside a box but no deeper than recovery_depth
         limit = self.recovery_depth + self.tightening
@@ -901,6 +904,46 @@ class Controller:
         self._plan_x, self._plan_u = np.vstack([x[None], x_all]), np.vstack([u0[None], u_all])
         self._plan_y, self._k, self._y_at = None, 0, 0
         return self._recovered(u0, why, relaxed, info, False)
+
+    def _recover_velocity(self, x: np.ndarray, why: str, t0: float, info: dict):
+        """A velocity a little beyond its bound, the position plannable: plan from the velocity
+        projected onto the bound, and take the plan's first input less the excess per dt (so
+        the next knot's velocity is the plan's, its position off by half the excess times dt),
+        scaled onto the thrust bound if needed; verified from the measured state like any
+        recovery. None when that does not verify."""
+        c = self.config
+        xp = np.r_[x[:2], np.clip(x[2:], c.x_min[2:], c.x_max[2:])]
+        if np.array_equal(xp, x) or not self._plannable(xp):
+            return None
+        left = self.budget - (time.perf_counter() - t0)
+        if left <= 0:
+            return None
+        shifted = self._shifted()
+        extra = () if shifted is None else (shifted,)
+        plan = self.planner.plan(
+            Scene(self._snapped(xp), self._goal, self._pboxes, c), extra, left, self.shift_at
+        )
+        info["n_solves"] = info.get("n_solves", 0) + plan.n_solves
+        if not plan.ok or time.perf_counter() - t0 > self.budget:
+            return None
+        u0 = np.asarray(plan.u[0], float) - (x[2:] - xp[2:]) / c.dt
+        norm = math.hypot(*u0)
+        if norm > c.umax:
+            u0 *= c.umax / norm
+        ok, _, relaxed = check_first_segment(c, self._pboxes, x, u0, self.recovery_depth + self.tightening)
+        if not ok:
+            return None
+        x1 = rollout(c, x, u0[None])[-1]
+        ok, _, x_all, u_all = check_continuation(
+            c, self._pboxes, x1, plan.u[1:], continuous=self.guard == "path"
+        )
+        if not ok:
+            return None
+        n = len(plan.u) - 1
+        self._plan_x = np.vstack([x[None], x_all[: n + 1]])
+        self._plan_u = np.vstack([u0[None], u_all[:n]])
+        self._plan_y, self._k, self._y_at = plan.y, 0, 0
+        return self._recovered(u0, why, relaxed, info, True)
 
     def _recovered(self, u0, why: str, relaxed: list[int], info: dict, planned: bool):
         info.update(
