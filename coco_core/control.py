@@ -86,6 +86,8 @@ STATE_FIELDS = ("p_x", "p_y", "v_x", "v_y")
 RECOVERY_DEPTH = 0.025
 #: a recovery's first input aims this far (m) beyond the margin's face it exits through
 RECOVERY_CLEAR = 5e-4
+#: planner calls a recovery makes at most (one per exit candidate that passes its checks)
+RECOVERY_PLANS = 2
 #: a plan's start may lie this far inside a pushed-out face (the solvers' START_TOL)
 START_SLACK = 1e-6
 #: the keyword arguments of :class:`Controller` (the rest of ``load``'s go to the online solver)
@@ -356,7 +358,8 @@ def check_first_segment(
 def exit_inputs(config: FreeFlyerConfig, x: np.ndarray, zones: np.ndarray, clear: float) -> list[np.ndarray]:
     """Candidate first inputs of a recovery, nearest way out first: for each face of each zone
     (boxes, already pushed out by the planner's margin) the position lies inside, the input that
-    puts the next knot ``clear`` beyond that face, the other axis braked (or coasting); for a
+    puts the next knot ``clear`` beyond that face, then one halfway to full thrust outward, the
+    other axis braked (or coasting); for a
     velocity beyond its bound, the input that brings it back within, the other axis braked;
     last, full thrust out through each face (exits that take more than one step)."""
     c, dt = config, config.dt
@@ -384,7 +387,10 @@ def exit_inputs(config: FreeFlyerConfig, x: np.ndarray, zones: np.ndarray, clear
                 continue  # not inside this zone
             a, sign = f // 2, (-1.0 if f % 2 == 0 else 1.0)  # left/below: move down the axis
             target = zones[j, f] + sign * clear
-            fit(a, 2.0 * (target - x[a] - x[2 + a] * dt) / (dt * dt))
+            ua = 2.0 * (target - x[a] - x[2 + a] * dt) / (dt * dt)
+            fit(a, ua)
+            if sign * ua < c.umax:  # more thrust outward: clearance along the whole step
+                fit(a, 0.5 * (ua + sign * c.umax) if sign * ua > -c.umax else 0.5 * sign * c.umax)
             full.append(np.eye(2)[a] * sign * c.umax)
     for a in (0, 1):
         over = abs(x[2 + a]) - c.vel_max
@@ -699,13 +705,15 @@ class Controller:
         return grow(self._pboxes, self.config.path_margin)
 
     def _snapped(self, x: np.ndarray) -> np.ndarray:
-        """The state to plan from: for the path-safe problem, a position up to SNAP inside a
+        """The state to plan from: for the path-safe problem, a position up to SNAP (plus the
+        declared position error) inside a
         box's pushed-out margin moves onto the margin's nearest face (the first segment could
         not hold any face of that box otherwise)."""
         m = self.config.path_margin
         if (not m and not self.tightening) or not len(self._boxes):
             return x
-        return np.clip(_onto_faces(x, self._zones(), SNAP)[0], self.config.x_min, self.config.x_max)
+        limit = SNAP + self.disturbance.sigma_p  # a declared measurement error lands this far in
+        return np.clip(_onto_faces(x, self._zones(), limit)[0], self.config.x_min, self.config.x_max)
 
     def _plannable(self, x: np.ndarray) -> bool:
         """Can the planner start from x (after snapping)? Outside every zone, within bounds."""
@@ -772,17 +780,40 @@ class Controller:
         """The rest of the last verified plan, re-checked from the measured state, or None."""
         if self._plan_u is None:
             return None
+        path = self.guard == "path"
         rest = self._plan_u[self._k + 1 :]
-        ok, why, x_all, u_all = check_continuation(
-            self.config, self._pboxes, xa, rest, continuous=self.guard == "path"
-        )
+        ok, why, x_all, u_all = check_continuation(self.config, self._pboxes, xa, rest, continuous=path)
+        corrected = 0  # the corrected inputs' count, when corrected
+        if not ok and self._k + 1 < len(self._plan_x):
+            # off the plan (noise): the same plan with a two-step deadbeat correction back onto it
+            off = xa - self._plan_x[self._k + 1]
+            if np.abs(off).max() > STATE_TOL:
+                fixed = self._corrected(rest, off)
+                good, _, xs, us = check_continuation(self.config, self._pboxes, xa, fixed, continuous=path)
+                if good:
+                    ok, x_all, u_all, corrected = True, xs, us, len(fixed)
         if not ok:
             info["fallback_rejected"] = why
             return None
         self._k += 1
+        if corrected:  # the corrected plan is the plan now (its strategy: still the old one's)
+            n = min(len(u_all), corrected)
+            self._plan_x = np.vstack([self._plan_x[: self._k], x_all[: n + 1]])
+            self._plan_u = np.vstack([self._plan_u[: self._k], u_all[:n]]) if n else self._plan_u[: self._k]
         u = u_all[0] if len(u_all) else np.zeros(2)
-        info.update(status="fallback", plan=(x_all, u_all), safe=True)
+        info.update(status="fallback", plan=(x_all, u_all), safe=True, corrected=bool(corrected))
         return np.array(u, float), info
+
+    def _corrected(self, rest: np.ndarray, off: np.ndarray) -> np.ndarray:
+        """Inputs that follow ``rest`` from a state ``off`` away from its start and are back on
+        it after two steps (per axis, the double integrator's deadbeat correction); a plan that
+        ends at rest is extended by staying there."""
+        dt = self.config.dt
+        u = np.vstack([rest, np.zeros((max(2 - len(rest), 0), 2))]) if len(rest) < 2 else np.array(rest)
+        ep, ev = off[:2], off[2:]
+        u[0] += -(ep + 1.5 * ev * dt) / dt**2
+        u[1] += (ep + 0.5 * ev * dt) / dt**2
+        return u
 
     def _step(self, x: np.ndarray, t0: float) -> tuple[np.ndarray, dict]:
         c = self.config
@@ -849,6 +880,7 @@ class Controller:
         first = None  # the first exit whose "exit, then brake" is verified
         onward = None  # else the first exit still inside a box but no deeper than recovery_depth
         limit = self.recovery_depth + self.tightening
+        calls = 0
         for u0 in exit_inputs(c, x, self._zones(), RECOVERY_CLEAR):
             ok, _, relaxed = check_first_segment(c, self._pboxes, x, u0, limit)
             if not ok:
@@ -867,13 +899,16 @@ class Controller:
             left = self.budget - (time.perf_counter() - t0)
             if left <= 0:
                 break
-            shifted = self._shifted(ahead=2)
-            extra = () if shifted is None else (shifted,)
             x1s = np.clip(x1, c.x_min, c.x_max)
-            plan = self.planner.plan(
-                Scene(self._snapped(x1s), self._goal, self._pboxes, c), extra, left, self.shift_at
-            )
-            info["n_solves"] = info.get("n_solves", 0) + plan.n_solves
+            plan = Plan(False)
+            if calls < RECOVERY_PLANS:
+                calls += 1
+                shifted = self._shifted(ahead=2)
+                extra = () if shifted is None else (shifted,)
+                plan = self.planner.plan(
+                    Scene(self._snapped(x1s), self._goal, self._pboxes, c), extra, left, self.shift_at
+                )
+                info["n_solves"] = info.get("n_solves", 0) + plan.n_solves
             late = time.perf_counter() - t0 > self.budget
             if plan.ok and not late:
                 ok, _, x_all, u_all = check_continuation(c, self._pboxes, x1s, plan.u, continuous=path)

@@ -23,7 +23,10 @@ size and offsets are drawn; where it lands depends on the robot's own state at t
 uses the first 300), skipping those whose goal lies in a box; the 12-box scenes are sampled with
 ``--seed``.
 
-Per step the true path is checked exactly against the boxes present
+Counts: ``no_plan_steps`` are steps without a new plan within the 10 ms period (for SCIP-MPC,
+whose steps take longer, every step), ``not_planned_steps`` those without one at any time (the
+planner found none: SCIP-MPC's failed steps); a ``recover`` step counts as planned when its
+continuation came from the planner. Per step the true path is checked exactly against the boxes present
 (:func:`~coco_core.systems.free_flyer.verify.path_depth`): a collision is a depth beyond
 ``COLLISION_TOL``, a *deep* one beyond the sampler's inflation (the box it inflates entered).
 Each (scenario, controller) appends one JSON line per episode to
@@ -189,6 +192,7 @@ def outcome(ep: dict) -> dict:
         "recover": int((s["status"] == "recover").sum()),
         "fallback": int((s["status"] == "fallback").sum()),
         "no_plan": int((~s["planned"] | late).sum()),
+        "not_planned": int((~s["planned"]).sum()),
         "unsafe": int((~s["safe"]).sum()),
         "unsafe_not_stop": int((~s["safe"] & (s["status"] != "stop")).sum()),
         "cost": float(s["cost"].sum()),
@@ -247,13 +251,14 @@ def summarize(scenario: str, name: str, eps: pd.DataFrame, times: np.ndarray, re
         "recover_steps": int(eps["recover"].sum()),
         "fallback_steps": int(eps["fallback"].sum()),
         "no_plan_steps": int(eps["no_plan"].sum()),
+        "not_planned_steps": int(eps["not_planned"].sum()),
         "unsafe_steps": int(eps["unsafe"].sum()),
         "unsafe_not_stop_steps": int(eps["unsafe_not_stop"].sum()),
         "step_ms_median": float(1e3 * np.median(times)),
         "step_ms_p99": float(1e3 * np.quantile(times, 0.99)),
     }
     if ref is not None:
-        both = eps.join(ref, rsuffix="_ref", how="inner")
+        both = eps.merge(ref, left_index=True, right_index=True, suffixes=("", "_ref"))
         row["ref_goal"] = int(both["goal_ref"].sum())
         row["goal_where_ref_goal"] = int((both["goal"] & both["goal_ref"]).sum())
         row["cost_ratio_median"] = float((both["cost"] / both["cost_ref"]).median())
