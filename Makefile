@@ -56,7 +56,7 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening \
 	data audit \
 	train evaluate generalization horizon gen-cells notebooks figures strategies ci-artifacts \
-	html check-html nbval test-notebooks test-html clean-env closed-loop profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping FORCE
+	html check-html nbval test-notebooks test-html clean-env closed-loop closed-loop-scenarios profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping FORCE
 # every file target is kept (none is an intermediate make may delete)
 .SECONDARY:
 .SECONDEXPANSION:
@@ -292,6 +292,17 @@ LOOP_INPUTS := data/path/manifest.json models/path/coco.metrics.json models/path
 closed-loop: $(RESULTS)/closed_loop.csv
 $(RESULTS)/closed_loop.csv: $(LOOP_INPUTS) | $(STAMP)
 	$(PY) -m coco_core.systems.free_flyer.closed_loop --profile $(if $(IS_PAPER),paper,ci) --out $(RESULTS)
+
+# ---- The controller beyond the benchmark (issue 27; python -m coco_core.systems.free_flyer.closed_loop_scenarios):
+# exact, goal_change, process_noise, measurement_noise, popup, boxes12, CoCo beside SCIP-MPC under
+# the same seeded draws. SCENES episodes x 40 steps per scenario (the issue's targets: 300); each
+# episode is appended to results/closed_loop_scenarios/<scenario>/<controller>.jsonl as it ends,
+# so an interrupted run resumes.
+SCENES ?= 24
+SCENARIO_SEED ?= 27
+closed-loop-scenarios: | $(STAMP)
+	$(PY) -m coco_core.systems.free_flyer.closed_loop_scenarios --scenes $(SCENES) --steps 40 \
+		--seed $(SCENARIO_SEED) --out $(RESULTS)
 
 # ---- Coverage (issue 13; python -m coco_core.systems.free_flyer.dagger, coco_core.systems.free_flyer.coverage). Coverage data:
 # profiles cover / path-cover (box sets from the reference's older generators: overlapping

@@ -23,7 +23,7 @@ from coco_core.systems.free_flyer.micp import solve_micp
 from coco_core.systems.free_flyer.pinned import PinnedProblem
 from coco_core.systems.free_flyer.problem import Scene
 from coco_core.systems.free_flyer.strategies import StrategyDictionary, masks_from_faces, strategy_masks
-from coco_core.systems.free_flyer.verify import path_depth, verify
+from coco_core.systems.free_flyer.verify import face_distances, path_depth, verify
 from tests.oracles import brute_force, independent_pinned_cost, tiny_scene
 
 KNOTS = FreeFlyerConfig(n_steps=3, n_obstacles=1)
@@ -645,3 +645,58 @@ def test_disturbance_is_validated():
     for bad in ((-0.001, 0.0), (0.001,), (0.001, float("nan")), "big"):
         with pytest.raises(ValueError, match="disturbance"):
             scip_controller(disturbance=bad)
+
+
+def test_the_popup_box_appears_ahead_beyond_the_braking_distance():
+    from coco_core.systems.free_flyer.closed_loop_scenarios import popup_box
+
+    cfg = FreeFlyerConfig(collision="path", terminal="rest")
+    rng = np.random.default_rng(8)
+    placed = 0
+    for _ in range(200):
+        x = np.r_[rng.uniform(0.3, 3.3), rng.uniform(0.3, 2.4), rng.uniform(-0.2, 0.2, 2)]
+        draws = np.r_[rng.uniform(0.3, 0.8, 2), rng.uniform(0.0, 0.3), rng.uniform(-0.5, 0.5)]
+        box = popup_box(cfg, x, cfg.goal, draws)
+        if box is None:
+            continue
+        placed += 1
+        gap = np.maximum(np.maximum(box[[0, 2]] - x[:2], x[:2] - box[[1, 3]]), 0.0)
+        speed = np.hypot(*x[2:])
+        assert np.hypot(*gap) >= speed**2 / (2 * cfg.umax) + cfg.path_margin - 1e-12
+        centre = 0.5 * (box[[0, 2]] + box[[1, 3]])
+        if speed > 0.02:
+            assert (centre - x[:2]) @ x[2:] > 0  # ahead of the robot
+        assert face_distances(cfg.goal[:2], box[None]).min() < 0  # never on the goal
+    assert placed >= 100
+
+
+def test_scenarios_resume_and_give_both_controllers_the_same_draws(tmp_path):
+    import json
+
+    from coco_core.control import DEFAULT_MODEL
+    from coco_core.systems.free_flyer import closed_loop_scenarios as scen
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip(f"{DEFAULT_MODEL} not trained yet (make coverage)")
+    args = ["--steps", "16", "--scenarios", "measurement_noise", "--out", str(tmp_path)]
+    assert scen.main(["--scenes", "1", *args]) == 0
+    lines = (tmp_path / "closed_loop_scenarios" / "measurement_noise" / "coco.jsonl").read_text().splitlines()
+    assert len(lines) == 1
+    assert scen.main(["--scenes", "2", *args]) == 0  # the first episode is kept, the second added
+    again = (tmp_path / "closed_loop_scenarios" / "measurement_noise" / "coco.jsonl").read_text().splitlines()
+    assert len(again) == 2 and again[0] == lines[0]
+    import pandas as pd
+
+    table = pd.read_csv(tmp_path / "closed_loop_scenarios.csv")
+    assert set(table["controller"]) == {"coco", "coco_nominal", "scip"} and (table["seed"] == 27).all()
+    assert (table["episodes"] == 2).all() and (table["steps"] == 32).all()
+    meta = json.loads((tmp_path / "closed_loop_scenarios" / "meta.json").read_text())
+    assert meta["seed"] == 27 and meta["scenes"] == 2
+    # the same noise for every controller: re-drawn from the recorded seed
+    rng = np.random.default_rng([27, scen.SCENARIOS.index("measurement_noise"), 0])
+    noise = scen._noise(rng, scen.MEASURE_SIGMA, 16)
+    assert np.abs(noise[:, :2]).max() <= scen.TRUNCATE * scen.MEASURE_SIGMA[0] + 1e-15
+    for name in ("coco", "scip", "coco_nominal"):
+        path = tmp_path / "closed_loop_scenarios" / "measurement_noise" / f"{name}.jsonl"
+        episode = json.loads(path.read_text().splitlines()[0])
+        assert np.allclose([s["noise"] for s in episode["steps"]], noise, rtol=0, atol=1e-15)

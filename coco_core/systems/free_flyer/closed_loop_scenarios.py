@@ -163,6 +163,7 @@ def run_episode(ctl: Controller, config, scenario: str, x0, xg, boxes, steps: in
         rows.append(
             {
                 "x": x.tolist(),
+                "noise": noise[k].tolist() if sigma else None,
                 "u": u.tolist(),
                 "status": info["status"],
                 "planned": info["status"] == "planned" or bool(info.get("planned", False)),
