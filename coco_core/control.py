@@ -86,6 +86,8 @@ STATE_FIELDS = ("p_x", "p_y", "v_x", "v_y")
 RECOVERY_DEPTH = 0.025
 #: a recovery's first input aims this far (m) beyond the margin's face it exits through
 RECOVERY_CLEAR = 5e-4
+#: a goal this close (m, m/s) to a goal-blind model's trained goal is that goal, written rounded
+TRAINED_GOAL_TOL = 0.01
 #: planner calls a recovery makes at most (one per exit candidate that passes its checks)
 RECOVERY_PLANS = 2
 #: a plan's start may lie this far inside a pushed-out face (the solvers' START_TOL)
@@ -550,7 +552,7 @@ class Controller:
         if (
             self.trained_goal is not None
             and not allow
-            and not np.allclose(xg, self.trained_goal, rtol=0.0, atol=STATE_TOL)
+            and not np.abs(xg - self.trained_goal).max() <= TRAINED_GOAL_TOL
         ):
             raise ValueError(
                 f"goal {xg.tolist()} is not the goal this model was trained for: {self._trained_how}. "

@@ -478,6 +478,9 @@ def test_a_goal_blind_model_refuses_a_goal_it_was_not_trained_for():
     ctl = Controller(GoalBlind(REST), budget=60.0)
     ctl.reset(obstacles=boxes)  # the trained goal: the config's
     ctl.reset(obstacles=boxes, goal=REST.goal[:2])
+    ctl.reset(obstacles=boxes, goal=REST.goal[:2] + 0.005)  # the trained goal, written rounded
+    with pytest.raises(ValueError, match="allow_untrained_goal"):
+        ctl.reset(obstacles=boxes, goal=REST.goal[:2] + 0.02)
     with pytest.raises(ValueError, match="allow_untrained_goal"):
         ctl.reset(obstacles=boxes, goal=[2.0, 1.4])
     with pytest.raises(ValueError, match="allow_untrained_goal"):
