@@ -235,9 +235,11 @@ def check_continuation(
     """Is "apply u from x0, then brake to rest, then stay" safe? Returns (ok, reason, knots,
     inputs including the braking). Inputs up to 1e-4 (relative) beyond umax are scaled onto
     the bound first (solver round-off), and the knots re-simulated from them. Checked: the
-    table and velocity bounds at every knot (velocity is linear within a step, so its bound
-    holds between knots too; the table's edges are bounds, not obstacles), and the exact
-    continuous path against every box. ``continuous=False`` checks the knots only, as the
+    table bounds at every knot and the velocity bounds at every knot but the first (velocity is
+    linear within a step, so its bound holds between knots too, except on a first step that
+    starts beyond it: the measured velocity, which the continuation brings back within; the
+    table's edges are bounds, not obstacles), and the exact continuous path against every box.
+    ``continuous=False`` checks the knots only, as the
     paper's formulation does (for comparisons)."""
     u = np.array(u, float).reshape(-1, 2)
     norm = np.hypot(u[:, 0], u[:, 1])
@@ -249,7 +251,11 @@ def check_continuation(
     tail = brake_inputs(config, x_plan[-1, 2:])
     u_all = np.vstack([u, tail]) if len(tail) else u
     x_all = rollout(config, x0, u_all)
-    if np.any(x_all < config.x_min - tol) or np.any(x_all > config.x_max + tol):
+    # knot 0's velocity is the measured one: a little beyond its bound (noise), it is not the
+    # continuation's to keep; every later knot's is
+    lo, hi = np.tile(config.x_min - tol, (len(x_all), 1)), np.tile(config.x_max + tol, (len(x_all), 1))
+    lo[0, 2:], hi[0, 2:] = -np.inf, np.inf
+    if np.any(x_all < lo) or np.any(x_all > hi):
         return False, "state beyond the table or velocity bounds", x_all, u_all
     if abs(x_all[-1, 2]) + abs(x_all[-1, 3]) > 1e-9:
         return False, "does not come to rest", x_all, u_all

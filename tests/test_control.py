@@ -703,3 +703,13 @@ def test_scenarios_resume_and_give_both_controllers_the_same_draws(tmp_path):
         path = tmp_path / "closed_loop_scenarios" / "measurement_noise" / f"{name}.jsonl"
         episode = json.loads(path.read_text().splitlines()[0])
         assert np.allclose([s["noise"] for s in episode["steps"]], noise, rtol=0, atol=1e-15)
+
+
+def test_a_measured_velocity_a_little_beyond_its_bound_is_the_continuations_start():
+    x = np.r_[0.5, 0.3, REST.vel_max + 0.003, 0.0]
+    ok, *_ = check_continuation(REST, np.zeros((0, 4)), x, np.zeros((0, 2)))
+    assert ok  # braking: every later knot within the bound
+    ok, why, *_ = check_continuation(REST, np.zeros((0, 4)), x, [[REST.umax, 0.0]])
+    assert not ok and "velocity" in why  # pushing on: the next knot beyond it
+    ok, why, *_ = check_continuation(REST, np.zeros((0, 4)), np.r_[-0.01, 0.3, 0.0, 0.0], np.zeros((0, 2)))
+    assert not ok and "table" in why  # a position off the table is never the start's excuse

@@ -21,7 +21,7 @@ declared) runs beside them. Random draws: episode e of a scenario draws from
 size and offsets are drawn; where it lands depends on the robot's own state at that step). The
 8-box scenes are the path-safe test split's feasible problems from ``--first`` on (the benchmark
 uses the first 300), skipping those whose goal lies in a box; the 12-box scenes are sampled with
-``--seed``.
+``--seed``, skipping those whose goal lies in a box or from whose start SCIP finds no plan.
 
 Counts: ``no_plan_steps`` are steps without a new plan within the 10 ms period (for SCIP-MPC,
 whose steps take longer, every step), ``not_planned_steps`` those without one at any time (the
@@ -219,14 +219,17 @@ def scenes(scenario: str, n: int, first: int, data: Path, seed: int):
 
     test = load_dataset(data, "test")
     if scenario == "boxes12":
-        out = []
+        out, scip = [], ScipPlanner(test.config, capped=False)
         for i in range(100 * n):
             sc = sample_scene(i, (seed, 12), test.config, SamplerConfig(), n_obstacles=12)
-            if face_distances(sc.xg[:2], sc.boxes).min(axis=1).max() <= 0:  # goal in no box
-                out.append((sc.x0, sc.xg, sc.boxes, i))
+            if face_distances(sc.xg[:2], sc.boxes).min(axis=1).max() > 0:
+                continue  # the goal inside a box
+            if not scip.plan(sc, (), 60.0).ok:
+                continue  # no path-safe plan from the start (as the benchmark, left out)
+            out.append((sc.x0, sc.xg, sc.boxes, i))
             if len(out) == n:
                 return out
-        raise ValueError(f"fewer than {n} 12-box scenes with a free goal")
+        raise ValueError(f"fewer than {n} usable 12-box scenes")
     out = []
     for i in range(first, len(test)):
         if face_distances(test.xg[i, :2], test.obstacles[i]).min(axis=1).max() > 0:
