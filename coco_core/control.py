@@ -38,13 +38,14 @@ keeps the last plan while it is still verified against the new boxes.
 Disturbance (``disturbance=(sigma_p, sigma_v)``, per-axis bounds): every box is grown by
 ``sigma_p + sigma_v * dt`` for planning and for every check (constraint tightening, as in tube
 MPC). Guaranteed: if the true state differs from the measured one by at most the bound per axis
-(measurement error, or a disturbance added to the state before it is measured), the true path of
-every step whose input came from a ``planned`` or ``fallback`` continuation stays out of every
-box given by the user (the first segment's path moves by at most ``sigma_p + sigma_v * s`` over
-the step, s <= dt). Not guaranteed: that a verified continuation exists at the next step (the
-robot may need ``recover``, and ``stop`` remains possible), a ``recover`` step's true path (it
-starts inside the tightening), anything under a disturbance larger than declared, or reaching
-the goal.
+(measurement error), the true path of every step whose input came from a verified continuation
+that relaxes no box (``planned``, ``fallback``, a ``stop`` or ``recover`` with ``info["safe"]``
+and no ``info["relaxed"]``) stays out of every box given by the user: over the step the true path
+lies within ``sigma_p + sigma_v * s`` (s <= dt) of the checked one, per axis. Not guaranteed: a
+verified continuation at the next step (recursive feasibility: after a disturbance the robot may
+need ``recover``, and ``stop`` remains possible), the true path of a step that relaxes a box (it
+starts inside the tightening), anything under a disturbance larger than declared, reaching the
+goal.
 
 Tolerance: a measured state within :data:`STATE_TOL` (1e-6 m, m/s) of a face or a bound is
 accepted and projected onto it. Threads: the forward pass runs on one
@@ -585,7 +586,7 @@ class Controller:
         xg = self._goal_of(goal, boxes, allow_untrained_goal, allow_goal_in_box)
         with self._lock:
             self._set_boxes(boxes)
-            self._goal = xg
+            self._goal, self._goal_in_box = xg, bool(allow_goal_in_box)
             self._plan_x = self._plan_u = self._plan_y = None
             self._k = 0  # steps of the current plan already applied
             self._y_at = 0  # the plan step the strategy's first segment belongs to
@@ -604,10 +605,12 @@ class Controller:
         if self._boxes is None:
             raise RuntimeError("call reset(obstacles=..., goal=...) before update(...)")
         boxes = self._boxes if obstacles is None else self._boxes_of(obstacles)
-        xg = self._goal_of(
-            self._goal if goal is None else goal, boxes, allow_untrained_goal, allow_goal_in_box
-        )
+        if goal is None:  # the running goal: accepted once, checked again only against new boxes
+            xg = self._goal_of(self._goal, boxes, True, allow_goal_in_box or self._goal_in_box)
+        else:
+            xg = self._goal_of(goal, boxes, allow_untrained_goal, allow_goal_in_box)
         with self._lock:
+            self._goal_in_box = allow_goal_in_box or (goal is None and self._goal_in_box)
             same = obstacles is None or (
                 boxes.shape == self._boxes.shape and np.array_equal(boxes, self._boxes)
             )

@@ -486,6 +486,9 @@ def test_a_goal_blind_model_refuses_a_goal_it_was_not_trained_for():
     with pytest.raises(ValueError, match="allow_untrained_goal"):
         ctl.update(goal=[2.0, 1.4])
     ctl.reset(obstacles=boxes, goal=[2.0, 1.4], allow_untrained_goal=True)
+    ctl.update(obstacles=[[1.2, 1.6, 0.5, 1.0]])  # the running goal was accepted: kept
+    ctl.reset(obstacles=boxes, goal=[1.4, 0.8], allow_goal_in_box=True, allow_untrained_goal=True)
+    ctl.update(obstacles=[[1.2, 1.6, 0.5, 1.0]])  # still in a box, as accepted
     assert Controller(GoalBlind(REST), allow_untrained_goal=True).update is not None
     Controller(GoalBlind(REST), allow_untrained_goal=True).reset(obstacles=boxes, goal=[2.0, 1.4])
     Controller(GoalBlind(REST, goal_input=True)).reset(obstacles=boxes, goal=[2.0, 1.4])  # goal-aware
