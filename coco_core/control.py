@@ -843,9 +843,14 @@ class Controller:
             late = time.perf_counter() - t0 > self.budget
             info = {"n_solves": plan.n_solves, "planner": plan.info, "late": late}
             if plan.ok and not late:
-                ok, why_not, x_all, u_all = check_continuation(
-                    c, self._pboxes, xa, plan.u, continuous=self.guard == "path"
-                )
+                path = self.guard == "path"
+                ok, why_not, x_all, u_all = check_continuation(c, self._pboxes, xa, plan.u, continuous=path)
+                off = xa - scene.x0
+                if not ok and np.abs(off).max() > STATE_TOL:
+                    # planned from the snapped start: the plan with a correction back onto it
+                    fixed = self._corrected(plan.u, off)[: len(plan.u)]
+                    ok, _, x_all, u_all = check_continuation(c, self._pboxes, xa, fixed, continuous=path)
+                    info["corrected"] = ok
                 if ok:
                     n = len(plan.u)
                     self._plan_x, self._plan_u, self._plan_y = x_all[: n + 1], u_all[:n], plan.y
@@ -861,12 +866,17 @@ class Controller:
         elif kind == "plan":
             why = "the position lies within a box's planning margin"
             kind = "recover"
+        recovering = kind == "recover" and self.recovery_depth is not None
+        if recovering:  # a fresh plan from a way out first: better than an old plan's faces
+            got = self._recover(xa, why, t0, info, planned=True)
+            if got is not None:
+                return got
         # no new plan: follow the last verified one from where the robot is
         followed = self._follow(xa, info)
         if followed is not None:
             return followed
-        if kind == "recover" and self.recovery_depth is not None:
-            got = self._recover(xa, why, t0, info)
+        if recovering:  # a way out, then braking (or, over several steps, unverified)
+            got = self._recover(xa, why, t0, info, planned=False)
             if got is not None:
                 return got
         reason = "no verified plan yet" if self._plan_u is None else "the last plan is no longer safe"
@@ -878,16 +888,21 @@ class Controller:
         stop.update({k: v for k, v in info.items() if k not in stop})
         return u, stop
 
-    def _recover(self, x: np.ndarray, why: str, t0: float, info: dict) -> tuple[np.ndarray, dict] | None:
+    def _recover(
+        self, x: np.ndarray, why: str, t0: float, info: dict, planned: bool
+    ) -> tuple[np.ndarray, dict] | None:
         """Plan from a state that cannot be planned from: a first input toward the nearest way
         out (see :func:`exit_inputs`), checked by :func:`check_first_segment`, then the
-        planner's plan from where it leads (or, failing that, braking), verified as any
-        continuation. None when no candidate passes."""
+        planner's plan from where it leads, verified as any continuation (``planned``: tried
+        before the fallback); else (after it) the first way out followed by braking, verified,
+        or one that leaves over several steps, whose first segment only is checked. None when
+        no candidate passes."""
         c = self.config
         path = self.guard == "path"
-        got = self._recover_velocity(x, why, t0, info)
-        if got is not None:
-            return got
+        if planned:
+            got = self._recover_velocity(x, why, t0, info)
+            if got is not None:
+                return got
         first = None  # the first exit whose "exit, then brake" is verified
         onward = None  # else the first exit still inside a box but no deeper than recovery_depth
         limit = self.recovery_depth + self.tightening
@@ -912,7 +927,7 @@ class Controller:
                 break
             x1s = np.clip(x1, c.x_min, c.x_max)
             plan = Plan(False)
-            if calls < RECOVERY_PLANS:
+            if planned and calls < RECOVERY_PLANS:
                 calls += 1
                 shifted = self._shifted(ahead=2)
                 extra = () if shifted is None else (shifted,)
@@ -935,6 +950,8 @@ class Controller:
                 )
                 if ok and np.allclose(x1s, x1, rtol=0, atol=SAFE_TOL):
                     first = (u0, relaxed, x_all, u_all)
+        if planned:
+            return None
         if first is None and onward is not None:
             # an exit over several steps: only its first segment is checked (safe: False)
             u0, relaxed = onward
