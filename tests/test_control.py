@@ -716,3 +716,27 @@ def test_a_measured_velocity_a_little_beyond_its_bound_is_the_continuations_star
     assert not ok and "velocity" in why  # pushing on: the next knot beyond it
     ok, why, *_ = check_continuation(REST, np.zeros((0, 4)), np.r_[-0.01, 0.3, 0.0, 0.0], np.zeros((0, 2)))
     assert not ok and "table" in why  # a position off the table is never the start's excuse
+
+
+def test_a_scenario_episode_plots(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from coco_core.control import DEFAULT_MODEL
+    from coco_core.systems.free_flyer import closed_loop_scenarios as scen
+    from coco_core.systems.free_flyer.figures import plot_scenario_episode, scenario_episode
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip(f"{DEFAULT_MODEL} not trained yet (make coverage)")
+    assert scen.main(["--scenes", "1", "--steps", "16", "--scenarios", "popup", "--out", str(tmp_path)]) == 0
+    ep = scenario_episode(tmp_path, "popup", "coco", 0)
+    assert len(ep["steps"]) == 16 and len(ep["boxes"]) == 8 and len(ep["goal0"]) == 4
+    fig, ax = plt.subplots()
+    plot_scenario_episode(ax, ep, upto=10)
+    plot_scenario_episode(ax, ep)
+    assert len(ax.lines) >= 16
+    plt.close(fig)
+    with pytest.raises(KeyError, match="no episode 3"):
+        scenario_episode(tmp_path, "popup", "coco", 3)

@@ -137,13 +137,16 @@ def popup_box(config: FreeFlyerConfig, x: np.ndarray, goal: np.ndarray, draws: n
 
 
 def run_episode(ctl: Controller, config, scenario: str, x0, xg, boxes, steps: int, rng) -> dict:
-    """One episode; one record per step (the state the controller saw, its status, depths)."""
+    """One episode: its starting boxes and goal, one record per step (the true state, the noise
+    drawn, the input, the status, the boxes a recovery relaxed, depths, cost), the end state, the
+    final goal and the event (goal change or pop-up)."""
     boxes = np.asarray(boxes, float).reshape(-1, 4)
     sigma = _sigma(scenario)
     noise = _noise(rng, sigma, steps) if sigma else np.zeros((steps, 4))
     new_goal = free_goal(rng, config, boxes) if scenario == "goal_change" else None
     draws = np.r_[rng.uniform(0.3, 0.8, 2), rng.uniform(0.0, 0.3), rng.uniform(-0.5, 0.5)]
     ctl.reset(obstacles=boxes, goal=xg)
+    start = {"boxes": boxes.tolist(), "goal0": np.asarray(xg, float).tolist()}
     x, xg, rows, event = np.asarray(x0, float), np.asarray(xg, float), [], None
     for k in range(steps):
         if k == GOAL_STEP and new_goal is not None:
@@ -168,6 +171,7 @@ def run_episode(ctl: Controller, config, scenario: str, x0, xg, boxes, steps: in
                 "status": info["status"],
                 "planned": info["status"] == "planned" or bool(info.get("planned", False)),
                 "safe": bool(info.get("safe", False)),
+                "relaxed": list(info.get("relaxed", [])),
                 "time_s": float(info["time_s"]),
                 "depth": float(depth.max(initial=-np.inf)),
                 "new_box_depth": float(depth[-1]) if scenario == "popup" and event else -np.inf,
@@ -175,7 +179,7 @@ def run_episode(ctl: Controller, config, scenario: str, x0, xg, boxes, steps: in
             }
         )
         x = x_next + (noise[k] if scenario == "process_noise" else 0.0)
-    return {"steps": rows, "end": x.tolist(), "goal": xg.tolist(), "event": event}
+    return {**start, "steps": rows, "end": x.tolist(), "goal": xg.tolist(), "event": event}
 
 
 def outcome(ep: dict) -> dict:

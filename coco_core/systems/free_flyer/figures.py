@@ -221,6 +221,55 @@ def plot_scene(ax, scene, x=None, config=None, title: str | None = None):
         ax.set_title(title)
 
 
+#: how a closed-loop step is drawn, by the controller's status
+STATUS_COLOURS = {"planned": "k", "fallback": "tab:orange", "recover": "tab:green", "stop": "tab:red"}
+
+
+def scenario_episode(results: Path, scenario: str, controller: str, episode: int) -> dict:
+    """One episode of ``make closed-loop-scenarios`` (its JSONL record): ``steps`` as a
+    DataFrame, plus the boxes and goal it started with, the end state, final goal and event."""
+    path = Path(results) / "closed_loop_scenarios" / scenario / f"{controller}.jsonl"
+    for line in path.read_text().splitlines():
+        rec = json.loads(line)
+        if rec["episode"] == episode:
+            return {**rec, "steps": pd.DataFrame(rec["steps"])}
+    raise KeyError(f"{path}: no episode {episode}")
+
+
+def plot_scenario_episode(ax, ep: dict, config=None, upto: int | None = None, title: str | None = None):
+    """A closed-loop episode: the starting boxes (blue), a box that appeared (red), the goal and
+    a new goal (stars), the path coloured by each step's status (:data:`STATUS_COLOURS`), the
+    boxes a recovery relaxed outlined in green; ``upto`` draws the first steps only (for
+    animation frames)."""
+    from matplotlib.patches import Rectangle
+
+    def box(b, **kw):
+        ax.add_patch(Rectangle((b[0], b[2]), b[1] - b[0], b[3] - b[2], **kw))
+
+    for b in ep["boxes"]:
+        box(b, color="tab:blue", alpha=0.5)
+    steps = ep["steps"] if upto is None else ep["steps"].iloc[:upto]
+    event = ep.get("event") or {}
+    if "box" in event and (upto is None or upto > event["step"]):
+        box(event["box"], color="tab:red", alpha=0.5)
+    ax.plot(*ep["goal0"][:2], "*", color="tab:purple", ms=12, label="goal")
+    if "goal" in event and (upto is None or upto > event["step"]):
+        ax.plot(*event["goal"][:2], "*", color="tab:red", ms=12, label="new goal")
+    x = np.array(list(steps["x"]) + ([ep["end"]] if upto is None else []))
+    ax.plot(*x[0, :2], "go", label="start")
+    for k, status in enumerate(steps["status"]):
+        if k + 1 < len(x):
+            ax.plot(x[k : k + 2, 0], x[k : k + 2, 1], ".-", color=STATUS_COLOURS.get(status, "grey"), lw=1.2)
+        for j in steps["relaxed"].iloc[k] if "relaxed" in steps else ():
+            b = (ep["boxes"] + ([event["box"]] if "box" in event else []))[j]
+            box(b, fill=False, ec="tab:green", lw=2)
+    if config is not None:
+        ax.set(xlim=(0, config.pos_max[0]), ylim=(0, config.pos_max[1]))
+    ax.set_aspect("equal")
+    if title:
+        ax.set_title(title)
+
+
 def learning_curves(models_dir: Path) -> pd.DataFrame:
     frames = []
     for path in sorted(Path(models_dir).glob("*.csv")):
