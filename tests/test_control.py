@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from coco_core.control import (
+    RECOVERY_DEPTH,
     STATE_TOL,
     CocoPlanner,
     Controller,
@@ -22,7 +23,7 @@ from coco_core.systems.free_flyer.micp import solve_micp
 from coco_core.systems.free_flyer.pinned import PinnedProblem
 from coco_core.systems.free_flyer.problem import Scene
 from coco_core.systems.free_flyer.strategies import StrategyDictionary, masks_from_faces, strategy_masks
-from coco_core.systems.free_flyer.verify import path_depth, verify
+from coco_core.systems.free_flyer.verify import face_distances, path_depth, verify
 from tests.oracles import brute_force, independent_pinned_cost, tiny_scene
 
 KNOTS = FreeFlyerConfig(n_steps=3, n_obstacles=1)
@@ -284,7 +285,7 @@ def test_noise_and_tolerances():
     for x in ([box[0] + 1e-9, 0.8, -0.05, 0.0], [0.5, 0.3, REST.vel_max + 1e-8, 0.0]):
         ctl.reset(obstacles=scene.boxes, goal=scene.xg)
         u, info = ctl.step(x)
-        assert info["status"] in ("planned", "stop") and np.all(np.isfinite(u))
+        assert info["status"] in ("planned", "recover", "stop") and np.all(np.isfinite(u))
         assert "inside" not in info.get("reason", "") and "beyond its bound" not in info.get("reason", "")
 
 
@@ -372,9 +373,10 @@ def test_a_start_inside_the_path_margin_is_planned_from_its_face(monkeypatch):
 
     scene = small_scene()
     x0 = np.array([scene.boxes[0, 0] - REST.path_margin + 1e-3, 0.8, 0.0, 0.05])
-    for snap, want in ((0.0, "stop"), (control.SNAP, "planned")):
+    cases = ((0.0, None, "stop"), (0.0, control.RECOVERY_DEPTH, "recover"), (control.SNAP, 0.0, "planned"))
+    for snap, depth, want in cases:
         monkeypatch.setattr(control, "SNAP", snap)
-        ctl = Controller(ScipPlanner(REST, capped=False), budget=60.0)
+        ctl = Controller(ScipPlanner(REST, capped=False), budget=60.0, recovery_depth=depth)
         ctl.reset(obstacles=scene.boxes, goal=scene.xg)
         u, info = ctl.step(x0)
         assert info["status"] == want
@@ -433,3 +435,308 @@ def test_without_a_plan_an_evasive_manoeuvre_replaces_an_unsafe_braking():
     x1 = xs[1]
     u1, info1 = ctl.step(x1)
     assert info1["status"] == "fallback" and np.allclose(u1, u_plan[1])
+
+
+# -- goals, updates, recovery, disturbance ------------------------------------------------------
+
+
+def scip_controller(**kw):
+    return Controller(ScipPlanner(REST, capped=False), budget=60.0, **kw)
+
+
+def test_goals_inside_a_box_or_off_the_table_are_refused():
+    scene = small_scene()
+    ctl = scip_controller()
+    with pytest.raises(ValueError, match="inside box 0"):
+        ctl.reset(obstacles=scene.boxes, goal=[1.4, 0.8])
+    with pytest.raises(ValueError, match="outside the table"):
+        ctl.reset(obstacles=scene.boxes, goal=[REST.pos_max[0] + 0.1, 1.0])
+    ctl.reset(obstacles=scene.boxes, goal=[1.4, 0.8], allow_goal_in_box=True)  # asked for
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    with pytest.raises(ValueError, match="inside box 0"):  # a new box over the goal
+        ctl.update(obstacles=[[1.9, 2.1, 1.3, 1.5]])
+    with pytest.raises(RuntimeError, match="reset"):
+        scip_controller().update(goal=scene.xg)
+
+
+class GoalBlind:
+    """A planner whose trained predictor has no goal input (as every committed model)."""
+
+    def __init__(self, config, goal_input=False):
+        self.config, self.inner = config, ScipPlanner(config, capped=False)
+        self.predictor = type("P", (), {"hparams": {"goal_input": goal_input}, "config": config})()
+
+    def plan(self, scene, extra, budget, extra_at=1):
+        return self.inner.plan(scene, extra, budget)
+
+    def warm_up(self, scene):
+        pass
+
+
+def test_a_goal_blind_model_refuses_a_goal_it_was_not_trained_for():
+    boxes = [[1.2, 1.6, 0.5, 1.1]]
+    ctl = Controller(GoalBlind(REST), budget=60.0)
+    ctl.reset(obstacles=boxes)  # the trained goal: the config's
+    ctl.reset(obstacles=boxes, goal=REST.goal[:2])
+    ctl.reset(obstacles=boxes, goal=REST.goal[:2] + 0.005)  # the trained goal, written rounded
+    with pytest.raises(ValueError, match="allow_untrained_goal"):
+        ctl.reset(obstacles=boxes, goal=REST.goal[:2] + 0.02)
+    with pytest.raises(ValueError, match="allow_untrained_goal"):
+        ctl.reset(obstacles=boxes, goal=[2.0, 1.4])
+    with pytest.raises(ValueError, match="allow_untrained_goal"):
+        ctl.update(goal=[2.0, 1.4])
+    ctl.reset(obstacles=boxes, goal=[2.0, 1.4], allow_untrained_goal=True)
+    ctl.update(obstacles=[[1.2, 1.6, 0.5, 1.0]])  # the running goal was accepted: kept
+    ctl.reset(obstacles=boxes, goal=[1.4, 0.8], allow_goal_in_box=True, allow_untrained_goal=True)
+    ctl.update(obstacles=[[1.2, 1.6, 0.5, 1.0]])  # still in a box, as accepted
+    assert Controller(GoalBlind(REST), allow_untrained_goal=True).update is not None
+    Controller(GoalBlind(REST), allow_untrained_goal=True).reset(obstacles=boxes, goal=[2.0, 1.4])
+    Controller(GoalBlind(REST, goal_input=True)).reset(obstacles=boxes, goal=[2.0, 1.4])  # goal-aware
+    scip_controller().reset(obstacles=boxes, goal=[2.0, 1.4])  # a solver takes any goal
+    with pytest.raises(ValueError, match="allow_untrained_goal must be"):
+        Controller(GoalBlind(REST), allow_untrained_goal="yes")
+
+
+def test_the_committed_model_says_it_was_trained_for_a_fixed_goal():
+    from coco_core.control import DEFAULT_MODEL
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip(f"{DEFAULT_MODEL} not trained yet (make coverage)")
+    ctl = Controller.load()
+    assert np.allclose(ctl.trained_goal, ctl.config.goal)
+    with pytest.raises(ValueError, match="random_goal = False"):  # read from its training data
+        ctl.reset(obstacles=[[1.0, 1.5, 0.2, 0.9]], goal=[2.0, 1.4, 0.0, 0.0])
+    ok = Controller.load(allow_untrained_goal=True)
+    ok.reset(obstacles=[[1.0, 1.5, 0.2, 0.9]], goal=[2.0, 1.4, 0.0, 0.0])
+
+
+class OnePlan:
+    """SCIP's plan on the first call, then nothing: only a kept plan carries the loop."""
+
+    def __init__(self, config):
+        self.config, self.inner, self.calls = config, ScipPlanner(config, capped=False), 0
+
+    def plan(self, scene, extra, budget, extra_at=1):
+        self.calls += 1
+        return self.inner.plan(scene, extra, budget) if self.calls == 1 else Plan(False)
+
+    def warm_up(self, scene):
+        pass
+
+
+def test_update_keeps_the_plan_while_it_is_safe_against_the_new_boxes():
+    scene = small_scene()
+    ctl = Controller(OnePlan(REST), budget=60.0)
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    x = np.asarray(scene.x0)
+    u, info = ctl.step(x)
+    assert info["status"] == "planned"
+    x_plan = info["plan"][0]
+    x = rollout(REST, x, u[None])[-1]
+    far = np.vstack([scene.boxes, [[0.1, 0.3, 2.3, 2.6]]])  # a box nowhere near the plan
+    assert ctl.update(obstacles=far) == {"plan_kept": True, "reason": ""}
+    u, info = ctl.step(x)
+    assert info["status"] == "fallback"  # the kept plan, re-checked against the new boxes
+    assert ctl.update(goal=[2.2, 1.5]) == {"plan_kept": True, "reason": ""}  # a goal changes no face
+    # a box over the plan's next knot: the plan is dropped (no fallback), the robot stops
+    mid = x_plan[3, :2]
+    ahead = np.vstack([far, [[mid[0] - 0.02, mid[0] + 0.02, mid[1] - 0.02, mid[1] + 0.02]]])
+    kept = ctl.update(obstacles=ahead)
+    assert not kept["plan_kept"] and "box 2" in kept["reason"]
+    x = rollout(REST, x, u[None])[-1]
+    u, info = ctl.step(x)
+    assert info["status"] == "stop"
+
+
+def test_update_keeps_planning_with_the_rederived_strategy():
+    scene = small_scene()
+    ctl = scip_controller()
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    x, _ = run(ctl, REST, scene.x0, 2)
+    kept = ctl.update(obstacles=np.vstack([scene.boxes, [[0.1, 0.3, 2.3, 2.6]]]))
+    assert kept["plan_kept"] and ctl._plan_y is not None and ctl._plan_y.shape == (2, REST.n_steps, 4)
+    x, out = run(ctl, REST, x, 12)
+    assert all(info["status"] == "planned" for info, _ in out) and max(d for _, d in out) <= 1e-6
+    assert np.hypot(*(x[:2] - scene.xg[:2])) < 0.05
+
+
+def drive(ctl, x, steps, boxes, config=REST):
+    x, out = np.asarray(x, float), []
+    for _ in range(steps):
+        u, info = ctl.step(x)
+        x_next = rollout(config, x, u[None])[-1]
+        out.append((info, path_depth(np.stack([x, x_next]), u[None], config.dt, boxes).max(), x))
+        x = x_next
+    return x, out
+
+
+@pytest.mark.parametrize(
+    "x0, steps_out",
+    [
+        ([1.22, 0.8, -0.05, 0.0], 1),  # 2 cm inside, moving out: one step
+        ([1.21, 0.8, 0.05, 0.0], 2),  # 1 cm inside, moving in: it goes deeper first
+        ([1.4, 1.08, 0.0, 0.02], 1),  # 2 cm below the top face
+    ],
+)
+def test_recovery_leaves_a_box_it_is_a_little_inside(x0, steps_out):
+    scene = small_scene()
+    ctl = scip_controller()
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    x, out = drive(ctl, x0, 10, scene.boxes)
+    statuses = [info["status"] for info, _, _ in out]
+    assert statuses[:steps_out] == ["recover"] * steps_out and statuses[steps_out:] == ["planned"] * (
+        10 - steps_out
+    )
+    assert out[0][0]["relaxed"] == [0] and out[steps_out - 1][0]["safe"]
+    assert max(d for _, d, _ in out) <= RECOVERY_DEPTH + 1e-9  # never deeper than allowed
+    assert max(d for _, d, _ in out[steps_out:]) <= 1e-6  # out, and it stays out
+    assert np.hypot(*(x[:2] - scene.xg[:2])) < np.hypot(*(np.asarray(x0[:2]) - scene.xg[:2])) - 0.3
+
+
+def test_too_deep_or_recovery_off_stops_as_before():
+    scene = small_scene()
+    for depth, x0 in ((RECOVERY_DEPTH, [1.4, 0.8, 0.0, 0.0]), (None, [1.22, 0.8, -0.05, 0.0])):
+        ctl = scip_controller(recovery_depth=depth)
+        ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+        _, out = drive(ctl, x0, 3, scene.boxes)
+        assert all(info["status"] == "stop" and "inside box 0" in info["reason"] for info, _, _ in out)
+    with pytest.raises(ValueError, match="recovery_depth"):
+        scip_controller(recovery_depth=-0.01)
+
+
+def test_recovery_from_a_velocity_a_little_beyond_its_bound():
+    ctl = scip_controller()
+    ctl.reset(obstacles=small_scene().boxes, goal=small_scene().xg)
+    u, info = ctl.step([0.5, 0.3, REST.vel_max + 0.005, 0.0])
+    assert info["status"] == "recover" and info["safe"] and "v_x" in info["reason"]
+    x1 = rollout(REST, [0.5, 0.3, REST.vel_max + 0.005, 0.0], u[None])[-1]
+    assert abs(x1[2]) <= REST.vel_max and ctl.step(x1)[1]["status"] == "planned"
+
+
+def adversarial(x, boxes, sigma_p, sigma_v):
+    """The measured state: the true one moved away from the nearest box by the full bound."""
+    centre = 0.5 * np.array([boxes[:, 0] + boxes[:, 1], boxes[:, 2] + boxes[:, 3]]).T
+    away = np.sign(x[:2] - centre[np.argmin(np.hypot(*(x[:2] - centre).T))])
+    return x + np.r_[sigma_p * away, sigma_v * away]
+
+
+@pytest.mark.parametrize("declared", [True, False])
+def test_a_declared_measurement_error_bound_keeps_the_true_path_out(declared):
+    """The guarantee of the tightening, against the worst measurement error within the bound;
+    without it declared, the same errors put the true path inside the box."""
+    scene = small_scene()
+    sigma = (0.006, 0.006)  # beyond what the path margin's slack absorbs by chance
+    ctl = scip_controller(disturbance=sigma if declared else None)
+    ctl.reset(obstacles=scene.boxes, goal=scene.xg)
+    x, worst, n_verified = np.asarray(scene.x0, float), -np.inf, 0
+    for _ in range(14):
+        u, info = ctl.step(adversarial(x, scene.boxes, *sigma))
+        x_next = rollout(REST, x, u[None])[-1]
+        if info["status"] in ("planned", "fallback"):
+            n_verified += 1
+            worst = max(worst, path_depth(np.stack([x, x_next]), u[None], REST.dt, scene.boxes).max())
+        x = x_next
+    assert n_verified >= 10
+    if declared:
+        assert worst <= 1e-6
+    else:
+        assert worst > 1e-3
+
+
+def test_disturbance_is_validated():
+    from coco_core.control import Disturbance
+
+    assert Disturbance.of((0.002, 0.003)).margin(0.75) == pytest.approx(0.002 + 0.003 * 0.75)
+    assert Disturbance.of(None).margin(0.75) == 0.0
+    for bad in ((-0.001, 0.0), (0.001,), (0.001, float("nan")), "big"):
+        with pytest.raises(ValueError, match="disturbance"):
+            scip_controller(disturbance=bad)
+
+
+def test_the_popup_box_appears_ahead_beyond_the_braking_distance():
+    from coco_core.systems.free_flyer.closed_loop_scenarios import popup_box
+
+    cfg = FreeFlyerConfig(collision="path", terminal="rest")
+    rng = np.random.default_rng(8)
+    placed = 0
+    for _ in range(200):
+        x = np.r_[rng.uniform(0.3, 3.3), rng.uniform(0.3, 2.4), rng.uniform(-0.2, 0.2, 2)]
+        draws = np.r_[rng.uniform(0.3, 0.8, 2), rng.uniform(0.0, 0.3), rng.uniform(-0.5, 0.5)]
+        box = popup_box(cfg, x, cfg.goal, draws)
+        if box is None:
+            continue
+        placed += 1
+        gap = np.maximum(np.maximum(box[[0, 2]] - x[:2], x[:2] - box[[1, 3]]), 0.0)
+        speed = np.hypot(*x[2:])
+        assert np.hypot(*gap) >= speed**2 / (2 * cfg.umax) + cfg.path_margin - 1e-12
+        centre = 0.5 * (box[[0, 2]] + box[[1, 3]])
+        if speed > 0.02:
+            assert (centre - x[:2]) @ x[2:] > 0  # ahead of the robot
+        assert face_distances(cfg.goal[:2], box[None]).min() < 0  # never on the goal
+    assert placed >= 100
+
+
+def test_scenarios_resume_and_give_both_controllers_the_same_draws(tmp_path):
+    import json
+
+    from coco_core.control import DEFAULT_MODEL
+    from coco_core.systems.free_flyer import closed_loop_scenarios as scen
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip(f"{DEFAULT_MODEL} not trained yet (make coverage)")
+    args = ["--steps", "16", "--scenarios", "measurement_noise", "--out", str(tmp_path)]
+    assert scen.main(["--scenes", "1", *args]) == 0
+    lines = (tmp_path / "closed_loop_scenarios" / "measurement_noise" / "coco.jsonl").read_text().splitlines()
+    assert len(lines) == 1
+    assert scen.main(["--scenes", "2", *args]) == 0  # the first episode is kept, the second added
+    again = (tmp_path / "closed_loop_scenarios" / "measurement_noise" / "coco.jsonl").read_text().splitlines()
+    assert len(again) == 2 and again[0] == lines[0]
+    import pandas as pd
+
+    table = pd.read_csv(tmp_path / "closed_loop_scenarios.csv")
+    assert set(table["controller"]) == {"coco", "coco_nominal", "scip"} and (table["seed"] == 27).all()
+    assert (table["episodes"] == 2).all() and (table["steps"] == 32).all()
+    meta = json.loads((tmp_path / "closed_loop_scenarios" / "meta.json").read_text())
+    assert meta["seed"] == 27 and meta["scenes"] == 2
+    # the same noise for every controller: re-drawn from the recorded seed
+    rng = np.random.default_rng([27, scen.SCENARIOS.index("measurement_noise"), 0])
+    noise = scen._noise(rng, scen.MEASURE_SIGMA, 16)
+    assert np.abs(noise[:, :2]).max() <= scen.TRUNCATE * scen.MEASURE_SIGMA[0] + 1e-15
+    for name in ("coco", "scip", "coco_nominal"):
+        path = tmp_path / "closed_loop_scenarios" / "measurement_noise" / f"{name}.jsonl"
+        episode = json.loads(path.read_text().splitlines()[0])
+        assert np.allclose([s["noise"] for s in episode["steps"]], noise, rtol=0, atol=1e-15)
+
+
+def test_a_measured_velocity_a_little_beyond_its_bound_is_the_continuations_start():
+    x = np.r_[0.5, 0.3, REST.vel_max + 0.003, 0.0]
+    ok, *_ = check_continuation(REST, np.zeros((0, 4)), x, np.zeros((0, 2)))
+    assert ok  # braking: every later knot within the bound
+    ok, why, *_ = check_continuation(REST, np.zeros((0, 4)), x, [[REST.umax, 0.0]])
+    assert not ok and "velocity" in why  # pushing on: the next knot beyond it
+    ok, why, *_ = check_continuation(REST, np.zeros((0, 4)), np.r_[-0.01, 0.3, 0.0, 0.0], np.zeros((0, 2)))
+    assert not ok and "table" in why  # a position off the table is never the start's excuse
+
+
+def test_a_scenario_episode_plots(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from coco_core.control import DEFAULT_MODEL
+    from coco_core.systems.free_flyer import closed_loop_scenarios as scen
+    from coco_core.systems.free_flyer.figures import plot_scenario_episode, scenario_episode
+
+    if not DEFAULT_MODEL.exists():
+        pytest.skip(f"{DEFAULT_MODEL} not trained yet (make coverage)")
+    assert scen.main(["--scenes", "1", "--steps", "16", "--scenarios", "popup", "--out", str(tmp_path)]) == 0
+    ep = scenario_episode(tmp_path, "popup", "coco", 0)
+    assert len(ep["steps"]) == 16 and len(ep["boxes"]) == 8 and len(ep["goal0"]) == 4
+    fig, ax = plt.subplots()
+    plot_scenario_episode(ax, ep, upto=10)
+    plot_scenario_episode(ax, ep)
+    assert len(ax.lines) >= 16
+    plt.close(fig)
+    with pytest.raises(KeyError, match="no episode 3"):
+        scenario_episode(tmp_path, "popup", "coco", 3)
