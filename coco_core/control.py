@@ -261,6 +261,11 @@ def check_continuation(
     if abs(x_all[-1, 2]) + abs(x_all[-1, 3]) > 1e-9:
         return False, "does not come to rest", x_all, u_all
     boxes = np.asarray(boxes, float).reshape(-1, 4)
+    if not len(u_all) and len(boxes):  # at rest: the one state is the whole path
+        depth = face_distances(x_all[0, :2], boxes).min(axis=-1)
+        if depth.max() > tol:
+            j = int(np.argmax(depth))
+            return False, f"at rest inside box {j} by {depth[j]:.3g} m", x_all, u_all
     if len(u_all) and len(boxes):
         if continuous:
             depth = path_depth(x_all, u_all, config.dt, boxes)

@@ -740,3 +740,11 @@ def test_a_scenario_episode_plots(tmp_path):
     plt.close(fig)
     with pytest.raises(KeyError, match="no episode 3"):
         scenario_episode(tmp_path, "popup", "coco", 3)
+
+
+def test_a_robot_at_rest_inside_a_box_is_not_safe():
+    boxes = np.array([[1.0, 1.5, 0.5, 1.0]])
+    ok, why, _, _ = check_continuation(REST, boxes, np.r_[1.2, 0.7, 0.0, 0.0], np.zeros((0, 2)))
+    assert not ok and "at rest inside box 0" in why
+    ok, *_ = check_continuation(REST, boxes, np.r_[0.5, 0.7, 0.0, 0.0], np.zeros((0, 2)))
+    assert ok

@@ -35,18 +35,20 @@ from coco_core.status import OPTIMAL_RTOL
 ROOT = Path(__file__).resolve().parents[3]
 
 
-def _scip_stage(hand, mine, n: int, seed: int, gap: float, time_limit: float) -> pd.DataFrame:
+def _scip_stage(hand, mine, indices, seed: int, gap: float, time_limit: float) -> pd.DataFrame:
     from coco_core.generic.micp import solve_micp
     from coco_core.solvers import ScipSettings
 
     settings = ScipSettings(gap=gap, time_limit=time_limit)
     rows = []
-    for i in range(n):
+    n = len(indices)
+    for k, i in enumerate(indices):
         th = hand.check_theta(hand.sample(seed, i))
         a = solve_micp(hand, th, settings)
         b = solve_micp(mine, {"x0": th["x0"]}, settings)
         row = {
             "index": i,
+            "time_limit_s": time_limit,
             "status_hand": a.status,
             "status_cvxpy": b.status,
             "cost_hand": a.cost,
@@ -58,8 +60,8 @@ def _scip_stage(hand, mine, n: int, seed: int, gap: float, time_limit: float) ->
             row["cvxpy_point_ok_in_hand"] = hand.verify(th, b.z, b.y).ok
             row["cost_of_cvxpy_point_in_hand"] = hand.cost(th, b.z, b.y)
         rows.append(row)
-        if (i + 1) % 50 == 0:
-            print(f"[scip] {i + 1}/{n}", file=sys.stderr, flush=True)
+        if (k + 1) % 10 == 0:
+            print(f"[scip] {k + 1}/{n}", file=sys.stderr, flush=True)
     return pd.DataFrame(rows)
 
 
@@ -93,7 +95,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=ROOT / "data" / "cartpole")
     ap.add_argument("--n-scip", type=int, default=200)
     ap.add_argument("--scip-gap", type=float, default=1e-6)
-    ap.add_argument("--scip-time-limit", type=float, default=20.0)
+    ap.add_argument("--scip-time-limit", type=float, default=10.0)
+    ap.add_argument(
+        "--scip-retry-time-limit", type=float, default=120.0, help="stage scip-retry: the longer limit"
+    )
     ap.add_argument("--n-train", type=int, default=8000, help="draws of the training stream (seed 1)")
     ap.add_argument("--n-test", type=int, default=1000)
     ap.add_argument("--minutes", type=float, default=60.0, help="a time limit out of reach: epochs bound it")
@@ -102,7 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget-ms", type=float, default=10.0)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument(
-        "--stages", nargs="+", default=["scip", "train", "online"], choices=["scip", "train", "online"]
+        "--stages",
+        nargs="+",
+        default=["scip", "scip-retry", "train", "online"],
+        choices=["scip", "scip-retry", "train", "online"],
     )
     args = ap.parse_args(argv)
 
@@ -129,17 +137,36 @@ def main(argv: list[str] | None = None) -> int:
         {"command": "python -m coco_core.systems.cartpole.roundtrip " + " ".join(argv or sys.argv[1:])}
     )
 
-    if "scip" in args.stages:
+    if "scip" in args.stages or "scip-retry" in args.stages:
         mine = CvxpySystem(problem)
-        df = _scip_stage(hand, mine, args.n_scip, seeds["test"], args.scip_gap, args.scip_time_limit)
-        df.to_csv(args.out / "roundtrip_scip.csv", index=False)
+        path = args.out / "roundtrip_scip.csv"
+        if "scip" in args.stages:
+            df = _scip_stage(
+                hand, mine, range(args.n_scip), seeds["test"], args.scip_gap, args.scip_time_limit
+            )
+        else:
+            df = pd.read_csv(path)
+            if "time_limit_s" not in df:  # written before the column existed: the first pass's limit
+                df.insert(1, "time_limit_s", args.scip_time_limit)
+        if "scip-retry" in args.stages:  # the draws that hit the time limit on either side, longer
+            late = df.index[(df.status_hand == "time_limit") | (df.status_cvxpy == "time_limit")]
+            again = _scip_stage(
+                hand,
+                mine,
+                df.loc[late, "index"].tolist(),
+                seeds["test"],
+                args.scip_gap,
+                args.scip_retry_time_limit,
+            )
+            df = pd.concat([df.drop(index=late), again]).sort_values("index").reset_index(drop=True)
+        df.to_csv(path, index=False)
         both = df[(df.status_hand == "optimal") & (df.status_cvxpy == "optimal")]
         rel = (both.cost_cvxpy - both.cost_hand).abs() / both.cost_hand.abs().clip(lower=1e-9)
         meta["scip"] = {
             "draws": args.n_scip,
             "seed": seeds["test"],
             "gap": args.scip_gap,
-            "time_limit_s": args.scip_time_limit,
+            "time_limit_s": sorted(set(df.time_limit_s.astype(float))),
             "statuses_equal": int((df.status_hand == df.status_cvxpy).sum()),
             "both_optimal": len(both),
             "rel_cost_diff_max": float(rel.max()) if len(rel) else None,

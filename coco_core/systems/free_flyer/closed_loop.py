@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from coco_core.control import CocoPlanner, Controller, ScipPlanner, rollout
+from coco_core.control import SAFE_TOL, CocoPlanner, Controller, ScipPlanner, rollout
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.verify import face_distances, path_depth
 
@@ -187,11 +187,18 @@ def episodes_of(steps: pd.DataFrame, config: FreeFlyerConfig, xg_of: dict) -> pd
                     ((run["depth_sampled"] > COLLISION_TOL) | (run["depth_exact"] > COLLISION_TOL)).any()
                 ),
                 "no_plan_steps": int(((run["status"] != "planned") | (run["time_s"] > 0.010)).sum()),
-                "unsafe_steps": int((~run["safe"]).sum()),
+                "unsafe_steps": int((~run["safe"] | _at_rest_inside(run)).sum()),
                 "cost": float(g["cost"].sum()),
             }
         )
     return pd.DataFrame(out)
+
+
+def _at_rest_inside(run: pd.DataFrame) -> pd.Series:
+    """Steps recorded ``safe`` that braked at rest with the knot inside a box: the check before
+    its fix took an empty continuation as safe, so the summary re-checks those from the record."""
+    at_rest = np.array([np.abs(np.asarray(x, float)[2:]).sum() <= 1e-9 for x in run["x"]], bool)
+    return (run["status"] == "stop") & run["safe"] & (run["depth_knot"] > SAFE_TOL) & at_rest
 
 
 def summarize(
