@@ -65,6 +65,19 @@ def _scip_stage(hand, mine, indices, seed: int, gap: float, time_limit: float) -
     return pd.DataFrame(rows)
 
 
+def _incumbents(df: pd.DataFrame) -> dict:
+    both = df[df.cost_hand.notna() & df.cost_cvxpy.notna()]
+    rel = (both.cost_cvxpy - both.cost_hand).abs() / both.cost_hand.abs().clip(lower=1e-9)
+    return {
+        "both_with_a_point": len(both),
+        "both_with_a_point_rel_cost_diff_max": float(rel.max()) if len(rel) else None,
+        "both_with_a_point_within_1e-6": int((rel <= 1e-6).sum()),
+        "feasibility_equal": int(
+            ((df.status_hand == "infeasible") == (df.status_cvxpy == "infeasible")).sum()
+        ),
+    }
+
+
 def _hand_ranker(hand, data: Path, n_train: int, settings, path: Path):
     from coco_core.generic.dataset import fingerprint, load_problems
     from coco_core.generic.predictors import GlobalClassifier, load_ranker
@@ -97,7 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scip-gap", type=float, default=1e-6)
     ap.add_argument("--scip-time-limit", type=float, default=10.0)
     ap.add_argument(
-        "--scip-retry-time-limit", type=float, default=120.0, help="stage scip-retry: the longer limit"
+        "--scip-retry-time-limit",
+        type=float,
+        default=120.0,
+        help="stage scip-retry: the longer limit (scip-summary: only the summary)",
     )
     ap.add_argument("--n-train", type=int, default=8000, help="draws of the training stream (seed 1)")
     ap.add_argument("--n-test", type=int, default=1000)
@@ -110,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         "--stages",
         nargs="+",
         default=["scip", "scip-retry", "train", "online"],
-        choices=["scip", "scip-retry", "train", "online"],
+        choices=["scip", "scip-retry", "scip-summary", "train", "online"],
     )
     args = ap.parse_args(argv)
 
@@ -133,11 +149,13 @@ def main(argv: list[str] | None = None) -> int:
     seeds = {k: v["seed"] for k, v in manifest["splits"].items()}
     meta_path = args.out / "roundtrip.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    meta.update(
-        {"command": "python -m coco_core.systems.cartpole.roundtrip " + " ".join(argv or sys.argv[1:])}
+    meta.pop("command", None)
+    meta.setdefault("commands", []).append(
+        "python -m coco_core.systems.cartpole.roundtrip "
+        + " ".join(argv if argv is not None else sys.argv[1:])
     )
 
-    if "scip" in args.stages or "scip-retry" in args.stages:
+    if {"scip", "scip-retry", "scip-summary"} & set(args.stages):
         mine = CvxpySystem(problem)
         path = args.out / "roundtrip_scip.csv"
         if "scip" in args.stages:
@@ -172,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
             "rel_cost_diff_max": float(rel.max()) if len(rel) else None,
             "rel_cost_diff_median": float(rel.median()) if len(rel) else None,
             "within_1e-6": int((rel <= 1e-6).sum()),
+            # every draw both solved to a point, certified or at the time limit (the incumbents)
+            **_incumbents(df),
             "hand_points_verified_by_cvxpy": int(both.hand_point_ok_in_cvxpy.sum()),
             "cvxpy_points_verified_by_hand": int(both.cvxpy_point_ok_in_hand.sum()),
             "status_pairs": df.groupby(["status_hand", "status_cvxpy"])
