@@ -3,8 +3,8 @@ on held-out θ, one thread, the two alternating problem by problem in one proces
 
 The ground truth J* of each θ comes from the dataset store (SCIP at the ground-truth gap,
 labelled once, resumable); the timed SCIP is the same model solved again inside the loop.
-A CoCo answer counts as feasible when it is verified and in the budget, optimal when it is
-also J <= (1 + OPTIMAL_RTOL) J*.
+Rows and summary are the generic evaluation's (:mod:`coco_core.generic.evaluate`): feasible
+is verified and in the budget, optimal is also J <= (1 + OPTIMAL_RTOL) J*.
 """
 
 from __future__ import annotations
@@ -15,8 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
-from coco_core.status import OPTIMAL_RTOL
 
 
 def label(coco, thetas: list[dict], data: Path, workers: int = 1) -> pd.DataFrame:
@@ -40,67 +38,55 @@ def label(coco, thetas: list[dict], data: Path, workers: int = 1) -> pd.DataFram
     return df[["index", "status", "cost", "solve_time"]].sort_values("index").reset_index(drop=True)
 
 
-def run(
-    coco,
-    thetas: list[dict],
-    truth: pd.DataFrame,
-    budget: float,
-    max_solves: int | None,
-    n_scip: int,
-    settings: dict | None = None,
-) -> pd.DataFrame:
-    """Per feasible θ: CoCo's answer and wall time; SCIP's wall time on the first ``n_scip``
-    (``settings``: more online settings, see :meth:`coco_core.cvx.coco.CoCo.solver`)."""
-    settings = settings or {}
+def run(coco, test, budget: float, max_solves: int | None, n_scip: int, settings: dict | None = None):
+    """Per problem of ``test`` (the optimal rows of a labelled split,
+    :class:`~coco_core.generic.dataset.Problems`): CoCo's answer and wall time; SCIP's wall
+    time on the first ``n_scip`` (``settings``: more online settings, see
+    :meth:`coco_core.cvx.coco.CoCo.solver`)."""
     from coco_core.generic.dataset import GROUND_TRUTH
     from coco_core.generic.micp import solve_micp
 
-    feasible = truth[truth.status == "optimal"]
+    settings = settings or {}
     rows = []
-    first = coco.check_theta(thetas[int(feasible["index"].iloc[0])])
-    coco.solve(first, budget=budget, max_solves=max_solves, **settings)  # first-call costs, untimed
-    for k, (i, j_star) in enumerate(zip(feasible["index"], feasible["cost"])):
-        th = thetas[int(i)]
+    coco.solve(test.theta_at(0), budget=budget, max_solves=max_solves, **settings)  # first call, untimed
+    for k in range(len(test)):
+        th = test.theta_at(k)
         t0 = time.perf_counter()
         r = coco.solve(th, budget=budget, max_solves=max_solves, **settings)
         wall = time.perf_counter() - t0
-        ok = r.status == "feasible" and not r.late and wall <= budget
         row = {
-            "index": int(i),
+            "method": "coco",
+            "problem": int(test.index[k]),
             "status": r.status,
-            "feasible": ok,
-            "optimal": ok and r.value <= j_star + OPTIMAL_RTOL * abs(j_star) + 1e-9,
+            "feasible": r.status == "feasible",
+            "late": r.late,
             "cost": r.value,
-            "cost_star": j_star,
             "time_s": wall,
             "n_solves": r.n_solves,
             "scip_s": np.nan,
         }
         if k < n_scip:
             t0 = time.perf_counter()
-            s = solve_micp(coco.system, coco.check_theta(th), GROUND_TRUTH)
+            solve_micp(coco.system, th, GROUND_TRUTH)
             row["scip_s"] = time.perf_counter() - t0
-            row["scip_status"] = s.status
         rows.append(row)
         if (k + 1) % 200 == 0:
-            print(f"[bench] {k + 1}/{len(feasible)}", file=sys.stderr, flush=True)
+            print(f"[bench] {k + 1}/{len(test)}", file=sys.stderr, flush=True)
     return pd.DataFrame(rows)
 
 
-def summarize(per: pd.DataFrame, budget: float) -> dict:
-    n = len(per)
-    feas = per.feasible.sum()
-    coco_med = float(per.time_s.median())
+def summarize(per: pd.DataFrame, test, budget: float) -> dict:
+    """The generic evaluation's summary row, with SCIP's median and the speed-up."""
+    from coco_core.generic.evaluate import summarize as generic
+
+    row = generic(per, test, budget).iloc[0].to_dict()
     scip = per.scip_s.dropna()
-    return {
-        "n_feasible_problems": n,
-        "feasible_within_budget_pct": 100 * feas / n,
-        "optimal_pct_of_feasible": 100 * per.optimal.sum() / max(feas, 1),
-        "coco_median_ms": 1e3 * coco_med,
-        "coco_p99_ms": 1e3 * float(per.time_s.quantile(0.99)),
-        "mean_solves": float(per.n_solves.mean()),
-        "scip_n": int(len(scip)),
-        "scip_median_ms": 1e3 * float(scip.median()) if len(scip) else np.nan,
-        "speedup_median": float(scip.median()) / coco_med if len(scip) else np.nan,
-        "budget_ms": 1e3 * budget,
-    }
+    row.update(
+        {
+            "scip_n": int(len(scip)),
+            "scip_median_ms": 1e3 * float(scip.median()) if len(scip) else np.nan,
+            "speedup_median": float(scip.median()) / float(per.time_s.median()) if len(scip) else np.nan,
+            "budget_ms": 1e3 * budget,
+        }
+    )
+    return row

@@ -69,7 +69,6 @@ class Compiled:
     n_x: int
     #: per user Variable (by name): its shape and the x column of each entry (C order)
     variables: dict[str, tuple[tuple[int, ...], np.ndarray]]
-    sign: float  # +1 for Minimize, -1 for Maximize (the standard form minimises sign * objective)
     sha256: str  # of the standard form and the maps: a model names the problem it was trained for
 
     def x_of(self, z: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -97,36 +96,38 @@ def _label(c) -> str:
     return text if len(text) <= 120 else text[:117] + "..."
 
 
+def _unique(leaves, kind: str) -> None:
+    """θ and the answer are keyed by name: two leaves may not share one."""
+    seen: dict[str, object] = {}
+    for leaf in leaves:
+        if seen.setdefault(leaf.name(), leaf) is not leaf:
+            raise ValueError(f"two {kind}s are named {leaf.name()!r}: {kind} names must be unique")
+
+
 def check_problem(problem) -> None:
     """Raise ValueError naming what the standard form cannot take (before compiling)."""
     import cvxpy as cp
 
     if not isinstance(problem, cp.Problem):
         raise ValueError(f"CoCo takes a cvxpy.Problem, got {type(problem).__name__}")
-    names: dict[str, object] = {}
     for p in problem.parameters():
         if getattr(p, "_name", None) in (None, f"param{p.id}"):  # cvxpy names unnamed ones param<id>
             raise ValueError(
                 f"a Parameter of shape {p.shape} has no name: give every Parameter a unique name, "
                 "e.g. cp.Parameter(4, name='x0') (θ values are passed by name)"
             )
-        if p.name() in names and names[p.name()] is not p:
-            raise ValueError(f"two Parameters are named {p.name()!r}: Parameter names must be unique")
-        names[p.name()] = p
+    _unique(problem.parameters(), "Parameter")
+    _unique(problem.variables(), "Variable")
     if not problem.parameters():
         raise ValueError(
             "the problem has no Parameter: CoCo learns a map from parameter values to strategies"
         )
-    seen: dict[str, object] = {}
     for v in problem.variables():
         if v.attributes.get("integer"):
             raise ValueError(
                 f"variable {v.name()!r} is integer: the standard form takes binaries only "
                 "(boolean=True); write a bounded integer as a sum of weighted binaries"
             )
-        if v.name() in seen and seen[v.name()] is not v:
-            raise ValueError(f"two Variables are named {v.name()!r}: Variable names must be unique")
-        seen[v.name()] = v
         for attr in ("PSD", "NSD", "symmetric", "diag", "hermitian", "complex", "imag", "sparsity"):
             if v.attributes.get(attr):
                 raise ValueError(
@@ -221,7 +222,6 @@ def compile_problem(problem) -> Compiled:
 
 
 def _compile(problem, params, pmap: ParamMap) -> Compiled:
-    import cvxpy as cp
     from cvxpy.constraints import SOC, NonNeg, Zero
 
     chain = _reductions(problem)
@@ -394,7 +394,6 @@ def _compile(problem, params, pmap: ParamMap) -> Compiled:
         y_cols=y_cols,
         n_x=n_x,
         variables=variables,
-        sign=1.0 if isinstance(problem.objective, cp.Minimize) else -1.0,
         sha256="",
     )
     object.__setattr__(maps, "sha256", _digest(maps))

@@ -30,8 +30,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from coco_core.status import OPTIMAL_RTOL
-
 ROOT = Path(__file__).resolve().parents[3]
 
 
@@ -228,42 +226,39 @@ def main(argv: list[str] | None = None) -> int:
         meta_path.write_text(json.dumps(meta, indent=1))
 
     if "online" in args.stages:
+        from coco_core.generic.evaluate import summarize
         from coco_core.generic.predictors import load_ranker
+        from coco_core.reproduction import machine
 
         coco = CoCo.load(model_dir, problem)
+        ranker = load_ranker(hand_path)
+        budget = args.budget_ms / 1e3
         hand_solver = OnlineSolver(
-            hand,
-            load_ranker(hand_path),
-            settings_for(
-                load_ranker(hand_path), hand, max_solves=args.max_solves, time_budget=args.budget_ms / 1e3
-            ),
+            hand, ranker, settings_for(ranker, hand, max_solves=args.max_solves, time_budget=budget)
         )
         test, _ = load_problems(args.data, "test", hand)
         n = min(args.n_test, len(test))
-        budget = args.budget_ms / 1e3
+        solve = {
+            "hand": lambda th: hand_solver.solve(th),
+            "cvxpy": lambda th: coco.solve({"x0": th["x0"]}, budget=budget, max_solves=args.max_solves),
+        }
+        for f in solve.values():  # first-call costs, untimed
+            f(test.theta_at(0))
         rows = []
-        warm = test.theta_at(0)
-        hand_solver.solve(warm), coco.solve({"x0": warm["x0"]}, budget=budget, max_solves=args.max_solves)
         for i in range(n):
             th = test.theta_at(i)
-            order = ("hand", "cvxpy") if i % 2 == 0 else ("cvxpy", "hand")
-            for who in order:
+            for who in ("hand", "cvxpy") if i % 2 == 0 else ("cvxpy", "hand"):
                 t0 = time.perf_counter()
-                if who == "hand":
-                    a = hand_solver.solve(th)
-                    status, cost = a.status, a.cost
-                else:
-                    a = coco.solve({"x0": th["x0"]}, budget=budget, max_solves=args.max_solves)
-                    status, cost = a.status, a.value
+                a = solve[who](th)
                 wall = time.perf_counter() - t0
-                ok = status == "feasible" and not a.late
                 rows.append(
                     {
-                        "i": i,
                         "method": who,
-                        "status": status,
-                        "within_budget": ok and wall <= budget,
-                        "optimal": ok and wall <= budget and cost <= (1 + OPTIMAL_RTOL) * test.cost[i] + 1e-9,
+                        "problem": int(test.index[i]),
+                        "status": a.status,
+                        "feasible": a.status == "feasible",
+                        "late": bool(a.late),
+                        "cost": a.cost if who == "hand" else a.value,
                         "time_s": wall,
                         "n_solves": a.n_solves,
                     }
@@ -272,20 +267,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[online] {i + 1}/{n}", file=sys.stderr, flush=True)
         per = pd.DataFrame(rows)
         per.to_csv(args.work / "roundtrip_online.csv", index=False)
-        summary = (
-            per.groupby("method")
-            .agg(
-                n=("i", "size"),
-                feasible_pct=("within_budget", lambda s: 100 * s.mean()),
-                optimal_pct_of_feasible=("optimal", "sum"),
-                median_ms=("time_s", lambda s: 1e3 * s.median()),
-                p99_ms=("time_s", lambda s: 1e3 * s.quantile(0.99)),
-                mean_solves=("n_solves", "mean"),
-            )
-            .reset_index()
-        )
-        feas = per.groupby("method").within_budget.sum()
-        summary["optimal_pct_of_feasible"] = 100 * summary.optimal_pct_of_feasible / summary.method.map(feas)
+        summary = summarize(per, test, budget)  # the generic evaluation's columns and rules
         summary.to_csv(args.out / "roundtrip.csv", index=False, float_format="%.4f")
         med = summary.set_index("method").median_ms
         meta["online"] = {
@@ -293,22 +275,11 @@ def main(argv: list[str] | None = None) -> int:
             "budget_ms": args.budget_ms,
             "max_solves": args.max_solves,
             "median_ratio_cvxpy_over_hand": float(med["cvxpy"] / med["hand"]),
-            "machine": _machine(),
+            "machine": machine(),
         }
         meta_path.write_text(json.dumps(meta, indent=1))
         print(summary.to_string(index=False))
     return 0
-
-
-def _machine() -> dict:
-    import platform
-
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        info = ""
-    cpu = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "")
-    return {"cpu": cpu, "python": platform.python_version()}
 
 
 if __name__ == "__main__":

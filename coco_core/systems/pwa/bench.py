@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from coco_core import CoCo
     from coco_core.cvx import bench
+    from coco_core.generic.dataset import load_problems
     from coco_core.systems.pwa.problem import PwaConfig, pwa_problem, sample_starts
     from coco_core.threads import limit_threads
 
@@ -69,11 +70,13 @@ def main(argv: list[str] | None = None) -> int:
         coco.save(model)
     settings = _tune(coco, config, args, bench) if args.n_dev else {}
     test = sample_starts(config, args.seed + 1, args.n_test)
-    truth = bench.label(coco, test, args.work / f"test-{args.n_test}", workers=args.workers)
+    data = args.work / f"test-{args.n_test}"
+    truth = bench.label(coco, test, data, workers=args.workers)
+    problems, _ = load_problems(data, "test", coco.system)
     limit_threads()
-    per = bench.run(coco, test, truth, args.budget_ms / 1e3, args.max_solves, args.n_scip, settings)
+    per = bench.run(coco, problems, args.budget_ms / 1e3, args.max_solves, args.n_scip, settings)
     per.to_csv(args.work / "per_problem.csv", index=False)
-    summary = bench.summarize(per, args.budget_ms / 1e3)
+    summary = bench.summarize(per, problems, args.budget_ms / 1e3)
     summary["n_test_draws"] = args.n_test
     summary["best_of"] = settings.get("best_of", 1)
     summary["stop_confidence"] = settings.get("stop_confidence")
@@ -107,14 +110,18 @@ def _tune(coco, config, args, bench) -> dict:
     """The online choice on the development draws (never the test draws), budget unbounded so
     the choice does not depend on the machine's load: the fewest mean convex solves among the
     settings whose optimal share is within 0.5 points of the best. -> ``<out>/pwa_tuning.csv``."""
+    from coco_core.generic.dataset import load_problems
     from coco_core.systems.pwa.problem import sample_starts
 
     dev = sample_starts(config, args.seed + 2, args.n_dev)
-    truth = bench.label(coco, dev, args.work / f"dev-{args.n_dev}", workers=args.workers)
+    data = args.work / f"dev-{args.n_dev}"
+    bench.label(coco, dev, data, workers=args.workers)
+    problems, _ = load_problems(data, "test", coco.system)
     rows = []
     for g in GRID:
-        per = bench.run(coco, dev, truth, 1.0, args.max_solves, 0, g)
-        rows.append({**g, "optimal_pct": 100 * per.optimal.mean(), "mean_solves": per.n_solves.mean()})
+        s = bench.summarize(bench.run(coco, problems, 1.0, args.max_solves, 0, g), problems, 1.0)
+        optimal = s["feasible_pct"] * s["optimal_pct_of_feasible"] / 100  # of all dev problems
+        rows.append({**g, "optimal_pct": optimal, "mean_solves": s["mean_solves"]})
     table = pd.DataFrame(rows)
     args.out.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out / "pwa_tuning.csv", index=False, float_format="%.4f")
