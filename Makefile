@@ -64,11 +64,13 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 .SECONDEXPANSION:
 FORCE:
 
-# ---- Environment: rebuilt only when the lock changes.
+# ---- Environment: rebuilt only when the lock changes. No bytecode is compiled at install time
+# (--no-compile): Python compiles the modules it imports when it first imports them, a fraction of
+# the packages' files.
 $(STAMP): environment.lock pyproject.toml $(wildcard coco_core/native/*.c)
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) on PATH"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --require-hashes --no-deps -r environment.lock
+	$(PY) -m pip install --quiet --no-compile --disable-pip-version-check --require-hashes --no-deps -r environment.lock
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	$(PY) -m coco_core.native
 	touch $@

@@ -191,11 +191,14 @@ def failures(report: dict) -> list[str]:
 
 #: the sizes of a from-scratch run per scale: the profile of the training data, the CNN's and
 #: every predictor's training cap (minutes), the Figure-3 test cells (5 steps: feasible problems
-#: per cell, problems per shard, obstacle counts), as the Makefile's paper and ci profiles set them
+#: per cell, problems per shard, obstacle counts), as the Makefile's paper and ci profiles set them.
+#: At paper scale every committed model stopped by its epoch count, within the Makefile's 28-minute
+#: cap; the from-scratch cap is set well above that, so that a slower or busier machine still
+#: trains the same epochs instead of stopping early on the clock.
 SCALES = {
     "paper": {
         "profile": "paper",
-        "train_minutes": 28,
+        "train_minutes": 60,
         "gen_n": 1000,
         "gen_shard": 500,
         "gen_obstacles": (6, 7, 8, 9, 10, 11, 12),
