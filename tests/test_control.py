@@ -17,7 +17,7 @@ from coco_core.control import (
     check_continuation,
     rollout,
 )
-from coco_core.learn.protocols import ObstacleRanker
+from coco_core.learn.protocols import GroupRanker
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.micp import solve_micp
 from coco_core.systems.free_flyer.pinned import PinnedProblem
@@ -228,7 +228,7 @@ def test_garbage_plans_never_collide_the_fallback_carries_the_loop():
         assert "fallback" in statuses and "stop" not in statuses
 
 
-class GarbageNet(ObstacleRanker):
+class GarbageNet(GroupRanker):
     """A predictor whose network outputs noise."""
 
     def __init__(self, config, seed=0):
@@ -237,7 +237,7 @@ class GarbageNet(ObstacleRanker):
         self.dictionary = StrategyDictionary.fit(masks_from_faces(y.astype(bool)), y)
         self.rng, self.config = rng, config
 
-    def obstacle_log_probs(self, scene, timings=None):
+    def group_log_probs(self, scene, timings=None):
         return np.log(self.rng.dirichlet(np.ones(len(self.dictionary)), size=scene.n_obstacles))
 
 

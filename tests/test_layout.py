@@ -156,25 +156,40 @@ CHECKPOINTS = sorted(p for p in (ROOT / "models").rglob("*.pt") if not p.name.en
 
 @pytest.mark.parametrize("path", CHECKPOINTS, ids=[str(p.relative_to(ROOT)) for p in CHECKPOINTS])
 def test_every_committed_checkpoint_loads_by_its_kind(path):
-    from coco_core.learn.checkpoint import KINDS, load_predictor, read_checkpoint
-    from coco_core.learn.protocols import ranking_protocol
+    from coco_core.learn.checkpoint import STORAGE, load_predictor, read_checkpoint
+    from coco_core.learn.protocols import kind_class, ranking_protocol
 
     model = load_predictor(path)
-    assert type(model) is KINDS[read_checkpoint(path)["kind"]]
+    assert type(model) is kind_class(STORAGE, read_checkpoint(path)["kind"])
     assert type(model).__module__ == "coco_core.systems.free_flyer.predictors"
-    ranking_protocol(model)  # declares one of the two protocols
+    ranking_protocol(model)  # declares a way of ranking
 
 
 def test_the_kind_registry():
-    from coco_core.learn.checkpoint import predictor_class, register_predictor
-    from coco_core.systems.free_flyer.predictors import CocoCNN
+    """One registry for both file formats: the kind names they share resolve per format; a
+    second class for a kind, a class with no way of ranking and an unknown kind are refused."""
+    from coco_core.generic.predictors import GlobalClassifier, Knn, Regression
+    from coco_core.learn.protocols import KINDS, Ranker, ScoredRanker, kind_class, kinds, register
+    from coco_core.systems.free_flyer.predictors import CocoCNN, KnnBaseline, RegressionBaseline
 
-    assert predictor_class("coco") is CocoCNN
-    assert register_predictor(CocoCNN) is CocoCNN  # the same class again: a no-op
-    with pytest.raises(ValueError, match="already registered"):
-        register_predictor(type("Impostor", (CocoCNN,), {}))
-    with pytest.raises(KeyError):
-        predictor_class("no such kind")
+    assert kind_class("pt", "coco") is CocoCNN and kind_class("npz", "coco") is GlobalClassifier
+    assert kind_class("pt", "regression") is RegressionBaseline
+    assert kind_class("npz", "regression") is Regression
+    assert kind_class("pt", "knn") is KnnBaseline and kind_class("npz", "knn") is Knn
+    assert set(kinds("pt")) == {"coco", "fixed", "regression", "knn", "global"}
+    assert {"coco", "groups", "regression", "knn", "ranked", "constant", "chain"} <= set(kinds("npz"))
+    assert register(CocoCNN) is CocoCNN  # the same class again: a no-op
+    with pytest.raises(ValueError, match="already registered by CocoCNN; give Impostor another kind"):
+        register(type("Impostor", (CocoCNN,), {}))
+    with pytest.raises(ValueError, match="npz predictor kind 'coco' is already registered"):
+        register(type("Impostor", (GlobalClassifier,), {}))
+    with pytest.raises(TypeError, match="NoWay declares no ranking protocol"):
+        register(type("NoWay", (Ranker,), {"kind": "no-way", "storage": "npz"}))
+    with pytest.raises(ValueError, match="needs a kind and a storage"):
+        register(type("Nameless", (ScoredRanker,), {}))
+    assert ("npz", "no-way") not in KINDS and ("pt", "no-way") not in KINDS
+    with pytest.raises(KeyError, match="unknown pt predictor kind 'no such kind'; known: "):
+        kind_class("pt", "no such kind")
 
 
 def test_a_checkpoint_loads_with_only_the_checkpoint_module_imported():

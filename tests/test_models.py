@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from coco_core.learn.checkpoint import KINDS, load_predictor, read_checkpoint
+from coco_core.learn.checkpoint import STORAGE, load_predictor, read_checkpoint
+from coco_core.learn.protocols import kinds
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.data import load_dataset
 from coco_core.systems.free_flyer.predictors import CocoCNN, FixedSizeCoco
@@ -11,6 +12,8 @@ from coco_core.systems.free_flyer.sampler import sample_scene
 from coco_core.systems.free_flyer.strategies import StrategyDictionary, strategy_masks
 
 torch.set_num_threads(1)
+#: the checkpoint kinds (kind -> class), the built-in ones imported
+KINDS = kinds(STORAGE)
 
 
 @pytest.fixture(scope="module")

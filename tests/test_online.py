@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from coco_core.__main__ import solve_lines
-from coco_core.learn.protocols import AssignmentRanker, ObstacleRanker
+from coco_core.learn.protocols import AssignmentRanker, GroupRanker, Ranker, ranking_protocol
 from coco_core.online.candidates import best_first, compatible_first, screen_classes
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.data import load_dataset
@@ -106,14 +106,14 @@ def test_compatible_first_wide_and_unsorted():
     assert list(compatible_first(ranked, clash)) == []
 
 
-class Oracle(ObstacleRanker):
+class Oracle(GroupRanker):
     """Puts a problem's true class first and the classes of other problems after it."""
 
     def __init__(self, data, dictionary, flip=False):
         self.data, self.dictionary, self.flip = data, dictionary, flip
         self.labels = dictionary.labels(strategy_masks(data.x, data.obstacles))
 
-    def obstacle_log_probs(self, scene, timings=None):
+    def group_log_probs(self, scene, timings=None):
         i = int(np.flatnonzero((self.data.x0 == scene.x0).all(axis=1))[0])
         lp = np.full((scene.n_obstacles, len(self.dictionary)), -10.0)
         true = self.labels[i][: scene.n_obstacles]
@@ -157,14 +157,14 @@ def test_online_solver_with_oracle_finds_the_optimum(data):
 
 def test_the_solver_dispatches_on_the_declared_ranking_protocol(data):
     """A predictor says what it is (subclass or register with a protocol ABC); having the
-    methods is not enough, and declaring both is an error."""
+    methods (or only the Ranker base) is not enough."""
     train, sd = data
 
     class Undeclared:
         dictionary = sd
 
-        def obstacle_log_probs(self, scene, timings=None):
-            return Oracle(train, sd).obstacle_log_probs(scene)
+        def group_log_probs(self, scene, timings=None):
+            return Oracle(train, sd).group_log_probs(scene)
 
     with pytest.raises(TypeError, match="declares no ranking protocol"):
         OnlineSolver(Undeclared(), train.config)
@@ -172,16 +172,25 @@ def test_the_solver_dispatches_on_the_declared_ranking_protocol(data):
     class Registered(Undeclared):
         pass
 
-    ObstacleRanker.register(Registered)
+    GroupRanker.register(Registered)
     solver = OnlineSolver(Registered(), train.config, OnlineSettings(time_budget=1.0))
     assert solver.per_obstacle and solver.solve(train.scene(0)).feasible
 
-    class Both(Oracle, AssignmentRanker):
+    class Both(Oracle, AssignmentRanker):  # the ways nest: the richest declared one is used
         def candidates(self, scene, k=1):
             return []
 
-    with pytest.raises(TypeError, match="declares both"):
-        OnlineSolver(Both(train, sd), train.config)
+    assert ranking_protocol(Both(train, sd)) is GroupRanker
+    assert OnlineSolver(Both(train, sd), train.config).per_obstacle
+
+    class NoWay(Ranker):  # the base alone declares no way of ranking
+        dictionary = sd
+
+        def group_log_probs(self, scene, timings=None):
+            return Oracle(train, sd).group_log_probs(scene)
+
+    with pytest.raises(TypeError, match="declares no ranking protocol: subclass"):
+        OnlineSolver(NoWay(), train.config)
 
 
 def test_screen_keeps_the_truth_and_drops_impossible_classes(data):
@@ -203,14 +212,14 @@ def test_screen_keeps_the_truth_and_drops_impossible_classes(data):
     assert dropped > 0
 
 
-class Noisy(ObstacleRanker):
+class Noisy(GroupRanker):
     """A predictor with tie-free scores: enumeration order is then unique."""
 
     def __init__(self, data, dictionary, seed):
         self.oracle, self.dictionary, self.seed = Oracle(data, dictionary, flip=True), dictionary, seed
 
-    def obstacle_log_probs(self, scene, timings=None):
-        lp = self.oracle.obstacle_log_probs(scene)
+    def group_log_probs(self, scene, timings=None):
+        lp = self.oracle.group_log_probs(scene)
         rng = np.random.default_rng([self.seed, int(1e6 * scene.x0[0])])
         return lp + rng.uniform(0, 10, size=lp.shape)  # the truth is often not first
 
@@ -248,7 +257,7 @@ def test_early_first_candidate_keeps_the_screened_stream(data):
         scene = train.scene(i)
         screen = solver.pinned(scene.n_obstacles).screen
         screen.load(scene)
-        lp = solver.predictor.obstacle_log_probs(scene)
+        lp = solver.predictor.group_log_probs(scene)
         full = screen_classes(lp, sd.pins, scene.boxes, screen, 32, solver.candidates.masks(screen, sd.pins))
         want = [
             sd.pins[c].tobytes()

@@ -15,7 +15,8 @@ from coco_core.generic.dataset import generate, load_problems, load_split
 from coco_core.generic.micp import solve_micp
 from coco_core.generic.online import OnlineSettings, OnlineSolver
 from coco_core.generic.pinned import PinnedProblem, Relaxation
-from coco_core.generic.predictors import Knn, Ranker, TrainSettings, load_ranker, per_step_groups, train_kind
+from coco_core.generic.predictors import Knn, TrainSettings, load_ranker, per_step_groups, train_kind
+from coco_core.learn.protocols import AssignmentRanker, GroupRanker, Ranker, ranking_protocol
 from coco_core.systems import StandardForm, get_system, names, register
 from coco_core.systems.cartpole import CartPoleConfig
 from coco_core.systems.free_flyer.micp import ScipSettings
@@ -258,7 +259,7 @@ def _cartpole_optima(seed: int, n: int):
     return s, out
 
 
-class _Fixed(Ranker):
+class _Fixed(AssignmentRanker):
     """A ranker that returns given candidates, whatever θ."""
 
     kind, meta = "fixed", {}
@@ -336,6 +337,23 @@ class _Broken(_Fixed):
         raise RuntimeError("boom")
 
 
+def test_the_generic_solver_refuses_a_ranker_that_declares_no_way():
+    """Having the methods, or only the Ranker base, is not a declaration."""
+
+    class Undeclared:
+        meta: dict = {}
+
+        def iter_scored(self, features, k):
+            yield np.zeros(4, np.int8), 1.0
+
+    class BaseOnly(Undeclared, Ranker):
+        pass
+
+    for ranker in (Undeclared(), BaseOnly()):
+        with pytest.raises(TypeError, match="declares no ranking protocol: subclass"):
+            OnlineSolver(get_system("example"), ranker)
+
+
 def test_online_errors_say_whose_they_are():
     s, opt = _cartpole_optima(11, 1)
     th, r = opt[0]
@@ -400,6 +418,16 @@ def test_group_classifier_candidates_are_distinct_combinations():
     g = GroupClassifier.train(X, y, per_step_groups(2, 4), TrainSettings(hidden=(8,), minutes=0.02), {})
     cands = g.candidates(X[0], 6)
     assert len({c.tobytes() for c in cands}) == len(cands) == 6
+    # a group ranker: its scored stream is the best-first enumeration of the groups' classes
+    assert ranking_protocol(g) is GroupRanker
+    lps = g.group_log_probs(X[0])
+    scored = list(g.iter_scored(X[0], 6))
+    assert [c.tobytes() for c, _ in scored] == [c.tobytes() for c in cands]
+    for c, p in scored:
+        groups = enumerate(g.groups.index)
+        classes = [int(np.flatnonzero((g.group_pins(j) == c[idx]).all(1))[0]) for j, idx in groups]
+        assert p == pytest.approx(np.exp(sum(lp[cl] for lp, cl in zip(lps, classes))))
+    assert np.all(np.diff([p for _, p in scored]) <= 1e-12)
     k = Knn.train(X, y, {})
     assert np.array_equal(k.candidates(X[3], 1)[0], y[3])  # its own strategy is nearest
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coco_core.generic.pinned import PinnedProblem, Relaxation
-from coco_core.generic.predictors import Ranker
+from coco_core.learn.protocols import Ranker, ranking_protocol
 from coco_core.online.search import OnlineSettings, Tried, search
 from coco_core.status import ERROR, FEASIBLE, NO_CANDIDATE, TIME_LIMIT
 from coco_core.systems.base import System, Theta
@@ -57,13 +57,16 @@ class OnlineAnswer:
 
 
 class OnlineSolver:
-    """Built once per (system, predictor); ``solve(theta)`` per problem.
+    """Built once per (system, predictor); ``solve(theta)`` per problem. ``ranker`` declares a
+    way of ranking (:mod:`coco_core.learn.protocols`; TypeError otherwise); every way gives the
+    scored stream (``iter_scored``) the candidate loop takes.
 
     Thread safety: :meth:`solve` holds a lock (the pinned problem is updated in place), so
     threads sharing one solver take turns; give each thread its own solver to run in parallel.
     """
 
     def __init__(self, system: System, ranker: Ranker, settings: OnlineSettings | None = None):
+        ranking_protocol(ranker)  # TypeError unless declared; every declared way gives iter_scored
         meta_system = ranker.meta.get("system")
         if meta_system is not None and meta_system != system.name:
             raise ValueError(f"the predictor was trained for {meta_system!r}, not {system.name!r}")

@@ -1,8 +1,10 @@
 """Predictors for any system: θ's features in, candidate assignments y out, best first.
 
-Every predictor is a :class:`Ranker`: ``candidates(features, k)`` returns at most k
-assignments (k, n_y). They are trained with torch under a time budget and run online in
-numpy (a few matrix products; no torch on the online path).
+Every predictor declares a way of ranking of :mod:`coco_core.learn.protocols` (an assignment,
+scored or group ranker: ``candidates(features, k)`` returns at most k assignments (k, n_y),
+``iter_scored`` them with probabilities), is registered there as an ("npz", kind) and is saved
+as one ``.npz`` (:class:`NpzFile`, :func:`load_ranker`). They are trained with torch under a
+time budget and run online in numpy (a few matrix products; no torch on the online path).
 
 - :class:`GlobalClassifier` (CoCo as the authors ran the cart-pole and grasping): one class
   per whole assignment seen in training; the top-k classes by probability.
@@ -30,40 +32,36 @@ chains trained ones.
 from __future__ import annotations
 
 import argparse
-import heapq
 import json
 import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
 from coco_core.files import check_sha256, write_sha256
 from coco_core.generic.strategies import StrategyDictionary
+from coco_core.learn.protocols import (
+    AssignmentRanker,
+    GroupRanker,
+    Ranker,
+    ScoredRanker,
+    kind_class,
+    register,
+)
 from coco_core.systems.base import Groups, System
 
 
-class Ranker:
-    """The predictor interface the online solver calls."""
+class NpzFile:
+    """The file every generic ranker is saved as: one ``.npz`` of its ``arrays()`` and its
+    metadata, rebuilt by the class registered for ("npz", kind) with ``from_arrays(arrays,
+    meta)`` (:func:`load_ranker`)."""
 
-    kind: str = ""
+    storage: ClassVar[str] = "npz"
     meta: dict
-
-    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
-        raise NotImplementedError
-
-    def iter_candidates(self, features: np.ndarray, k: int) -> Iterator[np.ndarray]:
-        """:meth:`candidates` one at a time; predictors whose later candidates cost more than
-        their first (the group enumeration, chains) compute them only when asked."""
-        yield from self.candidates(features, k)
-
-    def iter_scored(self, features: np.ndarray, k: int) -> Iterator[tuple[np.ndarray, float]]:
-        """(candidate, the predictor's probability that it is the optimal strategy); NaN where
-        the predictor has no such probability (regression, KNN)."""
-        for y in self.iter_candidates(features, k):
-            yield y, float("nan")
 
     def arrays(self) -> dict[str, np.ndarray]:
         raise NotImplementedError
@@ -76,21 +74,6 @@ class Ranker:
         np.savez(tmp, meta=np.array(json.dumps({"kind": self.kind, **self.meta})), **self.arrays())
         tmp.replace(path)
         write_sha256(path)  # checked by load_ranker
-
-
-class ScoredRanker(Ranker):
-    """A predictor whose natural output is the lazy scored stream (:meth:`iter_scored`):
-    the plain candidates are derived from it."""
-
-    def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
-        return np.stack(list(self.iter_candidates(features, k)))
-
-    def iter_candidates(self, features: np.ndarray, k: int) -> Iterator[np.ndarray]:
-        for y, _ in self.iter_scored(features, k):
-            yield y
-
-    def iter_scored(self, features: np.ndarray, k: int) -> Iterator[tuple[np.ndarray, float]]:
-        raise NotImplementedError
 
 
 # ---- numpy MLP (inference) and its torch training
@@ -257,7 +240,8 @@ def _ce_fns(labels: np.ndarray, n_classes: int):
 # ---- predictors
 
 
-class GlobalClassifier(Ranker):
+@register
+class GlobalClassifier(NpzFile, ScoredRanker):
     kind = "coco"
 
     def __init__(self, dictionary: StrategyDictionary, net: Mlp, meta: dict):
@@ -294,7 +278,8 @@ class GlobalClassifier(Ranker):
         return cls(StrategyDictionary(a["pins"], a["counts"]), Mlp.from_arrays(a), meta)
 
 
-class GroupClassifier(ScoredRanker):
+@register
+class GroupClassifier(NpzFile, GroupRanker):
     kind = "groups"
 
     def __init__(self, groups: Groups, dicts: list[StrategyDictionary], net: Mlp, meta: dict, n_y: int):
@@ -331,33 +316,24 @@ class GroupClassifier(ScoredRanker):
         }
         return cls(groups, dicts, net, meta, y.shape[1])
 
-    def iter_scored(self, features: np.ndarray, k: int) -> Iterator[tuple[np.ndarray, float]]:
-        """Combinations by decreasing joint probability (the groups taken as independent)."""
+    def group_log_probs(self, features: np.ndarray, timings: dict | None = None) -> list[np.ndarray]:
+        """Each group's log-softmax over its own dictionary (one forward pass); the
+        combinations come from :meth:`GroupRanker.iter_scored`."""
         out = self.net(features[None])[0]
-        lps, orders = [], []
+        lps = []
         for j in range(len(self.dicts)):
             z = out[self.offsets[j] : self.offsets[j + 1]]
-            lp = z - (z.max() + np.log(np.exp(z - z.max()).sum()))
-            o = np.argsort(-lp, kind="stable")[:k]
-            lps.append(lp[o])
-            orders.append(o)
-        start = (0,) * len(lps)
-        heap = [(-sum(lp[0] for lp in lps), start)]
-        seen = {start}
-        given = 0
-        while heap and given < k:
-            neg, ranks = heapq.heappop(heap)
-            y = np.zeros(self.n_y, np.int8)
-            for j, r in enumerate(ranks):
-                y[self.groups.index[j]] = self.dicts[j].pins[orders[j][r]]
-            given += 1
-            yield y, float(np.exp(-neg))
-            for j in range(len(ranks)):
-                if ranks[j] + 1 < len(lps[j]):
-                    nxt = ranks[:j] + (ranks[j] + 1,) + ranks[j + 1 :]
-                    if nxt not in seen:
-                        seen.add(nxt)
-                        heapq.heappush(heap, (neg + lps[j][ranks[j]] - lps[j][ranks[j] + 1], nxt))
+            lps.append(z - (z.max() + np.log(np.exp(z - z.max()).sum())))
+        return lps
+
+    def group_pins(self, j: int) -> np.ndarray:
+        return self.dicts[j].pins
+
+    def assemble(self, parts: list[np.ndarray]) -> np.ndarray:
+        y = np.zeros(self.n_y, np.int8)
+        for index, pins in zip(self.groups.index, parts):
+            y[index] = pins
+        return y
 
     def arrays(self) -> dict:
         out = {f"g{j}_pins": d.pins for j, d in enumerate(self.dicts)}
@@ -374,7 +350,8 @@ class GroupClassifier(ScoredRanker):
         return cls(groups, dicts, Mlp.from_arrays(a), meta, n_y)
 
 
-class Regression(Ranker):
+@register
+class Regression(NpzFile, AssignmentRanker):
     """A sigmoid per binary; the candidate is every binary with logit > 0, or, where
     ``meta["max_ones"]`` caps them (grasping's at most K contacts), the most likely of those
     up to the cap."""
@@ -418,7 +395,8 @@ class Regression(Ranker):
         return cls(Mlp.from_arrays(a), meta)
 
 
-class Knn(Ranker):
+@register
+class Knn(NpzFile, AssignmentRanker):
     kind = "knn"
 
     def __init__(
@@ -460,7 +438,8 @@ class Knn(Ranker):
         return cls(a["X"], a["labels"], StrategyDictionary(a["pins"], a["counts"]), meta)
 
 
-class ValueRanked(Ranker):
+@register
+class ValueRanked(NpzFile, ScoredRanker):
     """Strategies ordered by a cached value of each, largest first: ``values[c] @ x[:m]`` for
     the features x (m = ``values.shape[1]``), exact where a strategy's pinned optimum is linear
     in the leading features (grasping: w'a*(S), a*(S) from the reach table). With a classifier
@@ -515,7 +494,8 @@ class ValueRanked(Ranker):
         return cls(StrategyDictionary(a["pins"], a["counts"]), a["values"], meta, net)
 
 
-class Constant(Ranker):
+@register
+class Constant(NpzFile, AssignmentRanker):
     """The same assignments, in order, for every θ (a baseline; grasping's no-grasp, y = 0)."""
 
     kind = "constant"
@@ -534,7 +514,8 @@ class Constant(Ranker):
         return cls(a["pins"], meta)
 
 
-class Chain(ScoredRanker):
+@register
+class Chain(NpzFile, ScoredRanker):
     """Several predictors' candidates in turn: the first ``k_1`` of the first, then the first
     ``k_2`` of the next that are new, ...; ``meta["online"]`` holds the online settings the
     chain was made for (``max_solves`` = k_1 + k_2 + ..., ``best_of``, ``stop_confidence``,
@@ -588,19 +569,8 @@ class Chain(ScoredRanker):
         for j, p in enumerate(meta["parts"]):
             pre = f"p{j}_"
             sub = {name[len(pre) :]: v for name, v in a.items() if name.startswith(pre)}
-            parts.append((KINDS[p["kind"]].from_arrays(sub, p["meta"]), p["k"]))
+            parts.append((kind_class(NpzFile.storage, p["kind"]).from_arrays(sub, p["meta"]), p["k"]))
         return cls(parts, meta)
-
-
-KINDS = {
-    "coco": GlobalClassifier,
-    "groups": GroupClassifier,
-    "regression": Regression,
-    "knn": Knn,
-    "ranked": ValueRanked,
-    "constant": Constant,
-    "chain": Chain,
-}
 
 
 #: the kinds :func:`train_kind` trains from a dataset alone
@@ -616,10 +586,11 @@ def load_ranker(path: Path) -> Ranker:
     with np.load(path, allow_pickle=False) as a:
         meta = json.loads(str(a["meta"]))
         arrays = {k: a[k] for k in a.files if k != "meta"}
-    kind = meta.get("kind")
-    if kind not in KINDS:
-        raise ValueError(f"{path}: unknown predictor kind {kind!r}")
-    return KINDS[kind].from_arrays(arrays, meta)
+    try:
+        cls = kind_class(NpzFile.storage, meta.get("kind"))
+    except KeyError as exc:
+        raise ValueError(f"{path}: {exc.args[0]}") from None
+    return cls.from_arrays(arrays, meta)
 
 
 def per_step_groups(n_steps: int, per: int) -> Groups:

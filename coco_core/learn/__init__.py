@@ -1,4 +1,4 @@
-"""Learning machinery that knows no system: predictor checkpoints and their kind registry
-(:mod:`.checkpoint`), the torch training loop (:mod:`.train_loop`), the numpy inference
-engine (:mod:`.numpy_engine`) and the two ranking protocols an online solver dispatches on
-(:mod:`.protocols`)."""
+"""Learning machinery that knows no system: the ranker interface every predictor declares and
+the one registry of predictor kinds (:mod:`.protocols`), predictor checkpoints
+(:mod:`.checkpoint`), the torch training loop (:mod:`.train_loop`) and the numpy inference
+engine (:mod:`.numpy_engine`)."""

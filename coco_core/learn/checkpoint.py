@@ -1,72 +1,31 @@
-"""Predictor checkpoints: one file per trained predictor, its sha256 sidecar, and the registry
-of kinds that turns a checkpoint back into a predictor.
+"""Predictor checkpoints: one file per trained predictor and its sha256 sidecar.
 
 A checkpoint is a plain dict (tensors, lists, numbers, strings: ``torch.load(weights_only=True)``
 reads it) with ``format``/``format_version`` and a ``kind`` string. The class that loads a kind is
-looked up in :data:`KINDS` (filled by :func:`register_predictor`), so moving a class to another
-module never breaks a checkpoint. System-independent: the kind's class rebuilds itself
+the one registered for ("pt", kind) in the registry of :mod:`coco_core.learn.protocols`
+(:func:`~coco_core.learn.protocols.register`), so moving a class to another module never breaks
+a checkpoint. System-independent: the kind's class rebuilds itself
 (``cls.restore(ckpt, config, source)``).
 """
 
 from __future__ import annotations
 
-import importlib
 import os
 import sys
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
 
 from coco_core.files import check_sha256, sha256_path, write_sha256  # noqa: F401 (re-exported)
 from coco_core.files import sha256_file as file_sha256  # noqa: F401 (re-exported)
+from coco_core.learn.protocols import kind_class
 
 FORMAT = "coco-predictor"
 FORMAT_VERSION = 1
-
-
-class Restorable(Protocol):
-    """What :func:`register_predictor` takes: a class with a ``kind`` that rebuilds itself from
-    its checkpoint dict (refusing another problem config than ``config``, when given)."""
-
-    kind: str
-
-    @classmethod
-    def restore(cls, ckpt: dict, config: Any = None, source: str = "checkpoint") -> Any: ...
-
-
-#: kind (the checkpoint's "kind" string) -> the class that loads it, in registration order
-KINDS: dict[str, type[Restorable]] = {}
-#: the built-in kinds: kind -> the module that registers it when imported (on first lookup)
-BUILTIN = dict.fromkeys(
-    ("coco", "fixed", "regression", "knn", "global"), "coco_core.systems.free_flyer.predictors"
-)
-
-
-def register_predictor(cls: type[Restorable]) -> type[Restorable]:
-    """Class decorator: checkpoints of kind ``cls.kind`` load as ``cls``. Registering a kind
-    again with another class is an error (two classes would answer to one kind)."""
-    kind = getattr(cls, "kind", "")
-    if not kind:
-        raise ValueError(f"{cls.__qualname__} has no kind to register under")
-    old = KINDS.get(kind)
-    if old is not None and old is not cls:
-        raise ValueError(f"predictor kind {kind!r} is already registered by {old.__qualname__}")
-    KINDS[kind] = cls
-    return cls
-
-
-def _load_builtin(kind: object) -> None:
-    """Import the module of a built-in kind that is not registered yet."""
-    if kind not in KINDS and kind in BUILTIN:
-        importlib.import_module(BUILTIN[kind])
-
-
-def predictor_class(kind: str) -> type[Restorable]:
-    """The class registered for ``kind`` (KeyError if none)."""
-    _load_builtin(kind)
-    return KINDS[kind]
+#: the registry's name for this file format
+STORAGE = "pt"
 
 
 def _plain(obj):
@@ -114,9 +73,10 @@ def read_checkpoint(path: str | Path) -> dict:
         raise ValueError(f"{path}: not a coco predictor checkpoint")
     if ckpt.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path}: checkpoint format {ckpt.get('format_version')}, expected {FORMAT_VERSION}")
-    _load_builtin(ckpt.get("kind"))
-    if ckpt.get("kind") not in KINDS:
-        raise ValueError(f"{path}: unknown predictor kind {ckpt.get('kind')!r}")
+    try:
+        kind_class(STORAGE, ckpt.get("kind"))
+    except KeyError as exc:
+        raise ValueError(f"{path}: {exc.args[0]}") from None
     return ckpt
 
 
@@ -126,7 +86,7 @@ def from_checkpoint(ckpt: dict, config: Any = None, source: str = "checkpoint") 
     Predictors that take any number of obstacles (CocoCNN) accept a config that differs only
     in ``n_obstacles``. The kind's registered class does the work (``restore``).
     """
-    return predictor_class(ckpt["kind"]).restore(ckpt, config, source)
+    return kind_class(STORAGE, ckpt["kind"]).restore(ckpt, config, source)
 
 
 def load_predictor(path: str | Path, config: Any = None) -> Any:

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from coco_core.learn.protocols import ObstacleRanker, ranking_protocol
+from coco_core.learn.protocols import GroupRanker, ranking_protocol
 from coco_core.online.candidates import GroupCandidates, check_log_probs, insert_after
 from coco_core.online.search import OnlineSettings, Tried, search
 from coco_core.status import ERROR, FEASIBLE, INFEASIBLE, NO_CANDIDATE, OPTIMAL, TIME_LIMIT
@@ -125,11 +125,12 @@ def _locked(method):
 class OnlineSolver:
     """CoCo online, or any predictor on the same harness.
 
-    ``predictor`` declares one of the two ranking protocols (:mod:`coco_core.learn.protocols`):
-    an :class:`~coco_core.learn.protocols.ObstacleRanker` gives per-obstacle log-probabilities
-    (``obstacle_log_probs(scene, timings)`` and a ``dictionary`` of pins: CoCo and the fixed-size
-    CoCo), an :class:`~coco_core.learn.protocols.AssignmentRanker` full assignments in try order
-    (``candidates(scene, k)``: regression, KNN, global classifier). Anything else is a TypeError.
+    ``predictor`` declares a way of ranking (:mod:`coco_core.learn.protocols`): a
+    :class:`~coco_core.learn.protocols.GroupRanker` whose groups are the obstacles gives
+    per-obstacle log-probabilities (``group_log_probs(scene, timings)`` over the shared
+    ``dictionary`` of pins: CoCo and the fixed-size CoCo), enumerated here with the screen; any
+    other declared way gives full assignments in try order (``candidates(scene, k)``:
+    regression, KNN, global classifier). Anything else is a TypeError.
 
     Thread safety: one solver may be shared between threads; :meth:`solve` holds a lock, so
     calls on one solver run one at a time (the per-size Clarabel problems are updated in place
@@ -141,7 +142,7 @@ class OnlineSolver:
         check_predictor_config(predictor, config)
         self.predictor, self.config, self.settings = predictor, config, settings
         self._pinned: dict[int, PinnedProblem] = {}
-        self.per_obstacle = ranking_protocol(predictor) is ObstacleRanker
+        self.per_obstacle = ranking_protocol(predictor) is GroupRanker
         self._timings: dict = {}
         self.candidates = GroupCandidates()
         limit_threads()  # the timed path runs on one thread, whatever OMP_NUM_THREADS says
@@ -160,7 +161,7 @@ class OnlineSolver:
         s = self.settings
         if self.per_obstacle:
             self._timings.clear()
-            lp = self.predictor.obstacle_log_probs(scene, self._timings)
+            lp = self.predictor.group_log_probs(scene, self._timings)
             check_log_probs(lp, scene.n_obstacles)
             yield from self.candidates.stream(
                 lp, self.predictor.dictionary.pins, screen, scene.boxes, s, deadline

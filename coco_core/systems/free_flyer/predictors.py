@@ -4,12 +4,14 @@ Every predictor is built from a :class:`FreeFlyerConfig`, learns from a training
 :class:`~coco_core.systems.free_flyer.data.Dataset` with ``fit``, scores itself on held-out data with
 ``evaluate`` and travels as one checkpoint file (``save`` /
 :func:`~coco_core.learn.checkpoint.load_predictor`, which finds the class by its registered
-``kind``). Two kinds of output feed the online solver:
+``kind``). Each declares one of the ways of ranking of :mod:`coco_core.learn.protocols`:
 
-* per-obstacle predictors (:class:`CocoCNN`, :class:`FixedSizeCoco`) give
-  ``obstacle_log_probs(scene) -> (n_obs, n_classes)`` over the classes of ``.dictionary``;
+* per-obstacle predictors (:class:`CocoCNN`, :class:`FixedSizeCoco`) are group rankers whose
+  groups are the obstacles: ``obstacle_log_probs(scene) -> (n_obs, n_classes)`` (also
+  ``group_log_probs``) over the classes of ``.dictionary``;
 * full-assignment predictors (:class:`RegressionBaseline`, :class:`KnnBaseline`,
-  :class:`GlobalClassifier`) give ``candidates(scene, k)``: binaries (n_obs, N, 4) in try order.
+  :class:`GlobalClassifier`) are assignment rankers: ``candidates(scene, k)``, binaries
+  (n_obs, N, 4) in try order.
 
 The training loop is :class:`~coco_core.learn.train_loop.TorchFit`, the numpy copy of a net for
 the online path :class:`~coco_core.learn.numpy_engine.NumpyMirror`, the inputs
@@ -39,12 +41,11 @@ from coco_core.learn.checkpoint import (
     FORMAT_VERSION,
     _plain,
     config_differences,
-    register_predictor,
     save_atomic,
     write_sha256,
 )
 from coco_core.learn.numpy_engine import NumpyMirror
-from coco_core.learn.protocols import AssignmentRanker, ObstacleRanker
+from coco_core.learn.protocols import AssignmentRanker, GroupRanker, register
 from coco_core.learn.train_loop import FitState, TorchFit, TrainSettings
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.data import Dataset
@@ -79,6 +80,7 @@ class Predictor:
     """Shared interface: hyperparameters, config, seed, checkpointing, scoring."""
 
     kind: ClassVar[str] = ""
+    storage: ClassVar[str] = "pt"
     defaults: ClassVar[dict] = {}
     train_defaults: ClassVar[dict] = {}
     metric_names: ClassVar[tuple[str, ...]] = ()
@@ -244,8 +246,9 @@ class _Classification:
         return _class_metrics(sums, self.ks)
 
 
-class PerObstaclePredictor(_Classification, TorchPredictor, ObstacleRanker):
-    """One sample per (problem, obstacle); one class per obstacle from a shared dictionary."""
+class PerObstaclePredictor(_Classification, TorchPredictor, GroupRanker):
+    """One sample per (problem, obstacle); one class per obstacle from a shared dictionary:
+    a :class:`~coco_core.learn.protocols.GroupRanker` whose groups are the obstacles."""
 
     metric_names = ("top1", "top2")
     ks: ClassVar[tuple[int, ...]] = (1, 2)
@@ -353,6 +356,9 @@ class PerObstaclePredictor(_Classification, TorchPredictor, ObstacleRanker):
             timings["network"] = time.perf_counter() - t1
         return out
 
+    #: the ranker interface's name for it (the groups are the obstacles)
+    group_log_probs = obstacle_log_probs
+
     def mirror(self) -> NumpyMirror:
         """The numpy copy of the net, rebuilt when the net is replaced (load, build) or after
         :meth:`fit`; weights changed in place by other means need :meth:`refresh_mirror`.
@@ -394,7 +400,7 @@ class _CocoNet(nn.Module):
         return self.conv, self.head
 
 
-@register_predictor
+@register
 class CocoCNN(PerObstaclePredictor):
     """The paper's task-specific classifier; takes scenes with any number of obstacles.
 
@@ -463,7 +469,7 @@ class _MlpNet(nn.Module):
         return (), self.body
 
 
-@register_predictor
+@register
 class FixedSizeCoco(PerObstaclePredictor):
     """The earlier CoCo classifier: MLP on [x0, all boxes, one-hot obstacle index].
 
@@ -557,7 +563,7 @@ class _ProblemTorchPredictor(TorchPredictor, AssignmentPredictor):
         return self.net(torch.from_numpy(problem_features(x0, boxes, self.config)))
 
 
-@register_predictor
+@register
 class RegressionBaseline(_ProblemTorchPredictor):
     """After Masti & Bemporad: an MLP regresses every binary (BCE), the output is rounded.
 
@@ -624,7 +630,7 @@ class RegressionBaseline(_ProblemTorchPredictor):
         return out
 
 
-@register_predictor
+@register
 class KnnBaseline(AssignmentPredictor):
     """After Zhu & Martius: assignments of the nearest training problems, in order of distance.
 
@@ -720,7 +726,7 @@ class KnnBaseline(AssignmentPredictor):
         return 0
 
 
-@register_predictor
+@register
 class GlobalClassifier(_Classification, _ProblemTorchPredictor):
     """After Bertsimas & Stellato: one class per full binary assignment, an MLP ranks them.
 

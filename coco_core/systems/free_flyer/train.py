@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from coco_core.learn.checkpoint import KINDS, from_checkpoint, read_checkpoint
-from coco_core.learn.protocols import ObstacleRanker
+from coco_core.learn.checkpoint import STORAGE, from_checkpoint, read_checkpoint
+from coco_core.learn.protocols import GroupRanker, kind_class, kinds, ranking_protocol
 from coco_core.learn.train_loop import FitState
 from coco_core.progress import progress
 from coco_core.systems.free_flyer.data import (
@@ -108,7 +108,7 @@ def _finite(obj):
 
 def inference_ms(model: Predictor, data: Dataset, n: int = 100) -> float:
     """Median wall time (ms) of one scene's prediction: the online hot path."""
-    times, per_obstacle = [], isinstance(model, ObstacleRanker)
+    times, per_obstacle = [], ranking_protocol(model) is GroupRanker
     for i in range(min(n, len(data))):
         scene = data.scene(i)
         t = time.perf_counter()
@@ -178,14 +178,14 @@ def build_model(kind: str, train: Dataset, run: Run, args) -> tuple[Predictor, F
         print(f"{kind}: warm start from {args.init}, {added} new classes", file=sys.stderr)
         return model, None
     hparams = json.loads(args.hparams).get(kind, {}) if args.hparams else {}
-    return KINDS[kind](train.config, seed=args.seed, **hparams), None
+    return kind_class(STORAGE, kind)(train.config, seed=args.seed, **hparams), None
 
 
 def train_one(kind: str, train: Dataset, val: Dataset, args: argparse.Namespace) -> dict:
     """Fit one kind, write its files, return its metrics."""
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    probe = KINDS[kind](train.config, seed=args.seed)
+    probe = kind_class(STORAGE, kind)(train.config, seed=args.seed)
     settings = probe.train_settings(
         epochs=args.epochs,
         batch_size=args.batch_size,
@@ -398,11 +398,12 @@ def _check_hparams(ap: argparse.ArgumentParser, text: str) -> None:
     if not isinstance(hp, dict) or not all(isinstance(v, dict) for v in hp.values()):
         ap.error(f"--hparams must be a JSON object of kind -> object, e.g. {example}; got {text}")
     for kind, values in hp.items():
-        if kind not in KINDS:
-            ap.error(f"--hparams: unknown kind {kind!r}; choose from {sorted(KINDS)}")
-        unknown = sorted(set(values) - set(KINDS[kind].defaults))
+        known_kinds = kinds(STORAGE)
+        if kind not in known_kinds:
+            ap.error(f"--hparams: unknown kind {kind!r}; choose from {sorted(known_kinds)}")
+        unknown = sorted(set(values) - set(known_kinds[kind].defaults))
         if unknown:
-            known = sorted(KINDS[kind].defaults)
+            known = sorted(known_kinds[kind].defaults)
             ap.error(f"--hparams: {kind} has no hyperparameters {unknown}; known: {known}")
 
 
