@@ -193,6 +193,31 @@ def test_the_solver_dispatches_on_the_declared_ranking_protocol(data):
         OnlineSolver(NoWay(), train.config)
 
 
+def test_a_group_rankers_scored_stream_is_best_first_over_its_groups(data):
+    """The free-flyer's per-obstacle rankers get the interface's scored stream: the truth (all
+    top-1) first, probabilities decreasing, ruled-out classes (-inf) never used."""
+    train, sd = data
+    oracle, scene = Oracle(train, sd), train.scene(0)
+    true = oracle.labels[0][: scene.n_obstacles]
+    scored = list(oracle.iter_scored(scene, 5))
+    assert len(scored) == 5 and np.array_equal(scored[0][0], sd.pins[true])
+    assert scored[0][1] == pytest.approx(np.exp(-0.1 * scene.n_obstacles))
+    assert np.all(np.diff([p for _, p in scored]) <= 1e-12)
+    assert np.array_equal(oracle.candidates(scene, 5), np.stack([y for y, _ in scored]))
+
+    class TwoClassesLeft(Oracle):  # obstacle 0 may take its true class only, the others two
+        def group_log_probs(self, scene, timings=None):
+            lp = super().group_log_probs(scene)
+            second = np.argsort(-lp, axis=1, kind="stable")[:, 1]
+            out = np.full_like(lp, -np.inf)
+            rows = np.arange(len(lp))
+            out[rows, true], out[rows[1:], second[1:]] = lp[rows, true], lp[rows[1:], second[1:]]
+            return out
+
+    ys = [y for y, _ in TwoClassesLeft(train, sd).iter_scored(scene, 10**6)]
+    assert len(ys) == 2 ** (scene.n_obstacles - 1) and all(np.array_equal(y[0], sd.pins[true[0]]) for y in ys)
+
+
 def test_screen_keeps_the_truth_and_drops_impossible_classes(data):
     """The per-obstacle screen never drops a problem's own class (it is feasible), and on other
     problems' classes it drops some: otherwise it would be doing nothing."""

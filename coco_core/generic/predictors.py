@@ -44,14 +44,7 @@ import numpy as np
 
 from coco_core.files import check_sha256, write_sha256
 from coco_core.generic.strategies import StrategyDictionary
-from coco_core.learn.protocols import (
-    AssignmentRanker,
-    GroupRanker,
-    Ranker,
-    ScoredRanker,
-    kind_class,
-    register,
-)
+from coco_core.learn.protocols import AssignmentRanker, GroupRanker, ScoredRanker, kind_class, register
 from coco_core.systems.base import Groups, System
 
 
@@ -524,7 +517,7 @@ class Chain(NpzFile, ScoredRanker):
 
     kind = "chain"
 
-    def __init__(self, parts: list[tuple[Ranker, int]], meta: dict):
+    def __init__(self, parts: list[tuple[AssignmentRanker, int]], meta: dict):
         if not parts:
             raise ValueError("a chain needs at least one predictor")
         for r, k in parts:
@@ -533,7 +526,7 @@ class Chain(NpzFile, ScoredRanker):
         self.parts, self.meta = parts, meta
 
     @classmethod
-    def of(cls, parts: list[tuple[Ranker, int]], online: dict) -> Chain:
+    def of(cls, parts: list[tuple[AssignmentRanker, int]], online: dict) -> Chain:
         first = parts[0][0].meta
         for r, _ in parts[1:]:
             if (r.meta.get("system"), r.meta.get("config")) != (first.get("system"), first.get("config")):
@@ -577,7 +570,7 @@ class Chain(NpzFile, ScoredRanker):
 TRAINABLE = ("coco", "groups", "regression", "knn")
 
 
-def load_ranker(path: Path) -> Ranker:
+def load_ranker(path: Path) -> AssignmentRanker:
     """A saved predictor; raises ValueError saying what is wrong with the file."""
     path = Path(path)
     if not path.is_file():
@@ -605,7 +598,7 @@ def train_kind(
     settings: TrainSettings,
     groups: Groups | None = None,
     system: System | None = None,
-) -> Ranker:
+) -> AssignmentRanker:
     """Train one predictor on the train split of a dataset and save it (``system``: the one
     the data was made with, for a system the registry cannot rebuild)."""
     from coco_core.generic.dataset import fingerprint, load_problems

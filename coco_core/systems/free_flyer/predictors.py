@@ -356,8 +356,10 @@ class PerObstaclePredictor(_Classification, TorchPredictor, GroupRanker):
             timings["network"] = time.perf_counter() - t1
         return out
 
-    #: the ranker interface's name for it (the groups are the obstacles)
-    group_log_probs = obstacle_log_probs
+    def group_log_probs(self, scene: Scene, timings: dict | None = None) -> np.ndarray:
+        """:meth:`obstacle_log_probs` under the ranker interface's name (the groups are the
+        obstacles)."""
+        return self.obstacle_log_probs(scene, timings)
 
     def mirror(self) -> NumpyMirror:
         """The numpy copy of the net, rebuilt when the net is replaced (load, build) or after
