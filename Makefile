@@ -57,7 +57,7 @@ HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 .PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening gurobi gurobi-tune fig2-gurobi \
 	data audit \
 	train evaluate generalization horizon gen-cells notebooks walkthrough check-reproduction reproduce-from-scratch figures strategies ci-artifacts \
-	html check-html nbval test-notebooks test-html clean-env closed-loop closed-loop-scenarios profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping \
+	html check-html nbval test-unit test-notebooks test-html clean-env closed-loop closed-loop-scenarios profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping \
 	cvxpy-bench cvxpy-roundtrip cvxpy-pwa FORCE
 # every file target is kept (none is an intermediate make may delete)
 .SECONDARY:
@@ -92,15 +92,19 @@ format: env
 	$(PY) -m ruff format coco_core tests
 	$(PY) -m ruff check --fix coco_core tests
 
-# Ruff; the unit tests, alone (some hold a controller to its 10 ms budget); then TEST_JOBS jobs
-# at a time (default: the CPUs this process may use), each one's output printed when it ends:
-# the ci-profile data, models and results the notebooks read (built first if absent) and every
-# notebook executed once, by nbval, on the ci profile (`make nbval PROFILE=ci`), beside the HTML
-# pages of the committed paper notebooks checked in a headless Chromium (skipped without one).
+# Ruff; then TEST_JOBS jobs at a time (default: the CPUs this process may use), each one's output
+# printed when it ends: the unit tests; the ci-profile data, models and results the notebooks read
+# (built first if absent) and every notebook executed once, by nbval, on the ci profile
+# (`make nbval PROFILE=ci`); the HTML pages of the committed paper notebooks checked in a headless
+# Chromium (skipped without one). The unit tests share the machine with the notebooks' work: the
+# tests that run a controller on the clock leave it slack for that (at most a few of its steps may
+# miss their budget).
 TEST_JOBS ?= $(shell nproc 2>/dev/null || echo 2)
 test: lint
+	$(MAKE) --no-print-directory -j$(TEST_JOBS) --output-sync=target test-unit test-notebooks test-html
+
+test-unit: | $(STAMP)
 	$(PY) -m pytest -q tests
-	$(MAKE) --no-print-directory -j$(TEST_JOBS) --output-sync=target test-notebooks test-html
 
 test-notebooks: | $(STAMP)
 	$(MAKE) --no-print-directory nbval PROFILE=ci
