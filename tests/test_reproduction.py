@@ -59,3 +59,35 @@ def test_a_committed_cell_reproduces_and_a_changed_solver_is_caught(monkeypatch)
     bad = reproduce.check_dataset(CELL, sample=4, seed=0)
     assert not bad["ok"] and len(bad["costs_beyond_tolerance"]) == part["optimal_compared"]
     assert reproduce.failures({"datasets": [bad]})
+
+
+def test_from_scratch_resumes_by_stage_and_runs_only_the_stages_asked(monkeypatch, tmp_path):
+    """A finished stage is recorded with its command and seconds and not run again; --stages
+    runs a subset; an unknown stage name is refused."""
+    import sys
+
+    import pandas as pd
+
+    from coco_core.systems.free_flyer import reproduce
+
+    log = tmp_path / "ran.txt"
+
+    def steps(scale, tree, workers):
+        touch = "import sys; open(sys.argv[1], 'a').write(sys.argv[2] + '\\n')"
+        names = ("data", "training", "figure 2")
+        return [(name, [sys.executable, "-c", touch, str(log), name]) for name in names]
+
+    monkeypatch.setattr(reproduce, "from_scratch_steps", steps)
+    monkeypatch.setattr(reproduce, "headline", lambda results, models, data: {"figure 2 / x": 1.0})
+    out, tree = tmp_path / "fs.csv", tmp_path / "tree"
+    reproduce.from_scratch("ci", tree, out, stages=["data"])
+    assert log.read_text().splitlines() == ["data"]
+    table = reproduce.from_scratch("ci", tree, out)
+    assert log.read_text().splitlines() == ["data", "training", "figure 2"]  # data was not run again
+    seconds = table.set_index("quantity")["seconds"]
+    assert {"seconds / data", "seconds / training", "seconds / figure 2"} <= set(seconds.index)
+    reproduce.from_scratch("ci", tree, out)
+    assert len(log.read_text().splitlines()) == 3  # everything recorded: nothing runs
+    assert list(pd.read_csv(out)["scale"].unique()) == ["ci"]
+    with pytest.raises(ValueError, match="unknown stages"):
+        reproduce.from_scratch("ci", tree, out, stages=["figure 9"])

@@ -333,7 +333,8 @@ def headline(results: Path, models: Path, data: Path) -> dict[str, float]:
     for method, row in fig2.iterrows():
         for col in FIG2_COLUMNS:
             out[f"figure 2 / {method} / {col}"] = float(row[col])
-    fig3 = pd.read_csv(results / "fig3_generalization.csv")
+    fig3_file = results / "fig3_generalization.csv"
+    fig3 = pd.read_csv(fig3_file) if fig3_file.exists() else pd.DataFrame(columns=["steps", "method"])
     for _, row in fig3[(fig3["steps"] == 5) & (fig3["method"] == "CoCo (CNN)")].iterrows():
         out[f"figure 3 / 5 steps, {int(row['obstacles'])} obstacles / feasible_within_cap"] = float(
             row["feasible_within_cap"]
@@ -346,21 +347,52 @@ def headline(results: Path, models: Path, data: Path) -> dict[str, float]:
     return out
 
 
-def from_scratch(scale: str, tree: Path, out_csv: Path, workers: int = 2):
+#: the stage journal of a from-scratch tree: each finished stage, its command and seconds
+STAGES_FILE = "stages.json"
+
+
+def stage_names(scale: str) -> list[str]:
+    """The stages of a from-scratch run at ``scale``, in order."""
+    return [name for name, _ in from_scratch_steps(scale, Path("."), 1)]
+
+
+def from_scratch(scale: str, tree: Path, out_csv: Path, workers: int = 2, stages: list[str] | None = None):
     """Regenerate data, models and Figures 2 and 3 (5 steps) into ``tree`` (never the committed
     folders), then write ``out_csv``: every headline number committed beside regenerated, and the
-    seconds each stage took. The rows of other scales already in ``out_csv`` are kept."""
+    seconds each stage took. The rows of other scales already in ``out_csv`` are kept.
+
+    Resumable: each finished stage is recorded in ``tree/stages.json`` with its command and
+    seconds, and a rerun skips a stage recorded with the same command (its seconds kept), so an
+    interrupted run loses only the stage in flight (and that stage's own files resume: the data
+    from its journal, training from the models already saved). ``stages`` (names from
+    :func:`stage_names`) runs only those; the table then holds the numbers they make (Figure 2
+    without the cells, say)."""
     import subprocess
 
     import pandas as pd
 
     tree.mkdir(parents=True, exist_ok=True)
+    journal = tree / STAGES_FILE
+    done = json.loads(journal.read_text()) if journal.exists() else {}
     seconds = {}
-    for name, cmd in from_scratch_steps(scale, tree, workers):
-        print(f"== from scratch ({scale}): {name}: {' '.join(cmd[2:])}", flush=True)
+    steps = from_scratch_steps(scale, tree, workers)
+    if stages is not None:
+        unknown = sorted(set(stages) - {name for name, _ in steps})
+        if unknown:
+            raise ValueError(f"unknown stages {unknown}; the stages are {[n for n, _ in steps]}")
+        steps = [(name, cmd) for name, cmd in steps if name in stages]
+    for name, cmd in steps:
+        shown = " ".join(cmd[2:])
+        if done.get(name, {}).get("command") == shown:
+            seconds[name] = done[name]["seconds"]
+            print(f"== from scratch ({scale}): {name}: done before ({seconds[name]:.0f} s)", flush=True)
+            continue
+        print(f"== from scratch ({scale}): {name}: {shown}", flush=True)
         t = time.perf_counter()
         subprocess.run(cmd, check=True)
         seconds[name] = time.perf_counter() - t
+        done[name] = {"command": shown, "seconds": seconds[name]}
+        journal.write_text(json.dumps(done, indent=1) + "\n")
     committed = headline(Path("results"), Path("models/paper"), Path("data/paper"))
     regenerated = headline(tree / "results", tree / "models", tree / "data")
     rows = [
@@ -421,12 +453,21 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--tree", type=Path, default=None, help="default: build/from-scratch/<scale>")
     f.add_argument("--out", type=Path, default=Path("results/reproduction/from_scratch.csv"))
     f.add_argument("--workers", type=int, default=2)
+    f.add_argument(
+        "--stages",
+        default=None,
+        help="comma-separated stage names to run (default: all), e.g. 'data,training,figure 2'",
+    )
     args = ap.parse_args(argv)
     if args.cmd == "from-scratch":
         tree = args.tree or Path("build/from-scratch") / args.scale
         if tree.resolve() in {Path(p).resolve() for p in ("data", "models", "results", "figures", ".")}:
             ap.error(f"--tree {tree} is a committed folder: a from-scratch run writes elsewhere")
-        table = from_scratch(args.scale, tree, args.out, args.workers)
+        stages = None if args.stages is None else [x.strip() for x in args.stages.split(",") if x.strip()]
+        try:
+            table = from_scratch(args.scale, tree, args.out, args.workers, stages)
+        except ValueError as e:
+            ap.error(str(e))
         print(table[table["scale"] == args.scale].to_string(index=False))
         return 0
     return check_main(args)
