@@ -135,6 +135,7 @@ def test_coco_plus_answers_are_the_same_with_and_without_the_screen():
     ranker = load_ranker(COCO_PLUS)
     with_screen = OnlineSolver(system, ranker, settings_for(ranker, system, time_budget=np.inf))
     without = OnlineSolver(system, ranker, settings_for(ranker, system, time_budget=np.inf))
+    with_screen.pinned = PinnedProblem(system)  # the full form's (the cart-pole's own is condensed)
     without.pinned = PinnedProblem(system, certify=False)
     # the first 150 test problems hold ones that go to the rounding (three failed solves)
     for i in range(150):

@@ -8,7 +8,8 @@ search over clash-free combinations (:func:`coco_core.online.candidates.
 compatible_first`); ``pinned.c`` what the condensed pinned solve does before Clarabel (the
 candidate's screen, the face rows' bounds: :class:`coco_core.systems.free_flyer.pinned.
 PinnedProblem`); ``cartpole.c`` the cart-pole's reach screen
-(:class:`coco_core.systems.cartpole.screen.ReachScreen`). They are compiled with the
+(:class:`coco_core.systems.cartpole.screen.ReachScreen`) and its condensed pinned problem's
+rows (:class:`coco_core.systems.cartpole.pinned.CondensedPinned`). They are compiled with the
 system C compiler into one library in ``_build/`` beside this file (or the user cache directory
 when the package directory is read-only), by ``make env`` or on first use, named by a hash of
 the sources and flags so an edited source is rebuilt. Without a compiler, or
@@ -121,6 +122,10 @@ def library() -> ctypes.CDLL | None:
                 lib.coco_pinned_prepare.restype = ctypes.c_int
                 lib.coco_cartpole_reach.argtypes = [i, p, p, p, p, p, p, p, d, p, d, p, d, d, d, d]
                 lib.coco_cartpole_reach.restype = ctypes.c_int
+                lib.coco_cartpole_condense.argtypes = [i, p, p, p, p]
+                lib.coco_cartpole_condense.restype = ctypes.c_int
+                lib.coco_cartpole_expand.argtypes = [i, p, p, p, p, p]
+                lib.coco_cartpole_expand.restype = ctypes.c_double
                 _lib = lib
             except (RuntimeError, OSError, AttributeError) as exc:
                 warnings.warn(

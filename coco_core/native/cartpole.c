@@ -83,3 +83,149 @@ int coco_cartpole_reach(int N, const double *x0, const int8_t *y, const double *
     }
     return -1;
 }
+
+/* The cart-pole's condensed pinned problem (coco_core.systems.cartpole.pinned.CondensedPinned):
+ * with y pinned every wall force is the affine f_j = w_j x + w0_j (pushing wall, active) or
+ * zero, so x_{t+1} = M_t x_t + Bd[:, 0] uc_t + c_t and x_t = L_t uc + h_t. The pinned problem is
+ * then a QP in the N cart forces: min 0.5 uc'P uc + qv'uc subject to Aq uc <= b, with rows
+ * [state box up at knots 1..N (4 each), box down, uc <= uc_max, -uc <= uc_max, the sign rows of
+ * knots 1..N-1 (4 each, y's order: penetration left, pushing left, penetration right, pushing
+ * right)]. Aq's nonzeros are written in CSC order (column k holds the rows of knots t > k), P's
+ * upper triangle column by column. Every sum is written out in the order of the numpy reference
+ * (CondensedPinned.condense_reference), which builds bit-identical arrays.
+ *
+ * theta = [x0 (4), xg (4)]; model = [Ad (4, 4) and Bd (4, 3) row-major, w (4, 4), w0 (4): the
+ * four sign quantities w_q x - w0_q (penetration δ, spring-damper force κδ + νδ̇, per wall),
+ * box (4), uc_max, q, r, tol]; work = [L ((N+1), 4, N), h ((N+1), 4), P's data (N (N+1) / 2),
+ * qv (N), Aq's data (6 N^2 + 4 N), b (14 N - 4)], all written. Returns -1, or the first of
+ * step 0's rows (q, 0..3) or knot 0's box (4 + i) that x0 breaks by more than tol (nothing
+ * written then). */
+int coco_cartpole_condense(int N, const double *theta, const int8_t *y, const double *model, double *work) {
+    if (N < 1 || N > 64) return -2;
+    const double *x0 = theta, *xg = theta + 4;
+    const double *Ad = model, *Bd = model + 16, *w = model + 28, *w0 = model + 44, *box = model + 48;
+    const double uc_max = model[52], q = model[53], r = model[54], tol = model[55];
+    double *L = work, *h = L + (N + 1) * 4 * N, *Pd = h + 4 * (N + 1), *qv = Pd + N * (N + 1) / 2;
+    double *Aq = qv + N, *b = Aq + 6 * N * N + 4 * N;
+    for (int k = 0; k < 4; k++) {
+        const double *wk = w + 4 * k;
+        double v = wk[0] * x0[0] + wk[1] * x0[1] + wk[2] * x0[2] + wk[3] * x0[3] - w0[k];
+        if ((y[k] ? -v : v) > tol) return k;
+    }
+    for (int i = 0; i < 4; i++)
+        if (fabs(x0[i]) - box[i] > tol) return 4 + i;
+    const int S = 4 * N; /* one knot's block of L */
+    memset(L, 0, sizeof(double) * (size_t)(N + 1) * S);
+    for (int i = 0; i < 4; i++) h[i] = x0[i];
+    for (int t = 0; t < N; t++) {
+        double M[16], c[4] = {0.0, 0.0, 0.0, 0.0};
+        for (int e = 0; e < 16; e++) M[e] = Ad[e];
+        for (int j = 0; j < 2; j++) {
+            if (!(y[4 * t + 2 * j] && y[4 * t + 2 * j + 1])) continue;
+            const double *g = w + 4 * (2 * j + 1);
+            for (int a = 0; a < 4; a++) {
+                double bj = Bd[3 * a + 1 + j];
+                for (int e = 0; e < 4; e++) M[4 * a + e] = M[4 * a + e] + bj * g[e];
+                c[a] = c[a] - bj * w0[2 * j + 1];
+            }
+        }
+        const double *Lt = L + t * S, *ht = h + 4 * t;
+        double *Ln = L + (t + 1) * S;
+        for (int a = 0; a < 4; a++) {
+            const double *m = M + 4 * a;
+            for (int k = 0; k < t; k++)
+                Ln[a * N + k] = m[0] * Lt[k] + m[1] * Lt[N + k] + m[2] * Lt[2 * N + k] + m[3] * Lt[3 * N + k];
+            Ln[a * N + t] = Bd[3 * a];
+            h[4 * (t + 1) + a] = m[0] * ht[0] + m[1] * ht[1] + m[2] * ht[2] + m[3] * ht[3] + c[a];
+        }
+    }
+    /* P = 2 (q sum_t L_t'L_t + r I), upper triangle by columns */
+    int p = 0;
+    for (int col = 0; col < N; col++) {
+        for (int a = 0; a <= col; a++) {
+            double s = 0.0;
+            for (int t = col + 1; t <= N; t++)
+                for (int i = 0; i < 4; i++) s = s + L[t * S + i * N + a] * L[t * S + i * N + col];
+            double v = q * s;
+            if (a == col) v = v + r;
+            Pd[p++] = 2.0 * v;
+        }
+    }
+    /* qv = 2 q sum_t L_t'(h_t - xg) */
+    for (int a = 0; a < N; a++) {
+        double s = 0.0;
+        for (int t = a + 1; t <= N; t++)
+            for (int i = 0; i < 4; i++) s = s + L[t * S + i * N + a] * (h[4 * t + i] - xg[i]);
+        qv[a] = 2.0 * (q * s);
+    }
+    p = 0;
+    for (int k = 0; k < N; k++) {
+        for (int t = k + 1; t <= N; t++)
+            for (int i = 0; i < 4; i++) Aq[p++] = L[t * S + i * N + k];
+        for (int t = k + 1; t <= N; t++)
+            for (int i = 0; i < 4; i++) Aq[p++] = -L[t * S + i * N + k];
+        Aq[p++] = 1.0;
+        Aq[p++] = -1.0;
+        for (int t = k + 1; t < N; t++) {
+            const double *Lt = L + t * S;
+            for (int e = 0; e < 4; e++) {
+                const double *we = w + 4 * e;
+                double v = we[0] * Lt[k] + we[1] * Lt[N + k] + we[2] * Lt[2 * N + k] + we[3] * Lt[3 * N + k];
+                Aq[p++] = y[4 * t + e] ? -v : v;
+            }
+        }
+    }
+    for (int t = 1; t <= N; t++)
+        for (int i = 0; i < 4; i++) {
+            b[4 * (t - 1) + i] = box[i] - h[4 * t + i];
+            b[S + 4 * (t - 1) + i] = box[i] + h[4 * t + i];
+        }
+    for (int k = 0; k < N; k++) b[2 * S + k] = b[2 * S + N + k] = uc_max;
+    for (int t = 1; t < N; t++) {
+        const double *ht = h + 4 * t;
+        for (int e = 0; e < 4; e++) {
+            const double *we = w + 4 * e;
+            double v = w0[e] - (we[0] * ht[0] + we[1] * ht[1] + we[2] * ht[2] + we[3] * ht[3]);
+            b[2 * S + 2 * N + 4 * (t - 1) + e] = y[4 * t + e] ? -v : v;
+        }
+    }
+    return -1;
+}
+
+/* The full point of a condensed solution: z = [x_0..x_N (4 each), u_0..u_{N-1} (3 each)] from x0
+ * and the cart forces uc (N), the wall forces f_j = w_j x_t - w0_j where wall j is active at
+ * step t (penetrating and pushing), else 0, and x_{t+1} = Ad x_t + Bd u_t (theta and model as
+ * for coco_cartpole_condense; z has 4 (N + 1) + 3 N entries). Returns the cost
+ * q sum_t |x_t - xg|^2 + r sum_t uc_t^2 (the order of CondensedPinned.expand_reference). */
+double coco_cartpole_expand(int N, const double *theta, const int8_t *y, const double *uc, const double *model,
+                            double *z) {
+    const double *x0 = theta, *xg = theta + 4;
+    const double *Ad = model, *Bd = model + 16, *w = model + 28, *w0 = model + 44;
+    const double q = model[53], r = model[54];
+    double *u0 = z + 4 * (N + 1);
+    for (int i = 0; i < 4; i++) z[i] = x0[i];
+    for (int t = 0; t < N; t++) {
+        const double *x = z + 4 * t;
+        double *u = u0 + 3 * t;
+        u[0] = uc[t];
+        for (int j = 0; j < 2; j++) {
+            const double *g = w + 4 * (2 * j + 1);
+            u[1 + j] = y[4 * t + 2 * j] && y[4 * t + 2 * j + 1]
+                           ? g[0] * x[0] + g[1] * x[1] + g[2] * x[2] + g[3] * x[3] - w0[2 * j + 1]
+                           : 0.0;
+        }
+        for (int a = 0; a < 4; a++) {
+            const double *m = Ad + 4 * a, *bb = Bd + 3 * a;
+            z[4 * (t + 1) + a] =
+                m[0] * x[0] + m[1] * x[1] + m[2] * x[2] + m[3] * x[3] + bb[0] * u[0] + bb[1] * u[1] + bb[2] * u[2];
+        }
+    }
+    double s = 0.0, su = 0.0;
+    for (int t = 0; t <= N; t++)
+        for (int i = 0; i < 4; i++) {
+            double d = z[4 * t + i] - xg[i];
+            s = s + d * d;
+        }
+    for (int t = 0; t < N; t++) su = su + uc[t] * uc[t];
+    return q * s + r * su;
+}

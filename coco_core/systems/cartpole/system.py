@@ -13,6 +13,7 @@ import scipy.sparse as sp
 
 from coco_core.systems.base import Param, StandardForm, System, Theta, Vectors, Verdict, rng_for
 from coco_core.systems.cartpole.config import CartPoleConfig
+from coco_core.systems.cartpole.pinned import CondensedPinned
 from coco_core.systems.cartpole.screen import ReachScreen
 from coco_core.systems.cartpole.verify import trajectory_cost, verify_trajectory
 
@@ -204,6 +205,12 @@ class CartPole(System):
             self._reach = ReachScreen(self.config)
         code = self._reach(theta["x0"], y)
         return None if code < 0 else self._reach.reason(code)
+
+    def pinned_solver(self) -> CondensedPinned:
+        """The pinned problem condensed to a QP in the cart forces
+        (:class:`~coco_core.systems.cartpole.pinned.CondensedPinned`: the same problem, with
+        the reach screen first; z in this standard form's layout)."""
+        return CondensedPinned(self)
 
     def rounding(self, theta: Theta, z: np.ndarray) -> np.ndarray:
         """The contact modes of a simulation: z's cart forces applied from x0 under the true

@@ -1,15 +1,20 @@
-"""The cart-pole's tail benchmark: CoCo+ with and without the reach screen, on the test split
-and on fresh draws, the two variants alternating problem by problem in one process.
+"""The cart-pole's tail benchmark: CoCo+ with the pinned problem solved on the full standard
+form (:class:`~coco_core.generic.pinned.PinnedProblem`) and condensed to the cart forces
+(:class:`~coco_core.systems.cartpole.pinned.CondensedPinned`, the system's own pinned solver),
+both with the reach screen, on the test split and on fresh draws, the two variants alternating
+problem by problem in one process.
 
 ``python -m coco_core.systems.cartpole.tail --out results/cartpole/tail.csv`` writes one row
 per (problems, variant): the median, p99 and share within the budget of the wall time, the
 mean number of candidates solved (a screened one counts, as in the online solver) and of
 Clarabel solves, and how many answers differ from the other variant's when the budget is
-unbounded (status, cost to 1e-9 relative, the chosen y). Fresh draws are
-``system.sample(seed, i)`` for a new seed: a draw counts as a problem when CoCo+ (either
-variant, unbounded) verifies a point for it or SCIP finds one (asked only for the draws CoCo+
-misses and the relaxation does not prove infeasible; ~3/4 of uniform draws are infeasible),
-so the share within the budget is over feasible problems, like the test split's.
+unbounded: ``answers_differ`` by status, cost to 1e-9 relative or the chosen y;
+``cost_differ_1e-6`` by cost beyond 1e-6 relative; ``status_or_y_differ`` by status or chosen y
+alone. Fresh draws are ``system.sample(seed, i)`` for a new seed: a draw counts as a problem
+when CoCo+ (either variant, unbounded) verifies a point for it or SCIP finds one (asked only
+for the draws CoCo+ misses and the relaxation does not prove infeasible; most uniform draws
+are infeasible), so the share within the budget is over feasible problems, like the test
+split's.
 """
 
 from __future__ import annotations
@@ -28,15 +33,16 @@ from coco_core.generic.online import OnlineSolver, settings_for
 from coco_core.generic.pinned import PinnedProblem, Relaxation
 from coco_core.generic.predictors import load_ranker
 from coco_core.systems import get_system
+from coco_core.systems.cartpole.pinned import CondensedPinned
 
-VARIANTS = ("without_screen", "with_screen")
+VARIANTS = ("full_form", "condensed")
 
 
 def _solvers(system, ranker, budget: float) -> dict[str, OnlineSolver]:
     out = {}
     for name in VARIANTS:
         s = OnlineSolver(system, ranker, settings_for(ranker, system, time_budget=budget))
-        s.pinned = PinnedProblem(system, certify=name == "with_screen")
+        s.pinned = PinnedProblem(system) if name == "full_form" else CondensedPinned(system)
         out[name] = s
     return out
 
@@ -85,19 +91,23 @@ def run(system, ranker, thetas: list, budget: float, progress: str = "") -> pd.D
     return pd.DataFrame(rows)
 
 
-def differences(unbounded: pd.DataFrame) -> pd.Series:
-    """Per θ: True where the variants' unbounded answers differ (status, cost, y)."""
+def differences(unbounded: pd.DataFrame) -> pd.DataFrame:
+    """Per θ, where the variants' unbounded answers differ: ``any`` (status, cost to 1e-9
+    relative, or y), ``cost_1e6`` (cost beyond 1e-6 relative), ``status_or_y``."""
     a = unbounded[unbounded.variant == VARIANTS[0]].set_index("i").sort_index()
     b = unbounded[unbounded.variant == VARIANTS[1]].set_index("i").sort_index()
-    same_cost = np.isclose(a.cost, b.cost, rtol=1e-9, atol=0.0) | (a.cost.isna() & b.cost.isna())
-    return (a.status != b.status) | ~same_cost | (a.y.map(_bytes) != b.y.map(_bytes))
+    both_nan = a.cost.isna() & b.cost.isna()
+    status_or_y = (a.status != b.status) | (a.y.map(_bytes) != b.y.map(_bytes))
+    cost_9 = ~(np.isclose(a.cost, b.cost, rtol=1e-9, atol=0.0) | both_nan)
+    cost_6 = ~(np.isclose(a.cost, b.cost, rtol=1e-6, atol=0.0) | both_nan)
+    return pd.DataFrame({"any": status_or_y | cost_9, "cost_1e6": cost_6, "status_or_y": status_or_y})
 
 
 def _bytes(y) -> bytes:
     return y if isinstance(y, bytes) else b""
 
 
-def summarize(timed: pd.DataFrame, diff: pd.Series, problems: str, seed: int, budget: float) -> list[dict]:
+def summarize(timed: pd.DataFrame, diff: pd.DataFrame, problems: str, seed: int, budget: float) -> list[dict]:
     out = []
     for name in VARIANTS:
         g = timed[timed.variant == name]
@@ -115,7 +125,9 @@ def summarize(timed: pd.DataFrame, diff: pd.Series, problems: str, seed: int, bu
                 "within_budget_pct": 100 * float(ok.mean()),
                 "mean_solves": float(g.n_solves.mean()),
                 "mean_clarabel_solves": float(g.n_clarabel.mean()),
-                "answers_differ": int(diff.sum()),
+                "answers_differ": int(diff["any"].sum()),
+                "cost_differ_1e-6": int(diff.cost_1e6.sum()),
+                "status_or_y_differ": int(diff.status_or_y.sum()),
             }
         )
     return out
