@@ -122,7 +122,7 @@ def test_native_and_numpy_condensing_are_bit_identical():
     fast, slow = CondensedPinned(system), CondensedPinned(system, use_native=False)
     assert fast._condense is not None and slow._condense is None
     rng = np.random.default_rng(71)
-    codes = set()
+    codes, kept = set(), set()
     for i in range(300):
         theta = system.check_theta(system.sample(73, i))
         y = rng.integers(0, 2, system.form.n_y).astype(np.int8)
@@ -137,13 +137,16 @@ def test_native_and_numpy_condensing_are_bit_identical():
         assert code == slow.condense_reference(y)
         codes.add(code)
         if code < 0:
-            for name in ("L", "h", "Pd", "qv", "Aq", "b"):
+            assert np.array_equal(fast.info, slow.info), i  # the rows kept, the pool index
+            kept.add(int(fast.info[0]))
+            for name in ("L", "h", "Pd", "qv", "rows", "rhs", "Aq", "b"):
                 a, b = getattr(fast, name), getattr(slow, name)
                 assert a.tobytes() == b.tobytes(), (i, name)
         uc = rng.uniform(-2.0, 2.0, system.config.n_steps)
         (za, ca), (zb, cb) = fast.expand(y, uc), slow.expand_reference(y, uc)
         assert za.tobytes() == zb.tobytes() and ca == cb, i
     assert -1 in codes and len(codes) > 2  # both the full condensing and start rejections ran
+    assert len(kept) > 5  # problems of several sizes
 
 
 @pytest.mark.skipif(not NATIVE, reason="numpy path only")

@@ -122,7 +122,7 @@ def library() -> ctypes.CDLL | None:
                 lib.coco_pinned_prepare.restype = ctypes.c_int
                 lib.coco_cartpole_reach.argtypes = [i, p, p, p, p, p, p, p, d, p, d, p, d, d, d, d]
                 lib.coco_cartpole_reach.restype = ctypes.c_int
-                lib.coco_cartpole_condense.argtypes = [i, p, p, p, p]
+                lib.coco_cartpole_condense.argtypes = [i, p, p, p, p, p]
                 lib.coco_cartpole_condense.restype = ctypes.c_int
                 lib.coco_cartpole_expand.argtypes = [i, p, p, p, p, p]
                 lib.coco_cartpole_expand.restype = ctypes.c_double

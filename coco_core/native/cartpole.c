@@ -85,28 +85,37 @@ int coco_cartpole_reach(int N, const double *x0, const int8_t *y, const double *
 }
 
 /* The cart-pole's condensed pinned problem (coco_core.systems.cartpole.pinned.CondensedPinned):
- * with y pinned every wall force is the affine f_j = w_j x + w0_j (pushing wall, active) or
+ * with y pinned every wall force is the affine f_j = w_j x - w0_j (pushing wall, active) or
  * zero, so x_{t+1} = M_t x_t + Bd[:, 0] uc_t + c_t and x_t = L_t uc + h_t. The pinned problem is
- * then a QP in the N cart forces: min 0.5 uc'P uc + qv'uc subject to Aq uc <= b, with rows
- * [state box up at knots 1..N (4 each), box down, uc <= uc_max, -uc <= uc_max, the sign rows of
- * knots 1..N-1 (4 each, y's order: penetration left, pushing left, penetration right, pushing
- * right)]. Aq's nonzeros are written in CSC order (column k holds the rows of knots t > k), P's
- * upper triangle column by column. Every sum is written out in the order of the numpy reference
- * (CondensedPinned.condense_reference), which builds bit-identical arrays.
+ * then a QP in the N cart forces: min 0.5 uc'P uc + qv'uc subject to |uc| <= uc_max and the rows
+ * a uc <= beta of [the state box up at knots 1..N (4 each), the box down, the sign rows of knots
+ * 1..N-1 (4 each, y's order: penetration left, pushing left, penetration right, pushing
+ * right)]. A row that every uc in its bounds satisfies (sum_k |a_k| uc_max <= beta - margin) is
+ * implied by them and left out; the r rows kept fill the first r of K slots, K the smallest
+ * of the pool's sizes that holds them, the rest 0 uc <= 1. Every sum is written out in the order
+ * of the numpy reference (CondensedPinned.condense_reference), which builds bit-identical
+ * arrays.
  *
  * theta = [x0 (4), xg (4)]; model = [Ad (4, 4) and Bd (4, 3) row-major, w (4, 4), w0 (4): the
  * four sign quantities w_q x - w0_q (penetration δ, spring-damper force κδ + νδ̇, per wall),
- * box (4), uc_max, q, r, tol]; work = [L ((N+1), 4, N), h ((N+1), 4), P's data (N (N+1) / 2),
- * qv (N), Aq's data (6 N^2 + 4 N), b (14 N - 4)], all written. Returns -1, or the first of
- * step 0's rows (q, 0..3) or knot 0's box (4 + i) that x0 breaks by more than tol (nothing
- * written then). */
-int coco_cartpole_condense(int N, const double *theta, const int8_t *y, const double *model, double *work) {
+ * box (4), uc_max, q, r, tol, margin, n_pool, the pool's sizes (ascending, the last 12 N - 4)];
+ * work = [L ((N+1), 4, N), h ((N+1), 4), P's upper triangle by columns (N (N+1) / 2), qv (N),
+ * the rows' scratch (12 N - 4, N) and right-hand sides (12 N - 4), A's data in CSC order for
+ * rows [uc <= uc_max, -uc <= uc_max, K slots] (N (K + 2), in room for the largest K), b
+ * (2 N + K)]; info = [r, the pool
+ * index of K]. Returns -1, or the first of step 0's rows (q, 0..3) or knot 0's box (4 + i) that
+ * x0 breaks by more than tol (nothing else written then). */
+int coco_cartpole_condense(int N, const double *theta, const int8_t *y, const double *model, double *work,
+                           int *info) {
     if (N < 1 || N > 64) return -2;
     const double *x0 = theta, *xg = theta + 4;
     const double *Ad = model, *Bd = model + 16, *w = model + 28, *w0 = model + 44, *box = model + 48;
-    const double uc_max = model[52], q = model[53], r = model[54], tol = model[55];
+    const double uc_max = model[52], q = model[53], r = model[54], tol = model[55], margin = model[56];
+    const int n_pool = (int)model[57];
+    const double *pool = model + 58;
+    const int R = 12 * N - 4; /* the rows that may be kept */
     double *L = work, *h = L + (N + 1) * 4 * N, *Pd = h + 4 * (N + 1), *qv = Pd + N * (N + 1) / 2;
-    double *Aq = qv + N, *b = Aq + 6 * N * N + 4 * N;
+    double *Rs = qv + N, *Rb = Rs + R * N, *Aq = Rb + R;
     for (int k = 0; k < 4; k++) {
         const double *wk = w + 4 * k;
         double v = wk[0] * x0[0] + wk[1] * x0[1] + wk[2] * x0[2] + wk[3] * x0[3] - w0[k];
@@ -158,37 +167,55 @@ int coco_cartpole_condense(int N, const double *theta, const int8_t *y, const do
             for (int i = 0; i < 4; i++) s = s + L[t * S + i * N + a] * (h[4 * t + i] - xg[i]);
         qv[a] = 2.0 * (q * s);
     }
-    p = 0;
-    for (int k = 0; k < N; k++) {
-        for (int t = k + 1; t <= N; t++)
-            for (int i = 0; i < 4; i++) Aq[p++] = L[t * S + i * N + k];
-        for (int t = k + 1; t <= N; t++)
-            for (int i = 0; i < 4; i++) Aq[p++] = -L[t * S + i * N + k];
-        Aq[p++] = 1.0;
-        Aq[p++] = -1.0;
-        for (int t = k + 1; t < N; t++) {
-            const double *Lt = L + t * S;
-            for (int e = 0; e < 4; e++) {
-                const double *we = w + 4 * e;
-                double v = we[0] * Lt[k] + we[1] * Lt[N + k] + we[2] * Lt[2 * N + k] + we[3] * Lt[3 * N + k];
-                Aq[p++] = y[4 * t + e] ? -v : v;
+    /* every row a uc <= beta (a_k = 0 for k >= t), in order; then the ones kept */
+    int row = 0;
+    for (int side = 0; side < 2; side++)
+        for (int t = 1; t <= N; t++)
+            for (int i = 0; i < 4; i++, row++) {
+                double *a = Rs + row * N;
+                for (int k = 0; k < N; k++) a[k] = k < t ? (side ? -L[t * S + i * N + k] : L[t * S + i * N + k]) : 0.0;
+                Rb[row] = side ? box[i] + h[4 * t + i] : box[i] - h[4 * t + i];
             }
-        }
-    }
-    for (int t = 1; t <= N; t++)
-        for (int i = 0; i < 4; i++) {
-            b[4 * (t - 1) + i] = box[i] - h[4 * t + i];
-            b[S + 4 * (t - 1) + i] = box[i] + h[4 * t + i];
-        }
-    for (int k = 0; k < N; k++) b[2 * S + k] = b[2 * S + N + k] = uc_max;
     for (int t = 1; t < N; t++) {
-        const double *ht = h + 4 * t;
-        for (int e = 0; e < 4; e++) {
+        const double *Lt = L + t * S, *ht = h + 4 * t;
+        for (int e = 0; e < 4; e++, row++) {
             const double *we = w + 4 * e;
+            double *a = Rs + row * N;
+            for (int k = 0; k < N; k++) {
+                double v = we[0] * Lt[k] + we[1] * Lt[N + k] + we[2] * Lt[2 * N + k] + we[3] * Lt[3 * N + k];
+                a[k] = k >= t ? 0.0 : y[4 * t + e] ? -v : v;
+            }
             double v = w0[e] - (we[0] * ht[0] + we[1] * ht[1] + we[2] * ht[2] + we[3] * ht[3]);
-            b[2 * S + 2 * N + 4 * (t - 1) + e] = y[4 * t + e] ? -v : v;
+            Rb[row] = y[4 * t + e] ? -v : v;
         }
     }
+    int kept = 0;
+    for (row = 0; row < R; row++) {
+        const double *a = Rs + row * N;
+        double s = 0.0;
+        for (int k = 0; k < N; k++) s = s + fabs(a[k]);
+        if (s * uc_max > Rb[row] - margin) {
+            if (kept != row) {
+                memmove(Rs + kept * N, a, sizeof(double) * N);
+                Rb[kept] = Rb[row];
+            }
+            kept++;
+        }
+    }
+    int j = 0;
+    while (j < n_pool - 1 && pool[j] < kept) j++;
+    const int K = (int)pool[j];
+    double *b = Aq + N * ((int)pool[n_pool - 1] + 2);
+    for (int k = 0; k < N; k++) {
+        double *col = Aq + k * (K + 2);
+        col[0] = 1.0;
+        col[1] = -1.0;
+        for (int s = 0; s < K; s++) col[2 + s] = s < kept ? Rs[s * N + k] : 0.0;
+    }
+    for (int k = 0; k < 2 * N; k++) b[k] = uc_max;
+    for (int s = 0; s < K; s++) b[2 * N + s] = s < kept ? Rb[s] : 1.0;
+    info[0] = kept;
+    info[1] = j;
     return -1;
 }
 

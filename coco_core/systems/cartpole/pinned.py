@@ -13,11 +13,15 @@ x_t = L_t uc + h_t, and the pinned problem is exactly the QP
     s.t. |x_t| <= box (knots 1..N), |uc_t| <= uc_max, the two sign rows of each wall at
          knots 1..N-1,
 
-with step 0's sign rows (and knot 0's box) checked on x0 directly. One Clarabel problem of
-fixed sparsity (knot t's rows depend on uc_0..uc_{t-1}; explicit zeros where a coefficient
-vanishes) serves every candidate: its data are overwritten in place (``solver.update``).
-The point returned is the full standard form's z (states, cart and wall forces), rebuilt by
-simulating the cart forces, so the verifier and the cost read it as they read any other.
+with step 0's sign rows (and knot 0's box) checked on x0 directly. Most of those rows hold for
+every cart force within its bounds (sum_k |a_k| uc_max <= b): such a row is implied by the
+bounds and left out, which changes neither the feasible set nor the optimum, and the interior
+point's work grows with the rows it carries. The rows kept fill the first of K dense slots,
+K the smallest of a few sizes that holds them (:func:`pool_sizes`), the rest 0 <= 1; one
+Clarabel problem of fixed sparsity per size, built once, serves every candidate, its data
+overwritten in place (``solver.update``). The point returned is the full standard form's z
+(states, cart and wall forces), rebuilt by simulating the cart forces, so the verifier and the
+cost read it as they read any other.
 
 The condensing runs compiled (``coco_core/native/cartpole.c``) with
 :meth:`CondensedPinned.condense_reference` and :meth:`CondensedPinned.expand_reference` as the
@@ -39,6 +43,8 @@ from coco_core.solvers import ClarabelSettings
 
 #: step 0's sign rows and knot 0's box may be broken by this much (the start is data)
 START_TOL = 1e-9
+#: a row is left out when every cart force within its bounds satisfies it by this much
+MARGIN = 1e-9
 _SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
 _INFEASIBLE = {clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible}
 _STATE = ("cart position", "pole angle", "cart velocity", "angular velocity")
@@ -69,46 +75,49 @@ class CondensedPinned:
             w += [[s, -s * ell, 0.0, 0.0], [kap * s, kap * (-s * ell), nu * s, nu * (-s * ell)]]
             w0 += [d, kap * d]
         # one buffer of the model's constants, in the compiled code's layout; views on it
-        self._model = np.zeros(56)
+        head = [np.eye(4) + c.dt * A, c.dt * B, np.array(w), np.array(w0), c.box]
+        self._model = np.concatenate([np.ravel(a) for a in head]).astype(np.float64)
+        self.uc_max, self.q_w, self.r_w = float(c.uc_max), float(c.q), float(c.r)
+        self.n_rows = 12 * n - 4  # the rows beyond the cart-force bounds: box up, box down, signs
+        self.sizes = pool_sizes(self.n_rows)
+        self._model = np.r_[self._model, self.uc_max, self.q_w, self.r_w, START_TOL, MARGIN, len(self.sizes)]
+        self._model = np.r_[self._model, self.sizes].astype(np.float64)
         self.Ad, self.Bd = self._model[:16].reshape(4, 4), self._model[16:28].reshape(4, 3)
         self.w, self.w0, self.box = self._model[28:44].reshape(4, 4), self._model[44:48], self._model[48:52]
-        self.Ad[:], self.Bd[:] = np.eye(4) + c.dt * A, c.dt * B
-        self.w[:], self.w0[:], self.box[:] = w, w0, c.box
-        self.uc_max, self.q_w, self.r_w = float(c.uc_max), float(c.q), float(c.r)
-        self._model[52:] = self.uc_max, self.q_w, self.r_w, START_TOL
-        # the QP's sparsity: A column k holds the rows of knots t > k (and uc_k's two bounds)
-        rows, cols = [], []
-        for k in range(n):
-            r = [4 * (t - 1) + i for t in range(k + 1, n + 1) for i in range(4)]
-            r += [4 * n + x for x in r] + [8 * n + k, 9 * n + k]
-            r += [10 * n + 4 * (t - 1) + e for t in range(k + 1, n) for e in range(4)]
-            rows += r
-            cols += [k] * len(r)
-        self.m = 14 * n - 4
-        self._a_at = (np.array(rows), np.array(cols))
-        A0 = sp.csc_matrix((np.ones(len(rows)), self._a_at), shape=(self.m, n))
+        # one Clarabel problem per pool size K: rows [uc <= uc_max, -uc <= uc_max, K dense slots]
         iu = [(a, col) for col in range(n) for a in range(col + 1)]
-        self._p_at = (np.array([a for a, _ in iu]), np.array([col for _, col in iu]))
+        self._p_at = tuple(np.array(iu).T)  # P's upper triangle in CSC order
         P0 = sp.csc_matrix((np.ones(len(iu)), self._p_at), shape=(n, n))
-        for M in (A0, P0):
-            M.sort_indices()
-            if M.nnz != len(M.data):
-                raise AssertionError("condensed pattern: duplicate entries")
+        self.solvers = []
+        for K in self.sizes:
+            rows = [r for k in range(n) for r in (k, n + k, *range(2 * n, 2 * n + K))]
+            cols = [k for k in range(n) for _ in range(K + 2)]
+            A0 = sp.csc_matrix((np.ones(len(rows)), (rows, cols)), shape=(2 * n + K, n))
+            for M in (A0, P0):
+                M.sort_indices()
+                if M.nnz != len(M.data):
+                    raise AssertionError("condensed pattern: duplicate entries")
+            cones = [clarabel.NonnegativeConeT(2 * n + K)]
+            self.solvers.append(
+                clarabel.DefaultSolver(P0, np.zeros(n), A0, np.ones(2 * n + K), cones, settings.make())
+            )
         # work arrays and outputs, views on one buffer in the compiled code's layout
-        sizes = ((n + 1) * 4 * n, (n + 1) * 4, P0.nnz, n, A0.nnz, self.m)
+        k_max, R = self.sizes[-1], self.n_rows
+        sizes = ((n + 1) * 4 * n, (n + 1) * 4, P0.nnz, n, R * n, R, n * (k_max + 2), 2 * n + k_max)
         self._work = np.zeros(sum(sizes))
         parts = np.split(self._work, np.cumsum(sizes)[:-1])
         self.L, self.h = parts[0].reshape(n + 1, 4, n), parts[1].reshape(n + 1, 4)
-        self.Pd, self.qv, self.Aq, self.b = parts[2:]
+        self.Pd, self.qv = parts[2], parts[3]
+        self.rows, self.rhs = parts[4].reshape(R, n), parts[5]
+        self.Aq, self.b = parts[6], parts[7]
+        self.info = np.zeros(2, np.int32)  # [rows kept, the pool index]
         self._theta = np.zeros(8)  # [x0, xg]
         self.x0, self.xg = self._theta[:4], self._theta[4:]
-        self.solver = clarabel.DefaultSolver(
-            P0, np.zeros(n), A0, self.b.copy(), [clarabel.NonnegativeConeT(self.m)], settings.make()
-        )
         lib = native.library() if use_native else None
         self._condense = None if lib is None else lib.coco_cartpole_condense
         self._expand = None if lib is None else lib.coco_cartpole_expand
-        self._ptr = (self._theta.ctypes.data, self._model.ctypes.data, self._work.ctypes.data)
+        ptr = (self._theta, self._model, self._work, self.info)
+        self._ptr = tuple(a.ctypes.data for a in ptr)
         self.theta = None
 
     def load(self, theta) -> None:
@@ -137,10 +146,14 @@ class CondensedPinned:
             return PinnedResult(
                 "infeasible", solve_time=time.perf_counter() - t0, info={"screened": self.reason(code)}
             )
+        kept, j = self.info.tolist()
+        K = self.sizes[j]
+        solver = self.solvers[j]
         # lists: Clarabel reads a list of floats faster than a numpy array
-        self.solver.update(P=self.Pd.tolist(), q=self.qv.tolist(), A=self.Aq.tolist(), b=self.b.tolist())
-        sol = self.solver.solve()
-        info = {"clarabel_status": str(sol.status)}
+        A, b = self.Aq[: self.n * (K + 2)].tolist(), self.b[: 2 * self.n + K].tolist()
+        solver.update(P=self.Pd.tolist(), q=self.qv.tolist(), A=A, b=b)
+        sol = solver.solve()
+        info = {"clarabel_status": str(sol.status), "rows": kept}
         if sol.status in _SOLVED:
             z, cost = self.expand(yb, np.asarray(sol.x, np.float64))
             return PinnedResult("optimal", cost, z, time.perf_counter() - t0, int(sol.iterations), info)
@@ -151,12 +164,13 @@ class CondensedPinned:
 
     # ---- the condensing: compiled, or the numpy reference
     def condense(self, y: np.ndarray) -> int:
-        """Fill L, h and the QP's arrays (Pd, qv, Aq, b) for int8 binaries y; -1, or the
-        code of the start's row that y's modes break (:meth:`reason`)."""
+        """Fill L, h, the rows and the QP's arrays (Pd, qv, Aq, b; info: the rows kept and
+        the pool index) for int8 binaries y; -1, or the code of the start's row that y's modes
+        break (:meth:`reason`)."""
         if self._condense is None:
             return self.condense_reference(y)
-        theta, model, work = self._ptr
-        return self._condense(self.n, theta, y.ctypes.data, model, work)
+        theta, model, work, info = self._ptr
+        return self._condense(self.n, theta, y.ctypes.data, model, work, info)
 
     def expand(self, y: np.ndarray, uc: np.ndarray) -> tuple[np.ndarray, float]:
         """The full z (a new array) and its cost for int8 binaries y and cart forces uc."""
@@ -164,7 +178,7 @@ class CondensedPinned:
             return self.expand_reference(y, uc)
         z = np.empty(self.n_z)
         uc = np.ascontiguousarray(uc, np.float64)
-        theta, model, _ = self._ptr
+        theta, model, _, _ = self._ptr
         cost = self._expand(self.n, theta, y.ctypes.data, uc.ctypes.data, model, z.ctypes.data)
         return z, float(cost)
 
@@ -207,16 +221,16 @@ class CondensedPinned:
         V[np.diag_indices(n)] = V[np.diag_indices(n)] + self.r_w
         self.Pd[:] = (2.0 * V)[self._p_at]
         self.qv[:] = 2.0 * (self.q_w * g)
-        D, b = np.zeros((self.m, n)), self.b
-        Lk = L[1:].reshape(4 * n, n)
-        D[: 4 * n], D[4 * n : 8 * n] = Lk, -Lk
-        b[: 4 * n] = np.tile(self.box, n) - h[1:].ravel()
-        b[4 * n : 8 * n] = np.tile(self.box, n) + h[1:].ravel()
-        D[8 * n : 9 * n], D[9 * n : 10 * n] = np.eye(n), -np.eye(n)
-        b[8 * n : 10 * n] = self.uc_max
+        R, rows, rhs = self.n_rows, self.rows, self.rhs
+        rows[:] = 0.0
+        for side in range(2):
+            for t in range(1, n + 1):
+                at = side * 4 * n + 4 * (t - 1)
+                rows[at : at + 4, :t] = -L[t, :, :t] if side else L[t, :, :t]
+                rhs[at : at + 4] = self.box + h[t] if side else self.box - h[t]
         for t in range(1, n):
             for k in range(4):
-                row = 10 * n + 4 * (t - 1) + k
+                at = 8 * n + 4 * (t - 1) + k
                 v = (
                     w[k, 0] * L[t, 0, :t]
                     + w[k, 1] * L[t, 1, :t]
@@ -224,9 +238,24 @@ class CondensedPinned:
                     + w[k, 3] * L[t, 3, :t]
                 )
                 vb = w0[k] - (w[k, 0] * h[t, 0] + w[k, 1] * h[t, 1] + w[k, 2] * h[t, 2] + w[k, 3] * h[t, 3])
-                D[row, :t] = -v if y[t, k] else v
-                b[row] = -vb if y[t, k] else vb
-        self.Aq[:] = D[self._a_at]
+                rows[at, :t] = -v if y[t, k] else v
+                rhs[at] = -vb if y[t, k] else vb
+        total = np.zeros(R)
+        for k in range(n):
+            total = total + np.abs(rows[:, k])
+        keep = np.flatnonzero(total * self.uc_max > rhs - MARGIN)
+        kept = len(keep)
+        rows[:kept], rhs[:kept] = rows[keep], rhs[keep]
+        j = min(int(np.searchsorted(self.sizes, kept)), len(self.sizes) - 1)
+        K = self.sizes[j]
+        data = np.zeros((n, K + 2))
+        data[:, 0], data[:, 1] = 1.0, -1.0
+        data[:, 2 : 2 + kept] = rows[:kept].T
+        self.Aq[: n * (K + 2)] = data.ravel()
+        self.b[: 2 * n] = self.uc_max
+        self.b[2 * n : 2 * n + K] = 1.0
+        self.b[2 * n : 2 * n + kept] = rhs[:kept]
+        self.info[:] = kept, j
         return -1
 
     def expand_reference(self, y: np.ndarray, uc: np.ndarray) -> tuple[np.ndarray, float]:
@@ -262,7 +291,17 @@ class CondensedPinned:
 
     @staticmethod
     def reason(code: int) -> str:
+        """What the start's row ``code`` (:meth:`condense`) says."""
         if code < 4:
             what = ("penetration", "pushing")[code % 2]
             return f"step 0's {what} bit of the {_WALLS[code // 2]} wall disagrees with x0"
         return f"x0's {_STATE[code - 4]} lies outside the state box"
+
+
+def pool_sizes(n_rows: int) -> list[int]:
+    """The row counts the Clarabel problems are built for: 4, 8, 12, 16, then about 1.5
+    times the last, up to ``n_rows`` (always the last)."""
+    out = [4]
+    while out[-1] < n_rows:
+        out.append(min(n_rows, out[-1] + 4 if out[-1] < 16 else (3 * out[-1]) // 2))
+    return out
