@@ -452,8 +452,9 @@ $(CP_SUMMARY): $(CP_KINDS:%=$(CP_MODELS)/%.npz) $(CP_MODELS)/coco_plus.npz $(CP_
 		--scip-caps-ms 28.7 --n-scip 500
 cartpole: cartpole-data
 	$(MAKE) --no-print-directory $(CP_SUMMARY)
-# CoCo+ with and without the cart-pole's reach screen, alternating per problem, on the test
-# split and on fresh draws (seed 11), answers compared with an unbounded budget ->
+# CoCo+ with the pinned problem on the full standard form and condensed to the cart forces
+# (the cart-pole's own pinned solver), both with the reach screen, alternating per problem, on
+# the test split and on fresh draws (seed 11), answers compared with an unbounded budget ->
 # results/cartpole/tail.csv (the tail: median, p99, share within 10 ms).
 cartpole-tail: | $(STAMP)
 	$(PY) -m coco_core.systems.cartpole.tail --fresh-seed 11 --n-fresh 4000 --out $(CP_RESULTS)/tail.csv
