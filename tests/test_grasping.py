@@ -143,7 +143,7 @@ def test_sampler_is_index_deterministic():
 
 def _tiny_ranker(net=None):
     """CoCo over three hand-picked strategies with a random network, ranked by a*(S)."""
-    from coco_core.generic.predictors import Mlp
+    from coco_core.learn.numpy_engine import Mlp
     from coco_core.systems.grasping import learn
     from coco_core.systems.grasping.system import GraspingSystem
 

@@ -15,8 +15,9 @@ from coco_core.generic.dataset import generate, load_problems, load_split
 from coco_core.generic.micp import solve_micp
 from coco_core.generic.online import OnlineSettings, OnlineSolver
 from coco_core.generic.pinned import PinnedProblem, Relaxation
-from coco_core.generic.predictors import Knn, TrainSettings, load_ranker, per_step_groups, train_kind
+from coco_core.generic.predictors import Knn, load_ranker, per_step_groups, train_kind
 from coco_core.learn.protocols import AssignmentRanker, GroupRanker, Ranker, ranking_protocol
+from coco_core.learn.train_loop import MlpTrainSettings
 from coco_core.systems import StandardForm, get_system, names, register
 from coco_core.systems.cartpole import CartPoleConfig
 from coco_core.systems.free_flyer.micp import ScipSettings
@@ -87,7 +88,7 @@ def test_example_end_to_end(tmp_path):
     generate(s, tmp_path / "d", "test", 20, seed=2, shard_size=50, progress=False)
     again = generate(s, tmp_path / "d", "test", 20, seed=2, shard_size=50, progress=False)  # resumed: no-op
     assert again["complete"] and again["n_optimal"] == 20
-    train_kind("coco", tmp_path / "d", tmp_path / "coco.npz", TrainSettings(hidden=(16,), minutes=0.05))
+    train_kind("coco", tmp_path / "d", tmp_path / "coco.npz", MlpTrainSettings(hidden=(16,), minutes=0.05))
     solver = OnlineSolver(s, load_ranker(tmp_path / "coco.npz"), OnlineSettings(time_budget=np.inf))
     test, _ = load_problems(tmp_path / "d", "test")
     found = found_first10 = 0
@@ -415,7 +416,7 @@ def test_group_classifier_candidates_are_distinct_combinations():
     X = rng.normal(size=(60, 3))
     from coco_core.generic.predictors import GroupClassifier
 
-    g = GroupClassifier.train(X, y, per_step_groups(2, 4), TrainSettings(hidden=(8,), minutes=0.02), {})
+    g = GroupClassifier.train(X, y, per_step_groups(2, 4), MlpTrainSettings(hidden=(8,), minutes=0.02), {})
     cands = g.candidates(X[0], 6)
     assert len({c.tobytes() for c in cands}) == len(cands) == 6
     # a group ranker: its scored stream is the best-first enumeration of the groups' classes
@@ -522,8 +523,9 @@ def test_value_ranked_constant_and_capped_regression(tmp_path):
     """The kinds grasping runs on: strategies ranked by a cached linear value (over a
     classifier's top pool, or the whole dictionary), a constant candidate, and a regression
     capped at its most likely ones; each survives save and load."""
-    from coco_core.generic.predictors import Constant, Mlp, Regression, ValueRanked
+    from coco_core.generic.predictors import Constant, Regression, ValueRanked
     from coco_core.generic.strategies import StrategyDictionary
+    from coco_core.learn.numpy_engine import Mlp
 
     rng = np.random.default_rng(3)
     pins = np.eye(5, dtype=np.int8)
@@ -558,13 +560,14 @@ def test_trainer_recipes():
     epoch, the cosine schedule and an own generator run; each recipe is deterministic."""
     import torch
 
-    from coco_core.generic.predictors import _ce_fns, train_mlp
+    from coco_core.generic.predictors import _ce_fns
+    from coco_core.learn.train_loop import fit_mlp
 
     rng = np.random.default_rng(0)
     X = rng.standard_normal((40, 3))
     lab = (X[:, 0] > 0).astype(int)
     loss, acc = _ce_fns(lab, 2)
-    s = TrainSettings(
+    s = MlpTrainSettings(
         hidden=(8,),
         max_epochs=3,
         val_share=0.0,
@@ -573,14 +576,14 @@ def test_trainer_recipes():
         own_generator=True,
         patience=9,
     )
-    a, log = train_mlp(X, loss, 2, acc, s)
-    b, _ = train_mlp(X, loss, 2, acc, s)
+    a, log = fit_mlp(X, loss, 2, acc, s)
+    b, _ = fit_mlp(X, loss, 2, acc, s)
     assert log["epochs"] == 3 and log["n_val"] == 0 and log["n_train"] == 40 and log["final_loss"] > 0
     assert all(np.array_equal(u, v) for u, v in zip(a.W, b.W))
     assert np.array_equal(a.mean, X.mean(0))
     torch.manual_seed(0)  # the own generator ignores torch's global stream
-    c, _ = train_mlp(X, loss, 2, acc, s)
+    c, _ = fit_mlp(X, loss, 2, acc, s)
     assert all(np.array_equal(u, v) for u, v in zip(a.W, c.W))
     for bad in ({"schedule": "step"}, {"select": "first"}, {"val_share": 1.0}):
         with pytest.raises(ValueError):
-            TrainSettings(**bad)
+            MlpTrainSettings(**bad)

@@ -122,7 +122,8 @@ class CoCo:
         ``minutes`` out of reach it is deterministic (seeded by ``seed``).
         Returns (and keeps as :attr:`report`) what was done."""
         from coco_core.generic.dataset import GROUND_TRUTH, generate, load_problems
-        from coco_core.generic.predictors import TrainSettings, train_kind
+        from coco_core.generic.predictors import train_kind
+        from coco_core.learn.train_loop import MlpTrainSettings
 
         if kind not in KINDS:
             raise ValueError(f"unknown kind {kind!r}; one of {', '.join(KINDS)}")
@@ -132,7 +133,7 @@ class CoCo:
             raise ValueError(f"minutes must be a positive number, got {minutes!r}")
         if not (isinstance(max_epochs, int) and max_epochs >= 1):
             raise ValueError(f"max_epochs must be an integer >= 1, got {max_epochs!r}")
-        settings = TrainSettings(
+        settings = MlpTrainSettings(
             hidden=tuple(int(h) for h in hidden),
             minutes=float(minutes),
             max_epochs=max_epochs,

@@ -34,9 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
@@ -44,7 +42,9 @@ import numpy as np
 
 from coco_core.files import check_sha256, write_sha256
 from coco_core.generic.strategies import StrategyDictionary
+from coco_core.learn.numpy_engine import Mlp
 from coco_core.learn.protocols import AssignmentRanker, GroupRanker, ScoredRanker, kind_class, register
+from coco_core.learn.train_loop import MlpTrainSettings, fit_mlp
 from coco_core.systems.base import Groups, System
 
 
@@ -69,151 +69,7 @@ class NpzFile:
         write_sha256(path)  # checked by load_ranker
 
 
-# ---- numpy MLP (inference) and its torch training
-
-
-@dataclass
-class Mlp:
-    """ReLU network weights: ``W[i]`` (in, out), ``b[i]``; inputs standardised by mean/std."""
-
-    W: list[np.ndarray]
-    b: list[np.ndarray]
-    mean: np.ndarray
-    std: np.ndarray
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        h = (np.asarray(x, float) - self.mean) / self.std
-        for i, (W, b) in enumerate(zip(self.W, self.b)):
-            h = h @ W + b
-            if i < len(self.W) - 1:
-                np.maximum(h, 0.0, out=h)
-        return h
-
-    def arrays(self, prefix: str = "") -> dict[str, np.ndarray]:
-        out = {f"{prefix}mean": self.mean, f"{prefix}std": self.std}
-        for i, (W, b) in enumerate(zip(self.W, self.b)):
-            out[f"{prefix}W{i}"], out[f"{prefix}b{i}"] = W, b
-        return out
-
-    @classmethod
-    def from_arrays(cls, a, prefix: str = "") -> Mlp:
-        n = sum(1 for k in a if k.startswith(f"{prefix}W"))
-        return cls(
-            [a[f"{prefix}W{i}"] for i in range(n)],
-            [a[f"{prefix}b{i}"] for i in range(n)],
-            a[f"{prefix}mean"],
-            a[f"{prefix}std"],
-        )
-
-
-@dataclass(frozen=True)
-class TrainSettings:
-    hidden: tuple[int, ...] = (32, 32, 32)
-    minutes: float = 2.0
-    max_epochs: int = 2000
-    batch_size: int = 128
-    lr: float = 1e-3
-    weight_decay: float = 1e-5
-    seed: int = 0
-    val_share: float = 0.1
-    patience: int = 200
-    #: "constant" learning rate, or "cosine" annealing over ``max_epochs``
-    schedule: str = "constant"
-    #: keep the "best" validation epoch's weights, or the "last" epoch's
-    select: str = "best"
-    #: shuffle from a generator of its own seeded by ``seed`` (grasping's recipe) instead of
-    #: torch's global stream (the cart-pole's)
-    own_generator: bool = False
-
-    def __post_init__(self) -> None:
-        if self.schedule not in ("constant", "cosine"):
-            raise ValueError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
-        if self.select not in ("best", "last"):
-            raise ValueError(f"select must be 'best' or 'last', got {self.select!r}")
-        if not 0 <= self.val_share < 1:
-            raise ValueError(f"val_share must be in [0, 1), got {self.val_share!r}")
-
-    def to_dict(self) -> dict:
-        return {**self.__dict__, "hidden": list(self.hidden)}
-
-
-def train_mlp(X: np.ndarray, loss_fn, n_out: int, metric_fn, s: TrainSettings) -> tuple[Mlp, dict]:
-    """Adam on minibatches until the time budget, ``max_epochs`` or ``patience`` epochs without
-    a better validation metric; returns the best-validation (or, ``select="last"``, the final)
-    weights and a training log. ``loss_fn(out, idx)`` and ``metric_fn(out, idx)`` index the
-    targets themselves. ``val_share = 0`` trains on every row in order (the metric is then the
-    training one)."""
-    import torch
-    from torch import nn
-
-    torch.manual_seed(s.seed)
-    rng = np.random.default_rng(s.seed)
-    n = len(X)
-    if s.val_share > 0:
-        perm = rng.permutation(n)
-        n_val = max(1, int(round(s.val_share * n))) if n > 10 else 0
-        val, tr = perm[:n_val], perm[n_val:]
-    else:
-        n_val, val, tr = 0, np.zeros(0, int), np.arange(n)
-    mean, std = X[tr].mean(0), X[tr].std(0) + 1e-8
-    Xt = torch.tensor((X - mean) / std, dtype=torch.float32)
-    layers, width = [], X.shape[1]
-    for h in s.hidden:
-        layers += [nn.Linear(width, h), nn.ReLU()]
-        width = h
-    layers.append(nn.Linear(width, n_out))
-    net = nn.Sequential(*layers)
-    opt = torch.optim.Adam(net.parameters(), lr=s.lr, weight_decay=s.weight_decay)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, s.max_epochs) if s.schedule == "cosine" else None
-    gen = torch.Generator().manual_seed(s.seed) if s.own_generator else None
-    t0, best, best_state, since, epoch, loss_sum = time.monotonic(), -np.inf, None, 0, 0, 0.0
-    tr_t = torch.tensor(tr)
-    while epoch < s.max_epochs:
-        epoch += 1
-        net.train()
-        order = tr_t[torch.randperm(len(tr_t), generator=gen)]
-        loss_sum = 0.0
-        for i in range(0, len(order), s.batch_size):
-            idx = order[i : i + s.batch_size]
-            opt.zero_grad()
-            loss = loss_fn(net(Xt[idx]), idx)
-            loss.backward()
-            opt.step()
-            loss_sum += float(loss.detach()) * len(idx)
-        if sched is not None:
-            sched.step()
-        net.eval()
-        with torch.no_grad():
-            ev = val if n_val else tr
-            score = float(metric_fn(net(Xt[torch.tensor(ev)]), torch.tensor(ev)))
-        if score > best:
-            best, since = score, 0
-            if s.select == "best":
-                best_state = [p.detach().clone() for p in net.parameters()]
-        else:
-            since += 1
-        if since >= s.patience or time.monotonic() - t0 > 60 * s.minutes:
-            break
-    if best_state is not None:
-        with torch.no_grad():
-            for p, b in zip(net.parameters(), best_state):
-                p.copy_(b)
-    lin = [m for m in net if isinstance(m, nn.Linear)]
-    mlp = Mlp(
-        [m.weight.detach().numpy().T.astype(float).copy() for m in lin],
-        [m.bias.detach().numpy().astype(float).copy() for m in lin],
-        mean,
-        std,
-    )
-    log = {
-        "epochs": epoch,
-        "seconds": round(time.monotonic() - t0, 1),
-        "val_metric": best,
-        "final_loss": loss_sum / max(1, len(tr)),
-        "n_train": len(tr),
-        "n_val": n_val,
-    }
-    return mlp, log
+# ---- the classifiers' loss and metric (for coco_core.learn.train_loop.fit_mlp)
 
 
 def _ce_fns(labels: np.ndarray, n_classes: int):
@@ -241,10 +97,10 @@ class GlobalClassifier(NpzFile, ScoredRanker):
         self.dictionary, self.net, self.meta = dictionary, net, meta
 
     @classmethod
-    def train(cls, X, y, s: TrainSettings, meta: dict) -> GlobalClassifier:
+    def train(cls, X, y, s: MlpTrainSettings, meta: dict) -> GlobalClassifier:
         d = StrategyDictionary.fit(y)
         loss, acc = _ce_fns(d.labels(y), len(d))
-        net, log = train_mlp(X, loss, len(d), acc, s)
+        net, log = fit_mlp(X, loss, len(d), acc, s)
         return cls(d, net, {**meta, "train": s.to_dict(), "log": log, "n_classes": len(d)})
 
     def _top(self, features: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -280,7 +136,7 @@ class GroupClassifier(NpzFile, GroupRanker):
         self.offsets = np.cumsum([0] + [len(d) for d in dicts])
 
     @classmethod
-    def train(cls, X, y, groups: Groups, s: TrainSettings, meta: dict) -> GroupClassifier:
+    def train(cls, X, y, groups: Groups, s: MlpTrainSettings, meta: dict) -> GroupClassifier:
         import torch
 
         dicts = [StrategyDictionary.fit(y[:, g]) for g in groups.index]
@@ -299,7 +155,7 @@ class GroupClassifier(NpzFile, GroupRanker):
                 ok &= out[:, off[j] : off[j + 1]].argmax(1) == lab[idx]
             return ok.float().mean()
 
-        net, log = train_mlp(X, loss, int(off[-1]), acc, s)
+        net, log = fit_mlp(X, loss, int(off[-1]), acc, s)
         meta = {
             **meta,
             "train": s.to_dict(),
@@ -355,7 +211,7 @@ class Regression(NpzFile, AssignmentRanker):
         self.net, self.meta = net, meta
 
     @classmethod
-    def train(cls, X, y, s: TrainSettings, meta: dict) -> Regression:
+    def train(cls, X, y, s: MlpTrainSettings, meta: dict) -> Regression:
         import torch
 
         target = torch.tensor(y, dtype=torch.float32)
@@ -366,7 +222,7 @@ class Regression(NpzFile, AssignmentRanker):
         def exact(out, idx):
             return ((out > 0).float() == target[idx]).all(1).float().mean()
 
-        net, log = train_mlp(X, loss, y.shape[1], exact, s)
+        net, log = fit_mlp(X, loss, y.shape[1], exact, s)
         return cls(net, {**meta, "train": s.to_dict(), "log": log})
 
     def candidates(self, features: np.ndarray, k: int) -> np.ndarray:
@@ -595,7 +451,7 @@ def train_kind(
     kind: str,
     data: Path,
     out: Path,
-    settings: TrainSettings,
+    settings: MlpTrainSettings,
     groups: Groups | None = None,
     system: System | None = None,
 ) -> AssignmentRanker:
@@ -656,7 +512,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.cmd == "chain":
         return _chain_main(args)
-    s = TrainSettings(hidden=tuple(args.hidden), minutes=args.minutes, seed=args.seed)
+    s = MlpTrainSettings(hidden=tuple(args.hidden), minutes=args.minutes, seed=args.seed)
     groups = None
     if args.kind == "groups" and args.groups == "step":
         from coco_core.generic.dataset import read_manifest, system_of

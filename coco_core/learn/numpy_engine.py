@@ -1,18 +1,82 @@
-"""The numpy inference engine: a trained torch net copied into numpy for the online hot path.
+"""The numpy inference engine: trained torch nets copied into numpy for the online hot path.
 
-For one scene, a few numpy matmuls beat torch's per-op dispatch several times over; the copy
-is exact up to float rounding (the tests compare it with torch).
+For one problem, a few numpy matmuls beat torch's per-op dispatch several times over. Two
+forms share one ReLU layer stack (:func:`relu_stack`) and one copy of torch's linear layers
+(:func:`linear_arrays`), float64: :class:`Mlp`, the generic rankers' network on standardised
+features, saved in their ``.npz`` files; and :class:`NumpyMirror`, the free-flyer's per-obstacle
+nets (convolutions, then the MLP, then log-softmax). The copy is exact up to float rounding
+(the tests compare it with torch). torch is imported only to copy a net.
 """
 
 from __future__ import annotations
 
 import threading
 from collections.abc import Iterable
-from typing import Protocol
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
-import torch
-from torch import nn
+
+if TYPE_CHECKING:
+    from torch import nn
+
+
+def linear_arrays(modules: Iterable[nn.Module]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(W (in, out), b) as float64 of every ``nn.Linear`` among ``modules``, in order."""
+    import torch
+    from torch import nn
+
+    with torch.no_grad():
+        return [
+            (m.weight.T.double().numpy().copy(), m.bias.double().numpy())
+            for m in modules
+            if isinstance(m, nn.Linear)
+        ]
+
+
+def relu_stack(h: np.ndarray, layers: Iterable[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """``h @ W + b`` per layer, ReLU between layers (none after the last)."""
+    layers = list(layers)
+    for i, (w, b) in enumerate(layers):
+        h = h @ w + b
+        if i + 1 < len(layers):
+            np.maximum(h, 0.0, out=h)
+    return h
+
+
+@dataclass
+class Mlp:
+    """ReLU network weights: ``W[i]`` (in, out), ``b[i]``; inputs standardised by mean/std."""
+
+    W: list[np.ndarray]
+    b: list[np.ndarray]
+    mean: np.ndarray
+    std: np.ndarray
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return relu_stack((np.asarray(x, float) - self.mean) / self.std, zip(self.W, self.b))
+
+    @classmethod
+    def from_torch(cls, net: nn.Module, mean: np.ndarray, std: np.ndarray) -> Mlp:
+        """A trained torch MLP (its linear layers in module order) on inputs standardised so."""
+        layers = linear_arrays(net.modules())
+        return cls([w for w, _ in layers], [b for _, b in layers], mean, std)
+
+    def arrays(self, prefix: str = "") -> dict[str, np.ndarray]:
+        out = {f"{prefix}mean": self.mean, f"{prefix}std": self.std}
+        for i, (W, b) in enumerate(zip(self.W, self.b)):
+            out[f"{prefix}W{i}"], out[f"{prefix}b{i}"] = W, b
+        return out
+
+    @classmethod
+    def from_arrays(cls, a, prefix: str = "") -> Mlp:
+        n = sum(1 for k in a if k.startswith(f"{prefix}W"))
+        return cls(
+            [a[f"{prefix}W{i}"] for i in range(n)],
+            [a[f"{prefix}b{i}"] for i in range(n)],
+            a[f"{prefix}mean"],
+            a[f"{prefix}std"],
+        )
 
 
 class MirroredNet(Protocol):
@@ -30,6 +94,9 @@ class NumpyMirror:
     (:mod:`coco_core.systems.free_flyer.predictors`) exactly (tests compare it with torch)."""
 
     def __init__(self, net: MirroredNet, dtype=np.float32):
+        import torch
+        from torch import nn
+
         with torch.no_grad():
             conv_stack, head = net.mirror_layers()
             convs = [m for m in conv_stack if isinstance(m, nn.Conv2d)]
@@ -45,11 +112,7 @@ class NumpyMirror:
                 )
                 for m in convs
             ]
-            self.linears = [
-                (m.weight.T.double().numpy().copy(), m.bias.double().numpy())
-                for m in head
-                if isinstance(m, nn.Linear)
-            ]
+            self.linears = linear_arrays(head)
         self.fused = self._fuse(dtype) if len(self.convs) and self.convs[0][0].shape[0] == 12 else None
         self._scratch = threading.local()  # patches' buffers, per thread
 
@@ -162,9 +225,6 @@ class NumpyMirror:
             h = np.concatenate([x.transpose(0, 3, 1, 2).reshape(len(x), -1), extra], axis=1)
         else:
             h = inputs[0].astype(np.float64)
-        for i, (w, b) in enumerate(self.linears):
-            h = h @ w + b
-            if i + 1 < len(self.linears):
-                np.maximum(h, 0.0, out=h)
+        h = relu_stack(h, self.linears)
         h = h - h.max(axis=1, keepdims=True)
         return h - np.log(np.exp(h).sum(axis=1, keepdims=True))

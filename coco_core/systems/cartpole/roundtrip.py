@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     from coco_core.cvx.system import CvxpySystem
     from coco_core.generic.dataset import load_problems, read_manifest
     from coco_core.generic.online import OnlineSolver, settings_for
-    from coco_core.generic.predictors import TrainSettings
+    from coco_core.learn.train_loop import MlpTrainSettings
     from coco_core.systems.cartpole.cvxpy_model import cartpole_problem
     from coco_core.systems.cartpole.system import CartPole
 
@@ -200,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         }
         meta_path.write_text(json.dumps(meta, indent=1))
 
-    settings = TrainSettings(minutes=args.minutes, max_epochs=args.max_epochs, seed=0)
+    settings = MlpTrainSettings(minutes=args.minutes, max_epochs=args.max_epochs, seed=0)
     model_dir = args.work / f"cvxpy-{args.n_train}"
     hand_path = args.work / f"hand-{args.n_train}.npz"
     if "train" in args.stages:

@@ -13,8 +13,9 @@ Every predictor is built from a :class:`FreeFlyerConfig`, learns from a training
   :class:`GlobalClassifier`) are assignment rankers: ``candidates(scene, k)``, binaries
   (n_obs, N, 4) in try order.
 
-The training loop is :class:`~coco_core.learn.train_loop.TorchFit`, the numpy copy of a net for
-the online path :class:`~coco_core.learn.numpy_engine.NumpyMirror`, the inputs
+The training loop is :class:`~coco_core.learn.train_loop.TorchFit` (the one loop's per-step
+recipe), the numpy copy of a net for the online path
+:class:`~coco_core.learn.numpy_engine.NumpyMirror`, the inputs
 :mod:`.features` (all O(1)) and :mod:`.render` (the [0, 1] RGB images). The goal is not an
 input: the datasets fix it at ``config.goal`` (``prepare`` warns when it varies).
 """
@@ -46,7 +47,7 @@ from coco_core.learn.checkpoint import (
 )
 from coco_core.learn.numpy_engine import NumpyMirror
 from coco_core.learn.protocols import AssignmentRanker, GroupRanker, register
-from coco_core.learn.train_loop import FitState, TorchFit, TrainSettings
+from coco_core.learn.train_loop import FitState, TorchFit, TrainSettings, mlp
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.data import Dataset
 from coco_core.systems.free_flyer.features import (
@@ -64,16 +65,6 @@ from coco_core.systems.free_flyer.strategies import StrategyDictionary, strategy
 EVAL_SCENES = 512
 #: queries per distance matrix in the k-NN baseline (a chunk holds 64 x n_train float32 distances)
 KNN_CHUNK = 64
-
-
-def mlp(n_in: int, hidden: tuple[int, ...], n_out: int) -> nn.Sequential:
-    """ReLU feed-forward net: n_in -> hidden... -> n_out (logits)."""
-    layers: list[nn.Module] = []
-    for width in hidden:
-        layers += [nn.Linear(n_in, width), nn.ReLU()]
-        n_in = width
-    layers.append(nn.Linear(n_in, n_out))
-    return nn.Sequential(*layers)
 
 
 class Predictor:

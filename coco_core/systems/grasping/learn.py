@@ -1,4 +1,4 @@
-"""Grasping's predictors on the generic stack: the recipe the generic trainer runs for them,
+"""Grasping's predictors on the generic stack: the recipe the one training loop runs for them,
 how their rankers are made, and the one-time converter of the checkpoints written before.
 
 CoCo is a :class:`~coco_core.generic.predictors.ValueRanked` file: the classifier over the
@@ -24,16 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from coco_core.files import check_sha256
-from coco_core.generic.predictors import (
-    GlobalClassifier,
-    Mlp,
-    Regression,
-    TrainSettings,
-    ValueRanked,
-    _ce_fns,
-    train_mlp,
-)
+from coco_core.generic.predictors import GlobalClassifier, Regression, ValueRanked, _ce_fns
 from coco_core.generic.strategies import StrategyDictionary
+from coco_core.learn.numpy_engine import Mlp
+from coco_core.learn.train_loop import MlpTrainSettings, fit_mlp
 from coco_core.systems.grasping.system import GraspingSystem
 
 #: CoCo's pool: the classifier's top 10 strategies, ranked by w'a*(S)
@@ -44,10 +38,10 @@ ONLINE_COCO = {"max_solves": POOL, "time_budget": float("inf")}
 ONLINE_ONE = {"max_solves": 1, "time_budget": float("inf")}
 
 
-def recipe(seed: int, epochs: int = 40) -> TrainSettings:
+def recipe(seed: int, epochs: int = 40) -> MlpTrainSettings:
     """The grasping recipe: (128, 128) ReLU, Adam 1e-3 with cosine annealing for a fixed
     number of epochs on every training row, the last epoch's weights."""
-    return TrainSettings(
+    return MlpTrainSettings(
         hidden=(128, 128),
         minutes=float("inf"),
         max_epochs=epochs,
@@ -97,11 +91,11 @@ def regression(system, net: Mlp, record: dict) -> Regression:
 
 
 def train_coco(system, X, classes, sets, reach, seed: int, epochs: int, Xval, vclasses) -> ValueRanked:
-    """CoCo trained on (features, class) by the generic trainer; the record carries the
+    """CoCo trained on (features, class) by the MLP recipe; the record carries the
     validation accuracy (unseen validation strategies count as misses)."""
     loss, acc = _ce_fns(classes, len(sets))
     s = recipe(seed, epochs)
-    net, log = train_mlp(X, loss, len(sets), acc, s)
+    net, log = fit_mlp(X, loss, len(sets), acc, s)
     record = {
         "kind": "classify",
         "train": s.to_dict(),
