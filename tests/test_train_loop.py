@@ -187,7 +187,14 @@ def test_mlp_and_the_mirror_run_one_engine():
 
 
 def test_settings_are_validated_and_the_rankers_load_without_torch():
-    for bad in ({"hidden": (0,)}, {"patience": 0}, {"minutes": -1.0}, {"own_generator": 1}, {"lr": "1e-3"}):
+    for bad in (
+        {"hidden": (0,)},
+        {"patience": 0},
+        {"minutes": -1.0},
+        {"minutes": 0},
+        {"own_generator": 1},
+        {"lr": "1e-3"},
+    ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             MlpTrainSettings(**bad)
     assert MlpTrainSettings(max_epochs=np.int64(5), minutes=1).to_dict()["max_epochs"] == 5

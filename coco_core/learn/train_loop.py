@@ -119,6 +119,8 @@ class MlpTrainSettings:
         for name in ("lr", "weight_decay"):
             object.__setattr__(self, name, checks.number(name, getattr(self, name), 0.0))
         object.__setattr__(self, "minutes", checks.number("minutes", self.minutes, 0.0, allow_inf=True))
+        if self.minutes == 0:
+            raise ValueError("minutes must be a number > 0 (inf for no wall-clock limit), got 0")
         object.__setattr__(self, "own_generator", checks.flag("own_generator", self.own_generator))
         if self.schedule not in ("constant", "cosine"):
             raise ValueError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
@@ -126,7 +128,8 @@ class MlpTrainSettings:
             raise ValueError(f"select must be 'best' or 'last', got {self.select!r}")
         if not 0 <= checks.number("val_share", self.val_share) < 1:
             raise ValueError(f"val_share must be in [0, 1), got {self.val_share!r}")
-        object.__setattr__(self, "_epoch_lrs", _cosine_annealing(self.lr, self.max_epochs))
+        lrs = _cosine_annealing(self.lr, self.max_epochs) if self.schedule == "cosine" else ()
+        object.__setattr__(self, "_epoch_lrs", lrs)
 
     @property
     def epochs(self) -> int:
