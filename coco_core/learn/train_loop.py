@@ -57,6 +57,7 @@ class TrainSettings:
     warmup_steps: int = 200
     final_lr_ratio: float = 0.02
 
+    #: what the loop reads of every recipe, fixed in this one (class attributes, not fields)
     patience = None
     select = "best"
 
