@@ -312,11 +312,13 @@ check-reproduction: | $(STAMP)
 # results/reproduction/from_scratch.csv: each headline number committed beside regenerated, and
 # each stage's seconds. SCALE=ci (default): a smoke run of ~10 min; SCALE=paper: the paper's sizes
 # (~1.5 h on 2 cores: data ~26 min, training ~50 min, evaluation ~6 min, cells ~10 min). Resumable
-# by stage (build/from-scratch/<SCALE>/stages.json); STAGES="data,training,figure 2" runs only those.
+# by stage (build/from-scratch/<SCALE>/stages.json); STAGES="data,training,figure 2" runs only those;
+# FS_KINDS=coco trains only the CNN (stage "training (coco)"; Figure 2 then has SCIP's and its rows).
 SCALE ?= ci
 reproduce-from-scratch: | $(STAMP)
 	$(PY) -m coco_core.systems.free_flyer.reproduce from-scratch --scale $(SCALE) --workers $(WORKERS) \
-		$(if $(STAGES),--stages "$(STAGES)",) --out results/reproduction/from_scratch.csv
+		$(if $(STAGES),--stages "$(STAGES)",) $(if $(FS_KINDS),--kinds "$(FS_KINDS)",) \
+		--out results/reproduction/from_scratch.csv
 
 # One Figure-2 test problem through every stage (notebook 00): which problem, and the median
 # time of each stage of CoCo's answer and of SCIP's (a few seconds; ci: fewer repeats).

@@ -72,7 +72,7 @@ def test_from_scratch_resumes_by_stage_and_runs_only_the_stages_asked(monkeypatc
 
     log = tmp_path / "ran.txt"
 
-    def steps(scale, tree, workers):
+    def steps(scale, tree, workers, kinds=None):
         touch = "import sys; open(sys.argv[1], 'a').write(sys.argv[2] + '\\n')"
         names = ("data", "training", "figure 2")
         return [(name, [sys.executable, "-c", touch, str(log), name]) for name in names]
@@ -91,3 +91,12 @@ def test_from_scratch_resumes_by_stage_and_runs_only_the_stages_asked(monkeypatc
     assert list(pd.read_csv(out)["scale"].unique()) == ["ci"]
     with pytest.raises(ValueError, match="unknown stages"):
         reproduce.from_scratch("ci", tree, out, stages=["figure 9"])
+
+
+def test_from_scratch_can_train_only_some_predictors():
+    from coco_core.systems.free_flyer import reproduce
+
+    names = [n for n, _ in reproduce.from_scratch_steps("ci", Path("t"), 1, ("coco",))]
+    assert names[:3] == ["data", "training (coco)", "figure 2"] and "training (knn)" not in names
+    cmd = dict(reproduce.from_scratch_steps("ci", Path("t"), 1, ("coco",)))["training (coco)"]
+    assert cmd[cmd.index("--model") + 1] == "coco"

@@ -209,9 +209,13 @@ SCALES = {
 FIG2_COLUMNS = ("feasible_within_cap", "optimal_share_of_feasible", "cost_ratio_mean", "time_median_ms")
 
 
-def from_scratch_steps(scale: str, tree: Path, workers: int) -> list[tuple[str, list[str]]]:
+def from_scratch_steps(
+    scale: str, tree: Path, workers: int, kinds: tuple[str, ...] | None = None
+) -> list[tuple[str, list[str]]]:
     """The commands of a from-scratch run, named by stage: the same module CLIs the Makefile
-    runs, every output under ``tree`` (data, models, cells, results)."""
+    runs, every output under ``tree`` (data, models, cells, results). ``kinds`` (e.g.
+    ``("coco",)``) trains only those predictors, one stage each ("training (coco)"), and
+    Figure 2 then holds SCIP's rows and theirs; None: every predictor."""
     s = SCALES[scale]
     py = [sys.executable, "-m"]
     data, models, gen, res = tree / "data", tree / "models", tree / "gen", tree / "results"
@@ -277,6 +281,11 @@ def from_scratch_steps(scale: str, tree: Path, workers: int) -> list[tuple[str, 
             ],
         ),
     ]
+    if kinds is not None:
+        train = steps[1][1]
+        at = train.index("--model") + 1
+        one = [(f"training ({k})", [*train[:at], k, *train[at + 1 :]]) for k in kinds]
+        steps = [steps[0], *one, steps[3]]
     for n in s["gen_obstacles"]:
         steps.append(
             (
@@ -351,12 +360,14 @@ def headline(results: Path, models: Path, data: Path) -> dict[str, float]:
 STAGES_FILE = "stages.json"
 
 
-def stage_names(scale: str) -> list[str]:
-    """The stages of a from-scratch run at ``scale``, in order."""
-    return [name for name, _ in from_scratch_steps(scale, Path("."), 1)]
-
-
-def from_scratch(scale: str, tree: Path, out_csv: Path, workers: int = 2, stages: list[str] | None = None):
+def from_scratch(
+    scale: str,
+    tree: Path,
+    out_csv: Path,
+    workers: int = 2,
+    stages: list[str] | None = None,
+    kinds: tuple[str, ...] | None = None,
+):
     """Regenerate data, models and Figures 2 and 3 (5 steps) into ``tree`` (never the committed
     folders), then write ``out_csv``: every headline number committed beside regenerated, and the
     seconds each stage took. The rows of other scales already in ``out_csv`` are kept.
@@ -364,9 +375,9 @@ def from_scratch(scale: str, tree: Path, out_csv: Path, workers: int = 2, stages
     Resumable: each finished stage is recorded in ``tree/stages.json`` with its command and
     seconds, and a rerun skips a stage recorded with the same command (its seconds kept), so an
     interrupted run loses only the stage in flight (and that stage's own files resume: the data
-    from its journal, training from the models already saved). ``stages`` (names from
-    :func:`stage_names`) runs only those; the table then holds the numbers they make (Figure 2
-    without the cells, say)."""
+    from its journal, training from the models already saved). ``stages`` (names of
+    :func:`from_scratch_steps`) runs only those; the table then holds the numbers they make
+    (Figure 2 without the cells, say); ``kinds`` as there."""
     import subprocess
 
     import pandas as pd
@@ -375,7 +386,7 @@ def from_scratch(scale: str, tree: Path, out_csv: Path, workers: int = 2, stages
     journal = tree / STAGES_FILE
     done = json.loads(journal.read_text()) if journal.exists() else {}
     seconds = {}
-    steps = from_scratch_steps(scale, tree, workers)
+    steps = from_scratch_steps(scale, tree, workers, kinds)
     if stages is not None:
         unknown = sorted(set(stages) - {name for name, _ in steps})
         if unknown:
@@ -458,6 +469,9 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="comma-separated stage names to run (default: all), e.g. 'data,training,figure 2'",
     )
+    f.add_argument(
+        "--kinds", default=None, help="comma-separated predictors to train (default: all), e.g. 'coco'"
+    )
     args = ap.parse_args(argv)
     if args.cmd == "from-scratch":
         tree = args.tree or Path("build/from-scratch") / args.scale
@@ -465,7 +479,10 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"--tree {tree} is a committed folder: a from-scratch run writes elsewhere")
         stages = None if args.stages is None else [x.strip() for x in args.stages.split(",") if x.strip()]
         try:
-            table = from_scratch(args.scale, tree, args.out, args.workers, stages)
+            kinds = (
+                None if args.kinds is None else tuple(k for k in args.kinds.replace(" ", "").split(",") if k)
+            )
+            table = from_scratch(args.scale, tree, args.out, args.workers, stages, kinds)
         except ValueError as e:
             ap.error(str(e))
         print(table[table["scale"] == args.scale].to_string(index=False))
