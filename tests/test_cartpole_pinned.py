@@ -165,6 +165,24 @@ def test_native_and_numpy_solvers_answer_identically():
     assert n_opt > 5
 
 
+@pytest.mark.skipif(not NATIVE, reason="numpy path only")
+def test_native_condensing_has_no_horizon_cap():
+    """Beyond 64 steps the compiled condensing once returned without writing anything, and
+    the stale QP (no rows, P = 0) came back as an "optimal" point: the zero-force trajectory."""
+    from coco_core.systems.cartpole import CartPoleConfig
+
+    system = CartPole(CartPoleConfig(n_steps=65))
+    fast = CondensedPinned(system, certify=False)
+    slow = CondensedPinned(system, certify=False, use_native=False)
+    theta = {"x0": np.array([0.1, 0.0, 0.0, 0.0]), "xg": np.zeros(4)}
+    y = np.zeros(system.form.n_y)
+    fast.load(theta)
+    slow.load(theta)
+    a, b = fast.solve(y), slow.solve(y)
+    assert a.status == b.status == "optimal" and a.info == b.info and a.info["rows"] > 0
+    assert a.cost == b.cost and a.z.tobytes() == b.z.tobytes()
+
+
 @pytest.mark.skipif(not (COCO_PLUS.exists() and (TEST_DATA / "manifest.json").exists()), reason="no CoCo+")
 def test_coco_plus_answers_are_the_same_with_either_pinned_solver():
     from coco_core.generic.dataset import load_problems

@@ -104,10 +104,10 @@ int coco_cartpole_reach(int N, const double *x0, const int8_t *y, const double *
  * rows [uc <= uc_max, -uc <= uc_max, K slots] (N (K + 2), in room for the largest K), b
  * (2 N + K)]; info = [r, the pool
  * index of K]. Returns -1, or the first of step 0's rows (q, 0..3) or knot 0's box (4 + i) that
- * x0 breaks by more than tol (nothing else written then). */
+ * x0 breaks by more than tol (nothing else written then), or -2 for N < 1 (nothing written). */
 int coco_cartpole_condense(int N, const double *theta, const int8_t *y, const double *model, double *work,
                            int *info) {
-    if (N < 1 || N > 64) return -2;
+    if (N < 1) return -2; /* any horizon: nothing here is sized by N on the stack */
     const double *x0 = theta, *xg = theta + 4;
     const double *Ad = model, *Bd = model + 16, *w = model + 28, *w0 = model + 44, *box = model + 48;
     const double uc_max = model[52], q = model[53], r = model[54], tol = model[55], margin = model[56];

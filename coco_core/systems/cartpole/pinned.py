@@ -170,7 +170,10 @@ class CondensedPinned:
         if self._condense is None:
             return self.condense_reference(y)
         theta, model, work, info = self._ptr
-        return self._condense(self.n, theta, y.ctypes.data, model, work, info)
+        code = self._condense(self.n, theta, y.ctypes.data, model, work, info)
+        if code < -1:  # nothing was written: the arrays hold an earlier candidate's QP
+            raise RuntimeError(f"coco_cartpole_condense refused N = {self.n} steps (code {code})")
+        return code
 
     def expand(self, y: np.ndarray, uc: np.ndarray) -> tuple[np.ndarray, float]:
         """The full z (a new array) and its cost for int8 binaries y and cart forces uc."""
