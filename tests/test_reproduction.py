@@ -100,3 +100,28 @@ def test_from_scratch_can_train_only_some_predictors():
     assert names[:3] == ["data", "training (coco)", "figure 2"] and "training (knn)" not in names
     cmd = dict(reproduce.from_scratch_steps("ci", Path("t"), 1, ("coco",)))["training (coco)"]
     assert cmd[cmd.index("--model") + 1] == "coco"
+    for bad in (("cnn",), ()):  # refused before any stage runs, not by the training stage
+        with pytest.raises(ValueError, match="--kinds: unknown predictors"):
+            reproduce.from_scratch_steps("ci", Path("t"), 1, bad)
+
+
+def test_the_headline_holds_what_a_partial_run_made(tmp_path):
+    """A run of some stages (--stages data) or some predictors (--kinds regression) ends in the
+    headline of what it made, not a missing-file error: no Figure 2, no CNN, no data."""
+    import json
+
+    from coco_core.systems.free_flyer import reproduce
+
+    results, models, data = tmp_path / "results", tmp_path / "models", tmp_path / "data"
+    assert reproduce.headline(results, models, data) == {}
+    results.mkdir()
+    (results / "fig2_summary.csv").write_text(
+        "method,feasible_within_cap,optimal_share_of_feasible,cost_ratio_mean,time_median_ms\n"
+        "Regression,0.5,0.25,1.5,2.0\n"
+    )
+    assert reproduce.headline(results, models, data) == {
+        f"figure 2 / Regression / {col}": v for col, v in zip(reproduce.FIG2_COLUMNS, (0.5, 0.25, 1.5, 2.0))
+    }
+    models.mkdir()
+    (models / "coco.metrics.json").write_text(json.dumps({"val_top1": 0.75}))
+    assert reproduce.headline(results, models, data)["training / coco / val_top1"] == 0.75

@@ -282,6 +282,12 @@ def from_scratch_steps(
         ),
     ]
     if kinds is not None:
+        from coco_core.systems.free_flyer.train import ORDER
+
+        unknown = sorted(set(kinds) - {*ORDER, "all"})
+        if unknown or not kinds:
+            what = unknown or "(none given)"
+            raise ValueError(f"--kinds: unknown predictors {what}; choose from {list(ORDER)}")
         train = steps[1][1]
         at = train.index("--model") + 1
         one = [(f"training ({k})", [*train[:at], k, *train[at + 1 :]]) for k in kinds]
@@ -332,14 +338,16 @@ def from_scratch_steps(
 
 def headline(results: Path, models: Path, data: Path) -> dict[str, float]:
     """The headline numbers of one tree: Figure 2 per method, the 5-step Figure-3 cells, the
-    dataset's infeasible share and the CNN's validation top-1."""
+    dataset's infeasible share and the CNN's validation top-1; each one only where its file is
+    there (a run of some stages or some predictors makes some of them)."""
     import pandas as pd
 
     from coco_core.systems.free_flyer.figures import dataset_summary
 
     out = {}
-    fig2 = pd.read_csv(results / "fig2_summary.csv").set_index("method")
-    for method, row in fig2.iterrows():
+    fig2_file = results / "fig2_summary.csv"
+    fig2 = pd.read_csv(fig2_file) if fig2_file.exists() else pd.DataFrame(columns=["method"])
+    for method, row in fig2.set_index("method").iterrows():
         for col in FIG2_COLUMNS:
             out[f"figure 2 / {method} / {col}"] = float(row[col])
     fig3_file = results / "fig3_generalization.csv"
@@ -348,11 +356,13 @@ def headline(results: Path, models: Path, data: Path) -> dict[str, float]:
         out[f"figure 3 / 5 steps, {int(row['obstacles'])} obstacles / feasible_within_cap"] = float(
             row["feasible_within_cap"]
         )
-    train = dataset_summary(data).set_index("split").loc["train"]
-    out["dataset / train / infeasible_share"] = float(train["infeasible_share"])
-    out["training / coco / val_top1"] = float(
-        json.loads((models / "coco.metrics.json").read_text())["val_top1"]
-    )
+    if (data / "manifest.json").exists():
+        train = dataset_summary(data).set_index("split").loc["train"]
+        out["dataset / train / infeasible_share"] = float(train["infeasible_share"])
+    if (models / "coco.metrics.json").exists():
+        out["training / coco / val_top1"] = float(
+            json.loads((models / "coco.metrics.json").read_text())["val_top1"]
+        )
     return out
 
 
