@@ -194,6 +194,7 @@ def test_settings_are_validated_and_the_rankers_load_without_torch():
         {"minutes": 0},
         {"own_generator": 1},
         {"lr": "1e-3"},
+        {"seed": -1},  # numpy's generators take no negative seed: refused here, not in fit_mlp
     ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             MlpTrainSettings(**bad)

@@ -115,7 +115,7 @@ class MlpTrainSettings:
     def __post_init__(self) -> None:
         hidden = self.hidden if isinstance(self.hidden, (tuple, list)) else (self.hidden,)
         object.__setattr__(self, "hidden", tuple(checks.integer("hidden", h, 1) for h in hidden))
-        for name, minimum in (("max_epochs", 1), ("batch_size", 1), ("patience", 1), ("seed", None)):
+        for name, minimum in (("max_epochs", 1), ("batch_size", 1), ("patience", 1), ("seed", 0)):
             object.__setattr__(self, name, checks.integer(name, getattr(self, name), minimum))
         for name in ("lr", "weight_decay"):
             object.__setattr__(self, name, checks.number(name, getattr(self, name), 0.0))
