@@ -2,8 +2,8 @@
 
 With the contact modes y pinned, every wall force is determined by the state: a wall that
 penetrates and pushes (both bits 1) applies f = κδ + νδ̇, every other wall force is 0 (the
-big-M rows force it: f <= f_max y_pen, f <= f_max y_push, and f >= κδ + νδ̇ >= f <= κδ + νδ̇
-when both bits are 1). Of each step's and wall's eight rows only two then bind anything the
+big-M rows force it: f >= 0, f <= f_max y_pen and f <= f_max y_push, and κδ + νδ̇ <= f <=
+κδ + νδ̇ when both bits are 1). Of each step's and wall's eight rows only two then bind anything the
 state box does not already bound (the big-M values are the exact bounds over the box):
 penetration δ >= 0 (bit 1) or δ <= 0 (bit 0), and pushing κδ + νδ̇ >= 0 or <= 0. So each step is
 affine, x_{t+1} = M_t x_t + Bd[:, 0] uc_t + c_t, every knot is affine in the cart forces,
