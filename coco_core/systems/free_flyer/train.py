@@ -113,7 +113,7 @@ def inference_ms(model: Predictor, data: Dataset, n: int = 100) -> float:
         scene = data.scene(i)
         t = time.perf_counter()
         if per_obstacle:
-            model.obstacle_log_probs(scene)
+            model.group_log_probs(scene)
         else:
             model.candidates(scene, 3)
         times.append(time.perf_counter() - t)
