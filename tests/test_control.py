@@ -350,7 +350,9 @@ def test_committed_path_model_drives_the_loop():
 
     if not DEFAULT_MODEL.exists():
         pytest.skip(f"{DEFAULT_MODEL} not trained yet (make coverage)")
-    ctl = Controller.load()
+    # a 50 ms budget: `make test` runs this beside the notebooks' work, and the point here is the
+    # committed model in the loop, not its speed (the benchmarks time it)
+    ctl = Controller.load(budget=0.05)
     assert ctl.config.collision == "path" and ctl.config.terminal == "rest"
     from coco_core.systems.free_flyer.sampler import sample_scene
 
