@@ -314,11 +314,17 @@ check-reproduction: | $(STAMP)
 # (~1.5 h on 2 cores: data ~26 min, training ~50 min, evaluation ~6 min, cells ~10 min). Resumable
 # by stage (build/from-scratch/<SCALE>/stages.json); STAGES="data,training,figure 2" runs only those;
 # FS_KINDS=coco trains only the CNN (stage "training (coco)"; Figure 2 then has SCIP's and its rows).
+# At paper scale every regenerated row is then compared with data/paper (compare-data ->
+# results/reproduction/from_scratch_data.json: problems, statuses, moved costs, both labels pinned
+# where a cost moved beyond SCIP's gap + 1e-5).
 SCALE ?= ci
 reproduce-from-scratch: | $(STAMP)
 	$(PY) -m coco_core.systems.free_flyer.reproduce from-scratch --scale $(SCALE) --workers $(WORKERS) \
 		$(if $(STAGES),--stages "$(STAGES)",) $(if $(FS_KINDS),--kinds "$(FS_KINDS)",) \
 		--out results/reproduction/from_scratch.csv
+	$(if $(filter paper,$(SCALE)),$(PY) -m coco_core.systems.free_flyer.reproduce compare-data \
+		--committed data/paper --regenerated build/from-scratch/paper/data \
+		--out results/reproduction/from_scratch_data.json,@true)
 
 # One Figure-2 test problem through every stage (notebook 00): which problem, and the median
 # time of each stage of CoCo's answer and of SCIP's (a few seconds; ci: fewer repeats).

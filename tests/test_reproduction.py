@@ -125,3 +125,29 @@ def test_the_headline_holds_what_a_partial_run_made(tmp_path):
     models.mkdir()
     (models / "coco.metrics.json").write_text(json.dumps({"val_top1": 0.75}))
     assert reproduce.headline(results, models, data)["training / coco / val_top1"] == 0.75
+
+
+def test_compare_data_counts_moved_costs_and_pins_both_labels(monkeypatch):
+    """A dataset against itself: nothing differs. With one optimal cost moved beyond the gap,
+    that row is listed with both labels' pinned optima (the same binaries: one strategy)."""
+    from coco_core.systems.free_flyer import reproduce
+
+    same = reproduce.compare_datasets(CELL, CELL)
+    assert same["status_differ"] == same["problems_differ"] == same["binaries_differ"] == 0
+    assert same["cost_rel_diff_max"] == 0.0 and not same["beyond_gap_and_tolerance"]
+    load = reproduce.load_rows
+    calls = []
+
+    def moved(root, *a, **k):
+        rows = load(root, *a, **k)
+        calls.append(root)
+        if len(calls) == 2:
+            i = int(np.flatnonzero((rows["status"] == "optimal").to_numpy())[0])
+            rows.loc[i, "cost"] = rows.loc[i, "cost"] * (1 + 1e-3)
+        return rows
+
+    monkeypatch.setattr(reproduce, "load_rows", moved)
+    out = reproduce.compare_datasets(CELL, CELL)
+    (row,) = out["beyond_gap_and_tolerance"]
+    assert row["same_binaries"] and row["pinned_rel_diff"] == 0.0
+    assert out["cost_beyond"]["1e-06"] == 1 and out["status_differ"] == 0

@@ -189,6 +189,68 @@ def failures(report: dict) -> list[str]:
     return lines
 
 
+def compare_datasets(committed: Path, regenerated: Path) -> dict:
+    """Every row of a regenerated dataset against the committed one (the same profile and seeds,
+    so the same rows): problems and statuses must be identical; optimal costs are counted by how
+    far they moved (relative, as :func:`coco_core.reproduction.relative_difference`); where one
+    moved beyond SCIP's gap + :data:`coco_core.reproduction.COST_RTOL`, both labels' binaries
+    are pinned and solved by Clarabel, which says whether the two are one strategy (the labels
+    differ by SCIP's tolerances) or two, and by how much the worse one is worse."""
+    manifest = read_manifest(committed)
+    config = FreeFlyerConfig.from_dict(manifest["config"])
+    gap = ScipSettings(**manifest["solver"]["settings"]).gap
+    a, b = load_rows(committed), load_rows(regenerated)
+    key = ["split", "index"]
+    a, b = a.sort_values(key).reset_index(drop=True), b.sort_values(key).reset_index(drop=True)
+    if not a[key].equals(b[key]):
+        raise ValueError(f"{regenerated} does not hold the rows of {committed}: another profile or seed?")
+    problems_differ = int(
+        sum(
+            not (np.array_equal(np.stack(p), np.stack(q)) and np.array_equal(x, y))
+            for p, q, x, y in zip(a["obstacles"], b["obstacles"], a["x0"], b["x0"])
+        )
+    )
+    status_differ = int((a["status"] != b["status"]).sum())
+    both = np.flatnonzero(((a["status"] == OPTIMAL) & (b["status"] == OPTIMAL)).to_numpy())
+    rel = np.array([rep.relative_difference(a["cost"][i], b["cost"][i]) for i in both])
+    y_differ = int(sum(not np.array_equal(np.asarray(a["y"][i]), np.asarray(b["y"][i])) for i in both))
+    pinned: dict[int, PinnedProblem] = {}
+    beyond = []
+    for i in both[rel > gap + rep.COST_RTOL]:
+        boxes = np.stack(a["obstacles"][i])
+        p = pinned.setdefault(len(boxes), PinnedProblem(config, len(boxes)))
+        scene = Scene(np.asarray(a["x0"][i]), np.asarray(a["xg"][i]), boxes, config)
+        shape = (len(boxes), config.n_steps, -1)
+        ya, yb = np.asarray(a["y"][i]).reshape(shape), np.asarray(b["y"][i]).reshape(shape)
+        pa, pb = p.solve(ya, scene), p.solve(yb, scene)
+        beyond.append(
+            {
+                "split": str(a["split"][i]),
+                "index": int(a["index"][i]),
+                "committed_cost": float(a["cost"][i]),
+                "regenerated_cost": float(b["cost"][i]),
+                "committed_gap": float(a["gap"][i]),
+                "same_binaries": bool(np.array_equal(ya, yb)),
+                "pinned_committed": float(pa.cost),
+                "pinned_regenerated": float(pb.cost),
+                "pinned_rel_diff": rep.relative_difference(pa.cost, pb.cost),
+            }
+        )
+    return {
+        "committed": str(committed),
+        "regenerated": str(regenerated),
+        "rows": len(a),
+        "problems_differ": problems_differ,
+        "status_differ": status_differ,
+        "optimal_rows": len(both),
+        "cost_rel_diff_max": float(rel.max()) if rel.size else 0.0,
+        "cost_beyond": {f"{t:g}": int((rel > t).sum()) for t in (1e-9, 1e-6, gap + rep.COST_RTOL)},
+        "binaries_differ": y_differ,
+        "beyond_gap_and_tolerance": beyond,
+        "machine": rep.machine(),
+    }
+
+
 #: the sizes of a from-scratch run per scale: the profile of the training data, the CNN's and
 #: every predictor's training cap (minutes), the Figure-3 test cells (5 steps: feasible problems
 #: per cell, problems per shard, obstacle counts), as the Makefile's paper and ci profiles set them.
@@ -469,6 +531,10 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--sample", type=int, default=20, help="rows re-solved per dataset (all splits together)")
     c.add_argument("--seed", type=int, default=0, help="the seed of the sample")
     c.add_argument("--out-dir", type=Path, default=Path("results/reproduction"))
+    d = sub.add_parser("compare-data", help="every row of a regenerated dataset against the committed one")
+    d.add_argument("--committed", type=Path, default=Path("data/paper"))
+    d.add_argument("--regenerated", type=Path, default=Path("build/from-scratch/paper/data"))
+    d.add_argument("--out", type=Path, default=Path("results/reproduction/from_scratch_data.json"))
     f = sub.add_parser("from-scratch", help="data, training, Figures 2 and 3 (5 steps) in a separate tree")
     f.add_argument("--scale", choices=sorted(SCALES), default="ci")
     f.add_argument("--tree", type=Path, default=None, help="default: build/from-scratch/<scale>")
@@ -483,6 +549,18 @@ def main(argv: list[str] | None = None) -> int:
         "--kinds", default=None, help="comma-separated predictors to train (default: all), e.g. 'coco'"
     )
     args = ap.parse_args(argv)
+    if args.cmd == "compare-data":
+        report = compare_datasets(args.committed, args.regenerated)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=1, default=float) + "\n")
+        bad = report["problems_differ"] or report["status_differ"]
+        print(
+            f"{args.out}: {report['rows']} rows; problems differ {report['problems_differ']}, statuses "
+            f"differ {report['status_differ']}; optimal costs beyond {report['cost_beyond']}; binaries "
+            f"differ {report['binaries_differ']}; beyond the gap + tolerance: "
+            f"{len(report['beyond_gap_and_tolerance'])}"
+        )
+        return 1 if bad else 0
     if args.cmd == "from-scratch":
         tree = args.tree or Path("build/from-scratch") / args.scale
         if tree.resolve() in {Path(p).resolve() for p in ("data", "models", "results", "figures", ".")}:
