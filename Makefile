@@ -92,16 +92,16 @@ format: env
 	$(PY) -m ruff format coco_core tests
 	$(PY) -m ruff check --fix coco_core tests
 
-# Ruff; then TEST_JOBS jobs at a time (default: the CPUs this process may use), each one's output
-# printed when it ends: the unit tests; the ci-profile data, models and results the notebooks read
-# (built first if absent) and every notebook executed once, by nbval, on the ci profile
-# (`make nbval PROFILE=ci`); the HTML pages of the committed paper notebooks checked in a headless
-# Chromium (skipped without one). The unit tests share the machine with the notebooks' work: the
-# tests that run a controller on the clock leave it slack for that (at most a few of its steps may
-# miss their budget).
+# Ruff; the unit tests, alone (some run a controller on the clock); then TEST_JOBS jobs at a time
+# (default: the CPUs this process may use), each one's output printed when it ends: the ci-profile
+# data, models and results the notebooks read (built first if absent) and every notebook executed
+# once, by nbval, on the ci profile (`make nbval PROFILE=ci`), beside the HTML pages of the
+# committed paper notebooks checked in a headless Chromium (skipped without one). Running the unit
+# tests beside the notebooks' work instead was measured slower on 2 cores (the data generation
+# already uses both).
 TEST_JOBS ?= $(shell nproc 2>/dev/null || echo 2)
-test: lint
-	$(MAKE) --no-print-directory -j$(TEST_JOBS) --output-sync=target test-unit test-notebooks test-html
+test: lint test-unit
+	$(MAKE) --no-print-directory -j$(TEST_JOBS) --output-sync=target test-notebooks test-html
 
 test-unit: | $(STAMP)
 	$(PY) -m pytest -q tests
