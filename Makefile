@@ -92,16 +92,16 @@ format: env
 	$(PY) -m ruff format coco_core tests
 	$(PY) -m ruff check --fix coco_core tests
 
-# Ruff; the unit tests, alone (some run a controller on the clock); then TEST_JOBS jobs at a time
-# (default: the CPUs this process may use), each one's output printed when it ends: the ci-profile
-# data, models and results the notebooks read (built first if absent) and every notebook executed
-# once, by nbval, on the ci profile (`make nbval PROFILE=ci`), beside the HTML pages of the
-# committed paper notebooks checked in a headless Chromium (skipped without one). Running the unit
-# tests beside the notebooks' work instead was measured slower on 2 cores (the data generation
-# already uses both).
+# Ruff; then TEST_JOBS jobs at a time (default: the CPUs this process may use), each one's output
+# printed when it ends: the unit tests; the ci-profile data, models and results the notebooks read
+# (built first if absent) and every notebook executed once, by nbval, on the ci profile
+# (`make nbval PROFILE=ci`); the HTML pages of the committed paper notebooks checked in a headless
+# Chromium (skipped without one). The unit tests share the machine with the notebooks' work (on
+# 2 cores a clean-clone run took 7.6 min so, 10 min with the unit tests first); the test that
+# drives the committed controller on the clock gives it 50 ms a step for that.
 TEST_JOBS ?= $(shell nproc 2>/dev/null || echo 2)
-test: lint test-unit
-	$(MAKE) --no-print-directory -j$(TEST_JOBS) --output-sync=target test-notebooks test-html
+test: lint
+	$(MAKE) --no-print-directory -j$(TEST_JOBS) --output-sync=target test-unit test-notebooks test-html
 
 test-unit: | $(STAMP)
 	$(PY) -m pytest -q tests
