@@ -10,6 +10,12 @@ from dataclasses import asdict, dataclass
 
 import clarabel
 
+#: Clarabel's statuses that return a usable optimum, and those that prove the problem infeasible
+CLARABEL_SOLVED = frozenset({clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved})
+CLARABEL_INFEASIBLE = frozenset(
+    {clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible}
+)
+
 
 def set_limits(model, time_limit: float, gap: float, threads: int, seed: int) -> None:
     """Silence a SCIP model and set its time limit, relative gap, threads and random seed."""

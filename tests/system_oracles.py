@@ -96,3 +96,30 @@ def _start_mode_possible(config: CartPoleConfig, x0: np.ndarray, bits: np.ndarra
         if (bits[2 * j + 1] and phi < -1e-9) or (not bits[2 * j + 1] and phi > 1e-9):
             return False
     return True
+
+
+def cartpole_pairs(system, n_theta: int, seed: int, flips: int, sparse: bool):
+    """(θ, y) pairs for the cart-pole's pinned problem, from θ drawn by the system's sampler
+    (those whose relaxation is feasible): the relaxation's rounding (mostly feasible), ``flips``
+    copies with 1-3 bits flipped (often infeasible) and one uniform y (``sparse``: 70 % of its
+    bits then set to 0)."""
+    from coco_core.generic.pinned import Relaxation
+
+    rng = np.random.default_rng(seed)
+    relax = Relaxation(system)
+    out = []
+    for i in range(n_theta):
+        theta = system.check_theta(system.sample(seed, i))
+        if relax.solve(theta) != "optimal":
+            continue
+        y0 = system.rounding(theta, relax.z)
+        out.append((theta, y0))
+        for _ in range(flips):
+            y = y0.copy()
+            y[rng.choice(y.size, rng.integers(1, 4), replace=False)] ^= 1
+            out.append((theta, y))
+        y = rng.integers(0, 2, y0.size).astype(np.int8)
+        if sparse:
+            y[rng.random(y.size) < 0.7] = 0
+        out.append((theta, y))
+    return out

@@ -12,10 +12,10 @@ import pytest
 
 from coco_core import native
 from coco_core.generic.online import OnlineSolver, settings_for
-from coco_core.generic.pinned import PinnedProblem, Relaxation
+from coco_core.generic.pinned import PinnedProblem
 from coco_core.systems.cartpole import CartPole
 from coco_core.systems.cartpole.pinned import CondensedPinned
-from tests.system_oracles import CartpoleModeQp
+from tests.system_oracles import CartpoleModeQp, cartpole_pairs
 
 ROOT = Path(__file__).resolve().parents[1]
 COCO_PLUS = ROOT / "models/cartpole/coco_plus.npz"
@@ -24,25 +24,7 @@ NATIVE = native.compiler() is not None and os.environ.get("COCO_NATIVE", "1") !=
 
 
 def _pairs(system: CartPole, n_theta: int, seed: int):
-    """(θ, y): the relaxation's rounding (mostly feasible), its 1-3 bit flips (often
-    infeasible) and a sparse uniform y, from θ drawn by the system's sampler."""
-    rng = np.random.default_rng(seed)
-    relax = Relaxation(system)
-    out = []
-    for i in range(n_theta):
-        theta = system.check_theta(system.sample(seed, i))
-        if relax.solve(theta) != "optimal":
-            continue
-        y0 = system.rounding(theta, relax.z)
-        out.append((theta, y0))
-        for _ in range(2):
-            y = y0.copy()
-            y[rng.choice(y.size, rng.integers(1, 4), replace=False)] ^= 1
-            out.append((theta, y))
-        y = rng.integers(0, 2, y0.size).astype(np.int8)
-        y[rng.random(y.size) < 0.7] = 0
-        out.append((theta, y))
-    return out
+    return cartpole_pairs(system, n_theta, seed, flips=2, sparse=True)
 
 
 @pytest.mark.parametrize("certify", [False, True])

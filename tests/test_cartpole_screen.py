@@ -16,6 +16,7 @@ from coco_core.generic.pinned import PinnedProblem, Relaxation
 from coco_core.systems.cartpole import CartPole
 from coco_core.systems.cartpole.screen import ReachScreen
 from coco_core.systems.cartpole.verify import penetration
+from tests.system_oracles import cartpole_pairs
 
 ROOT = Path(__file__).resolve().parents[1]
 COCO_PLUS = ROOT / "models/cartpole/coco_plus.npz"
@@ -23,23 +24,7 @@ TEST_DATA = ROOT / "data/cartpole"
 
 
 def _candidates(system: CartPole, n_theta: int, seed: int):
-    """(θ, y) pairs near feasibility: the relaxation's rounding and its 1-3 bit flips, plus a
-    few uniform y, from θ drawn by the system's sampler."""
-    rng = np.random.default_rng(seed)
-    relax = Relaxation(system)
-    out = []
-    for i in range(n_theta):
-        theta = system.check_theta(system.sample(seed, i))
-        if relax.solve(theta) != "optimal":
-            continue
-        y0 = system.rounding(theta, relax.z)
-        out.append((theta, y0))
-        for _ in range(6):
-            y = y0.copy()
-            y[rng.choice(y.size, rng.integers(1, 4), replace=False)] ^= 1
-            out.append((theta, y))
-        out.append((theta, rng.integers(0, 2, y0.size).astype(np.int8)))
-    return out
+    return cartpole_pairs(system, n_theta, seed, flips=6, sparse=False)
 
 
 def test_reach_screen_never_rejects_a_verified_candidate():

@@ -18,11 +18,9 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from coco_core.solvers import ClarabelSettings
+from coco_core.solvers import CLARABEL_INFEASIBLE, CLARABEL_SOLVED, ClarabelSettings
 from coco_core.systems.base import System, Theta, Vectors
 
-_SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
-_INFEASIBLE = {clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible}
 #: a binaries-only row may be broken by this much (it is integral data in practice)
 Y_TOL = 1e-9
 
@@ -125,11 +123,11 @@ class PinnedProblem:
         sol = self.solver.solve()
         elapsed = time.perf_counter() - t0
         info = {"clarabel_status": str(sol.status)}
-        if sol.status in _SOLVED:
+        if sol.status in CLARABEL_SOLVED:
             z = np.asarray(sol.x)
             cost = float(0.5 * z @ (f.P @ z) + v.q @ z + f.r @ y + v.c)
             return PinnedResult("optimal", cost, z, elapsed, int(sol.iterations), info)
-        status = "infeasible" if sol.status in _INFEASIBLE else "error"
+        status = "infeasible" if sol.status in CLARABEL_INFEASIBLE else "error"
         return PinnedResult(status, solve_time=elapsed, iterations=int(sol.iterations), info=info)
 
 
@@ -181,8 +179,8 @@ class Relaxation:
         self.q[self.form.n_z :] = self.form.r
         self.solver.update(q=self.q, b=self.b)
         sol = self.solver.solve()
-        if sol.status in _SOLVED:
+        if sol.status in CLARABEL_SOLVED:
             self.z = np.asarray(sol.x)[: self.form.n_z]  # the continuous part, for rounding
             return "optimal"
         self.z = None
-        return "infeasible" if sol.status in _INFEASIBLE else "error"
+        return "infeasible" if sol.status in CLARABEL_INFEASIBLE else "error"

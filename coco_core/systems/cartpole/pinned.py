@@ -39,14 +39,12 @@ import scipy.sparse as sp
 
 from coco_core import native
 from coco_core.generic.pinned import PinnedResult
-from coco_core.solvers import ClarabelSettings
+from coco_core.solvers import CLARABEL_INFEASIBLE, CLARABEL_SOLVED, ClarabelSettings
 
 #: step 0's sign rows and knot 0's box may be broken by this much (the start is data)
 START_TOL = 1e-9
 #: a row is left out when every cart force within its bounds satisfies it by this much
 MARGIN = 1e-9
-_SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
-_INFEASIBLE = {clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible}
 _STATE = ("cart position", "pole angle", "cart velocity", "angular velocity")
 _WALLS = ("left", "right")
 
@@ -154,10 +152,10 @@ class CondensedPinned:
         solver.update(P=self.Pd.tolist(), q=self.qv.tolist(), A=A, b=b)
         sol = solver.solve()
         info = {"clarabel_status": str(sol.status), "rows": kept}
-        if sol.status in _SOLVED:
+        if sol.status in CLARABEL_SOLVED:
             z, cost = self.expand(yb, np.asarray(sol.x, np.float64))
             return PinnedResult("optimal", cost, z, time.perf_counter() - t0, int(sol.iterations), info)
-        status = "infeasible" if sol.status in _INFEASIBLE else "error"
+        status = "infeasible" if sol.status in CLARABEL_INFEASIBLE else "error"
         return PinnedResult(
             status, solve_time=time.perf_counter() - t0, iterations=int(sol.iterations), info=info
         )

@@ -40,7 +40,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from coco_core import native
-from coco_core.solvers import ClarabelSettings
+from coco_core.solvers import CLARABEL_INFEASIBLE, CLARABEL_SOLVED, ClarabelSettings
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.problem import (
     FACE_AXIS,
@@ -54,9 +54,6 @@ from coco_core.systems.free_flyer.problem import (
     face_table,
 )
 from coco_core.systems.free_flyer.solution import ERROR, INFEASIBLE, OPTIMAL, Solution
-
-_SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
-_INFEASIBLE = {clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible}
 
 
 class _Conic:
@@ -621,11 +618,11 @@ class PinnedProblem:
             return _screened(_SCREENED[2], t0)
         elapsed = time.perf_counter() - t0
         info = {"iterations": int(sol.iterations), "clarabel_status": str(sol.status)}
-        if sol.status in _SOLVED:
+        if sol.status in CLARABEL_SOLVED:
             z = np.asarray(sol.x)
             x, u = f.layout.split(z)
             return Solution(OPTIMAL, f.cost(z), x, u, y, elapsed, info=info)
-        status = INFEASIBLE if sol.status in _INFEASIBLE else ERROR
+        status = INFEASIBLE if sol.status in CLARABEL_INFEASIBLE else ERROR
         return Solution(status, solve_time=elapsed, info=info)
 
     def _solve_condensed(self, held: np.ndarray, y: np.ndarray, t0: float) -> Solution:
@@ -647,9 +644,9 @@ class PinnedProblem:
         sol, x, u, cost = out
         elapsed = time.perf_counter() - t0
         info = {"iterations": int(sol.iterations), "clarabel_status": str(sol.status)}
-        if sol.status in _SOLVED:
+        if sol.status in CLARABEL_SOLVED:
             return Solution(OPTIMAL, cost, x, u, y, elapsed, info=info)
-        status = INFEASIBLE if sol.status in _INFEASIBLE else ERROR
+        status = INFEASIBLE if sol.status in CLARABEL_INFEASIBLE else ERROR
         return Solution(status, solve_time=elapsed, info=info)
 
     def _solve_compact(self, held: np.ndarray, f: Formulation):
