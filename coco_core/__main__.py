@@ -293,7 +293,8 @@ def stream(args, solve, counted: str) -> int:
 
 def run_solve(args) -> int:
     from coco_core.learn.checkpoint import load_predictor
-    from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
+    from coco_core.online.search import OnlineSettings
+    from coco_core.systems.free_flyer.system import online_solver
 
     bad = path_error(args)
     if bad:
@@ -310,7 +311,7 @@ def run_solve(args) -> int:
     try:
         settings = OnlineSettings(**changes)
         predictor = load_predictor(args.model)
-        solver = OnlineSolver(predictor, predictor.config, settings)
+        solver = online_solver(predictor, predictor.config, settings)
     except (ValueError, OSError, RuntimeError) as exc:
         return fail(str(exc))
     # the output is opened (created or truncated) before any solve, so a bad path fails now
@@ -360,13 +361,13 @@ def system_record(system, answer, budget: float, theta=None, detail: bool = Fals
     (:meth:`~coco_core.systems.base.System.answer_fields`), time, solves; ``"late": true``
     beside the status when a verified point came after the budget."""
     point = answer.z is not None
-    late = point and answer.time_s > budget
+    late = point and answer.time_total > budget
     rec = {"status": answer.status}
     if point:
         rec.update(system.answer_fields(theta, answer.z, answer.y, answer.cost, detail))
     else:
         rec["cost"] = None
-    rec.update({"time_s": answer.time_s, "n_solves": answer.n_solves})
+    rec.update({"time_s": answer.time_total, "n_solves": answer.n_solves})
     if late:
         rec["late"] = True
     if answer.reason or late:
@@ -407,24 +408,26 @@ def scip_fallback(system):
     (certified, verified), infeasible (certified) or error."""
     from coco_core.generic.dataset import GROUND_TRUTH
     from coco_core.generic.micp import solve_micp
-    from coco_core.generic.online import OnlineAnswer
+    from coco_core.online.solver import OnlineResult
 
     def run(theta, first):
         import time as _time
 
         t0 = _time.perf_counter()
         r = solve_micp(system, theta, GROUND_TRUTH)
-        total = first.time_s + (_time.perf_counter() - t0)
+        total = first.time_total + (_time.perf_counter() - t0)
         why = f"CoCo: {first.reason}; then SCIP"
         if r.status == "infeasible":
-            return OnlineAnswer(
-                "infeasible", time_s=total, n_solves=first.n_solves, reason=f"{why} proved it infeasible"
+            return OnlineResult(
+                "infeasible", time_total=total, n_solves=first.n_solves, reason=f"{why} proved it infeasible"
             )
         if r.z is not None and system.verify(theta, r.z, r.y).ok:
             status = "optimal" if r.status == "optimal" else "feasible"
-            return OnlineAnswer(status, r.cost, r.z, r.y, first.n_solves, total, reason=f"{why} ({r.status})")
-        return OnlineAnswer(
-            "error", time_s=total, n_solves=first.n_solves, reason=f"{why} failed ({r.status})"
+            return OnlineResult(
+                status, r.cost, z=r.z, y=r.y, n_solves=first.n_solves, time_total=total, reason=f"{why} ({r.status})"
+            )
+        return OnlineResult(
+            "error", time_total=total, n_solves=first.n_solves, reason=f"{why} failed ({r.status})"
         )
 
     return run
@@ -475,7 +478,7 @@ def user_coco(spec: str, model: Path | None):
 
 
 def run_solve_system(args) -> int:
-    from coco_core.generic.online import OnlineSolver, settings_for
+    from coco_core.online.solver import OnlineSolver, settings_for
     from coco_core.generic.predictors import load_ranker
     from coco_core.systems import get_system
 

@@ -131,12 +131,13 @@ class CocoPlanner:
     """Any predictor on the online harness (CoCo, regression, ...), within ``budget`` seconds."""
 
     def __init__(self, predictor, config: FreeFlyerConfig | None = None, **settings):
-        from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
+        from coco_core.online.search import OnlineSettings
+        from coco_core.systems.free_flyer.system import online_solver
 
         self.config = config or predictor.config
         self.predictor = predictor
         self.settings = OnlineSettings(**settings)
-        self.solver = OnlineSolver(predictor, self.config, self.settings)
+        self.solver = online_solver(predictor, self.config, self.settings)
         self.source: Path | None = None  # the checkpoint, when loaded from one
 
     def plan(self, scene: Scene, extra: tuple, budget: float, extra_at: int = 1) -> Plan:
@@ -146,11 +147,11 @@ class CocoPlanner:
             self.solver.settings = replace(self.solver.settings, time_budget=budget)
         res = self.solver.solve(scene, extra=extra, extra_at=extra_at)
         info = {"status": res.status, "n_screened": res.n_screened}
-        if "error" in res.info:
-            info["error"] = res.info["error"]
+        if res.status == "error":
+            info["error"] = res.reason
         if not res.feasible:
             return Plan(False, n_solves=res.n_solves, info=info)
-        return Plan(True, res.x, res.u, res.info.get("y"), res.n_solves, info)
+        return Plan(True, res.x, res.u, res.y, res.n_solves, info)
 
     def warm_up(self, scene: Scene) -> None:
         self.solver.warm_up(scene)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from coco_core import native
-from coco_core.generic.online import OnlineSolver, settings_for
+from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.generic.pinned import PinnedProblem
 from coco_core.systems.cartpole import CartPole
 from coco_core.systems.cartpole.pinned import CondensedPinned

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from coco_core import native
-from coco_core.generic.online import OnlineSolver, settings_for
+from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.generic.pinned import PinnedProblem, Relaxation
 from coco_core.systems.cartpole import CartPole
 from coco_core.systems.cartpole.screen import ReachScreen
@@ -118,10 +118,10 @@ def test_coco_plus_answers_are_the_same_with_and_without_the_screen():
 
     test, system = load_problems(TEST_DATA, "test")
     ranker = load_ranker(COCO_PLUS)
-    with_screen = OnlineSolver(system, ranker, settings_for(ranker, system, time_budget=np.inf))
-    without = OnlineSolver(system, ranker, settings_for(ranker, system, time_budget=np.inf))
-    with_screen.pinned = PinnedProblem(system)  # the full form's (the cart-pole's own is condensed)
-    without.pinned = PinnedProblem(system, certify=False)
+    inf = settings_for(ranker, system, time_budget=np.inf)
+    # the full form's pinned problem (the cart-pole's own is condensed), with and without the screen
+    with_screen = OnlineSolver(system, ranker, inf, pinned=PinnedProblem(system))
+    without = OnlineSolver(system, ranker, inf, pinned=PinnedProblem(system, certify=False))
     # the first 150 test problems hold ones that go to the rounding (three failed solves)
     for i in range(150):
         theta = test.theta_at(i)

@@ -84,7 +84,7 @@ def _main(*args):
 
 
 def test_same_path_and_unwritable_out_are_refused_before_any_solve(tmp_path, monkeypatch, capsys):
-    from coco_core.systems.free_flyer.online import OnlineSolver
+    from coco_core.online.solver import OnlineSolver
 
     calls = []
     monkeypatch.setattr(OnlineSolver, "solve", lambda self, scene: calls.append(scene))
@@ -189,7 +189,7 @@ def test_settings_types_are_consistent():
     import numpy as np
 
     from coco_core.learn.train_loop import TrainSettings
-    from coco_core.systems.free_flyer.online import OnlineSettings
+    from coco_core.online.search import OnlineSettings
 
     s = OnlineSettings(max_solves=np.int64(4), top_k=np.int32(2), time_budget=np.float32(0.02))
     assert type(s.max_solves) is int and s.max_solves == 4 and type(s.time_budget) is float

@@ -394,10 +394,10 @@ def test_inference_runs_on_one_thread_whatever_the_environment():
     code = (
         "import numpy, torch, threadpoolctl\n"
         "from coco_core.systems.free_flyer.config import FreeFlyerConfig\n"
-        "from coco_core.systems.free_flyer.online import OnlineSolver\n"
+        "from coco_core.systems.free_flyer.system import online_solver\n"
         "from tests.test_control import GarbageNet\n"
         "before = max(i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas')\n"
-        "OnlineSolver(GarbageNet(FreeFlyerConfig()), FreeFlyerConfig())\n"
+        "online_solver(GarbageNet(FreeFlyerConfig()), FreeFlyerConfig())\n"
         "after = [i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas']\n"
         "print(before, max(after), torch.get_num_threads())\n"
     )

@@ -12,7 +12,8 @@ import torch
 from coco_core.__main__ import DEFAULT_MODEL, solve_lines
 from coco_core.learn.checkpoint import load_predictor, read_checkpoint, sha256_path
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
-from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
+from coco_core.online.search import OnlineSettings
+from coco_core.systems.free_flyer.system import online_solver
 from coco_core.systems.free_flyer.sampler import sample_scene
 
 CFG = FreeFlyerConfig()
@@ -98,11 +99,11 @@ def test_nan_network_output_is_an_error_with_its_reason(tmp_path):
     broken = load_predictor(DEFAULT_MODEL)
     with torch.no_grad():
         next(broken.net.parameters()).fill_(float("nan"))
-    solver = OnlineSolver(broken, broken.config, OnlineSettings(time_budget=1.0))
+    solver = online_solver(broken, broken.config, OnlineSettings(time_budget=1.0))
     scene = sample_scene(0, 3, CFG)
     r = solver.solve(scene)
     assert r.status == "error" and r.n_solves == 0
-    assert "not finite" in r.info["error"] and "not finite" in r.to_json()["error"]
+    assert "not finite" in r.reason and "not finite" in r.to_json()["error"]
     line = json.dumps({"x0": scene.x0.tolist(), "obstacles": scene.boxes.tolist()})
     (out,) = solve_lines([line], solver, CFG)
     assert out["status"] == "error" and out["error"].startswith("line 1: ") and "not finite" in out["error"]
@@ -119,5 +120,5 @@ def test_coordinates_beyond_the_sane_range_are_rejected_per_line():
 @pytest.mark.parametrize("change", [{"n_steps": 7}, {"dt": 0.5}, {"cost": "norm"}])
 def test_a_model_for_another_problem_is_refused_at_construction(model, change):
     with pytest.raises(ValueError, match=f"trained for another problem.*{next(iter(change))}: predictor"):
-        OnlineSolver(model, model.config.replace(**change))
-    OnlineSolver(model, model.config.replace(n_obstacles=11))  # the CNN takes any count
+        online_solver(model, model.config.replace(**change))
+    online_solver(model, model.config.replace(n_obstacles=11))  # the CNN takes any count

@@ -160,7 +160,7 @@ def _tiny_ranker(net=None):
 
 
 def _tiny_solver(**settings):
-    from coco_core.generic.online import OnlineSolver, settings_for
+    from coco_core.online.solver import OnlineSolver, settings_for
     from coco_core.systems.grasping.system import GraspingSystem
 
     ranker, sets, reach = _tiny_ranker()
@@ -189,7 +189,7 @@ def test_cli_lines_are_verified_and_errors_say_what_to_fix():
     assert "forces" not in solve_line(1, json.dumps({"w": w.tolist()}))
     late, _, _ = _tiny_solver(time_budget=2e-3)
     assert solve_system_line(1, json.dumps({"w": w.tolist()}), late, None, [])["status"] == "feasible"
-    late.pinned.solve = _slow(late.pinned.solve, 5e-3)  # the solve outlasts the budget
+    late.pinned().solve = _slow(late.pinned().solve, 5e-3)  # the solve outlasts the budget
     r = solve_system_line(1, json.dumps({"w": w.tolist()}), late, None, [True])
     assert r["status"] == "feasible" and r["late"] is True and "budget" in r["reason"]
     for line, msg in [

@@ -35,7 +35,7 @@ def test_without_gurobipy_every_entry_point_says_how_to_install(no_gurobipy, cap
     assert gurobi.main(["check"]) == 3
     assert "Gurobi skipped" in capsys.readouterr().out
     from coco_core.systems.free_flyer.evaluate import build_methods
-    from coco_core.systems.free_flyer.online import OnlineSettings
+    from coco_core.online.search import OnlineSettings
 
     methods = build_methods("no-models", FreeFlyerConfig(), OnlineSettings(), kinds=["gurobi"])
     assert methods == {}

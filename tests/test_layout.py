@@ -111,8 +111,8 @@ def _system_of(module: str) -> str | None:
 def test_the_import_graph_reads_what_it_should():
     """The reader finds known edges (so the checks below can fail)."""
     graph = _graph()
-    assert "coco_core.systems.free_flyer.online" in graph["coco_core.control"]
-    assert "coco_core.systems.base" in graph["coco_core.generic.online"]
+    assert "coco_core.systems.free_flyer.system" in graph["coco_core.control"]
+    assert "coco_core.systems.base" in graph["coco_core.online.solver"]
     assert _circles({"a": {"b"}, "b": {"a"}, "c": {"a"}}) == [["a", "b"]]
 
 

@@ -10,7 +10,8 @@ from coco_core.online.candidates import best_first, compatible_first, screen_cla
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.data import load_dataset
 from coco_core.systems.free_flyer.evaluate import ScipCapped, run_method, summarize
-from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
+from coco_core.online.search import OnlineSettings
+from coco_core.systems.free_flyer.system import online_solver
 from coco_core.systems.free_flyer.strategies import StrategyDictionary, strategy_masks
 from coco_core.systems.free_flyer.verify import verify
 
@@ -133,7 +134,7 @@ def data(online_root):
 
 def test_online_solver_with_oracle_finds_the_optimum(data):
     train, sd = data
-    solver = OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0))
+    solver = online_solver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0))
     for i in range(30):
         r = solver.solve(train.scene(i))
         assert r.feasible and r.n_solves == 1
@@ -143,7 +144,7 @@ def test_online_solver_with_oracle_finds_the_optimum(data):
     screened = {}
     for depth in (0, 32):  # without and with the per-obstacle screen
         settings = OnlineSettings(time_budget=1.0, screen_depth=depth)
-        flipped = OnlineSolver(Oracle(train, sd, flip=True), train.config, settings)
+        flipped = online_solver(Oracle(train, sd, flip=True), train.config, settings)
         results = [flipped.solve(train.scene(i)) for i in range(30)]
         for i, r in enumerate(results):  # the truth is among the first two: feasible, never better
             assert r.feasible and r.cost >= train.cost[i] * (1 - 1e-5) - 1e-7
@@ -167,21 +168,21 @@ def test_the_solver_dispatches_on_the_declared_ranking_protocol(data):
             return Oracle(train, sd).group_log_probs(scene)
 
     with pytest.raises(TypeError, match="declares no ranking protocol"):
-        OnlineSolver(Undeclared(), train.config)
+        online_solver(Undeclared(), train.config)
 
     class Registered(Undeclared):
         pass
 
     GroupRanker.register(Registered)
-    solver = OnlineSolver(Registered(), train.config, OnlineSettings(time_budget=1.0))
-    assert solver.per_obstacle and solver.solve(train.scene(0)).feasible
+    solver = online_solver(Registered(), train.config, OnlineSettings(time_budget=1.0))
+    assert solver.by_group and solver.solve(train.scene(0)).feasible
 
     class Both(Oracle, AssignmentRanker):  # the ways nest: the richest declared one is used
         def candidates(self, scene, k=1):
             return []
 
     assert ranking_protocol(Both(train, sd)) is GroupRanker
-    assert OnlineSolver(Both(train, sd), train.config).per_obstacle
+    assert online_solver(Both(train, sd), train.config).by_group
 
     class NoWay(Ranker):  # the base alone declares no way of ranking
         dictionary = sd
@@ -190,7 +191,7 @@ def test_the_solver_dispatches_on_the_declared_ranking_protocol(data):
             return Oracle(train, sd).group_log_probs(scene)
 
     with pytest.raises(TypeError, match="declares no ranking protocol: subclass"):
-        OnlineSolver(NoWay(), train.config)
+        online_solver(NoWay(), train.config)
 
 
 def test_a_group_rankers_scored_stream_is_best_first_over_its_groups(data):
@@ -254,7 +255,7 @@ def test_pair_screen_solves_what_screening_each_combination_solves(data):
     candidates, and so the answers, are the same, with far fewer candidates looked at."""
     train, sd = data
     on, off = (
-        OnlineSolver(
+        online_solver(
             Noisy(train, sd, 3),
             train.config,
             OnlineSettings(time_budget=1.0, screen_depth=0, pair_screen=p, widen_to=0),
@@ -276,13 +277,14 @@ def test_early_first_candidate_keeps_the_screened_stream(data):
     screens it); what follows is the stream of the full per-obstacle screen then the pairwise
     search."""
     train, sd = data
-    solver = OnlineSolver(Noisy(train, sd, 5), train.config, OnlineSettings(time_budget=1.0))
+    solver = online_solver(Noisy(train, sd, 5), train.config, OnlineSettings(time_budget=1.0))
     early = 0
     for i in range(30):
         scene = train.scene(i)
-        screen = solver.pinned(scene.n_obstacles).screen
+        pinned = solver.pinned(scene.n_obstacles)
+        screen = pinned.screen
         screen.load(scene)
-        lp = solver.predictor.group_log_probs(scene)
+        lp = solver.ranker.group_log_probs(scene)
         full = screen_classes(lp, sd.pins, scene.boxes, screen, 32, solver.candidates.masks(screen, sd.pins))
         want = [
             sd.pins[c].tobytes()
@@ -292,7 +294,7 @@ def test_early_first_candidate_keeps_the_screened_stream(data):
         ]
         first = sd.pins[lp.argmax(axis=1)].tobytes()
         want = list(dict.fromkeys([first, *want]))  # the caller drops repeats
-        got = [y.tobytes() for y, *_ in itertools.islice(solver._assignments(scene, screen), len(want))]
+        got = [y.tobytes() for y, *_ in itertools.islice(solver.stream(scene, pinned), len(want))]
         assert got == want
         early += np.isfinite(full[np.arange(len(lp)), lp.argmax(axis=1)]).all()
     assert early > 0  # scenes whose first candidate passes the per-obstacle screen occur
@@ -303,7 +305,7 @@ def test_widening_goes_on_where_the_top_k_ran_out(data):
     that one first, then finds feasible answers where it had failed."""
     train, sd = data
     narrow, wide = (
-        OnlineSolver(
+        online_solver(
             Noisy(train, sd, 4),
             train.config,
             OnlineSettings(time_budget=1.0, top_k=1, screen_depth=0, widen_to=w),
@@ -322,7 +324,7 @@ def test_widening_goes_on_where_the_top_k_ran_out(data):
 
 def test_scene_without_boxes(data):
     train, sd = data
-    solver = OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0))
+    solver = online_solver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0))
     empty = train.scene(0).with_boxes(np.zeros((0, 4)))
     r = solver.solve(empty)
     assert r.feasible and r.n_solves == 1 and r.cost <= train.cost[0] * (1 + 1e-5)
@@ -336,12 +338,12 @@ def test_bad_settings_raise():
 
 def test_budgets_are_respected(data):
     train, sd = data
-    one = OnlineSolver(
+    one = online_solver(
         Oracle(train, sd, flip=True), train.config, OnlineSettings(max_solves=1, time_budget=1.0)
     )
     results = [one.solve(train.scene(i)) for i in range(30)]
     assert all(r.n_solves <= 1 for r in results)
-    zero = OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=0.0))
+    zero = online_solver(Oracle(train, sd), train.config, OnlineSettings(time_budget=0.0))
     assert zero.solve(train.scene(0)).status == "time_limit"
 
 
@@ -350,7 +352,7 @@ def test_scip_capped_and_summary(data):
     df = run_method("scip", ScipCapped(train.config, 1.0), train, n=10, progress=False)
     df2 = run_method(
         "oracle",
-        OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0)),
+        online_solver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0)),
         train,
         n=10,
         progress=False,
@@ -363,7 +365,7 @@ def test_scip_capped_and_summary(data):
 
 def test_cli_lines_report_bad_input_and_keep_going(data):
     train, sd = data
-    solver = OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0))
+    solver = online_solver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0))
     good = json.dumps({"x0": train.x0[0].tolist(), "obstacles": train.obstacles[0].tolist()})
     lines = [
         good,
@@ -380,8 +382,8 @@ def test_cli_lines_report_bad_input_and_keep_going(data):
 
 def test_extra_solves_never_worse_than_first_feasible(data):
     train, sd = data
-    first = OnlineSolver(Oracle(train, sd, flip=True), train.config, OnlineSettings(time_budget=1.0))
-    more = OnlineSolver(
+    first = online_solver(Oracle(train, sd, flip=True), train.config, OnlineSettings(time_budget=1.0))
+    more = online_solver(
         Oracle(train, sd, flip=True), train.config, OnlineSettings(time_budget=1.0, extra_solves=3)
     )
     extra_used = 0
@@ -441,13 +443,13 @@ def test_statuses_say_what_they_know(data):
     import time
 
     train, sd = data
-    solver = OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0))
+    solver = online_solver(Oracle(train, sd), train.config, OnlineSettings(time_budget=1.0))
     r = solver.solve(train.scene(0))
     assert r.status == "feasible" and r.feasible and not r.late
     assert r.to_json()["status"] == "feasible" and r.to_json()["late"] is False
     scip = ScipCapped(train.config, 5.0).solve(train.scene(0))
     assert scip.status == "optimal" and scip.feasible and scip.info["scip"] == "optimal"
-    slow = OnlineSolver(Oracle(train, sd), train.config, OnlineSettings(time_budget=0.05))
+    slow = online_solver(Oracle(train, sd), train.config, OnlineSettings(time_budget=0.05))
     pinned = slow.pinned(train.scene(0).n_obstacles)
     solve = pinned.solve
     pinned.solve = lambda y, *a: (time.sleep(0.1), solve(y, *a))[1]
@@ -460,7 +462,7 @@ def test_one_solver_shared_by_threads(data):
     from concurrent.futures import ThreadPoolExecutor
 
     train, sd = data
-    solver = OnlineSolver(Oracle(train, sd, flip=True), train.config, OnlineSettings(time_budget=5.0))
+    solver = online_solver(Oracle(train, sd, flip=True), train.config, OnlineSettings(time_budget=5.0))
     idx = list(range(20)) * 2
     alone = {i: solver.solve(train.scene(i)) for i in range(20)}
     with ThreadPoolExecutor(4) as pool:
@@ -482,10 +484,10 @@ def test_no_candidate_unless_infeasibility_is_proved(data):
         def candidates(self, scene, k=1):
             return [np.zeros((scene.n_obstacles, train.config.n_steps, 4), dtype=np.int8)]
 
-    r = OnlineSolver(AllFacesHeld(), train.config).solve(train.scene(0))
+    r = online_solver(AllFacesHeld(), train.config).solve(train.scene(0))
     assert r.status == "no_candidate" and not r.feasible and r.n_screened == 1
     path = train.config.replace(collision="path", terminal="rest")
-    solver = OnlineSolver(AllFacesHeld(), path)
+    solver = online_solver(AllFacesHeld(), path)
     x0 = np.array([0.997, 0.5, 0.0, 0.0])  # outside the box, inside its path-safe push-out
     inside = Scene(x0=x0, xg=path.goal, boxes=[[1.0, 1.5, 0.2, 0.9]], config=path)
     outside = Scene(x0=x0, xg=path.goal, boxes=[[2.0, 2.5, 0.2, 0.9]], config=path)

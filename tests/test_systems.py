@@ -13,7 +13,8 @@ import scipy.sparse as sp
 
 from coco_core.generic.dataset import generate, load_problems, load_split
 from coco_core.generic.micp import solve_micp
-from coco_core.generic.online import OnlineSettings, OnlineSolver
+from coco_core.online.search import OnlineSettings
+from coco_core.online.solver import OnlineSolver
 from coco_core.generic.pinned import PinnedProblem, Relaxation
 from coco_core.generic.predictors import Knn, load_ranker, per_step_groups, train_kind
 from coco_core.learn.protocols import AssignmentRanker, GroupRanker, Ranker, ranking_protocol
@@ -362,7 +363,7 @@ def test_online_errors_say_whose_they_are():
     a = OnlineSolver(s, _Broken([hopeless[0]]), OnlineSettings(time_budget=np.inf)).solve(th)
     assert a.status == "error" and "predictor failed" in a.reason
     solver = OnlineSolver(s, _Fixed([r.y]), OnlineSettings(time_budget=np.inf))
-    solver.pinned.solve = lambda y: (_ for _ in ()).throw(RuntimeError("kkt"))
+    solver.pinned().solve = lambda y: (_ for _ in ()).throw(RuntimeError("kkt"))
     a = solver.solve(th)
     assert a.status == "error" and "convex solve or verification failed" in a.reason
     # the rounding falls due after the budget: time_limit, not "every candidate was tried"
@@ -377,7 +378,7 @@ def test_chain_file_dedupes_and_carries_its_settings(tmp_path):
     meta = {"system": "cartpole", "config": {"a": 1}}
     k = Knn.train(X, y, meta)
     k.save(tmp_path / "knn.npz")
-    from coco_core.generic.online import settings_for
+    from coco_core.online.solver import settings_for
     from coco_core.generic.predictors import Chain, main
 
     rc = main(

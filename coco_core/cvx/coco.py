@@ -208,7 +208,7 @@ class CoCo:
         """The online solver for these settings (built once, then cached); ``settings``: more
         fields of :class:`coco_core.online.search.OnlineSettings` (``best_of``,
         ``stop_confidence``, ``extra_solves``, ...)."""
-        from coco_core.generic.online import OnlineSolver, settings_for
+        from coco_core.online.solver import OnlineSolver, settings_for
 
         if self.ranker is None:
             raise ValueError("no model yet: call train(thetas) or CoCo.load(path, problem) first")

@@ -30,7 +30,7 @@ import pandas as pd
 
 from coco_core.generic.dataset import GROUND_TRUTH, Problems, load_problems
 from coco_core.generic.micp import solve_micp
-from coco_core.generic.online import OnlineSolver, settings_for
+from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.generic.predictors import load_ranker
 from coco_core.status import OPTIMAL_RTOL
 from coco_core.systems.base import System
@@ -48,7 +48,7 @@ def timed_answers(solver: OnlineSolver, thetas, repeats: int = 1):
         return
     solver.warm_up(first)
     for theta in itertools.chain([first], thetas):
-        yield min((solver.solve(theta) for _ in range(repeats)), key=lambda a: a.time_s)
+        yield min((solver.solve(theta) for _ in range(repeats)), key=lambda a: a.time_total)
 
 
 def run_online(
@@ -64,7 +64,7 @@ def run_online(
                 "feasible": a.feasible,
                 "late": a.late,
                 "cost": a.cost,
-                "time_s": a.time_s,
+                "time_s": a.time_total,
                 "n_solves": a.n_solves,
             }
         )

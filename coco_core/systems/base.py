@@ -31,6 +31,8 @@ never probes a system for optional capabilities.
 from __future__ import annotations
 
 import abc
+import json
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -295,13 +297,87 @@ class System(abc.ABC):
         """The configuration a dataset or checkpoint records (rebuilds the system)."""
         return {}
 
-    def pinned_solver(self):
-        """The solver of the pinned convex problem the online solver uses: an object with
-        ``load(theta)`` and ``solve(y) -> coco_core.generic.pinned.PinnedResult``, whose z is
-        in the standard form's layout. None (the default): the generic problem built from the
-        standard form. A system whose pinned problem reduces (grasping: contacts left out
-        carry no force, so they need no variables) returns its reduced solver."""
+    # ---- the online solver's hooks (coco_core.online.solver); the defaults serve any system on
+    # the standard form, so a system declares only what it adds
+    def check_ranker(self, ranker) -> None:
+        """Raise ValueError, saying what to fix, when ``ranker`` was trained for another system
+        or another configuration of this one (the default reads the ranker's ``meta``)."""
+        meta_system = ranker.meta.get("system")
+        if meta_system is not None and meta_system != self.name:
+            raise ValueError(f"the predictor was trained for {meta_system!r}, not {self.name!r}")
+        if ranker.meta.get("config") not in (None, json.loads(json.dumps(self.config_dict()))):
+            raise ValueError("the predictor was trained for another configuration of the system; retrain it")
+
+    def online_problem(self, theta):
+        """The object the other online hooks take for one problem (the default: θ itself; the
+        free-flyer: its scene, which may hold any number of boxes)."""
+        return theta
+
+    def ranker_inputs(self, problem):
+        """What the ranker reads for one problem (the default: :meth:`features`)."""
+        return self.features(problem)
+
+    def problem_size(self, problem):
+        """The key of the pinned solver a problem needs (:meth:`pinned_solver`); None (the
+        default): one size for every problem."""
         return None
+
+    def pinned_solver(self, size=None):
+        """The solver of the pinned convex problem for problems of ``size``: an object with
+        ``load(problem)`` and the ``solve`` :meth:`candidate_attempt` calls (by default
+        ``solve(y) -> coco_core.generic.pinned.PinnedResult``, z in the standard form's
+        layout). None (the default): the generic problem built from the standard form. A
+        system whose pinned problem reduces (grasping: contacts left out carry no force, so
+        they need no variables) returns its reduced solver."""
+        return None
+
+    def group_screen(self, pinned):
+        """The screen of single-group strategies and of pairs of them for the problem loaded
+        in ``pinned`` (a :class:`coco_core.online.candidates.GroupScreen`), or None (the
+        default). With one, a group ranker over a shared dictionary is enumerated by the
+        online solver itself, screened and clash-free first; :meth:`group_data` is what the
+        screen reads per group."""
+        return None
+
+    def group_data(self, problem):
+        """The per-group data the group screen reads (one entry per group: the free-flyer's
+        boxes); used only with a :meth:`group_screen`."""
+        return None
+
+    def candidate_attempt(self, pinned, problem):
+        """The function that tries one candidate of the loaded problem: ``attempt(y, checked)``
+        returns the fields of :class:`coco_core.online.search.Tried` (a plain tuple: it runs
+        per candidate); ``checked``: y passed the group screen already. The default: the
+        :meth:`screen`, then ``pinned.solve(y)``, then :meth:`verify`."""
+        screen, solve, verify, clock = self.screen, pinned.solve, self.verify, time.perf_counter
+        nan = float("nan")
+
+        def attempt(y, checked: bool) -> tuple:
+            if screen(problem, y) is not None:
+                return True, False, nan, None, "", True, 0.0, 0.0, 0.0
+            ts = clock()
+            r = solve(y)
+            tm = clock()
+            decided = r.status in ("optimal", "infeasible")
+            if r.status != "optimal":
+                return False, False, nan, None, r.status, decided, tm - ts, 0.0, r.solve_time
+            ok = verify(problem, r.z, y).ok
+            tv = clock() - tm
+            return False, ok, r.cost, r.z, "" if ok else "verifier", decided, tm - ts, tv, r.solve_time
+
+        return attempt
+
+    def proves_infeasible(self, pinned) -> str | None:
+        """Once every candidate failed: a proof that no strategy at all holds for the problem
+        loaded in ``pinned`` (its reason), or None (the default proves nothing). It must be a
+        proof about the MICP, not about the candidates tried."""
+        return None
+
+    def answer_point(self, point, y) -> dict:
+        """The fields of :class:`coco_core.online.solver.OnlineResult` that hold a verified
+        point, from what :meth:`candidate_attempt` returned as the point and its candidate y
+        (the default: ``z`` and ``y`` as int8)."""
+        return {"z": point, "y": np.asarray(y, np.int8)}
 
     def input_extras(self) -> tuple[str, ...]:
         """Fields an input line may carry beyond :attr:`params`, passed to :meth:`check_theta`

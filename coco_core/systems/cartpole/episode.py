@@ -44,7 +44,7 @@ def run_episode(system, solver, x0: np.ndarray, steps: int = 40, fallback=None) 
         x = np.clip(ep.x[-1], -c.box, c.box)  # measured; the plant may leave the box by rounding
         theta = system.check_theta({"x0": x})
         a = solver.solve(theta)
-        ep.time_s.append(a.time_s)
+        ep.time_s.append(a.time_total)
         if a.feasible:
             z, who = a.z, "coco"
         else:

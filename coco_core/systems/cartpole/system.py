@@ -206,7 +206,7 @@ class CartPole(System):
         code = self._reach(theta["x0"], y)
         return None if code < 0 else self._reach.reason(code)
 
-    def pinned_solver(self) -> CondensedPinned:
+    def pinned_solver(self, size=None) -> CondensedPinned:
         """The pinned problem condensed to a QP in the cart forces
         (:class:`~coco_core.systems.cartpole.pinned.CondensedPinned`: the same problem, with
         the reach screen first; z in this standard form's layout)."""

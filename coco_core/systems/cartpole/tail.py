@@ -29,7 +29,7 @@ import pandas as pd
 
 from coco_core.generic.dataset import GROUND_TRUTH, load_problems, read_manifest
 from coco_core.generic.micp import solve_micp
-from coco_core.generic.online import OnlineSolver, settings_for
+from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.generic.pinned import PinnedProblem, Relaxation
 from coco_core.generic.predictors import load_ranker
 from coco_core.systems import get_system
@@ -41,22 +41,22 @@ VARIANTS = ("full_form", "condensed")
 def _solvers(system, ranker, budget: float) -> dict[str, OnlineSolver]:
     out = {}
     for name in VARIANTS:
-        s = OnlineSolver(system, ranker, settings_for(ranker, system, time_budget=budget))
-        s.pinned = PinnedProblem(system) if name == "full_form" else CondensedPinned(system)
-        out[name] = s
+        pinned = PinnedProblem(system) if name == "full_form" else CondensedPinned(system)
+        out[name] = OnlineSolver(system, ranker, settings_for(ranker, system, time_budget=budget), pinned)
     return out
 
 
 def _count_clarabel(solver: OnlineSolver) -> list[int]:
     """Wrap the solver's pinned solve to count the solves Clarabel ran (per call: box[0])."""
-    box, solve = [0], solver.pinned.solve
+    pinned = solver.pinned()
+    box, solve = [0], pinned.solve
 
     def counted(y):
         r = solve(y)
         box[0] += "screened" not in r.info
         return r
 
-    solver.pinned.solve = counted
+    pinned.solve = counted
     return box
 
 
@@ -80,7 +80,7 @@ def run(system, ranker, thetas: list, budget: float, progress: str = "") -> pd.D
                     "late": a.late,
                     "cost": a.cost,
                     "y": None if a.y is None else np.asarray(a.y, np.int8).tobytes(),
-                    "time_s": a.time_s,
+                    "time_s": a.time_total,
                     "n_solves": a.n_solves,
                     "n_clarabel": counts[name][0],
                 }

@@ -167,11 +167,11 @@ def bench_profile(data_root: Path, model: Path, n: int, progress: bool = True) -
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer.data import load_dataset
-    from coco_core.systems.free_flyer.online import OnlineSolver
+    from coco_core.systems.free_flyer.system import online_solver
 
     test = load_dataset(data_root, "test")
     predictor = load_predictor(model)
-    solver = OnlineSolver(predictor, test.config)
+    solver = online_solver(predictor, test.config)
     solver.warm_up(test.scene(0))
     flush = CacheFlush()
     per = {(k, c): [] for c in ("hot", "cold") for k in ("total", *STAGES)}
@@ -451,11 +451,11 @@ def bench_online(
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer import gurobi as grb
     from coco_core.systems.free_flyer.data import load_dataset
-    from coco_core.systems.free_flyer.online import OnlineSolver
+    from coco_core.systems.free_flyer.system import online_solver
     from coco_core.systems.free_flyer.verify import verify
 
     test = load_dataset(data_root, "test")
-    solver = OnlineSolver(load_predictor(model), test.config)  # limits the threads to one
+    solver = online_solver(load_predictor(model), test.config)  # limits the threads to one
     solver.warm_up(test.scene(0))
     structure = Structure(test.config, test.obstacles.shape[1])
     scip = ScipSettings()
@@ -638,10 +638,11 @@ def online_answers(data_root: Path, model: Path, n: int, progress: bool = True) 
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer.data import load_dataset
-    from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
+    from coco_core.online.search import OnlineSettings
+    from coco_core.systems.free_flyer.system import online_solver
 
     test = load_dataset(data_root, "test")
-    solver = OnlineSolver(load_predictor(model), test.config, OnlineSettings(time_budget=float("inf")))
+    solver = online_solver(load_predictor(model), test.config, OnlineSettings(time_budget=float("inf")))
     rows = []
     for i in show(range(min(n, len(test))), desc="agree", disable=not progress):
         r = solver.solve(test.scene(i))
@@ -688,7 +689,8 @@ ONLINE_MODULES = {
     "models": ("coco_core.learn.checkpoint", "coco_core.models"),
     # imported for its registration of the predictor kinds in that tree's registry
     "predictors": ("coco_core.systems.free_flyer.predictors",),
-    "online": ("coco_core.systems.free_flyer.online", "coco_core.online"),
+    "online": ("coco_core.online.solver", "coco_core.systems.free_flyer.online", "coco_core.online"),
+    "system": ("coco_core.systems.free_flyer.system",),
     "pinned": ("coco_core.systems.free_flyer.pinned", "coco_core.pinned"),
     "problem": ("coco_core.systems.free_flyer.problem", "coco_core.problem"),
     "verify": ("coco_core.systems.free_flyer.verify", "coco_core.verify"),
@@ -741,6 +743,19 @@ def _tree_at(rev: str) -> dict:
     return mods
 
 
+def _free_flyer_solver(m: dict, predictor, config):
+    """The free-flyer's online solver of one tree: the one online solver since issue 25
+    (``online_solver`` in the adapter), the free-flyer's own class before."""
+    build = getattr(m["system"], "online_solver", None)
+    return build(predictor, config) if build is not None else m["online"].OnlineSolver(predictor, config)
+
+
+def _candidates(solver, scene, pinned):
+    """The candidate stream of one tree's solver for a loaded scene."""
+    stream = getattr(solver, "stream", None)  # since issue 25
+    return stream(scene, pinned) if stream is not None else solver._assignments(scene, pinned.screen)
+
+
 def bench_ab(data_root: Path, model: Path, n: int, ref: str, progress: bool = True) -> pd.DataFrame:
     """The online path's stages, the current tree against git revision ``ref`` in one process,
     interleaved per scene (the order alternating), in thread CPU time (``time.thread_time``:
@@ -758,7 +773,7 @@ def bench_ab(data_root: Path, model: Path, n: int, ref: str, progress: bool = Tr
     for name, m in trees.items():
         test = m["data"].load_dataset(data_root, "test")
         predictor = m["models"].load_predictor(model)
-        solver = m["online"].OnlineSolver(predictor, test.config)
+        solver = _free_flyer_solver(m, predictor, test.config)
         solver.warm_up(test.scene(0))
         sides[name] = (test, predictor, solver, m["verify"].verify)
     stages = ("load", "forward", "first_candidate", "solve", "verify", "total")
@@ -776,7 +791,7 @@ def bench_ab(data_root: Path, model: Path, n: int, ref: str, progress: bool = Tr
             predictor.obstacle_log_probs(scene)
             times["forward", name].append(tt() - t)
             t = tt()
-            first = next(solver._assignments(scene, pinned.screen))
+            first = next(_candidates(solver, scene, pinned))
             y, checked = first[0], first[-1]  # (y, checked), or (y, p, checked) since issue 25
             times["first_candidate", name].append(tt() - t)
             t = tt()

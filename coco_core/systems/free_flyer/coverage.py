@@ -74,7 +74,8 @@ def single_solve(model: Model, set_name: str, root: str, out: Path, n: int | Non
     """Per-problem records of the online solver with this model on a test split."""
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.systems.free_flyer.data import load_dataset
-    from coco_core.systems.free_flyer.online import OnlineSettings, OnlineSolver
+    from coco_core.online.search import OnlineSettings
+    from coco_core.systems.free_flyer.system import online_solver
 
     path = out / f"{model.name}__{set_name}.parquet"
     test = load_dataset(ROOT / root, "test")
@@ -83,7 +84,7 @@ def single_solve(model: Model, set_name: str, root: str, out: Path, n: int | Non
         df = pd.read_parquet(path)
         if len(df) == n:
             return df
-    solver = OnlineSolver(
+    solver = online_solver(
         load_predictor(ROOT / model.checkpoint), test.config, OnlineSettings(time_budget=CAP)
     )
     df = run_method(model.name, solver, test, n)

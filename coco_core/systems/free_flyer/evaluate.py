@@ -1,6 +1,6 @@
 """The side-by-side comparison of the paper's Figure 2, on one harness.
 
-Every method maps a scene to an :class:`~coco_core.systems.free_flyer.online.OnlineResult`; its
+Every method maps a scene to an :class:`~coco_core.online.solver.OnlineResult`; its
 trajectory counts as feasible only when the independent verifier accepts it. Times are
 wall-clock, end to end, from the scene in to the trajectory out (one thread); ``solver_time``
 is the share the paper accounted (network forward pass + solver-reported times). Cost ratios
@@ -23,7 +23,9 @@ import pandas as pd
 from coco_core.status import OPTIMAL_RTOL
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
-from coco_core.systems.free_flyer.online import OnlineResult, OnlineSettings, OnlineSolver
+from coco_core.online.search import OnlineSettings
+from coco_core.online.solver import OnlineResult
+from coco_core.systems.free_flyer.system import online_solver
 from coco_core.systems.free_flyer.problem import Scene, Structure
 from coco_core.systems.free_flyer.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.systems.free_flyer.verify import verify
@@ -175,10 +177,10 @@ def build_methods(
         path = Path(models_dir) / f"{kind}.pt"
         if (kinds is None or kind in kinds) and path.exists():
             model = load_predictor(path, config)
-            methods[label] = OnlineSolver(model, config, settings)
+            methods[label] = online_solver(model, config, settings)
             if kind == "coco" and extra_solves:
                 more = dataclasses.replace(settings, extra_solves=extra_solves)
-                methods[f"{label} +{extra_solves} solves"] = OnlineSolver(model, config, more)
+                methods[f"{label} +{extra_solves} solves"] = online_solver(model, config, more)
     return methods
 
 
@@ -205,7 +207,7 @@ def generalization(
             if not model.any_obstacle_count and model.n_obstacles != n_obs:
                 continue
             label = {"coco": "CoCo (CNN)", "fixed": "CoCo (fixed-size)"}.get(model.kind, model.kind)
-            solver = OnlineSolver(model, test.config, settings)
+            solver = online_solver(model, test.config, settings)
             df = run_method(f"{label} {cell.name}", solver, test, progress=progress)
             df["steps"], df["obstacles"], df["method"] = steps, n_obs, label
             frames.append(df)

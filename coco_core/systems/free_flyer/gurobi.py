@@ -220,8 +220,8 @@ class GurobiCapped:
         self._models: dict[int, GurobiMicp] = {}
 
     def solve(self, scene: Scene):
+        from coco_core.online.solver import OnlineResult
         from coco_core.status import FEASIBLE
-        from coco_core.systems.free_flyer.online import OnlineResult
         from coco_core.systems.free_flyer.verify import verify
 
         n = scene.n_obstacles
@@ -238,11 +238,10 @@ class GurobiCapped:
             status = OPTIMAL if sol.optimal else FEASIBLE
             return OnlineResult(status, sol.cost, sol.x, sol.u, late=late, **common)
         if sol.has_point:
-            common["info"]["error"] = "the verifier rejected Gurobi's solution"
-            return OnlineResult(ERROR, **common)
+            return OnlineResult(ERROR, reason="the verifier rejected Gurobi's solution", **common)
         if sol.status not in (TIME_LIMIT, INFEASIBLE):
-            common["info"]["error"] = sol.info.get("error", f"Gurobi status {sol.info.get('gurobi_status')}")
-            return OnlineResult(ERROR, **common)
+            why = sol.info.get("error", f"Gurobi status {sol.info.get('gurobi_status')}")
+            return OnlineResult(ERROR, reason=why, **common)
         return OnlineResult(sol.status, **common)
 
 

@@ -2,19 +2,36 @@
 
 It reads :class:`~.problem.Structure`/:class:`~.problem.Formulation` (the single source of the
 free-flyer's constraints), samples with :func:`~.sampler.sample_scene` and verifies with
-:func:`~.verify.verify`, so its numbers are those of the free-flyer's own pipeline (``make
-evaluate`` etc., which do not go through this adapter). θ = (x0, xg, boxes) for a fixed number
-of boxes; the per-obstacle decomposition is its :meth:`groups`. The standard form needs θ-free
-matrices, so the ``"tight"`` big-M (which depends on the boxes) is refused here.
+:func:`~.verify.verify`. θ = (x0, xg, boxes) for a fixed number of boxes; the per-obstacle
+decomposition is its :meth:`groups`. The standard form needs θ-free matrices, so the
+``"tight"`` big-M (which depends on the boxes) is refused when the form is first built.
+
+Online, the free-flyer runs on the one online solver (:class:`coco_core.online.solver.
+OnlineSolver`, built by :func:`online_solver`) through its hooks: a problem is a
+:class:`~.problem.Scene` with any number of boxes, one pinned solver per box count
+(:class:`~.pinned.PinnedProblem`, condensed, with the compiled preparation), the position
+screen as the group screen (the obstacles' strategies screened alone and pairwise, so the
+enumeration walks only clash-free combinations), the attempt on a candidate (pinned solve,
+then :func:`~.verify.verify` on the trajectories), and the screen's proof that no strategy
+holds (the start breaks every face of a box).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import time
+from functools import cached_property
+
 import numpy as np
 import scipy.sparse as sp
 
+from coco_core.online.search import OnlineSettings
+from coco_core.online.solver import OnlineSolver
+from coco_core.status import INFEASIBLE, OPTIMAL
+
 from coco_core.systems.base import Groups, Param, SocBlock, StandardForm, System, Theta, Vectors, Verdict
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.pinned import PinnedProblem
 from coco_core.systems.free_flyer.problem import Formulation, Scene, Structure
 from coco_core.systems.free_flyer.sampler import SamplerConfig, sample_scene
 from coco_core.systems.free_flyer.verify import verify
@@ -29,20 +46,32 @@ class FreeFlyer(System):
         config = (
             (config or FreeFlyerConfig()).replace(**changes) if changes else (config or FreeFlyerConfig())
         )
+        self.config, self.sampler = config, sampler or SamplerConfig()
+        k = config.n_obstacles
+        self._params = (Param("x0", (4,)), Param("xg", (4,)), Param("boxes", (k, 4)))
+
+    @cached_property
+    def structure(self) -> Structure:
+        return Structure(self.config, self.config.n_obstacles)
+
+    @cached_property
+    def _c_rows(self) -> np.ndarray:
+        return np.full(self.structure.C.shape[0], self.structure.c_max)
+
+    @cached_property
+    def _form(self) -> StandardForm:
+        config, s = self.config, self.structure
         if config.big_m == "tight":
             raise ValueError(
                 "the free-flyer's standard form needs a numeric big_m ('tight' depends on the boxes)"
             )
-        self.config, self.sampler = config, sampler or SamplerConfig()
-        self.structure = s = Structure(config, config.n_obstacles)
         n_rows = len(s.row_bin)
         m = float(config.big_m)
         B_face = sp.csr_matrix((np.full(n_rows, -m), (np.arange(n_rows), s.row_bin)), shape=(n_rows, s.n_bin))
         A_in = sp.vstack([s.G, sp.csr_matrix((s.C.shape[0], s.layout.n_z))])
         B_in = sp.vstack([B_face, s.C])
-        self._c_rows = np.full(s.C.shape[0], s.c_max)
         socs = tuple(SocBlock(F=c.F) for c in s.socs)
-        self._form = StandardForm(
+        return StandardForm(
             n_z=s.layout.n_z,
             n_y=s.n_bin,
             P=s.P,
@@ -53,8 +82,6 @@ class FreeFlyer(System):
             ub=s.ub,
             socs=socs,
         )
-        k = config.n_obstacles
-        self._params = (Param("x0", (4,)), Param("xg", (4,)), Param("boxes", (k, 4)))
 
     @property
     def params(self) -> tuple[Param, ...]:
@@ -106,3 +133,83 @@ class FreeFlyer(System):
 
     def config_dict(self) -> dict:
         return {"config": self.config.to_dict()}
+
+    # ---- the online solver's hooks (coco_core.online.solver)
+    def check_ranker(self, ranker) -> None:
+        check_predictor_config(ranker, self.config)
+
+    def online_problem(self, theta) -> Scene:
+        """A scene (any number of boxes) as given, or θ of this system's parameters."""
+        return theta if isinstance(theta, Scene) else self.scene(self.check_theta(theta))
+
+    def ranker_inputs(self, problem: Scene) -> Scene:
+        return problem
+
+    def problem_size(self, problem: Scene) -> int:
+        return problem.n_obstacles
+
+    def pinned_solver(self, size=None) -> PinnedProblem:
+        return PinnedProblem(self.config, self.config.n_obstacles if size is None else size)
+
+    def group_screen(self, pinned: PinnedProblem):
+        return pinned.screen
+
+    def group_data(self, problem: Scene) -> np.ndarray:
+        return problem.boxes
+
+    def candidate_attempt(self, pinned: PinnedProblem, problem: Scene):
+        """The pinned solve (which screens y unless the stream did) and the verifier on its
+        trajectories."""
+        config, solve, clock, nan = self.config, pinned.solve, time.perf_counter, float("nan")
+
+        def attempt(y, checked: bool) -> tuple:
+            ts = clock()
+            sol = solve(y, None, checked)
+            tm = clock()
+            decided = sol.status in (OPTIMAL, INFEASIBLE)
+            # the fields of Tried, as a plain tuple (this runs per candidate)
+            if "screened" in sol.info:
+                return True, False, nan, None, "", decided, tm - ts, 0.0, sol.solve_time
+            if not sol.optimal:
+                return False, False, nan, None, sol.status, decided, tm - ts, 0.0, sol.solve_time
+            ok = not verify(config, problem, sol.x, sol.u)
+            tv = clock() - tm
+            return False, ok, sol.cost, sol, "" if ok else "verifier", decided, tm - ts, tv, sol.solve_time
+
+        return attempt
+
+    def proves_infeasible(self, pinned: PinnedProblem) -> str | None:
+        if pinned.screen is not None and pinned.screen.proves_infeasible():
+            return "the start breaks every face of a box: no strategy holds"
+        return None
+
+    def answer_point(self, point, y) -> dict:
+        return {"x": point.x, "u": point.u, "y": y}
+
+
+def check_predictor_config(predictor, config: FreeFlyerConfig) -> None:
+    """Raise ValueError if the predictor was built for another problem than ``config`` (another
+    horizon, dt, table, cost...): its strategies would not fit the solver's problem. The
+    obstacle count is not compared (a predictor checks the count it can take on each call)."""
+    if not isinstance(config, FreeFlyerConfig):
+        raise TypeError(f"config must be a FreeFlyerConfig, got {type(config).__name__}")
+    theirs = getattr(predictor, "config", None)
+    if not isinstance(theirs, FreeFlyerConfig):
+        return  # a predictor without a config (a test oracle) is taken on trust
+    a, b = dataclasses.asdict(theirs), dataclasses.asdict(config)
+    diff = [f"{k}: predictor {a[k]!r} != solver {b[k]!r}" for k in a if k != "n_obstacles" and a[k] != b[k]]
+    if diff:
+        raise ValueError(
+            "the predictor was trained for another problem than the solver's config ("
+            + "; ".join(diff)
+            + "): load the model trained for this config, or build the solver with the model's config"
+        )
+
+
+def online_solver(predictor, config: FreeFlyerConfig, settings: OnlineSettings = OnlineSettings()) -> OnlineSolver:
+    """The online solver of the free-flyer: any predictor (CoCo's per-obstacle ranker, or one
+    giving whole assignments) on scenes of ``config`` with any number of boxes. The
+    predictor's config must match ``config`` (ValueError otherwise)."""
+    if not isinstance(config, FreeFlyerConfig):
+        raise TypeError(f"config must be a FreeFlyerConfig, got {type(config).__name__}")
+    return OnlineSolver(FreeFlyer(config), predictor, settings)

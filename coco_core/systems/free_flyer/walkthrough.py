@@ -6,7 +6,7 @@ stage produced: SCIP's optimum and its logical strategy (the faces held per obst
 and which of them are tight), the CNN's input images and ranked classes, the position screen's
 verdict on each obstacle's classes, and every candidate the candidate stream handed to the
 pinned convex solver, in order, with its verdict. It is the online solver's own loop
-(:class:`.online.OnlineSolver`) unrolled, on the same objects, without a time budget so that
+(:class:`coco_core.online.solver.OnlineSolver`) unrolled, on the same objects, without a time budget so that
 the story is the same on every run; :func:`trace` checks that the solver itself gives the same
 answer. Timings are measured apart (:func:`stage_times`, many repeats) and written by
 ``python -m coco_core.systems.free_flyer.walkthrough`` (``make walkthrough``), because a
@@ -26,7 +26,7 @@ from coco_core.online.candidates import GroupCandidates, screen_classes
 from coco_core.online.search import OnlineSettings
 from coco_core.status import OPTIMAL
 from coco_core.systems.free_flyer.micp import solve_micp
-from coco_core.systems.free_flyer.online import OnlineSolver
+from coco_core.systems.free_flyer.system import online_solver
 from coco_core.systems.free_flyer.pinned import PinnedProblem
 from coco_core.systems.free_flyer.problem import FACE_AXIS, FACE_SIGN, Scene
 from coco_core.systems.free_flyer.render import render_queries
@@ -154,7 +154,7 @@ def trace(predictor, dataset, i: int, settings: OnlineSettings = TRACE_SETTINGS)
         if cand.verdict == "feasible":
             out.answer = cand
             break
-    res = OnlineSolver(predictor, config, settings).solve(scene)
+    res = online_solver(predictor, config, settings).solve(scene)
     out.solver_cost = float(res.cost) if res.feasible else float("nan")
     if out.answer is not None and not np.isclose(out.solver_cost, out.answer.cost, rtol=1e-9, atol=0):
         raise RuntimeError(
@@ -168,7 +168,7 @@ def pick(predictor, dataset, limit: int = 2000) -> int:
     first candidate is not the answer (so the screen or a failed solve shows), and the answer
     found is SCIP's optimum (within 1e-6 relative); 0 if none of the first ``limit`` is."""
     config = dataset.config
-    solver = OnlineSolver(predictor, config, TRACE_SETTINGS)
+    solver = online_solver(predictor, config, TRACE_SETTINGS)
     for i in range(min(limit, len(dataset))):
         scene = dataset.scene(i)
         res = solver.solve(scene)
@@ -184,7 +184,7 @@ def stage_times(predictor, dataset, i: int, repeats: int) -> dict:
     10 ms budget), over ``repeats`` calls after a warm-up, and of SCIP (model build and solve)
     over ``max(3, repeats // 20)`` calls."""
     config, scene = dataset.config, dataset.scene(i)
-    solver = OnlineSolver(predictor, config)
+    solver = online_solver(predictor, config)
     solver.warm_up(scene)
     fields = ("time_render", "time_network", "time_solves", "time_verify", "time_total")
     rows = {f: [] for f in fields}

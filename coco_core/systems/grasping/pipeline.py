@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from coco_core.generic.evaluate import timed_answers
-from coco_core.generic.online import OnlineSolver, settings_for
+from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.generic.predictors import Constant, Knn, Regression, ValueRanked, load_ranker
 from coco_core.generic.strategies import StrategyDictionary
 from coco_core.status import FEASIBLE
@@ -231,7 +231,7 @@ def answer_row(system: GraspingSystem, a) -> dict:
     return {
         "status": a.status,
         "quality": -a.cost if ok else float("nan"),
-        "time_s": a.time_s,
+        "time_s": a.time_total,
         "contacts": " ".join(map(str, np.flatnonzero(a.y))) if ok else "",
         "reason": a.reason,
     }

@@ -216,7 +216,7 @@ class GraspingSystem(System):
     def config_dict(self) -> dict:
         return {"config": self.cfg.to_dict(), "w_dist": self.w_dist}
 
-    def pinned_solver(self) -> ReducedPinned:
+    def pinned_solver(self, size=None) -> ReducedPinned:
         return ReducedPinned(self)
 
     def input_extras(self) -> tuple[str, ...]:

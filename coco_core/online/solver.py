@@ -1,0 +1,243 @@
+"""The one online solver of CoCo, for every system: a problem in, a verified point out, within
+a control period.
+
+problem -> the ranker's candidates (whole assignments; or, for a group ranker over one shared
+dictionary whose system declares a group screen, combinations of per-group strategies
+enumerated best-first by joint score with the screen and the pairwise clash search,
+:class:`coco_core.online.candidates.GroupCandidates`) -> the system's attempt on each (its
+pinned convex solve and its independent verifier), in order, within a solve budget and a
+wall-clock budget (:func:`coco_core.online.search.search`, which holds the stopping rules).
+
+What a system may add declares itself through :class:`coco_core.systems.base.System`'s online
+hooks (the base gives defaults, so a system on the standard form needs none): the problem
+object its hooks take (the free-flyer's scene), the ranker's inputs, per-size pinned solvers,
+the group screen, the attempt on one candidate (the hot path), a proof that no strategy holds,
+the rounding of the relaxation, and the fields of a verified point. This module never asks a
+system what it can do any other way.
+
+The answer says no more than is known (:mod:`coco_core.status`): ``feasible`` (a verified
+point; the optimum of its pinned problem, never certified globally optimal), with ``late`` set
+when it came back after the budget; ``time_limit`` when the budget ran out before any verified
+point; ``infeasible`` only when the system's proof holds (no strategy at all can hold);
+``error`` when something raised or every convex solve failed numerically; ``no_candidate``
+otherwise: every candidate was tried and failed, nothing is proved about the MICP.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from coco_core.generic.pinned import PinnedProblem, Relaxation
+from coco_core.learn.protocols import GroupRanker, Ranker, ranking_protocol
+from coco_core.online.candidates import GroupCandidates, check_log_probs, insert_after
+from coco_core.online.search import OnlineSettings, search
+from coco_core.status import ERROR, FEASIBLE, INFEASIBLE, NO_CANDIDATE, OPTIMAL, TIME_LIMIT
+from coco_core.systems.base import System
+from coco_core.threads import limit_threads
+
+
+def settings_for(ranker: Ranker, system: System | None = None, **changes) -> OnlineSettings:
+    """The online settings a predictor file was made for (a chain's ``meta["online"]``; else
+    the system's own defaults, :meth:`~coco_core.systems.base.System.online_defaults`), with
+    ``changes`` on top."""
+    defaults = {} if system is None else system.online_defaults()
+    return OnlineSettings(**{**defaults, **ranker.meta.get("online", {}), **changes})
+
+
+@dataclass
+class OnlineResult:
+    """The answer of :class:`OnlineSolver` (and of the harness's other methods, SCIP and
+    Gurobi capped, which answer in the same record). ``status``: one of
+    :data:`coco_core.status.STATUSES` (see the module docstring; ``optimal`` comes only from a
+    global solver); ``reason`` says why when there is no verified point. The verified point:
+    ``cost``, the binaries ``y`` and the continuous part in the fields the system's
+    :meth:`~coco_core.systems.base.System.answer_point` fills (``z``, the standard form's
+    vector; the free-flyer's ``x`` and ``u`` trajectories). ``n_solves``: convex solves run;
+    ``n_screened``: candidates the group screen rejected without a solve. Times in seconds:
+    ``time_total`` end to end, ``time_render`` building the ranker's inputs (where the ranker
+    reports it), ``time_network`` the forward pass and the enumeration, ``time_solves`` and
+    ``time_verify`` the pinned solves and the verifications, ``solver_time`` the solver's own
+    report. ``late``: the answer came back after the time budget, too late for its period."""
+
+    status: str
+    cost: float = float("nan")
+    x: np.ndarray | None = None
+    u: np.ndarray | None = None
+    n_solves: int = 0
+    n_screened: int = 0
+    time_total: float = 0.0
+    time_render: float = 0.0
+    time_network: float = 0.0
+    time_solves: float = 0.0
+    time_verify: float = 0.0
+    solver_time: float = 0.0
+    info: dict = field(default_factory=dict)
+    late: bool = False
+    z: np.ndarray | None = None
+    y: np.ndarray | None = None
+    reason: str = ""
+
+    @property
+    def feasible(self) -> bool:
+        """A verified point (certified optimal or not, late or not)."""
+        return self.status in (FEASIBLE, OPTIMAL)
+
+    def to_json(self) -> dict:
+        """The free-flyer's output line (``python -m coco_core solve``)."""
+        return {
+            "status": self.status,
+            "cost": None if not self.feasible else self.cost,
+            "x": None if self.x is None else self.x.tolist(),
+            "u": None if self.u is None else self.u.tolist(),
+            "n_solves": self.n_solves,
+            "n_screened": self.n_screened,
+            "time_s": self.time_total,
+            "late": self.late,
+            **({"error": self.reason or "unknown failure"} if self.status == ERROR else {}),
+        }
+
+
+#: what failed, by the stage of the search that raised
+_STAGES = {
+    "predictor": "predictor failed",
+    "solve": "convex solve or verification failed",
+    "rounding": "the relaxation's rounding failed",
+}
+
+
+def _failed(stage: str, exc: BaseException) -> str:
+    return f"{_STAGES[stage]}: {type(exc).__name__}: {exc}"
+
+
+class OnlineSolver:
+    """Built once per (system, predictor); ``solve(theta)`` per problem. ``ranker`` declares a
+    way of ranking (:mod:`coco_core.learn.protocols`; TypeError otherwise) and must fit the
+    system (:meth:`~coco_core.systems.base.System.check_ranker`, ValueError otherwise).
+    ``settings``: None takes the ranker's own (:func:`settings_for`). ``pinned``: the pinned
+    solver to use for a system of one problem size, instead of the system's own.
+
+    The pinned solvers are built once per problem size, outside the timed region (call
+    :meth:`warm_up` once per size to keep first-call costs out as well).
+
+    Thread safety: :meth:`solve` holds a lock (the pinned problems are updated in place), so
+    threads sharing one solver take turns; give each thread its own solver to run in parallel.
+    """
+
+    def __init__(self, system: System, ranker, settings: OnlineSettings | None = None, pinned=None):
+        way = ranking_protocol(ranker)  # TypeError unless declared
+        system.check_ranker(ranker)
+        settings = settings_for(ranker, system) if settings is None else settings
+        self.system, self.ranker, self.settings = system, ranker, settings
+        self.by_group = way is GroupRanker and ranker.dictionary is not None
+        self._pinned: dict = {} if pinned is None else {None: pinned}
+        self._timings: dict = {}
+        self.candidates = GroupCandidates()
+        self.relaxation = Relaxation(system) if settings.round_relaxation else None
+        limit_threads()  # the timed path runs on one thread, whatever OMP_NUM_THREADS says
+        self._lock = threading.RLock()
+
+    def pinned(self, size=None):
+        """The pinned solver of problems of this size (the system's
+        :meth:`~coco_core.systems.base.System.problem_size`), built on first use."""
+        p = self._pinned.get(size)
+        if p is None:
+            p = self._pinned[size] = self.system.pinned_solver(size) or PinnedProblem(self.system)
+        return p
+
+    def warm_up(self, theta) -> None:
+        """One untimed solve (first-call costs: building the problem size's solver, caches)."""
+        self.solve(theta)
+
+    def stream(self, problem, pinned, deadline: float = np.inf):
+        """The candidates of ``problem`` (loaded in ``pinned``), best first, as the candidate
+        loop takes them: (assignment, the ranker's probability or NaN, passed the screen)."""
+        s, system = self.settings, self.system
+        screen = system.group_screen(pinned) if self.by_group else None
+        if screen is not None:
+            self._timings.clear()
+            lp = self.ranker.group_log_probs(system.ranker_inputs(problem), self._timings)
+            where = system.group_data(problem)
+            check_log_probs(lp, len(where))
+            yield from self.candidates.stream(lp, self.ranker.dictionary.pins, screen, where, s, deadline)
+        else:
+            for y, p in self.ranker.iter_scored(system.ranker_inputs(problem), s.max_solves):
+                yield y, p, False
+
+    def solve(self, theta, extra: tuple = (), extra_at: int = 0) -> OnlineResult:
+        """The first verified point among the ranked candidates (or the cheapest, as the
+        settings say). ``extra``: assignments to try beside the ranker's (a controller's
+        shifted previous strategy), inserted after the ranker's first ``extra_at`` candidates;
+        they count against the same budgets. Loading the problem, the forward pass, the solves
+        and the verification are all timed."""
+        with self._lock:
+            return self._solve(theta, extra, extra_at)
+
+    def _solve(self, theta, extra: tuple, extra_at: int) -> OnlineResult:
+        s, system = self.settings, self.system
+        problem = system.online_problem(theta)
+        pinned = self.pinned(system.problem_size(problem))
+        self._timings.clear()
+        t0 = time.perf_counter()
+        try:
+            pinned.load(problem)
+        except Exception as exc:  # noqa: BLE001 - a status, not a crash
+            why = f"loading the problem failed: {type(exc).__name__}: {exc}"
+            return OnlineResult(ERROR, time_total=time.perf_counter() - t0, reason=why)
+        ranked = self.stream(problem, pinned, t0 + s.time_budget)
+        if extra:
+            nan = float("nan")
+            ranked = insert_after(ranked, tuple((y, nan, False) for y in extra), extra_at)
+        attempt = system.candidate_attempt(pinned, problem)
+        out = search(itertools.islice(ranked, s.max_candidates), attempt, s, t0, self._rounding(problem))
+        render = self._timings.get("render", 0.0)
+        res = OnlineResult(
+            ERROR,
+            n_solves=out.n_solves,
+            n_screened=out.screened,
+            time_render=render,
+            time_network=out.time_stream - render,
+            time_solves=out.time_solves,
+            time_verify=out.time_verify,
+            solver_time=out.solver_time,
+        )
+        if out.error is not None:
+            res.reason = _failed(*out.error)
+        elif out.best is not None:
+            res.status, res.cost = FEASIBLE, out.best[0]
+            for k, v in system.answer_point(out.best[1], out.best[2]).items():
+                setattr(res, k, v)
+        elif out.out_of_time or time.perf_counter() - t0 > s.time_budget:
+            # the budget ran out, or the stream itself stopped at the deadline
+            res.status = TIME_LIMIT
+            res.reason = f"budget of {s.time_budget * 1e3:g} ms spent on {out.n_solves} candidates"
+        elif (proof := system.proves_infeasible(pinned)) is not None:
+            res.status, res.reason = INFEASIBLE, proof
+        elif out.n_solves and not out.decided:
+            res.reason = f"all {out.n_solves} convex solves failed numerically (no verdict)"
+        else:
+            what = ", ".join(f"{v} {k}" for k, v in sorted(out.failures.items()))
+            res.status = NO_CANDIDATE
+            res.reason = f"none of {out.n_solves} candidate strategies gave a verified point ({what})"
+        res.time_total = time.perf_counter() - t0
+        res.late = res.feasible and res.time_total > s.time_budget
+        return res
+
+    def _rounding(self, problem):
+        """The candidate loop's rounding of the relaxation (None unless the settings ask)."""
+        relaxation, system = self.relaxation, self.system
+        if relaxation is None:
+            return None
+
+        def rounding(failures: dict):
+            status = relaxation.solve(problem)
+            if status == "optimal":
+                return system.rounding(problem, relaxation.z)
+            failures[f"relaxation {status}"] = 1
+            return None
+
+        return rounding
