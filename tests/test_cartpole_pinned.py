@@ -173,9 +173,9 @@ def test_coco_plus_answers_are_the_same_with_either_pinned_solver():
     test, system = load_problems(TEST_DATA, "test")
     ranker = load_ranker(COCO_PLUS)
     settings = settings_for(ranker, system, time_budget=np.inf)
-    condensed, full = OnlineSolver(system, ranker, settings), OnlineSolver(system, ranker, settings)
-    assert isinstance(condensed.pinned, CondensedPinned)
-    full.pinned = PinnedProblem(system)
+    condensed = OnlineSolver(system, ranker, settings)
+    full = OnlineSolver(system, ranker, settings, pinned=PinnedProblem(system))
+    assert isinstance(condensed.pinned(), CondensedPinned) and isinstance(full.pinned(), PinnedProblem)
     for i in range(150):
         theta = test.theta_at(i)
         a, b = condensed.solve(theta), full.solve(theta)
