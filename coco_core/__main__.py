@@ -424,7 +424,13 @@ def scip_fallback(system):
         if r.z is not None and system.verify(theta, r.z, r.y).ok:
             status = "optimal" if r.status == "optimal" else "feasible"
             return OnlineResult(
-                status, r.cost, z=r.z, y=r.y, n_solves=first.n_solves, time_total=total, reason=f"{why} ({r.status})"
+                status,
+                r.cost,
+                z=r.z,
+                y=r.y,
+                n_solves=first.n_solves,
+                time_total=total,
+                reason=f"{why} ({r.status})",
             )
         return OnlineResult(
             "error", time_total=total, n_solves=first.n_solves, reason=f"{why} failed ({r.status})"
@@ -478,8 +484,8 @@ def user_coco(spec: str, model: Path | None):
 
 
 def run_solve_system(args) -> int:
-    from coco_core.online.solver import OnlineSolver, settings_for
     from coco_core.generic.predictors import load_ranker
+    from coco_core.online.solver import OnlineSolver, settings_for
     from coco_core.systems import get_system
 
     bad = path_error(args)

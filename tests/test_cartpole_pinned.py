@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from coco_core import native
-from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.generic.pinned import PinnedProblem
+from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.systems.cartpole import CartPole
 from coco_core.systems.cartpole.pinned import CondensedPinned
 from tests.system_oracles import CartpoleModeQp, cartpole_pairs

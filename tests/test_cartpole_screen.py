@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from coco_core import native
-from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.generic.pinned import PinnedProblem, Relaxation
+from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.systems.cartpole import CartPole
 from coco_core.systems.cartpole.screen import ReachScreen
 from coco_core.systems.cartpole.verify import penetration

@@ -11,10 +11,10 @@ import torch
 
 from coco_core.__main__ import DEFAULT_MODEL, solve_lines
 from coco_core.learn.checkpoint import load_predictor, read_checkpoint, sha256_path
-from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.online.search import OnlineSettings
-from coco_core.systems.free_flyer.system import online_solver
+from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.sampler import sample_scene
+from coco_core.systems.free_flyer.system import online_solver
 
 CFG = FreeFlyerConfig()
 pytestmark = pytest.mark.skipif(not DEFAULT_MODEL.exists(), reason="no committed paper model")

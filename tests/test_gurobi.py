@@ -34,8 +34,8 @@ def test_without_gurobipy_every_entry_point_says_how_to_install(no_gurobipy, cap
         gurobi.GurobiMicp(FreeFlyerConfig(n_obstacles=2), 2)
     assert gurobi.main(["check"]) == 3
     assert "Gurobi skipped" in capsys.readouterr().out
-    from coco_core.systems.free_flyer.evaluate import build_methods
     from coco_core.online.search import OnlineSettings
+    from coco_core.systems.free_flyer.evaluate import build_methods
 
     methods = build_methods("no-models", FreeFlyerConfig(), OnlineSettings(), kinds=["gurobi"])
     assert methods == {}

@@ -13,12 +13,12 @@ import scipy.sparse as sp
 
 from coco_core.generic.dataset import generate, load_problems, load_split
 from coco_core.generic.micp import solve_micp
-from coco_core.online.search import OnlineSettings
-from coco_core.online.solver import OnlineSolver
 from coco_core.generic.pinned import PinnedProblem, Relaxation
 from coco_core.generic.predictors import Knn, load_ranker, per_step_groups, train_kind
 from coco_core.learn.protocols import AssignmentRanker, GroupRanker, Ranker, ranking_protocol
 from coco_core.learn.train_loop import MlpTrainSettings
+from coco_core.online.search import OnlineSettings
+from coco_core.online.solver import OnlineSolver
 from coco_core.systems import StandardForm, get_system, names, register
 from coco_core.systems.cartpole import CartPoleConfig
 from coco_core.systems.free_flyer.micp import ScipSettings
@@ -378,8 +378,8 @@ def test_chain_file_dedupes_and_carries_its_settings(tmp_path):
     meta = {"system": "cartpole", "config": {"a": 1}}
     k = Knn.train(X, y, meta)
     k.save(tmp_path / "knn.npz")
-    from coco_core.online.solver import settings_for
     from coco_core.generic.predictors import Chain, main
+    from coco_core.online.solver import settings_for
 
     rc = main(
         ["chain", "--parts", f"{tmp_path / 'knn.npz'}:3", f"{tmp_path / 'knn.npz'}:6"]

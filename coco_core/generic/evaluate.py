@@ -30,8 +30,8 @@ import pandas as pd
 
 from coco_core.generic.dataset import GROUND_TRUTH, Problems, load_problems
 from coco_core.generic.micp import solve_micp
-from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.generic.predictors import load_ranker
+from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.status import OPTIMAL_RTOL
 from coco_core.systems.base import System
 

@@ -20,8 +20,8 @@ import pandas as pd
 
 from coco_core.generic.dataset import load_problems
 from coco_core.generic.evaluate import run_online, summarize
-from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.generic.predictors import load_ranker
+from coco_core.online.solver import OnlineSolver, settings_for
 
 
 def tune(

@@ -1,19 +1,13 @@
 """The one online solver of CoCo, for every system: a problem in, a verified point out, within
 a control period.
 
-problem -> the ranker's candidates (whole assignments; or, for a group ranker over one shared
-dictionary whose system declares a group screen, combinations of per-group strategies
-enumerated best-first by joint score with the screen and the pairwise clash search,
-:class:`coco_core.online.candidates.GroupCandidates`) -> the system's attempt on each (its
-pinned convex solve and its independent verifier), in order, within a solve budget and a
-wall-clock budget (:func:`coco_core.online.search.search`, which holds the stopping rules).
-
-What a system may add declares itself through :class:`coco_core.systems.base.System`'s online
-hooks (the base gives defaults, so a system on the standard form needs none): the problem
-object its hooks take (the free-flyer's scene), the ranker's inputs, per-size pinned solvers,
-the group screen, the attempt on one candidate (the hot path), a proof that no strategy holds,
-the rounding of the relaxation, and the fields of a verified point. This module never asks a
-system what it can do any other way.
+problem -> the ranker's candidates (whole assignments; or, for a group ranker over a shared
+dictionary whose system declares a group screen, per-group strategies combined best-first with
+the screen and the clash search, :class:`coco_core.online.candidates.GroupCandidates`) -> the
+system's attempt on each (pinned convex solve, independent verifier), within the budgets of the
+candidate loop (:func:`coco_core.online.search.search`). What a system adds it declares through
+the online hooks of :class:`coco_core.systems.base.System` (the base gives defaults); this
+module never asks a system what it can do any other way.
 
 The answer says no more than is known (:mod:`coco_core.status`): ``feasible`` (a verified
 point; the optimum of its pinned problem, never certified globally optimal), with ``late`` set
@@ -25,6 +19,7 @@ otherwise: every candidate was tried and failed, nothing is proved about the MIC
 
 from __future__ import annotations
 
+import functools
 import itertools
 import threading
 import time
@@ -51,18 +46,14 @@ def settings_for(ranker: Ranker, system: System | None = None, **changes) -> Onl
 
 @dataclass
 class OnlineResult:
-    """The answer of :class:`OnlineSolver` (and of the harness's other methods, SCIP and
-    Gurobi capped, which answer in the same record). ``status``: one of
-    :data:`coco_core.status.STATUSES` (see the module docstring; ``optimal`` comes only from a
-    global solver); ``reason`` says why when there is no verified point. The verified point:
-    ``cost``, the binaries ``y`` and the continuous part in the fields the system's
-    :meth:`~coco_core.systems.base.System.answer_point` fills (``z``, the standard form's
-    vector; the free-flyer's ``x`` and ``u`` trajectories). ``n_solves``: convex solves run;
-    ``n_screened``: candidates the group screen rejected without a solve. Times in seconds:
-    ``time_total`` end to end, ``time_render`` building the ranker's inputs (where the ranker
-    reports it), ``time_network`` the forward pass and the enumeration, ``time_solves`` and
-    ``time_verify`` the pinned solves and the verifications, ``solver_time`` the solver's own
-    report. ``late``: the answer came back after the time budget, too late for its period."""
+    """The answer of :class:`OnlineSolver` (and of the harness's SCIP and Gurobi). ``status``:
+    see the module docstring (``optimal`` only from a global solver); ``reason``: why there is
+    no verified point. The point: ``cost``, ``y`` and what the system's
+    :meth:`~coco_core.systems.base.System.answer_point` fills (``z``; the free-flyer's ``x``,
+    ``u``). ``n_screened``: candidates rejected without a solve. Seconds: ``time_total`` end to
+    end, ``time_render`` building the ranker's inputs (where it reports it), ``time_network``
+    the forward pass and enumeration, ``time_solves``, ``time_verify``, ``solver_time`` (the
+    solver's own report). ``late``: the answer came back after the budget."""
 
     status: str
     cost: float = float("nan")
@@ -103,26 +94,16 @@ class OnlineResult:
 
 
 #: what failed, by the stage of the search that raised
-_STAGES = {
-    "predictor": "predictor failed",
-    "solve": "convex solve or verification failed",
-    "rounding": "the relaxation's rounding failed",
-}
-
-
-def _failed(stage: str, exc: BaseException) -> str:
-    return f"{_STAGES[stage]}: {type(exc).__name__}: {exc}"
+_STAGES = {"predictor": "predictor failed", "solve": "convex solve or verification failed"}
+_STAGES["rounding"] = "the relaxation's rounding failed"
 
 
 class OnlineSolver:
     """Built once per (system, predictor); ``solve(theta)`` per problem. ``ranker`` declares a
-    way of ranking (:mod:`coco_core.learn.protocols`; TypeError otherwise) and must fit the
-    system (:meth:`~coco_core.systems.base.System.check_ranker`, ValueError otherwise).
-    ``settings``: None takes the ranker's own (:func:`settings_for`). ``pinned``: the pinned
-    solver to use for a system of one problem size, instead of the system's own.
-
-    The pinned solvers are built once per problem size, outside the timed region (call
-    :meth:`warm_up` once per size to keep first-call costs out as well).
+    way of ranking (:mod:`coco_core.learn.protocols`; TypeError otherwise) that fits the system
+    (:meth:`~coco_core.systems.base.System.check_ranker`). ``settings``: None takes the ranker's
+    own (:func:`settings_for`). ``pinned``: a pinned solver to use instead of the system's (one
+    problem size). Pinned solvers are built once per size, outside the timed region.
 
     Thread safety: :meth:`solve` holds a lock (the pinned problems are updated in place), so
     threads sharing one solver take turns; give each thread its own solver to run in parallel.
@@ -159,7 +140,6 @@ class OnlineSolver:
         s, system = self.settings, self.system
         screen = system.group_screen(pinned) if self.by_group else None
         if screen is not None:
-            self._timings.clear()
             lp = self.ranker.group_log_probs(system.ranker_inputs(problem), self._timings)
             where = system.group_data(problem)
             check_log_probs(lp, len(where))
@@ -193,20 +173,15 @@ class OnlineSolver:
             nan = float("nan")
             ranked = insert_after(ranked, tuple((y, nan, False) for y in extra), extra_at)
         attempt = system.candidate_attempt(pinned, problem)
-        out = search(itertools.islice(ranked, s.max_candidates), attempt, s, t0, self._rounding(problem))
+        rounding = None if self.relaxation is None else functools.partial(self._round, problem)
+        out = search(itertools.islice(ranked, s.max_candidates), attempt, s, t0, rounding)
         render = self._timings.get("render", 0.0)
-        res = OnlineResult(
-            ERROR,
-            n_solves=out.n_solves,
-            n_screened=out.screened,
-            time_render=render,
-            time_network=out.time_stream - render,
-            time_solves=out.time_solves,
-            time_verify=out.time_verify,
-            solver_time=out.solver_time,
-        )
+        res = OnlineResult(ERROR, n_solves=out.n_solves, n_screened=out.screened, time_render=render)
+        res.time_network, res.time_solves = out.time_stream - render, out.time_solves
+        res.time_verify, res.solver_time = out.time_verify, out.solver_time
         if out.error is not None:
-            res.reason = _failed(*out.error)
+            stage, exc = out.error
+            res.reason = f"{_STAGES[stage]}: {type(exc).__name__}: {exc}"
         elif out.best is not None:
             res.status, res.cost = FEASIBLE, out.best[0]
             for k, v in system.answer_point(out.best[1], out.best[2]).items():
@@ -227,17 +202,10 @@ class OnlineSolver:
         res.late = res.feasible and res.time_total > s.time_budget
         return res
 
-    def _rounding(self, problem):
-        """The candidate loop's rounding of the relaxation (None unless the settings ask)."""
-        relaxation, system = self.relaxation, self.system
-        if relaxation is None:
-            return None
-
-        def rounding(failures: dict):
-            status = relaxation.solve(problem)
-            if status == "optimal":
-                return system.rounding(problem, relaxation.z)
-            failures[f"relaxation {status}"] = 1
-            return None
-
-        return rounding
+    def _round(self, problem, failures: dict):
+        """The candidate loop's rounding of the relaxation (``round_relaxation``)."""
+        status = self.relaxation.solve(problem)
+        if status == "optimal":
+            return self.system.rounding(problem, self.relaxation.z)
+        failures[f"relaxation {status}"] = 1
+        return None

@@ -297,11 +297,9 @@ class System(abc.ABC):
         """The configuration a dataset or checkpoint records (rebuilds the system)."""
         return {}
 
-    # ---- the online solver's hooks (coco_core.online.solver); the defaults serve any system on
-    # the standard form, so a system declares only what it adds
+    # ---- the online solver's hooks (coco_core.online.solver): the defaults serve the standard form
     def check_ranker(self, ranker) -> None:
-        """Raise ValueError, saying what to fix, when ``ranker`` was trained for another system
-        or another configuration of this one (the default reads the ranker's ``meta``)."""
+        """Raise ValueError when ``ranker`` was trained for another system or configuration."""
         meta_system = ranker.meta.get("system")
         if meta_system is not None and meta_system != self.name:
             raise ValueError(f"the predictor was trained for {meta_system!r}, not {self.name!r}")
@@ -309,8 +307,7 @@ class System(abc.ABC):
             raise ValueError("the predictor was trained for another configuration of the system; retrain it")
 
     def online_problem(self, theta):
-        """The object the other online hooks take for one problem (the default: θ itself; the
-        free-flyer: its scene, which may hold any number of boxes)."""
+        """What the other online hooks take for one problem (θ; the free-flyer: a scene)."""
         return theta
 
     def ranker_inputs(self, problem):
@@ -318,37 +315,32 @@ class System(abc.ABC):
         return self.features(problem)
 
     def problem_size(self, problem):
-        """The key of the pinned solver a problem needs (:meth:`pinned_solver`); None (the
-        default): one size for every problem."""
+        """The key of the pinned solver a problem needs (None: one for every problem)."""
         return None
 
     def pinned_solver(self, size=None):
-        """The solver of the pinned convex problem for problems of ``size``: an object with
-        ``load(problem)`` and the ``solve`` :meth:`candidate_attempt` calls (by default
-        ``solve(y) -> coco_core.generic.pinned.PinnedResult``, z in the standard form's
-        layout). None (the default): the generic problem built from the standard form. A
-        system whose pinned problem reduces (grasping: contacts left out carry no force, so
-        they need no variables) returns its reduced solver."""
+        """The pinned convex problem's solver for problems of ``size``: ``load(problem)`` and
+        the ``solve`` :meth:`candidate_attempt` calls (by default ``solve(y) ->
+        coco_core.generic.pinned.PinnedResult``, z in the standard form's layout). None (the
+        default): the generic problem of the standard form. A system whose pinned problem
+        reduces (grasping: unselected contacts carry no force) returns its reduced solver."""
         return None
 
     def group_screen(self, pinned):
-        """The screen of single-group strategies and of pairs of them for the problem loaded
-        in ``pinned`` (a :class:`coco_core.online.candidates.GroupScreen`), or None (the
-        default). With one, a group ranker over a shared dictionary is enumerated by the
-        online solver itself, screened and clash-free first; :meth:`group_data` is what the
-        screen reads per group."""
+        """The screen of single-group strategies and of pairs of them for the problem loaded in
+        ``pinned`` (a :class:`coco_core.online.candidates.GroupScreen`), or None. With one, the
+        online solver enumerates a shared-dictionary group ranker itself, screened and
+        clash-free first, the screen reading :meth:`group_data` (one entry per group)."""
         return None
 
     def group_data(self, problem):
-        """The per-group data the group screen reads (one entry per group: the free-flyer's
-        boxes); used only with a :meth:`group_screen`."""
+        """The per-group data the group screen reads (the free-flyer's boxes)."""
         return None
 
     def candidate_attempt(self, pinned, problem):
-        """The function that tries one candidate of the loaded problem: ``attempt(y, checked)``
-        returns the fields of :class:`coco_core.online.search.Tried` (a plain tuple: it runs
-        per candidate); ``checked``: y passed the group screen already. The default: the
-        :meth:`screen`, then ``pinned.solve(y)``, then :meth:`verify`."""
+        """``attempt(y, checked)``, trying one candidate of the loaded problem: the fields of
+        :class:`coco_core.online.search.Tried` as a plain tuple (the hot path); ``checked``: y
+        passed the group screen. The default: :meth:`screen`, ``pinned.solve(y)``, :meth:`verify`."""
         screen, solve, verify, clock = self.screen, pinned.solve, self.verify, time.perf_counter
         nan = float("nan")
 
@@ -368,15 +360,13 @@ class System(abc.ABC):
         return attempt
 
     def proves_infeasible(self, pinned) -> str | None:
-        """Once every candidate failed: a proof that no strategy at all holds for the problem
-        loaded in ``pinned`` (its reason), or None (the default proves nothing). It must be a
-        proof about the MICP, not about the candidates tried."""
+        """Once every candidate failed: the reason no strategy at all holds for the problem
+        loaded in ``pinned`` (a proof about the MICP), or None (the default proves nothing)."""
         return None
 
     def answer_point(self, point, y) -> dict:
-        """The fields of :class:`coco_core.online.solver.OnlineResult` that hold a verified
-        point, from what :meth:`candidate_attempt` returned as the point and its candidate y
-        (the default: ``z`` and ``y`` as int8)."""
+        """The :class:`coco_core.online.solver.OnlineResult` fields of a verified point (what
+        :meth:`candidate_attempt` returned) and its y (the default: ``z``, ``y`` as int8)."""
         return {"z": point, "y": np.asarray(y, np.int8)}
 
     def input_extras(self) -> tuple[str, ...]:

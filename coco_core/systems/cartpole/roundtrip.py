@@ -134,8 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     from coco_core import CoCo
     from coco_core.cvx.system import CvxpySystem
     from coco_core.generic.dataset import load_problems, read_manifest
-    from coco_core.online.solver import OnlineSolver, settings_for
     from coco_core.learn.train_loop import MlpTrainSettings
+    from coco_core.online.solver import OnlineSolver, settings_for
     from coco_core.systems.cartpole.cvxpy_model import cartpole_problem
     from coco_core.systems.cartpole.system import CartPole
 

@@ -29,9 +29,9 @@ import pandas as pd
 
 from coco_core.generic.dataset import GROUND_TRUTH, load_problems, read_manifest
 from coco_core.generic.micp import solve_micp
-from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.generic.pinned import PinnedProblem, Relaxation
 from coco_core.generic.predictors import load_ranker
+from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.systems import get_system
 from coco_core.systems.cartpole.pinned import CondensedPinned
 

@@ -636,9 +636,9 @@ def online_answers(data_root: Path, model: Path, n: int, progress: bool = True) 
     not depend on the machine's speed): status, cost and counts per problem. Two runs of this
     (before and after a change to the online path) must agree: see :func:`compare_answers`."""
     from coco_core.learn.checkpoint import load_predictor
+    from coco_core.online.search import OnlineSettings
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer.data import load_dataset
-    from coco_core.online.search import OnlineSettings
     from coco_core.systems.free_flyer.system import online_solver
 
     test = load_dataset(data_root, "test")

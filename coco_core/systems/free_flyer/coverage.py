@@ -73,8 +73,8 @@ def _write(df: pd.DataFrame, path: Path) -> None:
 def single_solve(model: Model, set_name: str, root: str, out: Path, n: int | None) -> pd.DataFrame:
     """Per-problem records of the online solver with this model on a test split."""
     from coco_core.learn.checkpoint import load_predictor
-    from coco_core.systems.free_flyer.data import load_dataset
     from coco_core.online.search import OnlineSettings
+    from coco_core.systems.free_flyer.data import load_dataset
     from coco_core.systems.free_flyer.system import online_solver
 
     path = out / f"{model.name}__{set_name}.parquet"

@@ -6,14 +6,10 @@ free-flyer's constraints), samples with :func:`~.sampler.sample_scene` and verif
 decomposition is its :meth:`groups`. The standard form needs θ-free matrices, so the
 ``"tight"`` big-M (which depends on the boxes) is refused when the form is first built.
 
-Online, the free-flyer runs on the one online solver (:class:`coco_core.online.solver.
-OnlineSolver`, built by :func:`online_solver`) through its hooks: a problem is a
-:class:`~.problem.Scene` with any number of boxes, one pinned solver per box count
-(:class:`~.pinned.PinnedProblem`, condensed, with the compiled preparation), the position
-screen as the group screen (the obstacles' strategies screened alone and pairwise, so the
-enumeration walks only clash-free combinations), the attempt on a candidate (pinned solve,
-then :func:`~.verify.verify` on the trajectories), and the screen's proof that no strategy
-holds (the start breaks every face of a box).
+Online (:func:`online_solver`, the one online solver) its hooks give: scenes with any number
+of boxes, one :class:`~.pinned.PinnedProblem` per box count, the position screen as the group
+screen (so the enumeration walks only clash-free combinations), the attempt on a candidate, and
+the screen's proof that no strategy holds (the start breaks every face of a box).
 """
 
 from __future__ import annotations
@@ -28,7 +24,6 @@ import scipy.sparse as sp
 from coco_core.online.search import OnlineSettings
 from coco_core.online.solver import OnlineSolver
 from coco_core.status import INFEASIBLE, OPTIMAL
-
 from coco_core.systems.base import Groups, Param, SocBlock, StandardForm, System, Theta, Vectors, Verdict
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.pinned import PinnedProblem
@@ -184,7 +179,7 @@ class FreeFlyer(System):
         return None
 
     def answer_point(self, point, y) -> dict:
-        return {"x": point.x, "u": point.u, "y": y}
+        return {"x": point.x, "u": point.u, "y": y}  # point: the pinned solve's Solution
 
 
 def check_predictor_config(predictor, config: FreeFlyerConfig) -> None:
@@ -206,10 +201,10 @@ def check_predictor_config(predictor, config: FreeFlyerConfig) -> None:
         )
 
 
-def online_solver(predictor, config: FreeFlyerConfig, settings: OnlineSettings = OnlineSettings()) -> OnlineSolver:
+def online_solver(
+    predictor, config: FreeFlyerConfig, settings: OnlineSettings = OnlineSettings()
+) -> OnlineSolver:
     """The online solver of the free-flyer: any predictor (CoCo's per-obstacle ranker, or one
     giving whole assignments) on scenes of ``config`` with any number of boxes. The
     predictor's config must match ``config`` (ValueError otherwise)."""
-    if not isinstance(config, FreeFlyerConfig):
-        raise TypeError(f"config must be a FreeFlyerConfig, got {type(config).__name__}")
     return OnlineSolver(FreeFlyer(config), predictor, settings)

@@ -26,11 +26,11 @@ from coco_core.online.candidates import GroupCandidates, screen_classes
 from coco_core.online.search import OnlineSettings
 from coco_core.status import OPTIMAL
 from coco_core.systems.free_flyer.micp import solve_micp
-from coco_core.systems.free_flyer.system import online_solver
 from coco_core.systems.free_flyer.pinned import PinnedProblem
 from coco_core.systems.free_flyer.problem import FACE_AXIS, FACE_SIGN, Scene
 from coco_core.systems.free_flyer.render import render_queries
 from coco_core.systems.free_flyer.strategies import strategy_masks
+from coco_core.systems.free_flyer.system import online_solver
 from coco_core.systems.free_flyer.verify import verify
 
 #: the four faces of a box in the formulation's order: the knot left of x_min, right of

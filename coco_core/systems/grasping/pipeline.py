@@ -33,9 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from coco_core.generic.evaluate import timed_answers
-from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.generic.predictors import Constant, Knn, Regression, ValueRanked, load_ranker
 from coco_core.generic.strategies import StrategyDictionary
+from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.status import FEASIBLE
 from coco_core.systems.grasping import learn
 from coco_core.systems.grasping import model as M
