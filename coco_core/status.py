@@ -26,5 +26,13 @@ ERROR = "error"
 #: every status any solver in coco answers
 STATUSES = (OPTIMAL, FEASIBLE, INFEASIBLE, NO_CANDIDATE, TIME_LIMIT, ERROR)
 
-#: a verified answer of cost J counts as globally optimal when J <= (1 + OPTIMAL_RTOL) J*
+#: a verified answer of cost J counts as globally optimal when J <= J* + OPTIMAL_RTOL |J*|
+#: (+ OPTIMAL_ATOL, so that a J* of 0 is met by rounding-level costs): :func:`near_optimal`
 OPTIMAL_RTOL = 1e-3
+OPTIMAL_ATOL = 1e-9
+
+
+def near_optimal(cost, reference):
+    """Whether a cost (scalar or array; NaN: no answer) is within the optimality tolerance of
+    the reference optimum J*, the one test every summary and benchmark applies."""
+    return cost <= reference + OPTIMAL_RTOL * abs(reference) + OPTIMAL_ATOL

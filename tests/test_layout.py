@@ -26,7 +26,7 @@ GENERIC = (
     "checks",
     "files",
 )
-GENERIC += ("progress", "threads", "layout")
+GENERIC += ("progress", "threads", "layout", "evaluate")
 #: documented public faces at the root that may serve one system (README: `from coco_core import
 #: FreeFlyerConfig, Scene`, `from coco_core.control import Controller`, `python -m coco_core solve`,
 #: whose default system is the free-flyer)

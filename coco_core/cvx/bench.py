@@ -3,13 +3,13 @@ on held-out θ, one thread, the two alternating problem by problem in one proces
 
 The ground truth J* of each θ comes from the dataset store (SCIP at the ground-truth gap,
 labelled once, resumable); the timed SCIP is the same model solved again inside the loop.
-Rows and summary are the generic evaluation's (:mod:`coco_core.generic.evaluate`): feasible
-is verified and in the budget, optimal is also J <= (1 + OPTIMAL_RTOL) J*.
+Rows and summary are the generic evaluation's (:mod:`coco_core.generic.evaluate`, on the one
+harness :mod:`coco_core.evaluate`): feasible is verified and in the budget, optimal is also
+within the one tolerance of J* (:func:`coco_core.status.near_optimal`).
 """
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -40,39 +40,33 @@ def label(coco, thetas: list[dict], data: Path, workers: int = 1) -> pd.DataFram
 
 def run(coco, test, budget: float, max_solves: int | None, n_scip: int, settings: dict | None = None):
     """Per problem of ``test`` (the optimal rows of a labelled split,
-    :class:`~coco_core.generic.dataset.Problems`): CoCo's answer and wall time; SCIP's wall
-    time on the first ``n_scip`` (``settings``: more online settings, see
-    :meth:`coco_core.cvx.coco.CoCo.solver`)."""
+    :class:`~coco_core.generic.dataset.Problems`), on the harness (:mod:`coco_core.evaluate`):
+    CoCo's answer and wall time; SCIP's wall time on the first ``n_scip``, right after
+    (``settings``: more online settings, see :meth:`coco_core.cvx.coco.CoCo.solver`)."""
+    from coco_core.evaluate import Answer, Run
     from coco_core.generic.dataset import GROUND_TRUTH
     from coco_core.generic.micp import solve_micp
 
     settings = settings or {}
-    rows = []
-    coco.solve(test.theta_at(0), budget=budget, max_solves=max_solves, **settings)  # first call, untimed
-    for k in range(len(test)):
-        th = test.theta_at(k)
+
+    def solve(th) -> tuple:
         t0 = time.perf_counter()
         r = coco.solve(th, budget=budget, max_solves=max_solves, **settings)
-        wall = time.perf_counter() - t0
-        row = {
-            "method": "coco",
-            "problem": int(test.index[k]),
-            "status": r.status,
-            "feasible": r.status == "feasible",
-            "late": r.late,
-            "cost": r.value,
-            "time_s": wall,
-            "n_solves": r.n_solves,
-            "scip_s": np.nan,
-        }
+        return r, time.perf_counter() - t0
+
+    def read(answer) -> Answer:  # the front door's record, timed from outside
+        r, wall = answer
+        return Answer(r.status, r.status == "feasible", r.late, r.value, wall, r.n_solves)
+
+    def row(k: int, th, raw, a: Answer) -> dict:
+        out = {"problem": int(test.index[k]), **a.columns(), "scip_s": np.nan}
         if k < n_scip:
             t0 = time.perf_counter()
             solve_micp(coco.system, th, GROUND_TRUTH)
-            row["scip_s"] = time.perf_counter() - t0
-        rows.append(row)
-        if (k + 1) % 200 == 0:
-            print(f"[bench] {k + 1}/{len(test)}", file=sys.stderr, flush=True)
-    return pd.DataFrame(rows)
+            out["scip_s"] = time.perf_counter() - t0
+        return out
+
+    return Run(test.theta_at, row, read).method("coco", solve, len(test))
 
 
 def summarize(per: pd.DataFrame, test, budget: float) -> dict:

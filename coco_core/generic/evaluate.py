@@ -1,4 +1,5 @@
-"""Evaluation of every method on a dataset's test split, for any system.
+"""Evaluation of every method on a dataset's test split, for any system (on the one harness,
+:mod:`coco_core.evaluate`).
 
 ``python -m coco_core.generic.evaluate --data data/cartpole --models models/cartpole
 --out results/cartpole`` writes ``summary.csv`` (one row per method) and
@@ -7,9 +8,10 @@ verified feasible by the system's checker (never a solver's status alone), its c
 the ground truth J*, the end-to-end wall time and the number of convex solves.
 
 Columns of the summary: ``feasible_pct`` = verified feasible within the cap (``--cap-ms``;
-a late answer counts as a failure), ``optimal_pct_of_feasible`` = of those, J <= J*(1 +
-1e-3), ``mean_cost_ratio`` J / J* over the feasible, ``median_ms``/``p99_ms`` of the wall
-time over all problems, ``mean_solves``. SCIP capped runs SCIP with the cap as its
+a late answer counts as a failure), ``optimal_pct_of_feasible`` = of those, within the one
+optimality tolerance of J* (:func:`coco_core.status.near_optimal`), ``mean_cost_ratio``
+J / J* over the feasible, ``median_ms``/``p99_ms`` of the wall time over all problems,
+``mean_solves``. SCIP capped runs SCIP with the cap as its
 end-to-end deadline (model building included) and counts its verified incumbent (also at
 the ``--scip-caps-ms``, e.g. the 28.7 ms of the authors' capped Mosek); ``scip`` is the
 ground truth itself with the times recorded when the dataset was made, ``scip_uncapped``
@@ -19,7 +21,7 @@ the same solver re-timed in this run on the first ``--n-scip`` problems.
 from __future__ import annotations
 
 import argparse
-import itertools
+import dataclasses
 import json
 import sys
 import time
@@ -28,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from coco_core.evaluate import Answer, Run, cost_stats, online_answer, time_stats, within
 from coco_core.generic.dataset import GROUND_TRUTH, Problems, load_problems
 from coco_core.generic.micp import solve_micp
 from coco_core.generic.predictors import load_ranker
@@ -38,70 +41,50 @@ from coco_core.systems.base import System
 METHODS = ("coco_plus", "coco", "groups", "regression", "knn")
 
 
-def timed_answers(solver: OnlineSolver, thetas, repeats: int = 1):
-    """The answer to each θ in turn, after one untimed solve of the first (first-call costs
-    stay out of the times); with ``repeats`` > 1, the fastest of that many solves (they give
-    the same answer, only the time varies)."""
-    thetas = iter(thetas)
-    first = next(thetas, None)
-    if first is None:
-        return
-    solver.warm_up(first)
-    for theta in itertools.chain([first], thetas):
-        yield min((solver.solve(theta) for _ in range(repeats)), key=lambda a: a.time_total)
+def harness(system: System, test: Problems, progress: bool = True, repeats: int = 1) -> Run:
+    """The harness over a labelled split of any system: its θ, its rows, its verifier."""
+
+    def row(i: int, theta, raw, a: Answer) -> dict:
+        return {"problem": int(test.index[i]), **a.columns()}
+
+    def accepted(theta, r) -> bool:
+        return system.verify(theta, r.z, r.y).ok
+
+    return Run(test.theta_at, row, online_answer, accepted, repeats, progress)
 
 
 def run_online(
     name: str, solver: OnlineSolver, test: Problems, n: int, progress: bool = True
 ) -> pd.DataFrame:
-    rows, last = [], time.monotonic()
-    for i, a in enumerate(timed_answers(solver, (test.theta_at(i) for i in range(n)))):
-        rows.append(
-            {
-                "method": name,
-                "problem": int(test.index[i]),
-                "status": a.status,
-                "feasible": a.feasible,
-                "late": a.late,
-                "cost": a.cost,
-                "time_s": a.time_total,
-                "n_solves": a.n_solves,
-            }
+    """Per-problem rows of one online solver on the first ``n`` test problems."""
+    return harness(solver.system, test, progress).method(name, solver.solve, n)
+
+
+class ScipCapped:
+    """SCIP with ``cap`` seconds end to end (model building included), its incumbent checked by
+    the verifier inside the timed call; ``cap = inf``: uncapped, timed in this run (the ``scip``
+    row's re-measure). Answers the harness's :class:`~coco_core.evaluate.Answer`."""
+
+    def __init__(self, system: System, cap: float):
+        self.system, self.cap = system, cap
+
+    def solve(self, theta) -> Answer:
+        t0 = time.perf_counter()
+        r = solve_micp(
+            self.system, theta, GROUND_TRUTH, deadline=t0 + self.cap if np.isfinite(self.cap) else None
         )
-        if progress and time.monotonic() - last > 30:
-            last = time.monotonic()
-            print(f"[{name}] {i + 1}/{n}", file=sys.stderr, flush=True)
-    return pd.DataFrame(rows)
+        ok = r.z is not None and self.system.verify(theta, r.z, r.y).ok
+        elapsed = time.perf_counter() - t0
+        cost = r.cost if ok else np.nan
+        return Answer(r.status, ok, elapsed > self.cap * 1.05, cost, elapsed, 0)
 
 
 def run_scip_capped(
     system: System, test: Problems, n: int, cap: float, progress: bool = True, name: str = "scip_capped"
 ) -> pd.DataFrame:
-    """SCIP with ``cap`` seconds end to end (model building included); its verified incumbent
-    counts. ``cap = inf``: uncapped, timed in this run (the ``scip`` row's re-measure)."""
-    rows, last = [], time.monotonic()
-    for i in range(n):
-        theta = test.theta_at(i)
-        t0 = time.perf_counter()
-        r = solve_micp(system, theta, GROUND_TRUTH, deadline=t0 + cap if np.isfinite(cap) else None)
-        ok = r.z is not None and system.verify(theta, r.z, r.y).ok
-        elapsed = time.perf_counter() - t0
-        rows.append(
-            {
-                "method": name,
-                "problem": int(test.index[i]),
-                "status": r.status,
-                "feasible": ok,
-                "late": elapsed > cap * 1.05,
-                "cost": r.cost if ok else np.nan,
-                "time_s": elapsed,
-                "n_solves": 0,
-            }
-        )
-        if progress and time.monotonic() - last > 30:
-            last = time.monotonic()
-            print(f"[{name}] {i + 1}/{n}", file=sys.stderr, flush=True)
-    return pd.DataFrame(rows)
+    """SCIP capped (:class:`ScipCapped`) on the first ``n`` test problems, no warm-up."""
+    run = dataclasses.replace(harness(system, test, progress), read=lambda a: a)
+    return run.method(name, ScipCapped(system, cap).solve, n, warm_up=False)
 
 
 def scip_uncapped(test: Problems, n: int) -> pd.DataFrame:
@@ -120,7 +103,9 @@ def scip_uncapped(test: Problems, n: int) -> pd.DataFrame:
 
 
 def summarize(df: pd.DataFrame, test: Problems, cap: float, caps: dict | None = None) -> pd.DataFrame:
-    """One row per method; ``caps`` maps the SCIP capped rows to their caps (default ``cap``)."""
+    """One row per method; ``caps`` maps the SCIP capped rows to their caps (default ``cap``).
+    An answer counts when verified and within its budget; the optimal share and the cost ratio
+    are of those."""
     caps = caps or {}
     jstar = pd.Series(test.cost, index=test.index)
     out = []
@@ -128,22 +113,19 @@ def summarize(df: pd.DataFrame, test: Problems, cap: float, caps: dict | None = 
         js = jstar.loc[g["problem"]].to_numpy()
         ok = g["feasible"].to_numpy() & ~g["late"].to_numpy()
         if name.startswith("scip_capped"):
-            ok &= g["time_s"].to_numpy() <= caps.get(name, cap) * 1.05
+            ok &= within(g["time_s"], caps.get(name, cap), slack=1.05)
         elif not name.startswith("scip"):
-            ok &= g["time_s"].to_numpy() <= cap
-        cost = g["cost"].to_numpy()
-        ratio = cost[ok] / js[ok]
-        opt = cost[ok] <= js[ok] * (1 + OPTIMAL_RTOL) + 1e-9
-        t = g["time_s"].to_numpy() * 1e3
+            ok &= within(g["time_s"], cap)
+        costs, times = cost_stats(g["cost"], js, ok), time_stats(g["time_s"])
         out.append(
             {
                 "method": name,
                 "n": len(g),
                 "feasible_pct": 100 * ok.mean(),
-                "optimal_pct_of_feasible": 100 * opt.mean() if ok.any() else np.nan,
-                "mean_cost_ratio": ratio.mean() if ok.any() else np.nan,
-                "median_ms": float(np.median(t)),
-                "p99_ms": float(np.percentile(t, 99)),
+                "optimal_pct_of_feasible": 100 * costs["optimal_share"],
+                "mean_cost_ratio": costs["ratio_mean"],
+                "median_ms": times["median_ms"],
+                "p99_ms": times["p99_ms"],
                 "mean_solves": g["n_solves"].mean(),
             }
         )

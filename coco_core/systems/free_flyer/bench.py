@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from coco_core.status import INFEASIBLE, NO_CANDIDATE, OPTIMAL_RTOL
+from coco_core.status import INFEASIBLE, NO_CANDIDATE, near_optimal
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.pinned import PinnedProblem
@@ -558,7 +558,6 @@ def online_table(rows: pd.DataFrame, n: int) -> pd.DataFrame:
     rows = rows[rows["i"] < n]
     feas = rows["coco_feasible"].astype(bool)
     both = feas & rows["scip_optimal"].astype(bool)
-    gap = (rows["coco_cost"] - rows["scip_cost"]) / rows["scip_cost"].abs().clip(lower=1.0)
     g_ok = rows["gurobi_status"].eq("optimal") & rows["gurobi_verified"].astype(bool)
     g_rel = (rows["gurobi_cost"] - rows["label_cost"]) / rows["label_cost"].abs().clip(lower=1.0)
     cli_ok = rows["cli_status"].isin(["feasible", "optimal"])
@@ -594,7 +593,9 @@ def online_table(rows: pd.DataFrame, n: int) -> pd.DataFrame:
             "median_over_coco": float(np.median(ms) / np.median(b)),
             "p99_over_coco": float(np.percentile(ms, 99) / np.percentile(b, 99)),
             "against": "CoCo hot loop, " + ("wall time" if against == "hot" else "time_total"),
-            "optimal_share_of_feasible": float((gap[both] <= OPTIMAL_RTOL).mean())
+            "optimal_share_of_feasible": float(
+                near_optimal(rows["coco_cost"], rows["scip_cost"])[both].mean()
+            )
             if name.startswith("CoCo (hot")
             else np.nan,
             "same_answer_as_hot": np.nan,

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from coco_core.evaluate import cost_stats, within
 from coco_core.status import OPTIMAL_RTOL
 from coco_core.systems.free_flyer.evaluate import run_method, summarize
 
@@ -159,19 +160,17 @@ def loop_row(model: Model, set_name: str, steps: pd.DataFrame, xg_of: dict, conf
 def by_overlap(df: pd.DataFrame) -> list[dict]:
     rows = []
     for has, g in df.groupby(df["overlap_pairs"] > 0):
-        feas = g[g["feasible"]]
-        ratio = feas["cost"] / feas["cost_opt"]
+        feasible = g["feasible"].to_numpy(bool)
+        costs = cost_stats(g["cost"], g["cost_opt"], feasible)
         rows.append(
             {
                 "model": g["method"].iloc[0],
                 "test_set": g["test_set"].iloc[0],
                 "overlapping_pair": bool(has),
                 "n": len(g),
-                "feasible_within_cap": float((g["feasible"] & (g["time_total"] <= CAP)).mean()),
-                "optimal_share_of_feasible": float((ratio <= 1 + OPTIMAL_RTOL).mean())
-                if len(feas)
-                else np.nan,
-                "cost_ratio_mean": float(ratio.mean()) if len(feas) else np.nan,
+                "feasible_within_cap": float((feasible & within(g["time_total"], CAP)).mean()),
+                "optimal_share_of_feasible": costs["optimal_share"],
+                "cost_ratio_mean": costs["ratio_mean"],
             }
         )
     return rows

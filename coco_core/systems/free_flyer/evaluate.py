@@ -1,4 +1,5 @@
-"""The side-by-side comparison of the paper's Figure 2, on one harness.
+"""The side-by-side comparison of the paper's Figure 2 (and Figure 3's cells), on the one
+evaluation harness (:mod:`coco_core.evaluate`): what the free-flyer declares to it.
 
 Every method maps a scene to an :class:`~coco_core.online.solver.OnlineResult`; its
 trajectory counts as feasible only when the independent verifier accepts it. Times are
@@ -20,17 +21,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from coco_core.evaluate import Run, cost_stats, online_answer, time_stats, within
 from coco_core.online.search import OnlineSettings
 from coco_core.online.solver import OnlineResult
-from coco_core.status import OPTIMAL_RTOL
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.problem import Scene, Structure
 from coco_core.systems.free_flyer.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.systems.free_flyer.system import online_solver
 from coco_core.systems.free_flyer.verify import verify
-
-#: A feasible solution counts as globally optimal within this relative cost.
 
 
 class ScipCapped:
@@ -79,62 +78,62 @@ class ScipCapped:
         )
 
 
+def harness(test, progress: bool = True) -> Run:
+    """The harness over a free-flyer test split: its scenes, its rows (J* from the dataset, the
+    paper's time accounting), the independent verifier."""
+
+    def row(i: int, scene: Scene, r: OnlineResult, a) -> dict:
+        return {
+            "index": int(test.index[i]),
+            "n_obstacles": scene.n_obstacles,
+            "status": r.status,
+            "feasible": r.feasible,
+            "late": r.late,
+            "cost": r.cost,
+            "cost_opt": float(test.cost[i]),
+            "n_solves": r.n_solves,
+            "n_screened": r.n_screened,
+            "time_total": r.time_total,
+            "time_render": r.time_render,
+            "time_network": r.time_network,
+            "time_solves": r.time_solves,
+            "time_verify": r.time_verify,
+            "solver_time": r.solver_time + r.time_network + r.time_render,
+        }
+
+    def accepted(scene: Scene, r: OnlineResult) -> bool:
+        return not verify(test.config, scene, r.x, r.u)
+
+    return Run(test.scene, row, online_answer, accepted, progress=progress)
+
+
 def run_method(name: str, method, test, n: int | None = None, progress: bool = True) -> pd.DataFrame:
     """Per-problem records of one method on the first n test problems."""
-    from coco_core.progress import progress as show
-
     n = len(test) if n is None else min(n, len(test))
-    if n:
-        method.solve(test.scene(0))  # warm-up: allocations and first-call costs stay out of timings
-    rows = []
-    for i in show(range(n), desc=name, disable=not progress, mininterval=1.0):
-        scene = test.scene(i)
-        r = method.solve(scene)
-        rows.append(
-            {
-                "method": name,
-                "index": int(test.index[i]),
-                "n_obstacles": scene.n_obstacles,
-                "status": r.status,
-                "feasible": r.feasible,
-                "late": r.late,
-                "cost": r.cost,
-                "cost_opt": float(test.cost[i]),
-                "n_solves": r.n_solves,
-                "n_screened": r.n_screened,
-                "time_total": r.time_total,
-                "time_render": r.time_render,
-                "time_network": r.time_network,
-                "time_solves": r.time_solves,
-                "time_verify": r.time_verify,
-                "solver_time": r.solver_time + r.time_network + r.time_render,
-            }
-        )
-    return pd.DataFrame(rows)
+    return harness(test, progress).method(name, method.solve, n)
 
 
 def summarize(df: pd.DataFrame, cap: float = 0.010) -> pd.DataFrame:
-    """One row per method: the paper's metrics, end-to-end and as the paper accounted time."""
+    """One row per method: the paper's metrics, end-to-end and as the paper accounted time;
+    the optimal share and cost ratios over every verified answer, in the budget or not."""
     out = []
     for name, g in df.groupby("method", sort=False):
-        feas = g[g["feasible"]]
-        ratio = feas["cost"] / feas["cost_opt"]
-        ms = g["time_total"] * 1e3
+        feasible = g["feasible"].to_numpy(bool)
+        costs = cost_stats(g["cost"], g["cost_opt"], feasible)
+        times = time_stats(g["time_total"])
         out.append(
             {
                 "method": name,
                 "n": len(g),
-                "feasible": g["feasible"].mean(),
-                "feasible_within_cap": (g["feasible"] & (g["time_total"] <= cap)).mean(),
-                "feasible_within_cap_solver_time": (g["feasible"] & (g["solver_time"] <= cap)).mean(),
-                "optimal_share_of_feasible": float((ratio <= 1 + OPTIMAL_RTOL).mean())
-                if len(feas)
-                else np.nan,
-                "cost_ratio_mean": float(ratio.mean()) if len(feas) else np.nan,
-                "cost_ratio_p90": float(ratio.quantile(0.9)) if len(feas) else np.nan,
-                "time_median_ms": float(ms.median()),
-                "time_p90_ms": float(ms.quantile(0.9)),
-                "time_p99_ms": float(ms.quantile(0.99)),
+                "feasible": feasible.mean(),
+                "feasible_within_cap": (feasible & within(g["time_total"], cap)).mean(),
+                "feasible_within_cap_solver_time": (feasible & within(g["solver_time"], cap)).mean(),
+                "optimal_share_of_feasible": costs["optimal_share"],
+                "cost_ratio_mean": costs["ratio_mean"],
+                "cost_ratio_p90": costs["ratio_p90"],
+                "time_median_ms": times["median_ms"],
+                "time_p90_ms": times["p90_ms"],
+                "time_p99_ms": times["p99_ms"],
                 "solver_time_median_ms": float(g["solver_time"].median() * 1e3),
                 "render_median_ms": float(g["time_render"].median() * 1e3),
                 "network_median_ms": float(g["time_network"].median() * 1e3),
@@ -320,19 +319,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"{args.tag}_per_problem.parquet"
     n = len(test) if args.n is None else min(args.n, len(test))
-    frames = []
-    if args.resume and path.exists():
-        old = pd.read_parquet(path)
-        done = old.groupby("method")["index"].count()
-        keep = [m for m in done.index if done[m] == n]
-        frames.append(old[old["method"].isin(keep)])
-        print(f"resuming: kept {keep}", file=sys.stderr)
-        methods = {k: v for k, v in methods.items() if k not in keep}
-    for name, method in methods.items():
-        frames.append(run_method(name, method, test, n))
-        df = pd.concat(frames, ignore_index=True)
-        df.to_parquet(path)  # each finished method survives a kill
-    df = pd.concat(frames, ignore_index=True)
+    solves = {name: method.solve for name, method in methods.items()}
+    df = harness(test).methods(solves, n, path, args.resume)
     summary = summarize(df, settings.time_budget)
     summary.to_csv(args.out / f"{args.tag}_summary.csv", index=False)
     meta = {

@@ -22,7 +22,7 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from coco_core.status import OPTIMAL_RTOL
+from coco_core.status import near_optimal
 from coco_core.systems.grasping.config import GraspConfig
 from coco_core.systems.grasping.geometry import Geometry, build_geometry
 
@@ -405,6 +405,7 @@ def quality_ratio(quality: float, optimum: float) -> float:
     return quality / optimum
 
 
-def success(quality: float, optimum: float, rel: float = OPTIMAL_RTOL) -> bool:
-    """The benchmark's criterion: quality >= (1 - rel) optimum."""
-    return quality >= (1.0 - rel) * optimum - 1e-12 if math.isfinite(quality) else False
+def success(quality: float, optimum: float) -> bool:
+    """The benchmark's criterion: the quality (a maximum, so its cost is -quality) within the
+    one optimality tolerance of the optimum."""
+    return math.isfinite(quality) and bool(near_optimal(-quality, -optimum))

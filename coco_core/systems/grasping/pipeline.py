@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coco_core.generic.evaluate import timed_answers
+from coco_core.evaluate import Run, online_answer
 from coco_core.generic.predictors import Constant, Knn, Regression, ValueRanked, load_ranker
 from coco_core.generic.strategies import StrategyDictionary
 from coco_core.online.solver import OnlineSolver, settings_for
@@ -358,6 +358,34 @@ EVAL_FIELDS = [
 ]
 
 
+def harness(solver: OnlineSolver, thetas: list, optimum, repeats: int = 1) -> Run:
+    """The harness over one distribution's test split for one method: the verified quality
+    against the table's optimum, the contacts (the regression's most likely first)."""
+    system = solver.system
+
+    def row(i: int, theta, a, answer) -> dict:
+        r = answer_row(system, a)
+        ok, q, opt = r["status"] == FEASIBLE, r["quality"], float(optimum[i])
+        if ok and isinstance(solver.ranker, Regression):  # listed most likely first
+            r["contacts"] = " ".join(map(str, _by_score(solver.ranker, system, theta, a.y)))
+        return {
+            "i": i,
+            "status": r["status"],
+            "quality": q,
+            "optimum": opt,
+            "ratio": M.quality_ratio(q, opt) if ok else 0.0,
+            "success": ok and M.success(q, opt),
+            "time_s": r["time_s"],
+            "contacts": r["contacts"],
+            "reason": r["reason"],
+        }
+
+    def accepted(theta, r) -> bool:
+        return system.verify(theta, r.z, r.y).ok
+
+    return Run(thetas.__getitem__, row, online_answer, accepted, repeats, progress=False)
+
+
 def evaluate(data: Path = DATA, results: Path = RESULTS, repeats: int = 1) -> None:
     """Every method on every test problem; per-problem rows, verified answers only count."""
     results.mkdir(parents=True, exist_ok=True)
@@ -366,28 +394,9 @@ def evaluate(data: Path = DATA, results: Path = RESULTS, repeats: int = 1) -> No
         ms = solvers(dist, data)
         rows = []
         for name, solver in ms.items():
-            system = solver.system
-            thetas = [system.check_theta({"w": w}) for w in te["w"]]
+            thetas = [solver.system.check_theta({"w": w}) for w in te["w"]]
             t0 = time.perf_counter()
-            for i, (a, opt) in enumerate(zip(timed_answers(solver, thetas, repeats), te["optimum"])):
-                r = answer_row(system, a)
-                ok, q = r["status"] == FEASIBLE, r["quality"]
-                if ok and isinstance(solver.ranker, Regression):  # listed most likely first
-                    r["contacts"] = " ".join(map(str, _by_score(solver.ranker, system, thetas[i], a.y)))
-                rows.append(
-                    {
-                        "method": name,
-                        "i": i,
-                        "status": r["status"],
-                        "quality": q,
-                        "optimum": float(opt),
-                        "ratio": M.quality_ratio(q, float(opt)) if ok else 0.0,
-                        "success": ok and M.success(q, float(opt)),
-                        "time_s": r["time_s"],
-                        "contacts": r["contacts"],
-                        "reason": r["reason"],
-                    }
-                )
+            rows += harness(solver, thetas, te["optimum"], repeats).rows(name, solver.solve, len(thetas))
             log(f"evaluate {dist}: {name} on {len(te['w'])} problems in {time.perf_counter() - t0:.1f} s")
         with (results / f"per_problem_{dist}.csv").open("w", newline="") as fh:
             wr = csv.DictWriter(fh, EVAL_FIELDS)
