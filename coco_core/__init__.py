@@ -9,7 +9,11 @@ What each folder and root module is:
   datasets, training, evaluation, controller internals, closed loop, DAgger, coverage,
   figures and benchmarks), ``cartpole/``, ``grasping/`` and ``example/`` (the smallest one).
 - :mod:`coco_core.generic`: CoCo for any system on the interface: SCIP on the standard form,
-  the pinned convex problem, strategies, rankers, dataset store, online solver, evaluation.
+  the pinned convex problem, strategies, rankers, the θ-row dataset codec, online solver,
+  evaluation.
+- :mod:`coco_core.store`: the one dataset store (parquet shards with sha256 in a manifest, a
+  journal to resume from, one writer's lock, local or dask executors); each system declares
+  its row codec.
 - :mod:`coco_core.cvx`: the front door for a problem stated in cvxpy (``CoCo(problem)``,
   ``.train(thetas)``, ``.solve(θ)``): the problem compiled once into the standard form, a
   verifier that evaluates the user's own constraints with cvxpy.
@@ -17,7 +21,8 @@ What each folder and root module is:
   kind registry, the training loop, numpy inference).
 - :mod:`coco_core.native`: compiled pieces of the online path, each with a numpy fallback.
 - ``status`` (the one status vocabulary and optimality tolerance), ``solvers`` (solver
-  settings), ``checks``, ``files``, ``progress``, ``threads``, ``layout``: small shared helpers.
+  settings and ``Solution``, the record every solve answers), ``checks``, ``files``,
+  ``progress``, ``threads``, ``layout``: small shared helpers.
 - ``control`` (the controller's public face: ``from coco_core.control import Controller``),
   ``__main__`` (``python -m coco_core solve``), ``report`` (the notebooks' tooling) and
   ``htmlcheck`` (the HTML pages' check) sit on top.
@@ -25,9 +30,9 @@ What each folder and root module is:
 Generic layers never import a system; systems are found through the registry.
 """
 
+from coco_core.solvers import Solution
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.problem import Formulation, Scene
-from coco_core.systems.free_flyer.solution import Solution
 
 __version__ = "0.1.0"
 __all__ = ["CoCo", "CoCoResult", "FreeFlyerConfig", "Formulation", "Scene", "Solution", "__version__"]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import fcntl
 import hashlib
 import os
@@ -84,13 +83,3 @@ def acquire_writer_lock(root: str | Path):
 def release_writer_lock(f) -> None:
     fcntl.flock(f.fileno(), fcntl.LOCK_UN)
     f.close()
-
-
-@contextlib.contextmanager
-def writer_lock(root: str | Path):
-    """:func:`acquire_writer_lock` for the duration of a ``with`` block."""
-    f = acquire_writer_lock(root)
-    try:
-        yield
-    finally:
-        release_writer_lock(f)

@@ -1,4 +1,5 @@
-"""Solver settings every system shares: SCIP for ground truth, Clarabel for the convex solves.
+"""Solver settings every system shares (SCIP for ground truth, Clarabel for the convex solves)
+and the one record a solve answers, :class:`Solution`.
 
 One thread each: parallelise across processes, never inside a solver: SCIP's own concurrent
 solve (``solveConcurrent``) crashes, and a worker process that dies does not take the job with it.
@@ -6,9 +7,13 @@ solve (``solveConcurrent``) crashes, and a worker process that dies does not tak
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import time
+from dataclasses import asdict, dataclass, field
 
 import clarabel
+import numpy as np
+
+from coco_core.status import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT
 
 #: Clarabel's statuses that return a usable optimum, and those that prove the problem infeasible
 CLARABEL_SOLVED = frozenset({clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved})
@@ -75,3 +80,62 @@ class ClarabelSettings:
         s.iterative_refinement_enable = self.iterative_refinement
         s.max_threads = 1
         return s
+
+
+@dataclass(frozen=True, eq=False)
+class Solution:
+    """One solver call's answer, for every system: SCIP on the MICP, or a convex solve.
+
+    ``status``: one of :data:`coco_core.status.SOLUTION_STATUSES` (a time-limited solve keeps
+    its incumbent, if any). The point, None when none was found: ``z`` (continuous) and ``y``
+    (binaries), and ``x``/``u`` (states, inputs) for systems that name them. Times are wall
+    seconds (``build_time``: the model, before the solver call); ``info["error"]`` says why a
+    solve failed."""
+
+    status: str
+    cost: float = float("nan")
+    x: np.ndarray | None = None
+    u: np.ndarray | None = None
+    y: np.ndarray | None = None
+    solve_time: float = float("nan")
+    build_time: float = 0.0
+    nodes: int = 0
+    gap: float = float("nan")
+    info: dict = field(default_factory=dict)
+    z: np.ndarray | None = None
+
+    @property
+    def has_point(self) -> bool:
+        return self.x is not None or self.z is not None
+
+    @property
+    def optimal(self) -> bool:
+        return self.status == OPTIMAL
+
+    @property
+    def error(self) -> str | None:
+        return self.info.get("error")
+
+
+def solve_scip(model, z_vars: list, y_vars: list, t0: float, point) -> Solution:
+    """Run a built SCIP model (``t0``: when building began) and read its answer; ``point(z, y)``
+    gives the record's point fields (cost, z, y, ...) from the incumbent's values."""
+    t1 = time.perf_counter()
+    try:
+        model.optimize()
+    except Exception as exc:  # noqa: BLE001 - a status, never raised mid-dataset
+        return Solution(ERROR, build_time=t1 - t0, info={"error": repr(exc)})
+    t2 = time.perf_counter()
+    raw = model.getStatus()
+    common = dict(
+        solve_time=t2 - t1, build_time=t1 - t0, nodes=int(model.getNNodes()), info={"scip_status": raw}
+    )
+    if raw == "infeasible":
+        return Solution(INFEASIBLE, **common)
+    status = {"optimal": OPTIMAL, "gaplimit": OPTIMAL, "timelimit": TIME_LIMIT}.get(raw, ERROR)
+    if model.getNSols() == 0:
+        return Solution(TIME_LIMIT if status == TIME_LIMIT else ERROR, **common)
+    sol = model.getBestSol()
+    zv = np.array([sol[v] for v in z_vars])
+    yv = np.rint([sol[v] for v in y_vars]).astype(np.int8)
+    return Solution(status, gap=float(model.getGap()), **point(zv, yv), **common)

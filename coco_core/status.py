@@ -26,5 +26,8 @@ ERROR = "error"
 #: every status any solver in coco answers
 STATUSES = (OPTIMAL, FEASIBLE, INFEASIBLE, NO_CANDIDATE, TIME_LIMIT, ERROR)
 
+#: the statuses of one solver call (a convex solve's ``optimal`` is its own problem's optimum)
+SOLUTION_STATUSES = (OPTIMAL, INFEASIBLE, TIME_LIMIT, ERROR)
+
 #: a verified answer of cost J counts as globally optimal when J <= (1 + OPTIMAL_RTOL) J*
 OPTIMAL_RTOL = 1e-3

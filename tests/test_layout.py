@@ -25,6 +25,7 @@ GENERIC = (
     "solvers",
     "checks",
     "files",
+    "store",
 )
 GENERIC += ("progress", "threads", "layout")
 #: documented public faces at the root that may serve one system (README: `from coco_core import

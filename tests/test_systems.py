@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from coco_core.generic.dataset import generate, load_problems, load_split
+from coco_core.generic.dataset import generate, load_problems
 from coco_core.generic.micp import solve_micp
 from coco_core.generic.online import OnlineSettings, OnlineSolver
 from coco_core.generic.pinned import PinnedProblem, Relaxation
@@ -132,65 +132,6 @@ def test_example_end_to_end(tmp_path):
         evaluate(tmp_path / "d", tmp_path, tmp_path / "ev", 10, 1.0, ("coco",), scip_caps=(-1.0,))
     with pytest.raises(ValueError, match="--no-scip"):
         evaluate(tmp_path / "d", tmp_path, tmp_path / "ev", 10, 1.0, ("coco",), scip=False, scip_caps=(0.5,))
-
-
-def test_dataset_same_with_workers_and_resumed(tmp_path):
-    """Two worker processes, or a run cut by max_index and resumed, give the serial dataset:
-    the same rows (all but the solve times) in the same shards, ending at the same index."""
-    s = get_system("cartpole")
-
-    def rows(root):
-        df, _ = load_split(root, "test")
-        return df.drop(columns=["solve_time"]).to_json()
-
-    serial = generate(s, tmp_path / "a", "test", 5, seed=5, shard_size=8, progress=False)
-    assert serial["shards"][-1]["n"] < 8  # the target is met mid-shard: rows past it are cut
-    generate(s, tmp_path / "b", "test", 5, seed=5, shard_size=8, progress=False, workers=2)
-    generate(s, tmp_path / "c", "test", 5, seed=5, shard_size=8, progress=False, max_index=8)
-    done = generate(s, tmp_path / "c", "test", 5, seed=5, shard_size=8, progress=False, workers=2)
-    assert done["complete"] and done["n_optimal"] == 5
-    assert rows(tmp_path / "a") == rows(tmp_path / "b") == rows(tmp_path / "c")
-    # a journal left by a parallel run: out of order, holes before the cut, rows past it
-    last = len(serial["shards"]) - 1
-    more, _ = load_split(tmp_path / "a", "test")
-    generate(s, tmp_path / "e", "test", 9, seed=5, shard_size=8, progress=False)
-    extra, _ = load_split(tmp_path / "e", "test")
-    generate(s, tmp_path / "f", "test", 5, seed=5, shard_size=8, progress=False, max_index=8 * last)
-    first, cut = 8 * last, int(more["index"].max())
-    keep = [i for i in range(first, first + 8) if (i - first) % 2 == 1 or i > cut]
-    journal = tmp_path / "f" / f"test-{last:04d}.journal.jsonl"
-    recs = extra.set_index("index").loc[sorted(keep, reverse=True)].reset_index()
-    with open(journal, "w") as fh:
-        for r in recs.to_dict("records"):
-            r = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}
-            fh.write(
-                json.dumps({k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in r.items()})
-                + "\n"
-            )
-    generate(s, tmp_path / "f", "test", 5, seed=5, shard_size=8, progress=False, workers=2)
-    assert rows(tmp_path / "f") == rows(tmp_path / "a")
-    with pytest.raises(ValueError, match="workers"):
-        generate(s, tmp_path / "d", "test", 1, seed=5, workers=0)
-
-
-def test_dataset_has_one_writer(tmp_path):
-    """A second writer on the same folder is refused while the first holds it."""
-    from coco_core.files import acquire_writer_lock, release_writer_lock
-
-    s = get_system("example")
-    (tmp_path / "d").mkdir()
-    held = acquire_writer_lock(tmp_path / "d")
-    with pytest.raises(RuntimeError, match="being written by another `generate` run"):
-        generate(s, tmp_path / "d", "train", 5, seed=1, shard_size=50, progress=False)
-    release_writer_lock(held)
-    assert generate(s, tmp_path / "d", "train", 5, seed=1, shard_size=50, progress=False)["complete"]
-
-
-def test_dataset_refuses_another_seed(tmp_path):
-    s = get_system("example")
-    generate(s, tmp_path, "train", 3, seed=1, shard_size=10, progress=False)
-    with pytest.raises(ValueError, match="seed 1, not 2"):
-        generate(s, tmp_path, "train", 3, seed=2, shard_size=10, progress=False)
 
 
 # ---- the cart-pole

@@ -42,7 +42,7 @@ def test_the_trace_is_the_solvers_answer_and_the_strategy_is_consistent(committe
 
 def test_the_trace_refuses_a_problem_scip_cannot_solve(committed, monkeypatch):
     predictor, test = committed
-    from coco_core.systems.free_flyer.solution import Solution
+    from coco_core.solvers import Solution
 
     monkeypatch.setattr(walkthrough, "solve_micp", lambda config, scene: Solution("infeasible"))
     with pytest.raises(ValueError, match="infeasible"):

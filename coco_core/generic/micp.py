@@ -11,34 +11,17 @@ from __future__ import annotations
 import math
 import time
 import weakref
-from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 
-from coco_core.solvers import ScipSettings
+from coco_core.solvers import ScipSettings, Solution, solve_scip
 from coco_core.systems.base import StandardForm, System, Theta
 
 #: how the quadratic objective reaches SCIP (recorded in every dataset manifest)
 OBJECTIVE_FORM = "diagonal P: one epigraph per square term; otherwise one quadratic constraint"
 
 _ROWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
-@dataclass(frozen=True, eq=False)
-class MicpResult:
-    """SCIP's answer: ``status`` optimal (within the gap), infeasible, time_limit (with or
-    without an incumbent in z, y) or error (``info["error"]``)."""
-
-    status: str
-    cost: float = float("nan")
-    z: np.ndarray | None = None
-    y: np.ndarray | None = None
-    solve_time: float = float("nan")
-    build_time: float = 0.0
-    nodes: int = 0
-    gap: float = float("nan")
-    info: dict = field(default_factory=dict)
 
 
 def _rows(m: sp.csr_matrix) -> list[list[tuple[int, float]]]:
@@ -122,7 +105,7 @@ def build_scip(system: System, theta: Theta, settings: ScipSettings = ScipSettin
 
 def solve_micp(
     system: System, theta: Theta, settings: ScipSettings = ScipSettings(), deadline: float | None = None
-) -> MicpResult:
+) -> Solution:
     """Solve one problem to global optimality (within ``settings.gap``). ``deadline`` (a
     ``time.perf_counter()`` value) caps the whole call, model building included."""
     t0 = time.perf_counter()
@@ -131,26 +114,10 @@ def solve_micp(
         if deadline is not None:
             model.setParam("limits/time", max(min(settings.time_limit, deadline - time.perf_counter()), 1e-6))
     except Exception as exc:  # noqa: BLE001 - a status, never raised mid-dataset
-        return MicpResult("error", info={"error": repr(exc)})
-    t1 = time.perf_counter()
-    try:
-        model.optimize()
-    except Exception as exc:  # noqa: BLE001
-        return MicpResult("error", build_time=t1 - t0, info={"error": repr(exc)})
-    t2 = time.perf_counter()
-    raw = model.getStatus()
-    common = dict(
-        solve_time=t2 - t1, build_time=t1 - t0, nodes=int(model.getNNodes()), info={"scip_status": raw}
+        return Solution("error", info={"error": repr(exc)})
+    return solve_scip(
+        model, z, y, t0, lambda zv, yv: dict(cost=objective(system.form, v, zv, yv), z=zv, y=yv)
     )
-    if raw == "infeasible":
-        return MicpResult("infeasible", **common)
-    status = {"optimal": "optimal", "gaplimit": "optimal", "timelimit": "time_limit"}.get(raw, "error")
-    if model.getNSols() == 0:
-        return MicpResult("time_limit" if status == "time_limit" else "error", **common)
-    sol = model.getBestSol()
-    zv = np.array([sol[a] for a in z])
-    yv = np.rint([sol[a] for a in y]).astype(np.int8)
-    return MicpResult(status, objective(system.form, v, zv, yv), zv, yv, gap=float(model.getGap()), **common)
 
 
 def objective(form: StandardForm, v, z: np.ndarray, y: np.ndarray) -> float:

@@ -31,11 +31,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from coco_core.control import STATE_TOL
+from coco_core.files import sha256_file as _sha256
+from coco_core.status import ERROR, SOLUTION_STATUSES
+from coco_core.store.store import write_atomic as _write_atomic
 from coco_core.systems.free_flyer.data import SCHEMA, Profile, load_dataset, solver_info
-from coco_core.systems.free_flyer.data.store import _row, _sha256, _write_atomic
+from coco_core.systems.free_flyer.data.rows import row as _row
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.problem import Scene, Structure
-from coco_core.systems.free_flyer.solution import ERROR, SOLUTION_STATUSES
 
 GOAL_POS, GOAL_SPEED = 0.05, 0.02
 SHARD = 2000

@@ -20,12 +20,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from coco_core.status import OPTIMAL_RTOL
+from coco_core.status import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, OPTIMAL_RTOL, TIME_LIMIT
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.online import OnlineResult, OnlineSettings, OnlineSolver
 from coco_core.systems.free_flyer.problem import Scene, Structure
-from coco_core.systems.free_flyer.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.systems.free_flyer.verify import verify
 
 #: A feasible solution counts as globally optimal within this relative cost.

@@ -20,9 +20,10 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 import scipy.sparse as sp
 
+from coco_core.solvers import Solution
+from coco_core.status import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.problem import N_FACES, Formulation, Scene, Structure
-from coco_core.systems.free_flyer.solution import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT, Solution
 
 #: the version ``make gurobi`` installs (and the one the committed results were measured with)
 GUROBI_VERSION = "13.0.3"

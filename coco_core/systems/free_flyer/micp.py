@@ -15,10 +15,10 @@ import weakref
 import numpy as np
 import scipy.sparse as sp
 
-from coco_core.solvers import ScipSettings, set_limits  # noqa: F401 - re-exported
+from coco_core.solvers import ScipSettings, Solution, set_limits, solve_scip  # noqa: F401 - re-exported
+from coco_core.status import ERROR
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.problem import N_FACES, Formulation, Scene, Structure
-from coco_core.systems.free_flyer.solution import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT, Solution
 
 _ROWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
@@ -113,22 +113,10 @@ def solve_micp(
             model.setParam("limits/time", max(left, 1e-6))
     except Exception as exc:  # noqa: BLE001 - reported as a status, never raised mid-dataset
         return Solution(ERROR, info={"error": repr(exc)})
-    t1 = time.perf_counter()
-    try:
-        model.optimize()
-    except Exception as exc:  # noqa: BLE001
-        return Solution(ERROR, build_time=t1 - t0, info={"error": repr(exc)})
-    t2 = time.perf_counter()
-    raw = model.getStatus()
-    nodes = int(model.getNNodes())
-    common = dict(solve_time=t2 - t1, build_time=t1 - t0, nodes=nodes, info={"scip_status": raw})
-    if raw == "infeasible":
-        return Solution(INFEASIBLE, **common)
-    status = {"optimal": OPTIMAL, "gaplimit": OPTIMAL, "timelimit": TIME_LIMIT}.get(raw, ERROR)
-    if model.getNSols() == 0:
-        return Solution(TIME_LIMIT if status == TIME_LIMIT else ERROR, **common)
-    sol = model.getBestSol()
-    zv = np.array([sol[v] for v in z])
-    yv = np.rint([sol[v] for v in y]).astype(np.int8).reshape(scene.n_obstacles, config.n_steps, N_FACES)
-    x, u = form.layout.split(zv)
-    return Solution(status, cost=form.cost(zv), x=x, u=u, y=yv, gap=float(model.getGap()), **common)
+
+    def point(zv, yv):
+        x, u = form.layout.split(zv)
+        yv = yv.reshape(scene.n_obstacles, config.n_steps, N_FACES)
+        return dict(cost=form.cost(zv), x=x, u=u, y=yv, z=zv)
+
+    return solve_scip(model, z, y, t0, point)

@@ -40,7 +40,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from coco_core import native
-from coco_core.solvers import CLARABEL_INFEASIBLE, CLARABEL_SOLVED, ClarabelSettings
+from coco_core.solvers import CLARABEL_INFEASIBLE, CLARABEL_SOLVED, ClarabelSettings, Solution
+from coco_core.status import ERROR, INFEASIBLE, OPTIMAL
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.problem import (
     FACE_AXIS,
@@ -53,7 +54,6 @@ from coco_core.systems.free_flyer.problem import (
     dynamics,
     face_table,
 )
-from coco_core.systems.free_flyer.solution import ERROR, INFEASIBLE, OPTIMAL, Solution
 
 
 class _Conic:

@@ -29,14 +29,14 @@ from pathlib import Path
 import numpy as np
 
 from coco_core import reproduction as rep
-from coco_core.solvers import ScipSettings
+from coco_core.solvers import ScipSettings, Solution
+from coco_core.status import OPTIMAL
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.data import SPLITS, load_rows, read_manifest
 from coco_core.systems.free_flyer.micp import solve_micp
 from coco_core.systems.free_flyer.pinned import PinnedProblem
 from coco_core.systems.free_flyer.problem import Scene
 from coco_core.systems.free_flyer.sampler import SamplerConfig, sample_scene
-from coco_core.systems.free_flyer.solution import OPTIMAL, Solution
 from coco_core.systems.free_flyer.strategies import strategy_masks
 
 

@@ -12,13 +12,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pyarrow as pa
-import pyarrow.parquet as pq
 
+from coco_core.status import OPTIMAL
+from coco_core.store.store import read_manifest, read_shard
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.data.profiles import SPLITS
-from coco_core.systems.free_flyer.data.store import _sha256
 from coco_core.systems.free_flyer.problem import Scene
-from coco_core.systems.free_flyer.solution import OPTIMAL
 
 
 @dataclass
@@ -67,13 +66,6 @@ def concat_datasets(parts: list[Dataset]) -> Dataset:
     return Dataset(first.config, *(np.concatenate([getattr(d, f) for d in parts]) for f in fields))
 
 
-def read_manifest(root: Path) -> dict:
-    path = Path(root) / "manifest.json"
-    if not path.exists():
-        raise FileNotFoundError(f"{path} not found: generate the dataset first (make data)")
-    return json.loads(path.read_text())
-
-
 def fingerprint(root: Path, split: str = "train") -> str:
     """A short hash of what one split of a dataset holds (its shards' checksums and target)."""
     m = read_manifest(root)
@@ -90,12 +82,7 @@ def _shard_tables(root: Path, manifest: dict, split: str | None, verify: bool = 
     for e in manifest["shards"].values():
         if split is not None and e["split"] != split:
             continue
-        path = Path(root) / e["file"]
-        if not path.exists():
-            raise FileNotFoundError(f"{path}: shard listed in the manifest is missing")
-        if verify and _sha256(path) != e["sha256"]:
-            raise ValueError(f"{path}: sha256 does not match the manifest; the shard is corrupt or edited")
-        t = pq.read_table(path)
+        t = read_shard(root, e, verify)
         tables.append(t.append_column("split", pa.array([e["split"]] * len(t))))
     if not tables:
         raise ValueError(f"{root}: no shards for split {split!r}")

@@ -1,3 +1,5 @@
+"""The one dataset store (coco_core.store), through the free-flyer's codec and the θ-row codec."""
+
 import json
 import os
 import signal
@@ -11,7 +13,18 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
-from coco_core.systems.free_flyer.data import TIMING_COLUMNS, generate, load_dataset, load_rows, make_profile
+from coco_core.generic.dataset import generate as generate_theta
+from coco_core.generic.dataset import load_split
+from coco_core.store.executors import LocalExecutor
+from coco_core.systems import get_system
+from coco_core.systems.free_flyer.data import (
+    TIMING_COLUMNS,
+    FreeFlyerRows,
+    generate,
+    load_dataset,
+    load_rows,
+    make_profile,
+)
 from coco_core.systems.free_flyer.verify import is_feasible
 from tests.datasets import REFERENCE_PROFILE as PROFILE
 
@@ -52,16 +65,14 @@ def test_dataset_contents(reference):
 
 def _spy_spawns(monkeypatch) -> list:
     """The worker processes every LocalExecutor starts from now on."""
-    from coco_core.systems.free_flyer import data
-
-    spawned, real_spawn = [], data.LocalExecutor._spawn
+    spawned, real_spawn = [], LocalExecutor._spawn
 
     def spy(self):
         w = real_spawn(self)
         spawned.append(w["proc"])
         return w
 
-    monkeypatch.setattr(data.LocalExecutor, "_spawn", spy)
+    monkeypatch.setattr(LocalExecutor, "_spawn", spy)
     return spawned
 
 
@@ -77,10 +88,8 @@ def test_same_dataset_with_one_worker(reference, tmp_path, monkeypatch):
 def test_workers_are_kept_between_runs_only_when_none_holds_a_task(monkeypatch):
     """A finished run leaves its workers to the next; a run stopped with problems in flight
     ends them (their replies must not reach the next run); close() ends what is left."""
-    from coco_core.systems.free_flyer import data
-
     spawned = _spy_spawns(monkeypatch)
-    executor = data.LocalExecutor(PROFILE, workers=1, prefetch=2)
+    executor = LocalExecutor(FreeFlyerRows(PROFILE), workers=1, prefetch=2)
     first = list(executor.run(iter([("train", 0), ("train", 1)])))
     assert [r["index"] for _, r in first] == [0, 1] and len(spawned) == 1 and spawned[0].is_alive()
     rows = executor.run(iter([("test", 0), ("test", 1), ("test", 2)]))
@@ -166,10 +175,8 @@ def test_dead_worker_is_retried_then_recorded(reference, tmp_path, monkeypatch):
 def test_worker_found_dead_when_sending_is_retried(monkeypatch):
     """A worker can die between two replies; the next send then hits a broken pipe. That must
     count as a death (problem retried), not end the run."""
-    from coco_core.systems.free_flyer import data
-
     spawned = _spy_spawns(monkeypatch)
-    executor = data.LocalExecutor(PROFILE, workers=1, prefetch=1)
+    executor = LocalExecutor(FreeFlyerRows(PROFILE), workers=1, prefetch=1)
     tasks = [("train", i) for i in range(3)]
     rows = executor.run(iter(tasks))
     first = next(rows)
@@ -307,3 +314,65 @@ def test_audit_warns_on_an_unfinished_dataset(reference, tmp_path):
     with pytest.warns(UserWarning, match="unfinished"):
         report = audit(root, sample=2, progress=False)
     assert report["complete"] is False
+
+
+# ---- the θ-row codec (systems on the System interface)
+
+
+def test_dataset_same_with_workers_and_resumed(tmp_path):
+    """Two worker processes, or a run cut by max_index and resumed, give the serial dataset:
+    the same rows (all but the solve times) in the same shards, ending at the same index."""
+    s = get_system("cartpole")
+
+    def rows(root):
+        df, _ = load_split(root, "test")
+        return df.drop(columns=["solve_time"]).to_json()
+
+    serial = generate_theta(s, tmp_path / "a", "test", 5, seed=5, shard_size=8, progress=False)
+    assert serial["shards"][-1]["n"] < 8  # the target is met mid-shard: rows past it are cut
+    generate_theta(s, tmp_path / "b", "test", 5, seed=5, shard_size=8, progress=False, workers=2)
+    generate_theta(s, tmp_path / "c", "test", 5, seed=5, shard_size=8, progress=False, max_index=8)
+    done = generate_theta(s, tmp_path / "c", "test", 5, seed=5, shard_size=8, progress=False, workers=2)
+    assert done["complete"] and done["n_optimal"] == 5
+    assert rows(tmp_path / "a") == rows(tmp_path / "b") == rows(tmp_path / "c")
+    # a journal left by a parallel run: out of order, holes before the cut, rows past it
+    last = len(serial["shards"]) - 1
+    more, _ = load_split(tmp_path / "a", "test")
+    generate_theta(s, tmp_path / "e", "test", 9, seed=5, shard_size=8, progress=False)
+    extra, _ = load_split(tmp_path / "e", "test")
+    generate_theta(s, tmp_path / "f", "test", 5, seed=5, shard_size=8, progress=False, max_index=8 * last)
+    first, cut = 8 * last, int(more["index"].max())
+    keep = [i for i in range(first, first + 8) if (i - first) % 2 == 1 or i > cut]
+    journal = tmp_path / "f" / f"test-{last:04d}.journal.jsonl"
+    recs = extra.set_index("index").loc[sorted(keep, reverse=True)].reset_index()
+    with open(journal, "w") as fh:
+        for r in recs.to_dict("records"):
+            r = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}
+            fh.write(
+                json.dumps({k: (None if isinstance(v, float) and np.isnan(v) else v) for k, v in r.items()})
+                + "\n"
+            )
+    generate_theta(s, tmp_path / "f", "test", 5, seed=5, shard_size=8, progress=False, workers=2)
+    assert rows(tmp_path / "f") == rows(tmp_path / "a")
+    with pytest.raises(ValueError, match="workers"):
+        generate_theta(s, tmp_path / "d", "test", 1, seed=5, workers=0)
+
+
+def test_dataset_has_one_writer(tmp_path):
+    """A second writer on the same folder is refused while the first holds it."""
+    from coco_core.files import acquire_writer_lock, release_writer_lock
+
+    s = get_system("example")
+    (tmp_path / "d").mkdir()
+    held = acquire_writer_lock(tmp_path / "d")
+    with pytest.raises(RuntimeError, match="being written by another `generate` run"):
+        generate_theta(s, tmp_path / "d", "train", 5, seed=1, shard_size=50, progress=False)
+    release_writer_lock(held)
+    assert generate_theta(s, tmp_path / "d", "train", 5, seed=1, shard_size=50, progress=False)["complete"]
+
+
+def test_dataset_refuses_another_seed(tmp_path):
+    s = get_system("example")
+    generate_theta(s, tmp_path, "train", 3, seed=1, shard_size=10, progress=False)
+    with pytest.raises(ValueError, match="seed 1, not 2"):
+        generate_theta(s, tmp_path, "train", 3, seed=2, shard_size=10, progress=False)

@@ -1,5 +1,5 @@
-"""Solving problems: the per-problem function every worker runs, and the executors that run
-it (local worker processes, or a dask.distributed cluster). Both yield rows."""
+"""Solving problems: the executors that run a codec's per-problem function (in this process,
+in local worker processes, or on a dask.distributed cluster). Each yields (split, row)."""
 
 from __future__ import annotations
 
@@ -11,42 +11,35 @@ from collections.abc import Iterator
 from multiprocessing.connection import wait
 from pathlib import Path
 
-from coco_core.systems.free_flyer.data.profiles import SPLITS, Profile
-from coco_core.systems.free_flyer.data.store import _row
-from coco_core.systems.free_flyer.micp import solve_micp
-from coco_core.systems.free_flyer.problem import Scene, Structure
-from coco_core.systems.free_flyer.sampler import sample_scene
-
-_STRUCTURES: dict = {}
+from coco_core.store.codec import RowCodec
 
 
-def _scene_of(profile: Profile, split: str, index: int) -> Scene:
-    return sample_scene(index, (profile.seed, SPLITS[split]), profile.config, profile.sampler)
+class InlineExecutor:
+    """Every problem in this process, in order: no process to start (a crash ends the run)."""
+
+    def __init__(self, codec: RowCodec):
+        self.codec = codec
+
+    def run(self, tasks: Iterator[tuple[str, int]]) -> Iterator[tuple[str, dict]]:
+        for split, index in tasks:
+            yield split, self.codec.solve(split, index)
+
+    def close(self) -> None:
+        pass
 
 
-def solve_problem(profile: Profile, split: str, index: int) -> dict:
-    """Sample problem ``index`` of ``split`` and solve it; returns a dataset row."""
-    cfg = profile.config
-    scene = _scene_of(profile, split, index)
-    key = (cfg, scene.n_obstacles)
-    if key not in _STRUCTURES:
-        _STRUCTURES[key] = Structure(cfg, scene.n_obstacles)
-    return _row(index, scene, solve_micp(cfg, scene, profile.scip, _STRUCTURES[key]))
-
-
-def error_row(profile: Profile, split: str, index: int, reason: str) -> dict:
-    return _row(index, _scene_of(profile, split, index), None, reason)
-
-
-def _worker_main(conn, profile: Profile) -> None:
+def _worker_main(conn, codec: RowCodec) -> None:
     """Worker loop: receive (split, index), send back the row. Dies with SCIP if SCIP dies."""
+    from threadpoolctl import threadpool_limits
+
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    threadpool_limits(limits=1)  # numpy is loaded by now: the variable alone comes too late
     while True:
         task = conn.recv()
         if task is None:
             return
         _test_crash_hook(*task)
-        conn.send(solve_problem(profile, split=task[0], index=task[1]))
+        conn.send(codec.solve(*task))
 
 
 def _test_crash_hook(split: str, index: int) -> None:
@@ -69,17 +62,17 @@ class LocalExecutor:
     recorded with status ``error``. A run that ends with no problem in flight leaves its
     workers to the next run (a run stopped early ends them); :meth:`close` ends them."""
 
-    def __init__(self, profile: Profile, workers: int, prefetch: int = 2):
+    def __init__(self, codec: RowCodec, workers: int, prefetch: int = 2):
         if workers < 1:
             raise ValueError(f"--workers must be >= 1, got {workers}")
-        self.profile, self.n, self.prefetch = profile, workers, prefetch
+        self.codec, self.n, self.prefetch = codec, workers, prefetch
         self.ctx = mp.get_context("spawn")
         self._idle: list[dict] = []  # workers of the last run, none of them holding a task
         self._closed = False
 
     def _spawn(self):
         parent, child = self.ctx.Pipe()
-        proc = self.ctx.Process(target=_worker_main, args=(child, self.profile), daemon=True)
+        proc = self.ctx.Process(target=_worker_main, args=(child, self.codec), daemon=True)
         proc.start()
         child.close()
         return {"proc": proc, "conn": parent, "tasks": []}
@@ -149,7 +142,7 @@ class LocalExecutor:
                         if attempts[culprit] >= 2:
                             split, index = culprit
                             reason = f"worker died twice (exit code {code})"
-                            yield split, error_row(self.profile, split, index, reason)
+                            yield split, self.codec.error_row(split, index, reason)
                         else:
                             retry.append(culprit)
                         workers[workers.index(w)] = self._spawn()
@@ -165,8 +158,8 @@ class LocalExecutor:
                 self._stop(workers)
 
 
-def _solve_chunk(profile: Profile, split: str, indices: list[int]) -> list[dict]:
-    return [solve_problem(profile, split, i) for i in indices]
+def _solve_chunk(codec: RowCodec, split: str, indices: list[int]) -> list[dict]:
+    return [codec.solve(split, i) for i in indices]
 
 
 class DaskExecutor:
@@ -174,10 +167,10 @@ class DaskExecutor:
     worker died is retried one problem at a time; a problem that fails again becomes an
     ``error`` row."""
 
-    def __init__(self, profile: Profile, address: str, chunk: int = 25):
+    def __init__(self, codec: RowCodec, address: str, chunk: int = 25):
         from distributed import Client
 
-        self.profile, self.chunk = profile, chunk
+        self.codec, self.chunk = codec, chunk
         self.client = Client(address)
 
     def run(self, tasks: Iterator[tuple[str, int]]) -> Iterator[tuple[str, dict]]:
@@ -189,7 +182,7 @@ class DaskExecutor:
         meta: dict = {}
 
         def submit(split, indices, single=False):
-            fut = self.client.submit(_solve_chunk, self.profile, split, indices, pure=False, retries=0)
+            fut = self.client.submit(_solve_chunk, self.codec, split, indices, pure=False, retries=0)
             meta[fut.key] = (split, indices, single)
             pending.add(fut)
 
@@ -218,7 +211,7 @@ class DaskExecutor:
                 rows = fut.result()
             except Exception as exc:  # noqa: BLE001 - KilledWorker and friends
                 if single:
-                    yield split, error_row(self.profile, split, indices[0], f"dask task failed: {exc!r}")
+                    yield split, self.codec.error_row(split, indices[0], f"dask task failed: {exc!r}")
                 else:
                     for i in indices:
                         submit(split, [i], single=True)
