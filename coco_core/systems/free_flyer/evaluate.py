@@ -24,10 +24,10 @@ import pandas as pd
 from coco_core.evaluate import Run, cost_stats, online_answer, time_stats, within
 from coco_core.online.search import OnlineSettings
 from coco_core.online.solver import OnlineResult
+from coco_core.status import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.problem import Scene, Structure
-from coco_core.systems.free_flyer.solution import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
 from coco_core.systems.free_flyer.system import online_solver
 from coco_core.systems.free_flyer.verify import verify
 
