@@ -31,6 +31,13 @@ GEN_N := $(if $(IS_PAPER),1000,40)
 GEN_OBSTACLES := $(if $(IS_PAPER),6 7 8 9 10 11 12,6 8 12)
 GEN_SHARD := $(if $(IS_PAPER),500,50)
 GEN_STEPS ?= 5
+# the ci profile's scenes are the first of the paper's (the same seed, sampler and SCIP
+# settings), and its test cells the first of the committed cells': their rows are taken from
+# the committed data instead of being solved again (the same labels on every machine); the
+# solving itself is tested by the unit tests
+IS_CI := $(filter ci,$(PROFILE))
+ROWS_FROM := $(if $(IS_CI),--rows-from data/paper)
+GEN_ROWS_FROM = $(if $(IS_CI),$(if $(wildcard data/gen/steps$(1)/manifest.json),--rows-from data/gen/steps$(1)))
 # the other horizons of Figure 3: each its own data, network and cells (`make horizon STEPS=...`)
 HORIZONS := $(if $(IS_PAPER),7 9 11,)
 STEPS ?= 7
@@ -117,8 +124,9 @@ ci-artifacts: evaluate generalization closed-loop coverage
 # ---- Data.
 data: $(DATA_DONE)
 $(DATA_DONE): $$(call incomplete,$(DATA)) | $(STAMP)
-	@echo "== data ($(PROFILE)): ci ~1 min, paper ~25-45 min on 2 cores; resumable, rerun to continue"
-	$(PY) -m coco_core.systems.free_flyer.data generate --profile $(PROFILE) --out $(DATA) --workers $(WORKERS)
+	@echo "== data ($(PROFILE)): ci seconds (rows from data/paper), paper ~25-45 min on 2 cores; resumable, rerun to continue"
+	$(PY) -m coco_core.systems.free_flyer.data generate --profile $(PROFILE) --out $(DATA) --workers $(WORKERS) \
+		$(ROWS_FROM)
 
 strategies: $(RESULTS)/strategies.json
 $(RESULTS)/strategies.json: $(DATA_DONE) | $(STAMP)
@@ -131,7 +139,8 @@ $(RESULTS)/audit.json: $(DATA_DONE) | $(STAMP)
 # Test cells <GEN>/steps<S>_obs<N>: GEN_N feasible problems per obstacle count.
 $(GEN)/steps%/manifest.json: $$(call incomplete,$$(@D)) | $(STAMP)
 	s=$*; $(PY) -m coco_core.systems.free_flyer.data generate --profile gen --n $(GEN_N) --shard-size $(GEN_SHARD) \
-		--steps $${s%%_obs*} --obstacles $${s##*_obs} --out $(@D) --workers $(WORKERS) --no-progress
+		--steps $${s%%_obs*} --obstacles $${s##*_obs} --out $(@D) --workers $(WORKERS) --no-progress \
+		$(call GEN_ROWS_FROM,$*)
 
 gen-cells: $(call gen_cells,$(GEN_STEPS))
 

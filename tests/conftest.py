@@ -1,7 +1,8 @@
 """Fixtures shared by the test modules: small SCIP-solved datasets, each generated once per
 session (in the session's temporary folder) and handed to every module that asks for it.
 
-- ``tiny_root``: 100 feasible problems (shards of 25), for the predictors and the training CLI.
+- ``tiny_root``: 100 feasible problems (shards of 25), for the predictors and the training CLI;
+  the paper's first scenes, their rows taken from the committed ``data/paper``.
 - ``scenes_root``: 260 feasible problems (seed 21), for the strategies and the screen.
 - ``online_root``: 80 feasible problems (seed 5), for the online solver.
 - ``reference_root``: the data tests' profile (60 problems, shards of 20): the dataset that
@@ -21,8 +22,8 @@ from tests.datasets import DATASETS
 def _solved(tmp_path_factory, name: str) -> Path:
     root = tmp_path_factory.getbasetemp() / f"solved_{name}"
     if not (root / "manifest.json").exists():
-        profile, workers = DATASETS[name]
-        generate(profile, root, workers=workers, progress=False)
+        profile, workers, *source = DATASETS[name]
+        generate(profile, root, workers=workers, progress=False, rows_from=(source or [None])[0])
     return root
 
 

@@ -1,14 +1,18 @@
 """The small solved datasets the tests share (``tests/conftest.py`` generates each once)."""
 
 import dataclasses
+from pathlib import Path
 
 from coco_core.systems.free_flyer.data import make_profile
+
+ROOT = Path(__file__).resolve().parent.parent
 
 #: the data tests' profile; ``reference_root`` is it, generated with two workers
 REFERENCE_PROFILE = make_profile("ci", n=60, seed=3, shard_size=20)
 
 DATASETS = {
-    "tiny": (dataclasses.replace(make_profile("ci", n=100), shard_size=25), 1),  # ~130 solves
+    # the first scenes of the paper's profile: their rows come from the committed data/paper
+    "tiny": (dataclasses.replace(make_profile("ci", n=100), shard_size=25), 1, ROOT / "data" / "paper"),
     # "scenes" and "online" are read through load_dataset only (the first `target` feasible
     # problems by index, whatever the shard size): their shards are sized so that the first
     # round of shards reaches the targets with few problems to spare (320 and 125 solves; one

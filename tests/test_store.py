@@ -376,3 +376,47 @@ def test_dataset_refuses_another_seed(tmp_path):
     generate_theta(s, tmp_path, "train", 3, seed=1, shard_size=10, progress=False)
     with pytest.raises(ValueError, match="seed 1, not 2"):
         generate_theta(s, tmp_path, "train", 3, seed=2, shard_size=10, progress=False)
+
+
+def test_rows_are_taken_from_a_dataset_of_the_same_problems(reference, tmp_path, capsys):
+    """A smaller profile of the same scenes takes every row from the bigger dataset (solving
+    none): the same rows, timings included; a source of other scenes, or one whose row holds
+    another scene than its index draws, is refused."""
+    import dataclasses
+
+    small = dataclasses.replace(make_profile("ci", n=30, seed=3), shard_size=10)
+    out = tmp_path / "small"
+    m = generate(small, out, workers=1, progress=True, rows_from=reference)
+    assert "solved 0 problems" in capsys.readouterr().err
+    assert m["rows_from"]["dataset"] == str(reference) and m["complete"]
+    ref = load_rows(reference).set_index(["split", "index"])
+    got = load_rows(out).set_index(["split", "index"])
+    assert len(got) >= 30 and got.index.isin(ref.index).all()
+    pd.testing.assert_frame_equal(got, ref.loc[got.index])
+
+    with pytest.raises(ValueError, match="'seed'"):
+        generate(
+            make_profile("ci", n=30, seed=4),
+            tmp_path / "other",
+            workers=1,
+            progress=False,
+            rows_from=reference,
+        )
+
+    # a copy of the source whose first train row holds another start (the manifest updated to match)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    meta = json.loads((reference / "manifest.json").read_text())
+    for e in meta["shards"].values():
+        (bad / e["file"]).write_bytes((reference / e["file"]).read_bytes())
+    entry = meta["shards"]["train-00000"]
+    table = pq.read_table(bad / entry["file"])
+    rows = table.to_pylist()
+    rows[0]["x0"] = [v + 0.01 for v in rows[0]["x0"]]
+    pq.write_table(type(table).from_pylist(rows, schema=table.schema), bad / entry["file"])
+    from coco_core.files import sha256_file
+
+    entry["sha256"] = sha256_file(bad / entry["file"])
+    (bad / "manifest.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="another scene"):
+        generate(small, tmp_path / "from-bad", workers=1, progress=False, rows_from=bad)

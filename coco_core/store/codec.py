@@ -19,6 +19,10 @@ class RowCodec:
     layout: str
     splits: tuple[str, ...]
     shard_size: int
+    #: the header fields a row is a function of, besides its split and index: datasets that
+    #: agree on them hold the same problems, so one may take its rows from the other
+    #: (:class:`coco_core.store.executors.ReuseExecutor`); empty: never
+    row_keys: tuple[str, ...] = ()
 
     def header(self) -> dict:
         """The manifest fields a resume must match (config, seeds, solver settings, ...)."""
@@ -35,3 +39,7 @@ class RowCodec:
     def error_row(self, split: str, index: int, reason: str) -> dict:
         """The row recorded when problem ``index`` could not be solved (status ``error``)."""
         raise NotImplementedError
+
+    def check_row(self, split: str, index: int, row: dict) -> None:
+        """ValueError unless ``row`` (taken from another dataset) holds problem ``index`` of
+        ``split`` as this codec draws it."""

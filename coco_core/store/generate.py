@@ -9,10 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
+from coco_core.files import sha256_file
 from coco_core.status import OPTIMAL
 from coco_core.store.codec import RowCodec
 from coco_core.store.executors import DaskExecutor, InlineExecutor, LocalExecutor
-from coco_core.store.store import LAYOUTS, Store
+from coco_core.store.store import LAYOUTS, SourceRows, Store
 
 
 def open_store(codec: RowCodec, out: Path) -> Store:
@@ -30,13 +31,16 @@ def generate(
     progress: bool = True,
     seeds: dict[str, int] | None = None,
     max_index: int | None = None,
+    rows_from: Path | None = None,
 ) -> dict:
     """Fill each split of ``targets`` (in order) until its shards hold that many optimal rows,
     or its problems reach ``max_index``; returns the manifest.
 
     ``workers`` local processes solve (this process alone with ``in_process``), or the workers
     of the dask.distributed scheduler at ``scheduler``. ``seeds``: the seed each split records
-    (layouts that keep one per split)."""
+    (layouts that keep one per split). ``rows_from``: a dataset of the same problems (another
+    size of the same profile, say) whose rows are taken instead of solved where it has them;
+    the manifest records it (``rows_from``: its path and its manifest's sha256)."""
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
     store = open_store(codec, out)
@@ -48,17 +52,27 @@ def generate(
     except BaseException:
         store.close()
         raise
+    source = None
+    try:
+        if rows_from is not None:
+            source = SourceRows(codec, Path(rows_from))
+            sha = sha256_file(Path(rows_from) / "manifest.json")
+            store.manifest["rows_from"] = {"dataset": str(rows_from), "manifest_sha256": sha}
+    except BaseException:
+        executor.close()
+        store.close()
+        raise
     t_start, solved = time.perf_counter(), 0
     try:
         for split, target in targets.items():
             store.open_split(split, target, (seeds or {}).get(split))
-            solved += _fill(store, executor, split, target, max_index, progress)
+            solved += _fill(store, executor, split, target, max_index, progress, source)
         store.finish()
     finally:
         executor.close()
         store.close()
     if progress or store.corrupt:
-        _summary(store, targets, solved, time.perf_counter() - t_start)
+        _summary(store, targets, solved, time.perf_counter() - t_start, 0 if source is None else source.taken)
     return store.manifest
 
 
@@ -92,8 +106,17 @@ def _to_open(done: dict[int, int], target: int, size: int, split: str, max_index
     return out
 
 
-def _fill(store: Store, executor, split: str, target: int, max_index: int | None, progress: bool) -> int:
-    """Solve shards of one split until it is done; returns the problems solved."""
+def _fill(
+    store: Store,
+    executor,
+    split: str,
+    target: int,
+    max_index: int | None,
+    progress: bool,
+    source: SourceRows | None = None,
+) -> int:
+    """Solve shards of one split until it is done (taking the rows ``source`` has instead of
+    solving them); returns the problems solved."""
     from coco_core.progress import progress as show
 
     seen = len(store.corrupt)
@@ -145,6 +168,8 @@ def _fill(store: Store, executor, split: str, target: int, max_index: int | None
             break
         for k in opened:
             shards[k] = store.journal_rows(split, k)
+            if source is not None:
+                shards[k].update(source.take(split, store.shard_indices(k, max_index), shards[k]))
             left[k] = set(store.shard_indices(k, max_index)) - set(shards[k])
         if flush():  # shards journalled in full before a kill
             break
@@ -176,8 +201,10 @@ def _fill(store: Store, executor, split: str, target: int, max_index: int | None
     return solved
 
 
-def _summary(store: Store, targets: dict, solved: int, elapsed: float) -> None:
+def _summary(store: Store, targets: dict, solved: int, elapsed: float, reused: int = 0) -> None:
     print(f"\n{store.root}: solved {solved} problems this run in {elapsed:.1f} s", file=sys.stderr)
+    if reused:
+        print(f"  took {reused} rows from {store.manifest['rows_from']['dataset']}", file=sys.stderr)
     if store.corrupt:
         print(
             f"  re-solved {len(store.corrupt)} corrupt shard(s): {', '.join(store.corrupt)}", file=sys.stderr

@@ -58,12 +58,66 @@ def read_shard(root: Path, entry: dict, verify: bool = True) -> pa.Table:
     return pq.read_table(path)
 
 
+def _same_field(key: str, stored, value) -> bool:
+    """Whether a manifest's header field equals the requested one (SCIP's version may differ
+    between machines)."""
+    if key == "solver":
+        value = {k: v for k, v in value.items() if k != "version"}
+        stored = {k: v for k, v in (stored or {}).items() if k != "version"}
+    return json.dumps(stored, sort_keys=True) == json.dumps(value, sort_keys=True)
+
+
+class SourceRows:
+    """The rows of the dataset at ``root``, a dataset of the same problems as ``codec``'s: the
+    header fields the codec's rows depend on (``codec.row_keys``) must be equal. Shards are
+    read (and checked against their sha256) as their rows are asked for; nothing is written."""
+
+    def __init__(self, codec: RowCodec, root: Path):
+        if not codec.row_keys:
+            raise ValueError(f"{type(codec).__name__} declares no row_keys: its datasets cannot lend rows")
+        manifest, header = read_manifest(root), codec.header()
+        for key in codec.row_keys:
+            if not _same_field(key, manifest.get(key), header[key]):
+                raise ValueError(
+                    f"{root}: its {key!r} ({manifest.get(key)}) is not this dataset's ({header[key]}); "
+                    "rows can only come from a dataset of the same problems and solver settings"
+                )
+        layout = LAYOUTS[codec.layout]
+        self.codec, self.root, self._loaded, self.taken = codec, Path(root), {}, 0
+        self._spans = {
+            split: [(layout.span(e), e) for e in layout.manifest_entries(manifest, split, 1).values()]
+            for split in codec.splits
+        }
+
+    def get(self, split: str, index: int) -> dict | None:
+        """Row ``index`` of ``split``, or None where the dataset has none. The first row taken
+        from each shard is checked to hold the problem its index draws (``codec.check_row``:
+        drawing every problem again could cost as much as solving it)."""
+        for (first, n), entry in self._spans[split]:
+            if first <= index < first + n:
+                key = (split, first)
+                if key not in self._loaded:
+                    rows = {r["index"]: r for r in read_shard(self.root, entry).to_pylist()}
+                    self._loaded[key] = rows
+                    if index in rows:
+                        self.codec.check_row(split, index, rows[index])
+                return self._loaded[key].get(index)
+        return None
+
+    def take(self, split: str, indices, have: dict) -> dict[int, dict]:
+        """The rows of ``indices`` this dataset has, except those in ``have``."""
+        out = {i: r for i in indices if i not in have and (r := self.get(split, i)) is not None}
+        self.taken += len(out)
+        return out
+
+
 class Store:
     """One dataset directory, held by this process (its lock) until :meth:`close`.
 
-    A layout (subclass) defines its manifest: ``_new_manifest``, ``entries(split)`` (shard
-    number -> entry), ``_entry`` (a written shard's entry), ``_put`` (record an entry, or with
-    None remove it), its file names and the hooks below."""
+    A layout (subclass) defines its manifest: ``_new_manifest``, ``manifest_entries`` (a
+    manifest's shards of one split, by shard number), ``span`` (an entry's first index and row
+    count), ``_entry`` (a written shard's entry), ``_put`` (record an entry, or with None
+    remove it), its file names and the hooks below."""
 
     #: the shard that reaches a split's target ends at the row that reaches it
     cut: bool = False
@@ -94,14 +148,10 @@ class Store:
 
     def _check_header(self, path: Path) -> None:
         for key, value in self.header.items():
-            stored = self.manifest.get(key)
-            if key == "solver":  # SCIP's version may differ between machines
-                value = {k: v for k, v in value.items() if k != "version"}
-                stored = {k: v for k, v in (stored or {}).items() if k != "version"}
-            if json.dumps(stored, sort_keys=True) != json.dumps(value, sort_keys=True):
+            if not _same_field(key, self.manifest.get(key), value):
                 raise ValueError(
-                    f"{path}: existing dataset has another {key!r} ({stored}) than requested ({value}); "
-                    "use another --out directory or delete it"
+                    f"{path}: existing dataset has another {key!r} ({self.manifest.get(key)}) than "
+                    f"requested ({value}); use another --out directory or delete it"
                 )
 
     def _release(self) -> None:
@@ -114,6 +164,10 @@ class Store:
     def finish_split(self, split: str, complete: bool, n_optimal: int) -> None: ...
     def finish(self) -> None: ...
     def _before_save(self) -> None: ...
+
+    def entries(self, split: str) -> dict[int, dict]:
+        """Shard number -> manifest entry, for ``split``."""
+        return self.manifest_entries(self.manifest, split, self.shard_size)
 
     def name(self, split: str, k: int) -> str:
         return self.name_format.format(split=split, k=k)
@@ -224,12 +278,14 @@ class ProfileStore(Store):
     def _new_manifest(self) -> dict:
         return {**self.header, **self.codec.stamp(), "shards": {}, "complete": False}
 
-    def entries(self, split: str) -> dict[int, dict]:
-        return {
-            int(name.rsplit("-", 1)[1]): e
-            for name, e in self.manifest["shards"].items()
-            if e["split"] == split
-        }
+    @staticmethod
+    def manifest_entries(manifest: dict, split: str, shard_size: int) -> dict[int, dict]:
+        shards = manifest["shards"].items()
+        return {int(name.rsplit("-", 1)[1]): e for name, e in shards if e["split"] == split}
+
+    @staticmethod
+    def span(entry: dict) -> tuple[int, int]:
+        return entry["first_index"], entry["rows"]
 
     def _entry(self, split: str, k: int, path: Path, rows: list[dict]) -> dict:
         counts = Counter(r["status"] for r in rows)
@@ -282,9 +338,14 @@ class SplitStore(Store):
             d["target"] = target
             d["complete"] = False
 
-    def entries(self, split: str) -> dict[int, dict]:
-        shards = self.manifest["splits"].get(split, {"shards": []})["shards"]
-        return {e["first"] // self.shard_size: e for e in shards}
+    @staticmethod
+    def manifest_entries(manifest: dict, split: str, shard_size: int) -> dict[int, dict]:
+        shards = manifest["splits"].get(split, {"shards": []})["shards"]
+        return {e["first"] // shard_size: e for e in shards}
+
+    @staticmethod
+    def span(entry: dict) -> tuple[int, int]:
+        return entry["first"], entry["n"]
 
     def _entry(self, split: str, k: int, path: Path, rows: list[dict]) -> dict:
         return {

@@ -74,6 +74,13 @@ def main(argv: list[str] | None = None) -> int:
     ex.add_argument("--workers", type=int, default=2)
     ex.add_argument("--scheduler", default=None, help="dask scheduler address, e.g. tcp://host:8786")
     g.add_argument("--no-progress", action="store_true")
+    g.add_argument(
+        "--rows-from",
+        type=Path,
+        default=None,
+        help="a dataset of the same scenes and SCIP settings (e.g. data/paper for --profile ci): "
+        "its rows are taken, not solved again, where it has them",
+    )
     a = sub.add_parser("audit", help="re-solve a sample with SCIP defaults")
     a.add_argument("root", type=Path)
     a.add_argument("--sample", type=int, default=200)
@@ -88,7 +95,14 @@ def main(argv: list[str] | None = None) -> int:
             changes["n_obstacles"] = args.obstacles
         profile = make_profile(args.profile, args.n, args.seed, args.shard_size, **changes)
         out = args.out or Path("data") / args.profile
-        generate(profile, out, workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
+        generate(
+            profile,
+            out,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            progress=not args.no_progress,
+            rows_from=args.rows_from,
+        )
         return 0
     report = audit(args.root, args.sample, args.seed)
     text = json.dumps(report, indent=1)

@@ -95,6 +95,7 @@ class FreeFlyerRows(RowCodec):
     layout = "profiles"
     schema = SCHEMA
     splits = tuple(SPLITS)
+    row_keys = ("seed", "config", "sampler", "solver")
 
     def __init__(self, profile: Profile):
         self.profile, self.shard_size = profile, profile.shard_size
@@ -119,14 +120,31 @@ class FreeFlyerRows(RowCodec):
     def error_row(self, split: str, index: int, reason: str) -> dict:
         return row(index, self.scene(split, index), None, reason)
 
+    def check_row(self, split: str, index: int, row: dict) -> None:
+        scene = self.scene(split, index)
+        drawn = (scene.x0.tolist(), scene.xg.tolist(), scene.boxes.tolist())
+        if (row["x0"], row["xg"], row["obstacles"]) != drawn:
+            raise ValueError(
+                f"row {index} of {split} holds another scene than this profile draws at that index: "
+                "the dataset the rows come from is not the one its manifest describes"
+            )
+
 
 #: the constraint structure per (config, obstacle count), built once per process
 _STRUCTURES: dict = {}
 
 
 def generate(
-    profile: Profile, out: Path, workers: int = 2, scheduler: str | None = None, progress: bool = True
+    profile: Profile,
+    out: Path,
+    workers: int = 2,
+    scheduler: str | None = None,
+    progress: bool = True,
+    rows_from: Path | None = None,
 ) -> dict:
-    """Generate (or resume) a profile's dataset in ``out``; returns the manifest."""
+    """Generate (or resume) a profile's dataset in ``out``; returns the manifest. ``rows_from``:
+    a dataset of the same scenes and SCIP settings (another size of the profile: the committed
+    ``data/paper`` for ``ci``) whose rows are taken where it has them."""
     targets = {s: profile.target(s) for s in SPLITS}
-    return store.generate(FreeFlyerRows(profile), out, targets, workers, scheduler, progress=progress)
+    codec = FreeFlyerRows(profile)
+    return store.generate(codec, out, targets, workers, scheduler, progress=progress, rows_from=rows_from)
