@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from coco_core.__main__ import DEFAULT_MODEL, solve_lines
-from coco_core.learn.checkpoint import load_predictor, read_checkpoint, sha256_path
+from coco_core.files import check_sha256, sha256_path
+from coco_core.learn.checkpoint import load_predictor, read_checkpoint
 from coco_core.online.search import OnlineSettings
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.sampler import sample_scene
@@ -26,8 +27,6 @@ def model():
 
 
 def test_committed_checkpoints_carry_a_matching_sha256():
-    from coco_core.learn.checkpoint import check_sha256
-
     for path in sorted(DEFAULT_MODEL.parent.parent.glob("**/*.pt")):
         if path.name == "knn.pt" or path.name.endswith(".last.pt"):
             continue
@@ -58,7 +57,6 @@ def test_flipped_bytes_are_caught_at_load(tmp_path):
 def test_npz_models_carry_a_sidecar_checked_at_load(tmp_path, which):
     """The cart-pole and grasping models (.npz) too: committed with a matching sidecar, a
     flipped byte refused at load, save() writing the sidecar."""
-    from coco_core.files import check_sha256
     from coco_core.generic.predictors import load_ranker
 
     committed = sorted((DEFAULT_MODEL.parent.parent / which).glob("*.npz"))

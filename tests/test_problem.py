@@ -6,7 +6,7 @@ from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.pinned import PinnedProblem
 from coco_core.systems.free_flyer.problem import Formulation, Scene
 from coco_core.systems.free_flyer.sampler import SamplerConfig, sample_scene
-from coco_core.systems.free_flyer.verify import is_feasible, trajectory_cost, verify
+from coco_core.systems.free_flyer.verify import trajectory_cost, verify
 from tests.oracles import brute_force, independent_pinned_cost, tiny_scene
 
 CFG = FreeFlyerConfig()
@@ -128,7 +128,7 @@ def _feasible_solution():
 def test_verifier_flags_each_planted_violation():
     scene, sol = _feasible_solution()
     x, u = sol.x.copy(), sol.u.copy()
-    assert is_feasible(CFG, scene, x, u)
+    assert not verify(CFG, scene, x, u)
 
     def kinds(x2, u2, s=scene):
         return {v.kind for v in verify(CFG, s, x2, u2)}
@@ -236,7 +236,7 @@ def test_any_number_of_boxes():
         sol = solve_micp(CFG, scene)
         if sol.optimal:
             assert sol.y.shape == (n, CFG.n_steps, 4)
-            assert is_feasible(CFG, scene, sol.x, sol.u)
+            assert not verify(CFG, scene, sol.x, sol.u)
 
 
 def test_sampler_is_faithful_and_deterministic():

@@ -25,7 +25,7 @@ from coco_core.systems.free_flyer.data import (
     load_rows,
     make_profile,
 )
-from coco_core.systems.free_flyer.verify import is_feasible
+from coco_core.systems.free_flyer.verify import verify
 from tests.datasets import REFERENCE_PROFILE as PROFILE
 
 
@@ -55,7 +55,7 @@ def test_dataset_contents(reference):
     assert len(train) == PROFILE.n_train and len(load_dataset(reference, "test")) == PROFILE.n_test
     assert train.x.shape == (len(train), 6, 4) and train.y.shape == (len(train), 8, 5, 4)
     for i in range(len(train)):
-        assert is_feasible(train.config, train.scene(i), train.x[i], train.u[i])
+        assert not verify(train.config, train.scene(i), train.x[i], train.u[i])
     # infeasible rows are kept with their status, and counted in the manifest
     assert m["counts"]["train"]["optimal"] >= PROFILE.n_train
     assert (rows["status"] != "optimal").sum() == sum(

@@ -4,8 +4,15 @@ import pytest
 from coco_core.generic.strategies import keys as strategy_keys
 from coco_core.systems.free_flyer.data import load_dataset
 from coco_core.systems.free_flyer.pinned import PinnedProblem
-from coco_core.systems.free_flyer.strategies import StrategyDictionary, faces_from_mask, strategy_masks
+from coco_core.systems.free_flyer.problem import N_FACES
+from coco_core.systems.free_flyer.strategies import StrategyDictionary, strategy_masks
 from coco_core.systems.free_flyer.verify import verify
+
+
+def faces_from_mask(mask: int, n_steps: int) -> np.ndarray:
+    """The (n_steps, 4) faces of a strategy bitmask (bit 4t+f), the inverse of masks_from_faces."""
+    bits = (int(mask) >> np.arange(n_steps * N_FACES)) & 1
+    return bits.reshape(n_steps, N_FACES).astype(bool)
 
 
 @pytest.fixture(scope="module")

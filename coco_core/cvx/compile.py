@@ -178,7 +178,7 @@ def _sparse_diff(a, b) -> sp.csr_matrix:
     return d
 
 
-def _culprit(problem, param, pmap_names) -> str:
+def _culprit(problem, param) -> str:
     """The constraint (or the objective) in which ``param`` multiplies a variable."""
     import cvxpy as cp
 
@@ -244,7 +244,7 @@ def _compile(problem, params, pmap: ParamMap) -> Compiled:
             P1, q1, d1, A1, b1 = _evaluate(pp, params, pmap, e)
             if _sparse_diff(A1, A0).nnz or _sparse_diff(P1, P0).nnz:
                 raise ValueError(
-                    f"parameter {p.name()!r} multiplies a variable in {_culprit(problem, p, pmap.names)}: "
+                    f"parameter {p.name()!r} multiplies a variable in {_culprit(problem, p)}: "
                     "parameters may enter only right-hand sides, linear costs and constants"
                 )
             Q.append((q1 - q0) * signs[i])

@@ -38,13 +38,6 @@ def tight_rows(
     return np.concatenate([rows, lo, hi])
 
 
-def good_turing_unseen(labels_or_counts) -> float:
-    """Good-Turing estimate of the probability that a new draw's strategy was never seen:
-    (strategies seen once) / (draws)."""
-    counts = np.asarray(list(Counter(labels_or_counts).values()))
-    return float(np.sum(counts == 1) / max(1, counts.sum()))
-
-
 def growth(keys_in_order: list, sizes) -> list[dict]:
     """Distinct strategies and the Good-Turing unseen mass among the first N draws, per N."""
     out = []

@@ -18,8 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from coco_core.files import check_sha256, sha256_path, write_sha256  # noqa: F401 (re-exported)
-from coco_core.files import sha256_file as file_sha256  # noqa: F401 (re-exported)
+from coco_core.files import check_sha256, write_sha256
 from coco_core.learn.protocols import kind_class
 
 FORMAT = "coco-predictor"

@@ -385,12 +385,6 @@ class System(abc.ABC):
     def n_features(self) -> int:
         return int(sum(p.size for p in self.params))
 
-    def theta_to_json(self, theta: Theta) -> dict:
-        return {p.name: np.asarray(theta[p.name]).tolist() for p in self.params}
-
-    def stack_theta(self, thetas: list[Theta]) -> dict[str, np.ndarray]:
-        return {p.name: np.stack([np.asarray(t[p.name], float) for t in thetas]) for p in self.params}
-
     def check_shapes(self, theta: dict, allowed_extra: tuple[str, ...] = ()) -> Theta:
         """θ as read-only float arrays of the declared shapes; raises ValueError otherwise.
         A convenience for :meth:`check_theta`."""

@@ -66,7 +66,6 @@ MEASURE_SIGMA = (0.002, 0.002)
 TRUNCATE = 2.0  # noise draws are clipped at this many sigma: the declared bound
 INFLATION = SamplerConfig().inflate  # a depth beyond this enters the box the sampler inflated
 BUDGET = 0.010  # the control period (s): a slower step has no new plan in time
-NOISY = ("process_noise", "measurement_noise")
 
 
 def _sigma(scenario: str) -> tuple[float, float] | None:

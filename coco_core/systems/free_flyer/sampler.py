@@ -55,6 +55,8 @@ class SamplerConfig:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.p_overlap + self.p_find_obs > 1.0 + 1e-12:
             raise ValueError(f"p_overlap + p_find_obs must be <= 1, got {self.p_overlap} + {self.p_find_obs}")
+        if self.group_size < 1:
+            raise ValueError(f"group_size must be >= 1, got {self.group_size}")
 
     def to_dict(self) -> dict:
         """Every field; the coverage shares only when set (so the manifests of datasets made
@@ -74,8 +76,6 @@ class SamplerConfig:
             "overlap": self.p_overlap,
             "find_obs": self.p_find_obs,
         }
-        if self.group_size < 1:
-            raise ValueError(f"group_size must be >= 1, got {self.group_size}")
 
 
 def _overlaps(box: np.ndarray, boxes: list[np.ndarray]) -> bool:

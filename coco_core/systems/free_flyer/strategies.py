@@ -46,11 +46,6 @@ def masks_from_faces(faces: np.ndarray) -> np.ndarray:
     return flat @ weights
 
 
-def faces_from_mask(mask: int, n_steps: int) -> np.ndarray:
-    bits = (int(mask) >> np.arange(n_steps * N_FACES)) & 1
-    return bits.reshape(n_steps, N_FACES).astype(bool)
-
-
 def strategy_masks(x: np.ndarray, boxes: np.ndarray, tol: float = VIOLATION_TOL, config=None) -> np.ndarray:
     """Per-obstacle strategy masks of optimal trajectories: (..., n_obs) int64 (``config``:
     see :func:`violated_faces`; None is the knot-only problem)."""

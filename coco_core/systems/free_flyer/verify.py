@@ -141,10 +141,6 @@ def path_depth(x, u, dt: float, boxes) -> np.ndarray:
     return out
 
 
-def is_feasible(config: FreeFlyerConfig, scene: Scene, x, u, tol: float = TOL) -> bool:
-    return not verify(config, scene, x, u, tol)
-
-
 def trajectory_cost(config: FreeFlyerConfig, scene: Scene, x, u) -> float:
     """The objective recomputed from (x, u), independent of any solver's epigraphs."""
     q, r = np.array(config.q_diag), np.array(config.r_diag)

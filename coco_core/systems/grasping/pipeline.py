@@ -407,7 +407,7 @@ def evaluate(data: Path = DATA, results: Path = RESULTS, repeats: int = 1) -> No
     summarize(results)
 
 
-def _stats(name: str, dist: str, rows: list[dict], n_total: int) -> dict:
+def _stats(name: str, dist: str, rows: list[dict]) -> dict:
     ratio = np.array([float(r["ratio"]) for r in rows])
     t = np.array([float(r["time_s"]) for r in rows])
     succ = np.array([str(r["success"]) == "True" for r in rows])
@@ -443,14 +443,14 @@ def summarize(results: Path = RESULTS) -> None:
                 rows = list(csv.DictReader(fh))
             for name in dict.fromkeys(r["method"] for r in rows):
                 mine = [r for r in rows if r["method"] == name]
-                out.append(_stats(name, dist, mine, len(mine)))
+                out.append(_stats(name, dist, mine))
         for f in sorted(results.glob(f"scip*_{dist}.csv")):
             with f.open() as fh:
                 rows = list(csv.DictReader(fh))
             if not rows:
                 continue
             name = f.stem[: -len(dist) - 1]
-            out.append(_stats(name, dist, rows, len(rows)))
+            out.append(_stats(name, dist, rows))
             ts = np.array([float(r["time_s"]) for r in rows])
             for col, label in (("coco_time_s", "coco_top1"), ("coco_ranked_time_s", "coco_top10_ranked")):
                 tc = np.array([float(r[col]) if r.get(col) else np.nan for r in rows])
