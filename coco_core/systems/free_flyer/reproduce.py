@@ -279,122 +279,35 @@ def from_scratch_steps(
     ``("coco",)``) trains only those predictors, one stage each ("training (coco)"), and
     Figure 2 then holds SCIP's rows and theirs; None: every predictor."""
     s = SCALES[scale]
-    py = [sys.executable, "-m"]
     data, models, gen, res = tree / "data", tree / "models", tree / "gen", tree / "results"
-    steps = [
-        (
-            "data",
-            [
-                *py,
-                "coco_core.systems.free_flyer.data",
-                "generate",
-                "--profile",
-                s["profile"],
-                "--out",
-                str(data),
-                "--workers",
-                str(workers),
-                "--no-progress",
-            ],
-        ),
-        (
-            "training",
-            [
-                *py,
-                "coco_core.systems.free_flyer.train",
-                "--data",
-                str(data),
-                "--model",
-                "all",
-                "--out",
-                str(models),
-                "--max-minutes",
-                str(s["train_minutes"]),
-                "--skip-existing",
-            ],
-        ),
-        (
-            "training (knn)",
-            [
-                *py,
-                "coco_core.systems.free_flyer.train",
-                "--data",
-                str(data),
-                "--model",
-                "knn",
-                "--out",
-                str(models),
-                "--max-minutes",
-                str(s["train_minutes"]),
-                "--skip-existing",
-            ],
-        ),
-        (
-            "figure 2",
-            [
-                *py,
-                "coco_core.systems.free_flyer.evaluate",
-                "--data",
-                str(data),
-                "--models",
-                str(models),
-                "--out",
-                str(res),
-            ],
-        ),
-    ]
-    if kinds is not None:
+
+    def cmd(module: str, *args) -> list[str]:
+        return [sys.executable, "-m", f"coco_core.systems.free_flyer.{module}", *map(str, args)]
+
+    def train(kind: str) -> list[str]:
+        limit = ("--max-minutes", s["train_minutes"], "--skip-existing")
+        return cmd("train", "--data", data, "--model", kind, "--out", models, *limit)
+
+    generate = ("generate", "--profile")
+    quiet = ("--workers", workers, "--no-progress")
+    fig2 = ("figure 2", cmd("evaluate", "--data", data, "--models", models, "--out", res))
+    if kinds is None:
+        trained = [("training", train("all")), ("training (knn)", train("knn"))]
+    else:
         from coco_core.systems.free_flyer.train import ORDER
 
         unknown = sorted(set(kinds) - {*ORDER, "all"})
         if unknown or not kinds:
             what = unknown or "(none given)"
             raise ValueError(f"--kinds: unknown predictors {what}; choose from {list(ORDER)}")
-        train = steps[1][1]
-        at = train.index("--model") + 1
-        one = [(f"training ({k})", [*train[:at], k, *train[at + 1 :]]) for k in kinds]
-        steps = [steps[0], *one, steps[3]]
+        trained = [(f"training ({k})", train(k)) for k in kinds]
+    steps = [("data", cmd("data", *generate, s["profile"], "--out", data, *quiet)), *trained, fig2]
     for n in s["gen_obstacles"]:
-        steps.append(
-            (
-                f"cells ({n} obstacles)",
-                [
-                    *py,
-                    "coco_core.systems.free_flyer.data",
-                    "generate",
-                    "--profile",
-                    "gen",
-                    "--n",
-                    str(s["gen_n"]),
-                    "--shard-size",
-                    str(s["gen_shard"]),
-                    "--steps",
-                    "5",
-                    "--obstacles",
-                    str(n),
-                    "--out",
-                    str(gen / f"steps5_obs{n}"),
-                    "--workers",
-                    str(workers),
-                    "--no-progress",
-                ],
-            )
-        )
-    steps.append(
-        (
-            "figure 3 (5 steps)",
-            [
-                *py,
-                "coco_core.systems.free_flyer.evaluate",
-                "--generalization",
-                str(gen),
-                "--out",
-                str(res),
-                "--model-dirs",
-                str(models),
-            ],
-        )
-    )
+        size = ("--n", s["gen_n"], "--shard-size", s["gen_shard"], "--steps", 5, "--obstacles", n)
+        cells = cmd("data", *generate, "gen", *size, "--out", gen / f"steps5_obs{n}", *quiet)
+        steps.append((f"cells ({n} obstacles)", cells))
+    fig3 = cmd("evaluate", "--generalization", gen, "--out", res, "--model-dirs", models)
+    steps.append(("figure 3 (5 steps)", fig3))
     return steps
 
 
