@@ -196,6 +196,13 @@ def test_bad_configs_raise(field, value):
         CFG.replace(**{field: value})
 
 
+def test_bad_sampler_configs_raise():
+    from coco_core.systems.free_flyer.sampler import SamplerConfig
+
+    with pytest.raises(ValueError, match="group_size"):
+        SamplerConfig(group_size=0)
+
+
 @pytest.mark.parametrize("big_m", [100.0, 5.0, "tight"])
 def test_big_m_holds_for_every_accepted_box(big_m):
     """Every box Scene.check accepts gets faces whose relaxed row holds on the whole table (so a
