@@ -53,29 +53,12 @@ class ScipCapped:
         sol = solve_micp(self.config, scene, self.settings, self._structures[n], deadline)
         total = time.perf_counter() - t0
         if sol.has_point and not verify(self.config, scene, sol.x, sol.u):
-            return OnlineResult(
-                OPTIMAL if sol.optimal else FEASIBLE,  # a time-limited incumbent is not certified
-                sol.cost,
-                sol.x,
-                sol.u,
-                n_solves=1,
-                time_total=total,
-                time_solves=sol.solve_time,
-                solver_time=sol.solve_time,
-                info={"scip": sol.status},
-                late=total > self.cap,
-            )
-        status = (
-            TIME_LIMIT if sol.status == TIME_LIMIT else (INFEASIBLE if sol.status == INFEASIBLE else ERROR)
-        )
-        return OnlineResult(
-            status,
-            n_solves=1,
-            time_total=total,
-            time_solves=sol.solve_time,
-            solver_time=sol.solve_time,
-            info={"scip": sol.status},
-        )
+            status = OPTIMAL if sol.optimal else FEASIBLE  # a time-limited incumbent is not certified
+            point = dict(cost=sol.cost, x=sol.x, u=sol.u, late=total > self.cap)
+        else:
+            status, point = (sol.status if sol.status in (TIME_LIMIT, INFEASIBLE) else ERROR), {}
+        times = dict(time_total=total, time_solves=sol.solve_time, solver_time=sol.solve_time)
+        return OnlineResult(status, n_solves=1, info={"scip": sol.status}, **times, **point)
 
 
 def harness(test, progress: bool = True) -> Run:
