@@ -118,7 +118,7 @@ ci-artifacts: evaluate generalization closed-loop coverage
 data: $(DATA_DONE)
 $(DATA_DONE): $$(call incomplete,$(DATA)) | $(STAMP)
 	@echo "== data ($(PROFILE)): ci ~1 min, paper ~25-45 min on 2 cores; resumable, rerun to continue"
-	$(PY) -m coco_core.systems.free_flyer.data generate --profile $(PROFILE) --out $(DATA) --workers $(WORKERS)
+	$(PY) -m coco_core generate --system free_flyer --profile $(PROFILE) --out $(DATA) --workers $(WORKERS)
 
 strategies: $(RESULTS)/strategies.json
 $(RESULTS)/strategies.json: $(DATA_DONE) | $(STAMP)
@@ -130,23 +130,23 @@ $(RESULTS)/audit.json: $(DATA_DONE) | $(STAMP)
 
 # Test cells <GEN>/steps<S>_obs<N>: GEN_N feasible problems per obstacle count.
 $(GEN)/steps%/manifest.json: $$(call incomplete,$$(@D)) | $(STAMP)
-	s=$*; $(PY) -m coco_core.systems.free_flyer.data generate --profile gen --n $(GEN_N) --shard-size $(GEN_SHARD) \
+	s=$*; $(PY) -m coco_core generate --system free_flyer --profile gen --n $(GEN_N) --shard-size $(GEN_SHARD) \
 		--steps $${s%%_obs*} --obstacles $${s##*_obs} --out $(@D) --workers $(WORKERS) --no-progress
 
 gen-cells: $(call gen_cells,$(GEN_STEPS))
 
-# ---- Training. Each kind is skipped by coco_core.systems.free_flyer.train itself when its checkpoint was trained
+# ---- Training. Each kind is skipped by `coco_core train` itself when its checkpoint was trained
 # on this dataset with these arguments; KNN stores its training set, so it is not committed and
 # is refit in seconds (its committed metrics stay as they are when the refit reproduces them).
 train: $(MODEL_FILES) $(if $(IS_PATH),,$(MODELS)/knn.pt)
 $(MODEL_FILES) &: $(DATA_DONE) | $(STAMP)
 	@echo "== train ($(PROFILE)): ci ~3 min; paper ~1 h, path ~35 min (CoCo CNN capped at $(TRAIN_MINUTES) min)"
-	$(PY) -m coco_core.systems.free_flyer.train --data $(DATA) --model $(if $(IS_PATH),coco,all) --out $(MODELS) \
+	$(PY) -m coco_core train --system free_flyer --data $(DATA) --model $(if $(IS_PATH),coco,all) --out $(MODELS) \
 		--max-minutes $(TRAIN_MINUTES) --skip-existing
-	$(if $(IS_PATH),$(PY) -m coco_core.systems.free_flyer.train --data $(DATA) --model regression --out $(MODELS) \
+	$(if $(IS_PATH),$(PY) -m coco_core train --system free_flyer --data $(DATA) --model regression --out $(MODELS) \
 		--max-minutes $(TRAIN_MINUTES) --skip-existing)
 $(MODELS)/knn.pt: | $(MODEL_FILES)
-	$(PY) -m coco_core.systems.free_flyer.train --data $(DATA) --model knn --out $(MODELS) \
+	$(PY) -m coco_core train --system free_flyer --data $(DATA) --model knn --out $(MODELS) \
 		--max-minutes $(TRAIN_MINUTES) --skip-existing
 
 # ---- Figure 2: every method on the test split (re-measures every timing when it runs).
@@ -154,14 +154,14 @@ evaluate: $(FIG2)
 $(FIG2) &: $(MODEL_FILES) $(DATA_DONE) | $(STAMP)
 	@echo "== evaluate ($(PROFILE)): every method on the test split; ci ~1 min, paper ~6 min"
 	$(if $(IS_PATH),,$(MAKE) --no-print-directory $(MODELS)/knn.pt)
-	$(PY) -m coco_core.systems.free_flyer.evaluate --data $(DATA) --models $(MODELS) --out $(RESULTS)
+	$(PY) -m coco_core evaluate --system free_flyer --data $(DATA) --models $(MODELS) --out $(RESULTS)
 
 # ---- Figure 3: the 5-step cells and every other horizon (paper only), every network on its
 # cells. With the committed data and models, only what is missing or older than its inputs runs.
 generalization: $(FIG3)
 $(FIG3) &: $(CELLS) $(HORIZON_DATA) $(HORIZON_MODELS) $(MODELS)/coco.metrics.json $(MODELS)/fixed.metrics.json | $(STAMP)
 	@echo "== generalization ($(PROFILE)): horizons 5 $(HORIZONS), every network on its cells"
-	$(PY) -m coco_core.systems.free_flyer.evaluate --generalization $(GEN) --out $(RESULTS) \
+	$(PY) -m coco_core evaluate --system free_flyer --generalization $(GEN) --out $(RESULTS) \
 		--model-dirs $(MODELS) $(foreach s,$(HORIZONS),$(subst %,$(s),$(H_MODELS)))
 
 # One more horizon: training data sized by throughput (33,000 problems: 12 min at 7 steps,
@@ -169,10 +169,10 @@ $(FIG3) &: $(CELLS) $(HORIZON_DATA) $(HORIZON_MODELS) $(MODELS)/coco.metrics.jso
 horizon: $(subst %,$(STEPS),$(H_DATA))/manifest.json $(subst %,$(STEPS),$(H_MODELS))/coco.metrics.json \
 	$(call gen_cells,$(STEPS))
 $(H_DATA)/manifest.json: $$(call incomplete,$$(@D)) | $(STAMP)
-	$(PY) -m coco_core.systems.free_flyer.data generate --profile paper --n $(HORIZON_N) --steps $* --out $(@D) \
+	$(PY) -m coco_core generate --system free_flyer --profile paper --n $(HORIZON_N) --steps $* --out $(@D) \
 		--workers $(WORKERS) --no-progress
 $(H_MODELS)/coco.metrics.json: $(H_DATA)/manifest.json | $(STAMP)
-	$(PY) -m coco_core.systems.free_flyer.train --data $(<D) --model coco --out $(@D) \
+	$(PY) -m coco_core train --system free_flyer --data $(<D) --model coco --out $(@D) \
 		--max-minutes $(HORIZON_MINUTES) --skip-existing
 
 # How widen_to was chosen: the 11-step training set's own test split, 1,500 problems from
@@ -180,7 +180,7 @@ $(H_MODELS)/coco.metrics.json: $(H_DATA)/manifest.json | $(STAMP)
 # drawn with the same seed) -> results/widen_dev_steps11/widen<W>_summary.csv
 tune-widening: env
 	for w in 0 8 16 32; do \
-		$(PY) -m coco_core.systems.free_flyer.evaluate --data data/steps11 --models models/steps11 --methods coco --start 1100 --n 1500 \
+		$(PY) -m coco_core evaluate --system free_flyer --data data/steps11 --models models/steps11 --methods coco --start 1100 --n 1500 \
 			--extra-solves 0 --widen-to $$w --tag widen$$w --out results/widen_dev_steps11 || exit 1; \
 	done
 
@@ -224,7 +224,7 @@ gurobi-tune: env
 # the 10,000 test problems -> results/fig2_gurobi_summary.csv (results/fig2_summary.csv stays)
 fig2-gurobi: env
 	if $(GUROBI_CHECK); then \
-		$(PY) -m coco_core.systems.free_flyer.evaluate --data data/paper --models models/paper \
+		$(PY) -m coco_core evaluate --system free_flyer --data data/paper --models models/paper \
 			--methods coco gurobi --extra-solves 0 --tag fig2_gurobi --out $(RESULTS); fi
 
 # CoCo's answers (no time budget) on the first 1,000 Figure-2 test problems against the
@@ -389,12 +389,12 @@ DAGGER_SCENES := --data data/path --data data/path-cover
 COVER_MODELS := models/path-cover/r0/coco.metrics.json models/path-cover/r1/coco.metrics.json \
 	models/path-cover/r2/coco.metrics.json models/paper-cover/coco.metrics.json
 data/cover/manifest.json data/path-cover/manifest.json: data/%/manifest.json: $$(call incomplete,data/$$*) | $(STAMP)
-	$(PY) -m coco_core.systems.free_flyer.data generate --profile $* --out data/$* --workers $(WORKERS)
+	$(PY) -m coco_core generate --system free_flyer --profile $* --out data/$* --workers $(WORKERS)
 models/paper-cover/coco.metrics.json: data/paper/manifest.json data/cover/manifest.json | $(STAMP)
-	$(PY) -m coco_core.systems.free_flyer.train --data data/paper --extra data/cover --model coco --out $(@D) \
+	$(PY) -m coco_core train --system free_flyer --data data/paper --extra data/cover --model coco --out $(@D) \
 		--max-minutes 28 --skip-existing
 models/path-cover/r0/coco.metrics.json: data/path/manifest.json data/path-cover/manifest.json | $(STAMP)
-	$(PY) -m coco_core.systems.free_flyer.train --data data/path --extra data/path-cover --model coco --out $(@D) \
+	$(PY) -m coco_core train --system free_flyer --data data/path --extra data/path-cover --model coco --out $(@D) \
 		--max-minutes 14 --skip-existing
 data/dagger/path-r1/manifest.json: models/path-cover/r0/coco.metrics.json
 	$(PY) -m coco_core.systems.free_flyer.dagger rollout --model models/path-cover/r0/coco.pt $(DAGGER_SCENES) --round 1 \
@@ -403,10 +403,10 @@ data/dagger/path-r2/manifest.json: models/path-cover/r1/coco.metrics.json
 	$(PY) -m coco_core.systems.free_flyer.dagger rollout --model models/path-cover/r1/coco.pt $(DAGGER_SCENES) --round 2 \
 		--out $(@D) --workers $(WORKERS)
 models/path-cover/r1/coco.metrics.json: data/dagger/path-r1/manifest.json
-	$(PY) -m coco_core.systems.free_flyer.train --data data/path --extra data/path-cover --extra data/dagger/path-r1 \
+	$(PY) -m coco_core train --system free_flyer --data data/path --extra data/path-cover --extra data/dagger/path-r1 \
 		--init models/path-cover/r0/coco.pt --lr 3e-4 --model coco --out $(@D) --max-minutes 7 --skip-existing
 models/path-cover/r2/coco.metrics.json: data/dagger/path-r2/manifest.json
-	$(PY) -m coco_core.systems.free_flyer.train --data data/path --extra data/path-cover --extra data/dagger/path-r1 \
+	$(PY) -m coco_core train --system free_flyer --data data/path --extra data/path-cover --extra data/dagger/path-r1 \
 		--extra data/dagger/path-r2 --init models/path-cover/r1/coco.pt --lr 3e-4 --model coco --out $(@D) \
 		--max-minutes 7 --skip-existing
 coverage: $(RESULTS)/coverage/summary.csv
@@ -434,14 +434,14 @@ CP_TEST_N ?= 10000
 CP_MINUTES ?= 10
 CP_KINDS := coco groups regression knn
 CP_SUMMARY := $(CP_RESULTS)/summary.csv
-CP_GEN = $(PY) -m coco_core.generic.dataset generate --system cartpole --out $(CP_DATA) --shard-size 250 \
+CP_GEN = $(PY) -m coco_core generate --system cartpole --out $(CP_DATA) --shard-size 250 \
 	--workers $(WORKERS)
 cartpole-data: | $(STAMP)
 	$(CP_GEN) --split train --n $(CP_TRAIN_N) --seed 1
 	$(CP_GEN) --split test --n $(CP_TEST_N) --seed 2
 cartpole-models: $(CP_KINDS:%=$(CP_MODELS)/%.npz) $(CP_MODELS)/coco_plus.npz
 $(CP_MODELS)/%.npz: $(CP_DATA)/manifest.json | $(STAMP)
-	$(PY) -m coco_core.generic.predictors train --data $(CP_DATA) --kind $* --out $@ \
+	$(PY) -m coco_core train --system cartpole --data $(CP_DATA) --kind $* --out $@ \
 		--minutes $(CP_MINUTES) $(if $(filter groups,$*),--groups step)
 # CoCo+ (the CLI's default): the classifier's top 10, then the per-step decomposition's top 30;
 # the cheapest of the first 3 solved unless one verifies with probability >= 0.95 (both chosen
@@ -450,14 +450,14 @@ $(CP_MODELS)/%.npz: $(CP_DATA)/manifest.json | $(STAMP)
 # is replaced only when its bytes change (a fresh clone's checkout order leaves it older than
 # groups.npz, and an unchanged chain must not send the evaluation round again).
 $(CP_MODELS)/coco_plus.npz: $(CP_MODELS)/coco.npz $(CP_MODELS)/groups.npz | $(STAMP)
-	$(PY) -m coco_core.generic.predictors chain --parts $(CP_MODELS)/coco.npz:10 \
+	$(PY) -m coco_core train --system cartpole --kind chain --parts $(CP_MODELS)/coco.npz:10 \
 		$(CP_MODELS)/groups.npz:30 --best-of 3 --stop-confidence 0.95 --round-relaxation \
 		--round-after 3 --out build/coco_plus.npz
 	cmp -s build/coco_plus.npz $@ || { cp build/coco_plus.npz $@ && $(PY) -m coco_core.learn.checkpoint checksum $@; }
 $(CP_RESULTS)/strategies.csv: $(CP_DATA)/manifest.json | $(STAMP)
 	$(PY) -m coco_core.generic.strategies --data $(CP_DATA) --out $@
 $(CP_SUMMARY): $(CP_KINDS:%=$(CP_MODELS)/%.npz) $(CP_MODELS)/coco_plus.npz $(CP_RESULTS)/strategies.csv | $(STAMP)
-	$(PY) -m coco_core.generic.evaluate --data $(CP_DATA) --models $(CP_MODELS) --out $(CP_RESULTS) \
+	$(PY) -m coco_core evaluate --system cartpole --data $(CP_DATA) --models $(CP_MODELS) --out $(CP_RESULTS) \
 		--scip-caps-ms 28.7 --n-scip 500
 cartpole: cartpole-data
 	$(MAKE) --no-print-directory $(CP_SUMMARY)
@@ -471,7 +471,7 @@ cartpole-tail: | $(STAMP)
 # split of its own seed (2,000 problems, seed 3; ~5 min), never on the test split.
 CP_DEV := data/cartpole-dev
 cartpole-tune: | $(STAMP)
-	$(PY) -m coco_core.generic.dataset generate --system cartpole --out $(CP_DEV) --shard-size 250 \
+	$(PY) -m coco_core generate --system cartpole --out $(CP_DEV) --shard-size 250 \
 		--workers $(WORKERS) --split dev --n 2000 --seed 3
 	$(PY) -m coco_core.generic.tune --data $(CP_DEV) --split dev --chain $(CP_MODELS)/coco_plus.npz \
 		--out $(CP_RESULTS)/tuning.csv
@@ -487,7 +487,9 @@ GRASP_N_SCIP_RAND ?= 10
 GRASP_N_SCIP_CAPPED ?= 200
 GRASP_SCIP_CAP ?= 0.1
 grasping: | $(STAMP)
-	$(PY) -m coco_core.systems.grasping.pipeline all --n-scip $(GRASP_N_SCIP) --n-scip-rand $(GRASP_N_SCIP_RAND) \
+	$(PY) -m coco_core generate --system grasping
+	$(PY) -m coco_core train --system grasping
+	$(PY) -m coco_core evaluate --system grasping --n-scip $(GRASP_N_SCIP) --n-scip-rand $(GRASP_N_SCIP_RAND) \
 		--n-scip-capped $(GRASP_N_SCIP_CAPPED) --scip-cap $(GRASP_SCIP_CAP)
 results/grasping/summary.csv:
 	$(MAKE) --no-print-directory grasping

@@ -523,8 +523,15 @@ def run_solve_system(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from coco_core.commands import COMMANDS, run
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in COMMANDS:  # generate, train, evaluate: coco_core.commands
+        return run(argv[0], argv[1:])
     ap = argparse.ArgumentParser(prog="python -m coco_core", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
+    for name, about in COMMANDS.items():
+        sub.add_parser(name, help=f"{about} (--system NAME; see {name} --help)", add_help=False)
     s = sub.add_parser("solve", help="solve scenes with CoCo online")
     s.add_argument("--scenes", type=Path, required=True, help="JSON lines in; - for stdin")
     s.add_argument("--out", type=Path, required=True, help="JSON lines out; - for stdout")

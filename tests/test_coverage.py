@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
+from coco_core.__main__ import main
 from coco_core.learn.checkpoint import load_predictor
-from coco_core.systems.free_flyer import train as train_mod
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.coverage import overlap_pairs
 from coco_core.systems.free_flyer.dagger import main as dagger_main
@@ -83,9 +83,7 @@ def test_extended_dictionary_keeps_old_ids():
 def test_extra_data_and_warm_start(tiny_root, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     common = ["--no-progress", "--threads", "1", "--epochs", "1", "--model", "coco"]
-    assert (
-        train_mod.main(["--data", str(tiny_root), "--extra", str(tiny_root), "--out", str(a), *common]) == 0
-    )
+    assert main(["train", "--data", str(tiny_root), "--extra", str(tiny_root), "--out", str(a), *common]) == 0
     m = json.loads((a / "coco.metrics.json").read_text())
     assert [p["n_train"] for p in m["mix"]] == [m["n_train"] // 2] * 2
     first = load_predictor(a / "coco.pt")
@@ -94,7 +92,7 @@ def test_extra_data_and_warm_start(tiny_root, tmp_path):
     from coco_core.systems.free_flyer.data import generate
 
     generate(make_profile("ci", n=40, seed=77, shard_size=50), other, workers=1, progress=False)
-    assert train_mod.main(["--data", str(other), "--init", str(a / "coco.pt"), "--out", str(b), *common]) == 0
+    assert main(["train", "--data", str(other), "--init", str(a / "coco.pt"), "--out", str(b), *common]) == 0
     second = load_predictor(b / "coco.pt")
     n0 = len(first.dictionary)
     assert second.dictionary.masks[:n0].tolist() == first.dictionary.masks.tolist()
@@ -107,7 +105,7 @@ def test_extra_data_and_warm_start(tiny_root, tmp_path):
 def test_dagger_round_labels_visited_states_with_provenance(tiny_root, tmp_path):
     model = tmp_path / "m"
     args = ["--no-progress", "--threads", "1", "--epochs", "1", "--model", "coco", "--out", str(model)]
-    assert train_mod.main(["--data", str(tiny_root), *args]) == 0
+    assert main(["train", "--data", str(tiny_root), *args]) == 0
     out = tmp_path / "r1"
     argv = ["rollout", "--model", str(model / "coco.pt"), "--data", str(tiny_root), "--round", "1"]
     argv += ["--out", str(out), "--episodes", "2", "--steps", "3", "--workers", "1"]

@@ -27,7 +27,7 @@ GENERIC = (
     "files",
     "store",
 )
-GENERIC += ("progress", "threads", "layout", "evaluate")
+GENERIC += ("progress", "threads", "layout", "evaluate", "commands")
 #: documented public faces at the root that may serve one system (README: `from coco_core import
 #: FreeFlyerConfig, Scene`, `from coco_core.control import Controller`, `python -m coco_core solve`,
 #: whose default system is the free-flyer)

@@ -319,11 +319,13 @@ def test_chain_file_dedupes_and_carries_its_settings(tmp_path):
     meta = {"system": "cartpole", "config": {"a": 1}}
     k = Knn.train(X, y, meta)
     k.save(tmp_path / "knn.npz")
-    from coco_core.generic.predictors import Chain, main
+    from coco_core.__main__ import main
+    from coco_core.generic.predictors import Chain
     from coco_core.online.solver import settings_for
 
+    chain = ["train", "--system", "cartpole", "--kind", "chain"]
     rc = main(
-        ["chain", "--parts", f"{tmp_path / 'knn.npz'}:3", f"{tmp_path / 'knn.npz'}:6"]
+        [*chain, "--parts", f"{tmp_path / 'knn.npz'}:3", f"{tmp_path / 'knn.npz'}:6"]
         + ["--best-of", "2", "--round-relaxation", "--out", str(tmp_path / "c.npz")]
     )
     assert rc == 0
@@ -334,7 +336,7 @@ def test_chain_file_dedupes_and_carries_its_settings(tmp_path):
     assert len(c.candidates(X[5], 4)) == 4
     st = settings_for(c, time_budget=0.5)
     assert st.best_of == 2 and st.round_relaxation and st.time_budget == 0.5 and st.max_solves == 9
-    assert main(["chain", "--parts", "nope", "--out", str(tmp_path / "d.npz")]) == 2
+    assert main([*chain, "--parts", "nope", "--out", str(tmp_path / "d.npz")]) == 2
     other = Knn.train(X, y, {"system": "cartpole", "config": {"a": 2}})
     with pytest.raises(ValueError, match="same system and config"):
         Chain.of([(k, 2), (other, 2)], {})

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from coco_core.__main__ import main
 from coco_core.learn.checkpoint import load_predictor, read_checkpoint
 from coco_core.systems.free_flyer import train as train_mod
 from coco_core.systems.free_flyer.data import load_dataset
@@ -20,7 +21,7 @@ def root(tiny_root):
 
 def run(root, out, *extra) -> int:
     args = ["--data", str(root), "--out", str(out), "--no-progress", "--threads", "1", *extra]
-    return train_mod.main(args)
+    return main(["train", *args])
 
 
 def read_curve(path):
@@ -127,11 +128,7 @@ def test_interruption_keeps_the_best_checkpoint(root, tmp_path, monkeypatch):
     ],
 )
 def test_bad_train_arguments_are_clear_errors(extra, match, capsys):
-    from coco_core.systems.free_flyer.train import parse_args
-
-    with pytest.raises(SystemExit) as exc:
-        parse_args(["--data", "d", "--out", "o", *extra])
-    assert exc.value.code == 2
+    assert main(["train", "--data", "d", "--out", "o", *extra]) == 2
     assert re.search(match, capsys.readouterr().err)
 
 

@@ -1,7 +1,7 @@
 """Datasets for any registered system: parquet shards plus a manifest, resumable.
 
-``python -m coco_core.generic.dataset generate --system cartpole --out data/cartpole
---split test --n 10000 --seed 2`` walks problem indices 0, 1, 2, ... of the stream ``seed``
+``python -m coco_core generate --system cartpole --out data/cartpole --split test --n 10000
+--seed 2`` walks problem indices 0, 1, 2, ... of the stream ``seed``
 (θ_i = ``system.sample(seed, i)``), solves each with SCIP (after the convex relaxation, whose
 infeasibility proves the MICP infeasible in a millisecond), and stops once ``n`` problems
 have a certified optimum. Every index is recorded, infeasible ones too, so the share of
@@ -18,9 +18,7 @@ plan are :mod:`coco_core.store`'s (its ``"splits"`` layout); this module is the 
 
 from __future__ import annotations
 
-import argparse
 import hashlib
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +32,7 @@ from coco_core.solvers import ScipSettings, Solution
 from coco_core.store import generate as store
 from coco_core.store.codec import RowCodec
 from coco_core.store.store import read_manifest, read_shard
-from coco_core.systems import System, get_system
+from coco_core.systems import Command, System, get_system
 
 #: SCIP's settings for ground truth: a relative gap of 1e-4 (a tenth of the 1e-3 that the
 #: optimal share allows). At SCIP's default 1e-6 single cart-pole problems could take very
@@ -197,6 +195,17 @@ def fingerprint(root: Path, split: str) -> str:
     return hashlib.sha256("".join(s["sha256"] for s in shards).encode()).hexdigest()[:16]
 
 
+def require_system(root: Path, system: System) -> dict:
+    """The manifest of the dataset at ``root``; raises ValueError when there is none or it
+    holds another system's problems."""
+    manifest = read_manifest(root)
+    name = manifest.get("system")
+    if name != system.name:
+        fix = f"pass --system {name}" if name else "its manifest names no system: generate it with this one"
+        raise ValueError(f"{root} is not a {system.name} dataset: {fix}")
+    return manifest
+
+
 def system_of(manifest: dict) -> System:
     """The system a dataset was made with."""
     return get_system(manifest["system"], **_config_args(manifest["config"]))
@@ -262,41 +271,35 @@ def load_problems(root: Path, split: str, system: System | None = None) -> tuple
     )
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m coco_core.generic.dataset", description=__doc__.split("\n")[0]
-    )
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    g = sub.add_parser("generate", help="solve problems of one split until n are optimal")
-    g.add_argument("--system", required=True)
-    g.add_argument("--out", type=Path, required=True)
-    g.add_argument("--split", required=True)
+def _generate_arguments(g) -> None:
+    g.add_argument("--split", required=True, help="the split's name (train, test, ...)")
     g.add_argument("--n", type=int, required=True, help="certified-optimal problems wanted")
-    g.add_argument("--seed", type=int, required=True)
-    g.add_argument("--shard-size", type=int, default=1000)
-    g.add_argument("--workers", type=int, default=1, help="solver processes (default 1)")
+    g.add_argument("--seed", type=int, required=True, help="the split's problem stream")
+    g.add_argument("--shard-size", type=int, default=1000, help="problems per shard (default 1000)")
+    ex = g.add_mutually_exclusive_group()
+    ex.add_argument("--workers", type=int, default=1, help="solver processes (default 1)")
+    ex.add_argument("--scheduler", default=None, help="dask scheduler address, e.g. tcp://host:8786")
     g.add_argument("--no-progress", action="store_true")
-    args = ap.parse_args(argv)
-    if args.n < 1 or args.shard_size < 1 or args.seed < 0:
-        print("error: --n and --shard-size must be >= 1, --seed >= 0", file=sys.stderr)
-        return 2
-    try:
-        system = get_system(args.system)
-        generate(
-            system,
-            args.out,
-            args.split,
-            args.n,
-            args.seed,
-            args.shard_size,
-            progress=not args.no_progress,
-            workers=args.workers,
-        )
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+
+
+def _generate(system: System, args) -> int:
+    if args.n < 1 or args.shard_size < 1 or args.seed < 0 or args.workers < 1:
+        raise ValueError("--n, --shard-size and --workers must be >= 1, --seed >= 0")
+    generate(
+        system,
+        args.out or Path("data") / system.name,
+        args.split,
+        args.n,
+        args.seed,
+        args.shard_size,
+        progress=not args.no_progress,
+        workers=args.workers,
+        scheduler=args.scheduler,
+    )
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+#: ``python -m coco_core generate --system NAME`` for a system without its own
+GENERATE = Command(
+    _generate_arguments, _generate, "the θ-row dataset, one split a run (--out default data/<system>)"
+)

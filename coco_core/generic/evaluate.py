@@ -1,8 +1,8 @@
 """Evaluation of every method on a dataset's test split, for any system (on the one harness,
 :mod:`coco_core.evaluate`).
 
-``python -m coco_core.generic.evaluate --data data/cartpole --models models/cartpole
---out results/cartpole`` writes ``summary.csv`` (one row per method) and
+``python -m coco_core evaluate --system cartpole --data data/cartpole --models
+models/cartpole --out results/cartpole`` writes ``summary.csv`` (one row per method) and
 ``per_problem.parquet``. Per method and test problem: the status, whether the answer was
 verified feasible by the system's checker (never a solver's status alone), its cost against
 the ground truth J*, the end-to-end wall time and the number of convex solves.
@@ -20,7 +20,6 @@ the same solver re-timed in this run on the first ``--n-scip`` problems.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -36,7 +35,7 @@ from coco_core.generic.micp import solve_micp
 from coco_core.generic.predictors import load_ranker
 from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.status import OPTIMAL_RTOL
-from coco_core.systems.base import System
+from coco_core.systems.base import Command, System
 
 METHODS = ("coco_plus", "coco", "groups", "regression", "knn")
 
@@ -192,38 +191,41 @@ def evaluate(
     return summary
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m coco_core.generic.evaluate", description=__doc__.split("\n")[0]
-    )
-    ap.add_argument("--data", type=Path, required=True)
-    ap.add_argument("--models", type=Path, required=True)
-    ap.add_argument("--out", type=Path, required=True)
+def _evaluate_arguments(ap) -> None:
     ap.add_argument("--n", type=int, default=None, help="first n test problems (default: all)")
-    ap.add_argument("--cap-ms", type=float, default=10.0)
-    ap.add_argument("--methods", nargs="+", default=list(METHODS))
+    ap.add_argument("--cap-ms", type=float, default=10.0, help="the time budget (default 10)")
+    ap.add_argument(
+        "--methods", nargs="+", default=list(METHODS), help="predictor files <models>/<method>.npz"
+    )
     ap.add_argument("--no-scip", action="store_true", help="skip SCIP capped")
     ap.add_argument("--scip-caps-ms", type=float, nargs="*", default=[], help="more SCIP capped rows")
     ap.add_argument("--n-scip", type=int, default=0, help="SCIP uncapped re-timed on the first N")
-    args = ap.parse_args(argv)
-    try:
-        s = evaluate(
-            args.data,
-            args.models,
-            args.out,
-            args.n,
-            args.cap_ms / 1e3,
-            args.methods,
-            not args.no_scip,
-            tuple(c / 1e3 for c in args.scip_caps_ms),
-            args.n_scip,
-        )
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+
+
+def _evaluate(system: System, args) -> int:
+    from coco_core.generic.dataset import require_system
+
+    data = args.data or Path("data") / system.name
+    require_system(data, system)
+    s = evaluate(
+        data,
+        args.models or Path("models") / system.name,
+        args.out or Path("results") / system.name,
+        args.n,
+        args.cap_ms / 1e3,
+        args.methods,
+        not args.no_scip,
+        tuple(c / 1e3 for c in args.scip_caps_ms),
+        args.n_scip,
+    )
     print(s.to_string(index=False), file=sys.stderr)
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+#: ``python -m coco_core evaluate --system NAME`` for a system without its own
+EVALUATE = Command(
+    _evaluate_arguments,
+    _evaluate,
+    "every predictor, SCIP capped and the ground truth on the test split "
+    "(defaults data/<system>, models/<system>, results/<system>)",
+)

@@ -24,14 +24,13 @@ time budget and run online in numpy (a few matrix products; no torch on the onli
 - :class:`Chain`: several of the above in turn (new candidates only), with the online
   settings it was made for.
 
-``python -m coco_core.generic.predictors train --data DIR --kind coco --out FILE`` trains one;
-``... chain --parts coco.npz:10 groups.npz:30 --best-of 3 --round-relaxation --out FILE``
+``python -m coco_core train --system NAME --data DIR --kind coco --out FILE`` trains one;
+``... --kind chain --parts coco.npz:10 groups.npz:30 --best-of 3 --round-relaxation --out FILE``
 chains trained ones.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections.abc import Iterator
@@ -45,7 +44,7 @@ from coco_core.generic.strategies import StrategyDictionary
 from coco_core.learn.numpy_engine import Mlp
 from coco_core.learn.protocols import AssignmentRanker, GroupRanker, ScoredRanker, kind_class, register
 from coco_core.learn.train_loop import MlpTrainSettings, fit_mlp
-from coco_core.systems.base import Groups, System
+from coco_core.systems.base import Command, Groups, System
 
 
 class NpzFile:
@@ -484,17 +483,15 @@ def train_kind(
     return r
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m coco_core.generic.predictors", description=__doc__.split("\n")[0]
+def _train_arguments(t) -> None:
+    t.add_argument(
+        "--kind",
+        required=True,
+        choices=[*sorted(TRAINABLE), "chain"],
+        help="the predictor; chain: one file of trained ones (--parts) tried in turn",
     )
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    t = sub.add_parser("train")
-    t.add_argument("--data", type=Path, required=True)
-    t.add_argument("--kind", required=True, choices=sorted(TRAINABLE))
-    t.add_argument("--out", type=Path, required=True)
-    t.add_argument("--minutes", type=float, default=2.0)
-    t.add_argument("--hidden", type=int, nargs="+", default=[32, 32, 32])
+    t.add_argument("--minutes", type=float, default=2.0, help="training time cap (default 2)")
+    t.add_argument("--hidden", type=int, nargs="+", default=[32, 32, 32], help="hidden layer widths")
     t.add_argument(
         "--groups",
         choices=["system", "step"],
@@ -502,57 +499,62 @@ def main(argv: list[str] | None = None) -> int:
         help="for --kind groups: the system's decomposition, or one group per step",
     )
     t.add_argument("--seed", type=int, default=0)
-    c = sub.add_parser("chain", help="one file that tries several trained predictors in turn")
-    c.add_argument("--parts", nargs="+", required=True, metavar="FILE:K", help="e.g. coco.npz:10")
-    c.add_argument("--best-of", type=int, default=1)
-    c.add_argument("--stop-confidence", type=float, default=None)
-    c.add_argument("--round-relaxation", action="store_true")
-    c.add_argument("--round-after", type=int, default=None)
-    c.add_argument("--out", type=Path, required=True)
-    args = ap.parse_args(argv)
-    if args.cmd == "chain":
-        return _chain_main(args)
+    t.add_argument(
+        "--parts", nargs="+", default=None, metavar="FILE:K", help="--kind chain: e.g. coco.npz:10"
+    )
+    t.add_argument("--best-of", type=int, default=1, help="--kind chain: solve this many, keep the best")
+    t.add_argument("--stop-confidence", type=float, default=None, help="--kind chain: best-of stops here")
+    t.add_argument("--round-relaxation", action="store_true", help="--kind chain: then round the relaxation")
+    t.add_argument("--round-after", type=int, default=None, help="--kind chain: after this many failed")
+
+
+def _train(system: System, args) -> int:
+    """``--out``: the predictor's file (default models/<system>/<kind>.npz)."""
+    if (args.kind == "chain") != (args.parts is not None):
+        raise ValueError("--kind chain takes --parts FILE:K ...; the other kinds take no --parts")
+    if args.kind == "chain":
+        return _chain(args)
+    from coco_core.generic.dataset import require_system, system_of
+
+    data = args.data or Path("data") / system.name
+    manifest = require_system(data, system)
+    out = args.out or Path("models") / system.name / f"{args.kind}.npz"
     s = MlpTrainSettings(hidden=tuple(args.hidden), minutes=args.minutes, seed=args.seed)
     groups = None
     if args.kind == "groups" and args.groups == "step":
-        from coco_core.generic.dataset import read_manifest, system_of
-
-        system = system_of(read_manifest(args.data))
-        groups = per_step_groups(system.config.n_steps, system.form.n_y // system.config.n_steps)
-    try:
-        r = train_kind(args.kind, args.data, args.out, s, groups)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"{args.kind} -> {args.out}: {json.dumps(r.meta.get('log', {}))}", file=sys.stderr)
+        trained = system_of(manifest)
+        groups = per_step_groups(trained.config.n_steps, trained.form.n_y // trained.config.n_steps)
+    r = train_kind(args.kind, data, out, s, groups)
+    print(f"{args.kind} -> {out}: {json.dumps(r.meta.get('log', {}))}", file=sys.stderr)
     return 0
 
 
-def _chain_main(args) -> int:
-    try:
-        parts = []
-        for spec in args.parts:
-            path, sep, k = spec.rpartition(":")
-            if not sep or not k.isdigit():
-                raise ValueError(f"--parts takes FILE:K (K a positive integer), got {spec!r}")
-            parts.append((load_ranker(Path(path)), int(k)))
-        online = {
-            "max_solves": sum(k for _, k in parts),  # every part's candidates may be tried
-            "best_of": args.best_of,
-            "stop_confidence": args.stop_confidence,
-            "round_relaxation": args.round_relaxation,
-            "round_after": args.round_after,
-        }
-        from coco_core.online.search import OnlineSettings
+def _chain(args) -> int:
+    """One :class:`Chain` file of ``--parts`` with the online settings it was made for."""
+    if args.out is None:
+        raise ValueError("--kind chain needs --out, the chain's file")
+    parts = []
+    for spec in args.parts:
+        path, sep, k = spec.rpartition(":")
+        if not sep or not k.isdigit():
+            raise ValueError(f"--parts takes FILE:K (K a positive integer), got {spec!r}")
+        parts.append((load_ranker(Path(path)), int(k)))
+    online = {
+        "max_solves": sum(k for _, k in parts),  # every part's candidates may be tried
+        "best_of": args.best_of,
+        "stop_confidence": args.stop_confidence,
+        "round_relaxation": args.round_relaxation,
+        "round_after": args.round_after,
+    }
+    from coco_core.online.search import OnlineSettings
 
-        OnlineSettings(**online)  # validated before anything is written
-        Chain.of(parts, online).save(args.out)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    OnlineSettings(**online)  # validated before anything is written
+    Chain.of(parts, online).save(args.out)
     print(f"chain -> {args.out}", file=sys.stderr)
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+#: ``python -m coco_core train --system NAME`` for a system without its own
+TRAIN = Command(
+    _train_arguments, _train, "the generic rankers, one a run (--out default models/<system>/<kind>.npz)"
+)

@@ -11,6 +11,7 @@ import importlib
 from collections.abc import Callable
 
 from coco_core.systems.base import (
+    Command,
     Groups,
     Param,
     SocBlock,
@@ -23,6 +24,7 @@ from coco_core.systems.base import (
 )
 
 __all__ = [
+    "Command",
     "Groups",
     "Param",
     "SocBlock",

@@ -33,6 +33,7 @@ from __future__ import annotations
 import abc
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -216,6 +217,23 @@ class Groups:
         return self
 
 
+@dataclass(frozen=True)
+class Command:
+    """One implementation of ``python -m coco_core generate|train|evaluate``:
+    ``add_arguments(group)`` adds its own arguments to the command's parser (beside the shared
+    ones :mod:`coco_core.commands` adds: ``--system`` and the folders), ``run(system, args)``
+    runs it and returns the exit status (a ValueError is a usage error: its message says what
+    to fix). ``about``: what it is, one line, for ``--help``."""
+
+    add_arguments: Callable
+    run: Callable
+    about: str
+
+    def __post_init__(self) -> None:
+        if not (callable(self.add_arguments) and callable(self.run) and self.about):
+            raise ValueError("a Command needs callable add_arguments and run and a non-empty about")
+
+
 class System(abc.ABC):
     """One parametric MICP. Subclasses set :attr:`name` and implement the abstract methods;
     ``form`` must be built once (in ``__init__``) and never change afterwards."""
@@ -379,6 +397,16 @@ class System(abc.ABC):
         :meth:`decode` (the default). ``detail`` asks for the bulky ones a system leaves out
         otherwise (the CLI's ``--forces``)."""
         return {"cost": cost, **{k: np.asarray(v).tolist() for k, v in self.decode(z, y).items()}}
+
+    # ---- the command line's hooks (coco_core.commands)
+    def command(self, name: str) -> str | None:
+        """The system's own ``python -m coco_core <name>`` (generate, train or evaluate), as
+        ``"module:ATTR"`` naming a :class:`Command`, or None (the default): the generic one, on
+        the θ-row dataset (:mod:`coco_core.generic.dataset`), the rankers
+        (:mod:`coco_core.generic.predictors`) and their evaluation
+        (:mod:`coco_core.generic.evaluate`). Named rather than imported: a system's pipeline
+        imports the system, so the system must not import it."""
+        return None
 
     # ---- helpers every system gets
     @property

@@ -10,7 +10,6 @@ are J / J* against the dataset's global optimum.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -25,6 +24,7 @@ from coco_core.evaluate import Run, cost_stats, online_answer, time_stats, withi
 from coco_core.online.search import OnlineSettings
 from coco_core.online.solver import OnlineResult
 from coco_core.status import ERROR, FEASIBLE, INFEASIBLE, OPTIMAL, TIME_LIMIT
+from coco_core.systems.base import Command
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.problem import Scene, Structure
@@ -232,17 +232,11 @@ def generalization(
     return pd.DataFrame(rows), pd.concat(frames, ignore_index=True)
 
 
-def main(argv: list[str] | None = None) -> int:
-    from coco_core.systems.free_flyer.data import load_dataset
-
-    ap = argparse.ArgumentParser(
-        prog="python -m coco_core.systems.free_flyer.evaluate", description="Figure 2 benchmark"
-    )
-    ap.add_argument("--data", type=Path, default=Path("data/paper"))
-    ap.add_argument("--models", type=Path, default=None, help="default: models/<data dir name>")
+def add_arguments(ap) -> None:
+    """Figure 2's arguments (beside the shared ``--data``, default data/paper; ``--models``,
+    default models/<data dir name>; ``--out``, default results), and Figure 3's."""
     ap.add_argument("--n", type=int, default=None, help="test problems (default: all)")
     ap.add_argument("--start", type=int, default=0, help="skip this many test problems first")
-    ap.add_argument("--out", type=Path, default=Path("results"))
     ap.add_argument("--tag", default=None, help="output name prefix (default: fig2, or fig3)")
     ap.add_argument("--max-solves", type=int, default=OnlineSettings.max_solves)
     ap.add_argument("--cap-ms", type=float, default=10.0)
@@ -280,9 +274,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--threads", type=int, default=1, help="torch threads: one, as a controller would run (timed)"
     )
-    args = ap.parse_args(argv)
+
+
+def run(system, args) -> int:
+    """Figure 2 on ``--data``'s test split, or Figure 3 on ``--generalization``'s cells."""
+    from coco_core.systems.free_flyer.data import load_dataset
+
+    args.data = args.data or Path("data/paper")
+    args.out = args.out or Path("results")
     if args.threads < 1:
-        ap.error(f"--threads must be >= 1, got {args.threads}")
+        raise ValueError(f"--threads must be >= 1, got {args.threads}")
     import torch
 
     torch.set_num_threads(args.threads)
@@ -311,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     test = load_dataset(args.data, "test")
     if not 0 <= args.start <= len(test):
-        ap.error(f"--start must be in [0, {len(test)}], got {args.start}")
+        raise ValueError(f"--start must be in [0, {len(test)}], got {args.start}")
     if args.start:
         test = test.subset(np.arange(args.start, len(test)))
     models = args.models or Path("models") / args.data.name
@@ -338,5 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+#: ``python -m coco_core evaluate`` for the free-flyer
+EVALUATE = Command(
+    add_arguments, run, "Figure 2 (every method on the test split) or Figure 3 (--generalization)"
+)

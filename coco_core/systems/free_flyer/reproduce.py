@@ -286,7 +286,7 @@ def from_scratch_steps(
             "data",
             [
                 *py,
-                "coco_core.systems.free_flyer.data",
+                "coco_core",
                 "generate",
                 "--profile",
                 s["profile"],
@@ -301,7 +301,8 @@ def from_scratch_steps(
             "training",
             [
                 *py,
-                "coco_core.systems.free_flyer.train",
+                "coco_core",
+                "train",
                 "--data",
                 str(data),
                 "--model",
@@ -317,7 +318,8 @@ def from_scratch_steps(
             "training (knn)",
             [
                 *py,
-                "coco_core.systems.free_flyer.train",
+                "coco_core",
+                "train",
                 "--data",
                 str(data),
                 "--model",
@@ -333,7 +335,8 @@ def from_scratch_steps(
             "figure 2",
             [
                 *py,
-                "coco_core.systems.free_flyer.evaluate",
+                "coco_core",
+                "evaluate",
                 "--data",
                 str(data),
                 "--models",
@@ -360,7 +363,7 @@ def from_scratch_steps(
                 f"cells ({n} obstacles)",
                 [
                     *py,
-                    "coco_core.systems.free_flyer.data",
+                    "coco_core",
                     "generate",
                     "--profile",
                     "gen",
@@ -385,7 +388,8 @@ def from_scratch_steps(
             "figure 3 (5 steps)",
             [
                 *py,
-                "coco_core.systems.free_flyer.evaluate",
+                "coco_core",
+                "evaluate",
                 "--generalization",
                 str(gen),
                 "--out",

@@ -129,6 +129,14 @@ class FreeFlyer(System):
     def config_dict(self) -> dict:
         return {"config": self.config.to_dict()}
 
+    def command(self, name: str) -> str:
+        """Its own commands: the profiles' datasets, the CNN and baselines, Figures 2 and 3."""
+        return {
+            "generate": "coco_core.systems.free_flyer.data.cli:GENERATE",
+            "train": "coco_core.systems.free_flyer.train:TRAIN",
+            "evaluate": "coco_core.systems.free_flyer.evaluate:EVALUATE",
+        }[name]
+
     # ---- the online solver's hooks (coco_core.online.solver)
     def check_ranker(self, ranker) -> None:
         check_predictor_config(ranker, self.config)

@@ -1,6 +1,6 @@
 """Train strategy predictors on a generated dataset; keep the best checkpoint by validation.
 
-``python -m coco_core.systems.free_flyer.train --data data/<profile> --model coco --out models/<profile>``
+``python -m coco_core train --data data/<profile> --model coco --out models/<profile>``
 
 The validation split is carved from the training split only, by sampler group (problems that
 share a box set stay on one side, so validation never sees a training box set), seeded. Per
@@ -36,6 +36,7 @@ from coco_core.learn.checkpoint import STORAGE, from_checkpoint, read_checkpoint
 from coco_core.learn.protocols import GroupRanker, kind_class, kinds, ranking_protocol
 from coco_core.learn.train_loop import FitState
 from coco_core.progress import progress
+from coco_core.systems.base import Command
 from coco_core.systems.free_flyer.data import (
     Dataset,
     concat_datasets,
@@ -329,13 +330,11 @@ def trained_on(out: Path, kind: str, args: argparse.Namespace) -> bool:
     return m.get("data_fingerprint") == data_fingerprint(args) and m.get("train_args") == train_args(args)
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(
-        prog="python -m coco_core.systems.free_flyer.train", description=__doc__.split("\n")[0]
+def add_arguments(ap) -> None:
+    """The free-flyer's training arguments (beside the shared ``--data``, ``--out``)."""
+    ap.add_argument(
+        "--model", choices=[*ORDER, "all"], default="coco", help="the kind to train (default coco)"
     )
-    ap.add_argument("--data", type=Path, required=True, help="dataset directory (data/<profile>)")
-    ap.add_argument("--model", choices=[*ORDER, "all"], default="coco")
-    ap.add_argument("--out", type=Path, required=True, help="output directory (models/<profile>)")
     ap.add_argument(
         "--epochs", type=int, default=None, help="default: per kind (see models.*.train_defaults)"
     )
@@ -369,7 +368,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="skip a kind whose checkpoint and metrics were trained on this very dataset",
     )
     ap.add_argument("--no-progress", action="store_true")
-    args = ap.parse_args(argv)
+
+
+def check_args(args: argparse.Namespace) -> argparse.Namespace:
+    """The parsed arguments checked (ValueError saying what to fix); ``--max-minutes 0`` -> None."""
+    for name in ("data", "out"):
+        if getattr(args, name, None) is None:
+            raise ValueError(f"the free-flyer's training needs --{name} (data/<profile>, models/<profile>)")
     for name, ok, want in (
         ("epochs", args.epochs is None or args.epochs >= 1, "an integer >= 1"),
         ("batch-size", args.batch_size is None or args.batch_size >= 1, "an integer >= 1"),
@@ -380,35 +385,36 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         ("max-minutes", math.isfinite(args.max_minutes), "a finite number (0: no cap)"),
     ):
         if not ok:
-            ap.error(f"--{name} must be {want}, got {getattr(args, name.replace('-', '_'))}")
+            raise ValueError(f"--{name} must be {want}, got {getattr(args, name.replace('-', '_'))}")
     if args.hparams is not None:
-        _check_hparams(ap, args.hparams)
+        _check_hparams(args.hparams)
     if args.max_minutes is not None and args.max_minutes <= 0:
         args.max_minutes = None
     return args
 
 
-def _check_hparams(ap: argparse.ArgumentParser, text: str) -> None:
+def _check_hparams(text: str) -> None:
     """--hparams must be a JSON object {kind: {name: value}} of known kinds and names."""
     example = '\'{"global": {"max_classes": 5000}}\''
     try:
         hp = json.loads(text)
     except json.JSONDecodeError as exc:
-        ap.error(f"--hparams is not valid JSON ({exc}); expected e.g. {example}")
+        raise ValueError(f"--hparams is not valid JSON ({exc}); expected e.g. {example}") from None
     if not isinstance(hp, dict) or not all(isinstance(v, dict) for v in hp.values()):
-        ap.error(f"--hparams must be a JSON object of kind -> object, e.g. {example}; got {text}")
+        raise ValueError(f"--hparams must be a JSON object of kind -> object, e.g. {example}; got {text}")
     for kind, values in hp.items():
         known_kinds = kinds(STORAGE)
         if kind not in known_kinds:
-            ap.error(f"--hparams: unknown kind {kind!r}; choose from {sorted(known_kinds)}")
+            raise ValueError(f"--hparams: unknown kind {kind!r}; choose from {sorted(known_kinds)}")
         unknown = sorted(set(values) - set(known_kinds[kind].defaults))
         if unknown:
             known = sorted(known_kinds[kind].defaults)
-            ap.error(f"--hparams: {kind} has no hyperparameters {unknown}; known: {known}")
+            raise ValueError(f"--hparams: {kind} has no hyperparameters {unknown}; known: {known}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
+def run(system, args: argparse.Namespace) -> int:
+    """Train the ``--model`` kinds (``python -m coco_core train``, the free-flyer's)."""
+    args = check_args(args)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     train, val = load_training(args)
@@ -436,5 +442,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+#: ``python -m coco_core train`` for the free-flyer
+TRAIN = Command(add_arguments, run, "the CNN (coco) and the baselines, one folder of checkpoints")

@@ -17,16 +17,16 @@ row per problem to a CSV and continue where it stopped):
   online solver (:func:`solvers`), each answer checked by the independent verifier;
   per-problem CSVs and a summary.
 
-``python -m coco_core.systems.grasping.pipeline evaluate`` reruns only the evaluation (it
-needs the table and the data splits: ``table`` and ``data`` rebuild them in minutes).
+``python -m coco_core generate|train|evaluate --system grasping`` run them: generate the
+table, the data and the strategy counts; train the predictors; evaluate SCIP, then every
+method (``--summarize-only``: the summary alone). The evaluation needs the table and the data
+splits (generate rebuilds them in minutes).
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -37,6 +37,7 @@ from coco_core.generic.predictors import Constant, Knn, Regression, ValueRanked,
 from coco_core.generic.strategies import StrategyDictionary
 from coco_core.online.solver import OnlineSolver, settings_for
 from coco_core.status import FEASIBLE
+from coco_core.systems.base import Command
 from coco_core.systems.grasping import learn
 from coco_core.systems.grasping import model as M
 from coco_core.systems.grasping.config import REFERENCE, GraspConfig
@@ -278,7 +279,9 @@ def _done_rows(path: Path) -> dict[int, dict]:
     return {int(r["i"]): r for r in rows}
 
 
-def run_scip(n: int | dict, cap: float | None, data: Path = DATA, results: Path = RESULTS) -> None:
+def run_scip(
+    n: int | dict, cap: float | None, data: Path = DATA, results: Path = RESULTS, models: Path = MODELS
+) -> None:
     """SCIP (uncapped when ``cap`` is None) on the first ``n`` test problems of each
     distribution; CoCo (top-1) timed on the same problem right after, in the same process."""
     results.mkdir(parents=True, exist_ok=True)
@@ -292,7 +295,7 @@ def run_scip(n: int | dict, cap: float | None, data: Path = DATA, results: Path 
         todo = [i for i in range(min(n, len(te["w"]))) if i not in done]
         if not todo:
             continue
-        ms = solvers(dist, data)
+        ms = solvers(dist, data, models)
         coco, ranked = ms["coco_top1"], ms["coco_top10_ranked"]
         system = coco.system
         theta0 = system.check_theta({"w": te["w"][0]})
@@ -386,12 +389,12 @@ def harness(solver: OnlineSolver, thetas: list, optimum, repeats: int = 1) -> Ru
     return Run(thetas.__getitem__, row, online_answer, accepted, repeats, progress=False)
 
 
-def evaluate(data: Path = DATA, results: Path = RESULTS, repeats: int = 1) -> None:
+def evaluate(data: Path = DATA, results: Path = RESULTS, repeats: int = 1, models: Path = MODELS) -> None:
     """Every method on every test problem; per-problem rows, verified answers only count."""
     results.mkdir(parents=True, exist_ok=True)
     for dist in W_DISTS:
         te = load_split(dist, "test", data)
-        ms = solvers(dist, data)
+        ms = solvers(dist, data, models)
         rows = []
         for name, solver in ms.items():
             thetas = [solver.system.check_theta({"w": w}) for w in te["w"]]
@@ -484,40 +487,61 @@ def _write(path: Path, rows: list[dict]) -> None:
             wr.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m coco_core.systems.grasping.pipeline", description=__doc__.split("\n")[0]
+def _generate_arguments(g) -> None:
+    g.add_argument("--n-train", type=int, default=30000, help="problems per distribution (default 30000)")
+    g.add_argument("--n-val", type=int, default=2000)
+    g.add_argument("--n-test", type=int, default=1000)
+    g.add_argument(
+        "--results", type=Path, default=RESULTS, help=f"strategies.csv goes here (default {RESULTS})"
     )
-    ap.add_argument("stage", choices=["table", "data", "train", "scip", "evaluate", "summarize", "all"])
-    ap.add_argument("--n-train", type=int, default=30000)
-    ap.add_argument("--n-val", type=int, default=2000)
-    ap.add_argument("--n-test", type=int, default=1000)
-    ap.add_argument(
-        "--n-scip", type=int, default=30, help="uncapped SCIP on the first N test problems per distribution"
-    )
-    ap.add_argument("--n-scip-rand", type=int, default=10, help="the same for softmax(rand)")
-    ap.add_argument("--n-scip-capped", type=int, default=200)
-    ap.add_argument("--scip-cap", type=float, default=0.1, help="seconds")
-    ap.add_argument("--epochs", type=int, default=40)
-    a = ap.parse_args(argv)
-    st = a.stage
-    if st in ("table", "all"):
-        build_table()
-    if st in ("data", "all"):
-        build_data({"train": a.n_train, "val": a.n_val, "test": a.n_test})
-        RESULTS.mkdir(parents=True, exist_ok=True)
-        _write(RESULTS / "strategies.csv", strategy_growth())
-    if st in ("train", "all"):
-        build_models(epochs=a.epochs)
-    if st in ("scip", "all"):
-        run_scip(a.n_scip_capped, a.scip_cap)
-        run_scip({"randn": a.n_scip, "rand": a.n_scip_rand}, None)  # the authors' 2020 distribution first
-    if st in ("evaluate", "all"):
-        evaluate()
-    if st == "summarize":
-        summarize()
+
+
+def _generate(system, args) -> int:
+    data = args.out or DATA
+    build_table(data=data)
+    build_data({"train": args.n_train, "val": args.n_val, "test": args.n_test}, data)
+    args.results.mkdir(parents=True, exist_ok=True)
+    _write(args.results / "strategies.csv", strategy_growth(data))
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+def _train_arguments(t) -> None:
+    t.add_argument("--epochs", type=int, default=40, help="per predictor (default 40)")
+
+
+def _train(system, args) -> int:
+    build_models(args.data or DATA, args.out or MODELS, epochs=args.epochs)
+    return 0
+
+
+def _evaluate_arguments(e) -> None:
+    e.add_argument(
+        "--n-scip", type=int, default=30, help="uncapped SCIP on the first N test problems per distribution"
+    )
+    e.add_argument("--n-scip-rand", type=int, default=10, help="the same for softmax(rand)")
+    e.add_argument("--n-scip-capped", type=int, default=200)
+    e.add_argument("--scip-cap", type=float, default=0.1, help="seconds")
+    e.add_argument("--summarize-only", action="store_true", help="only rewrite the summary of the CSVs")
+
+
+def _evaluate(system, args) -> int:
+    data, results = args.data or DATA, args.out or RESULTS
+    if not args.summarize_only:
+        models = args.models or MODELS
+        run_scip(args.n_scip_capped, args.scip_cap, data, results, models)
+        run_scip(
+            {"randn": args.n_scip, "rand": args.n_scip_rand}, None, data, results, models
+        )  # 2020's first
+        evaluate(data, results, models=models)
+    else:
+        summarize(results)
+    return 0
+
+
+_FOLDERS = f"(defaults {DATA}, {MODELS}, {RESULTS})"
+#: ``python -m coco_core generate|train|evaluate --system grasping``: the stages of ``make grasping``
+GENERATE = Command(
+    _generate_arguments, _generate, f"the reach table and both w distributions' splits {_FOLDERS}"
+)
+TRAIN = Command(_train_arguments, _train, f"the CoCo classifier and the regression MLP {_FOLDERS}")
+EVALUATE = Command(_evaluate_arguments, _evaluate, f"SCIP capped and uncapped, then every method {_FOLDERS}")

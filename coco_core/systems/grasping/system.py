@@ -219,6 +219,10 @@ class GraspingSystem(System):
     def pinned_solver(self, size=None) -> ReducedPinned:
         return ReducedPinned(self)
 
+    def command(self, name: str) -> str:
+        """Its own commands: the reach table's labels, its recipe's predictors, its benchmark."""
+        return f"coco_core.systems.grasping.pipeline:{name.upper()}"
+
     def input_extras(self) -> tuple[str, ...]:
         return ("mu",)
 

@@ -16,7 +16,7 @@ rows of its shards reach the target; shards past the shortest such prefix are dr
 
 By concept: :mod:`.profiles` (what a dataset is), :mod:`.rows` (the row codec and
 :func:`generate`), :mod:`.load` (:class:`Dataset` and the checked loaders) and :mod:`.cli`
-(``python -m coco_core.systems.free_flyer.data generate|audit``, and :func:`audit`).
+(``python -m coco_core generate``, ``python -m coco_core.systems.free_flyer.data audit`` and :func:`audit`).
 """
 
 from coco_core.systems.free_flyer.data.cli import audit

@@ -1,4 +1,4 @@
-"""``python -m coco_core.systems.free_flyer.data generate|audit ...`` (see :mod:`.cli`)."""
+"""``python -m coco_core.systems.free_flyer.data audit ...`` (see :mod:`.cli`)."""
 
 from coco_core.systems.free_flyer.data.cli import main
 

@@ -1,6 +1,6 @@
-"""``python -m coco_core.systems.free_flyer.data generate|audit``: the dataset command line,
-and the audit (a random sample re-solved with SCIP's default settings, cost and status
-compared with the stored rows)."""
+"""The free-flyer's ``python -m coco_core generate`` (:data:`GENERATE`: a named profile's
+dataset), and ``python -m coco_core.systems.free_flyer.data audit``: a random sample re-solved
+with SCIP's default settings, cost and status compared with the stored rows."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from coco_core.systems.base import Command
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.data.load import load_rows, read_manifest
 from coco_core.systems.free_flyer.data.profiles import PROFILES, make_profile
@@ -27,7 +28,7 @@ def audit(root: Path, sample: int = 200, seed: int = 0, progress: bool = True) -
     if not manifest.get("complete"):
         warnings.warn(
             f"{root}: the dataset is unfinished (manifest not complete): auditing only the shards "
-            "written so far; run `python -m coco_core.systems.free_flyer.data generate` again to finish it",
+            "written so far; run `python -m coco_core generate` again to finish it",
             stacklevel=2,
         )
     cfg = FreeFlyerConfig.from_dict(manifest["config"])
@@ -56,40 +57,50 @@ def audit(root: Path, sample: int = 200, seed: int = 0, progress: bool = True) -
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m coco_core.systems.free_flyer.data",
-        description="Datasets of solved MICPs: generate (resumable) or audit.",
+def _generate_arguments(g) -> None:
+    g.add_argument(
+        "--profile", choices=sorted(PROFILES), default="ci", help="default ci; --out data/<profile>"
     )
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    g = sub.add_parser("generate", help="generate or resume a dataset")
-    g.add_argument("--profile", choices=sorted(PROFILES), default="ci")
     g.add_argument("--n", type=int, default=None, help="total feasible problems (split 9:1)")
     g.add_argument("--seed", type=int, default=None)
     g.add_argument("--steps", type=int, default=None, help="horizon (config n_steps)")
     g.add_argument("--obstacles", type=int, default=None, help="boxes per scene")
     g.add_argument("--shard-size", type=int, default=None, help="problems per shard")
-    g.add_argument("--out", type=Path, default=None, help="default: data/<profile>")
     ex = g.add_mutually_exclusive_group()
-    ex.add_argument("--workers", type=int, default=2)
+    ex.add_argument("--workers", type=int, default=2, help="solver processes (default 2)")
     ex.add_argument("--scheduler", default=None, help="dask scheduler address, e.g. tcp://host:8786")
     g.add_argument("--no-progress", action="store_true")
+
+
+def _generate(system, args) -> int:
+    changes = {}
+    if args.steps is not None:
+        changes["n_steps"] = args.steps
+    if args.obstacles is not None:
+        changes["n_obstacles"] = args.obstacles
+    profile = make_profile(args.profile, args.n, args.seed, args.shard_size, **changes)
+    out = args.out or Path("data") / args.profile
+    generate(profile, out, workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
+    return 0
+
+
+#: ``python -m coco_core generate`` for the free-flyer
+GENERATE = Command(_generate_arguments, _generate, "a dataset of a named profile, both splits")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m coco_core.systems.free_flyer.data audit",
+        description="Re-solve a sample of a dataset with SCIP's default settings (generate: "
+        "python -m coco_core generate).",
+    )
+    sub = ap.add_subparsers(dest="cmd", required=True)
     a = sub.add_parser("audit", help="re-solve a sample with SCIP defaults")
     a.add_argument("root", type=Path)
     a.add_argument("--sample", type=int, default=200)
     a.add_argument("--seed", type=int, default=0)
     a.add_argument("--out", type=Path, default=None, help="write the report as JSON here")
     args = ap.parse_args(argv)
-    if args.cmd == "generate":
-        changes = {}
-        if args.steps is not None:
-            changes["n_steps"] = args.steps
-        if args.obstacles is not None:
-            changes["n_obstacles"] = args.obstacles
-        profile = make_profile(args.profile, args.n, args.seed, args.shard_size, **changes)
-        out = args.out or Path("data") / args.profile
-        generate(profile, out, workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
-        return 0
     report = audit(args.root, args.sample, args.seed)
     text = json.dumps(report, indent=1)
     print(text)

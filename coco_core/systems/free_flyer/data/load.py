@@ -115,10 +115,7 @@ def load_dataset(root: Path, split: str = "train", config: FreeFlyerConfig | Non
     if config is not None and stored != config:
         raise ValueError(f"{root} was solved under config {stored}, not {config}")
     if not manifest.get("complete"):
-        raise ValueError(
-            f"{root}: generation has not finished; rerun "
-            "`python -m coco_core.systems.free_flyer.data generate`"
-        )
+        raise ValueError(f"{root}: generation has not finished; rerun `python -m coco_core generate`")
     t = pa.concat_tables(_shard_tables(root, manifest, split))
     mask = pa.compute.equal(t["status"], OPTIMAL)
     t = t.filter(mask).sort_by("index").slice(0, manifest["targets"][split])
