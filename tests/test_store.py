@@ -114,7 +114,7 @@ def test_resume_after_kill_equals_uninterrupted_run(reference, tmp_path):
     cmd = [
         sys.executable,
         "-m",
-        "coco_core.systems.free_flyer.data",
+        "coco_core",
         "generate",
         "--profile",
         "ci",
