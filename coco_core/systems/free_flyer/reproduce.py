@@ -274,21 +274,20 @@ FIG2_COLUMNS = ("feasible_within_cap", "optimal_share_of_feasible", "cost_ratio_
 def from_scratch_steps(
     scale: str, tree: Path, workers: int, kinds: tuple[str, ...] | None = None
 ) -> list[tuple[str, list[str]]]:
-    """The commands of a from-scratch run, named by stage: the same module CLIs the Makefile
-    runs, every output under ``tree`` (data, models, cells, results). ``kinds`` (e.g.
-    ``("coco",)``) trains only those predictors, one stage each ("training (coco)"), and
+    """The commands of a from-scratch run, named by stage: the same ``python -m coco_core``
+    commands the Makefile runs, every output under ``tree`` (data, models, cells, results).
+    ``kinds`` (e.g. ``("coco",)``) trains only those predictors, one stage each ("training (coco)"), and
     Figure 2 then holds SCIP's rows and theirs; None: every predictor."""
     s = SCALES[scale]
     data, models, gen, res = tree / "data", tree / "models", tree / "gen", tree / "results"
 
-    def cmd(module: str, *args) -> list[str]:
-        return [sys.executable, "-m", f"coco_core.systems.free_flyer.{module}", *map(str, args)]
+    def cmd(command: str, *args) -> list[str]:
+        return [sys.executable, "-m", "coco_core", command, *map(str, args)]
 
     def train(kind: str) -> list[str]:
         limit = ("--max-minutes", s["train_minutes"], "--skip-existing")
         return cmd("train", "--data", data, "--model", kind, "--out", models, *limit)
 
-    generate = ("generate", "--profile")
     quiet = ("--workers", workers, "--no-progress")
     fig2 = ("figure 2", cmd("evaluate", "--data", data, "--models", models, "--out", res))
     if kinds is None:
@@ -301,10 +300,10 @@ def from_scratch_steps(
             what = unknown or "(none given)"
             raise ValueError(f"--kinds: unknown predictors {what}; choose from {list(ORDER)}")
         trained = [(f"training ({k})", train(k)) for k in kinds]
-    steps = [("data", cmd("data", *generate, s["profile"], "--out", data, *quiet)), *trained, fig2]
+    steps = [("data", cmd("generate", "--profile", s["profile"], "--out", data, *quiet)), *trained, fig2]
     for n in s["gen_obstacles"]:
         size = ("--n", s["gen_n"], "--shard-size", s["gen_shard"], "--steps", 5, "--obstacles", n)
-        cells = cmd("data", *generate, "gen", *size, "--out", gen / f"steps5_obs{n}", *quiet)
+        cells = cmd("generate", "--profile", "gen", *size, "--out", gen / f"steps5_obs{n}", *quiet)
         steps.append((f"cells ({n} obstacles)", cells))
     fig3 = cmd("evaluate", "--generalization", gen, "--out", res, "--model-dirs", models)
     steps.append(("figure 3 (5 steps)", fig3))
