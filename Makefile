@@ -92,12 +92,12 @@ lock:
 
 # ---- Checks.
 lint: env
-	$(PY) -m ruff check coco_core tests
-	$(PY) -m ruff format --check coco_core tests
+	$(PY) -m ruff check coco_core bench tools tests
+	$(PY) -m ruff format --check coco_core bench tools tests
 
 format: env
-	$(PY) -m ruff format coco_core tests
-	$(PY) -m ruff check --fix coco_core tests
+	$(PY) -m ruff format coco_core bench tools tests
+	$(PY) -m ruff check --fix coco_core bench tools tests
 
 # Ruff; then TEST_JOBS jobs at a time (default: the CPUs this process may use), each one's output
 # printed when it ends: the unit tests; the ci-profile data, models and results the notebooks read
@@ -364,7 +364,7 @@ $(HTML_PAGES) &: $(NB_NAMES:%=$(NOTEBOOKS)/%.ipynb) $(wildcard coco_core/templat
 	fi; touch $(HTML_PAGES)
 
 check-html: html
-	$(PY) -m coco_core.htmlcheck --notebooks $(NOTEBOOKS) --screenshots $(HTML)/screenshots $(HTML_PAGES)
+	$(PY) -m tools.htmlcheck --notebooks $(NOTEBOOKS) --screenshots $(HTML)/screenshots $(HTML_PAGES)
 
 # ---- The controller in closed loop (python -m coco_core.systems.free_flyer.closed_loop): paper = 300 test scenes
 # of data/path x 40 steps for every controller (~25 min on 2 cores); ci = 3 scenes x 6 steps.
@@ -475,7 +475,7 @@ cartpole: cartpole-data
 # the test split and on fresh draws (seed 11), answers compared with an unbounded budget ->
 # results/cartpole/tail.csv (the tail: median, p99, share within 10 ms).
 cartpole-tail: | $(STAMP)
-	$(PY) -m coco_core.systems.cartpole.tail --fresh-seed 11 --n-fresh 4000 --out $(CP_RESULTS)/tail.csv
+	$(PY) -m bench.cartpole_tail --fresh-seed 11 --n-fresh 4000 --out $(CP_RESULTS)/tail.csv
 # CoCo+'s two choices (--best-of, --stop-confidence above) are made here, on a development
 # split of its own seed (2,000 problems, seed 3; ~5 min), never on the test split.
 CP_DEV := data/cartpole-dev
@@ -511,9 +511,9 @@ results/grasping/summary.csv:
 # build/ (resumable); a rerun re-measures the timings.
 cvxpy-bench: cvxpy-roundtrip cvxpy-pwa
 cvxpy-roundtrip: | $(STAMP)
-	$(PY) -m coco_core.systems.cartpole.roundtrip --out results/cvxpy --workers $(WORKERS)
+	$(PY) -m bench.cartpole_roundtrip --out results/cvxpy --workers $(WORKERS)
 cvxpy-pwa: | $(STAMP)
-	$(PY) -m coco_core.systems.pwa.bench --out results/cvxpy --workers $(WORKERS)
+	$(PY) -m bench.pwa --out results/cvxpy --workers $(WORKERS)
 
 # sha256 sidecars (<file>.sha256) of the checkpoints under models/, checked at every load;
 # save() writes them for new checkpoints, this target for files put there by other means.

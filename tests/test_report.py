@@ -13,8 +13,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
-from coco_core import htmlcheck, layout, report  # noqa: E402
+from coco_core import layout, report  # noqa: E402
 from coco_core.systems.free_flyer.train import same_outcome  # noqa: E402
+from tools import htmlcheck  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

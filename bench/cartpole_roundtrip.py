@@ -1,7 +1,7 @@
 """The cvxpy front door checked on a known problem: the cart-pole restated in cvxpy
 (:mod:`coco_core.systems.cartpole.cvxpy_model`) against the hand-written system.
 
-``python -m coco_core.systems.cartpole.roundtrip --out results/cvxpy`` runs three stages, each
+``python -m bench.cartpole_roundtrip --out results/cvxpy`` runs three stages, each
 resumable (the labels live in a dataset store, the models in ``--work``):
 
 1. **SCIP.** The first ``--n-scip`` draws of the test stream, each solved by SCIP on both
@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-ROOT = Path(__file__).resolve().parents[3]
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _scip_stage(hand, mine, indices, seed: int, gap: float, time_limit: float) -> pd.DataFrame:
@@ -99,7 +99,7 @@ def _hand_ranker(hand, data: Path, n_train: int, settings, path: Path):
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m coco_core.systems.cartpole.roundtrip", description=__doc__.split("\n")[0]
+        prog="python -m bench.cartpole_roundtrip", description=__doc__.split("\n")[0]
     )
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "cvxpy")
     ap.add_argument("--work", type=Path, default=ROOT / "build" / "roundtrip")
@@ -149,8 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     meta.pop("command", None)
     meta.setdefault("commands", []).append(
-        "python -m coco_core.systems.cartpole.roundtrip "
-        + " ".join(argv if argv is not None else sys.argv[1:])
+        "python -m bench.cartpole_roundtrip " + " ".join(argv if argv is not None else sys.argv[1:])
     )
 
     if {"scip", "scip-retry", "scip-summary"} & set(args.stages):

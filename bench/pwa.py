@@ -1,5 +1,5 @@
 """The PWA hybrid MPC through the front door, end to end:
-``python -m coco_core.systems.pwa.bench --out results/cvxpy``.
+``python -m bench.pwa --out results/cvxpy``.
 
 Samples ``--n-train`` starts (seed ``--seed``), ``--n-dev`` development ones (seed + 2) and
 ``--n-test`` held-out ones (seed + 1); trains ``CoCo(pwa_problem())`` on the first, chooses
@@ -19,13 +19,11 @@ from pathlib import Path
 
 import pandas as pd
 
-ROOT = Path(__file__).resolve().parents[3]
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m coco_core.systems.pwa.bench", description=__doc__.split("\n")[0]
-    )
+    ap = argparse.ArgumentParser(prog="python -m bench.pwa", description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "cvxpy")
     ap.add_argument("--work", type=Path, default=ROOT / "build" / "pwa")
     ap.add_argument("--n-train", type=int, default=3000)
@@ -84,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     pd.DataFrame([summary]).to_csv(args.out / "pwa.csv", index=False, float_format="%.4f")
     meta = {
-        "command": "python -m coco_core.systems.pwa.bench " + " ".join(argv or sys.argv[1:]),
+        "command": "python -m bench.pwa " + " ".join(argv or sys.argv[1:]),
         "config": asdict(config),
         "seeds": {"train": args.seed, "test": args.seed + 1, "dev": args.seed + 2},
         "online_settings": settings,

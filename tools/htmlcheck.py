@@ -169,7 +169,7 @@ def check_page(browser: str, page: Path, notebook: Path | None, screenshot: Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m coco_core.htmlcheck", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m tools.htmlcheck", description=__doc__.split("\n")[0])
     ap.add_argument("pages", type=Path, nargs="+", help="HTML pages (nbconvert of executed notebooks)")
     ap.add_argument("--notebooks", type=Path, default=None, help="folder of the notebooks they came from")
     ap.add_argument("--screenshots", type=Path, default=Path("build/html/screenshots"))

@@ -4,7 +4,7 @@ form (:class:`~coco_core.generic.pinned.PinnedProblem`) and condensed to the car
 both with the reach screen, on the test split and on fresh draws, the two variants alternating
 problem by problem in one process.
 
-``python -m coco_core.systems.cartpole.tail --out results/cartpole/tail.csv`` writes one row
+``python -m bench.cartpole_tail --out results/cartpole/tail.csv`` writes one row
 per (problems, variant): the median, p99 and share within the budget of the wall time, the
 mean number of candidates solved (a screened one counts, as in the online solver) and of
 Clarabel solves, and how many answers differ from the other variant's when the budget is
@@ -134,9 +134,7 @@ def summarize(timed: pd.DataFrame, diff: pd.DataFrame, problems: str, seed: int,
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="python -m coco_core.systems.cartpole.tail", description=__doc__.split("\n")[0]
-    )
+    ap = argparse.ArgumentParser(prog="python -m bench.cartpole_tail", description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=Path("data/cartpole"))
     ap.add_argument("--model", type=Path, default=Path("models/cartpole/coco_plus.npz"))
     ap.add_argument("--n-test", type=int, default=None, help="first N test problems (default: all)")
