@@ -162,8 +162,10 @@ def bench_profile(data_root: Path, model: Path, n: int, progress: bool = True) -
     """CoCo's answer split into stages, per problem, on the first n test problems: the scene
     load (pinned problem and screen), rendering, the forward pass with screening and
     enumeration, the convex solves, the verification (one row per stage and cache case,
-    median and p99). Each problem is solved twice: in the hot loop (right after the last
-    problem's cold solve), then with cold caches (:class:`CacheFlush` just before it)."""
+    median and p99). Block by block (:data:`BLOCK` problems), as bench-online does: the
+    block in a hot loop, then each of its problems again with cold caches (:class:`CacheFlush`
+    just before it), so that a cold solve never follows a solve of the same scene (whose data
+    a flush smaller than the last-level cache would leave there)."""
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer.data import load_dataset
@@ -175,22 +177,30 @@ def bench_profile(data_root: Path, model: Path, n: int, progress: bool = True) -
     solver.warm_up(test.scene(0))
     flush = CacheFlush()
     per = {(k, c): [] for c in ("hot", "cold") for k in ("total", *STAGES)}
-    for i in show(range(min(n, len(test))), desc="bench-profile", disable=not progress):
-        scene = test.scene(i)
+    todo = min(n, len(test))
+    starts = list(range(0, todo, BLOCK))
+    if len(starts) > 1 and todo - starts[-1] == 1:
+        starts.pop()  # a last block of one would run its cold solve right after its hot one
+    bar = show(total=todo, desc="bench-profile", disable=not progress)
+    for start, stop in zip(starts, [*starts[1:], todo]):
+        scenes = [test.scene(i) for i in range(start, stop)]
         for cache in ("hot", "cold"):
-            if cache == "cold":
-                flush()
-            r = solver.solve(scene)
-            parts = {
-                "render": r.time_render,
-                "network": r.time_network,
-                "solves": r.time_solves,
-                "verify": r.time_verify,
-            }
-            per["total", cache].append(r.time_total)
-            per["load", cache].append(r.time_total - sum(parts.values()))
-            for k, v in parts.items():
-                per[k, cache].append(v)
+            for scene in scenes:
+                if cache == "cold":
+                    flush()
+                r = solver.solve(scene)
+                parts = {
+                    "render": r.time_render,
+                    "network": r.time_network,
+                    "solves": r.time_solves,
+                    "verify": r.time_verify,
+                }
+                per["total", cache].append(r.time_total)
+                per["load", cache].append(r.time_total - sum(parts.values()))
+                for k, v in parts.items():
+                    per[k, cache].append(v)
+        bar.update(len(scenes))
+    bar.close()
     env = os.environ.get("OMP_NUM_THREADS")
     table = _time_table(
         "stage",
@@ -342,10 +352,12 @@ COLD_BYTES = 16 * 2**20
 
 class CacheFlush:
     """Writes :data:`COLD_BYTES` of its own memory on each call (every cache line, so the
-    solver's working set is evicted from the caches that are smaller than it)."""
+    solver's working set is evicted from the caches that are smaller than it). The pages are
+    mapped once, here: no call (and no timed region after one) takes their page faults."""
 
     def __init__(self, n_bytes: int = COLD_BYTES):
         self.buf = np.zeros(n_bytes // 8)
+        self()
 
     def __call__(self) -> None:
         np.add(self.buf, 1.0, out=self.buf)

@@ -1,0 +1,57 @@
+"""The benchmarks' measurement itself: what the cold-cache case flushes and when."""
+
+import numpy as np
+
+from coco_core.online.solver import OnlineResult
+from coco_core.systems.free_flyer import bench
+
+
+def test_cache_flush_maps_its_pages_when_built(monkeypatch):
+    """The flush buffer is written once at construction (its page faults never fall in a
+    call made just before a timed solve) and every call writes all of it again."""
+    flush = bench.CacheFlush(1 << 16)
+    assert np.all(flush.buf == 1.0)
+    flush()
+    assert np.all(flush.buf == 2.0)
+
+
+def test_profile_never_runs_a_cold_solve_right_after_the_same_scene(monkeypatch):
+    """bench profile: the hot loop over a block first, then each problem of the block after a
+    flush; a flush smaller than the last-level cache would otherwise leave the scene's data
+    of the solve just before in the cache."""
+    events = []
+
+    class Data:
+        config = None
+
+        def __len__(self):
+            return 7
+
+        def scene(self, i):
+            return i
+
+    class Solver:
+        def warm_up(self, scene):
+            events.append(("warm", scene))
+
+        def solve(self, scene):
+            events.append(("solve", scene))
+            return OnlineResult("feasible", time_total=1e-3, time_render=1e-4)
+
+    class Flush:
+        def __call__(self):
+            events.append(("flush", None))
+
+    monkeypatch.setattr("coco_core.systems.free_flyer.data.load_dataset", lambda root, split: Data())
+    monkeypatch.setattr("coco_core.learn.checkpoint.load_predictor", lambda path: None)
+    monkeypatch.setattr("coco_core.systems.free_flyer.system.online_solver", lambda p, c: Solver())
+    monkeypatch.setattr(bench, "CacheFlush", Flush)
+    monkeypatch.setattr(bench, "BLOCK", 3)
+    table = bench.bench_profile("data", "model", 7, progress=False)
+    solves = [e for e in events if e[0] == "solve"]
+    assert sorted(s for _, s in solves) == sorted(list(range(7)) * 2)
+    for k, (what, _) in enumerate(events):
+        if what == "flush":
+            before = [s for w, s in events[:k] if w == "solve"][-1]
+            assert events[k + 1][0] == "solve" and events[k + 1][1] != before
+    assert set(table["cache"]) == {"hot", "cold"} and (table["n"] == 7).all()
