@@ -120,19 +120,37 @@ def test_native_screen_refuses_bad_indices():
     [("knots", "free", 100.0), ("path", "rest", 100.0), ("path", "free", "tight"), ("knots", "rest", 0.3)],
 )
 def test_native_pinned_prepare_equals_numpy(collision, terminal, big_m):
-    """The compiled steps before the condensed solve against the numpy ones: the same verdicts
-    (screened and why, infeasible, optimal) and the same optima, bit for bit, on random scenes
-    and pins, screened and unscreened, with every verdict met."""
+    """The compiled scene load and steps before the condensed solve against the numpy ones:
+    the same loaded problem (face table, compact flag, free response, linear cost, constant,
+    bounds, the screen's reach and boxes) bit for bit; the same verdicts (screened and why,
+    infeasible, optimal) and the same optima, bit for bit, on random scenes and pins, screened
+    and unscreened, with every verdict met."""
     from coco_core.systems.free_flyer.pinned import PinnedProblem
 
     cfg = FreeFlyerConfig(n_steps=4, n_obstacles=3, collision=collision, terminal=terminal, big_m=big_m)
     fast, slow = PinnedProblem(cfg, 3), PinnedProblem(cfg, 3, native_prepare=False)
     assert fast._prepare is not None and slow._prepare is None
+    assert fast._load_native is not None and slow._load_native is None
     rng = np.random.default_rng(6)
     seen = set()
     for trial in range(400):
         scene = _random_scene(rng, cfg, 3)
         fast.load(scene), slow.load(scene)
+        assert fast.compact == slow.compact and fast._cond.const == slow._cond.const
+        for get in (
+            lambda p: p._h,
+            lambda p: p._m,
+            lambda p: p._cond.f,
+            lambda p: p._cond.f_pos,
+            lambda p: p._cond.g,
+            lambda p: p._cond.b,
+            lambda p: p.screen.hi,
+            lambda p: p.screen.lo,
+            lambda p: p.screen.boxes,
+            lambda p: p.screen.x0,
+        ):
+            got, want = get(fast), get(slow)
+            assert got.shape == want.shape and got.tobytes() == np.ascontiguousarray(want).tobytes()
         b, p = scene.boxes, scene.x0[:2]
         ok = np.stack([p[0] <= b[:, 0], p[0] >= b[:, 1], p[1] <= b[:, 2], p[1] >= b[:, 3]], axis=1)
         for _ in range(4):

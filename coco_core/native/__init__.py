@@ -6,7 +6,8 @@ calls; ``screen.c`` runs the position screen's single-box checks and its pairwis
 (:class:`coco_core.systems.free_flyer.pinned.PositionScreen`); ``search.c`` is the best-first
 search over clash-free combinations (:func:`coco_core.online.candidates.
 compatible_first`); ``pinned.c`` what the condensed pinned solve does before Clarabel (the
-candidate's screen, the face rows' bounds: :class:`coco_core.systems.free_flyer.pinned.
+candidate's screen, the face rows' bounds) and the scene's load before them (the face table,
+the free response, the screen's reach: :class:`coco_core.systems.free_flyer.pinned.
 PinnedProblem`); ``cartpole.c`` the cart-pole's reach screen
 (:class:`coco_core.systems.cartpole.screen.ReachScreen`) and its condensed pinned problem's
 rows (:class:`coco_core.systems.cartpole.pinned.CondensedPinned`). They are compiled with the
@@ -120,6 +121,31 @@ def library() -> ctypes.CDLL | None:
                 lib.coco_search_free.restype = None
                 lib.coco_pinned_prepare.argtypes = [i, i, p, p, p, i, i, d, p, p, p, p, p, p, p, p, p, p, p]
                 lib.coco_pinned_prepare.restype = ctypes.c_int
+                lib.coco_pinned_load.argtypes = [
+                    i,
+                    i,
+                    p,
+                    p,
+                    p,
+                    p,
+                    p,
+                    p,
+                    p,
+                    p,
+                    p,
+                    p,
+                    p,
+                    p,
+                    p,
+                    i,
+                    i,
+                    p,
+                    p,
+                    p,
+                    p,
+                    p,
+                ]
+                lib.coco_pinned_load.restype = ctypes.c_int
                 lib.coco_cartpole_reach.argtypes = [i, p, p, p, p, p, p, p, d, p, d, p, d, d, d, d]
                 lib.coco_cartpole_reach.restype = ctypes.c_int
                 lib.coco_cartpole_condense.argtypes = [i, p, p, p, p, p]
@@ -302,6 +328,13 @@ def pinned_prepare():
     :class:`~coco_core.systems.free_flyer.pinned.PinnedProblem`), or None (numpy then)."""
     lib = library()
     return None if lib is None else lib.coco_pinned_prepare
+
+
+def pinned_load():
+    """The compiled ``coco_pinned_load`` (see ``pinned.c``; called with raw pointers by
+    :class:`~coco_core.systems.free_flyer.pinned.PinnedProblem`), or None (numpy then)."""
+    lib = library()
+    return None if lib is None else lib.coco_pinned_load
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -94,3 +94,87 @@ int coco_pinned_prepare(int n_box, int N, const double *y, const double *h, cons
         }
     return 0;
 }
+
+/* Everything PinnedProblem.load does for the condensed problem with the position screen, but
+ * the two OpenBLAS products (the linear cost Sq2 @ dx and the constant's dots, left to numpy
+ * so their sums stay OpenBLAS's), in one pass: the face table (problem.face_table), the
+ * compact-rows flag, the knots' free response f = F x0 (summed over the 4 states in order, as
+ * OpenBLAS's gemv does), dx = f - xg per knot, q * dx, d0 = x0 - xg and q_diag * d0, the
+ * velocity rows' bounds and the terminal rest rows, and the position screen's reach
+ * (PositionScreen.load: velocities clipped, their cumulative mean times dt, clipped to the
+ * table) and pushed-out boxes. The same float64 operations in the same order as numpy.
+ *
+ * boxes (n_box, 4), x0 (4), xg (4); c: face_sign (4), p_far (4), path_margin, tight (1: the
+ * tight big-M, else big_m), big_m, reach (4), push (4), v_lo (4), v_hi (4), p_lo (4), p_hi (4),
+ * half_dt, vel_max, rest (1: v_N = 0 rows), q_diag (4), q_tile (4 N); F (4 N, 4) row-major;
+ * dv (N + 1, 4). Out: h, m (n_box, 4); f (4 N); dx, qdx (4 N); d0q (8: d0, q_diag * d0); b: the
+ * condensed rows' bounds, the zero rows at 0 and the velocity rows at b_up_v, b_lo_v (N, 2);
+ * f_pos (N, 2), x0_pos (2), screen_boxes (n_box, 4), reach_lo, reach_hi (N, 2).
+ * Returns 1 when every face's row can be compact (h + m >= reach - 1e-9), else 0. */
+int coco_pinned_load(int n_box, int N, const double *boxes, const double *x0, const double *xg,
+                     const double *c, const double *F, const double *dv, double *h, double *m,
+                     double *f, double *dx, double *qdx, double *d0q, double *b, int b_up_v,
+                     int b_lo_v, double *f_pos, double *x0_pos, double *screen_boxes,
+                     double *reach_lo, double *reach_hi) {
+    const double *sign = c, *p_far = c + 4, *reach = c + 11, *push = c + 15, *v_lo = c + 19;
+    const double *v_hi = c + 23, *p_lo = c + 27, *p_hi = c + 31, *q_diag = c + 38, *q_tile = c + 42;
+    double margin = c[8], big_m = c[10], half_dt = c[35], vmax = c[36];
+    int tight = c[9] != 0.0, rest = c[37] != 0.0, compact = 1;
+    for (int j = 0; j < n_box; j++)
+        for (int q = 0; q < 4; q++) {
+            double hq = sign[q] * boxes[4 * j + q] - margin, mq = big_m;
+            if (tight) {
+                mq = sign[q] * p_far[q] - hq;
+                mq = mq > 1e-3 ? mq : 1e-3;
+            }
+            h[4 * j + q] = hq;
+            m[4 * j + q] = mq;
+            if (!(hq + mq >= reach[q] - 1e-9)) compact = 0;
+            screen_boxes[4 * j + q] = boxes[4 * j + q] + push[q];
+        }
+    for (int i = 0; i < 4 * N; i++) {
+        const double *row = F + 4 * i;
+        double acc = 0.0;
+        for (int k = 0; k < 4; k++) acc = acc + row[k] * x0[k];
+        f[i] = acc;
+        dx[i] = acc - xg[i % 4];
+        qdx[i] = q_tile[i] * dx[i];
+    }
+    for (int k = 0; k < 4; k++) {
+        d0q[k] = x0[k] - xg[k];
+        d0q[4 + k] = q_diag[k] * d0q[k];
+    }
+    for (int t = 0; t < N; t++)
+        for (int a = 0; a < 2; a++) {
+            double fv = f[4 * t + 2 + a];
+            b[b_up_v + 2 * t + a] = vmax - fv;
+            b[b_lo_v + 2 * t + a] = fv + vmax;
+            f_pos[2 * t + a] = f[4 * t + a];
+        }
+    if (rest) {
+        b[0] = -f[4 * N - 2];
+        b[1] = -f[4 * N - 1];
+    }
+    x0_pos[0] = x0[0];
+    x0_pos[1] = x0[1];
+    /* the screen's reach, columns [hi x, hi y, lo x, lo y] */
+    static const int vel[4] = {2, 3, 2, 3}, pos[4] = {0, 1, 0, 1};
+    for (int q = 0; q < 4; q++) {
+        double prev = 0.0, run = 0.0;
+        for (int t = 0; t <= N; t++) {
+            double v = x0[vel[q]] + dv[4 * t + q];
+            v = v > v_lo[q] ? v : v_lo[q];
+            v = v < v_hi[q] ? v : v_hi[q];
+            if (t) {
+                double step = half_dt * (prev + v);
+                run = t == 1 ? step : run + step;
+                double p = run + x0[pos[q]];
+                p = p > p_lo[q] ? p : p_lo[q];
+                p = p < p_hi[q] ? p : p_hi[q];
+                (q < 2 ? reach_hi : reach_lo)[2 * (t - 1) + q % 2] = p;
+            }
+            prev = v;
+        }
+    }
+    return compact;
+}

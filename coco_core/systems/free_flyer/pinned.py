@@ -504,6 +504,11 @@ class PinnedProblem:
         if self._cond is not None and native_prepare and config.n_steps <= 64:
             self._prepare = native.pinned_prepare()
         self._prepare_args: dict | None = None  # built on the first load
+        #: the compiled scene load (coco_core.native: the face table, the condensed problem's
+        #: free response and bounds, the screen's reach); None: numpy
+        self._load_native = None
+        if self._prepare is not None and self.screen is not None:
+            self._load_native = native.pinned_load()
 
     @property
     def n_obstacles(self) -> int:
@@ -521,6 +526,8 @@ class PinnedProblem:
         if scene.config is not self.config and scene.config != self.config:
             scene.check(self.config)  # as Formulation does
         self._scene, self._form = scene, None
+        if self._load_native is not None:
+            return self._native_scene_load(scene)
         h, m = face_table(self.config, scene.boxes)  # (box, face)
         self._h, self._m = h[:, None, :], m[:, None, :]  # (box, 1, face): any step
         self.compact = bool(np.all(h + m >= self._reach - 1e-9))  # rounding of h + (reach - h)
@@ -569,6 +576,59 @@ class PinnedProblem:
             tail += (_FACE_AXIS.ctypes.data, ptr["x0"])
             # (without the screen: the candidate was screened; with it)
             self._prepare_args[compact] = (tail + none + bounds, tail + shown + bounds)
+        if self._load_native is not None:
+            self._native_load_setup()
+
+    def _native_scene_load(self, scene: Scene) -> None:
+        """:meth:`load` compiled (coco_core/native/pinned.c): everything in one call but the
+        linear cost and the constant, whose OpenBLAS products stay numpy's (the same numbers)."""
+        if self._prepare_args is None:
+            self._native_setup()
+        cond, scr, boxes, x0 = self._cond, self.screen, scene.boxes, scene.x0
+        boxes = (
+            boxes
+            if boxes.flags.c_contiguous and boxes.dtype == np.float64
+            else np.ascontiguousarray(boxes, float)
+        )
+        x0, xg = (np.ascontiguousarray(a, np.float64) for a in (x0, scene.xg))
+        n, steps = self.n_obstacles, self.config.n_steps
+        args = (boxes.ctypes.data, x0.ctypes.data, xg.ctypes.data)
+        self.compact = bool(self._load_native(n, steps, *args, *self._load_args))
+        cond.x0 = x0
+        cond.g = cond.Sq2 @ cond.dx
+        d0, qd0 = cond.d0q[:4], cond.d0q[4:]
+        cond.const = float(cond.dx @ cond.qdx + d0 @ qd0)
+        cond.pending = True
+        scr.x0, scr.raw_boxes, scr._breaks = x0[:2], boxes, None
+
+    def _native_load_setup(self) -> None:
+        """The compiled scene load's arguments: its constants in one array, the persistent
+        arrays it writes (the condensed problem's f, dx, q dx, d0 and its bounds; the screen's
+        reach and boxes, as views of the preparation's buffer), every pointer taken once."""
+        c, cond, scr, v = self.config, self._cond, self.screen, self._views
+        n2 = 2 * c.n_steps
+        tight = c.big_m == "tight"
+        p_far = [c.pos_max[0], 0.0, c.pos_max[1], 0.0]
+        consts = [*_FACE_SIGN, *p_far, c.path_margin, float(tight), 0.0 if tight else float(c.big_m)]
+        consts += [*self._reach, *scr.push, *scr._v_lo, *scr._v_hi, *scr._p_lo, *scr._p_hi]
+        consts += [scr._half_dt, float(c.vel_max), float(cond.rest), *cond.q_diag, *cond.q_tile]
+        self._load_consts = np.array(consts, np.float64)
+        self._load_F = np.ascontiguousarray(cond.F, np.float64)
+        self._load_dv = np.ascontiguousarray(scr._dv, np.float64)
+        if self._load_F.shape != (2 * n2, 4) or self._load_dv.shape != (c.n_steps + 1, 4):
+            raise RuntimeError("the condensed problem's dynamics are not laid out as pinned.c reads them")
+        cond.f, cond.dx, cond.qdx, cond.d0q = (np.zeros(k) for k in (2 * n2, 2 * n2, 2 * n2, 8))
+        cond.f_pos = v["f_pos"]
+        self._h, self._m = v["h"][:, None, :], v["m"][:, None, :]
+        scr.hi, scr.lo, scr.boxes = v["hi"], v["lo"], v["box"][:, None, :]
+        z = cond.n_zero
+        arrays = (self._load_consts, self._load_F, self._load_dv, v["h"], v["m"], cond.f, cond.dx, cond.qdx)
+        self._load_args = (*(a.ctypes.data for a in arrays), cond.d0q.ctypes.data, cond.b.ctypes.data)
+        self._load_args += (cond.up_v.start, cond.lo_v.start)
+        self._load_args += tuple(v[k].ctypes.data for k in ("f_pos", "x0", "box", "lo", "hi"))
+        self._keep += (self._load_consts, self._load_F, self._load_dv, cond.f, cond.dx, cond.qdx, cond.d0q)
+        if cond.up_v.start != z + n2 or cond.lo_v.start != z + 3 * n2 or not cond.b.flags.c_contiguous:
+            raise RuntimeError("the condensed problem's rows are not laid out as pinned.c reads them")
 
     def _native_load(self, h: np.ndarray, m: np.ndarray) -> None:
         v, cond, scr = self._views, self._cond, self.screen
