@@ -251,9 +251,10 @@ bench-ab: env
 	$(PY) -m coco_core.systems.free_flyer.bench ab --ref $(REF) --n 500 --out build/bench_ab.csv
 
 # CoCo's answer split into stages (load, render, network, solves, verify), median and p99, on
-# 1,000 Figure-2 test problems, each solved in the hot loop and again with cold caches (16 MiB
-# written just before it); once as the Makefile runs it (OMP_NUM_THREADS=1) and once with the
-# variable unset, which the library's own thread limit must make no slower.
+# 1,000 Figure-2 test problems, block by block as bench-online: 50 in the hot loop, then each
+# again with cold caches (16 MiB written just before it); once as the Makefile runs it
+# (OMP_NUM_THREADS=1) and once with the variable unset, which the library's own thread limit
+# must make no slower.
 profile: env
 	$(PY) -m coco_core.systems.free_flyer.bench profile --n 1000 --out results/profile_online.csv
 	env -u OMP_NUM_THREADS -u MKL_NUM_THREADS $(PY) -m coco_core.systems.free_flyer.bench profile --n 1000 \
