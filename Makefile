@@ -194,19 +194,19 @@ tune-widening: env
 	done
 
 bench-micp: env
-	$(PY) -m coco_core.systems.free_flyer.bench micp --n 200 --out results/bench_micp.csv
+	$(PY) -m bench.free_flyer micp --n 200 --out results/bench_micp.csv
 
 bench-online-solve: env
-	$(PY) -m coco_core.systems.free_flyer.bench online-solve --n 500 --out results/bench_online_solve.csv
+	$(PY) -m bench.free_flyer online-solve --n 500 --out results/bench_online_solve.csv
 
 # The pinned solve: condensed against the conic Clarabel form, on the same 1,000 candidates.
 bench-pinned: env
-	$(PY) -m coco_core.systems.free_flyer.bench pinned --n 1000 --out results/bench_pinned.csv
+	$(PY) -m bench.free_flyer pinned --n 1000 --out results/bench_pinned.csv
 
 # Other solvers for the condensed pinned problem (Clarabel defaults, QOCO, a qocogen-generated
 # solver compiled here) beside the current Clarabel path, on the same 1,000 candidates.
 bench-pinned-candidates: env
-	$(PY) -m coco_core.systems.free_flyer.bench pinned-candidates --n 1000 --out results/bench_pinned_candidates.csv
+	$(PY) -m bench.free_flyer pinned-candidates --n 1000 --out results/bench_pinned_candidates.csv
 
 # CoCo (hot loop; cold caches, 16 MiB written before each solve; through `python -m coco_core
 # solve`), tuned Gurobi (optional: `make gurobi`; skipped with the reason when absent) and tuned
@@ -214,7 +214,7 @@ bench-pinned-candidates: env
 # ratios of medians and p99s; resumes from results/bench_online_per_problem.csv (delete it for
 # a fresh run).
 bench-online: env
-	$(PY) -m coco_core.systems.free_flyer.bench online --n 1000 --out results/bench_online.csv
+	$(PY) -m bench.free_flyer online --n 1000 --out results/bench_online.csv
 
 # ---- Optional: Gurobi, never in environment.lock (CI and `make test` do not need it; its
 # tests skip without it). The pip package's size-limited licence holds the Figure-2 MICP
@@ -228,7 +228,7 @@ gurobi: env
 # Gurobi's parameters, compared on 300 training problems (not the test problems the rows report)
 gurobi-tune: env
 	if $(GUROBI_CHECK); then \
-		$(PY) -m coco_core.systems.free_flyer.bench gurobi-tune --n 300 --out results/gurobi_tuning.csv; fi
+		$(PY) -m bench.free_flyer gurobi-tune --n 300 --out results/gurobi_tuning.csv; fi
 # Figure 2's table with the Gurobi rows (10 ms cap, and uncapped) beside CoCo (CNN), one run on
 # the 10,000 test problems -> results/fig2_gurobi_summary.csv (results/fig2_summary.csv stays)
 fig2-gurobi: env
@@ -242,13 +242,13 @@ fig2-gurobi: env
 # refactor, issue 25), n_solves and n_screened included. `bench-ab REF=<rev>`: the online
 # path's stages, this tree against git revision REF in one process, in thread CPU time.
 agree-online: env
-	$(PY) -m coco_core.systems.free_flyer.bench agree --n 1000 --against results/online_answers_ref.csv \
+	$(PY) -m bench.free_flyer agree --n 1000 --against results/online_answers_ref.csv \
 		--out build/online_answers.csv
-	$(PY) -m coco_core.systems.free_flyer.bench agree --n 1000 --against results/online_answers_e44fcbe.csv --counts \
+	$(PY) -m bench.free_flyer agree --n 1000 --against results/online_answers_e44fcbe.csv --counts \
 		--out build/online_answers_e44fcbe.csv
 REF ?= main
 bench-ab: env
-	$(PY) -m coco_core.systems.free_flyer.bench ab --ref $(REF) --n 500 --out build/bench_ab.csv
+	$(PY) -m bench.free_flyer ab --ref $(REF) --n 500 --out build/bench_ab.csv
 
 # CoCo's answer split into stages (load, render, network, solves, verify), median and p99, on
 # 1,000 Figure-2 test problems, block by block as bench-online: 50 in the hot loop, then each
@@ -256,8 +256,8 @@ bench-ab: env
 # (OMP_NUM_THREADS=1) and once with the variable unset, which the library's own thread limit
 # must make no slower.
 profile: env
-	$(PY) -m coco_core.systems.free_flyer.bench profile --n 1000 --out results/profile_online.csv
-	env -u OMP_NUM_THREADS -u MKL_NUM_THREADS $(PY) -m coco_core.systems.free_flyer.bench profile --n 1000 \
+	$(PY) -m bench.free_flyer profile --n 1000 --out results/profile_online.csv
+	env -u OMP_NUM_THREADS -u MKL_NUM_THREADS $(PY) -m bench.free_flyer profile --n 1000 \
 		--out results/profile_online_no_omp.csv
 
 # ---- Notebooks: papermill into build/notebooks/<profile>/, then cleaned of run timestamps

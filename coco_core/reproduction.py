@@ -46,6 +46,13 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def machine_line() -> str:
+    """The machine in one line, as the timing tables record it: CPU, cores, Python."""
+    import os
+
+    return f"{cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
 def machine() -> dict:
     """The CPU, core count, OS, Python and the library versions the labels depend on."""
     import os

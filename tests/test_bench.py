@@ -2,8 +2,8 @@
 
 import numpy as np
 
+from bench import free_flyer as bench
 from coco_core.online.solver import OnlineResult
-from coco_core.systems.free_flyer import bench
 
 
 def test_cache_flush_maps_its_pages_when_built(monkeypatch):

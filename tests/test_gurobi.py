@@ -9,8 +9,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from bench.free_flyer import ONLINE_COLUMNS, online_table
 from coco_core.systems.free_flyer import gurobi
-from coco_core.systems.free_flyer.bench import ONLINE_COLUMNS, online_table
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.problem import Scene

@@ -313,7 +313,7 @@ def run(system, args) -> int:
         "n": int(summary["n"].max()),
         "settings": settings.__dict__,
     }
-    from coco_core.systems.free_flyer.bench import machine
+    from coco_core.reproduction import machine_line as machine
 
     meta["machine"] = machine()
     (args.out / f"{args.tag}_meta.json").write_text(json.dumps(meta, indent=1) + "\n")

@@ -439,7 +439,7 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
 
     from coco_core.learn.checkpoint import load_predictor
-    from coco_core.systems.free_flyer.bench import machine
+    from coco_core.reproduction import machine_line as machine
     from coco_core.systems.free_flyer.data import load_dataset
 
     ap = argparse.ArgumentParser(prog="python -m coco_core.systems.free_flyer.walkthrough")

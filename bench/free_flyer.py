@@ -1,5 +1,5 @@
 """Benchmarks behind the README's tables:
-``python -m coco_core.systems.free_flyer.bench
+``python -m bench.free_flyer
 {micp,online-solve,profile,pinned,pinned-candidates,online,agree,ab,gurobi-tune}``.
 
 Timings are wall-clock, one thread, on whatever machine runs them; each CSV row carries the
@@ -10,29 +10,19 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from coco_core.reproduction import machine_line as machine
 from coco_core.status import INFEASIBLE, NO_CANDIDATE, near_optimal
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
 from coco_core.systems.free_flyer.pinned import PinnedProblem
 from coco_core.systems.free_flyer.problem import Structure, cvxpy_pinned
 from coco_core.systems.free_flyer.sampler import sample_scene
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def _quantiles(ms: np.ndarray, prefix: str) -> dict:
@@ -834,7 +824,7 @@ def bench_ab(data_root: Path, model: Path, n: int, ref: str, progress: bool = Tr
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m coco_core.systems.free_flyer.bench")
+    ap = argparse.ArgumentParser(prog="python -m bench.free_flyer")
     ap.add_argument(
         "which",
         choices=[
