@@ -62,6 +62,17 @@ PROFILES = {
         config=FreeFlyerConfig(collision="path", terminal="rest"),
         sampler=SamplerConfig(p_overlap=0.5, p_find_obs=0.5),
     ),
+    # the controller's problem with goals drawn over the table (issue 27: a goal-aware network);
+    # its own seed. A goal inside a box makes the problem infeasible, as SCIP proves
+    "path-goal": Profile(
+        "path-goal",
+        n_train=40_000,
+        n_test=2_000,
+        shard_size=2_000,
+        seed=27,
+        config=FreeFlyerConfig(collision="path", terminal="rest"),
+        sampler=SamplerConfig(random_goal=True),
+    ),
     # test sets only, for generalization cells (other horizons or obstacle counts via the CLI)
     "gen": Profile("gen", n_train=0, n_test=1_000, shard_size=500),
 }
