@@ -206,8 +206,13 @@ def test_dask_local_cluster_gives_the_same_dataset(reference, tmp_path):
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
     ) as cluster:
-        generate(SMALL, tmp_path, scheduler=cluster.scheduler_address, progress=False)
-    pd.testing.assert_frame_equal(comparable(tmp_path), same_rows(comparable(tmp_path), reference))
+        generate(SMALL, tmp_path / "dask", scheduler=cluster.scheduler_address, progress=False)
+    pd.testing.assert_frame_equal(
+        comparable(tmp_path / "dask"), same_rows(comparable(tmp_path / "dask"), reference)
+    )
+    # the same shards and counts as a run in this process (its rows taken from the reference)
+    generate(SMALL, tmp_path / "here", workers=1, progress=False, rows_from=reference)
+    assert manifest(tmp_path / "dask") == manifest(tmp_path / "here")
 
 
 def test_loader_refuses_corrupt_shard_and_other_config(reference, tmp_path):
