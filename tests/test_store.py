@@ -419,6 +419,9 @@ def test_rows_are_taken_from_a_dataset_of_the_same_problems(reference, tmp_path,
             progress=False,
             rows_from=reference,
         )
+    assert not (tmp_path / "other").exists()  # refused before the folder is made or locked
+    with pytest.raises(ValueError, match="the dataset being generated"):
+        generate(small, out, workers=1, progress=False, rows_from=out)
 
     # a copy of the source whose first train row holds another start (the manifest updated to match)
     bad = tmp_path / "bad"

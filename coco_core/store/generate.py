@@ -43,6 +43,12 @@ def generate(
     the manifest records it (``rows_from``: its path and its manifest's sha256)."""
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
+    source = None
+    if rows_from is not None:  # checked before the folder is made, locked or written
+        if Path(rows_from).resolve() == Path(out).resolve():
+            raise ValueError(f"--rows-from {rows_from} is the dataset being generated: name another dataset")
+        source = SourceRows(codec, Path(rows_from))
+        sha = sha256_file(Path(rows_from) / "manifest.json")
     store = open_store(codec, out)
     try:
         if scheduler:
@@ -52,16 +58,8 @@ def generate(
     except BaseException:
         store.close()
         raise
-    source = None
-    try:
-        if rows_from is not None:
-            source = SourceRows(codec, Path(rows_from))
-            sha = sha256_file(Path(rows_from) / "manifest.json")
-            store.manifest["rows_from"] = {"dataset": str(rows_from), "manifest_sha256": sha}
-    except BaseException:
-        executor.close()
-        store.close()
-        raise
+    if source is not None:
+        store.manifest["rows_from"] = {"dataset": str(rows_from), "manifest_sha256": sha}
     t_start, solved = time.perf_counter(), 0
     try:
         for split, target in targets.items():
