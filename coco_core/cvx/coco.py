@@ -36,7 +36,7 @@ class CoCoResult:
     """One answer of :meth:`CoCo.solve`. ``value``: the objective at the returned point,
     evaluated by cvxpy's own expression (NaN without a point); ``variables``: every Variable
     of the problem by name; ``time_s``: wall clock, end to end; ``late``: the verified point
-    came after the budget (the solve that was running when it ran out finished it)."""
+    came back after the budget (the online solver's ``late``)."""
 
     status: str
     value: float = float("nan")

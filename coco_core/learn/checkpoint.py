@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m coco_core.learn.checkpoint checksum FILE...``: write each checkpoint's sha256 sidecar."""
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m coco_core.models")
+    ap = argparse.ArgumentParser(prog="python -m coco_core.learn.checkpoint")
     sub = ap.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("checksum", help="write <file>.sha256 next to each checkpoint")
     c.add_argument("files", type=Path, nargs="+")
