@@ -495,3 +495,24 @@ def test_no_candidate_unless_infeasibility_is_proved(data):
     assert solve_micp(path, inside).status == "infeasible"  # SCIP agrees: a proof, not a guess
     assert solver.solve(outside).status == "no_candidate"
     assert solve_micp(path, outside).status == "optimal"
+
+
+def test_a_pinned_solver_given_to_the_solver_is_the_one_it_uses(data):
+    """``OnlineSolver(pinned=...)`` solves every problem with the given pinned solver, also on
+    a system whose pinned solvers are per problem size (the free-flyer's, per box count)."""
+    from coco_core.online.solver import OnlineSolver
+    from coco_core.systems.free_flyer.pinned import PinnedProblem
+    from coco_core.systems.free_flyer.system import FreeFlyer
+
+    train, sd = data
+    scene = train.scene(0)
+    given = PinnedProblem(train.config, scene.n_obstacles)
+    calls = []
+    solve = given.solve
+    given.solve = lambda y, *a: (calls.append(1), solve(y, *a))[1]
+    solver = OnlineSolver(
+        FreeFlyer(train.config), Oracle(train, sd), OnlineSettings(time_budget=1.0), pinned=given
+    )
+    assert solver.pinned(scene.n_obstacles) is given
+    r = solver.solve(scene)
+    assert r.feasible and len(calls) == r.n_solves >= 1

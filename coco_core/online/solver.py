@@ -102,8 +102,9 @@ class OnlineSolver:
     """Built once per (system, predictor); ``solve(theta)`` per problem. ``ranker`` declares a
     way of ranking (:mod:`coco_core.learn.protocols`; TypeError otherwise) that fits the system
     (:meth:`~coco_core.systems.base.System.check_ranker`). ``settings``: None takes the ranker's
-    own (:func:`settings_for`). ``pinned``: a pinned solver to use instead of the system's (one
-    problem size). Pinned solvers are built once per size, outside the timed region.
+    own (:func:`settings_for`). ``pinned``: a pinned solver to use instead of the system's, for
+    every problem (so of one problem size). Pinned solvers are built once per size, outside the
+    timed region.
 
     Thread safety: :meth:`solve` holds a lock (the pinned problems are updated in place), so
     threads sharing one solver take turns; give each thread its own solver to run in parallel.
@@ -115,7 +116,8 @@ class OnlineSolver:
         settings = settings_for(ranker, system) if settings is None else settings
         self.system, self.ranker, self.settings = system, ranker, settings
         self.by_group = way is GroupRanker and ranker.dictionary is not None
-        self._pinned: dict = {} if pinned is None else {None: pinned}
+        self._pinned: dict = {}
+        self._given = pinned  # None: the system's, one per problem size
         self._timings: dict = {}
         self.candidates = GroupCandidates()
         self.relaxation = Relaxation(system) if settings.round_relaxation else None
@@ -124,7 +126,10 @@ class OnlineSolver:
 
     def pinned(self, size=None):
         """The pinned solver of problems of this size (the system's
-        :meth:`~coco_core.systems.base.System.problem_size`), built on first use."""
+        :meth:`~coco_core.systems.base.System.problem_size`), built on first use; the one given
+        to the constructor, whatever the size."""
+        if self._given is not None:
+            return self._given
         p = self._pinned.get(size)
         if p is None:
             p = self._pinned[size] = self.system.pinned_solver(size) or PinnedProblem(self.system)
