@@ -3,7 +3,8 @@ session (in the session's temporary folder) and handed to every module that asks
 
 - ``tiny_root``: 100 feasible problems (shards of 25), for the predictors and the training CLI;
   the paper's first scenes, their rows taken from the committed ``data/paper``.
-- ``scenes_root``: 260 feasible problems (seed 21), for the strategies and the screen.
+- ``scenes_root``: 260 feasible problems, for the strategies and the screen; the paper's first
+  scenes, their rows taken from ``data/paper``.
 - ``online_root``: 80 feasible problems (seed 5), for the online solver.
 - ``reference_root``: the data tests' profile (60 problems, shards of 20): the dataset that
   resumed, killed, Dask and one-worker runs must reproduce.

@@ -14,10 +14,10 @@ DATASETS = {
     # the first scenes of the paper's profile: their rows come from the committed data/paper
     "tiny": (dataclasses.replace(make_profile("ci", n=100), shard_size=25), 1, ROOT / "data" / "paper"),
     # "scenes" and "online" are read through load_dataset only (the first `target` feasible
-    # problems by index, whatever the shard size): their shards are sized so that the first
-    # round of shards reaches the targets with few problems to spare (320 and 125 solves; one
-    # shard per split of 300 and 100 solved 600 and 200 for the same datasets)
-    "scenes": (make_profile("ci", n=260, seed=21, shard_size=40), 2),
+    # problems by index, whatever the shard size). "scenes" are the paper's first scenes too,
+    # their rows from data/paper; "online"'s shards are sized so that the first round of shards
+    # reaches the target with few problems to spare (125 solves)
+    "scenes": (make_profile("ci", n=260, shard_size=40), 2, ROOT / "data" / "paper"),
     # the online solver's tests: on "scenes", screening each combination runs into
     # max_candidates (256) on some problems where the pairwise search goes on, which the
     # equivalence test of the two excludes by its premise
