@@ -1,0 +1,118 @@
+"""Every committed predictor (``models/*/*.pt``, ``models/*/*.npz``) loads and gives, bit for bit,
+the outputs recorded in ``tests/committed_outputs.json`` on fixed scenes: the torch forward,
+the numpy mirror on the compiled and on the numpy render (the online hot path) and the
+mirror's unfused form, each as a sha256 of the output bytes.
+
+The record was written before the CNN could take the goal (issue 27), so this test holds the
+goal-blind models to what they computed then. Regenerate it only for a change meant to move
+the outputs: ``python -m tests.test_committed_models --write``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+RECORD = Path(__file__).with_name("committed_outputs.json")
+#: the scenes' seed, and how many scenes of the model's obstacle count (plus one of 12 for a CNN)
+SEED, N_SCENES = 2027, 3
+
+
+def committed_files() -> list[Path]:
+    return sorted(p for p in ROOT.glob("models/**/*") if p.suffix in (".pt", ".npz") and p.is_file())
+
+
+def _digest(arrays) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _pt_outputs(path: Path) -> dict[str, str]:
+    import torch
+
+    from coco_core.learn.checkpoint import load_predictor
+    from coco_core.systems.free_flyer import render
+    from coco_core.systems.free_flyer.predictors import PerObstaclePredictor
+    from coco_core.systems.free_flyer.sampler import sample_scene
+
+    torch.set_num_threads(1)
+    model = load_predictor(path)
+    counts = [model.config.n_obstacles] * N_SCENES
+    if model.any_obstacle_count:
+        counts.append(12)
+    scenes = [sample_scene(i, SEED, model.config, n_obstacles=n) for i, n in enumerate(counts)]
+    if not isinstance(model, PerObstaclePredictor):
+        return {"candidates": _digest(c for s in scenes for c in model.candidates(s, 3))}
+    out = {
+        "torch": _digest(model.obstacle_log_probs_batch(s.x0[None], s.boxes[None])[0] for s in scenes),
+        "mirror": _digest(model.obstacle_log_probs(s) for s in scenes),
+    }
+    mirror = model.mirror()
+    out["mirror_unfused"] = _digest(
+        mirror(*[t.numpy() for t in model._scene_inputs(s.x0[None], s.boxes[None])]) for s in scenes
+    )
+    if model.renders_patches:  # the same forward on the numpy render
+        native = render.render_patches
+
+        def numpy_render(*args, **kw):
+            return native(*args, **{**kw, "native": False})
+
+        render_patches = sys.modules[type(model).__module__].render_patches
+        try:
+            sys.modules[type(model).__module__].render_patches = numpy_render
+            out["mirror_numpy_render"] = _digest(model.obstacle_log_probs(s) for s in scenes)
+        finally:
+            sys.modules[type(model).__module__].render_patches = render_patches
+    return out
+
+
+def _feature_dim(ranker) -> int:
+    if hasattr(ranker, "parts"):  # a chain: the first part's inputs
+        return _feature_dim(ranker.parts[0][0])
+    return int(np.shape(getattr(ranker, "net", ranker).mean)[0])
+
+
+def _npz_outputs(path: Path) -> dict[str, str]:
+    from coco_core.generic.predictors import load_ranker
+
+    ranker = load_ranker(path)
+    rng = np.random.default_rng(SEED)
+    features = rng.standard_normal((N_SCENES, _feature_dim(ranker)))
+    out = {"candidates": _digest(np.asarray(ranker.candidates(f, 3)) for f in features)}
+    if hasattr(ranker, "group_log_probs"):
+        out["group_log_probs"] = _digest(lp for f in features for lp in ranker.group_log_probs(f))
+    return out
+
+
+def outputs(path: Path) -> dict[str, str]:
+    return _pt_outputs(path) if path.suffix == ".pt" else _npz_outputs(path)
+
+
+def test_the_record_names_every_committed_model():
+    record = json.loads(RECORD.read_text())
+    assert sorted(record) == [str(p.relative_to(ROOT)) for p in committed_files()]
+
+
+@pytest.mark.parametrize("path", committed_files(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_committed_model_outputs_are_unchanged(path):
+    want = json.loads(RECORD.read_text())[str(path.relative_to(ROOT))]
+    got = outputs(path)
+    assert got == want, f"{path}: outputs differ from {RECORD.name}"
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["--write"]:
+        raise SystemExit("usage: python -m tests.test_committed_models --write")
+    record = {str(p.relative_to(ROOT)): outputs(p) for p in committed_files()}
+    RECORD.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+    print(f"{RECORD}: {len(record)} models")
