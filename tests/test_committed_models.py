@@ -100,7 +100,7 @@ def outputs(path: Path) -> dict[str, str]:
 
 def test_the_record_names_every_committed_model():
     record = json.loads(RECORD.read_text())
-    assert sorted(record) == [str(p.relative_to(ROOT)) for p in committed_files()]
+    assert sorted(record) == sorted(str(p.relative_to(ROOT)) for p in committed_files())
 
 
 @pytest.mark.parametrize("path", committed_files(), ids=lambda p: str(p.relative_to(ROOT)))
