@@ -32,8 +32,10 @@ when no such exit exists: ``"stop"``.
 Goals: a goal inside a box or off the table is a ValueError. A goal-blind network (no goal
 input) was trained for one goal; :meth:`Controller.reset` and :meth:`Controller.update` refuse
 another unless ``allow_untrained_goal=True`` (the plans stay verified, their cost is not what
-the network learnt). :meth:`Controller.update` passes new boxes or a new goal mid-episode and
-keeps the last plan while it is still verified against the new boxes.
+the network learnt). A network with a goal input (``goal_input=True``) trained on goals drawn
+over the table takes any goal on the free table (see :func:`trained_goal`).
+:meth:`Controller.update` passes new boxes or a new goal mid-episode and keeps the last plan
+while it is still verified against the new boxes.
 
 Disturbance (``disturbance=(sigma_p, sigma_v)``, per-axis bounds): every box is grown by
 ``sigma_p + sigma_v * dt`` for planning and for every check (constraint tightening, as in tube
@@ -416,32 +418,43 @@ def exit_inputs(config: FreeFlyerConfig, x: np.ndarray, zones: np.ndarray, clear
 
 def trained_goal(planner) -> tuple[np.ndarray | None, str]:
     """The one goal a planner's network was trained for, or None when it takes any goal (a
-    solver, a network with a goal input, or a ranker without trained hyperparameters), and where
-    that comes from (for error messages).
+    solver, a network with a goal input trained on varied goals, or a ranker without trained
+    hyperparameters), and where that comes from (for error messages).
 
     A goal-blind network (the predictors' ``goal_input`` hyperparameter absent or false) was
     trained on the goals of its training data: the sampler fixes them at the config's goal
-    unless ``SamplerConfig.random_goal``. The training datasets are read from the checkpoint's
-    metrics file, when there is one; a goal-blind model trained on random goals has no trained
-    goal (every goal is untrained)."""
+    unless ``SamplerConfig.random_goal``. Whether they varied is read from the checkpoint's
+    ``info["goals_vary"]`` (recorded by training since the goal became an input) or else its
+    training datasets' manifests, through its metrics file; a goal-blind model trained on
+    random goals has no trained goal (every goal is untrained). A network with a goal input
+    takes any goal when its training goals varied; trained on one goal, that goal only."""
     predictor = getattr(planner, "predictor", None)
     if predictor is None:
         return None, ""
     hparams = getattr(predictor, "hparams", None)
-    if not isinstance(hparams, dict) or hparams.get("goal_input"):
-        return None, ""  # goal-aware, or not a trained predictor (a test oracle: taken on trust)
+    if not isinstance(hparams, dict):
+        return None, ""  # not a trained predictor (a test oracle): taken on trust
+    info = getattr(predictor, "info", None)
     source = getattr(planner, "source", None)
-    goal = np.asarray(predictor.config.goal, float)
-    how = f"its network has no goal input: it was trained for the fixed goal {goal.tolist()}"
+    metrics = None
     if source is not None:
         metrics = Path(source).with_name(Path(source).name.replace(".pt", ".metrics.json"))
-        random = _training_random_goal(metrics)
-        if random:
-            return np.full(
-                4, np.nan
-            ), f"its network has no goal input, and its data ({metrics}) had random goals"
-        if random is False:
-            how += " (its training data: SamplerConfig.random_goal = False)"
+    varied = isinstance(info, dict) and bool(info.get("goals_vary"))
+    random = varied or (None if metrics is None else _training_random_goal(metrics))
+    goal = np.asarray(predictor.config.goal, float)
+    if hparams.get("goal_input"):
+        if random or not isinstance(info, dict):
+            return None, ""  # goal-aware (a stand-in without training info: taken on trust)
+        return goal, (
+            f"its network takes the goal, but every training problem had the goal {goal.tolist()} "
+            "(train it on data with SamplerConfig.random_goal = True)"
+        )
+    if random:
+        where = "its training data" if metrics is None or varied else f"its data ({metrics})"
+        return np.full(4, np.nan), f"its network has no goal input, and {where} had random goals"
+    how = f"its network has no goal input: it was trained for the fixed goal {goal.tolist()}"
+    if random is False:
+        how += " (its training data: SamplerConfig.random_goal = False)"
     return goal, how
 
 

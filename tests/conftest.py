@@ -5,6 +5,8 @@ session (in the session's temporary folder) and handed to every module that asks
   the paper's first scenes, their rows taken from the committed ``data/paper``.
 - ``scenes_root``: 260 feasible problems (seed 21), for the strategies and the screen.
 - ``online_root``: 80 feasible problems (seed 5), for the online solver.
+- ``goal_root``: 40 problems of the ``path-goal`` profile (goals drawn over the table), for the
+  CNN's goal input.
 - ``reference_root``: the data tests' profile (60 problems, shards of 20): the dataset that
   resumed, killed, Dask and one-worker runs must reproduce.
 """
@@ -45,3 +47,8 @@ def online_root(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def reference_root(tmp_path_factory) -> Path:
     return _solved(tmp_path_factory, "reference")
+
+
+@pytest.fixture(scope="session")
+def goal_root(tmp_path_factory) -> Path:
+    return _solved(tmp_path_factory, "goal")

@@ -23,4 +23,6 @@ DATASETS = {
     # equivalence test of the two excludes by its premise
     "online": (make_profile("ci", n=80, seed=5, shard_size=25), 2),
     "reference": (REFERENCE_PROFILE, 2),
+    # the controller's problem with goals drawn over the table (path-goal), for goal inputs
+    "goal": (make_profile("path-goal", n=40, shard_size=20), 1),
 }

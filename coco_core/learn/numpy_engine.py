@@ -80,7 +80,8 @@ class Mlp:
 
 
 class MirroredNet(Protocol):
-    """A net :class:`NumpyMirror` can copy: it names its layers in order."""
+    """A net :class:`NumpyMirror` can copy: it names its layers in order, and may say how many
+    extra inputs its head reads after the conv features (``n_extra``; else they are inferred)."""
 
     def mirror_layers(self) -> tuple[Iterable[nn.Module], Iterable[nn.Module]]:
         """(its 2x2 stride-2 convolutions, none for a plain MLP; the ReLU MLP after them, whose
@@ -113,6 +114,7 @@ class NumpyMirror:
                 for m in convs
             ]
             self.linears = linear_arrays(head)
+        self.n_extra = getattr(net, "n_extra", None)
         self.fused = self._fuse(dtype) if len(self.convs) and self.convs[0][0].shape[0] == 12 else None
         self._scratch = threading.local()  # patches' buffers, per thread
 
@@ -133,7 +135,7 @@ class NumpyMirror:
         layers = [(cast(w), cast(b)) for w, b in self.convs[1:]]
         w0, b0 = self.linears[0]
         c = self.convs[-1][0].shape[1]
-        n_conv = w0.shape[0] - self._n_extra(w0, c)
+        n_conv = w0.shape[0] - (self._n_extra(w0, c) if self.n_extra is None else self.n_extra)
         side = int(round((n_conv // c) ** 0.5))
         conv_rows = w0[:n_conv].reshape(c, side, side, -1).transpose(1, 2, 0, 3).reshape(n_conv, -1)
         head = [(cast(np.vstack([conv_rows, w0[n_conv:]])), cast(b0))]
@@ -142,7 +144,8 @@ class NumpyMirror:
 
     @staticmethod
     def _n_extra(w0: np.ndarray, c: int) -> int:
-        """Rows of the head's first layer that are not conv features (x0 and the box: 8 or 4)."""
+        """Rows of the head's first layer that are not conv features, for a net that does not
+        say (x0 and the box: 8 or 4)."""
         for extra in (8, 4):
             side2 = (w0.shape[0] - extra) / c
             if side2 == int(side2) and int(side2**0.5) ** 2 == int(side2):

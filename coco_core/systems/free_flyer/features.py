@@ -1,6 +1,6 @@
-"""The predictors' inputs from a free-flyer scene, all O(1): positions (box coordinates
-included) divided by the table size, velocities by ``vel_max``. (The CNN's images come from
-:mod:`.render`.)"""
+"""The predictors' inputs from a free-flyer scene, all O(1): positions (box coordinates and
+the goal included) divided by the table size, velocities by ``vel_max``. (The CNN's images come
+from :mod:`.render`.)"""
 
 from __future__ import annotations
 
@@ -33,17 +33,31 @@ def scaled_boxes(boxes: np.ndarray, config: FreeFlyerConfig) -> np.ndarray:
     return (np.asarray(boxes) / _scales(config)[1]).astype(np.float32)
 
 
+def scaled_goals(xg: np.ndarray, config: FreeFlyerConfig) -> np.ndarray:
+    """Goal positions (..., 2) / table size, from goal states (..., 4). The goal's velocity is
+    left out: every goal the sampler draws is at rest, so it would be a constant input."""
+    return (np.asarray(xg)[..., :2] / _scales(config)[0][:2]).astype(np.float32)
+
+
 def obstacle_extras(
-    x0: np.ndarray, boxes: np.ndarray, config: FreeFlyerConfig, with_boxes: bool
+    x0: np.ndarray,
+    boxes: np.ndarray,
+    config: FreeFlyerConfig,
+    with_boxes: bool,
+    xg: np.ndarray | None = None,
 ) -> np.ndarray:
     """One scene's per-obstacle extra inputs, (n_obs, 8) float32: :func:`scaled_states` of x0
-    (4,) on every row, then each box's :func:`scaled_boxes` (only the first 4 columns when not
-    ``with_boxes``). Written into one array: the same divisions and casts as calling both."""
+    (4,) on every row, then each box's :func:`scaled_boxes` (not when not ``with_boxes``), then,
+    when the goal ``xg`` (4,) is given, :func:`scaled_goals` of it on every row (2 more
+    columns). Written into one array: the same divisions and casts as calling each."""
     states, box_scale = _scales(config)
-    out = np.empty((len(boxes), 8 if with_boxes else 4), np.float32)
+    n_base = 8 if with_boxes else 4
+    out = np.empty((len(boxes), n_base if xg is None else n_base + 2), np.float32)
     out[:, :4] = np.asarray(x0) / states
     if with_boxes:
-        out[:, 4:] = np.asarray(boxes) / box_scale
+        out[:, 4:8] = np.asarray(boxes) / box_scale
+    if xg is not None:
+        out[:, n_base:] = np.asarray(xg)[:2] / states[:2]
     return out
 
 

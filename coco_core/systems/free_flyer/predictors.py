@@ -16,8 +16,10 @@ Every predictor is built from a :class:`FreeFlyerConfig`, learns from a training
 The training loop is :class:`~coco_core.learn.train_loop.TorchFit` (the one loop's per-step
 recipe), the numpy copy of a net for the online path
 :class:`~coco_core.learn.numpy_engine.NumpyMirror`, the inputs
-:mod:`.features` (all O(1)) and :mod:`.render` (the [0, 1] RGB images). The goal is not an
-input: the datasets fix it at ``config.goal`` (``prepare`` warns when it varies).
+:mod:`.features` (all O(1)) and :mod:`.render` (the [0, 1] RGB images). The goal is an input
+of the CNN trained with ``goal_input=True`` only (its scaled position among the per-obstacle
+extra inputs); every other predictor is goal-blind, trained for the datasets' fixed goal
+(``prepare`` warns when the training goals vary and the model does not take them).
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ from coco_core.systems.free_flyer.features import (
     obstacle_extras,
     problem_features,
     scaled_boxes,
+    scaled_goals,
     scaled_states,
     scene_arrays,
 )
@@ -77,6 +80,12 @@ class Predictor:
     metric_names: ClassVar[tuple[str, ...]] = ()
     #: a predictor that takes any number of obstacles ignores n_obstacles when loaded
     any_obstacle_count: ClassVar[bool] = False
+
+    @property
+    def takes_goal(self) -> bool:
+        """Whether the goal is an input (the ``goal_input`` hyperparameter of the kinds that
+        have one); a goal-blind model was trained for its data's goal."""
+        return bool(self.hparams.get("goal_input", False))
 
     def __init__(self, config: FreeFlyerConfig, seed: int = 0, **hparams):
         unknown = sorted(set(hparams) - set(self.defaults))
@@ -105,10 +114,26 @@ class Predictor:
             raise ValueError(f"training data was solved under {train.config}, the model is for {self.config}")
         if len(train) == 0:
             raise ValueError("no training problems")
-        if np.ptp(train.xg, axis=0).max() > 0:
-            warnings.warn("goal states vary across training problems but are not a model input", stacklevel=2)
+        self._note_goals(train)
         self.n_obstacles = train.obstacles.shape[1]
         self.info["n_train"] = len(train)
+
+    def _note_goals(self, train: Dataset) -> None:
+        """Record in ``info`` that the training goals vary (``goals_vary``; absent when they are
+        all one goal), and warn when they do but the model does not take the goal."""
+        if len(train) and np.ptp(train.xg, axis=0).max() > 0:
+            self.info["goals_vary"] = True
+            if not self.takes_goal:
+                hint = (
+                    "train it with goal_input=True (python -m coco_core train --goal-input)"
+                    if "goal_input" in self.defaults
+                    else "only the coco CNN takes the goal (goal_input=True, --goal-input)"
+                )
+                warnings.warn(
+                    f"the training goals vary but are not an input of this {self.kind} model: it will "
+                    f"be goal-blind (one prediction whatever the goal); {hint}",
+                    stacklevel=3,
+                )
 
     def check_obstacles(self, n_obs: int) -> None:
         if not self.any_obstacle_count and n_obs != self.n_obstacles:
@@ -269,6 +294,7 @@ class PerObstaclePredictor(_Classification, TorchPredictor, GroupRanker):
             strategy_masks(train.x, train.obstacles, config=self.config), train.y
         )
         added = len(self.dictionary) - old
+        self._note_goals(train)
         last = [m for m in self.net.modules() if isinstance(m, nn.Linear)][-1]
         if last.out_features != old:
             raise ValueError(f"the output layer has {last.out_features} logits for {old} classes")
@@ -295,29 +321,46 @@ class PerObstaclePredictor(_Classification, TorchPredictor, GroupRanker):
             "boxes": data.obstacles,
             "states": scaled_states(data.x0, self.config),
             "scaled": scaled_boxes(data.obstacles, self.config),
+            "goals": scaled_goals(data.xg, self.config),
             "labels": torch.from_numpy(self._labels(data)),
         }
 
-    def _scene_inputs(self, x0: np.ndarray, boxes: np.ndarray) -> tuple[torch.Tensor, ...]:
-        """Network inputs for every obstacle of every scene, obstacle-major within a scene."""
+    def _scene_inputs(
+        self, x0: np.ndarray, boxes: np.ndarray, xg: np.ndarray | None = None
+    ) -> tuple[torch.Tensor, ...]:
+        """Network inputs for every obstacle of every scene, obstacle-major within a scene
+        (``xg`` (B, 4): the goals, read only by a model that takes the goal)."""
         raise NotImplementedError
 
-    def _patch_inputs(self, x0: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _patch_inputs(
+        self, x0: np.ndarray, boxes: np.ndarray, xg: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """One scene's inputs for :meth:`NumpyMirror.patches` (where ``renders_patches``)."""
         raise NotImplementedError
 
     @torch.inference_mode()
-    def obstacle_log_probs_batch(self, x0: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-        """Log-probabilities (B, n_obs, n_classes) for B scenes with the same obstacle count."""
+    def obstacle_log_probs_batch(
+        self, x0: np.ndarray, boxes: np.ndarray, xg: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Log-probabilities (B, n_obs, n_classes) for B scenes with the same obstacle count;
+        ``xg`` (B, 4), the goals, is required by a model that takes the goal."""
         x0, boxes = np.asarray(x0, np.float64), np.asarray(boxes, np.float64)
         self.check_obstacles(boxes.shape[1])
+        if self.takes_goal:
+            if xg is None:
+                raise ValueError(f"this {self.kind} model takes the goal: pass xg, the goals (B, 4)")
+            xg = np.asarray(xg, np.float64)
+            if xg.shape != (len(x0), 4):
+                raise ValueError(f"xg must be the goals (B, 4) = {(len(x0), 4)}, got shape {xg.shape}")
         self.net.eval()
         B, n_obs = boxes.shape[:2]
         out = np.zeros((B, n_obs, len(self.dictionary)), np.float32)
         if n_obs == 0:
             return out
         for a in range(0, B, EVAL_SCENES):
-            logits = self.net(*self._scene_inputs(x0[a : a + EVAL_SCENES], boxes[a : a + EVAL_SCENES]))
+            part = slice(a, a + EVAL_SCENES)
+            goals = None if xg is None else xg[part]
+            logits = self.net(*self._scene_inputs(x0[part], boxes[part], goals))
             out[a : a + EVAL_SCENES] = F.log_softmax(logits, dim=1).reshape(-1, n_obs, out.shape[2]).numpy()
         return out
 
@@ -335,11 +378,11 @@ class PerObstaclePredictor(_Classification, TorchPredictor, GroupRanker):
             return np.zeros((0, len(self.dictionary)), np.float32)
         mirror = self.mirror()
         if mirror.fused is not None and self.renders_patches:
-            inputs = self._patch_inputs(x0[0], boxes[0])
+            inputs = self._patch_inputs(x0[0], boxes[0], scene.xg)
             t1 = time.perf_counter()
             out = mirror.patches(*inputs)
         else:
-            inputs = [t.numpy() for t in self._scene_inputs(x0, boxes)]
+            inputs = [t.numpy() for t in self._scene_inputs(x0, boxes, scene.xg[None])]
             t1 = time.perf_counter()
             out = mirror(*inputs)
         if timings is not None:
@@ -383,6 +426,7 @@ class _CocoNet(nn.Module):
             nn.ReLU(),
             nn.Flatten(),
         )
+        self.n_extra = n_extra  # the extra inputs after the conv features (for NumpyMirror)
         self.head = mlp(c * (image_size // 8) ** 2 + n_extra, hidden, n_out)
 
     def forward(self, image: torch.Tensor, extra: torch.Tensor) -> torch.Tensor:
@@ -401,49 +445,67 @@ class CocoCNN(PerObstaclePredictor):
     channels -> 256 features, concatenated with the scaled start state x0 (4) and, unlike the
     reference (``box_features=False`` restores it), the queried box's scaled coordinates (4):
     a 32-pixel image resolves the table only to a 32nd of its side, the coordinates give the exact
-    geometry.
+    geometry. With ``goal_input=True`` (default False: the paper's fixed goal, and every model
+    trained before the goal was an input), the scaled goal position (2) follows them, so one
+    model plans toward any goal: exact coordinates, as for the box, where a goal channel in
+    the image would place it only to a pixel and leave the renderer as it is.
     Then 3 ReLU layers of 128 and one logit per strategy class.
     """
 
     kind = "coco"
     any_obstacle_count = True
     renders_patches = True
-    defaults = {"image_size": 32, "channels": 16, "hidden": (128, 128, 128), "box_features": True}
+    defaults = {
+        "image_size": 32,
+        "channels": 16,
+        "hidden": (128, 128, 128),
+        "box_features": True,
+        "goal_input": False,
+    }
     train_defaults = {"epochs": 40, "batch_size": 256, "lr": 1e-3}
 
     def __init__(self, config: FreeFlyerConfig, seed: int = 0, **hparams):
         super().__init__(config, seed, **hparams)
         if self.hparams["image_size"] % 8:
             raise ValueError(f"image_size must be a multiple of 8, got {self.hparams['image_size']}")
+        if not isinstance(self.hparams["goal_input"], bool):
+            raise ValueError(f"goal_input must be True or False, got {self.hparams['goal_input']!r}")
 
     def _build(self) -> nn.Module:
         h = self.hparams
-        n_extra = 8 if h["box_features"] else 4
+        n_extra = (8 if h["box_features"] else 4) + (2 if h["goal_input"] else 0)
         net = _CocoNet(h["image_size"], h["channels"], n_extra, tuple(h["hidden"]), len(self.dictionary))
         return net.to(memory_format=torch.channels_last)  # faster on CPU; see render._compose
 
-    def _extra(self, states: np.ndarray, query_boxes: np.ndarray) -> torch.Tensor:
+    def _extra(self, states: np.ndarray, query_boxes: np.ndarray, goals: np.ndarray | None) -> torch.Tensor:
+        """The extra inputs (n, 4 to 10): states, the queried boxes (``box_features``), the
+        scaled goal positions (``goal_input``: ``goals`` (n, 2))."""
         parts = [states, query_boxes] if self.hparams["box_features"] else [states]
+        if self.takes_goal:
+            parts.append(goals)
         return torch.from_numpy(np.concatenate(parts, axis=1))
 
     def _batch(self, samples: dict, idx: np.ndarray):
         i, j = np.divmod(idx, samples["n_obs"])
         image = render_samples(samples["boxes"][i], j, self.config.pos_max, self.hparams["image_size"])
-        extra = self._extra(samples["states"][i], samples["scaled"][i, j])
+        extra = self._extra(samples["states"][i], samples["scaled"][i, j], samples["goals"][i])
         return (torch.from_numpy(image), extra), samples["labels"][idx]
 
-    def _patch_inputs(self, x0: np.ndarray, boxes: np.ndarray):
+    def _patch_inputs(self, x0: np.ndarray, boxes: np.ndarray, xg: np.ndarray | None = None):
         """One scene's inputs for :meth:`NumpyMirror.patches`: (blue, query) in conv-patch
-        order (:func:`render_patches`) and the extra features."""
+        order (:func:`render_patches`) and the extra features (the goal ``xg`` (4,) among them
+        when the model takes it)."""
         pixels = render_patches(boxes, self.config.pos_max, self.hparams["image_size"])
-        return pixels, obstacle_extras(x0, boxes, self.config, self.hparams["box_features"])
+        goal = xg if self.takes_goal else None
+        return pixels, obstacle_extras(x0, boxes, self.config, self.hparams["box_features"], goal)
 
-    def _scene_inputs(self, x0: np.ndarray, boxes: np.ndarray):
+    def _scene_inputs(self, x0: np.ndarray, boxes: np.ndarray, xg: np.ndarray | None = None):
         B, n_obs = boxes.shape[:2]
         size = self.hparams["image_size"]
         image = render_queries(boxes, self.config.pos_max, size).reshape(B * n_obs, 3, size, size)
         states = np.repeat(scaled_states(x0, self.config), n_obs, axis=0)
-        extra = self._extra(states, scaled_boxes(boxes, self.config).reshape(B * n_obs, 4))
+        goals = np.repeat(scaled_goals(xg, self.config), n_obs, axis=0) if self.takes_goal else None
+        extra = self._extra(states, scaled_boxes(boxes, self.config).reshape(B * n_obs, 4), goals)
         return torch.from_numpy(image), extra
 
 
@@ -487,7 +549,7 @@ class FixedSizeCoco(PerObstaclePredictor):
         i, j = np.divmod(idx, samples["n_obs"])
         return (self._inputs(samples["states"][i], samples["scaled"][i], j),), samples["labels"][idx]
 
-    def _scene_inputs(self, x0: np.ndarray, boxes: np.ndarray):
+    def _scene_inputs(self, x0: np.ndarray, boxes: np.ndarray, xg: np.ndarray | None = None):
         B, n_obs = boxes.shape[:2]
         i, j = np.divmod(np.arange(B * n_obs), n_obs)
         return (self._inputs(scaled_states(x0, self.config)[i], scaled_boxes(boxes, self.config)[i], j),)

@@ -11,6 +11,10 @@ model kind, ``--out`` receives:
     <kind>.curve.csv     learning curve: epoch, train_loss, val_loss, val metrics, seconds
     <kind>.metrics.json  validation metrics, parameter count, wall time, seeds, threads
 
+``--goal-input`` gives the CoCo CNN the goal (``goal_input=True``): train it so on data whose
+goals vary (a profile with ``SamplerConfig.random_goal``, such as ``path-goal``); on such data
+without it, the run warns that the model will be goal-blind.
+
 Every file is written atomically after each epoch, so an interrupted run keeps its best
 checkpoint. Defaults are sized for the paper profile (90k problems x 8 obstacles) on 2 cores:
 the CoCo CNN stops at ``--max-minutes`` (default 28) with its learning rate annealed by then.
@@ -168,6 +172,7 @@ def build_model(kind: str, train: Dataset, run: Run, args) -> tuple[Predictor, F
         model = from_checkpoint(ckpt, train.config, str(run.last_path))
         if model.seed != args.seed:
             raise ValueError(f"{run.last_path} was trained with seed {model.seed}, not --seed {args.seed}")
+        _check_goal_input(model, args, run.last_path)
         state = FitState(**ckpt["training"])
         print(f"{kind}: resuming after epoch {state.epoch}", file=sys.stderr)
         return model, state
@@ -175,11 +180,28 @@ def build_model(kind: str, train: Dataset, run: Run, args) -> tuple[Predictor, F
         model = from_checkpoint(read_checkpoint(args.init), train.config, str(args.init))
         if not isinstance(model, PerObstaclePredictor) or model.kind != kind:
             raise ValueError(f"--init {args.init} holds a {model.kind} model, not {kind}")
+        _check_goal_input(model, args, args.init)
         added = model.extend_classes(train)
         print(f"{kind}: warm start from {args.init}, {added} new classes", file=sys.stderr)
         return model, None
     hparams = json.loads(args.hparams).get(kind, {}) if args.hparams else {}
+    if getattr(args, "goal_input", False) and "goal_input" in kind_class(STORAGE, kind).defaults:
+        if hparams.get("goal_input", True) is not True:
+            contra = json.dumps({kind: {"goal_input": hparams["goal_input"]}})
+            raise ValueError(f"--goal-input contradicts --hparams {contra}: drop one")
+        hparams = {**hparams, "goal_input": True}
     return kind_class(STORAGE, kind)(train.config, seed=args.seed, **hparams), None
+
+
+def _check_goal_input(model: Predictor, args, source) -> None:
+    """A resumed or warm-started model keeps its inputs: ``--goal-input`` must match them."""
+    wanted = bool(getattr(args, "goal_input", False))
+    if "goal_input" in model.defaults and model.takes_goal != wanted:
+        has = "takes" if model.takes_goal else "does not take"
+        fix = "pass --goal-input" if model.takes_goal else "drop --goal-input"
+        raise ValueError(
+            f"{source} holds a {model.kind} model that {has} the goal: {fix}, or train a new one"
+        )
 
 
 def train_one(kind: str, train: Dataset, val: Dataset, args: argparse.Namespace) -> dict:
@@ -281,6 +303,8 @@ def train_args(args: argparse.Namespace) -> dict:
     out = {k: getattr(args, k) for k in keys}
     if getattr(args, "init", None):
         out["init"] = str(args.init)
+    if getattr(args, "goal_input", False):  # only when given: older runs' arguments stay equal
+        out["goal_input"] = True
     return out
 
 
@@ -295,14 +319,17 @@ def data_fingerprint(args: argparse.Namespace) -> str:
 
 def load_training(args: argparse.Namespace) -> tuple[Dataset, Dataset]:
     """(train, val) from --data and every --extra dataset, each split by its own sampler
-    groups; ``args.mix`` records what each part gave."""
-    trains, vals, args.mix = [], [], []
+    groups; ``args.mix`` records what each part gave, ``args.random_goal_data`` the datasets
+    whose sampler draws random goals."""
+    trains, vals, args.mix, args.random_goal_data = [], [], [], []
     for root in [args.data, *(args.extra or [])]:
         data = load_dataset(root, "train")
         if args.limit is not None:
             data = data.subset(np.arange(min(args.limit, len(data))))
         manifest = read_manifest(root)
         group_size = manifest.get("sampler", {}).get("group_size", 1)
+        if manifest.get("sampler", {}).get("random_goal", False):
+            args.random_goal_data.append(str(root))
         train, val = split_validation(data, args.val_fraction, args.seed, group_size)
         trains.append(train)
         vals.append(val)
@@ -361,6 +388,11 @@ def add_arguments(ap) -> None:
         default=None,
         help="warm start from this CoCo checkpoint (classes it lacks are appended)",
     )
+    ap.add_argument(
+        "--goal-input",
+        action="store_true",
+        help="the coco CNN takes the goal (goal_input=True): for data with random goals",
+    )
     ap.add_argument("--resume", action="store_true", help="continue from <kind>.last.pt where present")
     ap.add_argument(
         "--skip-existing",
@@ -388,6 +420,10 @@ def check_args(args: argparse.Namespace) -> argparse.Namespace:
             raise ValueError(f"--{name} must be {want}, got {getattr(args, name.replace('-', '_'))}")
     if args.hparams is not None:
         _check_hparams(args.hparams)
+    if getattr(args, "goal_input", False) and args.model not in ("coco", "all"):
+        raise ValueError(
+            f"--goal-input: only the coco CNN takes the goal, not {args.model}; pass --model coco"
+        )
     if args.max_minutes is not None and args.max_minutes <= 0:
         args.max_minutes = None
     return args
@@ -412,6 +448,24 @@ def _check_hparams(text: str) -> None:
             raise ValueError(f"--hparams: {kind} has no hyperparameters {unknown}; known: {known}")
 
 
+def warn_goal_blind(args: argparse.Namespace, kinds: tuple[str, ...]) -> list[str]:
+    """Warn (stderr) for each kind that will be goal-blind although the training data's goals
+    vary (a manifest's ``sampler.random_goal``); returns those kinds."""
+    random = getattr(args, "random_goal_data", [])
+    if not random:
+        return []
+    blind = [k for k in kinds if not (args.goal_input and "goal_input" in kind_class(STORAGE, k).defaults)]
+    for kind in blind:
+        fix = "pass --goal-input" if kind == "coco" else "only the coco CNN takes the goal (--goal-input)"
+        print(
+            f"warning: {', '.join(random)} draws its goals over the table (sampler random_goal: true), "
+            f"but the {kind} model will be goal-blind: the goal is not one of its inputs, so it predicts "
+            f"the same strategies whatever the goal; {fix}",
+            file=sys.stderr,
+        )
+    return blind
+
+
 def run(system, args: argparse.Namespace) -> int:
     """Train the ``--model`` kinds (``python -m coco_core train``, the free-flyer's)."""
     args = check_args(args)
@@ -421,6 +475,7 @@ def run(system, args: argparse.Namespace) -> int:
     names = " + ".join(str(r) for r in [args.data, *args.extra])
     print(f"{names}: {len(train)} training / {len(val)} validation problems", file=sys.stderr)
     kinds = ORDER if args.model == "all" else (args.model,)
+    warn_goal_blind(args, kinds)
     try:
         for kind in kinds:
             if args.skip_existing and trained_on(args.out, kind, args):
