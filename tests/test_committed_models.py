@@ -1,7 +1,8 @@
 """Every committed predictor (``models/*/*.pt``, ``models/*/*.npz``) loads and gives, bit for bit,
 the outputs recorded in ``tests/committed_outputs.json`` on fixed scenes: the torch forward,
 the numpy mirror on the compiled and on the numpy render (the online hot path) and the
-mirror's unfused form, each as a sha256 of the output bytes.
+mirror's unfused form, each as a sha256 of the output bytes, on the CPU model the record names
+(elsewhere the outputs test skips: float32 sums round differently on other CPUs).
 
 The record was written before the CNN could take the goal (issue 27), so this test holds the
 goal-blind models to what they computed then. Regenerate it only for a change meant to move
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -25,7 +27,25 @@ SEED, N_SCENES = 2027, 3
 
 
 def committed_files() -> list[Path]:
-    return sorted(p for p in ROOT.glob("models/**/*") if p.suffix in (".pt", ".npz") and p.is_file())
+    """The model files git tracks (models the ci profile or a run trains beside them are not
+    committed)."""
+    listed = subprocess.run(
+        ["git", "ls-files", "models"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout.split()
+    return sorted(ROOT / f for f in listed if Path(f).suffix in (".pt", ".npz"))
+
+
+def _cpu() -> str:
+    """What decides the float32 rounding here: the CPU model, the kernels OpenBLAS picked for it
+    and torch's instruction set."""
+    import numpy  # noqa: F401 - loads OpenBLAS, so that threadpoolctl sees it
+    import torch
+    from threadpoolctl import threadpool_info
+
+    from coco_core.reproduction import cpu_model
+
+    blas = sorted(i.get("architecture") or "?" for i in threadpool_info() if i["internal_api"] == "openblas")
+    return f"{cpu_model()}; OpenBLAS {'/'.join(blas)}; torch {torch.backends.cpu.get_cpu_capability()}"
 
 
 def _digest(arrays) -> str:
@@ -99,20 +119,24 @@ def outputs(path: Path) -> dict[str, str]:
 
 
 def test_the_record_names_every_committed_model():
-    record = json.loads(RECORD.read_text())
+    record = json.loads(RECORD.read_text())["models"]
     assert sorted(record) == sorted(str(p.relative_to(ROOT)) for p in committed_files())
 
 
 @pytest.mark.parametrize("path", committed_files(), ids=lambda p: str(p.relative_to(ROOT)))
 def test_committed_model_outputs_are_unchanged(path):
-    want = json.loads(RECORD.read_text())[str(path.relative_to(ROOT))]
+    """Bit for bit on the CPU model the record was written on; float32 sums round differently
+    on other CPUs (OpenBLAS picks its kernels by CPU), where the test says so and skips."""
+    record = json.loads(RECORD.read_text())
+    if record["cpu"] != _cpu():
+        pytest.skip(f"outputs recorded on {record['cpu']!r}, this is {_cpu()!r}: bit-identity holds per CPU")
     got = outputs(path)
-    assert got == want, f"{path}: outputs differ from {RECORD.name}"
+    assert got == record["models"][str(path.relative_to(ROOT))], f"{path}: outputs differ from {RECORD.name}"
 
 
 if __name__ == "__main__":
     if sys.argv[1:] != ["--write"]:
         raise SystemExit("usage: python -m tests.test_committed_models --write")
-    record = {str(p.relative_to(ROOT)): outputs(p) for p in committed_files()}
+    record = {"cpu": _cpu(), "models": {str(p.relative_to(ROOT)): outputs(p) for p in committed_files()}}
     RECORD.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
-    print(f"{RECORD}: {len(record)} models")
+    print(f"{RECORD}: {len(record['models'])} models")
