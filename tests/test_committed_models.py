@@ -36,16 +36,17 @@ def committed_files() -> list[Path]:
 
 
 def _cpu() -> str:
-    """What decides the float32 rounding here: the CPU model, the kernels OpenBLAS picked for it
-    and torch's instruction set."""
+    """What decides the float32 rounding here: the CPU model, the kernels numpy's OpenBLAS
+    picked for it and torch's instruction set (other libraries' BLAS, loaded or not, aside)."""
     import numpy  # noqa: F401 - loads OpenBLAS, so that threadpoolctl sees it
     import torch
     from threadpoolctl import threadpool_info
 
     from coco_core.reproduction import cpu_model
 
-    blas = sorted(i.get("architecture") or "?" for i in threadpool_info() if i["internal_api"] == "openblas")
-    return f"{cpu_model()}; OpenBLAS {'/'.join(blas)}; torch {torch.backends.cpu.get_cpu_capability()}"
+    mine = [i for i in threadpool_info() if "numpy" in Path(i["filepath"]).parent.name]  # numpy's own
+    blas = "/".join(sorted(i.get("architecture") or "?" for i in mine))
+    return f"{cpu_model()}; numpy's OpenBLAS {blas}; torch {torch.backends.cpu.get_cpu_capability()}"
 
 
 def _digest(arrays) -> str:
