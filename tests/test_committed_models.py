@@ -4,9 +4,10 @@ the numpy mirror on the compiled and on the numpy render (the online hot path) a
 mirror's unfused form, each as a sha256 of the output bytes, on the CPU model the record names
 (elsewhere the outputs test skips: float32 sums round differently on other CPUs).
 
-The record was written before the CNN could take the goal (issue 27), so this test holds the
-goal-blind models to what they computed then. Regenerate it only for a change meant to move
-the outputs: ``python -m tests.test_committed_models --write``.
+The record holds what the goal-blind models computed before the CNN could take the goal
+(issue 27): written on one thread, the same digests as the tree before that change (702b0b3).
+Regenerate it only for a change meant to move the outputs:
+``python -m tests.test_committed_models --write``.
 """
 
 from __future__ import annotations
@@ -116,7 +117,17 @@ def _npz_outputs(path: Path) -> dict[str, str]:
 
 
 def outputs(path: Path) -> dict[str, str]:
-    return _pt_outputs(path) if path.suffix == ".pt" else _npz_outputs(path)
+    """On one thread, as the online solver runs (OpenBLAS splits a product's sums by thread)."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(limits=1):
+            return _pt_outputs(path) if path.suffix == ".pt" else _npz_outputs(path)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_the_record_names_every_committed_model():
