@@ -19,39 +19,28 @@ By concept: :mod:`.profiles` (what a dataset is), :mod:`.rows` (the row codec an
 (``python -m coco_core generate``, ``python -m coco_core.systems.free_flyer.data audit`` and :func:`audit`).
 """
 
-from coco_core.systems.free_flyer.data.cli import audit
-from coco_core.systems.free_flyer.data.load import (
-    Dataset,
-    concat_datasets,
-    fingerprint,
-    load_dataset,
-    load_rows,
-    read_manifest,
-)
-from coco_core.systems.free_flyer.data.profiles import PROFILES, SPLITS, Profile, make_profile
-from coco_core.systems.free_flyer.data.rows import (
-    SCHEMA,
-    TIMING_COLUMNS,
-    FreeFlyerRows,
-    generate,
-    solver_info,
-)
+import importlib
 
-__all__ = [
-    "PROFILES",
-    "SCHEMA",
-    "SPLITS",
-    "TIMING_COLUMNS",
-    "Dataset",
-    "FreeFlyerRows",
-    "Profile",
-    "audit",
-    "concat_datasets",
-    "fingerprint",
-    "generate",
-    "load_dataset",
-    "load_rows",
-    "make_profile",
-    "read_manifest",
-    "solver_info",
-]
+#: name -> the submodule that holds it; loaded on first use, so that a solver process (which
+#: unpickles the row codec) does not import pandas and the loaders
+_WHERE = {
+    "audit": "cli",
+    **dict.fromkeys(("Dataset", "concat_datasets", "fingerprint", "load_dataset", "load_rows"), "load"),
+    "read_manifest": "load",
+    **dict.fromkeys(("PROFILES", "SPLITS", "Profile", "make_profile"), "profiles"),
+    **dict.fromkeys(("SCHEMA", "TIMING_COLUMNS", "FreeFlyerRows", "generate", "solver_info"), "rows"),
+}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_WHERE})
