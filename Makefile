@@ -103,9 +103,9 @@ format: env
 # printed when it ends: the unit tests; the ci-profile data, models and results the notebooks read
 # (built first if absent) and every notebook executed once, by nbval, on the ci profile
 # (`make nbval PROFILE=ci`); the HTML pages of the committed paper notebooks checked in a headless
-# Chromium (skipped without one). The unit tests share the machine with the notebooks' work (on
-# 2 cores a clean-clone run took 7.6 min so, 10 min with the unit tests first); the test that
-# drives the committed controller on the clock gives it 50 ms a step for that.
+# Chromium (skipped without one). The unit tests share the machine with the notebooks' work
+# (faster than one after the other; the times are in the CHANGELOG); the test that drives the
+# committed controller on the clock gives it 50 ms a step for that.
 TEST_JOBS ?= $(shell nproc 2>/dev/null || echo 2)
 test: lint
 	$(MAKE) --no-print-directory -j$(TEST_JOBS) --output-sync=target test-unit test-notebooks test-html
