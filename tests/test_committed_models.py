@@ -75,13 +75,19 @@ def _pt_outputs(path: Path) -> dict[str, str]:
     scenes = [sample_scene(i, SEED, model.config, n_obstacles=n) for i, n in enumerate(counts)]
     if not isinstance(model, PerObstaclePredictor):
         return {"candidates": _digest(c for s in scenes for c in model.candidates(s, 3))}
+
+    def goal(s):  # the goal, for a model that takes it
+        return (s.xg[None],) if model.takes_goal else ()
+
     out = {
-        "torch": _digest(model.obstacle_log_probs_batch(s.x0[None], s.boxes[None])[0] for s in scenes),
+        "torch": _digest(
+            model.obstacle_log_probs_batch(s.x0[None], s.boxes[None], *goal(s))[0] for s in scenes
+        ),
         "mirror": _digest(model.obstacle_log_probs(s) for s in scenes),
     }
     mirror = model.mirror()
     out["mirror_unfused"] = _digest(
-        mirror(*[t.numpy() for t in model._scene_inputs(s.x0[None], s.boxes[None])]) for s in scenes
+        mirror(*[t.numpy() for t in model._scene_inputs(s.x0[None], s.boxes[None], *goal(s))]) for s in scenes
     )
     if model.renders_patches:  # the same forward on the numpy render
         native = render.render_patches
