@@ -235,6 +235,11 @@ def test_cartpole_rounding_relaxation_and_best_of():
         if a.feasible:
             rescued += 1
             assert s.verify(th, a.z, a.y).ok and a.cost >= r.cost * (1 - 1e-4) - 1e-9
+        # settings that round, given after construction, round too (the same answer)
+        later = OnlineSolver(s, _Fixed(hopeless), inf)
+        later.settings = OnlineSettings(time_budget=np.inf, round_relaxation=True)
+        b = later.solve(th)
+        assert b.status == a.status and (not a.feasible or np.array_equal(b.y, a.y))
     assert rescued >= 2
     # two feasible candidates: the optimum's modes and the rounding of a worse plan's forces
     th, r = opt[0]

@@ -120,6 +120,8 @@ class OnlineSolver:
         self._given = pinned  # None: the system's, one per problem size
         self._timings: dict = {}
         self.candidates = GroupCandidates()
+        # the system's convex relaxation, built here when the settings round it (outside the
+        # timed region), else on the first rounding (settings replaced after construction)
         self.relaxation = Relaxation(system) if settings.round_relaxation else None
         limit_threads()  # the timed path runs on one thread, whatever OMP_NUM_THREADS says
         self._lock = threading.RLock()
@@ -178,7 +180,7 @@ class OnlineSolver:
             nan = float("nan")
             ranked = insert_after(ranked, tuple((y, nan, False) for y in extra), extra_at)
         attempt = system.candidate_attempt(pinned, problem)
-        rounding = None if self.relaxation is None else functools.partial(self._round, problem)
+        rounding = functools.partial(self._round, problem) if s.round_relaxation else None
         out = search(itertools.islice(ranked, s.max_candidates), attempt, s, t0, rounding)
         render = self._timings.get("render", 0.0)
         res = OnlineResult(ERROR, n_solves=out.n_solves, n_screened=out.screened, time_render=render)
@@ -209,6 +211,8 @@ class OnlineSolver:
 
     def _round(self, problem, failures: dict):
         """The candidate loop's rounding of the relaxation (``round_relaxation``)."""
+        if self.relaxation is None:
+            self.relaxation = Relaxation(self.system)
         status = self.relaxation.solve(problem)
         if status == "optimal":
             return self.system.rounding(problem, self.relaxation.z)
