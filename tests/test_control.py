@@ -708,6 +708,14 @@ def test_scenarios_resume_and_give_both_controllers_the_same_draws(tmp_path):
         path = tmp_path / "closed_loop_scenarios" / "measurement_noise" / f"{name}.jsonl"
         episode = json.loads(path.read_text().splitlines()[0])
         assert np.allclose([s["noise"] for s in episode["steps"]], noise, rtol=0, atol=1e-15)
+    # --controllers runs only those; the others' finished episodes still enter the table
+    assert scen.main(["--scenes", "3", *args, "--controllers", "scip"]) == 0
+    table = pd.read_csv(tmp_path / "closed_loop_scenarios.csv").set_index("controller")
+    assert table.loc["scip", "episodes"] == 3 and table.loc["coco", "episodes"] == 2
+    # CoCo episodes of one model are never resumed with another
+    other = scen.ROOT / "models" / "path" / "coco.pt"
+    assert scen.main(["--scenes", "3", *args, "--model", str(other)]) == 2
+    assert len((tmp_path / "closed_loop_scenarios" / "measurement_noise" / "coco.jsonl").read_text().splitlines()) == 2
 
 
 def test_a_measured_velocity_a_little_beyond_its_bound_is_the_continuations_start():

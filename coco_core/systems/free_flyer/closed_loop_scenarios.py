@@ -59,6 +59,7 @@ from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.sampler import SamplerConfig, sample_scene
 from coco_core.systems.free_flyer.verify import face_distances, path_depth
 
+CONTROLLERS = ("scip", "coco", "coco_nominal")
 SCENARIOS = ("exact", "goal_change", "process_noise", "measurement_noise", "popup", "boxes12")
 GOAL_STEP, POPUP_STEP = 15, 8
 PROCESS_SIGMA = (0.002, 0.003)  # m, m/s per axis and step
@@ -285,6 +286,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=ROOT / "data" / "path")
     ap.add_argument("--model", type=Path, default=None, help="default: Controller.load()'s")
     ap.add_argument("--out", type=Path, default=ROOT / "results")
+    ap.add_argument(
+        "--controllers",
+        nargs="*",
+        default=list(CONTROLLERS),
+        choices=CONTROLLERS,
+        help="which controllers run (the others' finished episodes still enter the table)",
+    )
     args = ap.parse_args(argv)
     if args.scenes < 1 or args.steps <= max(GOAL_STEP, POPUP_STEP):
         print(f"error: need --scenes >= 1 and --steps > {GOAL_STEP}", file=sys.stderr)
@@ -305,6 +313,20 @@ def main(argv: list[str] | None = None) -> int:
         "truncate_sigmas": TRUNCATE,
         "model": str(model.resolve().relative_to(ROOT) if model.resolve().is_relative_to(ROOT) else model),
     }
+    meta_path = base / "meta.json"
+    learned = {"coco", "coco_nominal"} & set(args.controllers)
+    if meta_path.exists() and learned:
+        old = json.loads(meta_path.read_text())
+        if old.get("model") not in (None, meta["model"]) and any(base.glob("*/coco*.jsonl")):
+            print(
+                f"error: {base} holds CoCo episodes of model {old['model']}, not {meta['model']}: "
+                f"pass another --out, or delete its coco*.jsonl files to rerun them",
+                file=sys.stderr,
+            )
+            return 2
+    base.mkdir(parents=True, exist_ok=True)
+    if learned or not meta_path.exists():
+        meta_path.write_text(json.dumps(meta, indent=1) + "\n")
     table = []
     for scenario in args.scenarios:
         sid = SCENARIOS.index(scenario)
@@ -312,11 +334,11 @@ def main(argv: list[str] | None = None) -> int:
         config = None
         specs = None
         results = {}
-        for name in ("scip", "coco", "coco_nominal"):
+        for name in CONTROLLERS:
             path = base / scenario / f"{name}.jsonl"
             done = _read(path)
             need = [e for e in range(args.scenes) if e not in done]
-            if need:
+            if need and name in args.controllers:
                 if specs is None:
                     from coco_core.systems.free_flyer.data import load_dataset
 
@@ -351,7 +373,6 @@ def main(argv: list[str] | None = None) -> int:
     df = pd.DataFrame(table)
     df.insert(2, "seed", args.seed)
     df.to_csv(args.out / "closed_loop_scenarios.csv", index=False)
-    (base / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     print(df.to_string(index=False), file=sys.stderr)
     return 0
 
