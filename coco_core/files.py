@@ -1,4 +1,5 @@
-"""File helpers every store shares: the sha256 that manifests and checkpoint sidecars record."""
+"""File helpers every store shares: atomic writes, and the sha256 that manifests and checkpoint
+sidecars record."""
 
 from __future__ import annotations
 
@@ -7,6 +8,20 @@ import hashlib
 import os
 import warnings
 from pathlib import Path
+
+
+def write_atomic(path: str | Path, write) -> None:
+    """``write(tmp)``, fsync, then rename over ``path``: a reader sees the old file or the new."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    write_atomic(path, lambda tmp: tmp.write_text(text))
 
 
 def sha256_file(path: str | Path) -> str:
@@ -27,9 +42,7 @@ def sha256_path(path: str | Path) -> Path:
 def write_sha256(path: str | Path) -> Path:
     """Write (atomically) the sidecar ``<path>.sha256`` of an existing checkpoint."""
     path, side = Path(path), sha256_path(path)
-    tmp = side.with_name(side.name + ".tmp")
-    tmp.write_text(f"{sha256_file(path)}  {path.name}\n")
-    os.replace(tmp, side)
+    write_text_atomic(side, f"{sha256_file(path)}  {path.name}\n")
     return side
 
 

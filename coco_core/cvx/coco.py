@@ -23,6 +23,7 @@ import numpy as np
 
 from coco_core.cvx.compile import VIOLATION_TOL
 from coco_core.cvx.system import CvxpySystem, ListedSystem
+from coco_core.files import write_text_atomic
 from coco_core.systems.base import Theta
 
 #: the ranker kinds ``train`` takes: the paper's classifier over whole strategies, the
@@ -263,9 +264,7 @@ class CoCo:
             "tol": self.system.tol,
             "report": self.report,
         }
-        tmp = path / (META_FILE + ".tmp")
-        tmp.write_text(json.dumps(meta, indent=1))
-        tmp.replace(path / META_FILE)
+        write_text_atomic(path / META_FILE, json.dumps(meta, indent=1))
         return path
 
     @classmethod

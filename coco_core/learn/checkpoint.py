@@ -10,7 +10,6 @@ a checkpoint. System-independent: the kind's class rebuilds itself
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -18,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from coco_core.files import check_sha256, write_sha256
+from coco_core.files import check_sha256, write_atomic, write_sha256
 from coco_core.learn.protocols import kind_class
 
 FORMAT = "coco-predictor"
@@ -44,12 +43,7 @@ def save_atomic(obj: dict, path: str | Path) -> None:
     """torch.save to a temporary file, fsync, then rename over ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_atomic(path, lambda tmp: torch.save(obj, tmp))
 
 
 def config_differences(a: Any, b: Any, ignore: tuple[str, ...] = ()) -> list[str]:

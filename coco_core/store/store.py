@@ -19,22 +19,19 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from coco_core.files import acquire_writer_lock, release_writer_lock, sha256_file
+from coco_core.files import (
+    acquire_writer_lock,
+    release_writer_lock,
+    sha256_file,
+    write_atomic,
+    write_text_atomic,
+)
 from coco_core.status import SOLUTION_STATUSES
 from coco_core.store.codec import RowCodec
 
 
 class DatasetMissing(FileNotFoundError, ValueError):
     """A folder without a manifest: no dataset has been generated there."""
-
-
-def write_atomic(path: Path, write) -> None:
-    """``write(tmp)``, fsync, then rename over ``path``: a reader sees the old file or the new."""
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def read_manifest(root: Path) -> dict:
@@ -260,7 +257,7 @@ class Store:
         text = json.dumps(self.manifest, indent=1)
         if text == self._saved:
             return
-        write_atomic(self.root / "manifest.json", lambda p: p.write_text(text))
+        write_text_atomic(self.root / "manifest.json", text)
         self._saved = text
 
     def close(self) -> None:

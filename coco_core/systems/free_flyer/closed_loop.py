@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from coco_core.control import SAFE_TOL, CocoPlanner, Controller, ScipPlanner, rollout
+from coco_core.files import write_atomic
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.verify import face_distances, path_depth
 
@@ -291,9 +292,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"== {name}: done ({path})", file=sys.stderr)
                 continue
         df = run_episodes(specs[name][1](), test, n_scenes, n_steps, name)
-        tmp = path.with_suffix(".tmp")
-        df.to_parquet(tmp, index=False)
-        tmp.replace(path)
+        write_atomic(path, lambda tmp, df=df: df.to_parquet(tmp, index=False))
     # the table, from every controller's steps on disk
     table, episodes = [], {}
     for name in specs:

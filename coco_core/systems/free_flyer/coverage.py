@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 
 from coco_core.evaluate import cost_stats, within
+from coco_core.files import write_atomic
 from coco_core.status import OPTIMAL_RTOL
 from coco_core.systems.free_flyer.evaluate import run_method, summarize
 
@@ -65,12 +66,6 @@ def overlap_pairs(boxes: np.ndarray) -> np.ndarray:
     return hit[:, np.triu_indices(n, 1)[0], np.triu_indices(n, 1)[1]].sum(axis=1)
 
 
-def _write(df: pd.DataFrame, path: Path) -> None:
-    tmp = path.with_suffix(".tmp")
-    df.to_parquet(tmp, index=False)
-    tmp.replace(path)
-
-
 def single_solve(model: Model, set_name: str, root: str, out: Path, n: int | None) -> pd.DataFrame:
     """Per-problem records of the online solver with this model on a test split."""
     from coco_core.learn.checkpoint import load_predictor
@@ -91,7 +86,7 @@ def single_solve(model: Model, set_name: str, root: str, out: Path, n: int | Non
     df = run_method(model.name, solver, test, n)
     df["overlap_pairs"] = overlap_pairs(test.obstacles[:n])
     df["test_set"] = set_name
-    _write(df, path)
+    write_atomic(path, lambda tmp: df.to_parquet(tmp, index=False))
     return df
 
 
@@ -111,7 +106,7 @@ def closed_loop(model: Model, set_name: str, root: str, out: Path, scenes: int, 
     ctl = Controller(CocoPlanner(load_predictor(ROOT / model.checkpoint)))
     df = run_episodes(ctl, test, scenes, steps, f"{model.name} loop {set_name}", every=100)
     df["overlap_pairs"] = np.repeat(overlap_pairs(test.obstacles[:scenes]), steps + 1)
-    _write(df, path)
+    write_atomic(path, lambda tmp: df.to_parquet(tmp, index=False))
     return df
 
 

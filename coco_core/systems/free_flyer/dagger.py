@@ -31,9 +31,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from coco_core.control import STATE_TOL
-from coco_core.files import sha256_file as _sha256
+from coco_core.files import sha256_file, write_atomic, write_text_atomic
 from coco_core.status import ERROR, SOLUTION_STATUSES
-from coco_core.store.store import write_atomic as _write_atomic
 from coco_core.systems.free_flyer.data import SCHEMA, Profile, load_dataset, solver_info
 from coco_core.systems.free_flyer.data.rows import row as _row
 from coco_core.systems.free_flyer.micp import ScipSettings, solve_micp
@@ -156,7 +155,7 @@ def label_states(states: pd.DataFrame, config, out: Path, round_: int, workers: 
                         )
                     )
                     table = table.append_column(field, pa.array(values, field.type))
-                _write_atomic(path, lambda p, t=table: pq.write_table(t, p))
+                write_atomic(path, lambda p, t=table: pq.write_table(t, p))
             counts = {s: sum(r["status"] == s for r in rows) for s in SOLUTION_STATUSES}
             shards[name] = {
                 "file": path.name,
@@ -164,7 +163,7 @@ def label_states(states: pd.DataFrame, config, out: Path, round_: int, workers: 
                 "first_index": k,
                 "rows": len(chunk),
                 "counts": counts,
-                "sha256": _sha256(path),
+                "sha256": sha256_file(path),
             }
             done += len(chunk)
             rate = done / max(time.perf_counter() - t0, 1e-9)
@@ -184,7 +183,7 @@ def rollout_round(args: argparse.Namespace) -> dict:
         states, config = collect_states(
             args.model, args.data, args.episodes, args.steps, args.seed, args.round
         )
-        _write_atomic(states_path, lambda p: states.to_parquet(p, index=False))
+        write_atomic(states_path, lambda p: states.to_parquet(p, index=False))
     settings = ScipSettings()
     shards = label_states(states, config, out, args.round, args.workers, settings)
     total = {s: sum(e["counts"][s] for e in shards.values()) for s in SOLUTION_STATUSES}
@@ -193,7 +192,7 @@ def rollout_round(args: argparse.Namespace) -> dict:
         "source": "rollout",
         "round": args.round,
         "model": str(args.model),
-        "model_sha256": _sha256(Path(args.model)),
+        "model_sha256": sha256_file(Path(args.model)),
         "seed": args.seed,
         "episodes": args.episodes,
         "steps": args.steps,
@@ -208,7 +207,7 @@ def rollout_round(args: argparse.Namespace) -> dict:
         "counts": {"train": total},
         "complete": True,
     }
-    _write_atomic(out / "manifest.json", lambda p: p.write_text(json.dumps(manifest, indent=1) + "\n"))
+    write_text_atomic(out / "manifest.json", json.dumps(manifest, indent=1) + "\n")
     print(f"== round {args.round}: {total} -> {out}", file=sys.stderr)
     return manifest
 

@@ -28,7 +28,6 @@ import hashlib
 import io
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -36,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from coco_core.files import write_text_atomic
 from coco_core.learn.checkpoint import STORAGE, from_checkpoint, read_checkpoint
 from coco_core.learn.protocols import GroupRanker, kind_class, kinds, ranking_protocol
 from coco_core.learn.train_loop import FitState
@@ -72,15 +72,6 @@ def split_validation(
     val_groups = np.random.default_rng([seed, 1]).permutation(uniq)[:n_val]
     is_val = np.isin(groups, val_groups)
     return data.subset(np.flatnonzero(~is_val)), data.subset(np.flatnonzero(is_val))
-
-
-def write_text_atomic(text: str, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def curve_csv(history: list[dict]) -> str:
@@ -159,7 +150,7 @@ class Run:
         if isinstance(model, TorchPredictor):
             model.save(self.last_path, training=state)
         if self.write_curve:
-            write_text_atomic(curve_csv(state.history), self.curve_path)
+            write_text_atomic(self.curve_path, curve_csv(state.history))
 
     def close(self) -> None:
         self.bar.close()
@@ -236,8 +227,8 @@ def train_one(kind: str, train: Dataset, val: Dataset, args: argparse.Namespace)
             )
             return metrics
         print(f"{kind}: the refit differs from {kind}.metrics.json; rewriting it", file=sys.stderr)
-        write_text_atomic(curve_csv(state.history), run.curve_path)
-    write_text_atomic(json.dumps(_finite(metrics), indent=1) + "\n", out / f"{kind}.metrics.json")
+        write_text_atomic(run.curve_path, curve_csv(state.history))
+    write_text_atomic(out / f"{kind}.metrics.json", json.dumps(_finite(metrics), indent=1) + "\n")
     return metrics
 
 
