@@ -1,4 +1,4 @@
-"""Type checks for settings dataclasses: one rule everywhere.
+"""Type checks for settings dataclasses, and their plain form: one rule everywhere.
 
 Integers: Python or numpy integers (stored as int); a bool, a float or None is refused.
 Numbers: Python or numpy reals (stored as float); a bool, a string or None is refused, NaN
@@ -7,10 +7,28 @@ always, inf unless allowed. Flags: Python or numpy bools (stored as bool) only.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
+from typing import Self
 
 import numpy as np
+
+
+class Plain:
+    """``to_dict``, ``from_dict`` and ``replace`` of a frozen settings dataclass: its fields as
+    plain values, read back with the tuple fields' lists (JSON's) as tuples again."""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Self:
+        tuples = {f.name for f in dataclasses.fields(cls) if isinstance(f.default, tuple)}
+        return cls(**{k: tuple(v) if k in tuples else v for k, v in d.items()})
+
+    def replace(self, **changes) -> Self:
+        return dataclasses.replace(self, **changes)
 
 
 def integer(name: str, value, minimum: int | None = None) -> int:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
+import json
 import os
 import warnings
 from pathlib import Path
@@ -22,6 +23,20 @@ def write_atomic(path: str | Path, write) -> None:
 
 def write_text_atomic(path: str | Path, text: str) -> None:
     write_atomic(path, lambda tmp: tmp.write_text(text))
+
+
+def read_jsonl(path: str | Path, key: str) -> dict:
+    """The complete lines of an append-only JSON-lines journal, by their ``key`` field (a later
+    line wins); a torn last line, from a run killed mid-write, is dropped."""
+    out = {}
+    if Path(path).exists():
+        for line in Path(path).read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            out[rec[key]] = rec
+    return out
 
 
 def sha256_file(path: str | Path) -> str:

@@ -8,11 +8,12 @@ solve (``solveConcurrent``) crashes, and a worker process that dies does not tak
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import clarabel
 import numpy as np
 
+from coco_core.checks import Plain
 from coco_core.status import ERROR, INFEASIBLE, OPTIMAL, TIME_LIMIT
 
 #: Clarabel's statuses that return a usable optimum, and those that prove the problem infeasible
@@ -33,7 +34,7 @@ def set_limits(model, time_limit: float, gap: float, threads: int, seed: int) ->
 
 
 @dataclass(frozen=True)
-class ScipSettings:
+class ScipSettings(Plain):
     """SCIP parameters. ``preset="tuned"`` (presolve and heuristics fast, separating off) solves
     faster than the defaults with optima that agree with theirs (``make bench-micp`` measures
     both and their agreement: ``results/bench_micp.csv``); ``"default"`` leaves SCIP's emphasis
@@ -55,9 +56,6 @@ class ScipSettings:
             model.setHeuristics(SCIP_PARAMSETTING.FAST)
         elif self.preset != "default":
             raise ValueError(f"preset must be 'tuned' or 'default', got {self.preset!r}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True)
-class TrainSettings:
+class TrainSettings(checks.Plain):
     """The per-step recipe: Adam (L2 weight decay, as the reference), budget, schedule.
 
     The learning rate warms up linearly, then follows a cosine to ``final_lr_ratio * lr``;
@@ -70,9 +70,6 @@ class TrainSettings:
         if self.max_seconds is not None:
             seconds = checks.number("max_seconds", self.max_seconds, 0.0, allow_inf=True)
             object.__setattr__(self, "max_seconds", seconds)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
     def lr_at(self, step: int, total_steps: int, elapsed: float, epoch: int) -> float:
         """Linear warm-up (at most 5 % of the steps), then cosine decay by the more advanced budget."""

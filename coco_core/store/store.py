@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 
 from coco_core.files import (
     acquire_writer_lock,
+    read_jsonl,
     release_writer_lock,
     sha256_file,
     write_atomic,
@@ -202,16 +203,7 @@ class Store:
 
     def journal_rows(self, split: str, k: int) -> dict[int, dict]:
         """Rows already solved for an unfinished shard; a torn last line is ignored."""
-        path = self.journal_path(self.name(split, k))
-        rows: dict[int, dict] = {}
-        if path.exists():
-            for line in path.read_text().splitlines():
-                try:
-                    row = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                rows[row["index"]] = row
-        return rows
+        return read_jsonl(self.journal_path(self.name(split, k)), "index")
 
     def append(self, split: str, k: int, row: dict) -> None:
         name = self.name(split, k)

@@ -5,7 +5,7 @@ as defaults."""
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -13,7 +13,7 @@ from coco_core import checks
 
 
 @dataclass(frozen=True)
-class CartPoleConfig:
+class CartPoleConfig(checks.Plain):
     """State x = [cart position, pole angle, cart velocity, angular velocity]; input
     u = [cart force, left-wall force, right-wall force]. Linearised about the upright pole,
     forward Euler with step ``dt``; walls at ``±wall_distance`` from the track's centre, a
@@ -96,17 +96,3 @@ class CartPoleConfig:
         k, nu = self.stiffness, self.damping
         force = (k * delta[0] + nu * ddelta[0], k * delta[1] + nu * ddelta[1])
         return {"delta": delta, "ddelta": ddelta, "force": force}
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> CartPoleConfig:
-        d = dict(d)
-        for k in ("x_max", "goal"):
-            if k in d:
-                d[k] = tuple(d[k])
-        return cls(**d)
-
-    def replace(self, **changes) -> CartPoleConfig:
-        return replace(self, **changes)

@@ -48,6 +48,7 @@ import numpy as np
 import pandas as pd
 
 from coco_core.control import Controller, ScipPlanner, rollout
+from coco_core.files import read_jsonl
 from coco_core.systems.free_flyer.closed_loop import (
     COLLISION_TOL,
     GOAL_POS,
@@ -203,19 +204,6 @@ def outcome(ep: dict) -> dict:
     }
 
 
-def _read(path: Path) -> dict[int, dict]:
-    """Complete episode lines of a JSONL file (a torn last line is dropped)."""
-    out = {}
-    if path.exists():
-        for line in path.read_text().splitlines():
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            out[rec["episode"]] = rec
-    return out
-
-
 def scenes(scenario: str, n: int, first: int, data: Path, seed: int):
     """(x0, xg, boxes, source index) of the scenario's first n scenes."""
     from coco_core.systems.free_flyer.data import load_dataset
@@ -314,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
         results = {}
         for name in ("scip", "coco", "coco_nominal"):
             path = base / scenario / f"{name}.jsonl"
-            done = _read(path)
+            done = read_jsonl(path, "episode")
             need = [e for e in range(args.scenes) if e not in done]
             if need:
                 if specs is None:

@@ -13,6 +13,8 @@ from typing import Literal
 
 import numpy as np
 
+from coco_core.checks import Plain
+
 #: The 12 ft x 9 ft granite table of the reference, in metres.
 TABLE = (3.6576, 2.7432)
 #: 2 N of thrust on a 16.72 kg robot.
@@ -24,7 +26,7 @@ Terminal = Literal["free", "rest"]
 
 
 @dataclass(frozen=True)
-class FreeFlyerConfig:
+class FreeFlyerConfig(Plain):
     """The planar free-flyer among axis-aligned boxes.
 
     ``n_steps`` counts inputs (the paper's N = 5); there are ``n_steps + 1`` knots.
@@ -122,14 +124,3 @@ class FreeFlyerConfig:
             if out[key] == default:
                 del out[key]
         return out
-
-    @classmethod
-    def from_dict(cls, data: dict) -> FreeFlyerConfig:
-        data = dict(data)
-        for key in ("pos_max", "q_diag", "r_diag"):
-            if key in data:
-                data[key] = tuple(data[key])
-        return cls(**data)
-
-    def replace(self, **changes) -> FreeFlyerConfig:
-        return dataclasses.replace(self, **changes)

@@ -13,12 +13,14 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from coco_core.checks import Plain
+
 #: the 12 wrench directions of the authors, as (axis, sign): columns of [I_6, -I_6]
 ALL_DIRECTIONS = tuple(range(12))
 
 
 @dataclass(frozen=True)
-class GraspConfig:
+class GraspConfig(Plain):
     """One grasping problem family. ``directions`` picks columns of V = [I_6, -I_6] (0..11).
 
     ``mu`` is the friction coefficient (fixed at 0.1 as the authors did; it is part of θ in
@@ -69,20 +71,10 @@ class GraspConfig:
     def n_dir(self) -> int:
         return len(self.directions)
 
-    def replace(self, **changes) -> GraspConfig:
-        return dataclasses.replace(self, **changes)
-
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["directions"] = list(self.directions)
         return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> GraspConfig:
-        d = dict(d)
-        if "directions" in d:
-            d["directions"] = tuple(d["directions"])
-        return cls(**d)
 
 
 #: the authors' problem
