@@ -58,5 +58,10 @@ def flag(name: str, value) -> bool:
     return bool(value)
 
 
+def choice(name: str, value, options: tuple) -> None:
+    if value not in options:
+        raise ValueError(f"{name} must be {' or '.join(map(repr, options))}, got {value!r}")
+
+
 def _at_least(minimum) -> str:
     return "" if minimum is None else f" >= {minimum}"

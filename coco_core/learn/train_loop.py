@@ -120,10 +120,8 @@ class MlpTrainSettings:
         if self.minutes == 0:
             raise ValueError("minutes must be a number > 0 (inf for no wall-clock limit), got 0")
         object.__setattr__(self, "own_generator", checks.flag("own_generator", self.own_generator))
-        if self.schedule not in ("constant", "cosine"):
-            raise ValueError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
-        if self.select not in ("best", "last"):
-            raise ValueError(f"select must be 'best' or 'last', got {self.select!r}")
+        checks.choice("schedule", self.schedule, ("constant", "cosine"))
+        checks.choice("select", self.select, ("best", "last"))
         if not 0 <= checks.number("val_share", self.val_share) < 1:
             raise ValueError(f"val_share must be in [0, 1), got {self.val_share!r}")
         lrs = _cosine_annealing(self.lr, self.max_epochs) if self.schedule == "cosine" else ()

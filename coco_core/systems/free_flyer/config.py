@@ -13,7 +13,7 @@ from typing import Literal
 
 import numpy as np
 
-from coco_core.checks import Plain
+from coco_core.checks import Plain, choice
 
 #: The 12 ft x 9 ft granite table of the reference, in metres.
 TABLE = (3.6576, 2.7432)
@@ -85,12 +85,9 @@ class FreeFlyerConfig(Plain):
             isinstance(self.big_m, (int, float)) and math.isfinite(self.big_m) and self.big_m > 0
         ):
             raise ValueError(f"big_m must be a positive number or 'tight', got {self.big_m!r}")
-        if self.cost not in ("quadratic", "norm"):
-            raise ValueError(f"cost must be 'quadratic' or 'norm', got {self.cost!r}")
-        if self.collision not in ("knots", "path"):
-            raise ValueError(f"collision must be 'knots' or 'path', got {self.collision!r}")
-        if self.terminal not in ("free", "rest"):
-            raise ValueError(f"terminal must be 'free' or 'rest', got {self.terminal!r}")
+        choice("cost", self.cost, ("quadratic", "norm"))
+        choice("collision", self.collision, ("knots", "path"))
+        choice("terminal", self.terminal, ("free", "rest"))
 
     @property
     def path_margin(self) -> float:

@@ -38,6 +38,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from coco_core import __version__
+from coco_core.checks import choice
 from coco_core.generic.strategies import keys as strategy_keys
 from coco_core.learn.checkpoint import (
     FORMAT,
@@ -701,8 +702,7 @@ class KnnBaseline(AssignmentPredictor):
 
     def __init__(self, config: FreeFlyerConfig, seed: int = 0, **hparams):
         super().__init__(config, seed, **hparams)
-        if self.hparams["mode"] not in ("neighbors", "centroids"):
-            raise ValueError(f"mode must be 'neighbors' or 'centroids', got {self.hparams['mode']!r}")
+        choice("mode", self.hparams["mode"], ("neighbors", "centroids"))
         self.points: np.ndarray | None = None
 
     def _raw(self, x0: np.ndarray, boxes: np.ndarray) -> np.ndarray:

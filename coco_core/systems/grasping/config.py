@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from coco_core.checks import Plain
+from coco_core.checks import Plain, choice
 
 #: the 12 wrench directions of the authors, as (axis, sign): columns of [I_6, -I_6]
 ALL_DIRECTIONS = tuple(range(12))
@@ -44,8 +44,7 @@ class GraspConfig(Plain):
     top_frame: str = "authors"
 
     def __post_init__(self) -> None:
-        if self.top_frame not in ("authors", "inward"):
-            raise ValueError(f"GraspConfig.top_frame must be 'authors' or 'inward', got {self.top_frame!r}")
+        choice("GraspConfig.top_frame", self.top_frame, ("authors", "inward"))
         for name in ("n_heights", "n_angles", "max_contacts"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:

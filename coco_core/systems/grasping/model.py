@@ -22,6 +22,7 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
+from coco_core.checks import choice
 from coco_core.status import near_optimal
 from coco_core.systems.grasping.config import GraspConfig
 from coco_core.systems.grasping.geometry import Geometry, build_geometry
@@ -74,10 +75,8 @@ class GraspScipSettings:
     preset: str = "default"
 
     def __post_init__(self) -> None:
-        if self.cone not in ("sqrt", "square"):
-            raise ValueError(f"cone must be 'sqrt' or 'square', got {self.cone!r}")
-        if self.preset not in ("default", "fast"):
-            raise ValueError(f"preset must be 'default' or 'fast', got {self.preset!r}")
+        choice("cone", self.cone, ("sqrt", "square"))
+        choice("preset", self.preset, ("default", "fast"))
 
     def apply(self, model) -> None:
         from coco_core.solvers import set_limits
