@@ -23,6 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from coco_core.checks import choice
+from coco_core.solvers import ClarabelSettings, set_limits
 from coco_core.status import near_optimal
 from coco_core.systems.grasping.config import GraspConfig
 from coco_core.systems.grasping.geometry import Geometry, build_geometry
@@ -79,8 +80,6 @@ class GraspScipSettings:
         choice("preset", self.preset, ("default", "fast"))
 
     def apply(self, model) -> None:
-        from coco_core.solvers import set_limits
-
         set_limits(model, self.time_limit, self.gap, self.threads, self.seed)
         model.setParam("numerics/feastol", float(self.feastol))
         if self.preset == "fast":
@@ -163,14 +162,9 @@ def solve_scip(
 # The pinned SOCP: one Clarabel problem per selected set S, built once, q updated per w
 
 
-def clarabel_settings(tol: float = 1e-8, max_iter: int = 100) -> clarabel.DefaultSettings:
-    s = clarabel.DefaultSettings()
-    s.verbose = False
-    s.presolve_enable = False  # in-place updates are refused once presolve has dropped a row
-    s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = tol
-    s.max_iter = max_iter
-    s.max_threads = 1
-    return s
+#: Clarabel's own tolerances, at most 100 iterations (presolve off: in-place updates are refused
+#: once it has dropped a row)
+PINNED_CLARABEL = ClarabelSettings(tol=1e-8, max_iter=100, iterative_refinement=True)
 
 
 class PinnedGrasp:
@@ -232,7 +226,7 @@ class PinnedGrasp:
         cones += [clarabel.SecondOrderConeT(3)] * (k * d)
         self._q = np.zeros(self.nz)
         P = sp.csc_matrix((self.nz, self.nz))
-        self.solver = clarabel.DefaultSolver(P, self._q, self.A, b, cones, settings or clarabel_settings())
+        self.solver = clarabel.DefaultSolver(P, self._q, self.A, b, cones, settings or PINNED_CLARABEL.make())
 
     @staticmethod
     def _check(cfg: GraspConfig, contacts) -> tuple[int, ...]:
