@@ -93,6 +93,24 @@ def build(force: bool = False) -> Path:
     raise RuntimeError("cannot build the native library: " + "; ".join(errors))
 
 
+#: ctypes letters: p pointer, i int, q long long, d double, v void
+_CTYPES = {"p": ctypes.c_void_p, "i": ctypes.c_int, "q": ctypes.c_longlong, "d": ctypes.c_double, "v": None}
+#: every entry point of the library: (result, arguments), as the C sources declare them
+_SIGNATURES = {
+    "coco_render_patches": ("i", "pipidpidpip"),
+    "coco_screen_rejects": ("i", "ippppippippippp"),
+    "coco_screen_clash": ("i", "ipppdpippippiippppp"),
+    "coco_search_new": ("p", "iipppqdp"),
+    "coco_search_next": ("i", "pp"),
+    "coco_search_free": ("v", "p"),
+    "coco_pinned_prepare": ("i", "iipppiid" + "p" * 11),
+    "coco_pinned_load": ("i", "ii" + "p" * 13 + "ii" + "p" * 5),
+    "coco_cartpole_reach": ("i", "ipppppppdpdpdddd"),
+    "coco_cartpole_condense": ("i", "ippppp"),
+    "coco_cartpole_expand": ("d", "ippppp"),
+}
+
+
 def library() -> ctypes.CDLL | None:
     """The loaded library, built on first use; None when it cannot be built (with one warning)
     or ``COCO_NATIVE=0`` is set."""
@@ -105,53 +123,9 @@ def library() -> ctypes.CDLL | None:
         if os.environ.get("COCO_NATIVE", "1") != "0":
             try:
                 lib = ctypes.CDLL(str(build()))
-                fn = lib.coco_render_patches
-                p, i, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
-                fn.argtypes = [p, i, p, i, d, p, i, d, p, i, p]
-                fn.restype = ctypes.c_int
-                lib.coco_screen_rejects.argtypes = [i, p, p, p, p, i, p, p, i, p, p, i, p, p, p]
-                lib.coco_screen_rejects.restype = ctypes.c_int
-                lib.coco_screen_clash.argtypes = [i, p, p, p, d, p, i, p, p, i, p, p, i, i, p, p, p, p, p]
-                lib.coco_screen_clash.restype = ctypes.c_int
-                lib.coco_search_new.argtypes = [i, i, p, p, p, ctypes.c_longlong, d, p]
-                lib.coco_search_new.restype = p
-                lib.coco_search_next.argtypes = [p, p]
-                lib.coco_search_next.restype = ctypes.c_int
-                lib.coco_search_free.argtypes = [p]
-                lib.coco_search_free.restype = None
-                lib.coco_pinned_prepare.argtypes = [i, i, p, p, p, i, i, d, p, p, p, p, p, p, p, p, p, p, p]
-                lib.coco_pinned_prepare.restype = ctypes.c_int
-                lib.coco_pinned_load.argtypes = [
-                    i,
-                    i,
-                    p,
-                    p,
-                    p,
-                    p,
-                    p,
-                    p,
-                    p,
-                    p,
-                    p,
-                    p,
-                    p,
-                    p,
-                    p,
-                    i,
-                    i,
-                    p,
-                    p,
-                    p,
-                    p,
-                    p,
-                ]
-                lib.coco_pinned_load.restype = ctypes.c_int
-                lib.coco_cartpole_reach.argtypes = [i, p, p, p, p, p, p, p, d, p, d, p, d, d, d, d]
-                lib.coco_cartpole_reach.restype = ctypes.c_int
-                lib.coco_cartpole_condense.argtypes = [i, p, p, p, p, p]
-                lib.coco_cartpole_condense.restype = ctypes.c_int
-                lib.coco_cartpole_expand.argtypes = [i, p, p, p, p, p]
-                lib.coco_cartpole_expand.restype = ctypes.c_double
+                for name, (result, args) in _SIGNATURES.items():
+                    fn = getattr(lib, name)
+                    fn.argtypes, fn.restype = [_CTYPES[a] for a in args], _CTYPES[result]
                 _lib = lib
             except (RuntimeError, OSError, AttributeError) as exc:
                 warnings.warn(
@@ -323,18 +297,12 @@ def best_first_search(scores, bits, usable, max_nodes: int, deadline: float) -> 
     return None if lib is None else BestFirstSearch(lib, scores, bits, usable, max_nodes, deadline)
 
 
-def pinned_prepare():
-    """The compiled ``coco_pinned_prepare`` (see ``pinned.c``; called with raw pointers by
+def entry(name: str):
+    """The compiled function ``name`` of :data:`_SIGNATURES` (e.g. ``coco_pinned_prepare`` and
+    ``coco_pinned_load`` of ``pinned.c``, called with raw pointers by
     :class:`~coco_core.systems.free_flyer.pinned.PinnedProblem`), or None (numpy then)."""
     lib = library()
-    return None if lib is None else lib.coco_pinned_prepare
-
-
-def pinned_load():
-    """The compiled ``coco_pinned_load`` (see ``pinned.c``; called with raw pointers by
-    :class:`~coco_core.systems.free_flyer.pinned.PinnedProblem`), or None (numpy then)."""
-    lib = library()
-    return None if lib is None else lib.coco_pinned_load
+    return None if lib is None else getattr(lib, name)
 
 
 def main(argv: list[str] | None = None) -> int:

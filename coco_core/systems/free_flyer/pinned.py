@@ -502,13 +502,13 @@ class PinnedProblem:
         #: the compiled steps before the condensed solve (coco_core.native); None: numpy
         self._prepare = None
         if self._cond is not None and native_prepare and config.n_steps <= 64:
-            self._prepare = native.pinned_prepare()
+            self._prepare = native.entry("coco_pinned_prepare")
         self._prepare_args: dict | None = None  # built on the first load
         #: the compiled scene load (coco_core.native: the face table, the condensed problem's
         #: free response and bounds, the screen's reach); None: numpy
         self._load_native = None
         if self._prepare is not None and self.screen is not None:
-            self._load_native = native.pinned_load()
+            self._load_native = native.entry("coco_pinned_load")
 
     @property
     def n_obstacles(self) -> int:
