@@ -25,6 +25,14 @@ from coco_core.systems.base import System, Theta, Vectors
 Y_TOL = 1e-9
 
 
+def _cones(n_zero: int, n_nonneg: int, socs) -> list:
+    """Clarabel's cones of the rows [zero | nonnegative | each second-order cone], none empty."""
+    cones = [clarabel.ZeroConeT(n_zero)] if n_zero else []
+    if n_nonneg:
+        cones.append(clarabel.NonnegativeConeT(n_nonneg))
+    return cones + [clarabel.SecondOrderConeT(c.dim) for c in socs]
+
+
 @dataclass(frozen=True, eq=False)
 class PinnedResult:
     """``status``: optimal (of the pinned problem, not of the MICP), infeasible or error."""
@@ -58,12 +66,7 @@ class PinnedProblem:
         self._sl_eq = slice(0, n_eq)
         self._sl_in = slice(n_eq, n_eq + n_in)
         self._sl_soc = slice(n_eq + n_in + n_bnd, A.shape[0])
-        cones = []
-        if n_eq:
-            cones.append(clarabel.ZeroConeT(n_eq))
-        if n_in + n_bnd:
-            cones.append(clarabel.NonnegativeConeT(n_in + n_bnd))
-        cones += [clarabel.SecondOrderConeT(c.dim) for c in f.socs]
+        cones = _cones(n_eq, n_in + n_bnd, f.socs)
         self.b = np.zeros(A.shape[0])
         self.b[n_eq + n_in : self._sl_soc.start] = np.r_[f.ub[hi], -f.lb[lo]]
         self._Beq, self._Bin = f.B_eq.tocsr(), f.B_in.tocsr()
@@ -151,12 +154,7 @@ class Relaxation:
         A.sort_indices()
         self.n_eq, self.n_in = f.n_eq, f.n_in
         n_bnd = int(hi.sum() + lo.sum())
-        cones = []
-        if self.n_eq:
-            cones.append(clarabel.ZeroConeT(self.n_eq))
-        if self.n_in + n_bnd:
-            cones.append(clarabel.NonnegativeConeT(self.n_in + n_bnd))
-        cones += [clarabel.SecondOrderConeT(c.dim) for c in f.socs]
+        cones = _cones(self.n_eq, self.n_in + n_bnd, f.socs)
         self.b = np.zeros(A.shape[0])
         start = self.n_eq + self.n_in
         self.b[start : start + n_bnd] = np.r_[ub[hi], -lb[lo]]
