@@ -13,6 +13,7 @@ are re-solved here through the registry, the free-flyer's by
 
 from __future__ import annotations
 
+import os
 import platform
 import re
 from importlib import metadata
@@ -48,15 +49,11 @@ def cpu_model() -> str:
 
 def machine_line() -> str:
     """The machine in one line, as the timing tables record it: CPU, cores, Python."""
-    import os
-
     return f"{cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def machine() -> dict:
     """The CPU, core count, OS, Python and the library versions the labels depend on."""
-    import os
-
     versions = {}
     for lib in LIBRARIES:
         try:
@@ -143,7 +140,7 @@ def check_generic(root: Path, sample: int, seed: int) -> dict:
     split's seed and re-solved as the generator solves it (``generic.dataset.solve_row``),
     θ compared bit for bit, status, cost and binaries compared; where the binaries differ, both
     are pinned and solved, and a tie is two pinned optima within the tolerance."""
-    from coco_core.generic.dataset import load_split, read_manifest, system_of
+    from coco_core.generic.dataset import load_split, read_manifest, solve_row, system_of
     from coco_core.generic.pinned import PinnedProblem, Relaxation
     from coco_core.solvers import ScipSettings
 
@@ -156,7 +153,7 @@ def check_generic(root: Path, sample: int, seed: int) -> dict:
         df, _ = load_split(root, split)
         for k in sample_positions(len(df), sample, seed):
             r = df.iloc[int(k)]
-            new = _solve_generic_row(system, relax, spec["seed"], int(r["index"]), settings)
+            new = solve_row(system, relax, spec["seed"], int(r["index"]), settings)
             same_theta = all(
                 np.array_equal(np.asarray(r[c], float), np.asarray(new[c], float))
                 for c in new
@@ -185,9 +182,3 @@ def check_generic(root: Path, sample: int, seed: int) -> dict:
 def _theta_of(system, row) -> dict:
     """A stored row's θ in the system's parameter shapes."""
     return {p.name: np.asarray(row[f"theta_{p.name}"], float).reshape(p.shape) for p in system.params}
-
-
-def _solve_generic_row(system, relax, seed: int, index: int, settings) -> dict:
-    from coco_core.generic.dataset import solve_row
-
-    return solve_row(system, relax, seed, index, settings)
