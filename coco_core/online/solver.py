@@ -9,12 +9,10 @@ candidate loop (:func:`coco_core.online.search.search`). What a system adds it d
 the online hooks of :class:`coco_core.systems.base.System` (the base gives defaults); this
 module never asks a system what it can do any other way.
 
-The answer says no more than is known (:mod:`coco_core.status`): ``feasible`` (a verified
-point; the optimum of its pinned problem, never certified globally optimal), with ``late`` set
-when it came back after the budget; ``time_limit`` when the budget ran out before any verified
-point; ``infeasible`` only when the system's proof holds (no strategy at all can hold);
-``error`` when something raised or every convex solve failed numerically; ``no_candidate``
-otherwise: every candidate was tried and failed, nothing is proved about the MICP.
+The answer says no more than is known, in the one vocabulary of :mod:`coco_core.status`
+(``feasible``, with ``late`` set when it came back after the budget; ``time_limit``;
+``infeasible`` only when the system's proof holds; ``no_candidate``); ``error`` when something
+raised or every convex solve failed numerically.
 """
 
 from __future__ import annotations

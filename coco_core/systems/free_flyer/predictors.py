@@ -212,12 +212,8 @@ class Predictor:
 
 
 class TorchPredictor(TorchFit, Predictor):
-    """A predictor backed by a torch module ``self.net``, trained by :class:`TorchFit`'s loop.
-
-    Subclasses define the samples (``_samples``: arrays built once per dataset), how a batch of
-    sample indices becomes tensors (``_batch``), the loss, and additive per-batch statistics
-    (``_stats``) from which ``_metrics`` computes the scores.
-    """
+    """A predictor backed by a torch module ``self.net``, trained by :class:`TorchFit`'s loop
+    (whose hooks a subclass defines)."""
 
     def __init__(self, config: FreeFlyerConfig, seed: int = 0, **hparams):
         super().__init__(config, seed, **hparams)
