@@ -298,9 +298,9 @@ def best_first_search(scores, bits, usable, max_nodes: int, deadline: float) -> 
 
 
 def entry(name: str):
-    """The compiled function ``name`` of :data:`_SIGNATURES` (e.g. ``coco_pinned_prepare`` and
-    ``coco_pinned_load`` of ``pinned.c``, called with raw pointers by
-    :class:`~coco_core.systems.free_flyer.pinned.PinnedProblem`), or None (numpy then)."""
+    """The compiled function ``name`` of :data:`_SIGNATURES`, called with raw pointers (the
+    free-flyer's pinned problem, the cart-pole's screen and condensed solve), or None (numpy
+    then)."""
     lib = library()
     return None if lib is None else getattr(lib, name)
 

@@ -111,9 +111,8 @@ class CondensedPinned:
         self.info = np.zeros(2, np.int32)  # [rows kept, the pool index]
         self._theta = np.zeros(8)  # [x0, xg]
         self.x0, self.xg = self._theta[:4], self._theta[4:]
-        lib = native.library() if use_native else None
-        self._condense = None if lib is None else lib.coco_cartpole_condense
-        self._expand = None if lib is None else lib.coco_cartpole_expand
+        self._condense = native.entry("coco_cartpole_condense") if use_native else None
+        self._expand = native.entry("coco_cartpole_expand") if use_native else None
         ptr = (self._theta, self._model, self._work, self.info)
         self._ptr = tuple(a.ctypes.data for a in ptr)
         self.theta = None

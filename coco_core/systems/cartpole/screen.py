@@ -58,8 +58,7 @@ class ReachScreen:
         self.box = np.asarray(c.box, float)
         self.n = c.n_steps
         self.rad_u = c.uc_max + TOL
-        lib = native.library() if use_native else None
-        self._fn = None if lib is None else lib.coco_cartpole_reach
+        self._fn = native.entry("coco_cartpole_reach") if use_native else None
         if self._fn is not None:
             self._args = (
                 self.M.ctypes.data,
