@@ -23,9 +23,6 @@ NO_CANDIDATE = "no_candidate"
 TIME_LIMIT = "time_limit"
 ERROR = "error"
 
-#: every status any solver in coco answers
-STATUSES = (OPTIMAL, FEASIBLE, INFEASIBLE, NO_CANDIDATE, TIME_LIMIT, ERROR)
-
 #: the statuses of one solver call (a convex solve's ``optimal`` is its own problem's optimum)
 SOLUTION_STATUSES = (OPTIMAL, INFEASIBLE, TIME_LIMIT, ERROR)
 

@@ -288,6 +288,15 @@ def generalization_vs_reference(table: pd.DataFrame) -> pd.DataFrame:
     return cnn.round(3).astype(str) + " / " + ref.astype(str)
 
 
+def _table_view(ax, config=None, title: str | None = None) -> None:
+    """The table's extent (when ``config`` is given), equal axes, the title."""
+    if config is not None:
+        ax.set(xlim=(0, config.pos_max[0]), ylim=(0, config.pos_max[1]))
+    ax.set_aspect("equal")
+    if title:
+        ax.set_title(title)
+
+
 def plot_scene(ax, scene, x=None, config=None, title: str | None = None):
     """A scene with its boxes, start, goal and (optionally) a trajectory."""
     from matplotlib.patches import Rectangle
@@ -299,11 +308,7 @@ def plot_scene(ax, scene, x=None, config=None, title: str | None = None):
     ax.plot(*scene.xg[:2], "r*", ms=12, label="goal")
     if x is not None:
         ax.plot(x[:, 0], x[:, 1], "k.-", label="trajectory")
-    if config is not None:
-        ax.set(xlim=(0, config.pos_max[0]), ylim=(0, config.pos_max[1]))
-    ax.set_aspect("equal")
-    if title:
-        ax.set_title(title)
+    _table_view(ax, config, title)
 
 
 #: how a closed-loop step is drawn, by the controller's status
@@ -348,11 +353,7 @@ def plot_scenario_episode(ax, ep: dict, config=None, upto: int | None = None, ti
         for j in steps["relaxed"].iloc[k] if "relaxed" in steps else ():
             b = (ep["boxes"] + ([event["box"]] if "box" in event else []))[j]
             box(b, fill=False, ec="tab:green", lw=2)
-    if config is not None:
-        ax.set(xlim=(0, config.pos_max[0]), ylim=(0, config.pos_max[1]))
-    ax.set_aspect("equal")
-    if title:
-        ax.set_title(title)
+    _table_view(ax, config, title)
 
 
 def learning_curves(models_dir: Path) -> pd.DataFrame:
