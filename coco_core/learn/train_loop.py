@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True)
-class TrainSettings:
+class TrainSettings(checks.Plain):
     """The per-step recipe: Adam (L2 weight decay, as the reference), budget, schedule.
 
     The learning rate warms up linearly, then follows a cosine to ``final_lr_ratio * lr``;
@@ -70,9 +70,6 @@ class TrainSettings:
         if self.max_seconds is not None:
             seconds = checks.number("max_seconds", self.max_seconds, 0.0, allow_inf=True)
             object.__setattr__(self, "max_seconds", seconds)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
     def lr_at(self, step: int, total_steps: int, elapsed: float, epoch: int) -> float:
         """Linear warm-up (at most 5 % of the steps), then cosine decay by the more advanced budget."""
@@ -123,10 +120,8 @@ class MlpTrainSettings:
         if self.minutes == 0:
             raise ValueError("minutes must be a number > 0 (inf for no wall-clock limit), got 0")
         object.__setattr__(self, "own_generator", checks.flag("own_generator", self.own_generator))
-        if self.schedule not in ("constant", "cosine"):
-            raise ValueError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
-        if self.select not in ("best", "last"):
-            raise ValueError(f"select must be 'best' or 'last', got {self.select!r}")
+        checks.choice("schedule", self.schedule, ("constant", "cosine"))
+        checks.choice("select", self.select, ("best", "last"))
         if not 0 <= checks.number("val_share", self.val_share) < 1:
             raise ValueError(f"val_share must be in [0, 1), got {self.val_share!r}")
         lrs = _cosine_annealing(self.lr, self.max_epochs) if self.schedule == "cosine" else ()

@@ -13,6 +13,8 @@ from typing import Literal
 
 import numpy as np
 
+from coco_core.checks import Plain, choice
+
 #: The 12 ft x 9 ft granite table of the reference, in metres.
 TABLE = (3.6576, 2.7432)
 #: 2 N of thrust on a 16.72 kg robot.
@@ -24,7 +26,7 @@ Terminal = Literal["free", "rest"]
 
 
 @dataclass(frozen=True)
-class FreeFlyerConfig:
+class FreeFlyerConfig(Plain):
     """The planar free-flyer among axis-aligned boxes.
 
     ``n_steps`` counts inputs (the paper's N = 5); there are ``n_steps + 1`` knots.
@@ -83,12 +85,9 @@ class FreeFlyerConfig:
             isinstance(self.big_m, (int, float)) and math.isfinite(self.big_m) and self.big_m > 0
         ):
             raise ValueError(f"big_m must be a positive number or 'tight', got {self.big_m!r}")
-        if self.cost not in ("quadratic", "norm"):
-            raise ValueError(f"cost must be 'quadratic' or 'norm', got {self.cost!r}")
-        if self.collision not in ("knots", "path"):
-            raise ValueError(f"collision must be 'knots' or 'path', got {self.collision!r}")
-        if self.terminal not in ("free", "rest"):
-            raise ValueError(f"terminal must be 'free' or 'rest', got {self.terminal!r}")
+        choice("cost", self.cost, ("quadratic", "norm"))
+        choice("collision", self.collision, ("knots", "path"))
+        choice("terminal", self.terminal, ("free", "rest"))
 
     @property
     def path_margin(self) -> float:
@@ -122,14 +121,3 @@ class FreeFlyerConfig:
             if out[key] == default:
                 del out[key]
         return out
-
-    @classmethod
-    def from_dict(cls, data: dict) -> FreeFlyerConfig:
-        data = dict(data)
-        for key in ("pos_max", "q_diag", "r_diag"):
-            if key in data:
-                data[key] = tuple(data[key])
-        return cls(**data)
-
-    def replace(self, **changes) -> FreeFlyerConfig:
-        return dataclasses.replace(self, **changes)

@@ -38,6 +38,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from coco_core import __version__
+from coco_core.checks import choice
 from coco_core.generic.strategies import keys as strategy_keys
 from coco_core.learn.checkpoint import (
     FORMAT,
@@ -211,12 +212,8 @@ class Predictor:
 
 
 class TorchPredictor(TorchFit, Predictor):
-    """A predictor backed by a torch module ``self.net``, trained by :class:`TorchFit`'s loop.
-
-    Subclasses define the samples (``_samples``: arrays built once per dataset), how a batch of
-    sample indices becomes tensors (``_batch``), the loss, and additive per-batch statistics
-    (``_stats``) from which ``_metrics`` computes the scores.
-    """
+    """A predictor backed by a torch module ``self.net``, trained by :class:`TorchFit`'s loop
+    (whose hooks a subclass defines)."""
 
     def __init__(self, config: FreeFlyerConfig, seed: int = 0, **hparams):
         super().__init__(config, seed, **hparams)
@@ -701,8 +698,7 @@ class KnnBaseline(AssignmentPredictor):
 
     def __init__(self, config: FreeFlyerConfig, seed: int = 0, **hparams):
         super().__init__(config, seed, **hparams)
-        if self.hparams["mode"] not in ("neighbors", "centroids"):
-            raise ValueError(f"mode must be 'neighbors' or 'centroids', got {self.hparams['mode']!r}")
+        choice("mode", self.hparams["mode"], ("neighbors", "centroids"))
         self.points: np.ndarray | None = None
 
     def _raw(self, x0: np.ndarray, boxes: np.ndarray) -> np.ndarray:
