@@ -61,7 +61,7 @@ HORIZON_MODELS := $(HORIZONS:%=$(H_MODELS)/coco.metrics.json)
 NB_STAMPS := $(NB_NAMES:%=build/stamps/$(PROFILE)/%.done)
 HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
-.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening gurobi gurobi-tune fig2-gurobi \
+.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab bench-engines tune-widening gurobi gurobi-tune fig2-gurobi \
 	data audit \
 	train evaluate generalization horizon gen-cells notebooks walkthrough check-reproduction reproduce-from-scratch figures strategies ci-artifacts \
 	html check-html nbval test-unit test-notebooks test-html clean-env closed-loop closed-loop-scenarios profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping \
@@ -249,6 +249,19 @@ agree-online: env
 REF ?= main
 bench-ab: env
 	$(PY) -m bench.free_flyer ab --ref $(REF) --n 500 --out build/bench_ab.csv
+
+# The CNN's two forward-pass engines, the default numpy one and the opt-in fused one
+# (coco_core/native/net.c), on the same 1,000 Figure-2 test problems in one run, alternating
+# block by block: each engine's hot loop, then each engine's cold pass (16 MiB written before
+# each solve); median and p99 per engine and their ratios. Then the fused engine's answers
+# (no time budget) against the default engine's on the same problems: how many statuses and
+# costs differ (they may, by design: the comparison is printed and this target does not fail
+# on it).
+bench-engines: env
+	$(PY) -m bench.free_flyer engines --n 1000 --out build/bench_engines.csv
+	$(PY) -m bench.free_flyer agree --n 1000 --out build/online_answers_numpy.csv
+	-$(PY) -m bench.free_flyer agree --n 1000 --engine fused --against build/online_answers_numpy.csv \
+		--out build/online_answers_fused.csv
 
 # CoCo's answer split into stages (load, render, network, solves, verify), median and p99, on
 # 1,000 Figure-2 test problems, block by block as bench-online: 50 in the hot loop, then each

@@ -1,6 +1,6 @@
 """Benchmarks behind the README's tables:
 ``python -m bench.free_flyer
-{micp,online-solve,profile,pinned,pinned-candidates,online,agree,ab,gurobi-tune}``.
+{micp,online-solve,profile,pinned,pinned-candidates,online,agree,ab,engines,gurobi-tune}``.
 
 Timings are wall-clock, one thread, on whatever machine runs them; each CSV row carries the
 machine description so tables from different machines are never mixed silently.
@@ -148,21 +148,25 @@ STAGES = ("load", "render", "network", "solves", "verify")
 BLOCK = 50
 
 
-def bench_profile(data_root: Path, model: Path, n: int, progress: bool = True) -> pd.DataFrame:
+def bench_profile(
+    data_root: Path, model: Path, n: int, progress: bool = True, engine: str = "numpy"
+) -> pd.DataFrame:
     """CoCo's answer split into stages, per problem, on the first n test problems: the scene
     load (pinned problem and screen), rendering, the forward pass with screening and
     enumeration, the convex solves, the verification (one row per stage and cache case,
     median and p99). Block by block (:data:`BLOCK` problems), as bench-online does: the
     block in a hot loop, then each of its problems again with cold caches (:class:`CacheFlush`
     just before it), so that a cold solve never follows a solve of the same scene (whose data
-    a flush smaller than the last-level cache would leave there)."""
+    a flush smaller than the last-level cache would leave there). ``engine``: the CNN's
+    forward-pass engine (numpy, the default, or fused)."""
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer.data import load_dataset
+    from coco_core.systems.free_flyer.predictors import set_engine
     from coco_core.systems.free_flyer.system import online_solver
 
     test = load_dataset(data_root, "test")
-    predictor = load_predictor(model)
+    predictor = set_engine(load_predictor(model), engine)
     solver = online_solver(predictor, test.config)
     solver.warm_up(test.scene(0))
     flush = CacheFlush()
@@ -360,7 +364,7 @@ class SolveLines:
     solves, while this process waits. The child inherits the environment (and this
     process's CPU affinity)."""
 
-    def __init__(self, model: Path):
+    def __init__(self, model: Path, engine: str = "numpy"):
         import subprocess
         import sys
 
@@ -375,6 +379,8 @@ class SolveLines:
             "-",
             "--model",
             str(model),
+            "--engine",
+            engine,
         ]
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
 
@@ -432,7 +438,13 @@ ONLINE_COLUMNS = (
 
 
 def bench_online(
-    data_root: Path, model: Path, n: int, out: Path, progress: bool = True, gurobi: bool = True
+    data_root: Path,
+    model: Path,
+    n: int,
+    out: Path,
+    progress: bool = True,
+    gurobi: bool = True,
+    engine: str = "numpy",
 ) -> pd.DataFrame:
     """CoCo, tuned Gurobi and tuned SCIP (both uncapped, one thread) on the same first n test
     problems in one run, block by block (:data:`BLOCK` problems): first CoCo on the block in
@@ -448,16 +460,19 @@ def bench_online(
     loop's; beside the wall times, the process's CPU time of the same calls (what the solver
     itself costs, without other jobs' preemptions) where this process made them. Each block's
     rows are appended to ``<out stem>_per_problem.csv`` as it is done, so an interrupted run
-    resumes there."""
+    resumes there. ``engine``: the CNN's forward-pass engine, here and in the ``solve``
+    processes."""
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer import gurobi as grb
     from coco_core.systems.free_flyer.data import load_dataset
+    from coco_core.systems.free_flyer.predictors import set_engine
     from coco_core.systems.free_flyer.system import online_solver
     from coco_core.systems.free_flyer.verify import verify
 
     test = load_dataset(data_root, "test")
-    solver = online_solver(load_predictor(model), test.config)  # limits the threads to one
+    # online_solver limits the threads to one
+    solver = online_solver(set_engine(load_predictor(model), engine), test.config)
     solver.warm_up(test.scene(0))
     structure = Structure(test.config, test.obstacles.shape[1])
     scip = ScipSettings()
@@ -480,7 +495,7 @@ def bench_online(
         )
     todo = [i for i in range(min(n, len(test))) if i not in set(done["i"])]
     # the CLI fed a block of lines at once (back to back), and one line per request
-    cli, cli_each = (SolveLines(model), SolveLines(model)) if todo else (None, None)
+    cli, cli_each = (SolveLines(model, engine), SolveLines(model, engine)) if todo else (None, None)
     for child in (cli, cli_each) if todo else ():
         child([test.scene(0)])  # its first line warms it up (untimed in its time_s) and loads torch
     nan = float("nan")
@@ -634,18 +649,23 @@ def grb_settings() -> dict:
     return GurobiSettings().to_dict()
 
 
-def online_answers(data_root: Path, model: Path, n: int, progress: bool = True) -> pd.DataFrame:
+def online_answers(
+    data_root: Path, model: Path, n: int, progress: bool = True, engine: str = "numpy"
+) -> pd.DataFrame:
     """CoCo's answer on the first n test problems with no wall-clock budget (so the answers do
     not depend on the machine's speed): status, cost and counts per problem. Two runs of this
-    (before and after a change to the online path) must agree: see :func:`compare_answers`."""
+    (before and after a change to the online path) must agree: see :func:`compare_answers`.
+    ``engine``: the CNN's forward-pass engine (numpy, the default, or fused)."""
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.online.search import OnlineSettings
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer.data import load_dataset
+    from coco_core.systems.free_flyer.predictors import set_engine
     from coco_core.systems.free_flyer.system import online_solver
 
     test = load_dataset(data_root, "test")
-    solver = online_solver(load_predictor(model), test.config, OnlineSettings(time_budget=float("inf")))
+    predictor = set_engine(load_predictor(model), engine)
+    solver = online_solver(predictor, test.config, OnlineSettings(time_budget=float("inf")))
     rows = []
     for i in show(range(min(n, len(test))), desc="agree", disable=not progress):
         r = solver.solve(test.scene(i))
@@ -656,10 +676,11 @@ def online_answers(data_root: Path, model: Path, n: int, progress: bool = True) 
 
 
 def compare_answers(new: pd.DataFrame, ref: pd.DataFrame, rtol: float = 1e-9) -> pd.DataFrame:
-    """One summary row: problems compared, status and count mismatches, the largest relative
-    cost difference, and ``agree`` (same statuses, costs within ``rtol``). A reference
-    ``infeasible`` answered ``no_candidate`` now is the status rename (every candidate failed,
-    nothing proved), counted in ``renamed_no_candidate`` and not as a mismatch."""
+    """One summary row: problems compared, status and count mismatches, the costs that differ
+    by more than ``rtol`` and the largest relative difference, and ``agree`` (same statuses,
+    costs within ``rtol``). A reference ``infeasible`` answered ``no_candidate`` now is the
+    status rename (every candidate failed, nothing proved), counted in ``renamed_no_candidate``
+    and not as a mismatch."""
     both = new.merge(ref, on="i", suffixes=("", "_ref"))
     renamed = (both["status_ref"] == INFEASIBLE) & (both["status"] == NO_CANDIDATE)
     status = int(((both["status"] != both["status_ref"]) & ~renamed).sum())
@@ -668,6 +689,7 @@ def compare_answers(new: pd.DataFrame, ref: pd.DataFrame, rtol: float = 1e-9) ->
     feas = both["cost"].notna() & both["cost_ref"].notna()
     rel = ((both["cost"] - both["cost_ref"]).abs() / both["cost_ref"].abs().clip(lower=1.0))[feas]
     worst = float(rel.max()) if len(rel) else 0.0
+    cost_mismatches = int((rel > rtol).sum())
     nan_mismatch = int((both["cost"].isna() != both["cost_ref"].isna()).sum())
     return pd.DataFrame(
         [
@@ -677,6 +699,7 @@ def compare_answers(new: pd.DataFrame, ref: pd.DataFrame, rtol: float = 1e-9) ->
                 "renamed_no_candidate": int(renamed.sum()),
                 "count_mismatches": counts,
                 "cost_presence_mismatches": nan_mismatch,
+                "cost_mismatches": cost_mismatches,
                 "max_rel_cost_diff": worst,
                 "feasible_share": float(both["status"].isin(["feasible", "optimal"]).mean()),
                 "agree": bool(status == 0 and nan_mismatch == 0 and worst <= rtol),
@@ -823,6 +846,79 @@ def bench_ab(data_root: Path, model: Path, n: int, ref: str, progress: bool = Tr
     return pd.DataFrame(rows)
 
 
+def _same_cost(a: float, b: float, rtol: float = 1e-9) -> bool:
+    """Both absent (NaN: no answer), or both present and within ``rtol`` (relative to at
+    least 1)."""
+    if np.isnan(a) or np.isnan(b):
+        return bool(np.isnan(a) and np.isnan(b))
+    return abs(a - b) <= rtol * max(1.0, abs(b))
+
+
+def bench_engines(data_root: Path, model: Path, n: int, progress: bool = True) -> pd.DataFrame:
+    """The CNN's two forward-pass engines, numpy (the default) and fused, on the same first n
+    test problems in one run, alternating: block by block (:data:`BLOCK` problems), each
+    engine's hot loop over the block, then each engine's cold-cache pass over it
+    (:class:`CacheFlush` just before each solve), the engines' order swapped every block, so
+    no solve follows a solve of the same scene. Per engine and cache case, median and p99 of
+    the wall time around ``OnlineSolver.solve``, of its thread CPU time and of the forward
+    pass (``time_render + time_network``: inputs, net, screen and enumeration), the fused
+    rows with their ratios over the numpy rows of the same case; and how many answers'
+    status or cost differ between the engines (under the default time budget)."""
+    from coco_core.learn.checkpoint import load_predictor
+    from coco_core.progress import progress as show
+    from coco_core.systems.free_flyer.data import load_dataset
+    from coco_core.systems.free_flyer.predictors import set_engine
+    from coco_core.systems.free_flyer.system import online_solver
+
+    engines = ("numpy", "fused")
+    test = load_dataset(data_root, "test")
+    solvers = {}
+    for e in engines:
+        solvers[e] = online_solver(set_engine(load_predictor(model), e), test.config)
+        solvers[e].warm_up(test.scene(0))
+    flush = CacheFlush()
+    cols = ("wall", "cpu", "forward")
+    times = {(e, c, k): [] for e in engines for c in ("hot", "cold") for k in cols}
+    answers = {(e, c): {} for e in engines for c in ("hot", "cold")}
+    todo = min(n, len(test))
+    starts = list(range(0, todo, BLOCK))
+    if len(starts) > 1 and todo - starts[-1] == 1:
+        starts.pop()  # a last block of one would solve its scene four times in a row
+    bar = show(total=todo, desc="bench-engines", disable=not progress)
+    for b, (start, stop) in enumerate(zip(starts, [*starts[1:], todo])):
+        block = [test.scene(i) for i in range(start, stop)]
+        order = engines if b % 2 == 0 else engines[::-1]
+        for cache in ("hot", "cold"):
+            for e in order:
+                for i, scene in enumerate(block, start):
+                    if cache == "cold":
+                        flush()
+                    c0, t0 = time.thread_time(), time.perf_counter()
+                    r = solvers[e].solve(scene)
+                    t, c = time.perf_counter() - t0, time.thread_time() - c0
+                    for k, v in zip(cols, (t, c, r.time_render + r.time_network)):
+                        times[e, cache, k].append(v)
+                    answers[e, cache][i] = (r.status, r.cost)
+        bar.update(len(block))
+    bar.close()
+    rows = []
+    for cache in ("hot", "cold"):
+        a, f = answers["numpy", cache], answers["fused", cache]
+        status = sum(a[i][0] != f[i][0] for i in a)
+        cost = sum(a[i][0] == f[i][0] and not _same_cost(a[i][1], f[i][1]) for i in a)
+        for e in engines:
+            row = {"engine": e, "cache": cache, "n": len(times[e, cache, "wall"])}
+            for k in cols:
+                ms = np.array(times[e, cache, k]) * 1e3
+                ref = np.array(times["numpy", cache, k]) * 1e3
+                row[f"{k}_median_ms"], row[f"{k}_p99_ms"] = float(np.median(ms)), float(np.percentile(ms, 99))
+                row[f"{k}_median_over_numpy"] = float(np.median(ms) / np.median(ref))
+                row[f"{k}_p99_over_numpy"] = float(np.percentile(ms, 99) / np.percentile(ref, 99))
+            row.update(status_differs=status, cost_differs=cost, machine=machine())
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.free_flyer")
     ap.add_argument(
@@ -836,6 +932,7 @@ def main(argv: list[str] | None = None) -> int:
             "online",
             "agree",
             "ab",
+            "engines",
             "gurobi-tune",
         ],
     )
@@ -850,17 +947,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--counts", action="store_true", help="agree: n_solves and n_screened must match the reference too"
     )
+    ap.add_argument(
+        "--engine",
+        choices=["numpy", "fused"],
+        default="numpy",
+        help="profile, online, agree: the CNN's forward-pass engine (default numpy; engines compares both)",
+    )
     args = ap.parse_args(argv)
     if args.which == "micp":
         df = bench_micp(args.n, args.seed, FreeFlyerConfig())
     elif args.which == "profile":
-        df = bench_profile(args.data, args.model, args.n)
+        df = bench_profile(args.data, args.model, args.n, engine=args.engine)
     elif args.which == "pinned":
         df = bench_pinned(args.data, args.n)
     elif args.which == "pinned-candidates":
         df = bench_pinned_candidates(args.data, args.n)
     elif args.which == "online":
-        df = bench_online(args.data, args.model, args.n, args.out, gurobi=not args.no_gurobi)
+        df = bench_online(
+            args.data, args.model, args.n, args.out, gurobi=not args.no_gurobi, engine=args.engine
+        )
     elif args.which == "gurobi-tune":
         from coco_core.systems.free_flyer import gurobi
 
@@ -871,8 +976,10 @@ def main(argv: list[str] | None = None) -> int:
         df = gurobi.tune(args.data, args.n)
     elif args.which == "ab":
         df = bench_ab(args.data, args.model, args.n, args.ref)
+    elif args.which == "engines":
+        df = bench_engines(args.data, args.model, args.n)
     elif args.which == "agree":
-        df = online_answers(args.data, args.model, args.n)
+        df = online_answers(args.data, args.model, args.n, engine=args.engine)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         df.to_csv(args.out, index=False)
         if args.against is None:
@@ -888,7 +995,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(args.out, index=False)
     with pd.option_context("display.width", 200, "display.max_columns", 30):
-        ab = args.which == "ab"
+        ab = args.which in ("ab", "engines")
         print(df.drop(columns="machine").to_string() if ab else df.T.to_string())
     return 0
 

@@ -5,7 +5,9 @@ Each input line: ``{"x0": [4], "xg": [4], "obstacles": [[x_min, x_max, y_min, y_
 input order and written (and flushed) as soon as it is solved: ``{"status", "cost", "x", "u",
 "n_solves", "n_screened", "time_s", "late"}``; a bad line gets ``{"status": "error", "error":
 "line N: reason"}`` on its own output line and the others are still solved. ``-`` for
-``--scenes`` or ``--out`` reads stdin or writes stdout.
+``--scenes`` or ``--out`` reads stdin or writes stdout. ``--engine fused`` runs the CNN's
+forward pass on the opt-in fused engine (:mod:`coco_core.learn.numpy_engine`; its numbers
+differ from the default ``numpy`` engine's in the last bits).
 
 ``--system cartpole``, ``--system grasping`` (any registered system other than the default
 free-flyer; one code path, the generic online solver): input lines hold the system's
@@ -294,6 +296,7 @@ def stream(args, solve, counted: str) -> int:
 def run_solve(args) -> int:
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.online.search import OnlineSettings
+    from coco_core.systems.free_flyer.predictors import set_engine
     from coco_core.systems.free_flyer.system import online_solver
 
     bad = path_error(args)
@@ -310,7 +313,7 @@ def run_solve(args) -> int:
         changes["time_budget"] = args.budget_ms / 1e3
     try:
         settings = OnlineSettings(**changes)
-        predictor = load_predictor(args.model)
+        predictor = set_engine(load_predictor(args.model), args.engine)
         solver = online_solver(predictor, predictor.config, settings)
     except (ValueError, OSError, RuntimeError) as exc:
         return fail(str(exc))
@@ -491,6 +494,8 @@ def run_solve_system(args) -> int:
     bad = path_error(args)
     if bad:
         return fail(bad)
+    if args.engine != "numpy":
+        return fail(f"--engine {args.engine} is for the free-flyer's CNN: leave it out for {args.system}")
     model = args.model or (None if is_user_system(args.system) else default_model(args.system))
     changes = {}
     if args.max_solves is not None:
@@ -557,6 +562,13 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--budget-ms", type=float, default=None)
     s.add_argument(
         "--extra-solves", type=int, default=0, help="after the first feasible, try more; keep the best"
+    )
+    s.add_argument(
+        "--engine",
+        choices=["numpy", "fused"],
+        default="numpy",
+        help="the CNN's forward pass: numpy (default; the published numbers) or the opt-in fused "
+        "one (compiled; last bits differ)",
     )
     args = ap.parse_args(argv)
     if args.system != "free_flyer":

@@ -115,6 +115,33 @@ def test_stdin_to_stdout(monkeypatch, capsys):
     assert out[0]["status"] in ("feasible", "no_candidate", "time_limit") and out[0]["n_solves"] >= 1
 
 
+def test_engine_flag_selects_the_forward_pass(monkeypatch, capsys):
+    """--engine fused solves with the fused engine (the same statuses here as the default);
+    its choices are the engines'; for another system it is refused before any solve."""
+    import io
+
+    from coco_core.learn.numpy_engine import ENGINES
+    from coco_core.systems.free_flyer import predictors
+
+    chosen = []
+    real = predictors.set_engine
+    monkeypatch.setattr(predictors, "set_engine", lambda p, e: chosen.append(e) or real(p, e))
+    lines = _scene_lines(2)
+    answers = {}
+    for engine in ENGINES:
+        monkeypatch.setattr("sys.stdin", io.StringIO("\n".join(lines) + "\n"))
+        assert _main("--scenes", "-", "--out", "-", "--engine", engine) == 0
+        answers[engine] = [json.loads(x)["status"] for x in capsys.readouterr().out.splitlines()]
+    assert chosen == list(ENGINES) and answers["fused"] == answers["numpy"] and len(answers["fused"]) == 2
+    with pytest.raises(SystemExit):
+        _main("--scenes", "-", "--out", "-", "--engine", "fast")
+    assert "invalid choice: 'fast'" in capsys.readouterr().err
+    from coco_core.__main__ import main
+
+    assert main(["solve", "--scenes", "-", "--out", "-", "--system", "cartpole", "--engine", "fused"]) == 2
+    assert "--engine fused is for the free-flyer's CNN" in capsys.readouterr().err
+
+
 def test_full_disk_keeps_the_whole_lines_written_before(monkeypatch):
     import errno
     import io

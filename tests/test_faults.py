@@ -93,8 +93,10 @@ def test_save_writes_the_sidecar(tmp_path, model):
     assert text.endswith("  again.pt\n") and len(text.split()[0]) == 64
 
 
-def test_nan_network_output_is_an_error_with_its_reason(tmp_path):
+@pytest.mark.parametrize("engine", ["numpy", "fused"])
+def test_nan_network_output_is_an_error_with_its_reason(tmp_path, engine):
     broken = load_predictor(DEFAULT_MODEL)
+    broken.engine = engine
     with torch.no_grad():
         next(broken.net.parameters()).fill_(float("nan"))
     solver = online_solver(broken, broken.config, OnlineSettings(time_budget=1.0))

@@ -169,3 +169,191 @@ def test_native_pinned_prepare_equals_numpy(collision, terminal, big_m):
     want |= {"the start breaks a face enforced on segment 0"} if collision == "path" else set()
     want |= {"opposite faces enforced"} if fast.compact else set()
     assert want <= seen, seen
+
+
+# ---- the CNN's fused engine (net.c) against its numpy twin
+
+
+def _untrained_cnn(n_cls: int, channels: int = 16, seed: int = 1):
+    """An untrained CocoCNN with n_cls random strategy classes (head widths not a multiple of
+    8 among them; conv widths other than 16 take net.c's generic loop)."""
+    from coco_core.systems.free_flyer.predictors import CocoCNN
+    from coco_core.systems.free_flyer.strategies import StrategyDictionary
+
+    cfg = FreeFlyerConfig()
+    model = CocoCNN(cfg, seed=seed, channels=channels)
+    pins = np.random.default_rng(seed).integers(0, 2, (n_cls, cfg.n_steps, 4)).astype(np.int8)
+    model.dictionary = StrategyDictionary(cfg.n_steps, np.arange(n_cls), pins, np.ones(n_cls, np.int64))
+    model.n_obstacles = cfg.n_obstacles
+    model.net = model._build()
+    return model
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    """The float32 values' bit patterns (NaNs as one pattern: their payload is the CPU's)."""
+    a = np.ascontiguousarray(a, np.float32)
+    return np.where(np.isnan(a), np.float32(np.nan), a).view(np.uint32)
+
+
+def _twin_log_probs(mirror, pixels, extra):
+    from coco_core.learn.numpy_engine import log_softmax_
+
+    return log_softmax_(mirror.fused_logits(pixels, extra, native=False))
+
+
+@needs_native
+@pytest.mark.parametrize("n_cls,channels", [(7, 16), (399, 16), (20, 12)])
+def test_fused_engine_native_equals_its_numpy_twin_bit_for_bit(n_cls, channels):
+    """Untrained CNNs (7, 399, 20 classes; 16 and 12 channels), 1 to 11 obstacles (a row
+    block of 8 and a remainder): the compiled logits are the twin's bit for bit, and so are
+    the log-probabilities with the pixels rendered inside the pass (the online path); close
+    to the numpy engine's (OpenBLAS sums in another order); a fresh array every call."""
+    from coco_core.systems.free_flyer.sampler import sample_scene
+
+    model = _untrained_cnn(n_cls, channels)
+    numpy_mirror = model.mirror()
+    model.engine = "fused"
+    mirror = model.mirror()
+    assert mirror.engine == "fused" and numpy_mirror.engine == "numpy" and numpy_mirror.packed is None
+    assert mirror._compiled("net_forward") is not None and mirror._compiled("net_forward_scene") is not None
+    kept = []
+    for i, n_obs in enumerate((1, 8, 11, 3)):
+        scene = sample_scene(i, 4, model.config, n_obstacles=n_obs)
+        pixels, extra = model._patch_inputs(scene.x0, scene.boxes)
+        logits = mirror.fused_logits(pixels, extra)
+        assert logits.shape == (n_obs, n_cls) and logits.dtype == np.float32
+        np.testing.assert_array_equal(_bits(logits), _bits(mirror.fused_logits(pixels, extra, native=False)))
+        got = model.obstacle_log_probs(scene)
+        np.testing.assert_array_equal(_bits(got), _bits(_twin_log_probs(mirror, pixels, extra)))
+        np.testing.assert_array_equal(_bits(mirror.patches(pixels, extra)), _bits(got))
+        np.testing.assert_allclose(got, numpy_mirror.patches(pixels, extra), rtol=0, atol=1e-4)
+        kept.append((got, got.copy()))
+    for got, copy in kept:  # no result shares the work buffers
+        np.testing.assert_array_equal(got, copy)
+
+
+def _committed_cnns() -> list:
+    from tests.test_committed_models import ROOT, committed_files
+
+    return [p.relative_to(ROOT) for p in committed_files() if p.suffix == ".pt" and p.name == "coco.pt"]
+
+
+@needs_native
+@pytest.mark.parametrize("path", _committed_cnns(), ids=str)
+def test_fused_engine_native_equals_its_twin_on_every_committed_cnn(path):
+    """Every committed coco CNN (the goal-aware models/path-goal among them), on scenes of its
+    obstacle count and of 12: native and twin bit for bit, on render_patches' output and with
+    the scene rendered inside the pass; near the numpy engine's numbers, which the fused
+    engine leaves as they are."""
+    from coco_core.learn.checkpoint import load_predictor
+    from coco_core.systems.free_flyer.sampler import sample_scene
+    from tests.test_committed_models import ROOT
+
+    model = load_predictor(ROOT / path)
+    assert model.renders_patches and model.engine == "numpy"
+    scenes = [
+        sample_scene(i, 2027, model.config, n_obstacles=n)
+        for i, n in enumerate((model.config.n_obstacles, 12))
+    ]
+    default = [model.obstacle_log_probs(s) for s in scenes]
+    model.engine = "fused"
+    mirror = model.mirror()
+    for scene, ref in zip(scenes, default):
+        pixels, extra = model._patch_inputs(scene.x0, scene.boxes, scene.xg)
+        assert extra.shape[1] == (10 if model.takes_goal else 8)
+        native_logits = mirror.fused_logits(pixels, extra)
+        np.testing.assert_array_equal(
+            _bits(native_logits), _bits(mirror.fused_logits(pixels, extra, native=False))
+        )
+        got = model.obstacle_log_probs(scene)
+        np.testing.assert_array_equal(_bits(got), _bits(_twin_log_probs(mirror, pixels, extra)))
+        assert np.isfinite(got).all()
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-3)
+    model.engine = "numpy"  # back: the default engine's numbers, bit for bit
+    for scene, ref in zip(scenes, default):
+        np.testing.assert_array_equal(_bits(model.obstacle_log_probs(scene)), _bits(ref))
+
+
+@needs_native
+@pytest.mark.parametrize("where", ["conv", "head", "last"])
+def test_fused_engine_keeps_nan_weights_nan_as_numpy_does(where):
+    """A NaN weight in a conv layer, a hidden head layer or the output layer: the ReLU keeps
+    the NaN (as np.maximum does), so native, twin and the numpy engine all give NaN
+    log-probabilities, which the online solver reports (tests/test_faults.py); native and twin
+    at the same places."""
+    import torch
+    from torch import nn
+
+    from coco_core.systems.free_flyer.sampler import sample_scene
+
+    model = _untrained_cnn(7)
+    convs = [m for m in model.net.modules() if isinstance(m, nn.Conv2d)]
+    linears = [m for m in model.net.modules() if isinstance(m, nn.Linear)]
+    layer = {"conv": convs[1], "head": linears[1], "last": linears[-1]}[where]
+    with torch.no_grad():
+        layer.weight[(1,) + (0,) * (layer.weight.ndim - 1)] = float("nan")
+    model.refresh_mirror()
+    scene = sample_scene(0, 4, model.config, n_obstacles=5)
+    pixels, extra = model._patch_inputs(scene.x0, scene.boxes)
+    default = model.obstacle_log_probs(scene)
+    model.engine = "fused"
+    mirror = model.mirror()
+    native_logits = mirror.fused_logits(pixels, extra)
+    twin_logits = mirror.fused_logits(pixels, extra, native=False)
+    assert np.isnan(native_logits).any()
+    np.testing.assert_array_equal(_bits(native_logits), _bits(twin_logits))
+    got = model.obstacle_log_probs(scene)
+    assert np.isnan(got).all() and np.isnan(default).all()
+
+
+def test_without_the_library_the_fused_engine_is_its_twin(monkeypatch):
+    """No native library (COCO_NATIVE=0, no compiler): the fused engine runs its numpy twin,
+    rendering first; the same numbers as the compiled pass, where there is one."""
+    from coco_core.systems.free_flyer.sampler import sample_scene
+
+    model = _untrained_cnn(7)
+    model.engine = "fused"
+    scenes = [sample_scene(i, 4, model.config, n_obstacles=n) for i, n in enumerate((3, 9))]
+    compiled = [model.obstacle_log_probs(s) for s in scenes]
+    monkeypatch.setattr(native, "net_forward", lambda: None)
+    monkeypatch.setattr(native, "net_forward_scene", lambda: None)
+    model.refresh_mirror()
+    mirror = model.mirror()
+    assert mirror._compiled("net_forward") is None and mirror._compiled("net_forward_scene") is None
+    for scene, want in zip(scenes, compiled):
+        pixels, extra = model._patch_inputs(scene.x0, scene.boxes)
+        got = model.obstacle_log_probs(scene)
+        np.testing.assert_array_equal(_bits(got), _bits(_twin_log_probs(mirror, pixels, extra)))
+        np.testing.assert_array_equal(_bits(got), _bits(want))
+
+
+def test_the_library_cannot_contract_or_reorder_float_operations():
+    """net.c and its numpy twin agree bit for bit only if the compiler keeps every float32
+    product and sum as written: no FMA contraction, no fast-math reassociation."""
+    assert "-ffp-contract=off" in native.FLAGS and "-fno-fast-math" in native.FLAGS
+    assert not any("fast-math" in f and f != "-fno-fast-math" for f in native.FLAGS)
+    assert not any(f.startswith("-Ofast") for f in native.FLAGS)
+
+
+def test_the_engine_is_opt_in_and_checked():
+    """numpy by default (no packed weights); an unknown engine, or the fused one for a net
+    without the CNN's patches, is refused saying what to use."""
+    from coco_core.learn.numpy_engine import ENGINES, NumpyMirror
+    from coco_core.systems.free_flyer.predictors import FixedSizeCoco, set_engine
+
+    assert ENGINES[0] == "numpy"
+    model = _untrained_cnn(7)
+    assert model.engine == "numpy" and model.mirror().engine == "numpy" and model.mirror().packed is None
+    with pytest.raises(ValueError, match="engine must be one of numpy, fused"):
+        model.engine = "fast"
+    assert set_engine(model, "fused") is model and model.mirror().packed is not None
+    fixed = FixedSizeCoco(model.config)
+    fixed.dictionary, fixed.n_obstacles = model.dictionary, model.n_obstacles
+    fixed.net = fixed._build()
+    with pytest.raises(ValueError, match="the fused engine runs the coco CNN only"):
+        fixed.engine = "fused"
+    with pytest.raises(ValueError, match="use engine='numpy'"):
+        NumpyMirror(fixed.net, engine="fused")
+    assert set_engine(fixed, "numpy") is fixed
+    with pytest.raises(ValueError, match="coco CNN only"):
+        set_engine(object(), "fused")

@@ -6,6 +6,15 @@ forms share one ReLU layer stack (:func:`relu_stack`) and one copy of torch's li
 features, saved in their ``.npz`` files; and :class:`NumpyMirror`, the free-flyer's per-obstacle
 nets (convolutions, then the MLP, then log-softmax). The copy is exact up to float rounding
 (the tests compare it with torch). torch is imported only to copy a net.
+
+The free-flyer CNN's forward pass has two engines (:data:`ENGINES`): ``numpy``, the default and
+the one every published number comes from (each layer one OpenBLAS GEMM), and the opt-in
+``fused`` (``coco_core/native/net.c``: the convolutions fused per output patch, the weights
+packed once in one buffer, the scene rendered inside the pass, no allocation per call but the
+result), whose sums run in a fixed order of its own; its numpy twin
+(:meth:`NumpyMirror.fused_logits` with ``native=False``) does the same float32 operations in
+the same order, so where the library is not built the fused engine gives the same numbers,
+only slower. The two engines' numbers differ in the last bits.
 """
 
 from __future__ import annotations
@@ -19,6 +28,17 @@ import numpy as np
 
 if TYPE_CHECKING:
     from torch import nn
+
+
+#: the forward-pass engines of :class:`NumpyMirror` (the default first)
+ENGINES = ("numpy", "fused")
+
+
+def check_engine(engine: str) -> str:
+    """``engine`` if it is one of :data:`ENGINES`; else a ValueError naming them."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    return engine
 
 
 def linear_arrays(modules: Iterable[nn.Module]) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -89,12 +109,44 @@ class MirroredNet(Protocol):
         ...
 
 
+def log_softmax_(h: np.ndarray) -> np.ndarray:
+    """Row-wise log-softmax of float32 logits (n, C), in place; returns ``h``. Both engines of
+    :meth:`NumpyMirror.patches` end with it, so the fused engine's native pass and its numpy
+    twin share their exp and log."""
+    h -= h.max(axis=1, keepdims=True)
+    # exp of a shifted logit below -87 is a float32 subnormal (or 0), slower to
+    # compute; such terms (< 2e-38 each, beside the max's 1) are summed as 0 instead
+    e = np.maximum(h, -87.0)
+    np.exp(e, out=e)
+    e *= h > -87.0
+    h -= np.log(e.sum(axis=1, keepdims=True))
+    return h
+
+
+def ordered_dense(x: np.ndarray, w: np.ndarray, b: np.ndarray, relu: bool) -> np.ndarray:
+    """``x @ w + b`` (float32), summed as ``coco_core/native/net.c`` sums it: per output, 0,
+    plus ``x[:, k] * w[k]`` for k ascending (each product and sum rounded to float32), then
+    plus the bias; then, with ``relu``, v < 0 set to 0 (a NaN stays NaN). Elementwise numpy
+    operations only, so no library reorders or fuses them."""
+    acc = np.zeros((len(x), w.shape[1]), np.float32)
+    prod = np.empty_like(acc)
+    for k in range(w.shape[0]):
+        np.multiply(x[:, k, None], w[k], out=prod)
+        acc += prod
+    acc += b
+    if relu:
+        acc[acc < 0.0] = 0.0
+    return acc
+
+
 class NumpyMirror:
     """A trained per-obstacle net as numpy: conv layers with kernel = stride as patch matmuls,
     then the ReLU MLP, then log-softmax. Mirrors the free-flyer's ``_CocoNet`` and ``_MlpNet``
-    (:mod:`coco_core.systems.free_flyer.predictors`) exactly (tests compare it with torch)."""
+    (:mod:`coco_core.systems.free_flyer.predictors`) exactly (tests compare it with torch).
+    ``engine`` (:data:`ENGINES`) picks how :meth:`patches` runs the fused CNN: ``numpy`` (the
+    default) or ``fused`` (float32 only)."""
 
-    def __init__(self, net: MirroredNet, dtype=np.float32):
+    def __init__(self, net: MirroredNet, dtype=np.float32, engine: str = "numpy"):
         import torch
         from torch import nn
 
@@ -116,6 +168,17 @@ class NumpyMirror:
             self.linears = linear_arrays(head)
         self.n_extra = getattr(net, "n_extra", None)
         self.fused = self._fuse(dtype) if len(self.convs) and self.convs[0][0].shape[0] == 12 else None
+        self.engine = check_engine(engine)
+        #: the fused engine's float32 weights in one buffer, in the order net.c reads them,
+        #: with its layer widths (:meth:`_pack`); None under the numpy engine
+        self.packed = None
+        if engine == "fused":
+            if self.fused is None or np.dtype(dtype) != np.float32:
+                raise ValueError(
+                    "the fused engine runs float32 CNNs of 2x2 stride-2 convolutions on the rendered "
+                    "patches only; use engine='numpy' for this net"
+                )
+            self.packed = self._pack()
         self._scratch = threading.local()  # patches' buffers, per thread
 
     def _fuse(self, dtype) -> list:
@@ -142,6 +205,33 @@ class NumpyMirror:
         head += [(cast(w), cast(b)) for w, b in self.linears[1:]]
         return [first, layers, head]
 
+    def _pack(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(weights, conv channels, head widths): per conv layer W (K, C) row-major then b,
+        then per head layer W, blocked by 8 outputs (each block's (K, 8) columns contiguous,
+        then the last N % 8 columns), then b; all in one contiguous float32 array, read in one
+        pass per forward pass (no other weight memory touched)."""
+
+        def blocked(w):
+            k, c8 = w.shape[0], w.shape[1] - w.shape[1] % 8
+            return np.concatenate([w[:, :c8].reshape(k, -1, 8).transpose(1, 0, 2).ravel(), w[:, c8:].ravel()])
+
+        first, layers, head = self.fused
+        parts = [a for wb in (first, *layers) for a in wb] + [a for w, b in head for a in (blocked(w), b)]
+        weights = np.concatenate([np.ascontiguousarray(a, np.float32).ravel() for a in parts])
+        convs = np.array([w.shape[1] for w, _ in (first, *layers)], np.int32)
+        widths = np.array([head[0][0].shape[0], *(w.shape[1] for w, _ in head)], np.int32)
+        return weights, convs, widths
+
+    def _compiled(self, name: str):
+        """The fused engine's compiled function ``name`` (``net_forward`` or
+        ``net_forward_scene`` of coco_core.native), found once; None: the numpy twin."""
+        fns = self.__dict__.setdefault("_compiled_fns", {})
+        if name not in fns:
+            from coco_core import native
+
+            fns[name] = getattr(native, name)() if self.packed is not None else None
+        return fns[name]
+
     @staticmethod
     def _n_extra(w0: np.ndarray, c: int) -> int:
         """Rows of the head's first layer that are not conv features, for a net that does not
@@ -153,10 +243,13 @@ class NumpyMirror:
         raise ValueError("cannot split the head's first layer into conv features and extra inputs")
 
     def patches(self, pixels: np.ndarray, extra: np.ndarray) -> np.ndarray:
-        """Log-probabilities from the output of the free-flyer's ``render.render_patches``: each
-        conv layer one GEMM over contiguous patches, no transposes. The layers write into
-        buffers kept per thread and row count (a fresh 128 KiB array per call is an mmap and its
-        page faults); bias and ReLU run in place. The result is a new array."""
+        """Log-probabilities from the output of the free-flyer's ``render.render_patches``, by
+        :attr:`engine`; the result is a new array. ``numpy``: each conv layer one GEMM over
+        contiguous patches, no transposes; the layers write into buffers kept per thread and
+        row count (a fresh 128 KiB array per call is an mmap and its page faults); bias and
+        ReLU run in place. ``fused``: :meth:`fused_logits`, then the same log-softmax."""
+        if self.engine == "fused":
+            return log_softmax_(self.fused_logits(pixels, extra))
         first, layers, head = self.fused
         n = len(pixels)
         key = (pixels.shape, extra.shape)
@@ -183,14 +276,81 @@ class NumpyMirror:
         w, b = head[-1]
         h = h @ w
         h += b
-        h -= h.max(axis=1, keepdims=True)
-        # exp of a shifted logit below -87 is a float32 subnormal (or 0), slower to
-        # compute; such terms (< 2e-38 each, beside the max's 1) are summed as 0 instead
-        e = np.maximum(h, -87.0)
-        np.exp(e, out=e)
-        e *= h > -87.0
-        h -= np.log(e.sum(axis=1, keepdims=True))
+        return log_softmax_(h)
+
+    def fused_logits(self, pixels: np.ndarray, extra: np.ndarray, native: bool = True) -> np.ndarray:
+        """The fused engine's logits (n, C) float32 from ``render_patches``' output: the
+        compiled pass (``native``, where coco_core.native is built), else its numpy twin, which
+        does the same float32 operations in the same order (:func:`ordered_dense` per layer),
+        so both give the same numbers bit for bit; the twin is far slower."""
+        if self.packed is None:
+            raise ValueError("fused_logits needs the fused engine: NumpyMirror(net, engine='fused')")
+        pixels = np.ascontiguousarray(pixels, np.float32)
+        extra = np.ascontiguousarray(extra, np.float32)
+        fn = self._compiled("net_forward") if native else None
+        if fn is None or pixels.ndim != 3 or pixels.shape[2] != 8:
+            return self._twin_logits(pixels, extra)
+        n = len(pixels)
+        weights, convs, widths = self.packed
+        out = np.empty((n, int(widths[-1])), np.float32)
+        if not n:
+            return out
+        fixed = getattr(self._scratch, "native", None)
+        if fixed is None or fixed[0] != n:
+            work = np.empty(n * int(widths[0] + 2 * max(widths[1:-1].tolist(), default=0)), np.float32)
+            args = (len(convs), convs.ctypes.data, len(widths) - 1, widths.ctypes.data)
+            fixed = self._scratch.native = (n, work, args + (weights.ctypes.data, work.ctypes.data))
+        inputs = (pixels.ctypes.data, pixels.shape[1], extra.ctypes.data, extra.shape[1])
+        if fn(n, *inputs, *fixed[2], out.ctypes.data):
+            raise ValueError(
+                f"the compiled fused pass does not take this net (conv channels {convs.tolist()}, "
+                f"head {widths.tolist()}, {pixels.shape[1]} patches): use engine='numpy'"
+            )
+        return out
+
+    def _twin_logits(self, pixels: np.ndarray, extra: np.ndarray) -> np.ndarray:
+        """The numpy twin of net.c's pass: the same layers, the same float32 operations in the
+        same order (patches and features laid out as there)."""
+        first, layers, head = self.fused
+        n = len(pixels)
+        x = pixels.reshape(-1, 8)
+        for w, b in (first, *layers):
+            x = ordered_dense(x.reshape(-1, w.shape[0]), w, b, relu=True)
+        h = np.concatenate([x.reshape(n, -1), extra], axis=1)
+        for i, (w, b) in enumerate(head):
+            h = ordered_dense(h, w, b, relu=i + 1 < len(head))
         return h
+
+    def scene_patches(self, boxes: np.ndarray, extra: np.ndarray, layout: tuple) -> np.ndarray | None:
+        """The fused engine's log-probabilities of the scene's boxes (n_obs, 4) float64, the
+        pixels rendered inside the compiled pass (``layout``: the free-flyer's
+        ``render.patch_layout``; no image written out), the same numbers as :meth:`patches` on
+        ``render_patches``' output; None where the compiled pass is unavailable or does not
+        take this layout (the caller renders, then calls :meth:`patches`)."""
+        fn = self._compiled("net_forward_scene") if self.engine == "fused" else None
+        if fn is None:
+            return None
+        ex, ey, order, w, h, sx, sy = layout
+        n = len(boxes)
+        weights, convs, widths = self.packed
+        out = np.empty((n, int(widths[-1])), np.float32)
+        if not n:
+            return out
+        fixed = getattr(self._scratch, "scene", None)
+        if fixed is None or fixed[0] != (n, w, h):
+            size = n * int(widths[0] + 2 * max(widths[1:-1].tolist(), default=0)) + n * (w + h) + 3 * w * h
+            work = np.empty(size, np.float32)
+            head = (ex.ctypes.data, w, sx, ey.ctypes.data, h, sy, order.ctypes.data, len(order) // 8)
+            tail = (len(convs), convs.ctypes.data, len(widths) - 1, widths.ctypes.data)
+            tail += (weights.ctypes.data, work.ctypes.data)
+            fixed = self._scratch.scene = ((n, w, h), work, head, tail)
+        if boxes.dtype != np.float64 or not boxes.flags.c_contiguous:
+            boxes = np.ascontiguousarray(boxes, np.float64)
+        if extra.dtype != np.float32 or not extra.flags.c_contiguous:
+            extra = np.ascontiguousarray(extra, np.float32)
+        if fn(n, boxes.ctypes.data, *fixed[2], extra.ctypes.data, extra.shape[1], *fixed[3], out.ctypes.data):
+            return None  # a net or layout the compiled pass does not take: render, then patches
+        return log_softmax_(out)
 
     def _buffers(self, shape: tuple, n_extra: int) -> tuple:
         """Scratch arrays for :meth:`patches` on pixels of ``shape``: per conv layer the output
@@ -210,6 +370,7 @@ class NumpyMirror:
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state.pop("_scratch", None)  # per-thread buffers: neither picklable nor worth copying
+        state.pop("_compiled_fns", None)  # the compiled functions: found again on first use
         return state
 
     def __setstate__(self, state: dict) -> None:

@@ -10,8 +10,11 @@ candidate's screen, the face rows' bounds) and the scene's load before them (the
 the free response, the screen's reach: :class:`coco_core.systems.free_flyer.pinned.
 PinnedProblem`); ``cartpole.c`` the cart-pole's reach screen
 (:class:`coco_core.systems.cartpole.screen.ReachScreen`) and its condensed pinned problem's
-rows (:class:`coco_core.systems.cartpole.pinned.CondensedPinned`). They are compiled with the
-system C compiler into one library in ``_build/`` beside this file (or the user cache directory
+rows (:class:`coco_core.systems.cartpole.pinned.CondensedPinned`); ``net.c`` the forward pass
+of the free-flyer CNN's opt-in ``fused`` engine (:class:`coco_core.learn.numpy_engine.
+NumpyMirror`: the convolutions fused per patch, the weights read once from one buffer, the
+scene rendered inside the pass; its numpy twin gives the same numbers). They are compiled with
+the system C compiler into one library in ``_build/`` beside this file (or the user cache directory
 when the package directory is read-only), by ``make env`` or on first use, named by a hash of
 the sources and flags so an edited source is rebuilt. Without a compiler, or
 with ``COCO_NATIVE=0``, everything runs on the numpy path (same numbers, slower): without a
@@ -34,7 +37,8 @@ from pathlib import Path
 import numpy as np
 
 SOURCES = tuple(
-    Path(__file__).with_name(n) for n in ("render.c", "screen.c", "search.c", "pinned.c", "cartpole.c")
+    Path(__file__).with_name(n)
+    for n in ("render.c", "screen.c", "search.c", "pinned.c", "cartpole.c", "net.c")
 )
 #: no -ffast-math and no FMA contraction: the C code must round exactly as the numpy path does
 FLAGS = ("-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
@@ -152,6 +156,11 @@ def library() -> ctypes.CDLL | None:
                 lib.coco_cartpole_condense.restype = ctypes.c_int
                 lib.coco_cartpole_expand.argtypes = [i, p, p, p, p, p]
                 lib.coco_cartpole_expand.restype = ctypes.c_double
+                lib.coco_net_forward.argtypes = [i, p, i, p, i, i, p, i, p, p, p, p]
+                lib.coco_net_forward.restype = ctypes.c_int
+                fn = lib.coco_net_forward_scene
+                fn.argtypes = [i, p, p, i, d, p, i, d, p, i, p, i, i, p, i, p, p, p, p]
+                fn.restype = ctypes.c_int
                 _lib = lib
             except (RuntimeError, OSError, AttributeError) as exc:
                 warnings.warn(
@@ -335,6 +344,21 @@ def pinned_load():
     :class:`~coco_core.systems.free_flyer.pinned.PinnedProblem`), or None (numpy then)."""
     lib = library()
     return None if lib is None else lib.coco_pinned_load
+
+
+def net_forward():
+    """The compiled ``coco_net_forward`` (``net.c``: the fused engine's forward pass on
+    ``render_patches``' output; called with raw pointers by
+    :class:`~coco_core.learn.numpy_engine.NumpyMirror`), or None (its numpy twin then)."""
+    lib = library()
+    return None if lib is None else lib.coco_net_forward
+
+
+def net_forward_scene():
+    """The compiled ``coco_net_forward_scene`` (``net.c``: the fused forward pass rendering the
+    scene's pixels as it goes), or None (render, then the numpy twin)."""
+    lib = library()
+    return None if lib is None else lib.coco_net_forward_scene
 
 
 def main(argv: list[str] | None = None) -> int:

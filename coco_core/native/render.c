@@ -19,17 +19,14 @@ static void coverage(const double *boxes, int n, int lo_col, const double *edges
     }
 }
 
-/* boxes (n, 4) [x_min, x_max, y_min, y_max]; edges_x (w + 1), edges_y (h + 1); order (n_out)
- * int32: where value t of each row is read in [blue plane, query plane] (2 h w, row-major);
- * out (n, n_out) float32. Returns 0, or -1 when memory runs out. */
-int coco_render_patches(const double *boxes, int n, const double *edges_x, int w, double scale_x,
-                        const double *edges_y, int h, double scale_y, const int32_t *order,
-                        int n_out, float *out) {
+/* The coverages every pixel is made of: rows (n, h) and cols (n, w), the share of each cell
+ * row / column inside each box, and total (h, w), every box's coverage summed in box order.
+ * Pixel (y, x) of box j: query = rows[j, y] * cols[j, x], blue = max(min(total - query,
+ * 1 - query), 0) (coco_blue_query). Also read by net.c, which renders as it convolves. */
+void coco_render_planes(const double *boxes, int n, const double *edges_x, int w, double scale_x,
+                        const double *edges_y, int h, double scale_y, float *rows, float *cols,
+                        float *total) {
     int hw = h * w;
-    float *rows = malloc(sizeof(float) * ((size_t)n * h + (size_t)n * w + 3 * (size_t)hw));
-    if (!rows) return -1;
-    float *cols = rows + (size_t)n * h, *total = cols + (size_t)n * w, *planes = total + hw;
-    float *blue = planes, *query = planes + hw;
     coverage(boxes, n, 2, edges_y, h, scale_y, rows);
     coverage(boxes, n, 0, edges_x, w, scale_x, cols);
     for (int p = 0; p < hw; p++) total[p] = 0.0f;
@@ -41,6 +38,20 @@ int coco_render_patches(const double *boxes, int n, const double *edges_x, int w
             for (int x = 0; x < w; x++) t[x] += ry * c[x];
         }
     }
+}
+
+/* boxes (n, 4) [x_min, x_max, y_min, y_max]; edges_x (w + 1), edges_y (h + 1); order (n_out)
+ * int32: where value t of each row is read in [blue plane, query plane] (2 h w, row-major);
+ * out (n, n_out) float32. Returns 0, or -1 when memory runs out. */
+int coco_render_patches(const double *boxes, int n, const double *edges_x, int w, double scale_x,
+                        const double *edges_y, int h, double scale_y, const int32_t *order,
+                        int n_out, float *out) {
+    int hw = h * w;
+    float *rows = malloc(sizeof(float) * ((size_t)n * h + (size_t)n * w + 3 * (size_t)hw));
+    if (!rows) return -1;
+    float *cols = rows + (size_t)n * h, *total = cols + (size_t)n * w, *planes = total + hw;
+    float *blue = planes, *query = planes + hw;
+    coco_render_planes(boxes, n, edges_x, w, scale_x, edges_y, h, scale_y, rows, cols, total);
     for (int j = 0; j < n; j++) {
         const float *r = rows + (size_t)j * h, *c = cols + (size_t)j * w;
         for (int y = 0; y < h; y++) {

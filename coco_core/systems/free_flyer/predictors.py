@@ -47,7 +47,7 @@ from coco_core.learn.checkpoint import (
     save_atomic,
     write_sha256,
 )
-from coco_core.learn.numpy_engine import NumpyMirror
+from coco_core.learn.numpy_engine import ENGINES, NumpyMirror, check_engine
 from coco_core.learn.protocols import AssignmentRanker, GroupRanker, register
 from coco_core.learn.train_loop import FitState, TorchFit, TrainSettings, mlp
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
@@ -61,7 +61,7 @@ from coco_core.systems.free_flyer.features import (
     scene_arrays,
 )
 from coco_core.systems.free_flyer.problem import N_FACES, Scene
-from coco_core.systems.free_flyer.render import render_patches, render_queries, render_samples
+from coco_core.systems.free_flyer.render import patch_layout, render_patches, render_queries, render_samples
 from coco_core.systems.free_flyer.strategies import StrategyDictionary, strategy_masks
 
 #: scenes per forward pass when scoring many scenes (bounds memory, not results)
@@ -338,6 +338,28 @@ class PerObstaclePredictor(_Classification, TorchPredictor, GroupRanker):
         """One scene's inputs for :meth:`NumpyMirror.patches` (where ``renders_patches``)."""
         raise NotImplementedError
 
+    def _scene_patch_inputs(
+        self, x0: np.ndarray, boxes: np.ndarray, xg: np.ndarray | None = None
+    ) -> tuple[np.ndarray, tuple]:
+        """One scene's extra inputs and the image layout for :meth:`NumpyMirror.scene_patches`."""
+        raise NotImplementedError
+
+    @property
+    def engine(self) -> str:
+        """The online forward pass's engine (:data:`coco_core.learn.numpy_engine.ENGINES`):
+        ``numpy``, the default, or ``fused`` (the coco CNN only: the compiled pass, or its numpy
+        twin where the library is not built; its numbers differ from numpy's in the last
+        bits). Setting it rebuilds the numpy copy of the net on next use."""
+        return self.__dict__.get("_engine", ENGINES[0])
+
+    @engine.setter
+    def engine(self, name: str) -> None:
+        check_engine(name)
+        if name == "fused" and not self.renders_patches:
+            raise ValueError(f"the fused engine runs the coco CNN only; this {self.kind} model runs on numpy")
+        self._engine = name
+        self._mirror = None
+
     @torch.inference_mode()
     def obstacle_log_probs_batch(
         self, x0: np.ndarray, boxes: np.ndarray, xg: np.ndarray | None = None
@@ -368,8 +390,10 @@ class PerObstaclePredictor(_Classification, TorchPredictor, GroupRanker):
         """Log-probabilities (n_obs, n_classes) of every obstacle's strategy: one forward pass.
 
         The online hot path: the net runs as a few numpy matmuls (:class:`NumpyMirror`), which
-        for one scene is faster than torch's per-op dispatch; ``timings`` (if
-        given) receives the seconds spent building inputs (``render``) and in the net.
+        for one scene is faster than torch's per-op dispatch, or under the ``fused``
+        :attr:`engine` as one compiled call that renders the pixels as it convolves;
+        ``timings`` (if given) receives the seconds spent building inputs (``render``: the
+        images and extra inputs, or in the compiled call the extra inputs only) and in the net.
         """
         t0 = time.perf_counter()
         x0, boxes = scene_arrays(scene)
@@ -378,9 +402,15 @@ class PerObstaclePredictor(_Classification, TorchPredictor, GroupRanker):
             return np.zeros((0, len(self.dictionary)), np.float32)
         mirror = self.mirror()
         if mirror.fused is not None and self.renders_patches:
-            inputs = self._patch_inputs(x0[0], boxes[0], scene.xg)
-            t1 = time.perf_counter()
-            out = mirror.patches(*inputs)
+            out = None
+            if mirror.engine == "fused":  # compiled: the pixels are rendered inside the pass
+                extra, layout = self._scene_patch_inputs(x0[0], boxes[0], scene.xg)
+                t1 = time.perf_counter()
+                out = mirror.scene_patches(boxes[0], extra, layout)
+            if out is None:
+                inputs = self._patch_inputs(x0[0], boxes[0], scene.xg)
+                t1 = time.perf_counter()
+                out = mirror.patches(*inputs)
         else:
             inputs = [t.numpy() for t in self._scene_inputs(x0, boxes, scene.xg[None])]
             t1 = time.perf_counter()
@@ -400,7 +430,7 @@ class PerObstaclePredictor(_Classification, TorchPredictor, GroupRanker):
         :meth:`fit`; weights changed in place by other means need :meth:`refresh_mirror`.
         (Summing the parameters' versions on every call cost measurable time on the hot path.)"""
         if getattr(self, "_mirror", None) is None or self._mirror_net is not self.net:
-            self._mirror, self._mirror_net = NumpyMirror(self.net), self.net
+            self._mirror, self._mirror_net = NumpyMirror(self.net, engine=self.engine), self.net
         return self._mirror
 
     def refresh_mirror(self) -> None:
@@ -409,6 +439,20 @@ class PerObstaclePredictor(_Classification, TorchPredictor, GroupRanker):
 
     def _weights_changed(self) -> None:
         self.refresh_mirror()  # after fit: the mirror copies the new weights on next use
+
+
+def set_engine(predictor: Predictor, engine: str) -> Predictor:
+    """Run ``predictor``'s online forward pass on ``engine`` (:data:`coco_core.learn.
+    numpy_engine.ENGINES`) and return it: ``numpy`` suits every kind (the default; a no-op
+    for the kinds with no other), ``fused`` the coco CNN only (:attr:`PerObstaclePredictor.
+    engine`); a ValueError says what to use instead."""
+    check_engine(engine)
+    if isinstance(predictor, PerObstaclePredictor):
+        predictor.engine = engine
+    elif engine != ENGINES[0]:
+        kind = getattr(predictor, "kind", type(predictor).__name__)
+        raise ValueError(f"the fused engine runs the coco CNN only; this {kind} model runs on numpy")
+    return predictor
 
 
 class _CocoNet(nn.Module):
@@ -498,6 +542,11 @@ class CocoCNN(PerObstaclePredictor):
         pixels = render_patches(boxes, self.config.pos_max, self.hparams["image_size"])
         goal = xg if self.takes_goal else None
         return pixels, obstacle_extras(x0, boxes, self.config, self.hparams["box_features"], goal)
+
+    def _scene_patch_inputs(self, x0: np.ndarray, boxes: np.ndarray, xg: np.ndarray | None = None):
+        layout = patch_layout(self.config.pos_max, self.hparams["image_size"])
+        goal = xg if self.takes_goal else None
+        return obstacle_extras(x0, boxes, self.config, self.hparams["box_features"], goal), layout
 
     def _scene_inputs(self, x0: np.ndarray, boxes: np.ndarray, xg: np.ndarray | None = None):
         B, n_obs = boxes.shape[:2]

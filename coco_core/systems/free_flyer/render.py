@@ -139,6 +139,38 @@ _ORDERS: dict = {}
 _NATIVE: dict = {}  # (layout, table) -> native.PatchRenderer, or None: numpy
 
 
+def _order(h: int, w: int, levels: int) -> np.ndarray:
+    """Where each value of :func:`render_patches`' rows is read in [blue plane, query plane]."""
+    key = (h, w, levels)
+    if key not in _ORDERS:
+        r_idx, c_idx = (a.reshape(-1, 4) for a in _patch_order(h, w, levels))
+        flat = r_idx * w + c_idx  # (patch, 4): each patch's pixels in a row-major (H, W) image
+        # read from [blue plane, query plane]: per patch 4 blue shares, then 4 coverages
+        # int32: what the native path reads, and np.take takes it as well
+        _ORDERS[key] = np.concatenate([flat, flat + h * w], axis=1).ravel().astype(np.int32)
+    return _ORDERS[key]
+
+
+_LAYOUTS: dict = {}
+
+
+def patch_layout(pos_max: tuple[float, float], size: Size = 32, levels: int = 3) -> tuple:
+    """What a compiled consumer needs to render :func:`render_patches`' pixels itself
+    (coco_core/native/net.c): (edges_x, edges_y, order, w, h, scale_x, scale_y), ``order``
+    where each value of a row is read in [blue plane, query plane], the arrays kept here for
+    good (their addresses are passed on every call)."""
+    h, w = image_shape(size)
+    ext = (float(pos_max[0]), float(pos_max[1]))
+    key = (h, w, levels, ext)
+    out = _LAYOUTS.get(key)
+    if out is None:
+        if h % 2**levels or w % 2**levels:
+            raise ValueError(f"image size {size!r} is not a multiple of 2^{levels}")
+        ex, ey = _edges(ext[0], w), _edges(ext[1], h)
+        out = _LAYOUTS[key] = (ex, ey, _order(h, w, levels), w, h, w / float(ex[-1]), h / float(ey[-1]))
+    return out
+
+
 def render_patches(
     boxes: np.ndarray, pos_max: tuple[float, float], size: Size = 32, levels: int = 3, native: bool = True
 ) -> np.ndarray:
@@ -159,12 +191,7 @@ def render_patches(
     if h % 2**levels or w % 2**levels:
         raise ValueError(f"image size {size!r} is not a multiple of 2^{levels}")
     key = (h, w, levels)
-    if key not in _ORDERS:
-        r_idx, c_idx = (a.reshape(-1, 4) for a in _patch_order(h, w, levels))
-        flat = r_idx * w + c_idx  # (patch, 4): each patch's pixels in a row-major (H, W) image
-        # read from [blue plane, query plane]: per patch 4 blue shares, then 4 coverages
-        # int32: what the native path reads, and np.take takes it as well
-        _ORDERS[key] = np.concatenate([flat, flat + h * w], axis=1).ravel().astype(np.int32)
+    _order(h, w, levels)
     if native:
         b = np.asarray(boxes, np.float64)
         if b.ndim == 2 and b.shape[1] == 4:
