@@ -196,9 +196,7 @@ def _bits(a: np.ndarray) -> np.ndarray:
 
 
 def _twin_log_probs(mirror, pixels, extra):
-    from coco_core.learn.numpy_engine import log_softmax_
-
-    return log_softmax_(mirror.fused_logits(pixels, extra, native=False))
+    return mirror.fused_log_probs(pixels, extra, native=False)
 
 
 @needs_native
@@ -325,6 +323,33 @@ def test_without_the_library_the_fused_engine_is_its_twin(monkeypatch):
         got = model.obstacle_log_probs(scene)
         np.testing.assert_array_equal(_bits(got), _bits(_twin_log_probs(mirror, pixels, extra)))
         np.testing.assert_array_equal(_bits(got), _bits(want))
+
+
+def test_the_fused_log_softmax_is_accurate():
+    """The fused engine's own exp and log (float32 polynomials, as net.c computes them)
+    against float64: exp within 4 float32 ulps over (-87, 0], log within 2e-7 + 1 ulp, the
+    log-softmax within 2e-6 of the float64 one; terms at or below -87 count 0, as in the
+    default engine; a row with a NaN or an infinity is all NaN."""
+    from coco_core.learn.numpy_engine import _ordered_exp, _ordered_log, ordered_log_softmax
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(-87, 0, 100_000), [-86.999, -1e-30, 0.0, -0.5, -0.75]]).astype(np.float32)
+    want = np.exp(x.astype(np.float64))
+    assert np.all(np.abs(_ordered_exp(x) - want) <= 4 * np.spacing(want.astype(np.float32)))
+    assert _ordered_exp(np.float32([0.0]))[0] == 1.0
+    s = np.concatenate([[1.0, 2.0, np.sqrt(2)], rng.uniform(1, 5000, 100_000)]).astype(np.float32)
+    want = np.log(s.astype(np.float64))
+    assert np.all(np.abs(_ordered_log(s) - want) <= 2e-7 + np.spacing(want.astype(np.float32)))
+    h = (rng.standard_normal((64, 399)) * rng.uniform(0.1, 40, (64, 1))).astype(np.float32)
+    h[0, :5] = [10.0, 10.0 - 87.0, 10.0 - 87.5, -1e30, 0.0]
+    h64 = h.astype(np.float64) - h.max(axis=1, keepdims=True)
+    keep = h64 > -87.0
+    ref = h64 - np.log(np.where(keep, np.exp(h64), 0.0).sum(axis=1, keepdims=True))
+    got = ordered_log_softmax(h)
+    assert got.dtype == np.float32 and np.abs(got - ref).max() <= 2e-6 * np.maximum(1.0, np.abs(ref)).max()
+    h[3, 7], h[5, 0] = np.nan, np.inf
+    got = ordered_log_softmax(h)
+    assert np.isnan(got[[3, 5]]).all() and np.isfinite(np.delete(got, [3, 5], axis=0)).all()
 
 
 def test_the_library_cannot_contract_or_reorder_float_operations():

@@ -8,11 +8,12 @@ nets (convolutions, then the MLP, then log-softmax). The copy is exact up to flo
 (the tests compare it with torch). torch is imported only to copy a net.
 
 The free-flyer CNN's forward pass has two engines (:data:`ENGINES`): ``numpy``, the default and
-the one every published number comes from (each layer one OpenBLAS GEMM), and the opt-in
-``fused`` (``coco_core/native/net.c``: the convolutions fused per output patch, the weights
-packed once in one buffer, the scene rendered inside the pass, no allocation per call but the
-result), whose sums run in a fixed order of its own; its numpy twin
-(:meth:`NumpyMirror.fused_logits` with ``native=False``) does the same float32 operations in
+the one every published number comes from (each layer one OpenBLAS GEMM, numpy's exp and log),
+and the opt-in ``fused`` (``coco_core/native/net.c``: the convolutions fused per output patch,
+the weights packed once in one buffer, the scene rendered inside the pass, the log-softmax in
+the same call, no allocation per call but the result), whose sums run in a fixed order of its
+own and whose exp and log are float32 polynomials; its numpy twin
+(:meth:`NumpyMirror.fused_log_probs` with ``native=False``) does the same float32 operations in
 the same order, so where the library is not built the fused engine gives the same numbers,
 only slower. The two engines' numbers differ in the last bits.
 """
@@ -109,18 +110,61 @@ class MirroredNet(Protocol):
         ...
 
 
-def log_softmax_(h: np.ndarray) -> np.ndarray:
-    """Row-wise log-softmax of float32 logits (n, C), in place; returns ``h``. Both engines of
-    :meth:`NumpyMirror.patches` end with it, so the fused engine's native pass and its numpy
-    twin share their exp and log."""
-    h -= h.max(axis=1, keepdims=True)
-    # exp of a shifted logit below -87 is a float32 subnormal (or 0), slower to
-    # compute; such terms (< 2e-38 each, beside the max's 1) are summed as 0 instead
-    e = np.maximum(h, -87.0)
-    np.exp(e, out=e)
-    e *= h > -87.0
-    h -= np.log(e.sum(axis=1, keepdims=True))
-    return h
+def _f32(text: str) -> np.float32:
+    """A float32 constant written exactly, in C's hex-float notation (as net.c writes it)."""
+    return np.float32(float.fromhex(text))
+
+
+# net.c's constants of its exp and log (each exactly a float32)
+_LOG2E, _LN2_HI, _LN2_LO = _f32("0x1.715476p+0"), _f32("0x1.62e4p-1"), _f32("0x1.7f7d1cp-20")
+_EXP = [_f32(h) for h in ("0x1.a01a02p-13", "0x1.6c16c2p-10", "0x1.111112p-7", "0x1.555556p-5")]
+_EXP += [_f32(h) for h in ("0x1.555556p-3", "0x1p-1", "0x1p0", "0x1p0")]
+_LOG = [_f32(h) for h in ("0x1.745d18p-3", "0x1.c71c72p-3", "0x1.24924ap-2", "0x1.99999ap-2")]
+_LOG += [_f32(h) for h in ("0x1.555556p-1", "0x1p1")]
+_SQRT_HALF, _FLOOR, _ONE = _f32("0x1.6a09e6p-1"), np.float32(-87.0), np.float32(1.0)
+
+
+def _ordered_exp(x: np.ndarray) -> np.ndarray:
+    """net.c's exp_ordered on float32 -87 < x <= 0: x = k ln2 + r, e^r by Horner to r^7,
+    times 2^k built from its bits; every operation a float32 one, rounded as in C."""
+    kf = np.rint(x * _LOG2E)
+    r = (x - kf * _LN2_HI) - kf * _LN2_LO
+    p = np.full_like(x, _EXP[0])
+    for c in _EXP[1:]:
+        p = p * r + c
+    return p * ((kf.astype(np.int32) + 127) << 23).view(np.float32)
+
+
+def _ordered_log(s: np.ndarray) -> np.ndarray:
+    """net.c's log_ordered on finite float32 s >= 1: s = m 2^e, m in [sqrt(1/2), sqrt(2)),
+    log m = 2 atanh((m - 1) / (m + 1)) by Horner in its square to the 11th power."""
+    m, e = np.frexp(s)
+    small = m < _SQRT_HALF
+    m = np.where(small, m + m, m)
+    ef = (e - small).astype(np.float32)
+    f = (m - _ONE) / (m + _ONE)
+    u = f * f
+    q = np.full_like(f, _LOG[0])
+    for c in _LOG[1:]:
+        q = q * u + c
+    return ef * _LN2_HI + (ef * _LN2_LO + f * q)
+
+
+def ordered_log_softmax(h: np.ndarray) -> np.ndarray:
+    """net.c's log-softmax of float32 logits (n, C), a new array: minus the row's max, minus
+    the log of the sum, in column order, of the exps of the shifted values above -87 (the
+    others count 0); a row with a NaN or an infinity all NaN."""
+    bad = ~np.isfinite(h).all(axis=1)
+    with np.errstate(invalid="ignore"):  # inf - inf in a bad row: NaN, as wanted
+        x = h - h.max(axis=1, keepdims=True)
+    keep = x > _FLOOR
+    e = np.where(keep, _ordered_exp(np.where(keep, x, _FLOOR)), np.float32(0.0))
+    s = np.zeros(len(x), np.float32)
+    for c in range(x.shape[1]):
+        s += e[:, c]
+    out = x - _ordered_log(np.where(bad, _ONE, s))[:, None]
+    out[bad] = np.nan
+    return out
 
 
 def ordered_dense(x: np.ndarray, w: np.ndarray, b: np.ndarray, relu: bool) -> np.ndarray:
@@ -247,9 +291,9 @@ class NumpyMirror:
         :attr:`engine`; the result is a new array. ``numpy``: each conv layer one GEMM over
         contiguous patches, no transposes; the layers write into buffers kept per thread and
         row count (a fresh 128 KiB array per call is an mmap and its page faults); bias and
-        ReLU run in place. ``fused``: :meth:`fused_logits`, then the same log-softmax."""
+        ReLU run in place. ``fused``: :meth:`fused_log_probs`."""
         if self.engine == "fused":
-            return log_softmax_(self.fused_logits(pixels, extra))
+            return self.fused_log_probs(pixels, extra)
         first, layers, head = self.fused
         n = len(pixels)
         key = (pixels.shape, extra.shape)
@@ -276,20 +320,36 @@ class NumpyMirror:
         w, b = head[-1]
         h = h @ w
         h += b
-        return log_softmax_(h)
+        h -= h.max(axis=1, keepdims=True)
+        # exp of a shifted logit below -87 is a float32 subnormal (or 0), slower to
+        # compute; such terms (< 2e-38 each, beside the max's 1) are summed as 0 instead
+        e = np.maximum(h, -87.0)
+        np.exp(e, out=e)
+        e *= h > -87.0
+        h -= np.log(e.sum(axis=1, keepdims=True))
+        return h
+
+    def fused_log_probs(self, pixels: np.ndarray, extra: np.ndarray, native: bool = True) -> np.ndarray:
+        """The fused engine's log-probabilities (n, C) float32 from ``render_patches``' output:
+        the compiled pass (``native``, where coco_core.native is built), else its numpy twin,
+        which does the same float32 operations in the same order (:func:`ordered_dense` per
+        layer, :func:`ordered_log_softmax`), so both give the same numbers bit for bit; the
+        twin is far slower. A new array."""
+        return self._fused(pixels, extra, native, logits=False)
 
     def fused_logits(self, pixels: np.ndarray, extra: np.ndarray, native: bool = True) -> np.ndarray:
-        """The fused engine's logits (n, C) float32 from ``render_patches``' output: the
-        compiled pass (``native``, where coco_core.native is built), else its numpy twin, which
-        does the same float32 operations in the same order (:func:`ordered_dense` per layer),
-        so both give the same numbers bit for bit; the twin is far slower."""
+        """:meth:`fused_log_probs` before the log-softmax (the logits)."""
+        return self._fused(pixels, extra, native, logits=True)
+
+    def _fused(self, pixels: np.ndarray, extra: np.ndarray, native: bool, logits: bool) -> np.ndarray:
         if self.packed is None:
-            raise ValueError("fused_logits needs the fused engine: NumpyMirror(net, engine='fused')")
+            raise ValueError("the fused pass needs the fused engine: NumpyMirror(net, engine='fused')")
         pixels = np.ascontiguousarray(pixels, np.float32)
         extra = np.ascontiguousarray(extra, np.float32)
         fn = self._compiled("net_forward") if native else None
         if fn is None or pixels.ndim != 3 or pixels.shape[2] != 8:
-            return self._twin_logits(pixels, extra)
+            h = self._twin_logits(pixels, extra)
+            return h if logits else ordered_log_softmax(h)
         n = len(pixels)
         weights, convs, widths = self.packed
         out = np.empty((n, int(widths[-1])), np.float32)
@@ -301,7 +361,7 @@ class NumpyMirror:
             args = (len(convs), convs.ctypes.data, len(widths) - 1, widths.ctypes.data)
             fixed = self._scratch.native = (n, work, args + (weights.ctypes.data, work.ctypes.data))
         inputs = (pixels.ctypes.data, pixels.shape[1], extra.ctypes.data, extra.shape[1])
-        if fn(n, *inputs, *fixed[2], out.ctypes.data):
+        if fn(n, *inputs, *fixed[2], out.ctypes.data, int(logits)):
             raise ValueError(
                 f"the compiled fused pass does not take this net (conv channels {convs.tolist()}, "
                 f"head {widths.tolist()}, {pixels.shape[1]} patches): use engine='numpy'"
@@ -348,9 +408,11 @@ class NumpyMirror:
             boxes = np.ascontiguousarray(boxes, np.float64)
         if extra.dtype != np.float32 or not extra.flags.c_contiguous:
             extra = np.ascontiguousarray(extra, np.float32)
-        if fn(n, boxes.ctypes.data, *fixed[2], extra.ctypes.data, extra.shape[1], *fixed[3], out.ctypes.data):
+        if fn(
+            n, boxes.ctypes.data, *fixed[2], extra.ctypes.data, extra.shape[1], *fixed[3], out.ctypes.data, 0
+        ):
             return None  # a net or layout the compiled pass does not take: render, then patches
-        return log_softmax_(out)
+        return out
 
     def _buffers(self, shape: tuple, n_extra: int) -> tuple:
         """Scratch arrays for :meth:`patches` on pixels of ``shape``: per conv layer the output

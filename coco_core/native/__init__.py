@@ -156,10 +156,10 @@ def library() -> ctypes.CDLL | None:
                 lib.coco_cartpole_condense.restype = ctypes.c_int
                 lib.coco_cartpole_expand.argtypes = [i, p, p, p, p, p]
                 lib.coco_cartpole_expand.restype = ctypes.c_double
-                lib.coco_net_forward.argtypes = [i, p, i, p, i, i, p, i, p, p, p, p]
+                lib.coco_net_forward.argtypes = [i, p, i, p, i, i, p, i, p, p, p, p, i]
                 lib.coco_net_forward.restype = ctypes.c_int
                 fn = lib.coco_net_forward_scene
-                fn.argtypes = [i, p, p, i, d, p, i, d, p, i, p, i, i, p, i, p, p, p, p]
+                fn.argtypes = [i, p, p, i, d, p, i, d, p, i, p, i, i, p, i, p, p, p, p, i]
                 fn.restype = ctypes.c_int
                 _lib = lib
             except (RuntimeError, OSError, AttributeError) as exc:

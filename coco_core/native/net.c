@@ -1,14 +1,15 @@
 /* The free-flyer CNN's forward pass on one scene, the "fused" engine of
  * coco_core.learn.numpy_engine.NumpyMirror, in one call: the 2x2 stride-2 convolutions fused
  * per output patch (no feature map is written out), then the ReLU head, over weights read once
- * from one contiguous float32 arena; it returns the logits (the log-softmax after them is numpy's,
- * the same code for this pass and its numpy twin). Every output is 0, plus its inputs' products
- * in ascending input order, each product and each sum rounded to float32, then plus its bias;
- * the ReLU is v < 0 ? 0 : v (a NaN stays NaN, as in np.maximum). No FMA contraction and no
- * reassociation (-ffp-contract=off, no -ffast-math; the loops vectorise across outputs only),
- * so every machine and both clones below give the numbers of the numpy twin
- * (NumpyMirror.fused_twin) bit for bit; they differ from OpenBLAS's (the default engine) in the
- * last bits. Compiled by coco_core.native. */
+ * from one contiguous float32 arena, then the log-softmax (with an exp and a log of its own,
+ * below). Every output of a layer is 0, plus its inputs' products in ascending input order,
+ * each product and each sum rounded to float32, then plus its bias; the ReLU is v < 0 ? 0 : v
+ * (a NaN stays NaN, as in np.maximum). No FMA contraction and no reassociation
+ * (-ffp-contract=off, no -ffast-math; the loops vectorise across outputs only), so every
+ * machine and both clones below give the numbers of the numpy twin (NumpyMirror.
+ * fused_log_probs with native=False) bit for bit; they differ from the default engine's
+ * (OpenBLAS's sums, numpy's exp and log) in the last bits. Compiled by coco_core.native. */
+#include <math.h>
 #include <stddef.h>
 #include <stdint.h>
 
@@ -123,6 +124,80 @@ static inline __attribute__((always_inline)) void head_layer(int n, const float 
     }
 }
 
+/* The log-softmax's exp and log from float32 multiplications, additions and one division, each
+ * rounded as written (the numpy twin, numpy_engine._ordered_log_softmax, does the same
+ * operations; a libm's or numpy's exp would each round in its own way). The constants are
+ * float32 values written exactly. exp: x = k ln2 + r, k = rint(x log2e), r by a two-part ln2,
+ * e^r by its Taylor polynomial to r^7 (Horner), times 2^k from its bits; for -87 < x <= 0,
+ * where the result is a normal float32. log: s = m 2^e with m in [sqrt(1/2), sqrt(2)), log m
+ * = 2 atanh((m - 1) / (m + 1)) by its series to the 11th power; for finite s >= 1. */
+static const float LOG2E = 0x1.715476p+0f, LN2_HI = 0x1.62e4p-1f, LN2_LO = 0x1.7f7d1cp-20f;
+static const float E2 = 0x1p-1f, E3 = 0x1.555556p-3f, E4 = 0x1.555556p-5f, E5 = 0x1.111112p-7f;
+static const float E6 = 0x1.6c16c2p-10f, E7 = 0x1.a01a02p-13f;
+static const float L3 = 0x1.555556p-1f, L5 = 0x1.99999ap-2f, L7 = 0x1.24924ap-2f, L9 = 0x1.c71c72p-3f;
+static const float L11 = 0x1.745d18p-3f, SQRT_HALF = 0x1.6a09e6p-1f, FLOOR = -87.0f;
+
+static inline float exp_ordered(float x) {
+    float kf = rintf(x * LOG2E);
+    float r = (x - kf * LN2_HI) - kf * LN2_LO;
+    float p = E7;
+    p = p * r + E6;
+    p = p * r + E5;
+    p = p * r + E4;
+    p = p * r + E3;
+    p = p * r + E2;
+    p = p * r + 1.0f;
+    p = p * r + 1.0f;
+    union {
+        uint32_t u;
+        float f;
+    } scale = {(uint32_t)((int)kf + 127) << 23};
+    return p * scale.f;
+}
+
+static inline float log_ordered(float s) {
+    int e;
+    float m = frexpf(s, &e);
+    if (m < SQRT_HALF) {
+        m = m + m;
+        e -= 1;
+    }
+    float f = (m - 1.0f) / (m + 1.0f), u = f * f;
+    float q = L11;
+    q = q * u + L9;
+    q = q * u + L7;
+    q = q * u + L5;
+    q = q * u + L3;
+    q = q * u + 2.0f;
+    float ef = (float)e;
+    return ef * LN2_HI + (ef * LN2_LO + f * q);
+}
+
+/* Each row's log-softmax in place: minus its max, then minus the log of the sum (column order)
+ * of exp over the shifted values above -87 (the others, below 2e-38 beside the max's 1, count
+ * 0); a row with a NaN or an infinity becomes all NaN (the online solver reports it). */
+static void log_softmax_rows(int n, int n_out, float *out) {
+    for (int r = 0; r < n; r++) {
+        float *o = out + (size_t)r * n_out, m = o[0];
+        int finite = 1;
+        for (int c = 0; c < n_out; c++) {
+            finite &= isfinite(o[c]) != 0;
+            m = o[c] > m ? o[c] : m;
+        }
+        if (!finite) {
+            for (int c = 0; c < n_out; c++) o[c] = NAN;
+            continue;
+        }
+        float s = 0.0f;
+        for (int c = 0; c < n_out; c++) {
+            o[c] -= m;
+            if (o[c] > FLOOR) s += exp_ordered(o[c]);
+        }
+        float ls = log_ordered(s);
+        for (int c = 0; c < n_out; c++) o[c] -= ls;
+    }
+}
+
 void coco_render_planes(const double *boxes, int n, const double *edges_x, int w, double scale_x,
                         const double *edges_y, int h, double scale_y, float *rows, float *cols,
                         float *total);
@@ -140,19 +215,19 @@ typedef struct {
 
 static int forward(int n, const Source *src, int p1, const float *extra, int n_extra, int n_conv,
                    const int *conv_out, int n_head, const int *dims, const float *arena, float *work,
-                   float *out);
+                   float *out, int logits);
 
 /* n obstacles; pixels (n, p1, 8) float32 (render_patches' layout), p1 = 4^(n_conv - 1) * the
  * last conv layer's patches; extra (n, n_extra) float32; arena: per conv layer W (K, C)
  * row-major then b (C), then per head layer W (dims[i], dims[i + 1]) blocked as head_layer
  * reads it, then b; work: n * (dims[0] + 2 * the widest hidden layer) floats; out (n,
- * dims[n_head]) float32 logits. Returns 0, or -1 on shapes this code does not take
- * (its buffers hold MAX_CH channels). */
+ * dims[n_head]) float32 log-probabilities (logits: the logits, no log-softmax). Returns 0, or -1
+ * on shapes this code does not take (its buffers hold MAX_CH channels). */
 int coco_net_forward(int n, const float *pixels, int p1, const float *extra, int n_extra, int n_conv,
                      const int *conv_out, int n_head, const int *dims, const float *arena, float *work,
-                     float *out) {
+                     float *out, int logits) {
     Source src = {pixels, 0, 0, 0, 0, 0, 0.0, 0.0, 0};
-    return forward(n, &src, p1, extra, n_extra, n_conv, conv_out, n_head, dims, arena, work, out);
+    return forward(n, &src, p1, extra, n_extra, n_conv, conv_out, n_head, dims, arena, work, out, logits);
 }
 
 /* coco_net_forward on the scene's boxes (n, 4), rendered on the way (render_patches' grid:
@@ -163,14 +238,15 @@ int coco_net_forward(int n, const float *pixels, int p1, const float *extra, int
 int coco_net_forward_scene(int n, const double *boxes, const double *edges_x, int w, double scale_x,
                            const double *edges_y, int h, double scale_y, const int32_t *order, int p1,
                            const float *extra, int n_extra, int n_conv, const int *conv_out, int n_head,
-                           const int *dims, const float *arena, float *work, float *out) {
+                           const int *dims, const float *arena, float *work, float *out, int logits) {
     Source src = {0, boxes, edges_x, edges_y, w, h, scale_x, scale_y, order};
-    return forward(n, &src, p1, extra, n_extra, n_conv, conv_out, n_head, dims, arena, work, out);
+    return forward(n, &src, p1, extra, n_extra, n_conv, conv_out, n_head, dims, arena, work, out, logits);
 }
 
 __attribute__((target_clones("avx2", "default"))) static int forward(
     int n, const Source *src, int p1, const float *extra, int n_extra, int n_conv,
-    const int *conv_out, int n_head, const int *dims, const float *arena, float *work, float *out) {
+    const int *conv_out, int n_head, const int *dims, const float *arena, float *work, float *out,
+    int logits) {
     if (n_conv < 1 || n_conv > MAX_CONV || n_head < 1) return -1;
     const float *conv_w[MAX_CONV], *conv_b[MAX_CONV];
     if (p1 < 1) return -1;
@@ -265,5 +341,6 @@ __attribute__((target_clones("avx2", "default"))) static int forward(
         head_layer(n, in, dims[i], w, b, dims[i + 1], !last, dst);
         in = dst;
     }
+    if (!logits) log_softmax_rows(n, dims[n_head], out);
     return 0;
 }
