@@ -862,8 +862,10 @@ def bench_engines(data_root: Path, model: Path, n: int, progress: bool = True) -
     no solve follows a solve of the same scene. Per engine and cache case, median and p99 of
     the wall time around ``OnlineSolver.solve``, of its thread CPU time and of the forward
     pass (``time_render + time_network``: inputs, net, screen and enumeration), the fused
-    rows with their ratios over the numpy rows of the same case; and how many answers'
-    status or cost differ between the engines (under the default time budget)."""
+    rows with their ratios over the numpy rows of the same case; the feasible answers, and how
+    many answers' status or cost differ between the engines (under the default time budget,
+    so a solve preempted past it differs too: ``make bench-engines`` compares the answers
+    without a budget as well)."""
     from coco_core.learn.checkpoint import load_predictor
     from coco_core.progress import progress as show
     from coco_core.systems.free_flyer.data import load_dataset
@@ -914,7 +916,8 @@ def bench_engines(data_root: Path, model: Path, n: int, progress: bool = True) -
                 row[f"{k}_median_ms"], row[f"{k}_p99_ms"] = float(np.median(ms)), float(np.percentile(ms, 99))
                 row[f"{k}_median_over_numpy"] = float(np.median(ms) / np.median(ref))
                 row[f"{k}_p99_over_numpy"] = float(np.percentile(ms, 99) / np.percentile(ref, 99))
-            row.update(status_differs=status, cost_differs=cost, machine=machine())
+            ok = sum(st in ("feasible", "optimal") for st, _ in answers[e, cache].values())
+            row.update(feasible=ok, status_differs=status, cost_differs=cost, machine=machine())
             rows.append(row)
     return pd.DataFrame(rows)
 

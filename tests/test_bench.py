@@ -99,4 +99,5 @@ def test_engines_alternate_and_no_cold_solve_follows_the_same_scene(monkeypatch)
     assert len([e for e in events if e[0] == "flush"]) == 2 * 7
     assert set(table["cache"]) == {"hot", "cold"} and (table["n"] == 7).all()
     assert (table["cost_differs"] == 1).all() and (table["status_differs"] == 0).all()
+    assert (table["feasible"] == 7).all()
     assert np.allclose(table.loc[table["engine"] == "numpy", "wall_median_over_numpy"], 1.0)
