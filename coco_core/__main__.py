@@ -23,17 +23,25 @@ lines hold its Parameters by name, output lines ``{"status", "cost", <every Vari
 name>, "time_s", "n_solves"}``, the cost being the problem's objective at the answer.
 
 Limits, per line (each breach is that line's error, never the batch's): at most
-:data:`MAX_LINE_CHARS` characters and :data:`MAX_BOXES` boxes; every value a JSON number
-(no strings, booleans or NaN) with ``|value| <= MAX_COORD``; and the scene must pass
+:data:`~coco_core.generic.lines.MAX_LINE_CHARS` characters and
+:data:`~coco_core.systems.free_flyer.lines.MAX_BOXES` boxes; every value a JSON number (no
+strings, booleans or NaN) with ``|value| <= MAX_COORD``; and the scene must pass
 :meth:`coco_core.systems.free_flyer.problem.Scene.check`
 (start and goal on the table and within the velocity bounds, boxes overlapping the table and
 within the big-M's reach).
+
+Which lines a system takes and what it answers is its line codec
+(:meth:`coco_core.systems.base.System.line_codec`: θ lines by default,
+:mod:`coco_core.generic.lines`; the free-flyer's scene lines,
+:mod:`coco_core.systems.free_flyer.lines`); this module reads, writes and stops the same way
+for every system.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import json
 import math
 import os
@@ -42,123 +50,8 @@ import sys
 import threading
 from pathlib import Path
 
-#: the paper-formulation CNN trained with coverage data (`make coverage`); Figures 2 and 3 use
-#: models/paper/coco.pt
-DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "paper-cover" / "coco.pt"
-
-#: longest input line accepted, in characters (1,000 boxes of full-precision floats fit)
-MAX_LINE_CHARS = 200_000
-#: most boxes in one scene
-MAX_BOXES = 1_000
-#: largest |value| of any coordinate or velocity, metres (m/s); the table is 3.66 m x 2.74 m
-MAX_COORD = 1e3
-#: longest integer literal accepted, in digits
-MAX_INT_DIGITS = 20
-
-
-class LineError(ValueError):
-    """A problem with one input line; its message is the line's error."""
-
-
-def _parse_int(text: str) -> float:
-    if len(text.lstrip("-")) > MAX_INT_DIGITS:
-        raise LineError(f"integer with {len(text)} digits; write numbers as ordinary decimals")
-    return float(text)
-
-
-def _reject_constant(name: str):
-    raise LineError(f"{name} is not a number; give finite values")
-
-
-def _number(value, where: str, bound: float = MAX_COORD) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise LineError(f"{where} must be a JSON number, got {json.dumps(value)[:40]}")
-    value = float(value)
-    if not math.isfinite(value) or abs(value) > bound:
-        unit = " (metres)" if bound == MAX_COORD else ""
-        raise LineError(f"{where} = {value} is outside the accepted range |value| <= {bound:g}{unit}")
-    return value
-
-
-def _vector(value, where: str, size: int, bound: float = MAX_COORD) -> list[float]:
-    if not isinstance(value, list) or len(value) != size:
-        got = f"a list of {len(value)}" if isinstance(value, list) else type(value).__name__
-        raise LineError(f"{where} must be a list of {size} numbers, got {got}")
-    return [_number(v, f"{where}[{i}]", bound) for i, v in enumerate(value)]
-
-
-def load_line(line: str, nesting_hint: str = "") -> dict:
-    """One input line as a JSON object (length, nesting, integer size and NaN/inf literals
-    checked); raises :class:`LineError` saying what to fix."""
-    if len(line) > MAX_LINE_CHARS:
-        raise LineError(f"line is longer than {MAX_LINE_CHARS} characters")
-    try:
-        data = json.loads(line, parse_int=_parse_int, parse_constant=_reject_constant)
-    except LineError:
-        raise
-    except RecursionError:
-        raise LineError("JSON nested too deeply" + nesting_hint) from None
-    except ValueError as exc:  # JSONDecodeError
-        raise LineError(f"not valid JSON: {exc}") from None
-    if not isinstance(data, dict):
-        raise LineError("each line must be a JSON object")
-    return data
-
-
-def parse_scene(line: str, config):
-    """The scene of one input line; raises :class:`LineError` (a ValueError) saying what to fix."""
-    from coco_core.systems.free_flyer.problem import Scene
-
-    data = load_line(line, "; a scene needs 3 levels (object, obstacles, box)")
-    unknown = set(data) - {"x0", "xg", "obstacles"}
-    if unknown:
-        raise LineError(f"unknown fields {sorted(unknown)}; allowed: x0, xg, obstacles")
-    for key in ("x0", "obstacles"):
-        if key not in data:
-            raise LineError(f"missing field {key!r}")
-    x0 = _vector(data["x0"], "x0", 4)
-    xg = _vector(data["xg"], "xg", 4) if "xg" in data else config.goal
-    boxes = data["obstacles"]
-    if not isinstance(boxes, list):
-        raise LineError(f"obstacles must be a list of boxes, got {type(boxes).__name__}")
-    if len(boxes) > MAX_BOXES:
-        raise LineError(f"{len(boxes)} boxes; at most {MAX_BOXES} per scene")
-    boxes = [_vector(b, f"obstacles[{j}]", 4) for j, b in enumerate(boxes)]
-    return Scene(x0, xg, boxes, config)
-
-
-def _error(n: int, reason: str) -> dict:
-    return {"status": "error", "error": f"line {n}: {reason}"}
-
-
-def solve_line(n: int, line: str, solver, config, warmed: set) -> dict:
-    """The output record of input line n; never raises (an unexpected failure is its error)."""
-    try:
-        if not line.strip():
-            raise LineError("empty line")
-        scene = parse_scene(line, config)
-    except (ValueError, TypeError) as exc:
-        return _error(n, str(exc))
-    except (MemoryError, RecursionError, OverflowError) as exc:
-        return _error(n, f"{type(exc).__name__}: {exc}")
-    try:
-        if scene.n_obstacles not in warmed:  # first-call costs stay out of time_s
-            solver.warm_up(scene)
-            warmed.add(scene.n_obstacles)
-        out = solver.solve(scene).to_json()
-    except Exception as exc:  # noqa: BLE001 - one line's failure is that line's error
-        return _error(n, f"{type(exc).__name__}: {exc}")
-    if out["status"] == "error":
-        out["error"] = f"line {n}: {out.get('error') or 'the solver failed'}"
-    return out
-
-
-def solve_lines(lines, solver, config):
-    """One output per input line, in order, yielded as each is solved (a blank line is an error
-    line too, so that output line n always answers input line n)."""
-    warmed: set = set()
-    for n, line in enumerate(lines, 1):
-        yield solve_line(n, line, solver, config, warmed)
+from coco_core.generic.lines import MAX_LINE_CHARS
+from coco_core.systems.base import LineCodec
 
 
 def read_lines(f):
@@ -291,152 +184,32 @@ def stream(args, solve, counted: str) -> int:
     return rc
 
 
-def run_solve(args) -> int:
-    from coco_core.learn.checkpoint import load_predictor
-    from coco_core.online.search import OnlineSettings
-    from coco_core.systems.free_flyer.system import online_solver
-
-    bad = path_error(args)
-    if bad:
-        return fail(bad)
-    if not args.model.exists():
-        return fail(f"model {args.model} not found: train one with `make train` or pass --model")
-    changes = {"extra_solves": args.extra_solves}
-    if args.max_solves is not None:
-        changes["max_solves"] = args.max_solves
-    if args.budget_ms is not None:
-        if not (math.isfinite(args.budget_ms) and args.budget_ms >= 0):
-            return fail(f"--budget-ms must be a finite number >= 0, got {args.budget_ms}")
-        changes["time_budget"] = args.budget_ms / 1e3
-    try:
-        settings = OnlineSettings(**changes)
-        predictor = load_predictor(args.model)
-        solver = online_solver(predictor, predictor.config, settings)
-    except (ValueError, OSError, RuntimeError) as exc:
-        return fail(str(exc))
-    # the output is opened (created or truncated) before any solve, so a bad path fails now
-    return stream(args, lambda lines: solve_lines(lines, solver, predictor.config), "scenes solved feasibly")
-
-
-# ---- any registered system other than the free-flyer (``--system NAME``)
-
 SYSTEM_MODELS = Path(__file__).resolve().parent.parent / "models"
-#: each system's default predictor under models/<system>/ (coco.npz where not listed)
-SYSTEM_DEFAULT_MODEL = {"cartpole": "coco_plus.npz", "grasping": "coco_randn.npz"}
+#: each registered system's default model, under models/ (<system>/coco.npz where not listed)
+SYSTEM_DEFAULT_MODEL = {
+    "free_flyer": "paper-cover/coco.pt",  # the paper-formulation CNN with coverage data (`make coverage`)
+    "cartpole": "cartpole/coco_plus.npz",
+    "grasping": "grasping/coco_randn.npz",
+}
 
 
 def default_model(system: str) -> Path:
-    return SYSTEM_MODELS / system / SYSTEM_DEFAULT_MODEL.get(system, "coco.npz")
+    return SYSTEM_MODELS / SYSTEM_DEFAULT_MODEL.get(system, f"{system}/coco.npz")
 
 
-def parse_theta(line: str, system):
-    """θ of one input line for a registered system: a JSON object of the system's parameters
-    (by name; a parameter the system defaults may be left out), each a list of numbers, and
-    the extra fields the system's :meth:`~coco_core.systems.base.System.check_theta` checks
-    itself (:meth:`~coco_core.systems.base.System.input_extras`)."""
-    data = load_line(line)
-    names = [p.name for p in system.params] + list(system.input_extras())
-    unknown = set(data) - set(names)
-    if unknown:
-        raise LineError(f"unknown fields {sorted(unknown)}; allowed: {', '.join(names)}")
-    import numpy as np
-
-    theta = {k: data[k] for k in system.input_extras() if k in data}
-    for p in system.params:
-        if p.name in data:
-            value = data[p.name]
-            flat = value if isinstance(value, list) else [value]
-            if any(isinstance(v, list) for v in flat):
-                raise LineError(f"{p.name} must be a flat list of {p.size} numbers")
-            bound = MAX_COORD if p.bound is None else p.bound
-            theta[p.name] = np.reshape(_vector(flat, p.name, p.size, bound), p.shape)
-    try:
-        return system.check_theta(theta)
-    except ValueError as exc:
-        raise LineError(str(exc)) from None
+#: the free-flyer's default model; Figures 2 and 3 use models/paper/coco.pt
+DEFAULT_MODEL = default_model("free_flyer")
 
 
-def system_record(system, answer, budget: float, theta=None, detail: bool = False) -> dict:
-    """The output line of one answer: status, the system's answer fields
-    (:meth:`~coco_core.systems.base.System.answer_fields`), time, solves; ``"late": true``
-    beside the status when a verified point came after the budget."""
-    point = answer.z is not None
-    late = point and answer.time_total > budget
-    rec = {"status": answer.status}
-    if point:
-        rec.update(system.answer_fields(theta, answer.z, answer.y, answer.cost, detail))
-    else:
-        rec["cost"] = None
-    rec.update({"time_s": answer.time_total, "n_solves": answer.n_solves})
-    if late:
-        rec["late"] = True
-    if answer.reason or late:
-        certified = " (certified optimal)" if answer.status == "optimal" else ""
-        rec["reason"] = answer.reason or f"verified answer{certified} after the {budget * 1e3:g} ms budget"
-    return rec
-
-
-def solve_system_line(n: int, line: str, solver, fallback, warmed: list, detail: bool = False) -> dict:
-    """The output record of input line n for a registered system; never raises."""
-    system = solver.system
-    try:
-        if not line.strip():
-            raise LineError("empty line")
-        theta = parse_theta(line, system)
-    except (ValueError, TypeError) as exc:
-        return _error(n, str(exc))
-    except (MemoryError, RecursionError, OverflowError) as exc:
-        return _error(n, f"{type(exc).__name__}: {exc}")
-    try:
-        if not warmed:
-            solver.warm_up(theta)
-            warmed.append(True)
-        a = solver.solve(theta)
-        if a.status != "feasible" and fallback is not None:
-            a = fallback(theta, a)
-        out = system_record(system, a, solver.settings.time_budget, theta, detail)
-    except Exception as exc:  # noqa: BLE001 - one line's failure is that line's error
-        return _error(n, f"{type(exc).__name__}: {exc}")
-    if out["status"] in ("error", "no_candidate", "time_limit"):
-        out["error"] = f"line {n}: {out.get('reason') or 'the solver failed'}"
-        out["status"] = "error" if out["status"] == "no_candidate" else out["status"]
-    return out
-
-
-def scip_fallback(system):
-    """After a failed CoCo attempt: SCIP on the same θ, its answer verified; says optimal
-    (certified, verified), infeasible (certified) or error."""
-    from coco_core.generic.dataset import GROUND_TRUTH
-    from coco_core.generic.micp import solve_micp
-    from coco_core.online.solver import OnlineResult
-
-    def run(theta, first):
-        import time as _time
-
-        t0 = _time.perf_counter()
-        r = solve_micp(system, theta, GROUND_TRUTH)
-        total = first.time_total + (_time.perf_counter() - t0)
-        why = f"CoCo: {first.reason}; then SCIP"
-        if r.status == "infeasible":
-            return OnlineResult(
-                "infeasible", time_total=total, n_solves=first.n_solves, reason=f"{why} proved it infeasible"
-            )
-        if r.z is not None and system.verify(theta, r.z, r.y).ok:
-            status = "optimal" if r.status == "optimal" else "feasible"
-            return OnlineResult(
-                status,
-                r.cost,
-                z=r.z,
-                y=r.y,
-                n_solves=first.n_solves,
-                time_total=total,
-                reason=f"{why} ({r.status})",
-            )
-        return OnlineResult(
-            "error", time_total=total, n_solves=first.n_solves, reason=f"{why} failed ({r.status})"
-        )
-
-    return run
+def line_codec(system) -> LineCodec:
+    """The :class:`~coco_core.systems.base.LineCodec` the system's
+    :meth:`~coco_core.systems.base.System.line_codec` names."""
+    spec = system.line_codec()
+    module, _, attr = spec.partition(":")
+    codec = getattr(importlib.import_module(module), attr, None)
+    if not isinstance(codec, LineCodec):
+        raise TypeError(f"{system.name}.line_codec() names {spec}, which is not a LineCodec")
+    return codec
 
 
 def is_user_system(spec: str) -> bool:
@@ -483,15 +256,14 @@ def user_coco(spec: str, model: Path | None):
     raise ValueError(f"--system {spec}: {name} is a {type(obj).__name__}, not a CoCo or a cvxpy Problem")
 
 
-def run_solve_system(args) -> int:
-    from coco_core.generic.predictors import load_ranker
-    from coco_core.online.solver import OnlineSolver, settings_for
+def run_solve(args) -> int:
+    """``solve``: the system (registered, or the user's file and its CoCo), its line codec, the
+    stream; every system takes this one path."""
     from coco_core.systems import get_system
 
     bad = path_error(args)
     if bad:
         return fail(bad)
-    model = args.model or (None if is_user_system(args.system) else default_model(args.system))
     changes = {}
     if args.max_solves is not None:
         changes["max_solves"] = args.max_solves
@@ -502,24 +274,16 @@ def run_solve_system(args) -> int:
     try:
         if is_user_system(args.system):
             coco = user_coco(args.system, args.model)
-            system = coco.system
+            codec = line_codec(coco.system)
             solver = coco.solver(changes.get("time_budget", 0.010), changes.get("max_solves"))
         else:
             system = get_system(args.system)
-            ranker = load_ranker(model)
-            solver = OnlineSolver(system, ranker, settings_for(ranker, system, **changes))
+            codec = line_codec(system)
+            solver = codec.solver(system, args.model or default_model(args.system), changes, args)
     except (ValueError, OSError, RuntimeError) as exc:
         return fail(str(exc))
-    fallback = scip_fallback(system) if args.fallback == "scip" else None
-    warmed: list = []
-
-    def solve(lines):
-        return (
-            solve_system_line(n, line, solver, fallback, warmed, args.forces)
-            for n, line in enumerate(lines, 1)
-        )
-
-    return stream(args, solve, "problems solved feasibly")
+    # the output is opened (created or truncated) before any solve, so a bad path fails now
+    return stream(args, codec.answers(solver, args), codec.counted)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -558,12 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument(
         "--extra-solves", type=int, default=0, help="after the first feasible, try more; keep the best"
     )
-    args = ap.parse_args(argv)
-    if args.system != "free_flyer":
-        return run_solve_system(args)
-    if args.model is None:
-        args.model = DEFAULT_MODEL
-    return run_solve(args)
+    return run_solve(ap.parse_args(argv))
 
 
 if __name__ == "__main__":

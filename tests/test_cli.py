@@ -4,8 +4,12 @@ import json
 
 import pytest
 
-from coco_core.__main__ import MAX_BOXES, MAX_LINE_CHARS, read_lines, solve_lines
+from coco_core.__main__ import read_lines
+from coco_core.generic.lines import MAX_LINE_CHARS
+from coco_core.systems.base import LineCodec
+from coco_core.systems.example import Example
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.lines import MAX_BOXES, solve_lines
 
 CFG = FreeFlyerConfig()
 GOOD = {"x0": [0.2, 0.2, 0.0, 0.0], "obstacles": [[1.0, 1.5, 1.0, 1.5]]}
@@ -208,3 +212,65 @@ def test_settings_types_are_consistent():
     for field, value in [("epochs", True), ("epochs", None), ("batch_size", 0), ("lr", "1e-3"), ("lr", None)]:
         with pytest.raises(ValueError, match=field):
             TrainSettings(**{field: value})
+
+
+# ---- the line codec is the system's (System.line_codec), one path for every system
+
+
+def _toy_solver(system, model, changes, args):
+    return {"system": system.name, "model": str(model), "changes": changes, "extra": args.extra_solves}
+
+
+def _toy_answers(solver, args):
+    def solve(lines):
+        for n, line in enumerate(lines, 1):
+            yield {"status": "feasible" if line == "ok" else "error", "n": n, "line": line, **solver}
+
+    return solve
+
+
+TOY_LINES = LineCodec(solver=_toy_solver, answers=_toy_answers, counted="toy lines answered")
+
+
+class _Toy(Example):
+    name = "toy_lines"
+
+    def line_codec(self) -> str:
+        return "tests.test_cli:TOY_LINES"
+
+
+class _Broken(Example):
+    name = "toy_broken"
+
+    def line_codec(self) -> str:
+        return "tests.test_cli:CFG"  # not a LineCodec
+
+
+def test_solve_reads_and_answers_with_the_codec_the_system_declares(monkeypatch, capsys):
+    import io
+
+    import coco_core.systems as systems
+    from coco_core.__main__ import SYSTEM_MODELS, line_codec, main
+    from coco_core.generic.lines import THETA_LINES
+    from coco_core.systems import get_system, register
+    from coco_core.systems.free_flyer.lines import SCENE_LINES
+
+    monkeypatch.setattr(systems, "_FACTORIES", dict(systems._FACTORIES))  # the toys leave with the test
+    assert line_codec(get_system("example")) is THETA_LINES  # the default
+    assert line_codec(get_system("free_flyer")) is SCENE_LINES
+    register("toy_lines", _Toy)
+    monkeypatch.setattr("sys.stdin", io.StringIO("ok\nnot a scene\n"))
+    argv = ["solve", "--system", "toy_lines", "--scenes", "-", "--out", "-", "--max-solves", "3"]
+    assert main([*argv, "--budget-ms", "5", "--extra-solves", "2"]) == 0
+    io_ = capsys.readouterr()
+    out = [json.loads(x) for x in io_.out.splitlines()]
+    model = str(SYSTEM_MODELS / "toy_lines" / "coco.npz")
+    common = {"system": "toy_lines", "model": model, "changes": {"max_solves": 3, "time_budget": 0.005}}
+    assert out == [
+        {"status": "feasible", "n": 1, "line": "ok", **common, "extra": 2},
+        {"status": "error", "n": 2, "line": "not a scene", **common, "extra": 2},
+    ]
+    assert io_.err == "1/2 toy lines answered -> stdout\n"
+    register("toy_broken", _Broken)
+    with pytest.raises(TypeError, match="not a LineCodec"):
+        main(["solve", "--system", "toy_broken", "--scenes", "-", "--out", "-"])

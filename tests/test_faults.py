@@ -9,11 +9,12 @@ import warnings
 import pytest
 import torch
 
-from coco_core.__main__ import DEFAULT_MODEL, solve_lines
+from coco_core.__main__ import DEFAULT_MODEL
 from coco_core.files import check_sha256, sha256_path
 from coco_core.learn.checkpoint import load_predictor, read_checkpoint
 from coco_core.online.search import OnlineSettings
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
+from coco_core.systems.free_flyer.lines import solve_lines
 from coco_core.systems.free_flyer.sampler import sample_scene
 from coco_core.systems.free_flyer.system import online_solver
 

@@ -172,7 +172,7 @@ def test_cli_lines_are_verified_and_errors_say_what_to_fix():
     forces with ``detail``), every answer verified; late is a flag beside the status."""
     import json
 
-    from coco_core.__main__ import solve_system_line
+    from coco_core.generic.lines import solve_system_line
 
     solver, sets, reach = _tiny_solver()
 

@@ -4,13 +4,13 @@ import json
 import numpy as np
 import pytest
 
-from coco_core.__main__ import solve_lines
 from coco_core.learn.protocols import AssignmentRanker, GroupRanker, Ranker, ranking_protocol
 from coco_core.online.candidates import best_first, compatible_first, screen_classes
 from coco_core.online.search import OnlineSettings
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.data import load_dataset
 from coco_core.systems.free_flyer.evaluate import ScipCapped, run_method, summarize
+from coco_core.systems.free_flyer.lines import solve_lines
 from coco_core.systems.free_flyer.strategies import StrategyDictionary, strategy_masks
 from coco_core.systems.free_flyer.system import online_solver
 from coco_core.systems.free_flyer.verify import verify

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from coco_core.systems.base import (
     Command,
     Groups,
+    LineCodec,
     Param,
     SocBlock,
     StandardForm,
@@ -26,6 +27,7 @@ from coco_core.systems.base import (
 __all__ = [
     "Command",
     "Groups",
+    "LineCodec",
     "Param",
     "SocBlock",
     "StandardForm",

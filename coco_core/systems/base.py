@@ -234,6 +234,26 @@ class Command:
             raise ValueError("a Command needs callable add_arguments and run and a non-empty about")
 
 
+@dataclass(frozen=True)
+class LineCodec:
+    """How ``python -m coco_core solve`` serves one system's lines (the system's
+    :meth:`System.line_codec`). ``solver(system, model, changes, args)``: the online solver,
+    from the model file (``--model`` or the system's default) with ``changes`` (the fields of
+    :class:`coco_core.online.search.OnlineSettings` that ``--max-solves`` and ``--budget-ms``
+    set) and the command's ``args``; a ValueError, OSError or RuntimeError says what to fix.
+    ``answers(solver, args)``: ``solve(lines)``, one output record per input line, in order
+    and as each is solved, never raising (a bad line's record is its error). ``counted``: what
+    the summary line counts."""
+
+    solver: Callable
+    answers: Callable
+    counted: str
+
+    def __post_init__(self) -> None:
+        if not (callable(self.solver) and callable(self.answers) and self.counted):
+            raise ValueError("a LineCodec needs callable solver and answers and a non-empty counted")
+
+
 class System(abc.ABC):
     """One parametric MICP. Subclasses set :attr:`name` and implement the abstract methods;
     ``form`` must be built once (in ``__init__``) and never change afterwards."""
@@ -407,6 +427,13 @@ class System(abc.ABC):
         (:mod:`coco_core.generic.evaluate`). Named rather than imported: a system's pipeline
         imports the system, so the system must not import it."""
         return None
+
+    def line_codec(self) -> str:
+        """How ``python -m coco_core solve`` reads and answers this system's lines, as
+        ``"module:ATTR"`` naming a :class:`LineCodec`; the default: θ lines, the parameters by
+        name (:data:`coco_core.generic.lines.THETA_LINES`). Named rather than imported, as
+        :meth:`command`: a codec builds the system's online solver, which imports the system."""
+        return "coco_core.generic.lines:THETA_LINES"
 
     # ---- helpers every system gets
     @property

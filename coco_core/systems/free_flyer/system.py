@@ -137,6 +137,10 @@ class FreeFlyer(System):
             "evaluate": "coco_core.systems.free_flyer.evaluate:EVALUATE",
         }[name]
 
+    def line_codec(self) -> str:
+        """Scene lines (any number of boxes) and the CNN checkpoint's solver."""
+        return "coco_core.systems.free_flyer.lines:SCENE_LINES"
+
     # ---- the online solver's hooks (coco_core.online.solver)
     def check_ranker(self, ranker) -> None:
         check_predictor_config(ranker, self.config)
