@@ -715,7 +715,8 @@ def test_scenarios_resume_and_give_both_controllers_the_same_draws(tmp_path):
     # CoCo episodes of one model are never resumed with another
     other = scen.ROOT / "models" / "path" / "coco.pt"
     assert scen.main(["--scenes", "3", *args, "--model", str(other)]) == 2
-    assert len((tmp_path / "closed_loop_scenarios" / "measurement_noise" / "coco.jsonl").read_text().splitlines()) == 2
+    coco_lines = (tmp_path / "closed_loop_scenarios" / "measurement_noise" / "coco.jsonl").read_text()
+    assert len(coco_lines.splitlines()) == 2
 
 
 def test_a_measured_velocity_a_little_beyond_its_bound_is_the_continuations_start():
