@@ -167,11 +167,13 @@ $(FIG2) &: $(MODEL_FILES) $(DATA_DONE) | $(STAMP)
 
 # ---- Figure 3: the 5-step cells and every other horizon (paper only), every network on its
 # cells. With the committed data and models, only what is missing or older than its inputs runs.
+# GEN_REPAIR=1 adds a further row per cell: the CNN with relax-and-branch repair (the other
+# rows are computed as without it)
 generalization: $(FIG3)
 $(FIG3) &: $(CELLS) $(HORIZON_DATA) $(HORIZON_MODELS) $(MODELS)/coco.metrics.json $(MODELS)/fixed.metrics.json | $(STAMP)
 	@echo "== generalization ($(PROFILE)): horizons 5 $(HORIZONS), every network on its cells"
 	$(PY) -m coco_core evaluate --system free_flyer --generalization $(GEN) --out $(RESULTS) \
-		--model-dirs $(MODELS) $(foreach s,$(HORIZONS),$(subst %,$(s),$(H_MODELS)))
+		--model-dirs $(MODELS) $(foreach s,$(HORIZONS),$(subst %,$(s),$(H_MODELS))) $(if $(GEN_REPAIR),--repair,)
 
 # One more horizon: training data sized by throughput (33,000 problems: 12 min at 7 steps,
 # 28 at 9, ~40 at 11 on 2 workers), a CoCo CNN capped at 15 minutes, its 6-12-obstacle cells.

@@ -166,11 +166,21 @@ def build_methods(
     return methods
 
 
+#: Figure 3's further row: the CNN with relax-and-branch repair (:mod:`.repair`)
+REPAIR_LABEL = "CoCo (CNN + repair)"
+
+
 def generalization(
-    gen_root: Path, model_paths: list[Path], settings: OnlineSettings, progress: bool = True
+    gen_root: Path,
+    model_paths: list[Path],
+    settings: OnlineSettings,
+    progress: bool = True,
+    repair=None,
 ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """The paper's Figure 3: each CoCo CNN on every test cell ``<gen_root>/steps<S>_obs<N>`` with
-    its horizon, and the fixed-size CoCo where its obstacle count applies.
+    its horizon, and the fixed-size CoCo where its obstacle count applies. ``repair``
+    (:class:`~.repair.RepairSettings`, None: none) adds a row per cell for the CNN with
+    relax-and-branch repair, after the others (their rows are computed as without it).
 
     Returns (one row per cell and method, per-problem records).
     """
@@ -189,27 +199,32 @@ def generalization(
             if not model.any_obstacle_count and model.n_obstacles != n_obs:
                 continue
             label = {"coco": "CoCo (CNN)", "fixed": "CoCo (fixed-size)"}.get(model.kind, model.kind)
-            solver = online_solver(model, test.config, settings)
-            df = run_method(f"{label} {cell.name}", solver, test, progress=progress)
-            df["steps"], df["obstacles"], df["method"] = steps, n_obs, label
-            frames.append(df)
-            summ = summarize(df, settings.time_budget).iloc[0]
-            ref = REFERENCE_GENERALIZATION.get(n_obs, {}).get(steps, np.nan)
-            rows.append(
-                {
-                    "steps": steps,
-                    "obstacles": n_obs,
-                    "method": label,
-                    "n": int(summ["n"]),
-                    "feasible_within_cap": summ["feasible_within_cap"],
-                    "optimal_share_of_feasible": summ["optimal_share_of_feasible"],
-                    "time_median_ms": summ["time_median_ms"],
-                    "time_p90_ms": summ["time_p90_ms"],
-                    "solves_mean": summ["solves_mean"],
-                    "reference_success": ref,
-                    "data": str(cell),
-                }
-            )
+            solvers = [(label, online_solver(model, test.config, settings))]
+            if repair is not None and model.kind == "coco":
+                from coco_core.systems.free_flyer.repair import repair_solver
+
+                solvers.append((REPAIR_LABEL, repair_solver(model, test.config, settings, repair)))
+            for name, solver in solvers:
+                df = run_method(f"{name} {cell.name}", solver, test, progress=progress)
+                df["steps"], df["obstacles"], df["method"] = steps, n_obs, name
+                frames.append(df)
+                summ = summarize(df, settings.time_budget).iloc[0]
+                ref = REFERENCE_GENERALIZATION.get(n_obs, {}).get(steps, np.nan)
+                rows.append(
+                    {
+                        "steps": steps,
+                        "obstacles": n_obs,
+                        "method": name,
+                        "n": int(summ["n"]),
+                        "feasible_within_cap": summ["feasible_within_cap"],
+                        "optimal_share_of_feasible": summ["optimal_share_of_feasible"],
+                        "time_median_ms": summ["time_median_ms"],
+                        "time_p90_ms": summ["time_p90_ms"],
+                        "solves_mean": summ["solves_mean"],
+                        "reference_success": ref,
+                        "data": str(cell),
+                    }
+                )
     if not rows:
         raise ValueError(f"no test cell under {gen_root} matched the models {model_paths}")
     return pd.DataFrame(rows), pd.concat(frames, ignore_index=True)
@@ -255,6 +270,11 @@ def add_arguments(ap) -> None:
         help="classes per obstacle the pairwise search may widen to (0: never)",
     )
     ap.add_argument(
+        "--repair",
+        action="store_true",
+        help="with --generalization: a further row per cell, the CNN with relax-and-branch repair",
+    )
+    ap.add_argument(
         "--threads", type=int, default=1, help="torch threads: one, as a controller would run (timed)"
     )
 
@@ -287,7 +307,12 @@ def run(system, args) -> int:
     if args.generalization is not None:
         dirs = args.model_dirs or [args.models or Path("models") / "paper"]
         paths = sorted(p for d in dirs for p in Path(d).glob("*.pt") if p.stem in ("coco", "fixed"))
-        table, per = generalization(args.generalization, paths, settings)
+        repair = None
+        if args.repair:
+            from coco_core.systems.free_flyer.repair import RepairSettings
+
+            repair = RepairSettings()
+        table, per = generalization(args.generalization, paths, settings, repair=repair)
         args.out.mkdir(parents=True, exist_ok=True)
         table.to_csv(args.out / f"{args.tag}_generalization.csv", index=False)
         per.to_parquet(args.out / f"{args.tag}_per_problem.parquet")
