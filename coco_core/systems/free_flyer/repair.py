@@ -91,7 +91,8 @@ class RepairSettings:
 class _Tree:
     """One problem's search state: the nodes, the incumbent and the counts."""
 
-    __slots__ = ("first", "best", "n_solves", "n_screened", "t_solves", "t_verify", "solver_s", "failures", "decided")
+    __slots__ = ("first", "best", "n_solves", "n_screened", "decided", "failures")
+    __slots__ += ("t_solves", "t_verify", "solver_s")
 
     def __init__(self) -> None:
         self.best = None  # (cost, Solution, y)
@@ -364,4 +365,3 @@ def repair_solver(
 ) -> RepairSolver:
     """The relax-and-branch online solver of the free-flyer for a per-obstacle predictor."""
     return RepairSolver(FreeFlyer(config), predictor, settings, repair)
-
