@@ -52,11 +52,13 @@ def test_confident_truth_is_one_solve(data):
         assert abs(r.cost - train.cost[i]) <= 1e-5 * max(1, train.cost[i])
 
 
-def test_an_unsure_obstacle_is_relaxed_and_branched_to_the_optimum(data):
+@pytest.mark.parametrize("round_hits", [True, False])
+def test_an_unsure_obstacle_is_relaxed_and_branched_to_the_optimum(data, round_hits):
     """Obstacle 0's truth is second and unsure: the root relaxes it, and the tree (run to its
-    proof) finds the optimum; every answer passes the verifier and none beats J*."""
+    proof) finds the optimum, with or without the rounded child; every answer passes the
+    verifier and none beats J*."""
     train, sd = data
-    proof = RepairSettings(extra_solves=None, max_solves=64)
+    proof = RepairSettings(extra_solves=None, max_solves=64, round_hits=round_hits)
     solver = repair_solver(Unsure(train, sd), train.config, OnlineSettings(time_budget=5.0), proof)
     costs = []
     for i in range(30):
@@ -106,7 +108,9 @@ def test_statuses_say_what_they_know(data):
         def group_log_probs(self, scene, timings=None):
             return np.zeros((scene.n_obstacles, 1))
 
-    solver = repair_solver(Held(), train.config, OnlineSettings(time_budget=1.0))
+    settings = OnlineSettings(time_budget=1.0)
+    solver = repair_solver(Held(), train.config, settings, RepairSettings(round_hits=False))
+    rounding = repair_solver(Held(), train.config, settings)  # it may repair without the dictionary
     statuses = set()
     for i in range(20):
         scene = train.scene(i)
@@ -119,6 +123,9 @@ def test_statuses_say_what_they_know(data):
         else:  # nothing to repair: the relaxed trajectory is the answer, and it is verified
             assert r.status == "feasible" and verify(train.config, scene, r.x, r.u) == []
         statuses.add(r.status)
+        r = rounding.solve(scene)
+        assert r.status in ("feasible", "no_candidate"), r.reason
+        assert r.status == "no_candidate" or verify(train.config, scene, r.x, r.u) == []
     assert "no_candidate" in statuses
     path = train.config.replace(collision="path", terminal="rest")
     x0 = np.array([0.997, 0.5, 0.0, 0.0])  # outside the box, inside its path-safe push-out
@@ -136,7 +143,14 @@ def test_the_harness_accepts_every_answer(data):
 
 
 def test_bad_settings_raise(data):
-    for kw in ({"branch_k": 0}, {"max_solves": 0}, {"confident": -0.5}, {"extra_solves": -1}, {"gap": -1.0}):
+    for kw in (
+        {"branch_k": 0},
+        {"max_solves": 0},
+        {"confident": -0.5},
+        {"extra_solves": -1},
+        {"gap": -1.0},
+        {"improve_budget": -1.0},
+    ):
         with pytest.raises(ValueError, match=next(iter(kw))):
             RepairSettings(**kw)
     train, sd = data

@@ -16,12 +16,15 @@ The search, per problem:
 - the root pins every obstacle whose best screened class has probability >= ``confident`` and
   relaxes the others (a second root relaxes all, tried when the first has no point);
 - a node's pinned solve gives a lower bound over its subtree. A point the independent verifier
-  accepts is an incumbent; a point that enters relaxed boxes branches on the box it enters
-  deepest: one child per class among that box's ``branch_k`` best screened classes;
+  accepts is an incumbent; a point that enters relaxed boxes gets children: first (``round_hits``)
+  every box it enters rounded, held at each knot on the face the trajectory is least inside of;
+  then, for the box it enters deepest, one child per class among its ``branch_k`` best
+  screened classes;
 - nodes are taken best bound first (ties: the deeper, then the likelier); the search stops when
   the incumbent is no worse than every open bound (optimal over the tree), after
   ``extra_solves`` solves past the first incumbent, at ``max_solves``, or when the next solve
-  would not fit the budget;
+  would not fit the budget (``improve_budget`` for the solves past the first incumbent); until
+  the first incumbent it dives (``dive``): the first child of the node just solved comes next;
 - with no point and budget left, the paper's candidate stream (:class:`OnlineSolver`'s own
   search) goes on for what is left of the budget.
 
@@ -64,7 +67,7 @@ class RepairSettings:
 
     confident: float = 0.9
     branch_k: int = 3
-    max_solves: int = 16
+    max_solves: int = 8
     extra_solves: int | None = 2
     fallback: bool = True
     #: a branched obstacle's classes stop once their probabilities add up to this (>= 1: all
@@ -73,6 +76,12 @@ class RepairSettings:
     #: until the first verified point, go on with the likeliest child of the node just solved
     #: (depth first) instead of the best bound
     dive: bool = True
+    #: seconds from the start within which solves past the first verified point may end (None:
+    #: the whole budget): what bounds the time of the answers that were found early
+    improve_budget: float | None = None
+    #: a node whose trajectory enters relaxed boxes first tries them all rounded: each held, at
+    #: every knot, on the face the trajectory is least inside of (knot collisions only)
+    round_hits: bool = True
     #: the search stops once no open bound is below the incumbent by more than this share of it
     gap: float = 1e-3
 
@@ -85,6 +94,11 @@ class RepairSettings:
         object.__setattr__(self, "fallback", checks.flag("fallback", self.fallback))
         object.__setattr__(self, "branch_mass", checks.number("branch_mass", self.branch_mass, 0.0))
         object.__setattr__(self, "dive", checks.flag("dive", self.dive))
+        object.__setattr__(self, "round_hits", checks.flag("round_hits", self.round_hits))
+        if self.improve_budget is not None:
+            object.__setattr__(
+                self, "improve_budget", checks.number("improve_budget", self.improve_budget, 0.0)
+            )
         object.__setattr__(self, "gap", checks.number("gap", self.gap, 0.0))
 
 
@@ -206,6 +220,7 @@ class RepairSolver(OnlineSolver):
     def _tree(self, problem, pinned, lp: np.ndarray, tree: _Tree, t0: float) -> bool:
         """The best-first relax-and-branch search; True when the budget stopped it."""
         r, budget = self.repair, self.settings.time_budget
+        improve = budget if r.improve_budget is None else min(budget, r.improve_budget)
         config, pins = self.system.config, self.ranker.dictionary.pins
         n_obs, n_steps = problem.n_obstacles, config.n_steps
         boxes = problem.boxes
@@ -213,6 +228,7 @@ class RepairSolver(OnlineSolver):
         root = children.root()
         free_root = (FREE,) * n_obs
         y = np.ones((n_obs, n_steps, 4), np.float64)
+        steps = np.arange(n_steps)
         knots = config.collision != "path"  # knot collisions: checked here before the verifier
         tie = itertools.count()
         heap = [(-np.inf, 0, 0.0, next(tie), root)]
@@ -242,11 +258,13 @@ class RepairSolver(OnlineSolver):
             now = clock() - t0
             if now > budget:
                 return True
-            if tree.best is not None and now + 2 * slowest > budget:
+            if tree.best is not None and now + 2 * slowest > improve:
                 break  # another solve must not push a held answer past the budget
             y[:] = 1.0
             for j, c in enumerate(node):
-                if c != FREE:
+                if type(c) is tuple:  # a rounding: one face held per knot
+                    y[j, steps, c] = 0.0
+                elif c != FREE:
                     y[j] = pins[c]
             ts = clock()
             sol = pinned.solve(y)
@@ -269,11 +287,16 @@ class RepairSolver(OnlineSolver):
                 continue
             if tree.best is not None and sol.cost >= tree.best[0]:
                 continue  # the subtree cannot do better
-            free = [j for j, c in enumerate(node) if c == FREE]
+            free = [j for j, c in enumerate(node) if type(c) is not tuple and c == FREE]
             hit: dict[int, float] = {}
+            rounded = {}
             if knots and free:  # how deep each knot gets inside each relaxed box
-                depth = face_distances(sol.x[1:, :2], boxes[free]).min(axis=-1).max(axis=0)
+                inside = face_distances(sol.x[1:, :2], boxes[free])  # (knot, box, face)
+                depth = inside.min(axis=-1).max(axis=0)
                 hit = {free[i]: float(depth[i]) for i in np.flatnonzero(depth > TOL)}
+                if r.round_hits and hit:  # per knot, the face the trajectory is least inside of
+                    nearest = inside.argmin(axis=-1)  # (knot, box)
+                    rounded = {free[i]: tuple(nearest[:, i].tolist()) for i in np.flatnonzero(depth > TOL)}
             if not hit:
                 found = verify(config, problem, sol.x, sol.u)
                 tree.t_verify += clock() - tm
@@ -294,8 +317,10 @@ class RepairSolver(OnlineSolver):
             else:
                 tree.t_verify += clock() - tm
             j = max(hit, key=hit.get)  # the box it enters deepest
-            for c, score in children.of(j):
-                kid = node[:j] + (c,) + node[j + 1 :]
+            kids = [(node[:j] + (c,) + node[j + 1 :], score) for c, score in children.of(j)]
+            if rounded:  # first: every box it enters held on its nearest face at each knot
+                kids.insert(0, (tuple(rounded.get(b, c) for b, c in enumerate(node)), 0.0))
+            for kid, score in kids:
                 if kid not in seen:
                     seen.add(kid)
                     item = (sol.cost, neg_depth - 1, -score, next(tie), kid)
