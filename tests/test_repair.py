@@ -156,3 +156,23 @@ def test_bad_settings_raise(data):
     train, sd = data
     with pytest.raises(TypeError, match="RepairSettings"):
         repair_solver(Unsure(train, sd), train.config, OnlineSettings(), repair={"branch_k": 2})
+
+
+def test_figure3_gets_a_further_row_and_keeps_the_others(tmp_path):
+    """``--repair`` adds one row per cell after the CNN's; the CNN's rows are what they are
+    without it (a budget no problem reaches, so the answers do not depend on the clock)."""
+    from pathlib import Path
+
+    from coco_core.systems.free_flyer.evaluate import REPAIR_LABEL, generalization
+
+    root = Path(__file__).resolve().parents[1]
+    (tmp_path / "steps5_obs8").symlink_to(root / "data" / "gen" / "steps5_obs8")
+    model = [root / "models" / "paper" / "coco.pt"]
+    settings = OnlineSettings(time_budget=10.0)
+    plain, _ = generalization(tmp_path, model, settings, progress=False, n=15)
+    both, per = generalization(tmp_path, model, settings, progress=False, repair=RepairSettings(), n=15)
+    assert list(both["method"]) == ["CoCo (CNN)", REPAIR_LABEL]
+    same = ["n", "feasible_within_cap", "optimal_share_of_feasible", "solves_mean"]
+    assert both.iloc[0][same].tolist() == plain.iloc[0][same].tolist()
+    assert both.iloc[1]["feasible_within_cap"] == 1.0 and len(per) == 30
+    assert both.iloc[1]["optimal_share_of_feasible"] >= both.iloc[0]["optimal_share_of_feasible"]

@@ -176,11 +176,13 @@ def generalization(
     settings: OnlineSettings,
     progress: bool = True,
     repair=None,
+    n: int | None = None,
 ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """The paper's Figure 3: each CoCo CNN on every test cell ``<gen_root>/steps<S>_obs<N>`` with
     its horizon, and the fixed-size CoCo where its obstacle count applies. ``repair``
     (:class:`~.repair.RepairSettings`, None: none) adds a row per cell for the CNN with
-    relax-and-branch repair, after the others (their rows are computed as without it).
+    relax-and-branch repair, after the others (their rows are computed as without it). ``n``:
+    the first n problems of each cell (None: all).
 
     Returns (one row per cell and method, per-problem records).
     """
@@ -205,7 +207,7 @@ def generalization(
 
                 solvers.append((REPAIR_LABEL, repair_solver(model, test.config, settings, repair)))
             for name, solver in solvers:
-                df = run_method(f"{name} {cell.name}", solver, test, progress=progress)
+                df = run_method(f"{name} {cell.name}", solver, test, n, progress=progress)
                 df["steps"], df["obstacles"], df["method"] = steps, n_obs, name
                 frames.append(df)
                 summ = summarize(df, settings.time_budget).iloc[0]
