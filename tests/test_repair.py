@@ -52,13 +52,13 @@ def test_confident_truth_is_one_solve(data):
         assert abs(r.cost - train.cost[i]) <= 1e-5 * max(1, train.cost[i])
 
 
-@pytest.mark.parametrize("round_hits", [True, False])
-def test_an_unsure_obstacle_is_relaxed_and_branched_to_the_optimum(data, round_hits):
+@pytest.mark.parametrize("round_hits, one_side", [(True, True), (True, False), (False, False)])
+def test_an_unsure_obstacle_is_relaxed_and_branched_to_the_optimum(data, round_hits, one_side):
     """Obstacle 0's truth is second and unsure: the root relaxes it, and the tree (run to its
     proof) finds the optimum, with or without the rounded child; every answer passes the
     verifier and none beats J*."""
     train, sd = data
-    proof = RepairSettings(extra_solves=None, max_solves=64, round_hits=round_hits)
+    proof = RepairSettings(extra_solves=None, max_solves=64, round_hits=round_hits, round_one_side=one_side)
     solver = repair_solver(Unsure(train, sd), train.config, OnlineSettings(time_budget=5.0), proof)
     costs = []
     for i in range(30):

@@ -12,21 +12,23 @@ and when its trajectory misses the box the answer holds for the whole problem.
 
 The search, per problem:
 
-- one forward pass; each obstacle's classes screened alone (:func:`screen_classes`);
-- the root pins every obstacle whose best screened class has probability >= ``confident`` and
-  relaxes the others (a second root relaxes all, tried when the first has no point);
+- one forward pass;
+- the root pins every obstacle whose best class has probability >= ``confident`` and passes
+  the screen alone, and relaxes the others (a second root relaxes all, tried when the first
+  has no point);
 - a node's pinned solve gives a lower bound over its subtree. A point the independent verifier
-  accepts is an incumbent; a point that enters relaxed boxes gets children: first (``round_hits``)
-  every box it enters rounded, held at each knot on the face the trajectory is least inside of;
-  then, for the box it enters deepest, one child per class among its ``branch_k`` best
-  screened classes;
-- nodes are taken best bound first (ties: the deeper, then the likelier); the search stops when
-  the incumbent is no worse than every open bound (optimal over the tree), after
-  ``extra_solves`` solves past the first incumbent, at ``max_solves``, or when the next solve
-  would not fit the budget (``improve_budget`` for the solves past the first incumbent); until
-  the first incumbent it dives (``dive``): the first child of the node just solved comes next;
+  accepts is an incumbent; a point that enters relaxed boxes gets children: first
+  (``round_hits``) every box it enters rounded, held at each knot on the face the trajectory is
+  least inside of (and, ``round_one_side``, on one face for all the knots inside it); then, for
+  the box it enters deepest, one child per class among its ``branch_k`` best classes that
+  pass the screen alone (screened when first branched on);
+- until the first incumbent the search dives (``dive``: the first child of the node just
+  solved comes next), then takes nodes best bound first (ties: the deeper, then the likelier).
+  It stops when the incumbent is within ``gap`` of every open bound (optimal over the tree),
+  after ``extra_solves`` solves past the first incumbent, at ``max_solves``, or when the next
+  solve would not fit the budget (``improve_budget`` for the solves past the first incumbent);
 - with no point and budget left, the paper's candidate stream (:class:`OnlineSolver`'s own
-  search) goes on for what is left of the budget.
+  search, on the same forward pass) goes on for what is left of the budget.
 
 The answer keeps the online solver's contract (:mod:`coco_core.online.solver`): every point
 returned passed the independent verifier, ``infeasible`` only when the screen proves it,
@@ -82,6 +84,9 @@ class RepairSettings:
     #: a node whose trajectory enters relaxed boxes first tries them all rounded: each held, at
     #: every knot, on the face the trajectory is least inside of (knot collisions only)
     round_hits: bool = True
+    #: after that rounding, a second: each entered box held on one face (the least entered, summed
+    #: over the knots inside it) at every knot inside it
+    round_one_side: bool = True
     #: the search stops once no open bound is below the incumbent by more than this share of it
     gap: float = 1e-3
 
@@ -94,6 +99,7 @@ class RepairSettings:
         object.__setattr__(self, "fallback", checks.flag("fallback", self.fallback))
         object.__setattr__(self, "branch_mass", checks.number("branch_mass", self.branch_mass, 0.0))
         object.__setattr__(self, "dive", checks.flag("dive", self.dive))
+        object.__setattr__(self, "round_one_side", checks.flag("round_one_side", self.round_one_side))
         object.__setattr__(self, "round_hits", checks.flag("round_hits", self.round_hits))
         if self.improve_budget is not None:
             object.__setattr__(
@@ -289,14 +295,22 @@ class RepairSolver(OnlineSolver):
                 continue  # the subtree cannot do better
             free = [j for j, c in enumerate(node) if type(c) is not tuple and c == FREE]
             hit: dict[int, float] = {}
-            rounded = {}
+            rounded, sided = {}, {}
             if knots and free:  # how deep each knot gets inside each relaxed box
                 inside = face_distances(sol.x[1:, :2], boxes[free])  # (knot, box, face)
                 depth = inside.min(axis=-1).max(axis=0)
                 hit = {free[i]: float(depth[i]) for i in np.flatnonzero(depth > TOL)}
                 if r.round_hits and hit:  # per knot, the face the trajectory is least inside of
                     nearest = inside.argmin(axis=-1)  # (knot, box)
-                    rounded = {free[i]: tuple(nearest[:, i].tolist()) for i in np.flatnonzero(depth > TOL)}
+                    entered = np.flatnonzero(depth > TOL)
+                    rounded = {free[i]: tuple(nearest[:, i].tolist()) for i in entered}
+                    if r.round_one_side:  # one face for all the knots inside the box
+                        inner = inside[:, entered, :].min(axis=-1) > TOL  # (knot, entered)
+                        side = (
+                            np.where(inner[..., None], inside[:, entered, :], 0.0).sum(axis=0).argmin(axis=-1)
+                        )
+                        one = np.where(inner, side[None, :], nearest[:, entered])
+                        sided = {free[i]: tuple(one[:, m].tolist()) for m, i in enumerate(entered)}
             if not hit:
                 found = verify(config, problem, sol.x, sol.u)
                 tree.t_verify += clock() - tm
@@ -318,8 +332,9 @@ class RepairSolver(OnlineSolver):
                 tree.t_verify += clock() - tm
             j = max(hit, key=hit.get)  # the box it enters deepest
             kids = [(node[:j] + (c,) + node[j + 1 :], score) for c, score in children.of(j)]
-            if rounded:  # first: every box it enters held on its nearest face at each knot
-                kids.insert(0, (tuple(rounded.get(b, c) for b, c in enumerate(node)), 0.0))
+            # first the roundings: every box it enters held on its nearest face at each knot,
+            # then on one face for all the knots inside it
+            kids[:0] = [(tuple(g.get(b, c) for b, c in enumerate(node)), 0.0) for g in (rounded, sided) if g]
             for kid, score in kids:
                 if kid not in seen:
                     seen.add(kid)
