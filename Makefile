@@ -61,7 +61,7 @@ HORIZON_MODELS := $(HORIZONS:%=$(H_MODELS)/coco.metrics.json)
 NB_STAMPS := $(NB_NAMES:%=build/stamps/$(PROFILE)/%.done)
 HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
-.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab tune-widening gurobi gurobi-tune fig2-gurobi \
+.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab bench-repair tune-widening gurobi gurobi-tune fig2-gurobi \
 	data audit \
 	train evaluate generalization horizon gen-cells notebooks walkthrough check-reproduction reproduce-from-scratch figures strategies ci-artifacts \
 	html check-html nbval test-unit test-notebooks test-html clean-env closed-loop closed-loop-scenarios profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping \
@@ -248,6 +248,12 @@ agree-online: env
 		--out build/online_answers.csv
 	$(PY) -m bench.free_flyer agree --n 1000 --against results/online_answers_e44fcbe.csv --counts \
 		--out build/online_answers_e44fcbe.csv
+# CoCo (CNN) against CoCo (CNN + repair) on the Figure-3 cells (5x8, 7x8, 7x12, 9x8, 9x12, 11x8,
+# 11x10, 11x12), 400 problems each, alternating per problem, 10 ms budget; CLOCK=cpu runs the
+# budget on thread CPU time (a shared machine's proxy for an idle one) -> build/bench_repair_<CLOCK>.csv
+CLOCK ?= wall
+bench-repair: env
+	$(PY) -m bench.free_flyer repair --n 400 --clock $(CLOCK) --out build/bench_repair_$(CLOCK).csv
 REF ?= main
 bench-ab: env
 	$(PY) -m bench.free_flyer ab --ref $(REF) --n 500 --out build/bench_ab.csv

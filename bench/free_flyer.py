@@ -1,6 +1,6 @@
 """Benchmarks behind the README's tables:
 ``python -m bench.free_flyer
-{micp,online-solve,profile,pinned,pinned-candidates,online,agree,ab,gurobi-tune}``.
+{micp,online-solve,profile,pinned,pinned-candidates,online,agree,ab,gurobi-tune,repair}``.
 
 Timings are wall-clock, one thread, on whatever machine runs them; each CSV row carries the
 machine description so tables from different machines are never mixed silently.
@@ -823,6 +823,87 @@ def bench_ab(data_root: Path, model: Path, n: int, ref: str, progress: bool = Tr
     return pd.DataFrame(rows)
 
 
+REPAIR_CELLS = ("5x8", "7x8", "7x12", "9x8", "9x12", "11x8", "11x10", "11x12")
+
+
+def bench_repair(
+    gen_root: Path, cells, n: int, clock: str = "wall", budget: float = 0.010, progress: bool = True
+) -> pd.DataFrame:
+    """CoCo (CNN) and CoCo (CNN + repair) on the first n problems of Figure-3 cells
+    (``<steps>x<obstacles>``: ``<gen_root>/steps<S>_obs<N>``, the model of that horizon), the
+    two alternating per problem, with the Figure-3 budget: feasible within it, optimal share of
+    those, median and p90 time. Every feasible answer is checked by the verifier (a rejected
+    one stops the run). ``clock="cpu"`` runs every budget and timing on this thread's CPU time
+    (``time.thread_time``), a proxy on a shared machine for what an idle one would see; the
+    compiled clash search then keeps its node cap but not its deadline."""
+    import coco_core.native as native_lib
+    from coco_core.learn.checkpoint import load_predictor
+    from coco_core.online.search import OnlineSettings
+    from coco_core.progress import progress as bar
+    from coco_core.systems.free_flyer.data import load_dataset
+    from coco_core.systems.free_flyer.evaluate import REPAIR_LABEL
+    from coco_core.systems.free_flyer.repair import RepairSettings, repair_solver
+    from coco_core.systems.free_flyer.system import online_solver
+    from coco_core.systems.free_flyer.verify import verify
+
+    if clock not in ("wall", "cpu"):
+        raise ValueError(f"clock must be 'wall' or 'cpu', got {clock!r}")
+    wall, search = time.perf_counter, native_lib.best_first_search
+    if clock == "cpu":
+        time.perf_counter = time.thread_time
+        native_lib.best_first_search = lambda s, b, u, m, d: search(s, b, u, m, float("inf"))
+    rows = []
+    try:
+        for cell in cells:
+            steps, n_obs = (int(v) for v in cell.split("x"))
+            test = load_dataset(Path(gen_root) / f"steps{steps}_obs{n_obs}", "test")
+            model_dir = "paper" if steps == FreeFlyerConfig().n_steps else f"steps{steps}"
+            model = load_predictor(Path("models") / model_dir / "coco.pt")
+            settings = OnlineSettings(time_budget=budget)
+            methods = {
+                "CoCo (CNN)": online_solver(model, test.config, settings),
+                REPAIR_LABEL: repair_solver(model, test.config, settings, RepairSettings()),
+            }
+            for m in methods.values():
+                m.warm_up(test.scene(0))
+            got: dict = {k: [] for k in methods}
+            for i in bar(range(min(n, len(test))), desc=cell, disable=not progress, mininterval=1.0):
+                scene = test.scene(i)
+                names = list(methods) if i % 2 == 0 else list(methods)[::-1]
+                for name in names:
+                    r = methods[name].solve(scene)
+                    if r.feasible and verify(test.config, scene, r.x, r.u):
+                        raise RuntimeError(
+                            f"{name}: {cell} problem {i} answered with a point the verifier rejects"
+                        )
+                    got[name].append(
+                        (r.feasible and r.time_total <= budget, r.cost, r.time_total, r.n_solves)
+                    )
+            for name, v in got.items():
+                ok = np.array([x[0] for x in v])
+                cost = np.array([x[1] for x in v])
+                ms = np.array([x[2] for x in v]) * 1e3
+                optimal = near_optimal(cost, test.cost[: len(v)])
+                rows.append(
+                    {
+                        "steps": steps,
+                        "obstacles": n_obs,
+                        "method": name,
+                        "n": len(v),
+                        "feasible_within_cap": ok.mean(),
+                        "optimal_share_of_feasible": optimal[ok].mean() if ok.any() else np.nan,
+                        "time_median_ms": float(np.median(ms)),
+                        "time_p90_ms": float(np.quantile(ms, 0.9)),
+                        "solves_mean": float(np.mean([x[3] for x in v])),
+                        "clock": clock,
+                        "machine": machine(),
+                    }
+                )
+    finally:
+        time.perf_counter, native_lib.best_first_search = wall, search
+    return pd.DataFrame(rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.free_flyer")
     ap.add_argument(
@@ -837,7 +918,12 @@ def main(argv: list[str] | None = None) -> int:
             "agree",
             "ab",
             "gurobi-tune",
+            "repair",
         ],
+    )
+    ap.add_argument("--cells", nargs="+", default=list(REPAIR_CELLS), help="repair: <steps>x<obstacles>")
+    ap.add_argument(
+        "--clock", choices=["wall", "cpu"], default="wall", help="repair: wall or thread CPU time"
     )
     ap.add_argument("--no-gurobi", action="store_true", help="online: leave the optional Gurobi row out")
     ap.add_argument("--model", type=Path, default=Path("models/paper/coco.pt"))
@@ -869,6 +955,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"gurobi-tune skipped: {why}")
             return 0
         df = gurobi.tune(args.data, args.n)
+    elif args.which == "repair":
+        df = bench_repair(Path("data/gen"), args.cells, args.n, args.clock)
     elif args.which == "ab":
         df = bench_ab(args.data, args.model, args.n, args.ref)
     elif args.which == "agree":
@@ -888,7 +976,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     df.to_csv(args.out, index=False)
     with pd.option_context("display.width", 200, "display.max_columns", 30):
-        ab = args.which == "ab"
+        ab = args.which in ("ab", "repair")
         print(df.drop(columns="machine").to_string() if ab else df.T.to_string())
     return 0
 

@@ -1,6 +1,9 @@
 """The benchmarks' measurement itself: what the cold-cache case flushes and when."""
 
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from bench import free_flyer as bench
 from coco_core.online.solver import OnlineResult
@@ -55,3 +58,18 @@ def test_profile_never_runs_a_cold_solve_right_after_the_same_scene(monkeypatch)
             before = [s for w, s in events[:k] if w == "solve"][-1]
             assert events[k + 1][0] == "solve" and events[k + 1][1] != before
     assert set(table["cache"]) == {"hot", "cold"} and (table["n"] == 7).all()
+
+
+def test_bench_repair_runs_both_rows_and_gives_the_clock_back():
+    import time
+
+    import coco_core.native as native_lib
+
+    bench_repair = bench.bench_repair
+    wall, search = time.perf_counter, native_lib.best_first_search
+    df = bench_repair(Path("data/gen"), ["5x8"], 4, clock="cpu", progress=False)
+    assert list(df["method"]) == ["CoCo (CNN)", "CoCo (CNN + repair)"] and (df["n"] == 4).all()
+    assert (df["clock"] == "cpu").all() and df["feasible_within_cap"].between(0, 1).all()
+    assert time.perf_counter is wall and native_lib.best_first_search is search
+    with pytest.raises(ValueError, match="clock"):
+        bench_repair(Path("data/gen"), ["5x8"], 1, clock="gpu", progress=False)
