@@ -58,7 +58,9 @@ def test_an_unsure_obstacle_is_relaxed_and_branched_to_the_optimum(data, round_h
     proof) finds the optimum, with or without the rounded child; every answer passes the
     verifier and none beats J*."""
     train, sd = data
-    proof = RepairSettings(extra_solves=None, max_solves=64, round_hits=round_hits, round_one_side=one_side)
+    proof = RepairSettings(
+        extra_solves=None, max_solves=64, improve_budget=None, round_hits=round_hits, round_one_side=one_side
+    )
     solver = repair_solver(Unsure(train, sd), train.config, OnlineSettings(time_budget=5.0), proof)
     costs = []
     for i in range(30):

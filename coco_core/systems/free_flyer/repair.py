@@ -80,7 +80,7 @@ class RepairSettings:
     dive: bool = True
     #: seconds from the start within which solves past the first verified point may end (None:
     #: the whole budget): what bounds the time of the answers that were found early
-    improve_budget: float | None = None
+    improve_budget: float | None = 0.005
     #: a node whose trajectory enters relaxed boxes first tries them all rounded: each held, at
     #: every knot, on the face the trajectory is least inside of (knot collisions only)
     round_hits: bool = True
