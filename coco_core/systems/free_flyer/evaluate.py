@@ -235,7 +235,9 @@ def generalization(
 def add_arguments(ap) -> None:
     """Figure 2's arguments (beside the shared ``--data``, default data/paper; ``--models``,
     default models/<data dir name>; ``--out``, default results), and Figure 3's."""
-    ap.add_argument("--n", type=int, default=None, help="test problems (default: all)")
+    ap.add_argument(
+        "--n", type=int, default=None, help="test problems (default: all; per cell with --generalization)"
+    )
     ap.add_argument("--start", type=int, default=0, help="skip this many test problems first")
     ap.add_argument("--tag", default=None, help="output name prefix (default: fig2, or fig3)")
     ap.add_argument("--max-solves", type=int, default=OnlineSettings.max_solves)
@@ -314,7 +316,7 @@ def run(system, args) -> int:
             from coco_core.systems.free_flyer.repair import RepairSettings
 
             repair = RepairSettings()
-        table, per = generalization(args.generalization, paths, settings, repair=repair)
+        table, per = generalization(args.generalization, paths, settings, repair=repair, n=args.n)
         args.out.mkdir(parents=True, exist_ok=True)
         table.to_csv(args.out / f"{args.tag}_generalization.csv", index=False)
         per.to_parquet(args.out / f"{args.tag}_per_problem.parquet")
