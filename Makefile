@@ -61,7 +61,7 @@ HORIZON_MODELS := $(HORIZONS:%=$(H_MODELS)/coco.metrics.json)
 NB_STAMPS := $(NB_NAMES:%=build/stamps/$(PROFILE)/%.done)
 HTML_PAGES := $(NB_NAMES:%=$(HTML)/%.html)
 
-.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab bench-engines tune-widening gurobi gurobi-tune fig2-gurobi \
+.PHONY: env lock test lint format checksums bench-micp bench-online-solve bench-pinned bench-pinned-candidates bench-online agree-online bench-ab bench-engines bench-repair tune-widening gurobi gurobi-tune fig2-gurobi \
 	data audit \
 	train evaluate generalization horizon gen-cells notebooks walkthrough check-reproduction reproduce-from-scratch figures strategies ci-artifacts \
 	html check-html nbval test-unit test-notebooks test-html clean-env closed-loop closed-loop-scenarios profile coverage cartpole cartpole-data cartpole-models cartpole-tune cartpole-tail grasping \
@@ -167,11 +167,13 @@ $(FIG2) &: $(MODEL_FILES) $(DATA_DONE) | $(STAMP)
 
 # ---- Figure 3: the 5-step cells and every other horizon (paper only), every network on its
 # cells. With the committed data and models, only what is missing or older than its inputs runs.
+# GEN_REPAIR=1 adds a further row per cell: the CNN with relax-and-branch repair (the other
+# rows are computed as without it)
 generalization: $(FIG3)
 $(FIG3) &: $(CELLS) $(HORIZON_DATA) $(HORIZON_MODELS) $(MODELS)/coco.metrics.json $(MODELS)/fixed.metrics.json | $(STAMP)
 	@echo "== generalization ($(PROFILE)): horizons 5 $(HORIZONS), every network on its cells"
 	$(PY) -m coco_core evaluate --system free_flyer --generalization $(GEN) --out $(RESULTS) \
-		--model-dirs $(MODELS) $(foreach s,$(HORIZONS),$(subst %,$(s),$(H_MODELS)))
+		--model-dirs $(MODELS) $(foreach s,$(HORIZONS),$(subst %,$(s),$(H_MODELS))) $(if $(GEN_REPAIR),--repair,)
 
 # One more horizon: training data sized by throughput (33,000 problems: 12 min at 7 steps,
 # 28 at 9, ~40 at 11 on 2 workers), a CoCo CNN capped at 15 minutes, its 6-12-obstacle cells.
@@ -246,6 +248,12 @@ agree-online: env
 		--out build/online_answers.csv
 	$(PY) -m bench.free_flyer agree --n 1000 --against results/online_answers_e44fcbe.csv --counts \
 		--out build/online_answers_e44fcbe.csv
+# CoCo (CNN) against CoCo (CNN + repair) on the Figure-3 cells (5x8, 7x8, 7x12, 9x8, 9x12, 11x8,
+# 11x10, 11x12), 400 problems each, alternating per problem, 10 ms budget; CLOCK=cpu runs the
+# budget on thread CPU time (a shared machine's proxy for an idle one) -> build/bench_repair_<CLOCK>.csv
+CLOCK ?= wall
+bench-repair: env
+	$(PY) -m bench.free_flyer repair --n 400 --clock $(CLOCK) --out build/bench_repair_$(CLOCK).csv
 REF ?= main
 bench-ab: env
 	$(PY) -m bench.free_flyer ab --ref $(REF) --n 500 --out build/bench_ab.csv

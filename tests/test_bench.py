@@ -1,6 +1,9 @@
 """The benchmarks' measurement itself: what the cold-cache case flushes and when."""
 
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from bench import free_flyer as bench
 from coco_core.online.solver import OnlineResult
@@ -101,3 +104,18 @@ def test_engines_alternate_and_no_cold_solve_follows_the_same_scene(monkeypatch)
     assert (table["cost_differs"] == 1).all() and (table["status_differs"] == 0).all()
     assert (table["feasible"] == 7).all()
     assert np.allclose(table.loc[table["engine"] == "numpy", "wall_median_over_numpy"], 1.0)
+
+
+def test_bench_repair_runs_both_rows_and_gives_the_clock_back():
+    import time
+
+    import coco_core.native as native_lib
+
+    bench_repair = bench.bench_repair
+    wall, search = time.perf_counter, native_lib.best_first_search
+    df = bench_repair(Path("data/gen"), ["5x8"], 4, clock="cpu", progress=False)
+    assert list(df["method"]) == ["CoCo (CNN)", "CoCo (CNN + repair)"] and (df["n"] == 4).all()
+    assert (df["clock"] == "cpu").all() and df["feasible_within_cap"].between(0, 1).all()
+    assert time.perf_counter is wall and native_lib.best_first_search is search
+    with pytest.raises(ValueError, match="clock"):
+        bench_repair(Path("data/gen"), ["5x8"], 1, clock="gpu", progress=False)
