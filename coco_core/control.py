@@ -534,16 +534,19 @@ class Controller:
         limit_threads()
 
     @classmethod
-    def load(cls, path: str | Path | None = None, **options) -> Controller:
-        """CoCo from a checkpoint (default: :data:`DEFAULT_MODEL`, the committed path-safe model)."""
+    def load(cls, path: str | Path | None = None, engine: str = "numpy", **options) -> Controller:
+        """CoCo from a checkpoint (default: :data:`DEFAULT_MODEL`, the committed path-safe model).
+        ``engine``: the CNN's forward pass, ``numpy`` (the default, the published numbers) or the
+        opt-in compiled ``fused`` one (its last bits differ)."""
         from coco_core.learn.checkpoint import load_predictor
+        from coco_core.systems.free_flyer.predictors import set_engine
 
         path = Path(path) if path is not None else DEFAULT_MODEL
         if not path.exists():
             raise FileNotFoundError(
                 f"model {path} not found: pass the path of a checkpoint (models/*/coco.pt)"
             )
-        predictor = load_predictor(path)
+        predictor = set_engine(load_predictor(path), engine)
         settings = {k: options.pop(k) for k in list(options) if k not in CONTROLLER_OPTIONS}
         planner = CocoPlanner(predictor, **settings)
         planner.source = path

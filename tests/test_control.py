@@ -361,6 +361,14 @@ def test_committed_path_model_drives_the_loop():
     _, out = run(ctl, ctl.config, scene.x0, 8)
     assert max(d for _, d in out) <= 1e-6
     assert sum(info["status"] == "planned" for info, _ in out) >= 6
+    # the opt-in fused forward pass drives the same loop; an unknown engine is refused
+    fused = Controller.load(budget=0.05, engine="fused")
+    assert fused.planner.predictor.engine == "fused" and ctl.planner.predictor.engine == "numpy"
+    fused.reset(obstacles=scene.boxes, goal=scene.xg)
+    _, out = run(fused, fused.config, scene.x0, 8)
+    assert max(d for _, d in out) <= 1e-6
+    with pytest.raises(ValueError, match="engine must be one of"):
+        Controller.load(engine="gpu")
 
 
 def _unused():
