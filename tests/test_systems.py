@@ -462,10 +462,45 @@ def test_free_flyer_on_the_interface_matches_its_own_scip():
         th = s.check_theta(s.sample(0, i))
         r, ref = solve_micp(s, th), free_flyer_scip(s.config, s.scene(th))
         assert r.status == ref.status == "optimal" and abs(r.cost - ref.cost) <= 1e-6 * (1 + ref.cost)
+        # one model (the structure's standard form, one builder): the same answer to the bit
+        assert r.cost == ref.cost and r.nodes == ref.nodes and np.array_equal(r.y, ref.y.ravel())
         assert s.verify(th, r.z, r.y).ok
         pinned.load(th)
         assert abs(pinned.solve(r.y).cost - ref.cost) <= 1e-5 * (1 + ref.cost)
     assert len(s.groups().index) == 2
+
+
+def test_scip_encodings_are_one_problem():
+    """The free-flyer's encoding (squared cones, the cost as one constraint on an epigraph) and
+    the default one (sqrt cones, one epigraph per square term) write the same problem: their
+    optima agree; an unknown encoding is refused."""
+    import dataclasses
+
+    from coco_core.generic.micp import objective, objective_form, solve_form
+    from coco_core.systems import ScipEncoding
+
+    with pytest.raises(ValueError, match="cones must be 'sqrt' or 'squared'"):
+        ScipEncoding(cones="cubed")
+    with pytest.raises(ValueError, match="quadratic must be 'auto' or 'constraint'"):
+        ScipEncoding(quadratic="epigraph")
+    with pytest.raises(TypeError, match="scip must be a ScipEncoding"):
+        StandardForm(n_z=1, n_y=0, scip="squared")
+    s = get_system("free_flyer", n_obstacles=2, n_steps=4)
+    ours = s.form
+    assert ours.scip == ScipEncoding("squared", "constraint") and s.form is ours
+    assert objective_form(ours.scip) == "one quadratic constraint; cones squared"
+    default = dataclasses.replace(ours, scip=ScipEncoding())
+    for i in range(3):
+        th = s.check_theta(s.sample(1, i))
+        v = s.vectors(th)
+
+        def point(z, y, v=v):
+            return dict(cost=objective(ours, v, z, y), z=z, y=y)
+
+        got = [solve_form(f, v, EXACT, point, 0.0) for f in (ours, default)]
+        assert got[0].status == got[1].status == "optimal", [g.status for g in got]
+        assert abs(got[0].cost - got[1].cost) <= 1e-6 * (1 + abs(got[0].cost))
+        assert s.verify(th, got[1].z, got[1].y).ok
 
 
 def test_value_ranked_constant_and_capped_regression(tmp_path):

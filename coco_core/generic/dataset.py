@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from coco_core.generic.micp import OBJECTIVE_FORM, solve_micp
+from coco_core.generic.micp import objective_form, solve_micp
 from coco_core.generic.pinned import Relaxation
 from coco_core.solvers import ScipSettings, Solution
 from coco_core.store import generate as store
@@ -118,7 +118,7 @@ class ThetaRows(RowCodec):
                 "name": "SCIP",
                 "settings": self.settings.to_dict(),
                 "prefilter": "convex relaxation (Clarabel)",
-                "objective": OBJECTIVE_FORM,
+                "objective": objective_form(self.system.form.scip),
             },
             "shard_size": self.shard_size,
         }

@@ -1,9 +1,12 @@
 """Ground truth for any system: its standard form handed to SCIP through PySCIPOpt.
 
-A diagonal P (the cart-pole's) is written as one epigraph per square term, any other P as
-one convex quadratic constraint (:data:`OBJECTIVE_FORM`). The model is rebuilt per θ from the
-same arrays the pinned problem reads (cached as Python row lists per form). One thread per
-solve, with the tuned :class:`~coco_core.solvers.ScipSettings` the free-flyer uses too.
+The one SCIP model builder: :func:`build_scip` writes a :class:`StandardForm` with the
+vectors of one problem, the cones and the quadratic cost as the form's
+:class:`~coco_core.systems.base.ScipEncoding` says (the generic systems' default: a diagonal
+P as one epigraph per square term, any other P as one convex quadratic constraint,
+:data:`OBJECTIVE_FORM`; cones as SCIP's sqrt expression). The model is rebuilt per problem
+from the same arrays the pinned problem reads (cached as Python row lists per form). One
+thread per solve, with the tuned :class:`~coco_core.solvers.ScipSettings`.
 """
 
 from __future__ import annotations
@@ -16,9 +19,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from coco_core.solvers import ScipSettings, Solution, solve_scip
-from coco_core.systems.base import StandardForm, System, Theta
+from coco_core.status import ERROR
+from coco_core.systems.base import ScipEncoding, StandardForm, System, Theta, Vectors
 
-#: how the quadratic objective reaches SCIP (recorded in every dataset manifest)
+#: how the default encoding's quadratic objective reaches SCIP (recorded in every dataset manifest)
 OBJECTIVE_FORM = "diagonal P: one epigraph per square term; otherwise one quadratic constraint"
 
 _ROWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -45,19 +49,25 @@ def _form_rows(f: StandardForm) -> dict:
     return _ROWS[f]
 
 
-def build_scip(system: System, theta: Theta, settings: ScipSettings = ScipSettings()):
-    """The SCIP model of one problem; returns (model, z variables, y variables, vectors)."""
+def objective_form(encoding: ScipEncoding) -> str:
+    """What a dataset manifest records of the encoding (:data:`OBJECTIVE_FORM` for the default)."""
+    text = OBJECTIVE_FORM if encoding.quadratic == "auto" else "one quadratic constraint"
+    return text if encoding.cones == "sqrt" else f"{text}; cones squared"
+
+
+def build_scip(form: StandardForm, v: Vectors, settings: ScipSettings = ScipSettings(), name: str = ""):
+    """The SCIP model of one problem (the form and its checked vectors); returns (model, z
+    variables, y variables). Variables z, y (and epigraphs) and constraints are added in the
+    form's order: equalities, inequalities, cones, then the objective's."""
     from pyscipopt import Model, quicksum, sqrt
 
-    f = system.form
-    v = system.vectors(theta).check(f)
-    R = _form_rows(f)
-    model = Model(system.name)
+    R, enc = _form_rows(form), form.scip
+    model = Model(name)
     settings.apply(model)
-    lb = [None if not math.isfinite(a) else a for a in f.lb.tolist()]
-    ub = [None if not math.isfinite(a) else a for a in f.ub.tolist()]
-    z = [model.addVar(f"z{i}", lb=lb[i], ub=ub[i]) for i in range(f.n_z)]
-    y = [model.addVar(f"y{i}", vtype="B") for i in range(f.n_y)]
+    lb = [None if not math.isfinite(a) else a for a in form.lb.tolist()]
+    ub = [None if not math.isfinite(a) else a for a in form.ub.tolist()]
+    z = [model.addVar(f"z{i}", lb=lb[i], ub=ub[i]) for i in range(form.n_z)]
+    y = [model.addVar(f"y{i}", vtype="B") for i in range(form.n_y)]
 
     def expr(zrow, yrow, const=0.0):
         terms = [c * z[i] for i, c in zrow] + [c * y[i] for i, c in (yrow or [])]
@@ -69,18 +79,27 @@ def build_scip(system: System, theta: Theta, settings: ScipSettings = ScipSettin
         model.addCons(expr(a, b) <= float(v.b_in[r]))
     for F, H, g in zip(R["socF"], R["socH"], v.soc_g):
         H = H or [[] for _ in F]
-        head = expr(F[0], H[0], float(g[0]))
         tail = [expr(F[i], H[i], float(g[i])) for i in range(1, len(F))]
+        if enc.cones == "squared":
+            if F[0] or H[0]:
+                head = expr(F[0], H[0], float(g[0]))
+                if tail:
+                    model.addCons(quicksum(e * e for e in tail) <= head * head)
+                model.addCons(head >= 0)
+            elif tail:  # a constant head: one convex quadratic
+                model.addCons(quicksum(e * e for e in tail) <= float(g[0]) ** 2)
+            continue
+        head = expr(F[0], H[0], float(g[0]))
         model.addCons(head >= 0)
         if tail:
             # ||tail|| <= head as SCIP's sqrt expression: the squared form ||tail||^2 <= head^2
             # left SCIP's answers measurably outside the cone (seen on the grasping MISOCP)
             model.addCons(sqrt(quicksum(e * e for e in tail)) <= head)
     lin = quicksum(float(v.q[i]) * z[i] for i in np.flatnonzero(v.q)) + quicksum(
-        float(f.r[i]) * y[i] for i in np.flatnonzero(f.r)
+        float(form.r[i]) * y[i] for i in np.flatnonzero(form.r)
     )
     P = R["P"]
-    if P.nnz and np.all(P.row == P.col):
+    if P.nnz and enc.quadratic == "auto" and np.all(P.row == P.col):
         # a diagonal P: one epigraph t_i >= p_i z_i^2 / 2 per term. SCIP outer-approximates each
         # square by its own tangents, a much tighter relaxation than tangents of the sum: on the
         # cart-pole it solves markedly faster, with the same optima.
@@ -100,7 +119,28 @@ def build_scip(system: System, theta: Theta, settings: ScipSettings = ScipSettin
     else:
         model.setObjective(lin, "minimize")
         model.addObjoffset(v.c)
-    return model, z, y, v
+    return model, z, y
+
+
+def solve_form(
+    form: StandardForm,
+    v: Vectors,
+    settings: ScipSettings,
+    point,
+    t0: float,
+    name: str = "",
+    deadline: float | None = None,
+) -> Solution:
+    """Build and solve one problem's model; ``point(z, y)`` gives the record's point fields.
+    ``t0``: when the call began; ``deadline`` (a ``time.perf_counter()`` value) caps the whole
+    call, model building included: SCIP gets whatever time is left once the model is built."""
+    try:
+        model, z, y = build_scip(form, v, settings, name)
+        if deadline is not None:
+            model.setParam("limits/time", max(min(settings.time_limit, deadline - time.perf_counter()), 1e-6))
+    except Exception as exc:  # noqa: BLE001 - a status, never raised mid-dataset
+        return Solution(ERROR, info={"error": repr(exc)})
+    return solve_scip(model, z, y, t0, point)
 
 
 def solve_micp(
@@ -109,15 +149,13 @@ def solve_micp(
     """Solve one problem to global optimality (within ``settings.gap``). ``deadline`` (a
     ``time.perf_counter()`` value) caps the whole call, model building included."""
     t0 = time.perf_counter()
+    f = system.form
     try:
-        model, z, y, v = build_scip(system, theta, settings)
-        if deadline is not None:
-            model.setParam("limits/time", max(min(settings.time_limit, deadline - time.perf_counter()), 1e-6))
+        v = system.vectors(theta).check(f)
     except Exception as exc:  # noqa: BLE001 - a status, never raised mid-dataset
-        return Solution("error", info={"error": repr(exc)})
-    return solve_scip(
-        model, z, y, t0, lambda zv, yv: dict(cost=objective(system.form, v, zv, yv), z=zv, y=yv)
-    )
+        return Solution(ERROR, info={"error": repr(exc)})
+    point = lambda zv, yv: dict(cost=objective(f, v, zv, yv), z=zv, y=yv)  # noqa: E731
+    return solve_form(f, v, settings, point, t0, system.name, deadline)
 
 
 def objective(form: StandardForm, v, z: np.ndarray, y: np.ndarray) -> float:

@@ -79,6 +79,29 @@ def _csr(name: str, m, shape: tuple[int, int]) -> sp.csr_matrix:
     return m
 
 
+@dataclass(frozen=True)
+class ScipEncoding:
+    """How :mod:`coco_core.generic.micp` writes a standard form's nonlinear parts for SCIP.
+
+    ``cones``: ``"sqrt"`` writes ``head >= 0`` and then ``||tail|| <= head`` as SCIP's sqrt
+    expression; ``"squared"`` writes ``||tail||^2 <= head^2`` and then ``head >= 0``, or
+    ``||tail||^2 <= g_0^2`` for a head without variables (a convex quadratic). ``quadratic``:
+    ``"auto"`` writes a diagonal P as one epigraph per square term and any other P as one
+    quadratic constraint on an epigraph variable; ``"constraint"`` always the latter. The
+    defaults are the generic systems'; a system whose datasets were labelled under another
+    encoding keeps it, since a different model can change which optimum SCIP returns.
+    """
+
+    cones: str = "sqrt"
+    quadratic: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.cones not in ("sqrt", "squared"):
+            raise ValueError(f"cones must be 'sqrt' or 'squared', got {self.cones!r}")
+        if self.quadratic not in ("auto", "constraint"):
+            raise ValueError(f"quadratic must be 'auto' or 'constraint', got {self.quadratic!r}")
+
+
 @dataclass(frozen=True, eq=False)
 class StandardForm:
     """The θ-independent matrices of the standard form (see the module docstring).
@@ -88,6 +111,7 @@ class StandardForm:
     (for reports of tight constraints). Validated on construction: shapes must agree and P
     must be symmetric positive semidefinite on its nonzero pattern (symmetry is checked;
     definiteness is the system's promise and SCIP's convexity check catches a breach).
+    ``scip``: how SCIP receives the cones and the quadratic cost (:class:`ScipEncoding`).
     """
 
     n_z: int
@@ -102,6 +126,7 @@ class StandardForm:
     socs: tuple[SocBlock, ...] = ()
     r: np.ndarray | None = None
     in_names: tuple[str, ...] | None = None
+    scip: ScipEncoding = ScipEncoding()
 
     def __post_init__(self) -> None:
         nz, ny = int(self.n_z), int(self.n_y)
@@ -146,6 +171,8 @@ class StandardForm:
         put("socs", tuple(socs))
         if self.in_names is not None and len(self.in_names) != n_in:
             raise ValueError(f"in_names has {len(self.in_names)} labels for {n_in} inequality rows")
+        if not isinstance(self.scip, ScipEncoding):
+            raise TypeError(f"scip must be a ScipEncoding, got {type(self.scip).__name__}")
 
     @property
     def n_eq(self) -> int:

@@ -1,7 +1,8 @@
 """The free-flyer MICP as data: a validated scene and the formulation derived from it.
 
-:class:`Formulation` is the single source of truth for the constraints. The SCIP model
-(:mod:`.micp`), the pinned Clarabel problem (:mod:`.pinned`) and the cvxpy
+:class:`Formulation` is the single source of truth for the constraints. The SCIP model (its
+:meth:`Formulation.standard_form` and :meth:`Formulation.vectors` through
+:mod:`coco_core.generic.micp`), the pinned Clarabel problem (:mod:`.pinned`) and the cvxpy
 view (:func:`Formulation.to_cvxpy`) all read its arrays; none of them types a constraint again.
 The verifier (:mod:`.verify`) deliberately does not use it.
 
@@ -22,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from coco_core.systems.base import ScipEncoding, SocBlock, StandardForm, Vectors
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 
 N_FACES = 4
@@ -31,6 +33,10 @@ FACE_SIGN = np.array([1.0, -1.0, 1.0, -1.0])
 #: Path-safe problem: the start may lie this far (m) inside a pushed-out face of the first
 #: segment (a plan's own next knot, reached up to the convex solver's accuracy).
 START_TOL = 1e-6
+#: How SCIP receives the free-flyer's cones and cost: squared cones, and the quadratic cost as
+#: one constraint on an epigraph. Every committed dataset was labelled under this model; another
+#: encoding of the same problem can change which of several optima SCIP returns.
+SCIP_ENCODING = ScipEncoding(cones="squared", quadratic="constraint")
 
 
 def inside_boxes(boxes: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -190,6 +196,7 @@ class Structure:
         self.config = config
         self.n_obstacles = n_obstacles
         self.layout = lay = Layout(config)
+        self._form: StandardForm | None = None
         n, nz = config.n_steps, lay.n_z
         A, B = dynamics(config)
 
@@ -261,6 +268,40 @@ class Structure:
     def n_binaries(self) -> int:
         return self.n_bin
 
+    def standard_form(self, m_rows: np.ndarray | None = None) -> StandardForm:
+        """The standard form over z and y: equalities, the face rows ``G z - m y <= h`` and
+        then the cardinality rows ``C y <= c_max`` as inequalities, the cones, P. The big-M
+        multiplies a variable, so it belongs to the form: a numeric ``big_m`` gives one form per
+        structure (cached), the ``"tight"`` one a form per scene (``m_rows``: its M per face row)."""
+        numeric = self.config.big_m != "tight"
+        if m_rows is None:
+            if not numeric:
+                raise ValueError(
+                    "the free-flyer's standard form needs a numeric big_m ('tight' depends on the boxes)"
+                )
+            if self._form is None:
+                self._form = self._standard_form(np.full(len(self.row_bin), float(self.config.big_m)))
+            return self._form
+        return self._standard_form(m_rows)
+
+    def _standard_form(self, m_rows: np.ndarray) -> StandardForm:
+        n_rows, nz = len(self.row_bin), self.layout.n_z
+        B_face = sp.csr_matrix(
+            (-np.asarray(m_rows, float), (np.arange(n_rows), self.row_bin)), shape=(n_rows, self.n_bin)
+        )
+        return StandardForm(
+            n_z=nz,
+            n_y=self.n_bin,
+            P=self.P,
+            A_eq=self.A_eq,
+            A_in=sp.vstack([self.G, sp.csr_matrix((self.C.shape[0], nz))]),
+            B_in=sp.vstack([B_face, self.C]),
+            lb=self.lb,
+            ub=self.ub,
+            socs=tuple(SocBlock(F=c.F) for c in self.socs),
+            scip=SCIP_ENCODING,
+        )
+
     def face_rhs(self, h: np.ndarray, m: np.ndarray, y) -> np.ndarray:
         """Right-hand side of every face row for binaries y (numbers, or a cvxpy expression)."""
         if isinstance(y, np.ndarray):
@@ -321,6 +362,17 @@ class Formulation:
         self.h, self.m = self.h_bin[s.row_bin], self.m_bin[s.row_bin]
         if config.collision == "path":  # the start is given: allow it START_TOL inside
             self.h = self.h + np.where(s.row_knot == 0, START_TOL, 0.0)
+
+    def standard_form(self) -> StandardForm:
+        """The structure's standard form (its own per scene for the ``"tight"`` big-M)."""
+        s = self.structure
+        return s.standard_form(None if self.config.big_m != "tight" else self.m)
+
+    def vectors(self) -> Vectors:
+        """The scene's vectors of :meth:`standard_form`: x0, the faces' h then c_max, the cost."""
+        s = self.structure
+        b_in = np.r_[self.h, np.full(s.C.shape[0], s.c_max)]
+        return Vectors(q=self.q, b_eq=self.b_eq, b_in=b_in, soc_g=tuple(self.soc_g), c=self.c0)
 
     def cost(self, z: np.ndarray) -> float:
         """Objective value at z (for the norm cost, at the epigraphs' values)."""

@@ -3,8 +3,10 @@
 It reads :class:`~.problem.Structure`/:class:`~.problem.Formulation` (the single source of the
 free-flyer's constraints), samples with :func:`~.sampler.sample_scene` and verifies with
 :func:`~.verify.verify`. θ = (x0, xg, boxes) for a fixed number of boxes; the per-obstacle
-decomposition is its :meth:`groups`. The standard form needs θ-free matrices, so the
-``"tight"`` big-M (which depends on the boxes) is refused when the form is first built.
+decomposition is its :meth:`groups`. Its standard form is the structure's
+(:meth:`~.problem.Structure.standard_form`, the one SCIP model the free-flyer's datasets were
+labelled under); the form needs θ-free matrices, so the ``"tight"`` big-M (which depends on the
+boxes) is refused when the form is first asked for.
 
 Online (:func:`online_solver`, the one online solver) its hooks give: scenes with any number
 of boxes, one :class:`~.pinned.PinnedProblem` per box count, the position screen as the group
@@ -19,12 +21,11 @@ import time
 from functools import cached_property
 
 import numpy as np
-import scipy.sparse as sp
 
 from coco_core.online.search import OnlineSettings
 from coco_core.online.solver import OnlineSolver
 from coco_core.status import INFEASIBLE, OPTIMAL
-from coco_core.systems.base import Groups, Param, SocBlock, StandardForm, System, Theta, Vectors, Verdict
+from coco_core.systems.base import Groups, Param, StandardForm, System, Theta, Vectors, Verdict
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.pinned import PinnedProblem
 from coco_core.systems.free_flyer.problem import Formulation, Scene, Structure
@@ -49,49 +50,19 @@ class FreeFlyer(System):
     def structure(self) -> Structure:
         return Structure(self.config, self.config.n_obstacles)
 
-    @cached_property
-    def _c_rows(self) -> np.ndarray:
-        return np.full(self.structure.C.shape[0], self.structure.c_max)
-
-    @cached_property
-    def _form(self) -> StandardForm:
-        config, s = self.config, self.structure
-        if config.big_m == "tight":
-            raise ValueError(
-                "the free-flyer's standard form needs a numeric big_m ('tight' depends on the boxes)"
-            )
-        n_rows = len(s.row_bin)
-        m = float(config.big_m)
-        B_face = sp.csr_matrix((np.full(n_rows, -m), (np.arange(n_rows), s.row_bin)), shape=(n_rows, s.n_bin))
-        A_in = sp.vstack([s.G, sp.csr_matrix((s.C.shape[0], s.layout.n_z))])
-        B_in = sp.vstack([B_face, s.C])
-        socs = tuple(SocBlock(F=c.F) for c in s.socs)
-        return StandardForm(
-            n_z=s.layout.n_z,
-            n_y=s.n_bin,
-            P=s.P,
-            A_eq=s.A_eq,
-            A_in=A_in,
-            B_in=B_in,
-            lb=s.lb,
-            ub=s.ub,
-            socs=socs,
-        )
-
     @property
     def params(self) -> tuple[Param, ...]:
         return self._params
 
     @property
     def form(self) -> StandardForm:
-        return self._form
+        return self.structure.standard_form()
 
     def scene(self, theta: Theta) -> Scene:
         return Scene(theta["x0"], theta["xg"], theta["boxes"], self.config)
 
     def vectors(self, theta: Theta) -> Vectors:
-        f = Formulation(self.config, self.scene(theta), self.structure)
-        return Vectors(q=f.q, b_eq=f.b_eq, b_in=np.r_[f.h, self._c_rows], soc_g=tuple(f.soc_g), c=f.c0)
+        return Formulation(self.config, self.scene(theta), self.structure).vectors()
 
     def sample(self, seed: int, index: int) -> Theta:
         sc = sample_scene(index, seed, self.config, self.sampler)
