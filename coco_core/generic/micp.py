@@ -26,6 +26,9 @@ from coco_core.systems.base import ScipEncoding, StandardForm, System, Theta, Ve
 OBJECTIVE_FORM = "diagonal P: one epigraph per square term; otherwise one quadratic constraint"
 
 _ROWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+#: the same per matrix object, so that a form built per problem (the free-flyer's with its
+#: "tight" big-M) reuses the rows of the θ-free matrices it shares; dropped with the matrix
+_MATRIX: dict[tuple[str, int], object] = {}
 
 
 def _rows(m: sp.csr_matrix) -> list[list[tuple[int, float]]]:
@@ -35,16 +38,25 @@ def _rows(m: sp.csr_matrix) -> list[list[tuple[int, float]]]:
     ]
 
 
+def _per_matrix(kind: str, m, make):
+    key = (kind, id(m))
+    if key not in _MATRIX:
+        _MATRIX[key] = make(m)
+        weakref.finalize(m, _MATRIX.pop, key, None)
+    return _MATRIX[key]
+
+
 def _form_rows(f: StandardForm) -> dict:
     if f not in _ROWS:
+        rows = lambda m: _per_matrix("rows", m, _rows)  # noqa: E731
         _ROWS[f] = {
-            "Aeq": _rows(f.A_eq),
-            "Beq": _rows(f.B_eq),
-            "Ain": _rows(f.A_in),
-            "Bin": _rows(f.B_in),
-            "socF": [_rows(c.F) for c in f.socs],
-            "socH": [None if c.H is None else _rows(c.H) for c in f.socs],
-            "P": sp.triu(f.P).tocoo(),
+            "Aeq": rows(f.A_eq),
+            "Beq": rows(f.B_eq),
+            "Ain": rows(f.A_in),
+            "Bin": rows(f.B_in),
+            "socF": [rows(c.F) for c in f.socs],
+            "socH": [None if c.H is None else rows(c.H) for c in f.socs],
+            "P": _per_matrix("triu", f.P, lambda P: sp.triu(P).tocoo()),
         }
     return _ROWS[f]
 

@@ -71,7 +71,10 @@ class SocBlock:
 
 
 def _csr(name: str, m, shape: tuple[int, int]) -> sp.csr_matrix:
-    m = sp.csr_matrix((shape[0], shape[1])) if m is None else sp.csr_matrix(m, dtype=float)
+    if m is None:
+        m = sp.csr_matrix((shape[0], shape[1]))
+    elif not (type(m) is sp.csr_matrix and m.dtype == np.float64):  # one already so is kept as given
+        m = sp.csr_matrix(m, dtype=float)
     if m.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {m.shape}")
     if m.nnz and not np.all(np.isfinite(m.data)):

@@ -12,7 +12,8 @@ from __future__ import annotations
 import time
 
 from coco_core.generic.micp import solve_form
-from coco_core.solvers import ScipSettings, Solution, set_limits  # noqa: F401 - re-exported
+from coco_core.solvers import ScipSettings, Solution
+from coco_core.status import ERROR
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.problem import N_FACES, Formulation, Scene, Structure
 
@@ -40,5 +41,5 @@ def solve_micp(
     try:
         std, v = form.standard_form(), form.vectors()
     except Exception as exc:  # noqa: BLE001 - reported as a status, never raised mid-dataset
-        return Solution("error", info={"error": repr(exc)})
+        return Solution(ERROR, info={"error": repr(exc)})
     return solve_form(std, v, settings, point, t0, "free_flyer", deadline)

@@ -197,6 +197,7 @@ class Structure:
         self.n_obstacles = n_obstacles
         self.layout = lay = Layout(config)
         self._form: StandardForm | None = None
+        self._fixed: dict | None = None
         n, nz = config.n_steps, lay.n_z
         A, B = dynamics(config)
 
@@ -272,10 +273,10 @@ class Structure:
         """The standard form over z and y: equalities, the face rows ``G z - m y <= h`` and
         then the cardinality rows ``C y <= c_max`` as inequalities, the cones, P. The big-M
         multiplies a variable, so it belongs to the form: a numeric ``big_m`` gives one form per
-        structure (cached), the ``"tight"`` one a form per scene (``m_rows``: its M per face row)."""
-        numeric = self.config.big_m != "tight"
+        structure (cached), the ``"tight"`` one a form per scene (``m_rows``: its M per face
+        row) that shares the other matrices."""
         if m_rows is None:
-            if not numeric:
+            if self.config.big_m == "tight":
                 raise ValueError(
                     "the free-flyer's standard form needs a numeric big_m ('tight' depends on the boxes)"
                 )
@@ -285,22 +286,26 @@ class Structure:
         return self._standard_form(m_rows)
 
     def _standard_form(self, m_rows: np.ndarray) -> StandardForm:
-        n_rows, nz = len(self.row_bin), self.layout.n_z
-        B_face = sp.csr_matrix(
-            (-np.asarray(m_rows, float), (np.arange(n_rows), self.row_bin)), shape=(n_rows, self.n_bin)
+        nz, n_rows, C = self.layout.n_z, len(self.row_bin), self.C
+        if self._fixed is None:  # the matrices every scene shares, in the form's format
+            self._fixed = dict(
+                P=sp.csr_matrix(self.P),
+                A_eq=sp.csr_matrix(self.A_eq),
+                A_in=sp.vstack([self.G, sp.csr_matrix((C.shape[0], nz))], format="csr"),
+                lb=self.lb,
+                ub=self.ub,
+                socs=tuple(SocBlock(F=sp.csr_matrix(c.F)) for c in self.socs),
+            )
+        # B_in: -m at (face row r, its binary), then the cardinality rows C
+        B_in = sp.csr_matrix(
+            (
+                np.r_[-np.asarray(m_rows, float), C.data],
+                np.r_[self.row_bin, C.indices],
+                np.r_[np.arange(n_rows), n_rows + C.indptr],
+            ),
+            shape=(n_rows + C.shape[0], self.n_bin),
         )
-        return StandardForm(
-            n_z=nz,
-            n_y=self.n_bin,
-            P=self.P,
-            A_eq=self.A_eq,
-            A_in=sp.vstack([self.G, sp.csr_matrix((self.C.shape[0], nz))]),
-            B_in=sp.vstack([B_face, self.C]),
-            lb=self.lb,
-            ub=self.ub,
-            socs=tuple(SocBlock(F=c.F) for c in self.socs),
-            scip=SCIP_ENCODING,
-        )
+        return StandardForm(n_z=nz, n_y=self.n_bin, B_in=B_in, scip=SCIP_ENCODING, **self._fixed)
 
     def face_rhs(self, h: np.ndarray, m: np.ndarray, y) -> np.ndarray:
         """Right-hand side of every face row for binaries y (numbers, or a cvxpy expression)."""
