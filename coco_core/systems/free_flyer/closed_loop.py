@@ -66,8 +66,12 @@ def controller_specs(path_config: FreeFlyerConfig) -> dict:
             "CoCo, path-safe model (shifted strategy after the network's first)",
             coco("path/coco.pt"),
         ),
+        "coco_path_goal": (
+            "CoCo, path-safe, goal-aware, random goals + coverage data + 2 DAgger rounds (the default)",
+            coco("path-goal/r2/coco.pt"),
+        ),
         "coco_path_cover": (
-            "CoCo, path-safe, coverage data + 2 DAgger rounds (the default)",
+            "CoCo, path-safe, coverage data + 2 DAgger rounds (goal-blind)",
             coco("path-cover/r2/coco.pt"),
         ),
         "coco_path_shift_first": (

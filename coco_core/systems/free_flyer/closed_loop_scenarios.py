@@ -6,7 +6,8 @@ formulation, the same options) through N scenes x ``--steps`` steps of each scen
 
 - ``exact``: the exact zero-order-hold plant;
 - ``goal_change``: at step :data:`GOAL_STEP` a random free goal (``update(goal=...)``; the
-  committed network is goal-blind, so CoCo runs with ``allow_untrained_goal=True``);
+  default network takes the goal as an input; a goal-blind ``--model`` runs with
+  ``allow_untrained_goal=True``);
 - ``process_noise``: the plant's next state gets Gaussian noise (:data:`PROCESS_SIGMA` per
   axis), truncated at :data:`TRUNCATE` sigma;
 - ``measurement_noise``: the controller sees the state with such noise (:data:`MEASURE_SIGMA`);
