@@ -224,68 +224,152 @@ def figure2_alt(per_problem: pd.DataFrame, cap_ms: float = 10.0) -> str:
     )
 
 
+#: Figure 3's method labels: the CNN, and the opt-in further row of ``make generalization
+#: GEN_REPAIR=1`` (the evaluation writes the same names; tests check they agree).
+CNN_LABEL = "CoCo (CNN)"
+REPAIR_LABEL = "CoCo (CNN + repair)"
+
+
+def _rows(table: pd.DataFrame, method: str) -> pd.DataFrame:
+    return table[table["method"] == method]
+
+
+def _span(g: pd.DataFrame, column: str) -> str:
+    """``column`` from the fewest to the most obstacles of one horizon's rows ``g``."""
+    g = g.sort_values("obstacles")
+    return (
+        f"from {g[column].iloc[0]:.3f} at {g['obstacles'].iloc[0]} obstacles "
+        f"to {g[column].iloc[-1]:.3f} at {g['obstacles'].iloc[-1]}"
+    )
+
+
 def figure3(table: pd.DataFrame):
-    """Share feasible within the cap against the number of obstacles, ours (solid) and the
-    reference (dashed), per horizon; and a heat map of ours."""
+    """Figure 3 in three panels: (a) share feasible within the cap against the number of
+    obstacles, the CNN (solid) and the reference (dashed) per horizon; (b) the optimal share of
+    the feasible answers, the CNN (solid); (c) a heat map of the CNN's feasible shares. Rows of
+    :data:`REPAIR_LABEL`, when ``table`` has them, are drawn dotted in (a) and (b), the colour
+    of their horizon."""
     import matplotlib.pyplot as plt
     import seaborn as sns
 
-    cnn = table[table["method"] == "CoCo (CNN)"]
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
-    for i, (steps, g) in enumerate(cnn.groupby("steps")):
-        color = f"C{i}"
+    cnn = _rows(table, CNN_LABEL)
+    repair = _rows(table, REPAIR_LABEL)
+    fig, axes = plt.subplots(1, 3, figsize=(17, 4.4), gridspec_kw={"width_ratios": [1, 1, 1.1]})
+    colors = {steps: f"C{i}" for i, steps in enumerate(sorted(set(cnn["steps"]) | set(repair["steps"])))}
+    for steps, g in cnn.groupby("steps"):
         g = g.sort_values("obstacles")
-        axes[0].plot(g["obstacles"], g["feasible_within_cap"], "o-", color=color, label=f"ours, N = {steps}")
+        c = colors[steps]
+        axes[0].plot(g["obstacles"], g["feasible_within_cap"], "o-", color=c, label=f"ours, N = {steps}")
+        axes[1].plot(
+            g["obstacles"], g["optimal_share_of_feasible"], "o-", color=c, label=f"ours, N = {steps}"
+        )
         if steps in REFERENCE_GENERALIZATION.index:
             ref = REFERENCE_GENERALIZATION.loc[steps]
-            axes[0].plot(
-                ref.index, ref.values, "s--", color=color, alpha=0.6, label=f"reference, N = {steps}"
-            )
-    fixed = table[table["method"] == "CoCo (fixed-size)"]
+            axes[0].plot(ref.index, ref.values, "s--", color=c, alpha=0.6, label=f"reference, N = {steps}")
+    for steps, g in repair.groupby("steps"):
+        g = g.sort_values("obstacles")
+        c = colors[steps]
+        for ax, column in ((axes[0], "feasible_within_cap"), (axes[1], "optimal_share_of_feasible")):
+            ax.plot(g["obstacles"], g[column], "^:", color=c, label=f"+ repair, N = {steps}")
+    fixed = _rows(table, "CoCo (fixed-size)")
     if len(fixed):
         axes[0].plot(fixed["obstacles"], fixed["feasible_within_cap"], "k*", ms=12, label="fixed-size CoCo")
     axes[0].set(
-        xlabel="obstacles", ylabel="feasible within the cap", ylim=(0, 1.02), title="trained on 8 obstacles"
+        xlabel="obstacles",
+        ylabel="feasible within the cap",
+        ylim=(0, 1.02),
+        title="(a) feasible within 10 ms, trained on 8 obstacles",
     )
-    axes[0].legend(fontsize=8)
+    axes[1].set(
+        xlabel="obstacles",
+        ylabel="optimal share of the feasible answers",
+        ylim=(0, 1.02),
+        title="(b) optimal (J <= 1.001 J*) among the feasible",
+    )
+    for ax in axes[:2]:
+        ax.legend(fontsize=7, ncol=2 if len(repair) else 1, loc="lower left")
     grid = cnn.pivot(index="steps", columns="obstacles", values="feasible_within_cap")
-    sns.heatmap(grid, annot=True, fmt=".3f", vmin=0.5, vmax=1.0, cmap="viridis", ax=axes[1])
-    axes[1].set(title="CoCo (CNN): share feasible within 10 ms")
+    sns.heatmap(grid, annot=True, fmt=".3f", vmin=0.5, vmax=1.0, cmap="viridis", ax=axes[2])
+    axes[2].set(title="(c) CoCo (CNN): share feasible within 10 ms")
     fig.tight_layout()
     return fig
 
 
 def figure3_alt(table: pd.DataFrame) -> str:
-    """Alternative text of :func:`figure3`, with each horizon's range read from ``table``."""
-    cnn = table[table["method"] == "CoCo (CNN)"]
-    lines = []
+    """Alternative text of :func:`figure3`, every panel, with each horizon's range (and the
+    repair rows' where ``table`` has them) read from ``table``."""
+    cnn = _rows(table, CNN_LABEL)
+    repair = _rows(table, REPAIR_LABEL)
+    feasible, optimal = [], []
     for steps, g in cnn.groupby("steps"):
-        g = g.sort_values("obstacles")
         ref = ""
         if steps in REFERENCE_GENERALIZATION.index:
             r = REFERENCE_GENERALIZATION.loc[steps]
             ref = f" (reference {r.iloc[0]:.3f} to {r.iloc[-1]:.3f})"
-        lines.append(
-            f"{steps} steps from {g['feasible_within_cap'].iloc[0]:.3f} at {g['obstacles'].iloc[0]} "
-            f"obstacles to {g['feasible_within_cap'].iloc[-1]:.3f} at {g['obstacles'].iloc[-1]}{ref}"
-        )
-    return (
-        "Figure 3, two panels. Left: line plot of the share of test problems CoCo's CNN, trained "
+        feasible.append(f"{steps} steps {_span(g, 'feasible_within_cap')}{ref}")
+        optimal.append(f"{steps} steps {_span(g, 'optimal_share_of_feasible')}")
+    text = (
+        "Figure 3, three panels. (a) Line plot of the share of test problems CoCo's CNN, trained "
         "on 8 obstacles, solves feasibly within 10 ms against the number of obstacles, one solid "
         "line per horizon and the original authors' results dashed in the same colour: "
-        + "; ".join(lines)
-        + ". Right: the same shares of ours as an annotated heat map, horizons as rows and "
-        "obstacle counts as columns."
+        + "; ".join(feasible)
+        + ". (b) Line plot of the optimal share of the CNN's feasible answers (cost within 0.1 % "
+        "of the optimum) against the number of obstacles, one solid line per horizon (the "
+        "reference reports none): " + "; ".join(optimal) + "."
+    )
+    if len(repair):
+        rf = [f"{s} steps {_span(g, 'feasible_within_cap')}" for s, g in repair.groupby("steps")]
+        ro = [f"{s} steps {_span(g, 'optimal_share_of_feasible')}" for s, g in repair.groupby("steps")]
+        text += (
+            " In (a) and (b) the CNN with relax-and-branch repair is a further dotted line with "
+            "triangles per horizon, in the horizon's colour; feasible within 10 ms: "
+            + "; ".join(rf)
+            + "; optimal share of its feasible answers: "
+            + "; ".join(ro)
+            + "."
+        )
+    return text + (
+        " (c) The CNN's feasible shares as an annotated heat map, horizons as rows and obstacle "
+        "counts as columns."
     )
 
 
 def generalization_vs_reference(table: pd.DataFrame) -> pd.DataFrame:
     """Ours and the reference side by side, one row per horizon, ``ours / reference`` columns."""
-    cnn = table[table["method"] == "CoCo (CNN)"].pivot(
-        index="steps", columns="obstacles", values="feasible_within_cap"
-    )
+    cnn = _rows(table, CNN_LABEL).pivot(index="steps", columns="obstacles", values="feasible_within_cap")
     ref = REFERENCE_GENERALIZATION.reindex(index=cnn.index, columns=cnn.columns)
     return cnn.round(3).astype(str) + " / " + ref.astype(str)
+
+
+#: the columns :func:`generalization_repair_table` sets side by side, and their headings
+REPAIR_COLUMNS = {
+    "feasible_within_cap": "feasible within 10 ms",
+    "optimal_share_of_feasible": "optimal share of feasible",
+    "time_p90_ms": "p90 ms",
+}
+
+
+def generalization_repair_table(table: pd.DataFrame) -> pd.DataFrame | None:
+    """The repair row beside the CNN's, one row per (steps, obstacles) cell both have: for each
+    of :data:`REPAIR_COLUMNS` the CNN's value and the repair's. ``None`` when ``table`` has no
+    repair rows (``make generalization GEN_REPAIR=1`` adds them)."""
+    repair = _rows(table, REPAIR_LABEL)
+    if repair.empty:
+        return None
+    keys = ["steps", "obstacles"]
+    cols = list(REPAIR_COLUMNS)
+    both = _rows(table, CNN_LABEL)[keys + cols].merge(
+        repair[keys + cols], on=keys, suffixes=("_cnn", "_repair"), validate="one_to_one"
+    )
+    out = pd.DataFrame(
+        {
+            (REPAIR_COLUMNS[c], label): both[f"{c}_{suffix}"].to_numpy()
+            for c in cols
+            for label, suffix in ((CNN_LABEL, "cnn"), (REPAIR_LABEL, "repair"))
+        },
+        index=pd.MultiIndex.from_frame(both[keys]),
+    )
+    return out.sort_index()
 
 
 def _table_view(ax, config=None, title: str | None = None) -> None:
