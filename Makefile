@@ -440,6 +440,37 @@ models/path-cover/r2/coco.metrics.json: data/dagger/path-r2/manifest.json
 	$(PY) -m coco_core train --system free_flyer --data data/path --extra data/path-cover --extra data/dagger/path-r1 \
 		--extra data/dagger/path-r2 --init models/path-cover/r1/coco.pt --lr 3e-4 --model coco --out $(@D) \
 		--max-minutes 7 --skip-existing
+# ---- The goal-aware path-safe CNN, Controller.load()'s default (issue 27): profile path-goal
+# (goals drawn over the free table, seed 27: 40,000 train / 2,000 test; ~30 min of SCIP on 2
+# cores), the CNN with the goal as input (40 epochs), then two DAgger rounds as for path-cover:
+# the last model rolled out on 300 training scenes (path-goal and path-cover) x 40 steps, the
+# visited states labelled by SCIP, a fine-tune on everything so far (path-goal, path,
+# path-cover and the DAgger rounds of both models; 6 then 4 epochs, lr 3e-4). The committed r1 was
+# cut by its clock after 2.8 of the 6 epochs on the loaded shared machine (its metrics say so);
+# a rerun trains all 6, so its weights differ.
+GOAL_EXTRA := --extra data/path --extra data/path-cover --extra data/dagger/path-r1 --extra data/dagger/path-r2
+GOAL_SCENES := --data data/path-goal --data data/path-cover
+.PHONY: goal-model
+goal-model: models/path-goal/r2/coco.metrics.json
+data/path-goal/manifest.json: $$(call incomplete,data/path-goal) | $(STAMP)
+	$(PY) -m coco_core generate --system free_flyer --profile path-goal --out data/path-goal --workers $(WORKERS)
+models/path-goal/coco.metrics.json: data/path-goal/manifest.json | $(STAMP)
+	$(PY) -m coco_core train --system free_flyer --data data/path-goal --model coco --out $(@D) --goal-input \
+		--max-minutes 60 --skip-existing
+data/dagger/goal-r1/manifest.json: models/path-goal/coco.metrics.json
+	$(PY) -m coco_core.systems.free_flyer.dagger rollout --model models/path-goal/coco.pt $(GOAL_SCENES) --round 1 \
+		--out $(@D) --workers $(WORKERS)
+models/path-goal/r1/coco.metrics.json: data/dagger/goal-r1/manifest.json
+	$(PY) -m coco_core train --system free_flyer --data data/path-goal $(GOAL_EXTRA) --extra data/dagger/goal-r1 \
+		--init models/path-goal/coco.pt --lr 3e-4 --model coco --goal-input --epochs 6 --max-minutes 60 \
+		--out $(@D) --skip-existing
+data/dagger/goal-r2/manifest.json: models/path-goal/r1/coco.metrics.json
+	$(PY) -m coco_core.systems.free_flyer.dagger rollout --model models/path-goal/r1/coco.pt $(GOAL_SCENES) --round 2 \
+		--out $(@D) --workers $(WORKERS)
+models/path-goal/r2/coco.metrics.json: data/dagger/goal-r2/manifest.json
+	$(PY) -m coco_core train --system free_flyer --data data/path-goal $(GOAL_EXTRA) --extra data/dagger/goal-r1 \
+		--extra data/dagger/goal-r2 --init models/path-goal/r1/coco.pt --lr 3e-4 --model coco --goal-input \
+		--epochs 4 --max-minutes 60 --out $(@D) --skip-existing
 coverage: $(RESULTS)/coverage/summary.csv
 ifeq ($(IS_PAPER),)
 # ci: the committed models on the first 20 problems of each test split, 2 episodes x 4 steps

@@ -81,8 +81,9 @@ SAFE_TOL = 5e-7
 #: planned from its projection onto that face (measurement noise near a face); the plan's inputs
 #: are then checked from the measured state itself, exactly.
 SNAP = 2e-3
-#: the path-safe CNN trained with coverage data and two DAgger rounds (``make coverage``)
-DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "path-cover" / "r2" / "coco.pt"
+#: the goal-aware path-safe CNN: trained on random goals with the coverage data, then two DAgger
+#: rounds (``make goal-model``); it plans toward any free goal
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "path-goal" / "r2" / "coco.pt"
 STATE_FIELDS = ("p_x", "p_y", "v_x", "v_y")
 #: how deep inside a box (m) a measured position is still recovered from: the sampler's
 #: inflation of every box, so a state this deep is still outside the box it inflates
@@ -95,6 +96,14 @@ TRAINED_GOAL_TOL = 0.01
 RECOVERY_PLANS = 2
 #: a plan's start may lie this far inside a pushed-out face (the solvers' START_TOL)
 START_SLACK = 1e-6
+#: A feasible plan whose first step leaves the robot within STALL_MOVE (m) of where it is and
+#: slower than STALL_SPEED (m/s), while the goal is farther than STALL_GOAL (m), is a stall: the
+#: first strategy defers the move (the next step plans the same again) or parks the robot behind
+#: a box, a short horizon's local optimum that SCIP's global one escapes. The planner then tries
+#: ``escape_solves`` more candidates and keeps the cheapest verified plan.
+STALL_MOVE, STALL_SPEED, STALL_GOAL = 0.01, 0.02, 0.05
+#: :meth:`Controller.load`'s ``escape_solves``
+ESCAPE_SOLVES = 10
 #: the keyword arguments of :class:`Controller` (the rest of ``load``'s go to the online solver)
 CONTROLLER_OPTIONS = (
     "budget",
@@ -129,13 +138,29 @@ class Planner(Protocol):
     def warm_up(self, scene: Scene) -> None: ...
 
 
+def stalled(x: np.ndarray, goal: np.ndarray) -> bool:
+    """Whether a plan's knots x (k + 1, 4) stall (:data:`STALL_MOVE`): the first step ends
+    nearly where it starts, nearly at rest, with the goal farther away."""
+    p0 = x[0, :2]
+    return bool(
+        math.hypot(*(x[1, :2] - p0)) < STALL_MOVE
+        and math.hypot(*x[1, 2:]) < STALL_SPEED
+        and math.hypot(*(goal[:2] - p0)) > STALL_GOAL
+    )
+
+
 class CocoPlanner:
     """Any predictor on the online harness (CoCo, regression, ...), within ``budget`` seconds."""
 
-    def __init__(self, predictor, config: FreeFlyerConfig | None = None, **settings):
+    def __init__(self, predictor, config: FreeFlyerConfig | None = None, escape_solves: int = 0, **settings):
         from coco_core.online.search import OnlineSettings
         from coco_core.systems.free_flyer.system import online_solver
 
+        if isinstance(escape_solves, bool) or not isinstance(escape_solves, int) or escape_solves < 0:
+            raise ValueError(
+                f"escape_solves must be an int >= 0 (0: no escape from stalls), got {escape_solves!r}"
+            )
+        self.escape_solves = escape_solves
         self.config = config or predictor.config
         self.predictor = predictor
         self.settings = OnlineSettings(**settings)
@@ -148,12 +173,29 @@ class CocoPlanner:
 
             self.solver.settings = replace(self.solver.settings, time_budget=budget)
         res = self.solver.solve(scene, extra=extra, extra_at=extra_at)
+        n_solves = res.n_solves
+        if self.escape_solves and res.feasible and stalled(res.x, scene.xg) and res.time_total < budget:
+            from dataclasses import replace
+
+            first = self.solver.settings
+            self.solver.settings = replace(
+                first,
+                extra_solves=first.extra_solves + self.escape_solves,
+                time_budget=budget - res.time_total,
+            )
+            try:
+                again = self.solver.solve(scene, extra=extra, extra_at=extra_at)
+            finally:
+                self.solver.settings = first
+            n_solves += again.n_solves
+            if again.feasible and again.cost < res.cost:
+                res = again
         info = {"status": res.status, "n_screened": res.n_screened}
         if res.status == "error":
             info["error"] = res.reason
         if not res.feasible:
-            return Plan(False, n_solves=res.n_solves, info=info)
-        return Plan(True, res.x, res.u, res.y, res.n_solves, info)
+            return Plan(False, n_solves=n_solves, info=info)
+        return Plan(True, res.x, res.u, res.y, n_solves, info)
 
     def warm_up(self, scene: Scene) -> None:
         self.solver.warm_up(scene)
@@ -535,7 +577,8 @@ class Controller:
 
     @classmethod
     def load(cls, path: str | Path | None = None, engine: str = "numpy", **options) -> Controller:
-        """CoCo from a checkpoint (default: :data:`DEFAULT_MODEL`, the committed path-safe model).
+        """CoCo from a checkpoint (default: :data:`DEFAULT_MODEL`, the committed path-safe model),
+        escaping stalls with :data:`ESCAPE_SOLVES` more candidates (``escape_solves=0``: none).
         ``engine``: the CNN's forward pass, ``numpy`` (the default, the published numbers) or the
         opt-in compiled ``fused`` one (its last bits differ)."""
         from coco_core.learn.checkpoint import load_predictor
@@ -547,6 +590,7 @@ class Controller:
                 f"model {path} not found: pass the path of a checkpoint (models/*/coco.pt)"
             )
         predictor = set_engine(load_predictor(path), engine)
+        options.setdefault("escape_solves", ESCAPE_SOLVES)
         settings = {k: options.pop(k) for k in list(options) if k not in CONTROLLER_OPTIONS}
         planner = CocoPlanner(predictor, **settings)
         planner.source = path

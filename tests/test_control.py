@@ -767,3 +767,44 @@ def test_a_robot_at_rest_inside_a_box_is_not_safe():
     assert not ok and "at rest inside box 0" in why
     ok, *_ = check_continuation(REST, boxes, np.r_[0.5, 0.7, 0.0, 0.0], np.zeros((0, 2)))
     assert ok
+
+
+def test_a_stalled_plan_is_escaped_with_more_candidates():
+    """A first plan whose first step leaves the robot where it is, at rest, with the goal away,
+    is a stall: the planner solves again with escape_solves more candidates and keeps the
+    cheaper verified plan; a moving first plan, or escape_solves=0, is kept as it is."""
+    import coco_core.control as control
+    from coco_core.online.solver import OnlineResult
+
+    still = np.zeros((6, 4))
+    moving = np.zeros((6, 4))
+    moving[1:, 0] = 0.03 * np.arange(1, 6)
+    assert control.stalled(still, np.array([1.0, 0.0, 0, 0]))
+    assert not control.stalled(still, np.array([0.01, 0.0, 0, 0]))  # at the goal: not a stall
+    assert not control.stalled(moving, np.array([1.0, 0.0, 0, 0]))
+
+    class Solver:
+        def __init__(self, first):
+            self.first, self.calls = first, []
+
+        def solve(self, scene, extra=(), extra_at=1):
+            self.calls.append(self.settings.extra_solves)
+            x, cost = (self.first, 5.0) if self.settings.extra_solves == 0 else (moving, 3.0)
+            return OnlineResult("feasible", x=x, u=np.zeros((5, 2)), y=np.zeros(3), cost=cost, n_solves=2)
+
+    from coco_core.online.search import OnlineSettings
+
+    scene = Scene(np.zeros(4), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros((0, 4)))
+    for escape, first, calls, cost_x in (
+        (4, still, [0, 4], moving),
+        (4, moving, [0], moving),
+        (0, still, [0], still),
+    ):
+        planner = control.CocoPlanner.__new__(control.CocoPlanner)
+        planner.escape_solves, planner.solver = escape, Solver(first)
+        planner.solver.settings = OnlineSettings()
+        plan = planner.plan(scene, (), 0.010)
+        assert planner.solver.calls == calls and plan.ok and plan.x is cost_x
+        assert plan.n_solves == 2 * len(calls) and planner.solver.settings.extra_solves == 0
+    with pytest.raises(ValueError, match="escape_solves"):
+        control.CocoPlanner(object(), escape_solves=-1)

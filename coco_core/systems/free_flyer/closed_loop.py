@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from coco_core.control import SAFE_TOL, CocoPlanner, Controller, ScipPlanner, rollout
+from coco_core.control import ESCAPE_SOLVES, SAFE_TOL, CocoPlanner, Controller, ScipPlanner, rollout
 from coco_core.files import write_atomic
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.verify import face_distances, path_depth
@@ -58,8 +58,9 @@ def controller_specs(path_config: FreeFlyerConfig) -> dict:
 
     free = path_config.replace(terminal="free")
 
-    def coco(model: str, **kw):
-        return lambda: Controller(CocoPlanner(load_predictor(_model(model))), **{**BENCH, **kw})
+    def coco(model: str, escape_solves: int = 0, **kw):
+        planner = lambda: CocoPlanner(load_predictor(_model(model)), escape_solves=escape_solves)  # noqa: E731
+        return lambda: Controller(planner(), **{**BENCH, **kw})
 
     return {
         "coco_path": (
@@ -67,8 +68,9 @@ def controller_specs(path_config: FreeFlyerConfig) -> dict:
             coco("path/coco.pt"),
         ),
         "coco_path_goal": (
-            "CoCo, path-safe, goal-aware, random goals + coverage data + 2 DAgger rounds (the default)",
-            coco("path-goal/r2/coco.pt"),
+            "CoCo, path-safe, goal-aware, random goals + coverage data + 2 DAgger rounds, "
+            "stalls escaped (the default: Controller.load())",
+            coco("path-goal/r2/coco.pt", escape_solves=ESCAPE_SOLVES),
         ),
         "coco_path_cover": (
             "CoCo, path-safe, coverage data + 2 DAgger rounds (goal-blind)",
