@@ -919,6 +919,7 @@ def bench_engines(data_root: Path, model: Path, n: int, progress: bool = True) -
             ok = sum(st in ("feasible", "optimal") for st, _ in answers[e, cache].values())
             row.update(feasible=ok, status_differs=status, cost_differs=cost, machine=machine())
             rows.append(row)
+    return pd.DataFrame(rows)
 
 
 REPAIR_CELLS = ("5x8", "7x8", "7x12", "9x8", "9x12", "11x8", "11x10", "11x12")
