@@ -761,6 +761,9 @@ def _tree_at(rev: str) -> dict:
     sys.path.insert(0, str(root))
     try:
         mods = _online_modules()
+        for mod in mods.values():  # a package's lazy attributes (``__getattr__``) resolved now,
+            for name in dir(mod):  # in this tree, not later in the current one
+                getattr(mod, name)
     finally:
         sys.path.remove(str(root))
         for k in [k for k in sys.modules if k == "coco_core" or k.startswith("coco_core.")]:
