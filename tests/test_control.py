@@ -507,17 +507,25 @@ def test_a_goal_blind_model_refuses_a_goal_it_was_not_trained_for():
         Controller(GoalBlind(REST), allow_untrained_goal="yes")
 
 
-def test_the_committed_model_says_it_was_trained_for_a_fixed_goal():
+def test_the_committed_models_say_which_goals_they_were_trained_for():
     from coco_core.control import DEFAULT_MODEL
+    from coco_core.systems.free_flyer.closed_loop import ROOT
 
-    if not DEFAULT_MODEL.exists():
-        pytest.skip(f"{DEFAULT_MODEL} not trained yet (make coverage)")
-    ctl = Controller.load()
+    blind = ROOT / "models" / "path-cover" / "r2" / "coco.pt"
+    if not (DEFAULT_MODEL.exists() and blind.exists()):
+        pytest.skip(f"{DEFAULT_MODEL} or {blind} not trained yet (make goal-model, make coverage)")
+    boxes, goal = [[1.0, 1.5, 0.2, 0.9]], [2.0, 1.4, 0.0, 0.0]
+    ctl = Controller.load(blind)  # the goal-blind coverage model: its data had the fixed goal
     assert np.allclose(ctl.trained_goal, ctl.config.goal)
     with pytest.raises(ValueError, match="random_goal = False"):  # read from its training data
-        ctl.reset(obstacles=[[1.0, 1.5, 0.2, 0.9]], goal=[2.0, 1.4, 0.0, 0.0])
-    ok = Controller.load(allow_untrained_goal=True)
-    ok.reset(obstacles=[[1.0, 1.5, 0.2, 0.9]], goal=[2.0, 1.4, 0.0, 0.0])
+        ctl.reset(obstacles=boxes, goal=goal)
+    ok = Controller.load(blind, allow_untrained_goal=True)
+    ok.reset(obstacles=boxes, goal=goal)
+    aware = Controller.load()  # the default takes the goal: any free goal is trained for
+    assert aware.trained_goal is None and aware.planner.predictor.hparams.get("goal_input")
+    aware.reset(obstacles=boxes, goal=goal)
+    with pytest.raises(ValueError, match="inside box"):
+        aware.reset(obstacles=boxes, goal=[1.2, 0.5, 0.0, 0.0])
 
 
 class OnePlan:
