@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -382,7 +379,9 @@ def test_group_classifier_candidates_are_distinct_combinations():
     assert np.array_equal(k.candidates(X[3], 1)[0], y[3])  # its own strategy is nearest
 
 
-def test_cli_cartpole_lines(tmp_path):
+def test_cli_cartpole_lines(tmp_path, capsys):
+    from coco_core.__main__ import main
+
     s = get_system("cartpole")
     thetas, ys = [], []
     for i in range(30):
@@ -402,10 +401,8 @@ def test_cli_cartpole_lines(tmp_path):
         "",
     ]
     (tmp_path / "in.jsonl").write_text("\n".join(lines) + "\n")
+    # in-process (the entry point a subprocess would run; test_cli covers the process itself)
     cmd = [
-        sys.executable,
-        "-m",
-        "coco_core",
         "solve",
         "--system",
         "cartpole",
@@ -418,9 +415,7 @@ def test_cli_cartpole_lines(tmp_path):
         "--budget-ms",
         "1000",
     ]
-    root = Path(__file__).parent.parent
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=root)
-    assert res.returncode == 0, res.stderr
+    assert main(cmd) == 0, capsys.readouterr().err
     out = [json.loads(x) for x in (tmp_path / "out.jsonl").read_text().splitlines()]
     assert len(out) == 4
     assert out[0]["status"] == "feasible"
@@ -436,21 +431,16 @@ def test_cli_cartpole_lines(tmp_path):
     assert "empty line" in out[3]["error"]
     # an infeasible start: CoCo finds nothing, SCIP proves it (the answer says so, and no more)
     (tmp_path / "bad.jsonl").write_text('{"x0": [0.5, 0, 2, 0]}\n')
-    fb = cmd[:6] + ["--scenes", str(tmp_path / "bad.jsonl"), "--out", str(tmp_path / "fb.jsonl")] + cmd[10:]
-    res = subprocess.run(fb + ["--fallback", "scip"], capture_output=True, text=True, timeout=120, cwd=root)
+    fb = cmd[:3] + ["--scenes", str(tmp_path / "bad.jsonl"), "--out", str(tmp_path / "fb.jsonl")] + cmd[7:]
+    main(fb + ["--fallback", "scip"])
     rec = json.loads((tmp_path / "fb.jsonl").read_text())
     assert rec["status"] == "infeasible" and "proved it infeasible" in rec["reason"], rec
-    res = subprocess.run(fb, capture_output=True, text=True, timeout=120, cwd=root)
+    main(fb)
     rec = json.loads((tmp_path / "fb.jsonl").read_text())
     assert rec["status"] == "error" and "none of" in rec["error"], rec
-    same = subprocess.run(
-        cmd[:6] + ["--scenes", str(tmp_path / "in.jsonl"), "--out", str(tmp_path / "in.jsonl")],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        cwd=Path(__file__).parent.parent,
-    )
-    assert same.returncode == 2 and "is the input file" in same.stderr
+    capsys.readouterr()
+    same = main(cmd[:3] + ["--scenes", str(tmp_path / "in.jsonl"), "--out", str(tmp_path / "in.jsonl")])
+    assert same == 2 and "is the input file" in capsys.readouterr().err
 
 
 def test_free_flyer_on_the_interface_matches_its_own_scip():
