@@ -167,8 +167,10 @@ $(FIG2) &: $(MODEL_FILES) $(DATA_DONE) | $(STAMP)
 
 # ---- Figure 3: the 5-step cells and every other horizon (paper only), every network on its
 # cells. With the committed data and models, only what is missing or older than its inputs runs.
-# GEN_REPAIR=1 adds a further row per cell: the CNN with relax-and-branch repair (the other
-# rows are computed as without it)
+# GEN_REPAIR=1 (the paper profile's default, as committed; GEN_REPAIR= leaves it out) adds a
+# further row per cell: the CNN with relax-and-branch repair (the other rows are computed as
+# without it)
+GEN_REPAIR ?= $(if $(IS_PAPER),1,)
 generalization: $(FIG3)
 $(FIG3) &: $(CELLS) $(HORIZON_DATA) $(HORIZON_MODELS) $(MODELS)/coco.metrics.json $(MODELS)/fixed.metrics.json | $(STAMP)
 	@echo "== generalization ($(PROFILE)): horizons 5 $(HORIZONS), every network on its cells"
