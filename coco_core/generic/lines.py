@@ -127,17 +127,24 @@ def system_record(system, answer, budget: float, theta=None, detail: bool = Fals
     return rec
 
 
-def solve_system_line(n: int, line: str, solver, fallback, warmed: list, detail: bool = False) -> dict:
-    """The output record of θ line n; never raises."""
-    system = solver.system
+def parse_line(n: int, line: str, parse):
+    """(``parse(line)``, None), or (None, line n's error record) for an empty or bad line."""
     try:
         if not line.strip():
             raise LineError("empty line")
-        theta = parse_theta(line, system)
+        return parse(line), None
     except (ValueError, TypeError) as exc:
-        return error_record(n, str(exc))
+        return None, error_record(n, str(exc))
     except (MemoryError, RecursionError, OverflowError) as exc:
-        return error_record(n, f"{type(exc).__name__}: {exc}")
+        return None, error_record(n, f"{type(exc).__name__}: {exc}")
+
+
+def solve_system_line(n: int, line: str, solver, fallback, warmed: list, detail: bool = False) -> dict:
+    """The output record of θ line n; never raises."""
+    system = solver.system
+    theta, bad = parse_line(n, line, lambda text: parse_theta(text, system))
+    if bad is not None:
+        return bad
     try:
         if not warmed:
             solver.warm_up(theta)

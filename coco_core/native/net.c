@@ -201,6 +201,8 @@ static void log_softmax_rows(int n, int n_out, float *out) {
 void coco_render_planes(const double *boxes, int n, const double *edges_x, int w, double scale_x,
                         const double *edges_y, int h, double scale_y, float *rows, float *cols,
                         float *total);
+void coco_box_planes(const float *r, const float *c, const float *total, int h, int w, float *query,
+                     float *blue);
 
 /* Where the first layer's inputs come from: render_patches' output, or the scene itself
  * (rendered here as render.c does, value for value: the same float32 products and clips) */
@@ -285,20 +287,8 @@ __attribute__((target_clones("avx2", "default"))) static int forward(
     for (int j = 0; j < n; j++) {
         const float *pix = src->pixels ? src->pixels + (size_t)j * p1 * 8 : 0;
         if (!pix) { /* this box's [blue plane, query plane], as render.c computes them */
-            const float *r = rows + (size_t)j * src->h, *c = cols + (size_t)j * src->w;
-            int w = src->w;
-            for (int y = 0; y < src->h; y++) {
-                float ry = r[y];
-                const float *tt = total + y * w;
-                float *q = planes + src->h * w + y * w, *bl = planes + y * w;
-                for (int xx = 0; xx < w; xx++) {
-                    float qv = ry * c[xx];
-                    float bv = tt[xx] - qv, room = 1.0f - qv;
-                    bv = bv < room ? bv : room;
-                    q[xx] = qv;
-                    bl[xx] = bv > 0.0f ? bv : 0.0f;
-                }
-            }
+            int h = src->h, w = src->w;
+            coco_box_planes(rows + (size_t)j * h, cols + (size_t)j * w, total, h, w, planes + h * w, planes);
         }
         float *f = feats + (size_t)j * dims[0];
         for (int t = 0; t < top; t += group) {

@@ -40,6 +40,24 @@ void coco_render_planes(const double *boxes, int n, const double *edges_x, int w
     }
 }
 
+/* One box's planes from its coverages r (h) and c (w) and the total (h, w): query (h, w) and
+ * blue (h, w), as coco_render_planes says. Also called by net.c. */
+void coco_box_planes(const float *r, const float *c, const float *total, int h, int w, float *query,
+                     float *blue) {
+    for (int y = 0; y < h; y++) {
+        float ry = r[y];
+        const float *t = total + y * w;
+        float *q = query + y * w, *b = blue + y * w;
+        for (int x = 0; x < w; x++) {
+            float qv = ry * c[x];
+            float bv = t[x] - qv, room = 1.0f - qv;
+            bv = bv < room ? bv : room;
+            q[x] = qv;
+            b[x] = bv > 0.0f ? bv : 0.0f;
+        }
+    }
+}
+
 /* boxes (n, 4) [x_min, x_max, y_min, y_max]; edges_x (w + 1), edges_y (h + 1); order (n_out)
  * int32: where value t of each row is read in [blue plane, query plane] (2 h w, row-major);
  * out (n, n_out) float32. Returns 0, or -1 when memory runs out. */
@@ -53,19 +71,7 @@ int coco_render_patches(const double *boxes, int n, const double *edges_x, int w
     float *blue = planes, *query = planes + hw;
     coco_render_planes(boxes, n, edges_x, w, scale_x, edges_y, h, scale_y, rows, cols, total);
     for (int j = 0; j < n; j++) {
-        const float *r = rows + (size_t)j * h, *c = cols + (size_t)j * w;
-        for (int y = 0; y < h; y++) {
-            float ry = r[y];
-            const float *t = total + y * w;
-            float *q = query + y * w, *b = blue + y * w;
-            for (int x = 0; x < w; x++) {
-                float qv = ry * c[x];
-                float bv = t[x] - qv, room = 1.0f - qv;
-                bv = bv < room ? bv : room;
-                q[x] = qv;
-                b[x] = bv > 0.0f ? bv : 0.0f;
-            }
-        }
+        coco_box_planes(rows + (size_t)j * h, cols + (size_t)j * w, total, h, w, query, blue);
         float *o = out + (size_t)j * n_out;
         for (int t = 0; t < n_out; t++) o[t] = planes[order[t]];
     }

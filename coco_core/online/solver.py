@@ -34,6 +34,32 @@ from coco_core.systems.base import System
 from coco_core.threads import limit_threads
 
 
+def settle(res: OnlineResult, system: System, pinned, out, t0: float, budget: float, what: str):
+    """The one status rule, on ``res`` (``n_solves`` set) from a search's outcome ``out`` (its
+    ``best``, ``out_of_time``, ``decided`` and ``failures``): ``feasible`` with the best point;
+    else ``time_limit`` when the budget was spent; ``infeasible`` only when the system proves
+    it; ``error`` when every convex solve failed numerically; else ``no_candidate``, whose
+    reason is ``what`` with the failures counted. Then the total time and ``late``."""
+    if out.best is not None:
+        res.status, res.cost = FEASIBLE, out.best[0]
+        for k, v in system.answer_point(out.best[1], out.best[2]).items():
+            setattr(res, k, v)
+    elif out.out_of_time or time.perf_counter() - t0 > budget:
+        # the budget ran out, or the stream itself stopped at the deadline
+        res.status = TIME_LIMIT
+        res.reason = f"budget of {budget * 1e3:g} ms spent on {res.n_solves} candidates"
+    elif (proof := system.proves_infeasible(pinned)) is not None:
+        res.status, res.reason = INFEASIBLE, proof
+    elif res.n_solves and not out.decided:
+        res.reason = f"all {res.n_solves} convex solves failed numerically (no verdict)"
+    else:
+        failures = ", ".join(f"{v} {k}" for k, v in sorted(out.failures.items()))
+        res.status, res.reason = NO_CANDIDATE, f"{what} ({failures})"
+    res.time_total = time.perf_counter() - t0
+    res.late = res.feasible and res.time_total > budget
+    return res
+
+
 def settings_for(ranker: Ranker, system: System | None = None, **changes) -> OnlineSettings:
     """The online settings a predictor file was made for (a chain's ``meta["online"]``; else
     the system's own defaults, :meth:`~coco_core.systems.base.System.online_defaults`), with
@@ -187,25 +213,10 @@ class OnlineSolver:
         if out.error is not None:
             stage, exc = out.error
             res.reason = f"{_STAGES[stage]}: {type(exc).__name__}: {exc}"
-        elif out.best is not None:
-            res.status, res.cost = FEASIBLE, out.best[0]
-            for k, v in system.answer_point(out.best[1], out.best[2]).items():
-                setattr(res, k, v)
-        elif out.out_of_time or time.perf_counter() - t0 > s.time_budget:
-            # the budget ran out, or the stream itself stopped at the deadline
-            res.status = TIME_LIMIT
-            res.reason = f"budget of {s.time_budget * 1e3:g} ms spent on {out.n_solves} candidates"
-        elif (proof := system.proves_infeasible(pinned)) is not None:
-            res.status, res.reason = INFEASIBLE, proof
-        elif out.n_solves and not out.decided:
-            res.reason = f"all {out.n_solves} convex solves failed numerically (no verdict)"
-        else:
-            what = ", ".join(f"{v} {k}" for k, v in sorted(out.failures.items()))
-            res.status = NO_CANDIDATE
-            res.reason = f"none of {out.n_solves} candidate strategies gave a verified point ({what})"
-        res.time_total = time.perf_counter() - t0
-        res.late = res.feasible and res.time_total > s.time_budget
-        return res
+            res.time_total = time.perf_counter() - t0
+            return res
+        what = f"none of {out.n_solves} candidate strategies gave a verified point"
+        return settle(res, system, pinned, out, t0, s.time_budget, what)
 
     def _round(self, problem, failures: dict):
         """The candidate loop's rounding of the relaxation (``round_relaxation``)."""

@@ -11,7 +11,7 @@ line: :meth:`coco_core.online.solver.OnlineResult.to_json`. The model is a CNN c
 
 from __future__ import annotations
 
-from coco_core.generic.lines import LineError, error_record, load_line, vector
+from coco_core.generic.lines import LineError, error_record, load_line, parse_line, vector
 from coco_core.systems.base import LineCodec
 
 #: most boxes in one scene
@@ -42,14 +42,9 @@ def parse_scene(line: str, config):
 
 def solve_line(n: int, line: str, solver, config, warmed: set) -> dict:
     """The output record of input line n; never raises (an unexpected failure is its error)."""
-    try:
-        if not line.strip():
-            raise LineError("empty line")
-        scene = parse_scene(line, config)
-    except (ValueError, TypeError) as exc:
-        return error_record(n, str(exc))
-    except (MemoryError, RecursionError, OverflowError) as exc:
-        return error_record(n, f"{type(exc).__name__}: {exc}")
+    scene, bad = parse_line(n, line, lambda text: parse_scene(text, config))
+    if bad is not None:
+        return bad
     try:
         if scene.n_obstacles not in warmed:  # first-call costs stay out of time_s
             solver.warm_up(scene)

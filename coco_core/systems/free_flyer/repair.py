@@ -47,8 +47,8 @@ import numpy as np
 from coco_core import checks
 from coco_core.online.candidates import check_log_probs
 from coco_core.online.search import OnlineSettings, search
-from coco_core.online.solver import OnlineResult, OnlineSolver
-from coco_core.status import ERROR, FEASIBLE, INFEASIBLE, NO_CANDIDATE, TIME_LIMIT
+from coco_core.online.solver import OnlineResult, OnlineSolver, settle
+from coco_core.status import ERROR
 from coco_core.systems.free_flyer.config import FreeFlyerConfig
 from coco_core.systems.free_flyer.system import FreeFlyer
 from coco_core.systems.free_flyer.verify import TOL, face_distances, verify
@@ -111,7 +111,7 @@ class RepairSettings:
 class _Tree:
     """One problem's search state: the nodes, the incumbent and the counts."""
 
-    __slots__ = ("first", "best", "n_solves", "n_screened", "decided", "failures")
+    __slots__ = ("first", "best", "n_solves", "n_screened", "decided", "failures", "out_of_time")
     __slots__ += ("t_solves", "t_verify", "solver_s")
 
     def __init__(self) -> None:
@@ -120,6 +120,7 @@ class _Tree:
         self.n_solves = self.n_screened = self.decided = 0
         self.t_solves = self.t_verify = self.solver_s = 0.0
         self.failures: dict = {}
+        self.out_of_time = False
 
 
 class RepairSolver(OnlineSolver):
@@ -193,24 +194,16 @@ class RepairSolver(OnlineSolver):
             tree.decided += fell_back.decided
         res.info["tree"] = fell_back is None
         res.info["first"] = tree.first
-        if tree.best is not None:
-            res.status, res.cost = FEASIBLE, tree.best[0]
-            for k, v in system.answer_point(tree.best[1], tree.best[2]).items():
-                setattr(res, k, v)
-        elif out_of_time or time.perf_counter() - t0 > s.time_budget:
-            res.status = TIME_LIMIT
-            res.reason = f"budget of {s.time_budget * 1e3:g} ms spent on {res.n_solves} candidates"
-        elif (proof := system.proves_infeasible(pinned)) is not None:
-            res.status, res.reason = INFEASIBLE, proof
-        elif res.n_solves and not tree.decided:
-            res.reason = f"all {res.n_solves} convex solves failed numerically (no verdict)"
-        else:
-            what = ", ".join(f"{v} {k}" for k, v in sorted(tree.failures.items()))
-            res.status = NO_CANDIDATE
-            res.reason = f"no verified point from {res.n_solves} pinned solves ({what})"
-        res.time_total = time.perf_counter() - t0
-        res.late = res.feasible and res.time_total > s.time_budget
-        return res
+        tree.out_of_time = out_of_time
+        return settle(
+            res,
+            system,
+            pinned,
+            tree,
+            t0,
+            s.time_budget,
+            f"no verified point from {res.n_solves} pinned solves",
+        )
 
     def _fallback(self, problem, pinned, lp: np.ndarray, t0: float):
         """The paper's candidate stream (on the forward pass already made) for what is left of
